@@ -1,0 +1,185 @@
+"""The bpy-free scene description: plain numpy arrays, world space, SI-like units.
+
+``engine/export.py`` fills a :class:`Scene` from Blender's depsgraph; tests build them
+directly.  Every array is struct-of-arrays so integrators can gather per-hit data with one
+fancy-index (``materials.base_color[mat_id]``) instead of per-hit Python objects.
+
+Units follow Blender as measured against Cycles (SPEC.md, "Blender's light units"):
+  point / spot  radiant intensity  I = color * P / (4 pi)        [W/sr]
+  sun           irradiance         E = color * S                 [W/m^2]
+  area          radiance           L = color * P / (pi * A)      [W/(m^2 sr)], one-sided, -Z
+  emission      radiance           L = color * strength
+  world         radiance           L = color * strength
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Light kinds (Lights.kind).
+LIGHT_POINT = 0
+LIGHT_SPOT = 1
+LIGHT_SUN = 2
+LIGHT_AREA = 3
+LIGHT_KIND_NAMES = {LIGHT_POINT: "point", LIGHT_SPOT: "spot", LIGHT_SUN: "sun", LIGHT_AREA: "area"}
+
+# Area light shapes (Lights.shape).
+AREA_RECTANGLE = 0  # also Blender's SQUARE
+AREA_ELLIPSE = 1    # also Blender's DISK
+
+
+@dataclass
+class Materials:
+    """One row per material; triangles refer to rows through ``Geometry.material``.
+
+    The parameters are those of a Principled-style "uber" material; simpler Blender
+    shaders map onto it (Diffuse BSDF: specular 0; Glossy: metallic 1; Glass: transmission 1;
+    Emission: base color 0, emission set).
+    """
+    names: list = field(default_factory=list)
+    base_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    metallic: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    roughness: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    transmission: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    ior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # Weight of the dielectric specular layer over the diffuse base (Principled's
+    # "Specular IOR Level" 0.5 -> 1.0; a pure Diffuse BSDF -> 0.0).
+    specular: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    emission: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+
+    @property
+    def count(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def from_rows(cls, rows: list[dict]) -> "Materials":
+        """Build from dicts with keys name, base_color, metallic, roughness, transmission,
+        ior, specular, emission (missing keys take grey-diffuse defaults)."""
+        def col(key, default, width=None):
+            vals = [r.get(key, default) for r in rows]
+            arr = np.asarray(vals, np.float32)
+            if width is not None:
+                arr = arr.reshape(len(rows), width)
+            return arr
+        return cls(
+            names=[r.get("name", f"material{i}") for i, r in enumerate(rows)],
+            base_color=col("base_color", (0.8, 0.8, 0.8), 3),
+            metallic=col("metallic", 0.0),
+            roughness=col("roughness", 0.5),
+            transmission=col("transmission", 0.0),
+            ior=col("ior", 1.5),
+            specular=col("specular", 0.0),
+            emission=col("emission", (0.0, 0.0, 0.0), 3),
+        )
+
+
+@dataclass
+class Geometry:
+    """All triangles of all instances, already in world space."""
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))  # (T,3,3)
+    normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))   # (T,3,3) per-corner shading normals
+    uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))       # (T,3,2)
+    material: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (T,)
+
+    @property
+    def count(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+@dataclass
+class Lights:
+    """Blender lamps (emissive meshes are found from ``Materials.emission``)."""
+    names: list = field(default_factory=list)
+    kind: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    # Emission axis: spot axis, area normal (the side it emits to), and for a sun the
+    # direction the light travels (from the sun towards the scene).
+    direction: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    # Area lights: half-extent vectors of the light's rectangle / ellipse in world space.
+    axis_u: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    axis_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    shape: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    radius: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))       # point/spot sphere radius
+    # point/spot: intensity I [W/sr]; sun: irradiance E [W/m^2]; area: radiance L.
+    intensity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    spot_half_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    spot_blend: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    sun_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))    # angular diameter [rad]
+
+    @property
+    def count(self) -> int:
+        return int(self.kind.shape[0])
+
+    @classmethod
+    def from_rows(cls, rows: list[dict]) -> "Lights":
+        def col(key, default, width=None, dtype=np.float64):
+            arr = np.asarray([r.get(key, default) for r in rows], dtype)
+            return arr.reshape(len(rows), width) if width else arr.reshape(len(rows))
+        return cls(
+            names=[r.get("name", f"light{i}") for i, r in enumerate(rows)],
+            kind=col("kind", LIGHT_POINT, dtype=np.int32),
+            position=col("position", (0, 0, 0), 3),
+            direction=col("direction", (0, 0, -1), 3),
+            axis_u=col("axis_u", (0.5, 0, 0), 3),
+            axis_v=col("axis_v", (0, 0.5, 0), 3),
+            shape=col("shape", AREA_RECTANGLE, dtype=np.int32),
+            radius=col("radius", 0.0),
+            intensity=col("intensity", (0, 0, 0), 3),
+            spot_half_angle=col("spot_half_angle", np.pi / 4),
+            spot_blend=col("spot_blend", 0.0),
+            sun_angle=col("sun_angle", 0.0),
+        )
+
+
+@dataclass
+class Camera:
+    """A pinhole or orthographic camera.  Camera space looks down -Z with +Y up (Blender).
+
+    ``frame`` is the image rectangle in camera space: for a perspective camera on the plane
+    z = -1 (so shift and sensor fit are already applied), for an orthographic camera the
+    rectangle itself (x_min, y_min, x_max, y_max).  ``width``/``height`` are the full frame
+    in pixels; ``region`` is the sub-rectangle actually rendered (border), in pixels with
+    row 0 at the top: (x0, y0, x1, y1), half-open.
+    """
+    kind: str = "PERSP"
+    to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    frame: tuple = (-0.5, -0.5, 0.5, 0.5)
+    clip_start: float = 1e-3
+    clip_end: float = 1e30
+    width: int = 64
+    height: int = 64
+    region: tuple | None = None
+
+    @property
+    def render_region(self) -> tuple:
+        return self.region if self.region is not None else (0, 0, self.width, self.height)
+
+
+@dataclass
+class Scene:
+    geometry: Geometry = field(default_factory=Geometry)
+    materials: Materials = field(default_factory=Materials)
+    lights: Lights = field(default_factory=Lights)
+    camera: Camera = field(default_factory=Camera)
+    world_radiance: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float64))
+    warnings: list = field(default_factory=list)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds of geometry, lamps and camera (never empty)."""
+        pts = [self.geometry.vertices.reshape(-1, 3).astype(np.float64)]
+        if self.lights.count:
+            pts.append(self.lights.position[self.lights.kind != LIGHT_SUN])
+        pts.append(self.camera.to_world[:3, 3][None])
+        allp = np.concatenate([p for p in pts if len(p)], axis=0)
+        allp = allp[np.all(np.isfinite(allp), axis=1)]
+        if len(allp) == 0:
+            return np.zeros(3), np.ones(3)
+        return allp.min(axis=0), allp.max(axis=0)
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """Centre and radius of the sphere around the bounds (SmallVCM's scene sphere)."""
+        lo, hi = self.bounds()
+        centre = 0.5 * (lo + hi)
+        radius = float(0.5 * np.linalg.norm(hi - lo))
+        return centre, max(radius, 1e-30)

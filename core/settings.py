@@ -1,0 +1,111 @@
+"""Every user-facing render setting, defined once.
+
+``ui/properties.py`` turns this table into Blender properties (with the same limits and
+tooltips), the command line's ``--set NAME=VALUE`` parses against it, and
+:func:`validate` refuses out-of-range values with a reason before any work starts.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+ALGORITHMS = (
+    ("auto", "Automatic", "Choose the algorithm from an analysis of the scene"),
+    ("pt", "Path Tracing", "Unidirectional path tracing with next-event estimation and MIS"),
+)
+
+
+class SettingsError(ValueError):
+    """An invalid setting; the message names the setting and the reason."""
+
+
+@dataclass(frozen=True)
+class Setting:
+    name: str
+    kind: type            # bool, int, float, str (enum when ``items`` is given)
+    default: Any
+    label: str
+    description: str
+    minimum: float | None = None
+    maximum: float | None = None
+    soft_maximum: float | None = None
+    items: tuple = ()
+    panel: str = "sampling"
+
+    def parse(self, text: str) -> Any:
+        """Parse a command-line value; raises SettingsError with the reason."""
+        try:
+            if self.kind is bool:
+                low = text.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(text)
+            return self.kind(text)
+        except ValueError:
+            raise SettingsError(f"setting '{self.name}': cannot read {text!r} as {self.kind.__name__}") from None
+
+    def check(self, value: Any) -> None:
+        if self.items and value not in [i[0] for i in self.items]:
+            names = ", ".join(i[0] for i in self.items)
+            raise SettingsError(f"setting '{self.name}': {value!r} is not one of {names}")
+        if self.kind in (int, float):
+            if value != value:  # NaN
+                raise SettingsError(f"setting '{self.name}': NaN is not a valid value")
+            if self.minimum is not None and value < self.minimum:
+                raise SettingsError(f"setting '{self.name}': {value} is below the minimum {self.minimum}")
+            if self.maximum is not None and value > self.maximum:
+                raise SettingsError(f"setting '{self.name}': {value} is above the maximum {self.maximum}")
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("algorithm", str, "auto", "Algorithm", "Light transport algorithm", items=ALGORITHMS),
+    Setting("passes", int, 64, "Passes",
+            "Number of passes to render (0 = no limit, stop on the time budget)", 0, 2**31 - 1, 4096),
+    Setting("time_limit", float, 0.0, "Time Limit",
+            "Wall-clock budget in seconds (0 = no limit, stop after the passes)", 0.0, 1e7, 3600.0),
+    Setting("seed", int, 0, "Seed", "Random seed; the same seed gives the same image", 0, 2**31 - 1),
+    Setting("samples_per_pass", int, 1, "Samples per Pass",
+            "Camera samples per pixel in each pass", 1, 4096, 64),
+    Setting("max_depth", int, 12, "Max Bounces",
+            "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
+    Setting("rr_depth", int, 3, "Russian Roulette Depth",
+            "Bounces before Russian roulette may end a path", 0, 1024, 16),
+)
+
+SETTINGS_BY_NAME = {s.name: s for s in SETTINGS}
+
+
+@dataclass
+class RenderSettings:
+    """The validated values of all settings, with defaults from the table."""
+    values: dict = field(default_factory=lambda: {s.name: s.default for s in SETTINGS})
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.__dict__["values"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    @classmethod
+    def from_mapping(cls, mapping: dict) -> "RenderSettings":
+        """Take known names from ``mapping``; unknown names raise SettingsError."""
+        values = {s.name: s.default for s in SETTINGS}
+        for name, value in mapping.items():
+            if name not in SETTINGS_BY_NAME:
+                raise SettingsError(f"unknown setting '{name}' (known: {', '.join(SETTINGS_BY_NAME)})")
+            values[name] = value
+        settings = cls(values)
+        validate(settings)
+        return settings
+
+    def replace(self, **changes) -> "RenderSettings":
+        return RenderSettings.from_mapping({**self.values, **changes})
+
+
+def validate(settings: RenderSettings) -> None:
+    for s in SETTINGS:
+        s.check(settings.values[s.name])
+    if settings.values["passes"] == 0 and settings.values["time_limit"] == 0:
+        raise SettingsError("passes and time_limit are both 0: the render would never stop; set one of them")
