@@ -106,6 +106,8 @@ class Lights:
     spot_half_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     spot_blend: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     sun_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))    # angular diameter [rad]
+    # Blender's object ray visibility: lamps are hidden from camera rays by default.
+    visible_camera: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def count(self) -> int:
@@ -129,6 +131,7 @@ class Lights:
             spot_half_angle=col("spot_half_angle", np.pi / 4),
             spot_blend=col("spot_blend", 0.0),
             sun_angle=col("sun_angle", 0.0),
+            visible_camera=col("visible_camera", False, dtype=bool),
         )
 
 
@@ -150,6 +153,8 @@ class Camera:
     width: int = 64
     height: int = 64
     region: tuple | None = None
+    # Pixel filter width in pixels (Blender's render.filter_size; Cycles' Blackman-Harris).
+    filter_width: float = 1.5
 
     @property
     def render_region(self) -> tuple:

@@ -1,0 +1,122 @@
+"""Embree (embreex) ray queries over the scene's triangles, built once per render.
+
+embreex traces in float32 and releases the GIL, so a batch is split across threads.
+Hit points are recomputed in float64 from barycentrics (more accurate than o + t d), and
+ray origins are offset along the geometric normal by a distance relative to the point's
+magnitude and the scene size, which keeps self-intersection away at scene scales 1e-3..1e4.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scene import Geometry
+
+# Offset = REL_OFFSET * (|p|_inf + scene_radius * SCENE_FLOOR): ~170 float32 ulps of |p|.
+REL_OFFSET = 1.0e-5
+SCENE_FLOOR = 1.0e-2
+
+
+@dataclass
+class Hits:
+    prim: np.ndarray   # (N,) int64, -1 = miss
+    t: np.ndarray      # (N,) float64, inf on miss
+    u: np.ndarray      # (N,) barycentric of vertex 1
+    v: np.ndarray      # (N,) barycentric of vertex 2
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.prim >= 0
+
+
+class Accelerator:
+    CHUNK = 1 << 15
+
+    def __init__(self, geometry: Geometry, scene_radius: float, threads: int | None = None):
+        self.geometry = geometry
+        self.scene_radius = float(scene_radius)
+        self.rays_traced = 0
+        self.threads = threads or min(2, os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        v = geometry.vertices.astype(np.float64)
+        e1 = v[:, 1] - v[:, 0]
+        e2 = v[:, 2] - v[:, 0]
+        cross = np.cross(e1, e2)
+        length = np.linalg.norm(cross, axis=1)
+        self.tri_area = 0.5 * length
+        self.tri_normal = cross / np.where(length > 0.0, length, 1.0)[:, None]
+        self._v64 = v
+        self._embree = None
+        if geometry.count:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+            self._embree = rtcore_scene.EmbreeScene()
+            TriangleMesh(self._embree, np.ascontiguousarray(geometry.vertices, np.float32))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+    # -- queries -------------------------------------------------------------------------
+    def _run(self, origins, dirs, tmax, query):
+        n = len(origins)
+        o32 = np.ascontiguousarray(origins, np.float32)
+        d32 = np.ascontiguousarray(dirs, np.float32)
+        far = np.ascontiguousarray(np.minimum(tmax, 3.0e38), np.float32)
+        self.rays_traced += n
+        if query == "OCCLUDED":
+            out = np.empty(n, np.int32)
+        else:
+            out = {"primID": np.empty(n, np.int32), "tfar": np.empty(n, np.float32),
+                   "u": np.empty(n, np.float32), "v": np.empty(n, np.float32)}
+
+        def work(lo, hi):
+            if query == "OCCLUDED":
+                out[lo:hi] = self._embree.run(o32[lo:hi], d32[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED")
+            else:
+                r = self._embree.run(o32[lo:hi], d32[lo:hi], dists=far[lo:hi].copy(), output=1)
+                for key in out:
+                    out[key][lo:hi] = r[key]
+
+        bounds = [(lo, min(lo + self.CHUNK, n)) for lo in range(0, n, self.CHUNK)]
+        if self._pool is not None and len(bounds) > 1:
+            list(self._pool.map(lambda b: work(*b), bounds))
+        else:
+            for b in bounds:
+                work(*b)
+        return out
+
+    def intersect(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray | float = np.inf) -> Hits:
+        n = len(origins)
+        tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
+        if self._embree is None or n == 0:
+            return Hits(np.full(n, -1, np.int64), np.full(n, np.inf), np.zeros(n), np.zeros(n))
+        r = self._run(origins, dirs, tmax, "INTERSECT")
+        prim = r["primID"].astype(np.int64)
+        hit = prim >= 0
+        t = np.where(hit, r["tfar"].astype(np.float64), np.inf)
+        return Hits(prim, t, r["u"].astype(np.float64), r["v"].astype(np.float64))
+
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+        n = len(origins)
+        if self._embree is None or n == 0:
+            return np.zeros(n, bool)
+        return self._run(origins, dirs, np.asarray(tmax, np.float64), "OCCLUDED") == 0
+
+    # -- geometry at hits -----------------------------------------------------------------
+    def hit_point(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        tri = self._v64[prim]
+        return (1.0 - u - v)[:, None] * tri[:, 0] + u[:, None] * tri[:, 1] + v[:, None] * tri[:, 2]
+
+    def offset_scale(self, p: np.ndarray) -> np.ndarray:
+        """Distance to push a spawned ray off a surface at p (float32-safe, scale-relative)."""
+        return REL_OFFSET * (np.max(np.abs(p), axis=1) + self.scene_radius * SCENE_FLOOR)
+
+    def spawn(self, p: np.ndarray, ng: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Origin for a ray leaving p in direction d: offset to the side of ng that d goes."""
+        side = np.where(np.einsum("ij,ij->i", d, ng) >= 0.0, 1.0, -1.0)
+        return p + (side * self.offset_scale(p))[:, None] * ng

@@ -1,0 +1,266 @@
+"""The surface scattering model, vectorised over hits: one Principled-style material.
+
+Lobes (weights from core.scene.Materials):
+  diffuse     (1-m)(1-t)                 Lambert, base_color / pi * (1 - s * Favg)
+  specular    (1-m)(1-t) s               GGX reflection, dielectric Fresnel at the IOR
+  metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
+  glass       (1-m) t                    smooth dielectric: Fresnel reflection / refraction
+with m = metallic, t = transmission, s = specular weight, Favg the hemispherical average of
+the dielectric Fresnel term (a reciprocal, energy-conserving stand-in for the layer's albedo).
+
+GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
+masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
+distribution of visible normals").  alpha below DELTA_ALPHA is a perfect mirror (a delta
+lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
+only enter the cosines, and in the adjoint (photon) direction the shading-normal
+correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
+sec. 5.3).  Refraction carries no 1/eta^2 factor in either direction: photons carry flux,
+and camera paths through closed dielectrics see the factors cancel (Cycles does the same).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .sampling import INV_PI, cosine_hemisphere, dot, normalize, orthonormal_basis, to_local, to_world
+from .scene import Materials
+
+DELTA_ALPHA = 1.0e-3
+COS_EPS = 1.0e-7
+
+
+def fresnel_dielectric(cos_i: np.ndarray, eta: np.ndarray) -> np.ndarray:
+    """Unpolarised Fresnel reflectance; cos_i >= 0 on the incident side, eta = n_t / n_i."""
+    cos_i = np.clip(cos_i, 0.0, 1.0)
+    sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
+    tir = sin2_t >= 1.0
+    cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
+    rs = (cos_i - eta * cos_t) / np.maximum(cos_i + eta * cos_t, 1e-30)
+    rp = (eta * cos_i - cos_t) / np.maximum(eta * cos_i + cos_t, 1e-30)
+    return np.where(tir, 1.0, 0.5 * (rs * rs + rp * rp))
+
+
+def fresnel_average(eta: np.ndarray, steps: int = 64) -> np.ndarray:
+    """Favg = int_0^1 2 mu F(mu) dmu, midpoint rule (exact enough for a layer weight)."""
+    mu = (np.arange(steps) + 0.5) / steps
+    f = fresnel_dielectric(mu[None, :], np.asarray(eta, np.float64)[:, None])
+    return np.sum(2.0 * mu[None, :] * f, axis=1) / steps
+
+
+def ggx_d(h: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    c2 = h[:, 2] ** 2
+    den = c2 * (a2 - 1.0) + 1.0
+    return np.where(h[:, 2] > 0.0, a2 / (np.pi * den * den), 0.0)
+
+
+def ggx_lambda(w: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    c2 = np.maximum(w[:, 2] ** 2, COS_EPS)
+    t2 = np.maximum(1.0 - c2, 0.0) / c2
+    return 0.5 * (np.sqrt(1.0 + a2 * t2) - 1.0)
+
+
+def ggx_sample_visible(wo: np.ndarray, alpha: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A microfacet normal drawn from the visible-normal distribution D_wo (Heitz 2018)."""
+    vh = normalize(np.stack([alpha * wo[:, 0], alpha * wo[:, 1], wo[:, 2]], axis=1))
+    lensq = vh[:, 0] ** 2 + vh[:, 1] ** 2
+    inv = 1.0 / np.sqrt(np.where(lensq > 0.0, lensq, 1.0))
+    t1 = np.where((lensq > 0.0)[:, None], np.stack([-vh[:, 1] * inv, vh[:, 0] * inv, np.zeros_like(inv)], 1),
+                  np.array([1.0, 0.0, 0.0]))
+    t2 = np.cross(vh, t1)
+    r = np.sqrt(u[:, 0])
+    phi = 2.0 * np.pi * u[:, 1]
+    p1 = r * np.cos(phi)
+    p2 = r * np.sin(phi)
+    s = 0.5 * (1.0 + vh[:, 2])
+    p2 = (1.0 - s) * np.sqrt(np.maximum(0.0, 1.0 - p1 * p1)) + s * p2
+    nh = p1[:, None] * t1 + p2[:, None] * t2 + np.sqrt(np.maximum(0.0, 1.0 - p1 * p1 - p2 * p2))[:, None] * vh
+    return normalize(np.stack([alpha * nh[:, 0], alpha * nh[:, 1], np.maximum(nh[:, 2], 1e-9)], axis=1))
+
+
+def reflect(w: np.ndarray, n: np.ndarray) -> np.ndarray:
+    return -w + 2.0 * dot(w, n)[:, None] * n
+
+
+class BSDF:
+    """The material at a batch of hits.  Directions are world-space unit vectors pointing
+    away from the surface: ``wo`` towards where the path came from."""
+
+    def __init__(self, materials: Materials, mat: np.ndarray, wo: np.ndarray, ng: np.ndarray, ns: np.ndarray):
+        self.n = len(mat)
+        self.wo = wo
+        cos_og = dot(wo, ng)
+        # +1 when wo is on the side the geometric normal points to (outside a closed mesh).
+        self.front = np.where(cos_og >= 0.0, 1.0, -1.0)
+        self.ng = ng * self.front[:, None]
+        ns_f = ns * (np.sign(dot(ns, ng)) * self.front)[:, None]
+        ns_f = np.where((dot(ns_f, self.ng) > 0.0)[:, None], ns_f, self.ng)
+        # A shading normal that puts wo below its hemisphere is replaced by the true one.
+        ns_f = np.where((dot(wo, ns_f) > COS_EPS)[:, None], ns_f, self.ng)
+        self.ns = ns_f
+        self.t, self.s = orthonormal_basis(ns_f)
+        self.wo_local = to_local(wo, self.t, self.s, ns_f)
+        self.wo_local[:, 2] = np.maximum(self.wo_local[:, 2], COS_EPS)
+
+        base = materials.base_color[mat].astype(np.float64)
+        metal = materials.metallic[mat].astype(np.float64)
+        rough = materials.roughness[mat].astype(np.float64)
+        trans = materials.transmission[mat].astype(np.float64)
+        ior = np.maximum(materials.ior[mat].astype(np.float64), 1e-3)
+        spec = materials.specular[mat].astype(np.float64)
+        self.base = base
+        self.ior = ior
+        self.spec = spec
+        self.alpha = np.maximum(rough * rough, 0.0)
+        self.a2 = np.maximum(self.alpha, DELTA_ALPHA) ** 2
+        self.glossy_delta = self.alpha < DELTA_ALPHA
+        opaque = (1.0 - metal) * (1.0 - trans)
+        self.w_glass = (1.0 - metal) * trans
+        self.w_metal = metal
+        self.w_spec = opaque * spec
+        self.f_avg = fresnel_average(ior)
+        self.diffuse_color = base * (opaque * np.clip(1.0 - spec * self.f_avg, 0.0, 1.0))[:, None]
+
+        # Lobe selection probabilities, roughly proportional to each lobe's albedo.
+        f_view = np.clip(spec * fresnel_dielectric(self.wo_local[:, 2], ior), 0.0, 1.0)
+        p_d = np.max(self.diffuse_color, axis=1)
+        p_s = self.w_spec * f_view
+        p_m = self.w_metal * np.maximum(np.max(base, axis=1), 0.05)
+        p_g = self.w_glass
+        total = p_d + p_s + p_m + p_g
+        empty = total <= 0.0
+        p_d = np.where(empty, 1.0, p_d)
+        total = np.where(empty, 1.0, total)
+        self.p = np.stack([p_d, p_s, p_m, p_g], axis=1) / total[:, None]
+        # Every lobe with weight is a delta lobe: next-event estimation is pointless.
+        self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta)
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _local(self, w):
+        return to_local(w, self.t, self.s, self.ns)
+
+    def cos_shading(self, wi: np.ndarray) -> np.ndarray:
+        return np.abs(dot(wi, self.ns))
+
+    def _adjoint_factor(self, wi: np.ndarray) -> np.ndarray:
+        """Shading-normal correction for importance transport (photons, light paths)."""
+        num = np.abs(dot(self.wo, self.ns)) * np.abs(dot(wi, self.ng))
+        den = np.abs(dot(self.wo, self.ng)) * np.abs(dot(wi, self.ns))
+        return np.where(den > COS_EPS * COS_EPS, num / np.maximum(den, 1e-300), 0.0)
+
+    def _glossy(self, wo, wi, a2, fresnel):
+        """GGX reflection value (without cos) and pdf for local directions, per lobe."""
+        h = normalize(wo + wi)
+        d = ggx_d(h, a2)
+        lo = ggx_lambda(wo, a2)
+        li = ggx_lambda(wi, a2)
+        g2 = 1.0 / (1.0 + lo + li)
+        g1 = 1.0 / (1.0 + lo)
+        valid = (wi[:, 2] > COS_EPS) & (wo[:, 2] > COS_EPS)
+        f = fresnel(np.clip(dot(wo, h), 0.0, 1.0)) * np.where(valid, d * g2 / (4.0 * wo[:, 2] * np.maximum(wi[:, 2], COS_EPS)), 0.0)[:, None]
+        pdf = np.where(valid, g1 * d / (4.0 * wo[:, 2]), 0.0)
+        return f, pdf
+
+    def _fresnel_spec(self, c):
+        return np.clip(self.spec * fresnel_dielectric(c, self.ior), 0.0, 1.0)[:, None] * np.ones(3)
+
+    def _fresnel_metal(self, c):
+        return self.base + (1.0 - self.base) * ((1.0 - c) ** 5)[:, None]
+
+    def _sub(self, idx):
+        """A view of this BSDF restricted to rows ``idx`` (for lobe-wise evaluation)."""
+        sub = object.__new__(BSDF)
+        for k, v in self.__dict__.items():
+            sub.__dict__[k] = v[idx] if isinstance(v, np.ndarray) and v.shape[:1] == (self.n,) else v
+        sub.n = int(np.count_nonzero(idx)) if idx.dtype == bool else len(idx)
+        return sub
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def eval(self, wi: np.ndarray, adjoint: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf."""
+        wil = self._local(wi)
+        wol = self.wo_local
+        same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
+        f = (self.diffuse_color * INV_PI) * np.ones((self.n, 1))
+        pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
+        rough = ~self.glossy_delta
+        if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):
+            fs, ps = self._glossy(wol, wil, self.a2, self._fresnel_spec)
+            fm, pm = self._glossy(wol, wil, self.a2, self._fresnel_metal)
+            r = rough[:, None]
+            f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm, 0.0)
+            pdf = pdf + np.where(rough, self.p[:, 1] * ps + self.p[:, 2] * pm, 0.0)
+        f = np.where(same_side[:, None], f, 0.0)
+        pdf = np.where(same_side, pdf, 0.0)
+        if adjoint:
+            f = f * self._adjoint_factor(wi)[:, None]
+        return f, pdf
+
+    def sample(self, u: np.ndarray, adjoint: bool = False):
+        """Sample wi with u (N,3).  Returns wi, weight = f |cos| / pdf, pdf (0 for delta
+        samples) and a delta flag.  Samples that fail have weight 0."""
+        n = self.n
+        cdf = np.cumsum(self.p, axis=1)
+        lobe = np.minimum(np.sum(u[:, :1] >= cdf[:, :3], axis=1), 3)
+        wi = np.zeros((n, 3))
+        weight = np.zeros((n, 3))
+        pdf = np.zeros(n)
+        delta = np.zeros(n, bool)
+
+        # Diffuse and rough glossy lobes: sample the chosen lobe, then weight by the whole
+        # non-delta mixture (one-sample MIS over lobes).
+        glossy_pick = (lobe == 1) | (lobe == 2)
+        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta)
+        if np.any(mixture):
+            idx = np.nonzero(mixture)[0]
+            sub = self._sub(idx)
+            local = cosine_hemisphere(u[idx, 1:])
+            g = glossy_pick[idx]
+            if np.any(g):
+                m = ggx_sample_visible(sub.wo_local[g], np.sqrt(sub.a2[g]), u[idx[g], 1:])
+                local[g] = reflect(sub.wo_local[g], m)
+            w = to_world(local, sub.t, sub.s, sub.ns)
+            f, p = sub.eval(w, adjoint)
+            ok = p > 0.0
+            wi[idx] = w
+            pdf[idx] = p
+            weight[idx] = np.where(ok[:, None], f * (sub.cos_shading(w) / np.where(ok, p, 1.0))[:, None], 0.0)
+
+        # Perfect mirrors (specular layer or metal with roughness ~ 0).
+        mirror = glossy_pick & self.glossy_delta
+        if np.any(mirror):
+            idx = np.nonzero(mirror)[0]
+            sub = self._sub(idx)
+            w = reflect(sub.wo, sub.ns)
+            c = np.full(len(idx), 1.0) * sub.wo_local[:, 2]
+            is_spec = lobe[idx] == 1
+            fres = np.where(is_spec[:, None], sub.w_spec[:, None] * sub._fresnel_spec(c),
+                            sub.w_metal[:, None] * sub._fresnel_metal(c))
+            p_lobe = np.where(is_spec, sub.p[:, 1], sub.p[:, 2])
+            ok = (dot(w, sub.ng) > 0.0) & (p_lobe > 0.0)
+            wi[idx] = w
+            weight[idx] = np.where(ok[:, None], fres / np.where(ok, p_lobe, 1.0)[:, None], 0.0)
+            delta[idx] = True
+
+        # Smooth dielectric: Fresnel-weighted choice of reflection or refraction.
+        glass = lobe == 3
+        if np.any(glass):
+            idx = np.nonzero(glass)[0]
+            sub = self._sub(idx)
+            eta = np.where(sub.front > 0.0, sub.ior, 1.0 / sub.ior)
+            cos_i = sub.wo_local[:, 2]
+            fr = fresnel_dielectric(cos_i, eta)
+            refl = u[idx, 1] < fr
+            w_refl = reflect(sub.wo, sub.ns)
+            sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
+            cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
+            w_refr = normalize(-sub.wo / eta[:, None] + (cos_i / eta - cos_t)[:, None] * sub.ns)
+            w = np.where(refl[:, None], w_refl, w_refr)
+            side_ok = np.where(refl, dot(w, sub.ng) > 0.0, dot(w, sub.ng) < 0.0)
+            tint = np.where(refl[:, None], 1.0, sub.base)
+            lobe_w = sub.w_glass / np.maximum(sub.p[:, 3], 1e-300)
+            val = tint * lobe_w[:, None]
+            if adjoint:
+                val = val * sub._adjoint_factor(w)[:, None]
+            wi[idx] = w
+            weight[idx] = np.where(side_ok[:, None], val, 0.0)
+            delta[idx] = True
+        return wi, weight, pdf, delta

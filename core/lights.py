@@ -1,0 +1,321 @@
+"""Every emitter behind one interface: Blender lamps, emissive triangles and the world.
+
+Emitters are picked with probability proportional to their power Phi (the same weights
+photon emission uses), then sampled from the receiving point x:
+
+  point / spot, radius 0   delta: L_eff = I / d^2 (spot masked by its smoothstep cone)
+  point / spot, radius r   sphere light, radiance I / (pi r^2), uniform in the visible cone
+  sun, angle 0             delta direction, L_eff = E
+  sun, angle a             uniform in the cone of half angle a/2, radiance E / (pi sin^2(a/2))
+  area                     uniform on the rectangle / ellipse, one-sided, radiance L
+  emissive triangle        uniform on the triangle, two-sided (as Blender's Emission shader)
+  world                    uniform on the sphere of directions, radiance L_world
+
+Powers: point 4 pi I; spot 2 pi (1 - cos half-angle) I; area pi A L; triangle 2 pi A L;
+sun E pi R^2 and world 4 pi^2 R^2 L over the scene's bounding sphere of radius R.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .sampling import (concentric_disk, dot, luminance, normalize, orthonormal_basis, sample_discrete,
+                       uniform_cone, uniform_sphere, uniform_triangle)
+from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN, Scene
+
+# Emitter kinds in the combined table.
+KIND_LAMP = 0
+KIND_TRIANGLE = 1
+KIND_WORLD = 2
+
+
+@dataclass
+class LightSample:
+    wi: np.ndarray        # (N,3) unit direction from x towards the light
+    dist: np.ndarray      # (N,) distance to the sampled point (inf for sun and world)
+    radiance: np.ndarray  # (N,3) emitted radiance (for delta lights: I/d^2 or E)
+    pdf: np.ndarray       # (N,) solid-angle pdf incl. selection (delta: selection prob.)
+    delta: np.ndarray     # (N,) bool
+    emitter: np.ndarray   # (N,) index into the combined table
+
+
+def spot_mask(lights, lamp: np.ndarray, to_x: np.ndarray) -> np.ndarray:
+    """Blender's spot cone with smoothstep blend, for unit directions light -> x."""
+    cos_a = dot(to_x, lights.direction[lamp])
+    cos_half = np.cos(lights.spot_half_angle[lamp])
+    width = (1.0 - cos_half) * lights.spot_blend[lamp]
+    t = np.where(width > 0.0, (cos_a - cos_half) / np.where(width > 0.0, width, 1.0), np.where(cos_a > cos_half, 1.0, 0.0))
+    t = np.clip(t, 0.0, 1.0)
+    mask = t * t * (3.0 - 2.0 * t)
+    return np.where(lights.kind[lamp] == LIGHT_SPOT, mask, 1.0)
+
+
+class LightSet:
+    def __init__(self, scene: Scene, accel):
+        self.scene = scene
+        self.accel = accel
+        self.lights = scene.lights
+        centre, radius = scene.bounding_sphere()
+        self.scene_centre, self.scene_radius = centre, radius
+        lt = scene.lights
+        L = lt.count
+        au_len = np.linalg.norm(lt.axis_u, axis=1)
+        av_len = np.linalg.norm(lt.axis_v, axis=1)
+        self.area_normal = normalize(lt.direction) if L else np.zeros((0, 3))
+        self.area = np.where(lt.shape == AREA_ELLIPSE, np.pi * au_len * av_len, 4.0 * au_len * av_len)
+        half = lt.sun_angle * 0.5
+        self.sun_cos = np.cos(half)
+        lum = luminance(lt.intensity) if L else np.zeros(0)
+        cos_spot = np.cos(np.minimum(lt.spot_half_angle, np.pi))
+        power = np.select(
+            [lt.kind == LIGHT_POINT, lt.kind == LIGHT_SPOT, lt.kind == LIGHT_SUN, lt.kind == LIGHT_AREA],
+            [4.0 * np.pi * lum, 2.0 * np.pi * (1.0 - cos_spot) * lum, np.pi * radius ** 2 * lum, np.pi * self.area * lum],
+            0.0) if L else np.zeros(0)
+        # Sphere and area lamps: radiance of their surface.
+        sphere = (lt.kind != LIGHT_SUN) & (lt.kind != LIGHT_AREA) & (lt.radius > 0.0)
+        self.lamp_radiance = np.where(
+            sphere[:, None], lt.intensity / np.where(sphere, np.pi * lt.radius ** 2, 1.0)[:, None],
+            np.where((lt.kind == LIGHT_SUN)[:, None] & (half > 0)[:, None],
+                     lt.intensity / np.where(half > 0, np.pi * np.sin(half) ** 2, 1.0)[:, None], lt.intensity))
+        self.lamp_is_sphere = sphere
+        self.lamp_delta = ((lt.kind == LIGHT_POINT) | (lt.kind == LIGHT_SPOT)) & ~sphere | ((lt.kind == LIGHT_SUN) & (half <= 0))
+        self.lamp_area_ok = (lt.kind != LIGHT_AREA) | (self.area > 0.0)
+
+        mats = scene.materials
+        geo = scene.geometry
+        emission = mats.emission[geo.material].astype(np.float64) if geo.count else np.zeros((0, 3))
+        tri_power = 2.0 * np.pi * accel.tri_area * luminance(emission) if geo.count else np.zeros(0)
+        self.tri_ids = np.nonzero(tri_power > 0.0)[0]
+        self.tri_emission = emission  # per triangle, all triangles
+        world = np.asarray(scene.world_radiance, np.float64)
+        world_power = 4.0 * np.pi ** 2 * radius ** 2 * float(luminance(world[None])[0])
+        self.world = world
+
+        powers = np.concatenate([np.where(self.lamp_area_ok, power, 0.0), tri_power[self.tri_ids], [world_power]])
+        powers = np.where(np.isfinite(powers) & (powers > 0.0), powers, 0.0)
+        self.kind = np.concatenate([np.full(L, KIND_LAMP), np.full(len(self.tri_ids), KIND_TRIANGLE), [KIND_WORLD]])
+        self.index = np.concatenate([np.arange(L), self.tri_ids, [0]])
+        self.power = powers
+        self.total_power = float(powers.sum())
+        self.prob = powers / self.total_power if self.total_power > 0 else powers
+        self.cdf = np.cumsum(self.prob)
+        if self.total_power > 0:
+            self.cdf[-1] = 1.0
+        # Selection probability by triangle id, for MIS when a path hits an emitter.
+        self.tri_prob = np.zeros(geo.count)
+        self.tri_prob[self.tri_ids] = self.prob[L:L + len(self.tri_ids)]
+        self.lamp_prob = self.prob[:L]
+        self.world_prob = float(self.prob[-1]) if len(self.prob) else 0.0
+        self.has_world = world_power > 0.0
+
+    @property
+    def empty(self) -> bool:
+        return self.total_power <= 0.0
+
+    # -- next-event estimation -------------------------------------------------------------------
+    def sample(self, x: np.ndarray, u: np.ndarray) -> LightSample:
+        """One emitter sample per point x, using u (N,3) uniform numbers."""
+        n = len(x)
+        wi = np.zeros((n, 3))
+        wi[:, 2] = 1.0
+        dist = np.full(n, np.inf)
+        rad = np.zeros((n, 3))
+        pdf = np.zeros(n)
+        delta = np.zeros(n, bool)
+        if self.empty or n == 0:
+            return LightSample(wi, dist, rad, pdf, delta, np.zeros(n, np.int64))
+        emitter = sample_discrete(self.cdf, u[:, 0])
+        sel = self.prob[emitter]
+        kind = self.kind[emitter]
+        u2 = u[:, 1:]
+
+        lamp_rows = np.nonzero(kind == KIND_LAMP)[0]
+        if len(lamp_rows):
+            self._sample_lamps(lamp_rows, self.index[emitter[lamp_rows]], x, u2, wi, dist, rad, pdf, delta)
+        tri_rows = np.nonzero(kind == KIND_TRIANGLE)[0]
+        if len(tri_rows):
+            tri = self.index[emitter[tri_rows]]
+            b1, b2 = uniform_triangle(u2[tri_rows])
+            v = self.accel._v64[tri]
+            p = (1.0 - b1 - b2)[:, None] * v[:, 0] + b1[:, None] * v[:, 1] + b2[:, None] * v[:, 2]
+            d = p - x[tri_rows]
+            d2 = dot(d, d)
+            r = np.sqrt(d2)
+            w = d / np.where(r > 0, r, 1.0)[:, None]
+            cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
+            area = self.accel.tri_area[tri]
+            ok = (cos_l > 1e-8) & (r > 0)
+            wi[tri_rows] = w
+            dist[tri_rows] = r
+            rad[tri_rows] = np.where(ok[:, None], self.tri_emission[tri], 0.0)
+            pdf[tri_rows] = np.where(ok, d2 / np.maximum(area * cos_l, 1e-300), 0.0)
+        world_rows = np.nonzero(kind == KIND_WORLD)[0]
+        if len(world_rows):
+            wi[world_rows] = uniform_sphere(u2[world_rows])
+            rad[world_rows] = self.world
+            pdf[world_rows] = 1.0 / (4.0 * np.pi)
+        pdf = pdf * sel
+        return LightSample(wi, dist, rad, pdf, delta, emitter)
+
+    def _sample_lamps(self, rows, lamp, x, u2, wi, dist, rad, pdf, delta):
+        lt = self.lights
+        xr = x[rows]
+        uu = u2[rows]
+        k = lt.kind[lamp]
+        out_w = np.zeros((len(rows), 3))
+        out_d = np.full(len(rows), np.inf)
+        out_l = np.zeros((len(rows), 3))
+        out_p = np.zeros(len(rows))
+        out_delta = self.lamp_delta[lamp].copy()
+
+        point = (k == LIGHT_POINT) | (k == LIGHT_SPOT)
+        if np.any(point):
+            i = np.nonzero(point)[0]
+            li = lamp[i]
+            c = lt.position[li]
+            to_c = c - xr[i]
+            dc = np.linalg.norm(to_c, axis=1)
+            axis = to_c / np.where(dc > 0, dc, 1.0)[:, None]
+            r = lt.radius[li]
+            sphere = self.lamp_is_sphere[li]
+            # Sphere lights: uniform over the cone the sphere subtends from x.
+            inside = dc <= r
+            sin2 = np.where(sphere & ~inside, (r / np.where(dc > 0, dc, 1.0)) ** 2, 0.0)
+            cos_max = np.where(sphere, np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - sin2))), 1.0)
+            t, s = orthonormal_basis(axis)
+            local = uniform_cone(uu[i], cos_max)
+            w = local[:, 0:1] * t + local[:, 1:2] * s + local[:, 2:3] * axis
+            # Distance along w to the sphere's near surface.
+            b = dot(w, to_c)
+            disc = np.maximum(b * b - (dc * dc - r * r), 0.0)
+            tn = np.where(inside, b + np.sqrt(disc), b - np.sqrt(disc))
+            w = np.where(sphere[:, None], w, axis)
+            hit_p = xr[i] + w * tn[:, None]
+            from_light = normalize(np.where(sphere[:, None], xr[i] - c, -axis))
+            mask = spot_mask(lt, li, from_light)
+            pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
+            L_delta = lt.intensity[li] / np.maximum(dc * dc, 1e-300)[:, None]
+            out_w[i] = w
+            out_d[i] = np.where(sphere, np.maximum(tn, 0.0), dc)
+            out_l[i] = np.where(sphere[:, None], self.lamp_radiance[li], L_delta) * mask[:, None]
+            out_l[i] = np.where((dc > 0)[:, None], out_l[i], 0.0)
+            out_p[i] = np.where(sphere, pdf_cone, 1.0)
+            del hit_p
+        sun = k == LIGHT_SUN
+        if np.any(sun):
+            i = np.nonzero(sun)[0]
+            li = lamp[i]
+            to_sun = -normalize(lt.direction[li])
+            cos_max = self.sun_cos[li]
+            t, s = orthonormal_basis(to_sun)
+            local = uniform_cone(uu[i], cos_max)
+            w = local[:, 0:1] * t + local[:, 1:2] * s + local[:, 2:3] * to_sun
+            disc = ~out_delta[i]
+            out_w[i] = np.where(disc[:, None], w, to_sun)
+            out_l[i] = self.lamp_radiance[li]
+            out_p[i] = np.where(disc, 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12)), 1.0)
+        area = k == LIGHT_AREA
+        if np.any(area):
+            i = np.nonzero(area)[0]
+            li = lamp[i]
+            ell = lt.shape[li] == AREA_ELLIPSE
+            sq = 2.0 * uu[i] - 1.0
+            dsk = concentric_disk(uu[i])
+            a = np.where(ell[:, None], dsk, sq)
+            p = lt.position[li] + a[:, 0:1] * lt.axis_u[li] + a[:, 1:2] * lt.axis_v[li]
+            d = p - xr[i]
+            d2 = dot(d, d)
+            r = np.sqrt(d2)
+            w = d / np.where(r > 0, r, 1.0)[:, None]
+            cos_l = -dot(w, self.area_normal[li])
+            ok = (cos_l > 1e-8) & (self.area[li] > 0)
+            out_w[i] = w
+            out_d[i] = r
+            out_l[i] = np.where(ok[:, None], self.lamp_radiance[li], 0.0)
+            out_p[i] = np.where(ok, d2 / np.maximum(self.area[li] * cos_l, 1e-300), 0.0)
+        wi[rows] = out_w
+        dist[rows] = out_d
+        rad[rows] = out_l
+        pdf[rows] = out_p
+        delta[rows] = out_delta
+
+    # -- emitters found by BSDF-sampled rays --------------------------------------------------------
+    def triangle_pdf(self, tri: np.ndarray, x_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Solid-angle pdf (incl. selection) with which NEE from x_prev samples point p on tri."""
+        d = p - x_prev
+        d2 = dot(d, d)
+        w = d / np.sqrt(np.maximum(d2, 1e-300))[:, None]
+        cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
+        return self.tri_prob[tri] * d2 / np.maximum(self.accel.tri_area[tri] * cos_l, 1e-300)
+
+    def intersect_lamps(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):
+        """Nearest sphere or area lamp along each ray closer than tmax, and the sun / world
+        seen by rays that escape.  Returns (lamp index or -1, distance, radiance, pdf of NEE
+        sampling that direction incl. selection)."""
+        n = len(o)
+        best = np.full(n, -1, np.int64)
+        best_t = np.asarray(tmax, np.float64).copy()
+        lt = self.lights
+        for li in range(lt.count):
+            if lt.kind[li] == LIGHT_AREA and self.area[li] > 0:
+                nrm = self.area_normal[li]
+                den = d @ nrm
+                safe = np.where(np.abs(den) > 1e-12, den, 1.0)
+                t = ((lt.position[li] - o) @ nrm) / safe
+                q = o + d * t[:, None] - lt.position[li]
+                au, av = lt.axis_u[li], lt.axis_v[li]
+                a = (q @ au) / (au @ au)
+                b = (q @ av) / (av @ av)
+                inside = (a * a + b * b <= 1.0) if lt.shape[li] == AREA_ELLIPSE else ((np.abs(a) <= 1.0) & (np.abs(b) <= 1.0))
+                ok = (den < -1e-12) & (t > 0) & inside & (t < best_t)   # hit from the emitting side only
+            elif self.lamp_is_sphere[li]:
+                oc = o - lt.position[li]
+                b = dot(d, oc)
+                c = dot(oc, oc) - lt.radius[li] ** 2
+                disc = b * b - c
+                sq = np.sqrt(np.maximum(disc, 0.0))
+                t0 = -b - sq
+                t = np.where(t0 > 0, t0, -b + sq)
+                ok = (disc > 0) & (t > 0) & (t < best_t)
+            else:
+                continue
+            best = np.where(ok, li, best)
+            best_t = np.where(ok, t, best_t)
+        rad = np.zeros((n, 3))
+        pdf = np.zeros(n)
+        hit = best >= 0
+        if np.any(hit):
+            i = np.nonzero(hit)[0]
+            li = best[i]
+            p = o[i] + d[i] * best_t[i][:, None]
+            is_area = lt.kind[li] == LIGHT_AREA
+            c = lt.position[li]
+            from_light = normalize(o[i] - c)
+            mask = spot_mask(lt, li, from_light)
+            rad[i] = self.lamp_radiance[li] * np.where(is_area, 1.0, mask)[:, None]
+            # pdf of the matching NEE strategy
+            cos_l = np.abs(dot(d[i], self.area_normal[li]))
+            pdf_area = best_t[i] ** 2 / np.maximum(self.area[li] * cos_l, 1e-300)
+            dc = np.linalg.norm(c - o[i], axis=1)
+            r = lt.radius[li]
+            inside = dc <= r
+            cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - (r / np.maximum(dc, 1e-300)) ** 2)))
+            pdf_sphere = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
+            pdf[i] = self.lamp_prob[li] * np.where(is_area, pdf_area, pdf_sphere)
+            del p
+        return best, best_t, rad, pdf
+
+    def escaped(self, d: np.ndarray):
+        """Radiance and NEE pdf for rays leaving the scene: world plus suns with an angle."""
+        n = len(d)
+        rad = np.tile(self.world, (n, 1))
+        pdf = np.full(n, self.world_prob / (4.0 * np.pi)) if self.has_world else np.zeros(n)
+        # Each term contributes with its own MIS weight, so suns are returned separately.
+        suns = []
+        lt = self.lights
+        for li in np.nonzero((lt.kind == LIGHT_SUN) & ~self.lamp_delta)[0] if lt.count else []:
+            inside = dot(d, np.tile(-normalize(lt.direction[li][None])[0], (n, 1))) >= self.sun_cos[li]
+            p = self.lamp_prob[li] / (2.0 * np.pi * max(1.0 - self.sun_cos[li], 1e-12))
+            suns.append((inside, self.lamp_radiance[li], p))
+        return rad, pdf, suns
