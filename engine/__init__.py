@@ -1,0 +1,1 @@
+"""The Blender side: RenderEngine, depsgraph export, batch rendering and the command line."""

@@ -1,0 +1,492 @@
+"""Evaluated depsgraph -> :class:`core.scene.Scene` (numpy arrays, world space).
+
+Meshes go through ``loop_triangles`` and ``foreach_get`` straight into numpy; each distinct
+evaluated mesh (per material-slot list) is read once and then transformed for all of its
+instances in one batched numpy operation.  Light, world and material conversions follow
+Blender's units as measured against Cycles (see the docstring of ``core/scene.py``).
+
+Everything Kaustika cannot represent yet is reported in ``Scene.warnings`` (one warning
+per material / light / world, naming it) instead of silently rendering something else.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import bpy
+import numpy as np
+
+from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT,
+                          LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
+
+GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
+TEST_BREAK_EVERY = 64  # instances between engine.test_break() polls
+DEFAULT_MATERIAL_NAME = "Kaustika Default"
+GREY = (0.8, 0.8, 0.8)
+
+
+class ExportError(RuntimeError):
+    """The scene cannot be rendered (no camera, unsupported camera type, ...)."""
+
+
+class ExportCancelled(RuntimeError):
+    """engine.test_break() turned true during the export."""
+
+
+def _blender_before(major, minor) -> bool:
+    return tuple(bpy.app.version[:2]) < (major, minor)
+
+
+# --------------------------------------------------------------------------- materials
+
+def _diffuse_row(name, color=GREY):
+    return {"name": name, "base_color": tuple(color[:3]), "metallic": 0.0, "roughness": 0.0,
+            "transmission": 0.0, "ior": 1.5, "specular": 0.0, "emission": (0.0, 0.0, 0.0)}
+
+
+def _follow_link(socket):
+    """The node feeding ``socket`` (through reroutes), or None."""
+    seen = 0
+    while socket is not None and socket.is_linked and seen < 64:
+        link = socket.links[0]
+        if getattr(link, "is_muted", False) or not getattr(link, "is_valid", True):
+            return None
+        node = link.from_node
+        if node.type == "REROUTE":
+            socket = node.inputs[0] if len(node.inputs) else None
+            seen += 1
+            continue
+        return node
+    return None
+
+
+def _value(node, names, default, linked: list):
+    """default_value of the first input called one of ``names`` (tuple for colours)."""
+    if isinstance(names, str):
+        names = (names,)
+    for name in names:
+        sock = node.inputs.get(name)
+        if sock is None:
+            continue
+        if sock.is_linked:
+            linked.append(sock.name)
+        value = getattr(sock, "default_value", default)
+        try:
+            return tuple(float(x) for x in value)
+        except TypeError:
+            return float(value)
+    return default
+
+
+def _rgb(value):
+    return tuple(float(x) for x in value[:3])
+
+
+def convert_shader_node(mat_name: str, node, warnings: list) -> dict:
+    """One material row from the BSDF node feeding the Material Output's Surface."""
+    linked: list = []
+    kind = node.type
+    row = _diffuse_row(mat_name)
+    if kind == "BSDF_PRINCIPLED":
+        row.update(
+            base_color=_rgb(_value(node, "Base Color", (0.8, 0.8, 0.8, 1.0), linked)),
+            metallic=_value(node, "Metallic", 0.0, linked),
+            roughness=_value(node, "Roughness", 0.5, linked),
+            transmission=_value(node, ("Transmission Weight", "Transmission"), 0.0, linked),
+            ior=_value(node, "IOR", 1.5, linked),
+            specular=2.0 * _value(node, ("Specular IOR Level", "Specular"), 0.5, linked),
+        )
+        ecol = _value(node, ("Emission Color", "Emission"), (0.0, 0.0, 0.0, 1.0), linked)
+        estr = _value(node, "Emission Strength", 1.0, linked)
+        row["emission"] = tuple(c * estr for c in _rgb(ecol))
+        ignored = [n for n in ("Subsurface Weight", "Coat Weight", "Sheen Weight")
+                   if _value(node, n, 0.0, []) not in (0.0, None)]
+        if _value(node, "Alpha", 1.0, []) < 1.0:
+            ignored.append("Alpha")
+        if ignored:
+            warnings.append(f"Material '{mat_name}': Principled BSDF inputs {', '.join(ignored)} "
+                            "are not supported yet; ignored")
+    elif kind == "BSDF_DIFFUSE":
+        row.update(base_color=_rgb(_value(node, "Color", (0.8, 0.8, 0.8, 1.0), linked)),
+                   roughness=0.0, specular=0.0)
+    elif kind == "EMISSION":
+        col = _rgb(_value(node, "Color", (1.0, 1.0, 1.0, 1.0), linked))
+        strength = _value(node, "Strength", 1.0, linked)
+        row.update(base_color=(0.0, 0.0, 0.0), specular=0.0,
+                   emission=tuple(c * strength for c in col))
+    elif kind in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
+        row.update(base_color=_rgb(_value(node, "Color", (0.8, 0.8, 0.8, 1.0), linked)),
+                   metallic=1.0, roughness=_value(node, "Roughness", 0.5, linked), specular=1.0)
+    elif kind == "BSDF_GLASS":
+        row.update(base_color=_rgb(_value(node, "Color", (1.0, 1.0, 1.0, 1.0), linked)),
+                   transmission=1.0, metallic=0.0, ior=_value(node, "IOR", 1.5, linked),
+                   roughness=_value(node, "Roughness", 0.0, linked), specular=1.0)
+    else:
+        warnings.append(f"Material '{mat_name}': node '{node.name}' is not supported; using grey diffuse")
+        return row
+    if linked:
+        warnings.append(f"Material '{mat_name}': linked input(s) {', '.join(linked)} of node "
+                        f"'{node.name}' are not supported yet; using their unlinked values")
+    return row
+
+
+def convert_material(mat, warnings: list) -> dict:
+    if mat is None:
+        return _diffuse_row(DEFAULT_MATERIAL_NAME)
+    name = mat.name
+    tree = mat.node_tree
+    uses_nodes = tree is not None
+    if uses_nodes and _blender_before(5, 0):
+        uses_nodes = bool(mat.use_nodes)
+    if not uses_nodes:
+        # Node-less material: Cycles renders it as a diffuse of the viewport colour.
+        row = _diffuse_row(name, tuple(mat.diffuse_color)[:3])
+        row.update(metallic=float(mat.metallic), roughness=float(mat.roughness))
+        return row
+    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
+    if out is None:
+        warnings.append(f"Material '{name}': no Material Output node; using grey diffuse")
+        return _diffuse_row(name)
+    surface = out.inputs.get("Surface")
+    node = _follow_link(surface) if surface is not None else None
+    if node is None:
+        warnings.append(f"Material '{name}': nothing is connected to the Material Output's "
+                        "Surface; rendering it black")
+        row = _diffuse_row(name, (0.0, 0.0, 0.0))
+        return row
+    return convert_shader_node(name, node, warnings)
+
+
+class MaterialTable:
+    """Global material rows, deduplicated by the original material datablock."""
+
+    def __init__(self, warnings: list):
+        self.rows: list[dict] = []
+        self.index: dict = {}
+        self.warnings = warnings
+
+    def get(self, mat) -> int:
+        key = None if mat is None else mat.original.as_pointer()
+        idx = self.index.get(key)
+        if idx is None:
+            idx = len(self.rows)
+            self.rows.append(convert_material(mat, self.warnings))
+            self.index[key] = idx
+        return idx
+
+    def materials(self) -> Materials:
+        return Materials.from_rows(self.rows)
+
+
+# --------------------------------------------------------------------------- meshes
+
+def mesh_arrays(me) -> dict:
+    """Local-space per-corner triangle arrays of a Mesh, with numpy foreach_get only."""
+    nv, nl = len(me.vertices), len(me.loops)
+    nt = len(me.loop_triangles)
+    co = np.empty(nv * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    tri_v = np.empty(nt * 3, np.int32)
+    me.loop_triangles.foreach_get("vertices", tri_v)
+    tri_l = np.empty(nt * 3, np.int32)
+    me.loop_triangles.foreach_get("loops", tri_l)
+    mat_idx = np.empty(nt, np.int32)
+    me.loop_triangles.foreach_get("material_index", mat_idx)
+    normals = np.empty(nl * 3, np.float32)
+    if hasattr(me, "corner_normals"):
+        me.corner_normals.foreach_get("vector", normals)
+    else:  # Blender < 4.1 (not supported by the manifest, kept for robustness)
+        me.calc_normals_split()
+        me.loops.foreach_get("normal", normals)
+    uv_layer = me.uv_layers.active
+    if uv_layer is not None and nl:
+        uv = np.empty(nl * 2, np.float32)
+        uv_layer.uv.foreach_get("vector", uv)
+        uvs = uv.reshape(nl, 2)[tri_l].reshape(nt, 3, 2)
+    else:
+        uvs = np.zeros((nt, 3, 2), np.float32)
+    co = co.reshape(nv, 3)
+    return {
+        "vertices": co[tri_v].reshape(nt, 3, 3).astype(np.float64),
+        "normals": normals.reshape(nl, 3)[tri_l].reshape(nt, 3, 3).astype(np.float64),
+        "uvs": uvs,
+        "material_index": mat_idx,
+    }
+
+
+def transform_instances(local: dict, matrices: np.ndarray) -> tuple:
+    """World-space (vertices, normals, uvs) for K instance matrices (K,4,4)."""
+    v, n = local["vertices"], local["normals"]
+    A = matrices[:, :3, :3]                       # (K,3,3)
+    t = matrices[:, :3, 3]                        # (K,3)
+    vw = np.einsum("tcj,kij->ktci", v, A) + t[:, None, None, :]
+    # Normals with the inverse transpose: n' = inv(A)^T n  (row form: n @ inv(A)).
+    inv = np.linalg.inv(A)
+    nw = np.einsum("tcj,kji->ktci", n, inv)
+    length = np.linalg.norm(nw, axis=-1, keepdims=True)
+    nw = np.where(length > 0, nw / np.maximum(length, 1e-30), 0.0)
+    uv = np.broadcast_to(local["uvs"], (len(matrices),) + local["uvs"].shape)
+    # A mirroring transform flips the winding; swap two corners so the geometric normal
+    # (from the winding) keeps agreeing with the shading normals.
+    flip = np.linalg.det(A) < 0
+    if np.any(flip):
+        vw, nw, uv = vw.copy(), nw.copy(), uv.copy()
+        for arr in (vw, nw, uv):
+            arr[flip, :, 1], arr[flip, :, 2] = arr[flip, :, 2].copy(), arr[flip, :, 1].copy()
+    T = v.shape[0]
+    K = len(matrices)
+    return (vw.reshape(K * T, 3, 3), nw.reshape(K * T, 3, 3), np.ascontiguousarray(uv).reshape(K * T, 3, 2))
+
+
+# --------------------------------------------------------------------------- lights
+
+def _light_strength(light) -> np.ndarray:
+    rgb = np.array(light.color[:3], np.float64) * float(light.energy)
+    exposure = getattr(light, "exposure", None)
+    if exposure:
+        rgb *= 2.0 ** float(exposure)
+    if getattr(light, "use_temperature", False) and hasattr(light, "temperature_color"):
+        rgb *= np.array(light.temperature_color[:3], np.float64)
+    return rgb
+
+
+def _unit(v):
+    n = np.linalg.norm(v)
+    return v / n if n > 0 else np.array([0.0, 0.0, -1.0])
+
+
+def convert_light(ob, light, M: np.ndarray, warnings: list) -> dict | None:
+    A, pos = M[:3, :3], M[:3, 3].copy()
+    strength = _light_strength(light)
+    down = _unit(A @ np.array([0.0, 0.0, -1.0]))   # the light's local -Z in world space
+    normalize = bool(getattr(light, "normalize", True))
+    name = ob.name
+    row = {"name": name, "position": pos, "direction": down,
+           "visible_camera": bool(getattr(ob, "visible_camera", False))}
+    kind = light.type
+    if kind in ("POINT", "SPOT"):
+        radius = float(light.shadow_soft_size)
+        intensity = strength / (4.0 * math.pi)
+        if not normalize and radius > 0:
+            # Without normalisation the sphere's radiance stays P/(4 pi): I = L * pi r^2.
+            intensity = intensity * math.pi * radius * radius
+        row.update(kind=LIGHT_POINT, radius=radius, intensity=intensity)
+        if kind == "SPOT":
+            row.update(kind=LIGHT_SPOT, spot_half_angle=0.5 * float(light.spot_size),
+                       spot_blend=float(light.spot_blend))
+    elif kind == "SUN":
+        row.update(kind=LIGHT_SUN, intensity=strength, sun_angle=float(light.angle))
+    elif kind == "AREA":
+        shape = light.shape
+        sx = float(light.size)
+        sy = float(light.size_y) if shape in ("RECTANGLE", "ELLIPSE") else sx
+        axis_u = A @ np.array([0.5 * sx, 0.0, 0.0])
+        axis_v = A @ np.array([0.0, 0.5 * sy, 0.0])
+        area = 4.0 * np.linalg.norm(axis_u) * np.linalg.norm(axis_v)
+        ellipse = shape in ("DISK", "ELLIPSE")
+        if ellipse:
+            area *= math.pi / 4.0
+        if area <= 0:
+            warnings.append(f"Light '{name}': area light of zero size; skipped")
+            return None
+        radiance = strength / math.pi
+        if normalize:
+            radiance = radiance / area
+        row.update(kind=LIGHT_AREA, axis_u=axis_u, axis_v=axis_v, intensity=radiance,
+                   shape=AREA_ELLIPSE if ellipse else AREA_RECTANGLE)
+        spread = getattr(light, "spread", math.pi)
+        if spread < math.pi - 1e-6:
+            warnings.append(f"Light '{name}': area light spread is not supported yet; using 180°")
+    else:
+        warnings.append(f"Light '{name}': light type {kind} is not supported; skipped")
+        return None
+    return row
+
+
+# --------------------------------------------------------------------------- world, camera
+
+def convert_world(world, warnings: list) -> np.ndarray:
+    if world is None:
+        return np.zeros(3)
+    tree = world.node_tree
+    uses_nodes = tree is not None
+    if uses_nodes and _blender_before(5, 0):
+        uses_nodes = bool(world.use_nodes)
+    if not uses_nodes:
+        return np.array(world.color[:3], np.float64)
+    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
+    if out is None:
+        return np.array(world.color[:3], np.float64)
+    surface = out.inputs.get("Surface")
+    node = _follow_link(surface) if surface is not None else None
+    if node is None:
+        return np.zeros(3)
+    if node.type in ("BACKGROUND", "EMISSION"):
+        linked: list = []
+        col = _rgb(_value(node, "Color", (0.05, 0.05, 0.05, 1.0), linked))
+        strength = _value(node, "Strength", 1.0, linked)
+        if linked:
+            warnings.append(f"World '{world.name}': linked input(s) {', '.join(linked)} of node "
+                            f"'{node.name}' are not supported yet; using their unlinked values")
+        return np.array(col, np.float64) * strength
+    warnings.append(f"World '{world.name}': node '{node.name}' is not supported; "
+                    "using the world's viewport colour")
+    return np.array(world.color[:3], np.float64)
+
+
+def render_size(render) -> tuple[int, int]:
+    """Full-frame pixels, as Blender computes them (resolution x percentage / 100)."""
+    pct = int(render.resolution_percentage)
+    return int(render.resolution_x) * pct // 100, int(render.resolution_y) * pct // 100
+
+
+def border_region(render, width: int, height: int):
+    """The border in core pixels (x0, y0, x1, y1), row 0 at the top; None = full frame."""
+    if not render.use_border:
+        return None
+    x0 = int(render.border_min_x * width)
+    x1 = int(render.border_max_x * width)
+    yb0 = int(render.border_min_y * height)   # Blender: measured from the bottom
+    yb1 = int(render.border_max_y * height)
+    x0, x1 = max(0, min(x0, width)), max(0, min(x1, width))
+    yb0, yb1 = max(0, min(yb0, height)), max(0, min(yb1, height))
+    if x1 <= x0 or yb1 <= yb0:
+        raise ExportError("the render border is empty")
+    region = (x0, height - yb1, x1, height - yb0)
+    if region == (0, 0, width, height):
+        return None
+    return region
+
+
+def convert_camera(depsgraph, scene, cam_ob, warnings: list) -> Camera:
+    if cam_ob is None:
+        raise ExportError(f"scene '{scene.name}' has no active camera")
+    if cam_ob.type != "CAMERA":
+        raise ExportError(f"the active camera '{cam_ob.name}' is not a camera object")
+    cam_eval = cam_ob.evaluated_get(depsgraph)
+    data = cam_eval.data
+    if data.type not in ("PERSP", "ORTHO"):
+        raise ExportError(f"camera '{cam_ob.name}': {data.type} cameras are not supported yet "
+                          "(use perspective or orthographic)")
+    corners = np.array([tuple(v) for v in data.view_frame(scene=scene)], np.float64)
+    if data.type == "PERSP":
+        xy = corners[:, :2] / (-corners[:, 2:3])
+    else:
+        xy = corners[:, :2]
+    frame = (float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()), float(xy[:, 1].max()))
+    M = np.array(cam_eval.matrix_world, np.float64)
+    scale = np.linalg.norm(M[:3, :3], axis=0)
+    M[:3, :3] = M[:3, :3] / np.where(scale > 0, scale, 1.0)
+    if getattr(getattr(data, "dof", None), "use_dof", False):
+        warnings.append(f"Camera '{cam_ob.name}': depth of field is not supported yet; rendering in focus")
+    width, height = render_size(scene.render)
+    return Camera(kind=data.type, to_world=M, frame=frame, clip_start=float(data.clip_start),
+                  clip_end=float(data.clip_end), width=width, height=height,
+                  region=border_region(scene.render, width, height),
+                  filter_width=float(scene.render.filter_size))
+
+
+# --------------------------------------------------------------------------- scene
+
+def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Scene:
+    """Export the evaluated ``depsgraph`` into a :class:`Scene`.
+
+    ``camera`` overrides the scene camera (default: ``engine.camera_override`` or
+    ``scene.camera``); ``info`` (if given) receives counts and the export time.
+    """
+    t0 = time.perf_counter()
+    scene = depsgraph.scene
+    warnings: list = []
+    table = MaterialTable(warnings)
+
+    def check_break():
+        if engine is not None and engine.test_break():
+            raise ExportCancelled("export cancelled")
+
+    cam_ob = camera
+    if cam_ob is None and engine is not None:
+        cam_ob = getattr(engine, "camera_override", None)
+    if cam_ob is None:
+        cam_ob = scene.camera
+    cam = convert_camera(depsgraph, scene, cam_ob, warnings)
+
+    meshes: dict = {}          # key -> {"local": arrays, "global_mat": int32 array}
+    instances: dict = {}       # key -> list of 4x4 matrices
+    light_rows: list = []
+    n_instances = 0
+    for i, inst in enumerate(depsgraph.object_instances):
+        if i % TEST_BREAK_EVERY == 0:
+            check_break()
+        ob = inst.object
+        if not inst.show_self:
+            continue
+        kind = ob.type
+        if kind == "LIGHT":
+            M = np.array(inst.matrix_world, np.float64)
+            row = convert_light(ob, ob.data, M, warnings)
+            if row is not None:
+                light_rows.append(row)
+            continue
+        if kind not in GEOMETRY_TYPES:
+            continue
+        M = np.array(inst.matrix_world, np.float64)
+        slots = [slot.material for slot in ob.material_slots]
+        data = ob.data
+        data_key = data.as_pointer() if data is not None else ob.as_pointer()
+        key = (data_key, tuple(None if m is None else m.as_pointer() for m in slots))
+        if key not in meshes:
+            me = None
+            try:
+                me = ob.to_mesh()
+                local = mesh_arrays(me) if me is not None else None
+                if not slots and me is not None:
+                    slots = list(me.materials)
+            finally:
+                if me is not None:
+                    ob.to_mesh_clear()
+            if local is None or len(local["material_index"]) == 0:
+                meshes[key] = None
+                continue
+            if slots:
+                gids = np.array([table.get(m) for m in slots], np.int32)
+                mi = np.clip(local["material_index"], 0, len(gids) - 1)
+                global_mat = gids[mi]
+            else:
+                global_mat = np.full(len(local["material_index"]), table.get(None), np.int32)
+            meshes[key] = {"local": local, "material": global_mat}
+            instances[key] = []
+        if meshes[key] is None:
+            continue
+        instances[key].append(M)
+        n_instances += 1
+    check_break()
+
+    verts, norms, uvs, mats = [], [], [], []
+    for key, mats_list in instances.items():
+        entry = meshes[key]
+        if entry is None or not mats_list:
+            continue
+        vw, nw, uv = transform_instances(entry["local"], np.stack(mats_list))
+        verts.append(vw.astype(np.float32))
+        norms.append(nw.astype(np.float32))
+        uvs.append(uv.astype(np.float32))
+        mats.append(np.tile(entry["material"], len(mats_list)))
+        check_break()
+    if verts:
+        geometry = Geometry(vertices=np.concatenate(verts), normals=np.concatenate(norms),
+                            uvs=np.concatenate(uvs), material=np.concatenate(mats).astype(np.int32))
+    else:
+        geometry = Geometry()
+    if table.rows == []:
+        table.get(None)  # keep at least one material row
+
+    lights = Lights.from_rows(light_rows)
+    world = convert_world(scene.world, warnings)
+    out = Scene(geometry=geometry, materials=table.materials(), lights=lights, camera=cam,
+                world_radiance=world, warnings=list(dict.fromkeys(warnings)))
+    if info is not None:
+        info.update(triangles=geometry.count, instances=n_instances,
+                    meshes=sum(1 for v in meshes.values() if v is not None),
+                    lights=lights.count, materials=out.materials.count,
+                    seconds=time.perf_counter() - t0)
+    return out

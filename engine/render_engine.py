@@ -1,0 +1,230 @@
+"""The Kaustika ``bpy.types.RenderEngine``.
+
+render(depsgraph): export the evaluated scene, run ``core.render.render`` pass by pass and
+write the whole current estimate into ONE RenderResult after every pass (one flat float32
+``foreach_set``, rows flipped: Blender's row 0 is the bottom, the core's the top).
+Nothing escapes ``render``: every failure becomes ``report({'ERROR'})`` + ``error_set``.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+
+import bpy
+import numpy as np
+
+from ..core.settings import SettingsError
+from . import export as export_mod
+
+ENGINE_ID = "KAUSTIKA"
+
+# The stats of the last render in this process (dict; see RenderStats.as_dict plus
+# "export", "error", "width", "height"), read by the command line's --stats.
+last_stats: dict | None = None
+
+
+class KaustikaRenderEngine(bpy.types.RenderEngine):
+    bl_idname = ENGINE_ID
+    bl_label = "Kaustika"
+    bl_use_preview = False
+    bl_use_shading_nodes_custom = False
+    bl_use_postprocess = True
+    bl_use_eevee_viewport = True
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._reported: set = set()
+
+    # ----------------------------------------------------------------- helpers
+    def _warn_once(self, message: str) -> None:
+        reported = getattr(self, "_reported", None)
+        if reported is None:
+            reported = self._reported = set()
+        if message not in reported:
+            reported.add(message)
+            self.report({"WARNING"}, message)
+
+    def _fail(self, message: str, result=None) -> None:
+        self.report({"ERROR"}, message)
+        self.error_set(message)
+        if result is not None:
+            _write_black(result)
+
+    # ----------------------------------------------------------------- render
+    def render(self, depsgraph):
+        global last_stats
+        t_start = time.perf_counter()
+        stats_out = {"error": None, "export": {}, "warnings": []}
+        last_stats = stats_out
+        scene = depsgraph.scene
+        layer_name = depsgraph.view_layer.name
+        render = scene.render
+        width, height = export_mod.render_size(render)
+        result = None
+        try:
+            result = self.begin_result(0, 0, width, height, layer=layer_name)
+            stats_out.update(width=int(result.resolution_x), height=int(result.resolution_y))
+            from ..ui.properties import read_settings
+            try:
+                settings = read_settings(scene)
+            except SettingsError as ex:
+                self._fail(str(ex), result)
+                stats_out["error"] = str(ex)
+                return
+            stats_out["settings"] = dict(settings.values)
+
+            self.update_stats("", "Kaustika | exporting scene")
+            info: dict = {}
+            try:
+                core_scene = export_mod.export(depsgraph, engine=self, info=info)
+            except export_mod.ExportCancelled:
+                stats_out["error"] = None
+                stats_out["cancelled"] = True
+                _write_black(result)
+                return
+            except export_mod.ExportError as ex:
+                self._fail(str(ex), result)
+                stats_out["error"] = str(ex)
+                return
+            stats_out["export"] = info
+            x0, y0, x1, y1 = core_scene.camera.render_region
+            rw, rh = int(result.resolution_x), int(result.resolution_y)
+            for w in core_scene.warnings:
+                self._warn_once(w)
+
+            from ..core import render as core_render  # imported late: needs the integrators
+
+            combined = _combined_pass(result)
+
+            def on_pass(image, progress):
+                _write_image(combined, image, rw, rh)
+                self.update_result(result)
+                self.update_progress(float(progress.fraction))
+                self.update_stats("", f"Kaustika | {progress.message}")
+
+            image, stats = core_render.render(core_scene, settings, on_pass=on_pass,
+                                              should_stop=self.test_break)
+            _write_image(combined, image, rw, rh)
+            d = stats.as_dict()
+            d["phases"]["export"] = round(float(info.get("seconds", 0.0)), 6)
+            stats_out.update(d)
+            stats_out["export"] = info
+            for w in stats.warnings:
+                self._warn_once(w)
+            self.update_progress(1.0)
+        except Exception as ex:  # never let an exception escape into Blender
+            traceback.print_exc()
+            msg = f"Kaustika: {type(ex).__name__}: {ex}"
+            stats_out["error"] = msg
+            try:
+                self._fail(msg, result)
+            except Exception:
+                pass
+        finally:
+            stats_out["seconds_total"] = round(time.perf_counter() - t_start, 6)
+            stats_out["warnings"] = list(dict.fromkeys(
+                list(stats_out.get("warnings", [])) + sorted(getattr(self, "_reported", ()))))
+            if result is not None:
+                self.end_result(result)
+
+
+def _combined_pass(result):
+    layer = result.layers[0]
+    rp = layer.passes.find_by_name("Combined", "") if hasattr(layer.passes, "find_by_name") else None
+    if rp is None:
+        rp = layer.passes["Combined"]
+    return rp
+
+
+def _write_image(rpass, image: np.ndarray, rw: int, rh: int) -> None:
+    """Write a core image (h, w, 4; row 0 on top) into a pass of rw x rh pixels."""
+    channels = int(rpass.channels)
+    img = np.asarray(image, np.float32)
+    if img.shape[0] != rh or img.shape[1] != rw:  # defensive: never write a wrong size
+        fixed = np.zeros((rh, rw, img.shape[2]), np.float32)
+        h, w = min(rh, img.shape[0]), min(rw, img.shape[1])
+        fixed[:h, :w] = img[:h, :w]
+        img = fixed
+    if img.shape[2] != channels:
+        out = np.ones((rh, rw, channels), np.float32)
+        c = min(channels, img.shape[2])
+        out[..., :c] = img[..., :c]
+        img = out
+    flat = np.ascontiguousarray(img[::-1]).reshape(-1)
+    rpass.rect.foreach_set(flat)
+
+
+def _write_black(result) -> None:
+    try:
+        rp = _combined_pass(result)
+        rw, rh = int(result.resolution_x), int(result.resolution_y)
+        black = np.zeros((rh, rw, int(rp.channels)), np.float32)
+        if rp.channels == 4:
+            black[..., 3] = 1.0
+        rp.rect.foreach_set(black.reshape(-1))
+    except Exception:
+        pass
+
+
+# --------------------------------------------------------------------------- panels
+
+# Blender panels (besides those listing BLENDER_RENDER) whose content applies to Kaustika:
+# EEVEE's material / world surface and light panels show the node inputs we read.
+EXTRA_PANELS = (
+    "EEVEE_MATERIAL_PT_context_material",
+    "EEVEE_MATERIAL_PT_surface",
+    "EEVEE_WORLD_PT_surface",
+    "DATA_PT_EEVEE_light",
+    "NODE_DATA_PT_EEVEE_light",
+)
+# BLENDER_RENDER panels that do not apply (own light panel above, no preview, no passes).
+EXCLUDE_PANELS = {
+    "DATA_PT_light",
+    "NODE_DATA_PT_light",
+    "DATA_PT_preview",
+    "MATERIAL_PT_preview",
+    "VIEWLAYER_PT_filter",
+    "VIEWLAYER_PT_layer_passes",
+}
+
+_panels_added: list = []
+
+
+def _all_panels():
+    seen = set()
+    stack = list(bpy.types.Panel.__subclasses__())
+    while stack:
+        p = stack.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        stack.extend(p.__subclasses__())
+        yield p
+
+
+def compat_panels():
+    out = []
+    for p in _all_panels():
+        ce = getattr(p, "COMPAT_ENGINES", None)
+        if ce is None or not isinstance(ce, set):
+            continue
+        if (("BLENDER_RENDER" in ce and p.__name__ not in EXCLUDE_PANELS)
+                or p.__name__ in EXTRA_PANELS):
+            out.append(p)
+    return out
+
+
+def register():
+    bpy.utils.register_class(KaustikaRenderEngine)
+    _panels_added.clear()
+    for p in compat_panels():
+        if ENGINE_ID not in p.COMPAT_ENGINES:
+            p.COMPAT_ENGINES.add(ENGINE_ID)
+            _panels_added.append(p)
+
+
+def unregister():
+    for p in _panels_added:
+        p.COMPAT_ENGINES.discard(ENGINE_ID)
+    _panels_added.clear()
+    bpy.utils.unregister_class(KaustikaRenderEngine)

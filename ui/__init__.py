@@ -1,0 +1,1 @@
+"""Blender properties generated from core.settings and the Render Properties panels."""
