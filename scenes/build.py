@@ -60,11 +60,7 @@ def register_kaustika() -> bool:
 
 def _engine_ids() -> set:
     bpy = _bpy()
-    try:
-        items = bpy.types.RenderSettings.bl_rna.properties["engine"].enum_items
-        return {i.identifier for i in items}
-    except Exception:
-        return set()
+    return {getattr(c, "bl_idname", None) for c in bpy.types.RenderEngine.__subclasses__()}
 
 
 def new_scene(name: str, use_kaustika: bool):
@@ -76,6 +72,7 @@ def new_scene(name: str, use_kaustika: bool):
     r.resolution_x, r.resolution_y, r.resolution_percentage = w, h, 100
     r.dither_intensity = 0.0
     r.film_transparent = False
+    r.filter_size = 1.5            # Blackman-Harris width Kaustika samples (Cycles' default)
     scene.view_settings.view_transform = "Standard"
     scene.view_settings.look = "None"
     scene.view_settings.exposure = 0.0
@@ -93,6 +90,8 @@ def new_scene(name: str, use_kaustika: bool):
     c.blur_glossy = 0.0
     c.caustics_reflective = c.caustics_refractive = True
     c.sample_clamp_direct = c.sample_clamp_indirect = 0.0
+    c.pixel_filter_type = "BLACKMAN_HARRIS"
+    c.filter_width = 1.5
     c.max_bounces = c.diffuse_bounces = c.glossy_bounces = c.transmission_bounces = 12
     if use_kaustika:
         r.engine = "KAUSTIKA"
@@ -230,6 +229,7 @@ def lamp(name, kind, location=(0.0, 0.0, 0.0), rotation=(0.0, 0.0, 0.0), **props
     ob = bpy.data.objects.new(name, data)
     ob.location = location
     ob.rotation_euler = rotation
+    ob.visible_camera = False      # Blender's default for lamps, stated explicitly
     bpy.context.scene.collection.objects.link(ob)
     return ob
 

@@ -1,9 +1,10 @@
 """Exact (analytic) images of the generated scenes, in numpy -- no bpy.
 
 The numbers come from ``scenes/params.py`` (the same table ``scenes/build.py`` builds the
-.blend files from).  Every image is the pixel *average* of the radiance (each pixel is
-supersampled on a regular ``ss x ss`` grid), which is what a renderer with a 1-pixel box
-filter / uniform pixel jitter converges to.  Images are grey: shape (H, W), row 0 at the top.
+.blend files from).  Every image is the *filtered* pixel value of the radiance: each pixel is
+supersampled on a regular grid weighted by Blender's pixel filter (Blackman-Harris, 1.5 px,
+as Cycles and Kaustika sample it; ``filter_width=0`` gives a plain box over the pixel), which
+is what both renderers converge to.  Images are grey: shape (H, W), row 0 at the top.
 
 Formulas (SPEC.md "Blender's light units"; testing_anchors.md section 6):
   point     E = I cos(theta) / d^2,  I = P / (4 pi)
@@ -38,24 +39,53 @@ P = _load_params()
 
 # --- geometry helpers ----------------------------------------------------------------------
 
-def ortho_floor_points(cam: dict, width: int, height: int, ss: int = 4) -> np.ndarray:
-    """World points on z = 0 seen by a straight-down orthographic camera, ``(H, W, ss*ss, 3)``.
+FILTER_WIDTH = 1.5   # Blender's default pixel filter: Blackman-Harris, 1.5 px (Cycles and Kaustika)
 
-    Blender's orthographic frame: ``ortho_scale`` spans the larger image side.
+
+def blackman_harris(x: np.ndarray, width: float) -> np.ndarray:
+    """Cycles' Blackman-Harris window over [-width/2, width/2] pixels (unnormalised)."""
+    v = 2.0 * np.pi * (x / width + 0.5)
+    w = 0.35875 - 0.48829 * np.cos(v) + 0.14128 * np.cos(2 * v) - 0.01168 * np.cos(3 * v)
+    return np.where(np.abs(x) <= width / 2, np.maximum(w, 0.0), 0.0)
+
+
+def subpixel_offsets(ss: int, filter_width: float = FILTER_WIDTH) -> tuple[np.ndarray, np.ndarray]:
+    """1-D sub-pixel offsets (from the pixel centre) and their normalised filter weights.
+
+    ``filter_width <= 0.01`` means a box over the pixel (as in core/camera.py)."""
+    if filter_width <= 0.01:
+        off = (np.arange(ss) + 0.5) / ss - 0.5
+        return off, np.full(ss, 1.0 / ss)
+    n = ss * int(np.ceil(filter_width))
+    off = ((np.arange(n) + 0.5) / n - 0.5) * filter_width
+    w = blackman_harris(off, filter_width)
+    return off, w / w.sum()
+
+
+def ortho_floor_points(cam: dict, width: int, height: int, ss: int = 4,
+                       filter_width: float = FILTER_WIDTH) -> tuple[np.ndarray, np.ndarray]:
+    """World points on z = 0 seen by a straight-down orthographic camera.
+
+    Returns ``(points (H, W, S, 3), weights (S,))``: S sub-pixel positions per pixel and the
+    pixel-filter weight of each (summing to 1), so ``(f(points) * weights).sum(-1)`` is the
+    filtered pixel value.  Blender's orthographic frame: ``ortho_scale`` spans the larger
+    image side.
     """
     cx, cy = cam["location"][0], cam["location"][1]
     scale = cam["ortho_scale"]
     aspect = width / height
     sx, sy = (scale, scale / aspect) if width >= height else (scale * aspect, scale)
-    sub = (np.arange(ss) + 0.5) / ss
-    j = (np.arange(width)[:, None] + sub[None, :]).reshape(-1)          # (W*ss,)
-    i = (np.arange(height)[:, None] + sub[None, :]).reshape(-1)         # (H*ss,)
-    x = cx - sx / 2 + j * sx / width
-    y = cy + sy / 2 - i * sy / height
-    X, Y = np.meshgrid(x, y)                                            # (H*ss, W*ss)
-    pts = np.stack([X, Y, np.zeros_like(X)], axis=-1)
-    pts = pts.reshape(height, ss, width, ss, 3).transpose(0, 2, 1, 3, 4)
-    return pts.reshape(height, width, ss * ss, 3)
+    off, w1 = subpixel_offsets(ss, filter_width)
+    j = np.arange(width)[:, None] + 0.5 + off[None, :]                # (W, s)
+    i = np.arange(height)[:, None] + 0.5 + off[None, :]               # (H, s)
+    x = cx - sx / 2 + j * sx / width                                   # (W, s)
+    y = cy + sy / 2 - i * sy / height                                  # (H, s)
+    s = len(off)
+    X = np.broadcast_to(x[None, :, None, :], (height, width, s, s))
+    Y = np.broadcast_to(y[:, None, :, None], (height, width, s, s))
+    pts = np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(height, width, s * s, 3)
+    weights = (w1[:, None] * w1[None, :]).reshape(-1)
+    return pts, weights
 
 
 def point_irradiance(pts: np.ndarray, light_pos, intensity: float, normal=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -109,12 +139,12 @@ def _lambert(E: np.ndarray, albedo: float) -> np.ndarray:
 
 
 def light_plane_image(name: str, width: int | None = None, height: int | None = None,
-                      ss: int = 4) -> np.ndarray:
+                      ss: int = 4, filter_width: float = FILTER_WIDTH) -> np.ndarray:
     """Expected radiance image of one of the ``light_*`` scenes, (H, W)."""
     w0, h0 = P.RESOLUTION[name]
     width, height = width or w0, height or h0
     L = P.LIGHT_SCENES[name]
-    pts = ortho_floor_points(P.PLANE["camera"], width, height, ss)
+    pts, wts = ortho_floor_points(P.PLANE["camera"], width, height, ss, filter_width)
     kind = L["kind"]
     if kind == "POINT":
         E = point_irradiance(pts, L["location"], L["power"] / (4 * math.pi))
@@ -134,7 +164,7 @@ def light_plane_image(name: str, width: int | None = None, height: int | None = 
         raise ValueError(kind)
     half = P.PLANE["size"] / 2
     inside = (np.abs(pts[..., 0]) <= half) & (np.abs(pts[..., 1]) <= half)
-    return (_lambert(E, P.PLANE["albedo"]) * inside).mean(axis=-1)
+    return (_lambert(E, P.PLANE["albedo"]) * inside) @ wts
 
 
 def furnace_value(max_depth: int | None = None) -> float:
@@ -146,7 +176,8 @@ def furnace_value(max_depth: int | None = None) -> float:
 
 
 def mirror_caustic_image(width: int | None = None, height: int | None = None, ss: int = 4,
-                         include_direct: bool = True, include_mirror: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                         include_direct: bool = True, include_mirror: bool = True,
+                         filter_width: float = FILTER_WIDTH) -> tuple[np.ndarray, np.ndarray]:
     """Expected floor radiance of ``mirror_caustic`` and the mask of pixels fully on the floor.
 
     Returns ``(image (H, W), floor_mask (H, W) bool)``.
@@ -154,7 +185,7 @@ def mirror_caustic_image(width: int | None = None, height: int | None = None, ss
     M = P.MIRROR
     w0, h0 = P.RESOLUTION["mirror_caustic"]
     width, height = width or w0, height or h0
-    pts = ortho_floor_points(M["camera"], width, height, ss)
+    pts, wts = ortho_floor_points(M["camera"], width, height, ss, filter_width)
     light = np.asarray(M["light"]["location"], np.float64)
     intensity = M["light"]["power"] / (4 * math.pi)
     mx = M["mirror"]["x"]
@@ -174,7 +205,7 @@ def mirror_caustic_image(width: int | None = None, height: int | None = None, ss
         seen = ((t > 0) & (t < 1) & (cross[..., 1] >= y0) & (cross[..., 1] <= y1)
                 & (cross[..., 2] >= z0) & (cross[..., 2] <= z1))
         E += point_irradiance(pts, image_pos, intensity) * seen
-    img = (_lambert(E, f["albedo"]) * on_floor).mean(axis=-1)
+    img = (_lambert(E, f["albedo"]) * on_floor) @ wts
     return img, on_floor.all(axis=-1)
 
 

@@ -7,8 +7,8 @@ recipe, samples, seed, the .blend's content and the bpy version, so a changed sc
 recipe renders a new reference and a clean clone regenerates everything.
 
 The recipe follows SPEC.md ("Peers"): Standard view transform, no denoising, no clamping,
-fixed seed, Filter Glossy 0, caustics on, 12 bounces of every kind, CPU, a 1-pixel box
-filter (the same pixel footprint as Kaustika's uniform jitter), no adaptive sampling.
+fixed seed, Filter Glossy 0, caustics on, 12 bounces of every kind, CPU, the default
+Blackman-Harris 1.5 px pixel filter (Kaustika samples the same filter), no adaptive sampling.
 
 Rendering goes through ``engine/batch.py``'s Cycles helper when it offers one
 (``render_cycles``); otherwise through the local implementation below.  Either way the
@@ -44,8 +44,8 @@ RECIPE = {
     "transmission_bounces": 12,
     "transparent_max_bounces": 12,
     "volume_bounces": 0,
-    "pixel_filter_type": "BOX",
-    "filter_width": 1.0,
+    "pixel_filter_type": "BLACKMAN_HARRIS",
+    "filter_width": 1.5,   # Blender's default, as render.filter_size that Kaustika samples
     "use_animated_seed": False,
     "threads": 2,
     "version": 1,   # bump to invalidate every cached reference

@@ -1,0 +1,42 @@
+# Kaustika developer entry points.  `make demo` and `make test` work from a clean clone.
+PYTHON ?= python3.11
+VENV   := .venv
+VPY    := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+.PHONY: venv scenes demo test test-core test-blender package bench test-compat clean
+
+venv:
+	@tools/setup_venv.sh $(VENV) $(PYTHON) requirements.txt
+
+scenes: venv
+	@$(VPY) scenes/build.py
+
+demo: scenes
+	@mkdir -p out
+	$(VENV)/bin/kaustika render scenes/demo.blend -o out/demo.exr --stats out/demo-stats.json
+	@$(VPY) tools/exr_to_png.py out/demo.exr out/demo.png
+	@echo "demo: wrote out/demo.exr and out/demo.png"
+
+test: scenes
+	$(VPY) -m pytest tests $(PYTEST_ARGS)
+
+test-core: venv
+	$(VPY) -m pytest tests/core $(PYTEST_ARGS)
+
+test-blender: scenes
+	$(VPY) -m pytest tests/blender $(PYTEST_ARGS)
+
+package: venv
+	$(VPY) tools/package.py
+
+bench: scenes
+	$(VPY) tools/bench.py
+
+# Blender-facing tests on bpy 4.2 LTS (Python 3.11) and bpy 5.2 LTS (Python 3.13 built
+# from Debian's source package, cached in ~/.cache/kaustika).  Not part of `make test`.
+test-compat:
+	tools/compat.sh
+
+clean:
+	rm -rf out dist .cache/references scenes/*.blend scenes/*.blend1 scenes/.build-stamp
