@@ -546,3 +546,59 @@ def test_cli_renders_with_overrides_and_stats(capsys, cube_blend, tmp_path):
     from kaustika.engine import batch
     img = batch.read_image(out)
     assert img.shape == (6, 12, 4) and img[:2, :, :3].mean() > 0.5
+
+
+# --------------------------------------------------------------------------- UI
+
+def test_properties_mirror_the_settings_table(bpy):
+    from kaustika.core.settings import SETTINGS
+    group = bpy.context.scene.kaustika
+    props = group.bl_rna.properties
+    for s in SETTINGS:
+        p = props[s.name]
+        assert p.name == s.label and p.description == s.description
+        assert getattr(group, s.name) == pytest.approx(s.default) if s.kind is float \
+            else getattr(group, s.name) == s.default
+        if s.items:
+            assert [i.identifier for i in p.enum_items] == [i[0] for i in s.items]
+        elif s.kind in (int, float):
+            if s.minimum is not None:
+                assert p.hard_min == pytest.approx(s.minimum)
+            if s.maximum is not None:
+                assert p.hard_max == pytest.approx(s.maximum, rel=1e-6)
+            if s.soft_maximum is not None:
+                assert p.soft_max == pytest.approx(s.soft_maximum, rel=1e-6)
+
+
+def test_panels_and_compat_engines_register_and_unregister():
+    import subprocess
+    import sys
+    code = r"""
+import bpy, kaustika
+names = ["EEVEE_MATERIAL_PT_surface", "EEVEE_WORLD_PT_surface", "DATA_PT_EEVEE_light",
+         "RENDER_PT_format", "RENDER_PT_output", "DATA_PT_lens", "DATA_PT_spot"]
+kaustika.register()
+assert hasattr(bpy.types, "RENDER_PT_kaustika")
+assert all("KAUSTIKA" in getattr(bpy.types, n).COMPAT_ENGINES for n in names)
+assert "KAUSTIKA" not in bpy.types.DATA_PT_light.COMPAT_ENGINES
+assert "KAUSTIKA" in {e.bl_idname for e in bpy.types.RenderEngine.__subclasses__() if hasattr(e, "bl_idname")}
+kaustika.unregister()
+assert not hasattr(bpy.types.Scene, "kaustika") and not hasattr(bpy.types, "RENDER_PT_kaustika")
+assert not any("KAUSTIKA" in getattr(bpy.types, n).COMPAT_ENGINES for n in names)
+print("OK")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_export_follows_the_frame(bpy):
+    ob = add_mesh(bpy, "Moving")
+    scene = bpy.context.scene
+    ob.location = (0, 0, 0)
+    ob.keyframe_insert("location", frame=1)
+    ob.location = (4, 0, 0)
+    ob.keyframe_insert("location", frame=11)
+    scene.frame_set(11)
+    assert export(bpy).geometry.vertices[..., 0].mean() == pytest.approx(4.0, abs=1e-5)
+    scene.frame_set(6)
+    assert export(bpy).geometry.vertices[..., 0].mean() == pytest.approx(2.0, abs=0.5)
