@@ -1,12 +1,14 @@
 """The surface scattering model, vectorised over hits: one Principled-style material.
 
 Lobes (weights from core.scene.Materials):
-  diffuse     (1-m)(1-t)                 Lambert, base_color / pi * (1 - s * Favg)
+  diffuse     (1-m)(1-t)                 base_color (1-E(wo)) (1-E(wi)) / (pi (1-Eavg))
   specular    (1-m)(1-t) s               GGX reflection, dielectric Fresnel at the IOR
   metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
   glass       (1-m) t                    smooth dielectric: Fresnel reflection / refraction
-with m = metallic, t = transmission, s = specular weight, Favg the hemispherical average of
-the dielectric Fresnel term (a reciprocal, energy-conserving stand-in for the layer's albedo).
+with m = metallic, t = transmission, s = specular weight.  The diffuse base under the
+specular layer follows Kelemen & Szirmay-Kalos (2001): with E(mu) = s F(mu) the layer's
+directional albedo and Eavg its cosine-weighted average, the base is reciprocal and the
+pair never reflects more than 1 (albedo E(wo) + base (1 - E(wo))).
 
 GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
@@ -116,13 +118,13 @@ class BSDF:
         self.w_glass = (1.0 - metal) * trans
         self.w_metal = metal
         self.w_spec = opaque * spec
-        self.f_avg = fresnel_average(ior)
-        self.diffuse_color = base * (opaque * np.clip(1.0 - spec * self.f_avg, 0.0, 1.0))[:, None]
+        e_avg = np.clip(spec * fresnel_average(ior), 0.0, 1.0 - 1e-6)
+        self.e_wo = self._layer_albedo(self.wo_local[:, 2])
+        self.diffuse_color = base * (opaque * (1.0 - self.e_wo) / (1.0 - e_avg))[:, None]
 
         # Lobe selection probabilities, roughly proportional to each lobe's albedo.
-        f_view = np.clip(spec * fresnel_dielectric(self.wo_local[:, 2], ior), 0.0, 1.0)
         p_d = np.max(self.diffuse_color, axis=1)
-        p_s = self.w_spec * f_view
+        p_s = self.w_spec * self.e_wo
         p_m = self.w_metal * np.maximum(np.max(base, axis=1), 0.05)
         p_g = self.w_glass
         total = p_d + p_s + p_m + p_g
@@ -134,6 +136,9 @@ class BSDF:
         self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta)
 
     # -- helpers ----------------------------------------------------------------------------
+    def _layer_albedo(self, cos):
+        return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
+
     def _local(self, w):
         return to_local(w, self.t, self.s, self.ns)
 
@@ -179,7 +184,7 @@ class BSDF:
         wil = self._local(wi)
         wol = self.wo_local
         same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
-        f = (self.diffuse_color * INV_PI) * np.ones((self.n, 1))
+        f = self.diffuse_color * ((1.0 - self._layer_albedo(wil[:, 2])) * INV_PI)[:, None]
         pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
         rough = ~self.glossy_delta
         if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):
