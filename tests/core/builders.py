@@ -93,7 +93,7 @@ def cornell_scene(scale=1.0, size=24, light="area"):
     if light == "area":
         rows.append(dict(kind=3, position=(0.5 * s, 0.5 * s, 0.98 * s), direction=(0, 0, -1),
                          axis_u=(0.1 * s, 0, 0), axis_v=(0, 0.1 * s, 0),
-                         intensity=(20.0 / (np.pi * 0.04 * s * s),) * 3))
+                         intensity=(20.0 / (np.pi * 0.04),) * 3))   # radiance: scale-free
     else:
         rows.append(dict(kind=0, position=(0.5 * s, 0.5 * s, 0.9 * s), intensity=(2.0 * s * s,) * 3))
     cam = Camera(to_world=look_at((0.5 * s, 0.02 * s, 0.5 * s), (0.5 * s, 1.0 * s, 0.5 * s)),
