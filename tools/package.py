@@ -91,6 +91,12 @@ def fetch_wheels(wheels_dir: str, offline: bool = False) -> list[str]:
             if proc.returncode != 0:
                 tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
                 raise PackageError(f"pip download failed for CPython {py}: {tail[0]}")
+    # Blender's build zips every file under ./wheels/, so stale downloads (an older pin)
+    # would ship too: remove what the manifest does not list.
+    for path in glob.glob(os.path.join(wheels_dir, "*")):
+        if os.path.basename(path) not in want and os.path.isfile(path):
+            log(f"removing {os.path.basename(path)} (not in blender_manifest.toml)")
+            os.remove(path)
     still = [w for w in want if not os.path.exists(os.path.join(wheels_dir, w))]
     if still:
         have = sorted(os.path.basename(p) for p in glob.glob(os.path.join(wheels_dir, "*.whl")))
