@@ -13,7 +13,7 @@ import sys
 import bpy
 import numpy as np
 
-from ..core.settings import SETTINGS, SETTINGS_BY_NAME, SettingsError
+from ..core.settings import SETTINGS_BY_NAME, SettingsError
 from .inputs import InputError, check_output, check_scene_path, parse_resolution, parse_set
 
 ENGINE_ID = "KAUSTIKA"
@@ -269,4 +269,4 @@ def read_image(path: str) -> np.ndarray:
 
 __all__ = ["BatchError", "ensure_registered", "open_blend", "apply_overrides", "set_output",
            "render", "render_file", "render_cycles", "read_image", "parse_resolution",
-           "parse_set", "last_stats", "SETTINGS"]
+           "parse_set", "last_stats"]
