@@ -177,7 +177,8 @@ def box_object(name, location, size, rot_z_deg, mat):
     return ob
 
 
-def sphere_object(name, location, radius, mat, kind="UV", subdivisions=3, segments=48, rings=24):
+def sphere_object(name, location, radius, mat, kind="UV", subdivisions=3, segments=48, rings=24,
+                  smooth=True):
     import bmesh
     bpy = _bpy()
     me = bpy.data.meshes.new(name)
@@ -195,7 +196,7 @@ def sphere_object(name, location, radius, mat, kind="UV", subdivisions=3, segmen
     bm.to_mesh(me)
     bm.free()
     for p in me.polygons:
-        p.use_smooth = True
+        p.use_smooth = smooth
     me.materials.append(mat)
     ob = bpy.data.objects.new(name, me)
     ob.location = location
@@ -279,8 +280,10 @@ def furnace(name, use_kaustika):
     new_scene(name, use_kaustika)
     mat = material("Furnace", "PRINCIPLED", (F["albedo"],) * 3, roughness=1.0, metallic=0.0,
                    specular=0.0, emission_color=(1.0, 1.0, 1.0), emission_strength=F["emission"])
+    # Flat shading: with interpolated normals on a coarse polyhedron the furnace identity
+    # L = Le / (1 - a) holds only approximately (shading normals change the cosines).
     sphere_object("Sphere", (0.0, 0.0, 0.0), F["radius"], mat, kind="ICO",
-                  subdivisions=F["subdivisions"])
+                  subdivisions=F["subdivisions"], smooth=False)
     camera({"type": "PERSP", "angle_deg": 90.0, "location": (0.0, 0.0, 0.0),
             "rotation": (math.radians(70.0), 0.0, math.radians(20.0))})
 

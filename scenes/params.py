@@ -30,7 +30,9 @@ BOX = {
 
 # --- the lit-plane scenes --------------------------------------------------------------
 PLANE = {
-    "size": 4.0,            # square plane centred on the origin, z = 0
+    # Square plane centred on the origin, z = 0, larger than the camera's view (4 x 4), so
+    # the lamps are tested without image-border / pixel-filter effects.
+    "size": 6.0,
     "albedo": 0.8,          # Diffuse BSDF colour (grey)
     # Orthographic camera straight down: pixel (row i, column j), row 0 at the top, sees
     # x = -s/2 + (j + 0.5) s / W, y = +s/2 - (i + 0.5) s / H.

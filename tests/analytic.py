@@ -12,7 +12,7 @@ Formulas (SPEC.md "Blender's light units"; testing_anchors.md section 6):
   sun       E = S cos(tilt)
   area      E = L_e * sum_i gamma_i / 2 * n.(r_i x r_{i+1}) / |r_i x r_{i+1}|   (Lambert)
   Lambertian radiance L = albedo / pi * E
-  furnace   L = Le / (1 - a) (with D bounces: Le (1 - a^(D+1)) / (1 - a))
+  furnace   L = Le / (1 - a) (with D Cycles-style bounces: Le (1 - a^(D+2)) / (1 - a))
   mirror    floor E = E(light) + E(mirror image of the light), the latter only where the
             segment from the floor point to the image crosses the mirror rectangle
 """
@@ -39,11 +39,15 @@ P = _load_params()
 
 # --- geometry helpers ----------------------------------------------------------------------
 
-FILTER_WIDTH = 1.5   # Blender's default pixel filter: Blackman-Harris, 1.5 px (Cycles and Kaustika)
+FILTER_WIDTH = 1.5   # Blender's default pixel filter: Blackman-Harris, "1.5 px"
+# Cycles' Blackman-Harris window with filter_width w spans 2 w pixels (measured here
+# against Cycles 5.0: the border rows of light_point match a 3-px span to 0.1 %, a 1.5-px
+# span is 12 % off).  The analytic images follow Cycles.
+BH_SPAN_PER_WIDTH = 2.0
 
 
 def blackman_harris(x: np.ndarray, width: float) -> np.ndarray:
-    """Cycles' Blackman-Harris window over [-width/2, width/2] pixels (unnormalised)."""
+    """Blackman-Harris window over [-width/2, width/2] pixels (unnormalised)."""
     v = 2.0 * np.pi * (x / width + 0.5)
     w = 0.35875 - 0.48829 * np.cos(v) + 0.14128 * np.cos(2 * v) - 0.01168 * np.cos(3 * v)
     return np.where(np.abs(x) <= width / 2, np.maximum(w, 0.0), 0.0)
@@ -56,9 +60,10 @@ def subpixel_offsets(ss: int, filter_width: float = FILTER_WIDTH) -> tuple[np.nd
     if filter_width <= 0.01:
         off = (np.arange(ss) + 0.5) / ss - 0.5
         return off, np.full(ss, 1.0 / ss)
-    n = ss * int(np.ceil(filter_width))
-    off = ((np.arange(n) + 0.5) / n - 0.5) * filter_width
-    w = blackman_harris(off, filter_width)
+    span = BH_SPAN_PER_WIDTH * filter_width
+    n = ss * int(np.ceil(span))
+    off = ((np.arange(n) + 0.5) / n - 0.5) * span
+    w = blackman_harris(off, span)
     return off, w / w.sum()
 
 
@@ -168,11 +173,14 @@ def light_plane_image(name: str, width: int | None = None, height: int | None = 
 
 
 def furnace_value(max_depth: int | None = None) -> float:
-    """Le / (1 - a), or the truncated sum with ``max_depth`` bounces."""
+    """Le / (1 - a); with ``max_depth`` bounces counted as Cycles' "Total" bounces (0 =
+    direct light only, which in the furnace is emission + one reflection), the sum of
+    Le a^k for k = 0 .. max_depth + 1 (measured: Cycles 5.0 gives 1.499 / 1.748 / 1.873
+    for 0 / 1 / 2 bounces)."""
     a, le = P.FURNACE["albedo"], P.FURNACE["emission"]
     if max_depth is None:
         return le / (1.0 - a)
-    return le * (1.0 - a ** (max_depth + 1)) / (1.0 - a)
+    return le * (1.0 - a ** (max_depth + 2)) / (1.0 - a)
 
 
 def mirror_caustic_image(width: int | None = None, height: int | None = None, ss: int = 4,
