@@ -435,12 +435,14 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         data_key = data.as_pointer() if data is not None else ob.as_pointer()
         key = (data_key, tuple(None if m is None else m.as_pointer() for m in slots))
         if key not in meshes:
-            me = None
+            me, local = None, None
             try:
                 me = ob.to_mesh()
                 local = mesh_arrays(me) if me is not None else None
                 if not slots and me is not None:
                     slots = list(me.materials)
+            except RuntimeError as ex:
+                warnings.append(f"Object '{ob.name}': cannot be converted to a mesh ({ex}); skipped")
             finally:
                 if me is not None:
                     ob.to_mesh_clear()
