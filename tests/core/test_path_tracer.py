@@ -104,7 +104,7 @@ def test_cornell_box_is_scale_invariant(scale):
     assert np.all(np.isfinite(img))
     assert stats.dropped_samples == 0
     diff = np.abs(img[..., :3] - base[..., :3]).mean() / base[..., :3].mean()
-    assert diff < 0.02, diff   # same seed; only float32 rounding of the geometry differs
+    assert diff < 1e-4, diff   # same seed; only float32 rounding of the geometry differs
 
 
 def test_no_lights_renders_black_with_warning():
