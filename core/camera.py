@@ -2,8 +2,9 @@
 
 Sub-pixel positions are drawn from the pixel filter itself (filter importance sampling),
 so each sample has weight 1 and a pass is a plain average.  The filter is Cycles' default,
-a separable Blackman-Harris window of width ``filter_width`` pixels (Blender's
-render.filter_size, 1.5 px by default); width <= 0.01 means a box over the pixel.
+a separable Blackman-Harris window; like Cycles (film.cpp doubles the width for this
+filter) the window spans 2 x ``filter_width`` pixels (Blender's render.filter_size,
+1.5 px by default, so 3 px).  Width <= 0.01 means a box over the pixel.
 """
 from __future__ import annotations
 
@@ -25,8 +26,9 @@ class PixelFilter:
         self.width = float(width)
         if self.width <= 0.01:
             return
-        x = np.linspace(-0.5 * self.width, 0.5 * self.width, table_size + 1)
-        w = np.maximum(blackman_harris(x, self.width), 0.0)
+        span = 2.0 * self.width
+        x = np.linspace(-0.5 * span, 0.5 * span, table_size + 1)
+        w = np.maximum(blackman_harris(x, span), 0.0)
         cdf = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]))])
         self.cdf = cdf / cdf[-1]
         self.x = x
