@@ -19,7 +19,6 @@ import numpy as np
 from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT,
                           LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
 
-GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
 TEST_BREAK_EVERY = 64  # instances between engine.test_break() polls
 DEFAULT_MATERIAL_NAME = "Kaustika Default"
 GREY = (0.8, 0.8, 0.8)
@@ -427,7 +426,10 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
             if row is not None:
                 light_rows.append(row)
             continue
-        if kind not in GEOMETRY_TYPES:
+        # As Cycles: geometry is what evaluates to a Mesh.  Curves, text and the like
+        # appear once as their own type and once more as an instance holding the
+        # evaluated Mesh (geometry sets); only the latter is exported.
+        if not isinstance(ob.data, bpy.types.Mesh):
             continue
         M = np.array(inst.matrix_world, np.float64)
         slots = [slot.material for slot in ob.material_slots]

@@ -602,3 +602,21 @@ def test_export_follows_the_frame(bpy):
     assert export(bpy).geometry.vertices[..., 0].mean() == pytest.approx(4.0, abs=1e-5)
     scene.frame_set(6)
     assert export(bpy).geometry.vertices[..., 0].mean() == pytest.approx(2.0, abs=0.5)
+
+
+def test_curve_geometry_is_exported_once(bpy):
+    cu = bpy.data.curves.new("Pipe", "CURVE")
+    cu.bevel_depth = 0.1
+    sp = cu.splines.new("POLY")
+    sp.points.add(1)
+    sp.points[1].co = (0, 3, 0, 1)
+    ob = bpy.data.objects.new("Pipe", cu)
+    bpy.context.scene.collection.objects.link(ob)
+    dg = bpy.context.evaluated_depsgraph_get()
+    ob_eval = ob.evaluated_get(dg)
+    me = ob_eval.to_mesh()
+    expected = len(me.loop_triangles)
+    ob_eval.to_mesh_clear()
+    info = {}
+    s = export(bpy, info)
+    assert expected > 0 and s.geometry.count == expected and info["instances"] == 1
