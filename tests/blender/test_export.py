@@ -449,7 +449,9 @@ def test_engine_border_with_and_without_crop(bpy, tmp_path):
     r.use_crop_to_border = True
     img, stats = render_engine(bpy, tmp_path, "crop.exr", w=40, h=20)
     assert img.shape == (10, 20, 4) and (stats["width"], stats["height"]) == (20, 10)
-    assert img[..., :3].min() > 1.5                      # the whole border sees the emitter
+    # the border sees the emitter (its first row straddles the emitter's edge: the
+    # 1.5 px pixel filter takes some samples from above it)
+    assert img[1:, :, :3].min() > 1.5
     r.use_crop_to_border = False
     img, _ = render_engine(bpy, tmp_path, "nocrop.exr", w=40, h=20)
     assert img.shape == (20, 40, 4)
