@@ -178,6 +178,17 @@ class BSDF:
         sub.n = int(np.count_nonzero(idx)) if idx.dtype == bool else len(idx)
         return sub
 
+    def nondelta(self) -> tuple["BSDF", np.ndarray]:
+        """A copy whose lobe choice is restricted to the non-delta lobes, and the
+        probability P_nd the full BSDF gives them (final gathering samples only those)."""
+        p = self.p.copy()
+        p[:, 3] = 0.0
+        p[:, 1:3] = np.where(self.glossy_delta[:, None], 0.0, p[:, 1:3])
+        total = p.sum(axis=1)
+        sub = self._sub(np.arange(self.n))
+        sub.p = p / np.where(total > 0, total, 1.0)[:, None]
+        return sub, total
+
     # -- evaluation -----------------------------------------------------------------------------
     def eval(self, wi: np.ndarray, adjoint: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf."""

@@ -8,7 +8,7 @@ import numpy as np
 from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
-from ..sampling import normalize
+from ..sampling import power_heuristic
 
 
 class RenderContext:
@@ -51,3 +51,71 @@ class RenderContext:
 
     def close(self):
         self.accel.close()
+
+
+def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance):
+    """Add what the rays (o, d) see of the emitters before or at their hit: sphere and area
+    lamps, the world and sun disks for escaped rays, and emissive triangles.  Each is
+    weighted by the power heuristic against the light-sampling pdf of the same point
+    (weight 1 after a camera or delta bounce; ``prev_pdf`` = 0 marks "no MIS partner").
+    Returns the mask of rays that ended on a lamp (they have no surface to shade)."""
+    lights = ctx.lights
+    lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
+    if k == 0 and lights.lights.count:   # lamps seen directly count only when visible to the camera
+        lamp = np.where((lamp >= 0) & lights.lights.visible_camera[np.maximum(lamp, 0)], lamp, -1)
+    on_lamp = lamp >= 0
+    if np.any(on_lamp):
+        w = np.where(prev_delta[on_lamp], 1.0, power_heuristic(prev_pdf[on_lamp], lamp_pdf[on_lamp]))
+        np.add.at(radiance, path[on_lamp], beta[on_lamp] * lamp_rad[on_lamp] * w[:, None])
+    escaped = ~hits.hit & ~on_lamp
+    if np.any(escaped):
+        e = np.nonzero(escaped)[0]
+        rad, pdf, suns = lights.escaped(d[e])
+        w = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], pdf))
+        contrib = rad * w[:, None]
+        for inside, sun_rad, sun_pdf in suns:
+            ws = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], np.full(len(e), sun_pdf)))
+            contrib = contrib + np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
+        np.add.at(radiance, path[e], beta[e] * contrib)
+    surf = hits.hit & ~on_lamp
+    s = np.nonzero(surf)[0]
+    emission = lights.tri_emission[hits.prim[s]] if len(s) else np.zeros((0, 3))
+    emits = np.any(emission > 0.0, axis=1)
+    if np.any(emits):
+        i = s[emits]
+        p = ctx.accel.hit_point(hits.prim[i], hits.u[i], hits.v[i])
+        pdf_light = lights.triangle_pdf(hits.prim[i], prev_p[i], p)
+        w = np.where(prev_delta[i], 1.0, power_heuristic(prev_pdf[i], pdf_light))
+        np.add.at(radiance, path[i], beta[i] * emission[emits] * w[:, None])
+    return surf
+
+
+def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True):
+    """One light sample per shading point (rows of ``bsdf``), shadow-tested, added to
+    ``radiance`` with the power heuristic against the BSDF pdf (or weight 1 when the
+    caller's BSDF-sampled rays do not collect emission, ``mis=False``)."""
+    lights = ctx.lights
+    rows = np.nonzero(~bsdf.delta_only)[0]
+    if len(rows) == 0 or lights.empty:
+        return
+    ls = lights.sample(p[rows], rng.random((len(rows), 3)))
+    sub = bsdf._sub(rows)
+    f, pdf_b = sub.eval(ls.wi)
+    cos = sub.cos_shading(ls.wi)
+    useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
+    u = np.nonzero(useful)[0]
+    if len(u) == 0:
+        return
+    r = rows[u]
+    visible = ctx.shadow_rays_visible(p[r], ng[r], ls.wi[u], ls.dist[u])
+    w = np.where(ls.delta[u] | (not mis), 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
+    contrib = beta[r] * f[u] * ls.radiance[u] * (cos[u] * w / ls.pdf[u])[:, None]
+    np.add.at(radiance, path[r], np.where(visible[:, None], contrib, 0.0))
+
+
+def russian_roulette(beta, rng, active):
+    """Survival q = min(1, max_rgb(beta)); survivors are divided by q."""
+    q = np.minimum(1.0, np.max(beta, axis=1))
+    survive = rng.random(len(beta)) < q
+    beta = beta / np.where(survive, np.maximum(q, 1e-300), 1.0)[:, None]
+    return beta, active & survive

@@ -15,20 +15,20 @@ import numpy as np
 
 from ..bsdf import BSDF
 from ..render import Cancelled
-from ..sampling import dot, power_heuristic, rng_for
-from .common import RenderContext
+from ..sampling import rng_for
+from .common import RenderContext, collect_emission, next_event, russian_roulette
 
 
 class PathTracer:
     name = "pt"
     CHUNK = 1 << 16
 
-    def __init__(self, scene, settings, stats, should_stop):
+    def __init__(self, scene, settings, stats, should_stop, ctx=None):
         self.scene = scene
         self.settings = settings
         self.stats = stats
         self.should_stop = should_stop
-        self.ctx = RenderContext(scene, stats)
+        self.ctx = ctx or RenderContext(scene, stats)
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
 
@@ -45,7 +45,6 @@ class PathTracer:
 
     def trace(self, pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         ctx = self.ctx
-        lights = ctx.lights
         mats = self.scene.materials
         max_depth = int(self.settings.max_depth)
         rr_depth = int(self.settings.rr_depth)
@@ -64,66 +63,21 @@ class PathTracer:
             if len(path) == 0:
                 break
             hits = ctx.accel.intersect(o, d, tmax)
-            lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
-            if k == 0:   # lamps seen directly count only when visible to the camera
-                lamp = np.where((lamp >= 0) & lights.lights.visible_camera[np.maximum(lamp, 0)], lamp, -1) \
-                    if lights.lights.count else lamp
-            on_lamp = lamp >= 0
-            if np.any(on_lamp):
-                w = np.where(prev_delta[on_lamp], 1.0, power_heuristic(prev_pdf[on_lamp], lamp_pdf[on_lamp]))
-                np.add.at(radiance, path[on_lamp], beta[on_lamp] * lamp_rad[on_lamp] * w[:, None])
-            escaped = ~hits.hit & ~on_lamp
-            if np.any(escaped):
-                e = np.nonzero(escaped)[0]
-                rad, pdf, suns = lights.escaped(d[e])
-                w = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], pdf))
-                contrib = rad * w[:, None]
-                for inside, sun_rad, sun_pdf in suns:
-                    ws = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], np.full(len(e), sun_pdf)))
-                    contrib = contrib + np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
-                np.add.at(radiance, path[e], beta[e] * contrib)
-
-            surf = np.nonzero(hits.hit & ~on_lamp)[0]
-            prim = hits.prim[surf]
-            p, ng, ns, mat = ctx.surface(prim, hits.u[surf], hits.v[surf])
-            wo = -d[surf]
-            b = beta[surf]
-            pid = path[surf]
-            emission = lights.tri_emission[prim]
-            emits = np.any(emission > 0.0, axis=1)
-            if np.any(emits):
-                i = np.nonzero(emits)[0]
-                pdf_light = lights.triangle_pdf(prim[i], prev_p[surf[i]], p[i])
-                w = np.where(prev_delta[surf[i]], 1.0, power_heuristic(prev_pdf[surf[i]], pdf_light))
-                np.add.at(radiance, pid[i], b[i] * emission[i] * w[:, None])
+            surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
+                                               radiance))[0]
             if k > max_depth or len(surf) == 0:
                 break
+            p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
+            b = beta[surf]
+            pid = path[surf]
+            bsdf = BSDF(mats, mat, -d[surf], ng, ns)
+            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng)
 
-            bsdf = BSDF(mats, mat, wo, ng, ns)
-            # Next-event estimation.
-            nee = np.nonzero(~bsdf.delta_only)[0]
-            if len(nee) and not lights.empty:
-                ls = lights.sample(p[nee], rng.random((len(nee), 3)))
-                sub = bsdf._sub(nee)
-                f, pdf_b = sub.eval(ls.wi)
-                cos = sub.cos_shading(ls.wi)
-                useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
-                u = np.nonzero(useful)[0]
-                if len(u):
-                    visible = ctx.shadow_rays_visible(p[nee[u]], ng[nee[u]], ls.wi[u], ls.dist[u])
-                    w = np.where(ls.delta[u], 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
-                    contrib = b[nee[u]] * f[u] * ls.radiance[u] * (cos[u] * w / ls.pdf[u])[:, None]
-                    np.add.at(radiance, pid[nee[u]], np.where(visible[:, None], contrib, 0.0))
-
-            # Continue by BSDF sampling.
             wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
             b = b * weight
             alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
             if k + 1 >= rr_depth:
-                q = np.minimum(1.0, np.max(b, axis=1))
-                survive = rng.random(len(surf)) < q
-                b = b / np.where(survive, np.maximum(q, 1e-300), 1.0)[:, None]
-                alive &= survive
+                b, alive = russian_roulette(b, rng, alive)
             a = np.nonzero(alive)[0]
             path = pid[a]
             beta = b[a]

@@ -1,0 +1,366 @@
+"""Photons: emission from every emitter, tracing through the scene, compact storage and
+the k-nearest-neighbour radiance estimate (Jensen 2001; the lecture's "Fotonové mapy").
+
+Emission.  An emitter is chosen with probability p_e proportional to its power (the table
+of core.lights), then origin and direction are drawn proportionally to its emission, so a
+photon's flux is Phi_e / (p_e N) = Phi_total / N for every photon (per colour channel the
+light's colour rides along).  Tracing.  At each hit the BSDF is importance sampled in the
+adjoint direction: flux <- flux f |cos| / pdf, then Russian roulette with survival
+q = min(1, max_rgb(new) / max_rgb(old)) and flux <- new / q, so a surviving photon keeps
+its power.  No eta^2 at refraction: photons carry flux, not radiance.  Storage.  A photon
+is stored at every interaction with a non-delta BSDF (absorbed ones too), in the global map
+(L{S|D}*D) and, if every bounce before was specular and there was at least one, the
+caustic map (LS+D).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .bsdf import BSDF
+from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
+from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
+                       to_world, uniform_cone, uniform_sphere, uniform_triangle)
+from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_SUN
+
+# -- emission ----------------------------------------------------------------------------------
+
+
+def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None):
+    """n photons from the scene's emitters: origins, unit directions and flux (N,3).
+    ``n_total`` is the number of emitted photons the flux is shared over (defaults to n)."""
+    n_total = n if n_total is None else n_total
+    o = np.zeros((n, 3))
+    d = np.zeros((n, 3))
+    flux = np.zeros((n, 3))
+    if lights.empty or n == 0:
+        return o, d, flux
+    u = rng.random((n, 5))
+    emitter = sample_discrete(lights.cdf, u[:, 0])
+    kind = lights.kind[emitter]
+    index = lights.index[emitter]
+    sel = lights.prob[emitter]
+    lt = lights.lights
+    R = lights.scene_radius
+    centre = lights.scene_centre
+
+    rows = np.nonzero(kind == KIND_LAMP)[0]
+    if len(rows):
+        li = index[rows]
+        k = lt.kind[li]
+        uu = u[rows]
+        oo = np.zeros((len(rows), 3))
+        dd = np.zeros((len(rows), 3))
+        ff = np.zeros((len(rows), 3))
+        point = (k != LIGHT_SUN) & (k != LIGHT_AREA)
+        if np.any(point):
+            i = np.nonzero(point)[0]
+            lj = li[i]
+            sphere = lights.lamp_is_sphere[lj]
+            cos_spot = np.where(lt.kind[lj] == 1, np.cos(np.minimum(lt.spot_half_angle[lj], np.pi)), -1.0)
+            # Delta point/spot: directions uniform in the cone (sphere for a point light).
+            axis = normalize(lt.direction[lj])
+            t, s = orthonormal_basis(axis)
+            local = uniform_cone(uu[i, 1:3], cos_spot)
+            w_cone = to_world(local, t, s, axis)
+            solid = 2.0 * np.pi * (1.0 - cos_spot)
+            # Sphere lamps: a point on the sphere, cosine-weighted outward direction;
+            # flux L * 4 pi r^2 * pi = 4 pi I (the spot cone masks it afterwards).
+            nrm = uniform_sphere(uu[i, 1:3])
+            t2, s2 = orthonormal_basis(nrm)
+            w_sph = to_world(cosine_hemisphere(uu[i, 3:5]), t2, s2, nrm)
+            oo[i] = lt.position[lj] + np.where(sphere[:, None], nrm * lt.radius[lj][:, None], 0.0)
+            dd[i] = np.where(sphere[:, None], w_sph, w_cone)
+            mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w_cone))
+            power = np.where(sphere, 4.0 * np.pi, solid)[:, None] * lt.intensity[lj]
+            ff[i] = power * mask[:, None]
+        sun = k == LIGHT_SUN
+        if np.any(sun):
+            i = np.nonzero(sun)[0]
+            lj = li[i]
+            axis = -normalize(lt.direction[lj])      # towards the sun
+            t, s = orthonormal_basis(axis)
+            wdir = to_world(uniform_cone(uu[i, 1:3], lights.sun_cos[lj]), t, s, axis)
+            wdir = np.where(lights.lamp_delta[lj][:, None], axis, wdir)
+            t2, s2 = orthonormal_basis(wdir)
+            disk = concentric_disk(uu[i, 3:5]) * R
+            oo[i] = centre + wdir * R + disk[:, 0:1] * t2 + disk[:, 1:2] * s2
+            dd[i] = -wdir
+            ff[i] = lt.intensity[lj] * (np.pi * R * R)
+        area = k == LIGHT_AREA
+        if np.any(area):
+            i = np.nonzero(area)[0]
+            lj = li[i]
+            ell = lt.shape[lj] == AREA_ELLIPSE
+            a = np.where(ell[:, None], concentric_disk(uu[i, 1:3]), 2.0 * uu[i, 1:3] - 1.0)
+            oo[i] = lt.position[lj] + a[:, 0:1] * lt.axis_u[lj] + a[:, 1:2] * lt.axis_v[lj]
+            nrm = lights.area_normal[lj]
+            t, s = orthonormal_basis(nrm)
+            dd[i] = to_world(cosine_hemisphere(uu[i, 3:5]), t, s, nrm)
+            ff[i] = lights.lamp_radiance[lj] * (np.pi * lights.area[lj])[:, None]
+        o[rows], d[rows], flux[rows] = oo, dd, ff
+
+    rows = np.nonzero(kind == KIND_TRIANGLE)[0]
+    if len(rows):
+        tri = index[rows]
+        b1, b2 = uniform_triangle(u[rows, 1:3])
+        v = lights.accel._v64[tri]
+        o[rows] = (1.0 - b1 - b2)[:, None] * v[:, 0] + b1[:, None] * v[:, 1] + b2[:, None] * v[:, 2]
+        side = np.where(u[rows, 3] < 0.5, 1.0, -1.0)
+        nrm = lights.accel.tri_normal[tri] * side[:, None]
+        t, s = orthonormal_basis(nrm)
+        u2 = np.stack([np.where(side > 0, 2 * u[rows, 3], 2 * u[rows, 3] - 1), u[rows, 4]], axis=1)
+        d[rows] = to_world(cosine_hemisphere(np.clip(u2, 0, 1 - 1e-12)), t, s, nrm)
+        flux[rows] = lights.tri_emission[tri] * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
+        o[rows] = lights.accel.spawn(o[rows], nrm, d[rows])
+
+    rows = np.nonzero(kind == KIND_WORLD)[0]
+    if len(rows):
+        wdir = uniform_sphere(u[rows, 1:3])          # where the light comes from
+        t, s = orthonormal_basis(wdir)
+        disk = concentric_disk(u[rows, 3:5]) * R
+        o[rows] = centre + wdir * R + disk[:, 0:1] * t + disk[:, 1:2] * s
+        d[rows] = -wdir
+        flux[rows] = lights.world * (4.0 * np.pi * np.pi * R * R)
+    flux /= (sel * n_total)[:, None]
+    return o, d, flux
+
+
+# -- compact records -----------------------------------------------------------------------------
+
+def encode_direction(w: np.ndarray) -> np.ndarray:
+    """Two bytes per direction: theta and phi quantised to 256 steps (Jensen's encoding)."""
+    theta = np.arccos(np.clip(w[:, 2], -1.0, 1.0))
+    phi = np.arctan2(w[:, 1], w[:, 0]) % (2.0 * np.pi)
+    out = np.empty((len(w), 2), np.uint8)
+    out[:, 0] = np.minimum(theta * (256.0 / np.pi), 255).astype(np.uint8)
+    out[:, 1] = np.minimum(phi * (256.0 / (2.0 * np.pi)), 255).astype(np.uint8)
+    return out
+
+
+def decode_direction(code: np.ndarray) -> np.ndarray:
+    theta = (code[:, 0].astype(np.float32) + 0.5) * (np.pi / 256.0)
+    phi = (code[:, 1].astype(np.float32) + 0.5) * (2.0 * np.pi / 256.0)
+    st = np.sin(theta)
+    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1).astype(np.float32)
+
+
+def encode_rgbe(rgb: np.ndarray) -> np.ndarray:
+    """Ward's shared-exponent RGBE: four bytes of flux per photon."""
+    m = np.max(rgb, axis=1)
+    out = np.zeros((len(rgb), 4), np.uint8)
+    ok = m > 1e-38
+    mant, expo = np.frexp(np.where(ok, m, 1.0))
+    scale = np.where(ok, mant * 256.0 / np.where(ok, m, 1.0), 0.0)
+    out[:, :3] = np.clip(rgb * scale[:, None], 0, 255).astype(np.uint8)
+    out[:, 3] = np.where(ok, np.clip(expo + 128, 0, 255), 0).astype(np.uint8)
+    return out
+
+
+def decode_rgbe(code: np.ndarray) -> np.ndarray:
+    e = code[:, 3].astype(np.int32)
+    f = np.where(e > 0, np.ldexp(1.0, e - (128 + 8)), 0.0)
+    return ((code[:, :3].astype(np.float64) + 0.5) * f[:, None] * (e > 0)[:, None]).astype(np.float32)
+
+
+PHOTON_RECORD = np.dtype([("position", np.float32, 3), ("direction", np.uint8, 2), ("flux", np.uint8, 4)])
+
+
+# -- tracing -----------------------------------------------------------------------------------
+
+@dataclass
+class PhotonBatch:
+    """Stored photons in float form (positions, incoming directions, flux, surface normals)."""
+    position: np.ndarray
+    incoming: np.ndarray   # unit direction towards where the photon came from
+    flux: np.ndarray
+    normal: np.ndarray     # geometric normal at the hit (for the precomputed radiance)
+    material: np.ndarray
+
+    @classmethod
+    def concat(cls, parts):
+        if not parts:
+            z = np.zeros((0, 3), np.float32)
+            return cls(z, z, z, z, np.zeros(0, np.int32))
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                     ("position", "incoming", "flux", "normal", "material")))
+
+    def __len__(self):
+        return len(self.position)
+
+
+def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None):
+    """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch.
+    With ``caustic_only`` paths end at their first non-delta hit and only LS+D photons are
+    kept (the caustic map's dedicated photons)."""
+    mats = ctx.scene.materials
+    accel = ctx.accel
+    global_parts, caustic_parts = [], []
+    n = len(o)
+    specular_so_far = np.zeros(n, bool)   # at least one bounce and every bounce specular
+    tmax = np.full(n, np.inf)
+    for depth in range(max_depth + 1):
+        if len(o) == 0:
+            break
+        if on_bounce is not None:
+            on_bounce()
+        hits = accel.intersect(o, d, tmax)
+        h = np.nonzero(hits.hit)[0]
+        if len(h) == 0:
+            break
+        o, d, flux, specular_so_far = o[h], d[h], flux[h], specular_so_far[h]
+        prim = hits.prim[h]
+        p, ng, ns, mat = ctx.surface(prim, hits.u[h], hits.v[h])
+        wo = -d
+        bsdf = BSDF(mats, mat, wo, ng, ns)
+        store = ~bsdf.delta_only
+        if np.any(store):
+            # The normal is kept facing the side the photon arrived from, so the two sides
+            # of a thin surface keep separate radiance.
+            batch = PhotonBatch(p[store].astype(np.float32), wo[store].astype(np.float32),
+                                flux[store].astype(np.float32), bsdf.ng[store].astype(np.float32),
+                                mat[store].astype(np.int32))
+            if not caustic_only:
+                global_parts.append(batch)
+            c = specular_so_far[store]
+            if np.any(c):
+                caustic_parts.append(PhotonBatch(*(getattr(batch, f)[c] for f in
+                                                   ("position", "incoming", "flux", "normal", "material"))))
+        if depth == max_depth:
+            break
+        wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+        new = flux * weight
+        old_max = np.max(flux, axis=1)
+        q = np.minimum(1.0, np.max(new, axis=1) / np.where(old_max > 0, old_max, 1.0))
+        survive = (rng.random(len(h)) < q) & (q > 0) & np.all(np.isfinite(new), axis=1)
+        if caustic_only:
+            survive &= delta   # caustic photons end at their first non-specular scattering
+        keep = np.nonzero(survive)[0]
+        flux = new[keep] / q[keep, None]
+        specular_so_far = np.where(depth == 0, delta[keep], specular_so_far[keep] & delta[keep])
+        d = wi[keep]
+        o = accel.spawn(p[keep], ng[keep], d)
+        tmax = np.full(len(keep), np.inf)
+    return PhotonBatch.concat(global_parts), PhotonBatch.concat(caustic_parts)
+
+
+# -- the map -----------------------------------------------------------------------------------
+
+class PhotonMap:
+    """Photons in compact records plus a balanced kd-tree over their positions.
+
+    ``records`` is the storage the lecture describes (float32 position, 2-byte direction,
+    4-byte RGBE flux: 18 bytes per photon); the estimate decodes them once per map."""
+
+    def __init__(self, batch: PhotonBatch, leafsize: int = 16):
+        self.count = len(batch)
+        self.records = np.empty(self.count, PHOTON_RECORD)
+        self.records["position"] = batch.position
+        self.records["direction"] = encode_direction(batch.incoming)
+        self.records["flux"] = encode_rgbe(batch.flux)
+        self.position = self.records["position"]
+        self.incoming = decode_direction(self.records["direction"])
+        self.flux = decode_rgbe(self.records["flux"])
+        # balanced_tree: median splits (Jensen's balanced kd-tree).
+        self.tree = cKDTree(self.position, leafsize=leafsize, balanced_tree=True, compact_nodes=True) if self.count else None
+
+    @property
+    def bytes_per_photon(self) -> int:
+        return PHOTON_RECORD.itemsize
+
+    def query(self, x: np.ndarray, k: int, r_max: float, workers: int = 2):
+        """k nearest photons within r_max: (distances (Q,k), indices (Q,k), missing = count)."""
+        k = max(1, min(k, self.count))
+        dist, idx = self.tree.query(x, k=k, distance_upper_bound=r_max, workers=workers)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        return dist, idx
+
+    def radiance(self, bsdf: BSDF, x: np.ndarray, k: int, r_max: float, min_photons: int,
+                 cone_filter: float = 0.0, chunk: int = 1 << 14) -> np.ndarray:
+        """L(x, wo) = sum_p f(x, wo, w_p) Phi_p / (pi r^2) over the k nearest photons within
+        r_max that arrive from the front of the surface; r is the k-th distance (r_max when
+        fewer were found).  Fewer than ``min_photons`` gives 0.  ``cone_filter`` = kc > 0
+        applies Jensen's cone filter w = 1 - d / (kc r), normalised by 1 - 2 / (3 kc)."""
+        q = len(x)
+        out = np.zeros((q, 3))
+        if self.count == 0 or q == 0:
+            return out
+        for lo in range(0, q, chunk):
+            hi = min(lo + chunk, q)
+            dist, idx = self.query(x[lo:hi], k, r_max)
+            found = np.isfinite(dist)
+            nfound = found.sum(axis=1)
+            r = np.where(nfound >= dist.shape[1], dist[:, -1], r_max)
+            safe_idx = np.where(found, idx, 0)
+            kk = dist.shape[1]
+            w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
+            sub = bsdf._sub(np.repeat(np.arange(lo, hi), kk))
+            f, _ = sub.eval(w_in)
+            front = dot(w_in, sub.ng) > 0.0
+            weight = found.reshape(-1) & front
+            if cone_filter > 0:
+                kc = cone_filter
+                wcone = 1.0 - dist / (kc * r[:, None])
+                weight = weight * np.clip(np.where(found, wcone, 0.0), 0.0, 1.0).reshape(-1) / (1.0 - 2.0 / (3.0 * kc))
+            contrib = f * self.flux[safe_idx].reshape(-1, 3) * weight[:, None]
+            total = contrib.reshape(hi - lo, kk, 3).sum(axis=1)
+            area = np.pi * np.maximum(r, 1e-300) ** 2
+            enough = (found & front.reshape(hi - lo, kk)).sum(axis=1) >= min_photons
+            out[lo:hi] = np.where(enough[:, None], total / area[:, None], 0.0)
+        return out
+
+
+class PrecomputedRadiance:
+    """Christensen's (1999) speed-up: outgoing diffuse radiance precomputed at a subset of
+    photon positions, in its own kd-tree; a final-gather ray then needs one nearest lookup."""
+
+    def __init__(self, pmap: PhotonMap, batch: PhotonBatch, materials, k: int, r_max: float,
+                 stride: int = 4, min_photons: int = 4):
+        sel = np.arange(0, len(batch), stride)
+        self.position = batch.position[sel]
+        self.normal = batch.normal[sel].astype(np.float64)
+        self.radiance = np.zeros((len(sel), 3), np.float32)
+        self.tree = None
+        if len(sel) == 0 or pmap.count == 0:
+            return
+        x = self.position.astype(np.float64)
+        dist, idx = pmap.query(x, k, r_max)
+        found = np.isfinite(dist)
+        safe = np.where(found, idx, 0)
+        # Irradiance from photons arriving on the front side of the stored surface.
+        cosp = np.einsum("qkc,qc->qk", pmap.incoming[safe].astype(np.float64), self.normal)
+        use = found & (cosp > 0.0)
+        r = np.where(found.sum(axis=1) >= dist.shape[1], dist[:, -1], r_max)
+        e = (pmap.flux[safe] * use[..., None]).sum(axis=1) / (np.pi * np.maximum(r, 1e-300) ** 2)[:, None]
+        enough = use.sum(axis=1) >= min_photons
+        albedo = self._diffuse_albedo(materials, batch.material[sel])
+        self.radiance = np.where(enough[:, None], albedo * e / np.pi, 0.0).astype(np.float32)
+        self.tree = cKDTree(self.position, balanced_tree=True, compact_nodes=True)
+
+    @staticmethod
+    def _diffuse_albedo(materials, mat):
+        base = materials.base_color[mat].astype(np.float64)
+        opaque = (1.0 - materials.metallic[mat]) * (1.0 - materials.transmission[mat])
+        # Glossy lobes are folded in as their reflectance (the estimate is diffuse-only).
+        metal = materials.metallic[mat][:, None] * base
+        return base * opaque[:, None] + metal
+
+    def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4) -> np.ndarray:
+        """Radiance of the nearest precomputed point whose normal faces the same way."""
+        out = np.zeros((len(x), 3))
+        if self.tree is None or len(x) == 0:
+            return out
+        k = min(k, len(self.position))
+        dist, idx = self.tree.query(x, k=k, distance_upper_bound=r_max, workers=2)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        found = np.isfinite(dist)
+        safe = np.where(found, idx, 0)
+        agree = found & (np.einsum("qkc,qc->qk", self.normal[safe], n) > 0.9)
+        first = np.argmax(agree, axis=1)
+        any_ok = agree[np.arange(len(x)), first]
+        pick = safe[np.arange(len(x)), first]
+        return np.where(any_ok[:, None], self.radiance[pick], 0.0)
