@@ -51,10 +51,10 @@ def relative_mean_difference(x: np.ndarray, r: np.ndarray) -> float:
 
 
 def _flat(img, mask=None) -> np.ndarray:
-    """Per-pixel channel sums (H*W,), optionally restricted to ``mask`` (H, W)."""
+    """Per-pixel channel means (H*W,), optionally restricted to ``mask`` (H, W)."""
     a = rgb(img)
     if a.ndim == 3:
-        a = a.sum(axis=-1)
+        a = a.mean(axis=-1)
     if mask is not None:
         a = a[np.asarray(mask, bool)]
     return a.reshape(-1)
@@ -85,7 +85,7 @@ def mean_test(x: np.ndarray, r: np.ndarray, mask=None, r_exact: bool = False) ->
     ``r_exact``: ``r`` is noise-free (analytic); then the standard error comes from the
     spread of ``x`` alone, estimated as for the paired case (sum of squared differences),
     which is conservative when the analytic image and the render differ pixel-wise."""
-    xs, rs = _flat(x, mask) / 3.0, _flat(r, mask) / 3.0
+    xs, rs = _flat(x, mask), _flat(r, mask)
     n = xs.size
     d = xs - rs
     diff = float(d.mean())
@@ -98,7 +98,7 @@ def mean_test(x: np.ndarray, r: np.ndarray, mask=None, r_exact: bool = False) ->
 def constant_test(x: np.ndarray, expected: float, mask=None) -> MeanTest:
     """z-test of an image whose every pixel has the same expectation (a furnace): the
     standard error is the pixels' standard deviation / sqrt(N)."""
-    xs = _flat(x, mask) / 3.0
+    xs = _flat(x, mask)
     n = xs.size
     diff = float(xs.mean() - expected)
     se = float(xs.std(ddof=1)) / math.sqrt(n) if n > 1 else math.inf
