@@ -48,6 +48,16 @@ def fresnel_average(eta: np.ndarray, steps: int = 64) -> np.ndarray:
     return np.sum(2.0 * mu[None, :] * f, axis=1) / steps
 
 
+def material_fresnel_average(materials: Materials) -> np.ndarray:
+    """Favg per material row, computed once per Materials object (a per-hit integral would
+    dominate the cost of building a BSDF)."""
+    cached = materials.__dict__.get("_fresnel_average")
+    if cached is None or len(cached) != materials.count:
+        cached = fresnel_average(np.maximum(materials.ior.astype(np.float64), 1e-3))
+        materials.__dict__["_fresnel_average"] = cached
+    return cached
+
+
 def ggx_d(h: np.ndarray, a2: np.ndarray) -> np.ndarray:
     c2 = h[:, 2] ** 2
     den = c2 * (a2 - 1.0) + 1.0
@@ -118,7 +128,7 @@ class BSDF:
         self.w_glass = (1.0 - metal) * trans
         self.w_metal = metal
         self.w_spec = opaque * spec
-        e_avg = np.clip(spec * fresnel_average(ior), 0.0, 1.0 - 1e-6)
+        e_avg = np.clip(spec * material_fresnel_average(materials)[mat], 0.0, 1.0 - 1e-6)
         self.e_wo = self._layer_albedo(self.wo_local[:, 2])
         self.diffuse_color = base * (opaque * (1.0 - self.e_wo) / (1.0 - e_avg))[:, None]
 

@@ -294,6 +294,13 @@ class PhotonMap:
             found = np.isfinite(dist)
             nfound = found.sum(axis=1)
             r = np.where(nfound >= dist.shape[1], dist[:, -1], r_max)
+            # With k photons found, r is the k-th distance: that photon sits on the disc's
+            # rim and the open disc holds k - 1, so it is left out.  (Keeping it makes the
+            # Poisson-density estimate E[k / (pi r_k^2)] = density * k / (k - 1), a +2%
+            # bias at k = 50 measured on the Cornell box.)
+            full = nfound >= dist.shape[1]
+            if dist.shape[1] > 1:
+                found[:, -1] &= ~full
             safe_idx = np.where(found, idx, 0)
             kk = dist.shape[1]
             w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
@@ -318,7 +325,7 @@ class PrecomputedRadiance:
     photon positions, in its own kd-tree; a final-gather ray then needs one nearest lookup."""
 
     def __init__(self, pmap: PhotonMap, batch: PhotonBatch, materials, k: int, r_max: float,
-                 stride: int = 4, min_photons: int = 4):
+                 stride: int = 4, min_photons: int = 4, chunk: int = 1 << 14):
         sel = np.arange(0, len(batch), stride)
         self.position = batch.position[sel]
         self.normal = batch.normal[sel].astype(np.float64)
@@ -326,18 +333,22 @@ class PrecomputedRadiance:
         self.tree = None
         if len(sel) == 0 or pmap.count == 0:
             return
-        x = self.position.astype(np.float64)
-        dist, idx = pmap.query(x, k, r_max)
-        found = np.isfinite(dist)
-        safe = np.where(found, idx, 0)
-        # Irradiance from photons arriving on the front side of the stored surface.
-        cosp = np.einsum("qkc,qc->qk", pmap.incoming[safe].astype(np.float64), self.normal)
-        use = found & (cosp > 0.0)
-        r = np.where(found.sum(axis=1) >= dist.shape[1], dist[:, -1], r_max)
-        e = (pmap.flux[safe] * use[..., None]).sum(axis=1) / (np.pi * np.maximum(r, 1e-300) ** 2)[:, None]
-        enough = use.sum(axis=1) >= min_photons
-        albedo = self._diffuse_albedo(materials, batch.material[sel])
-        self.radiance = np.where(enough[:, None], albedo * e / np.pi, 0.0).astype(np.float32)
+        albedo = self._diffuse_albedo(materials, batch.material[sel]).astype(np.float32)
+        normal32 = self.normal.astype(np.float32)
+        for lo in range(0, len(sel), chunk):
+            hi = min(lo + chunk, len(sel))
+            dist, idx = pmap.query(self.position[lo:hi], k, r_max)
+            found = np.isfinite(dist)
+            safe = np.where(found, idx, 0)
+            # Irradiance from photons arriving on the front side of the stored surface.
+            cosp = np.einsum("qkc,qc->qk", pmap.incoming[safe], normal32[lo:hi])
+            r = np.where(found[:, -1], dist[:, -1], r_max).astype(np.float32)
+            if dist.shape[1] > 1:   # the k-th photon lies on the rim (see PhotonMap.radiance)
+                found[:, -1] = False
+            use = found & (cosp > 0.0)
+            e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r, 1e-30) ** 2)[:, None]
+            enough = use.sum(axis=1) >= min_photons
+            self.radiance[lo:hi] = np.where(enough[:, None], albedo[lo:hi] * e / np.pi, 0.0)
         self.tree = cKDTree(self.position, balanced_tree=True, compact_nodes=True)
 
     @staticmethod

@@ -12,6 +12,7 @@ from typing import Any
 ALGORITHMS = (
     ("auto", "Automatic", "Choose the algorithm from an analysis of the scene"),
     ("pt", "Path Tracing", "Unidirectional path tracing with next-event estimation and MIS"),
+    ("pm", "Photon Mapping", "Jensen's photon mapping: caustic and global maps, final gathering"),
 )
 
 
@@ -72,6 +73,24 @@ SETTINGS: tuple[Setting, ...] = (
             "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
     Setting("rr_depth", int, 3, "Russian Roulette Depth",
             "Bounces before Russian roulette may end a path", 0, 1024, 16),
+    Setting("global_photons", int, 200_000, "Global Photons",
+            "Photons emitted for the global map in each pass", 1, 10**9, 10**7, panel="photons"),
+    Setting("caustic_photons", int, 200_000, "Caustic Photons",
+            "Photons emitted for the caustic map in each pass (0 = no caustic map)", 0, 10**9, 10**7,
+            panel="photons"),
+    Setting("photons_per_estimate", int, 50, "Photons per Estimate",
+            "Nearest photons used by one radiance estimate (k)", 1, 10_000, 500, panel="photons"),
+    Setting("max_radius", float, 0.0, "Max Search Radius",
+            "Largest photon search radius in scene units (0 = automatic from the scene size)",
+            0.0, 1e30, 10.0, panel="photons"),
+    Setting("final_gather_rays", int, 16, "Final Gather Rays",
+            "Gather rays per shading point in each pass (0 = read the global map directly)", 0, 4096, 256,
+            panel="photons"),
+    Setting("precompute_radiance", bool, True, "Precomputed Radiance",
+            "Precompute radiance at a quarter of the global photons so a gather ray needs one lookup",
+            panel="photons"),
+    Setting("photon_max_depth", int, 12, "Photon Max Bounces",
+            "Maximum bounces of a photon path", 0, 1024, 64, panel="photons"),
 )
 
 SETTINGS_BY_NAME = {s.name: s for s in SETTINGS}

@@ -18,4 +18,7 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop):
     if algorithm == "pt":
         from .path_tracer import PathTracer
         return PathTracer(scene, settings, stats, should_stop)
+    if algorithm == "pm":
+        from .photon_mapping import PhotonMapper
+        return PhotonMapper(scene, settings, stats, should_stop)
     raise SettingsError(f"setting 'algorithm': {algorithm!r} is not implemented")

@@ -1,0 +1,223 @@
+"""Photon mapping with final gathering: Jensen's two-pass method, as in the lecture.
+
+Each pass traces fresh photon maps and fresh camera samples; passes are averaged by the
+film, so the image refines like the path tracer's (and each pass is independent).
+
+Pass 1 (photons, core.photons): global map L{S|D}*D with direct light included, caustic
+map LS+D from its own photons, optional precomputed radiance at every 4th global photon.
+
+Pass 2 (camera).  Camera paths follow delta (specular) bounces by recursion.  At a glossy
+surface (roughness below GLOSSY_ROUGHNESS) the path continues as in a path tracer, with
+light sampling and MIS (the lecture's heuristic).  At any other non-delta vertex x
+the radiance is split, with the BSDF restricted to its non-delta lobes (scaled by 1/P_nd,
+the probability the lobe choice gave them):
+  L(x) = L_emitted + L_direct (light sampling + shadow rays)
+       + L_caustic (caustic map, cone filter)
+       + L_indirect (final gathering: N BSDF-sampled rays; each follows specular bounces
+         to its first non-delta hit y and reads the global map there -- L at y already
+         contains y's direct light, so gather rays collect no emission).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..bsdf import BSDF
+from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
+from ..render import Cancelled
+from ..sampling import rng_for
+from .common import RenderContext, collect_emission, next_event
+
+GLOSSY_ROUGHNESS = 0.3
+GATHER_SPECULAR_DEPTH = 8
+PHOTON_BATCH = 1 << 17
+
+
+def scene_has_specular(materials) -> bool:
+    """A delta lobe exists somewhere: caustics (LS+D) are possible."""
+    rough = materials.roughness.astype(np.float64)
+    mirror = (rough * rough < 1e-3) & ((materials.metallic > 0) | (materials.specular > 0))
+    return bool(np.any(materials.transmission > 0) or np.any(mirror))
+
+
+class PhotonMapper:
+    name = "pm"
+    CHUNK = 1 << 14
+
+    def __init__(self, scene, settings, stats, should_stop, ctx=None):
+        self.scene = scene
+        self.settings = settings
+        self.stats = stats
+        self.should_stop = should_stop
+        self.ctx = ctx or RenderContext(scene, stats)
+        cam = self.ctx.camera
+        self.npix = cam.region_width * cam.region_height
+        R = self.ctx.radius
+        auto = float(settings.max_radius) <= 0.0
+        self.r_global = 0.1 * R if auto else float(settings.max_radius)
+        self.r_caustic = 0.05 * R if auto else float(settings.max_radius)
+        self.k = int(settings.photons_per_estimate)
+        self.caustics = scene_has_specular(scene.materials) and int(settings.caustic_photons) > 0
+        self.gather_rays = int(settings.final_gather_rays)
+        effects = stats.__dict__.setdefault("effects", {"enabled": {}, "skipped": {}})
+        if self.caustics:
+            effects["enabled"]["caustics"] = "specular surfaces exist: caustic photon map traced"
+        else:
+            effects["skipped"]["caustics"] = ("no specular surface: no caustic photons traced"
+                                             if int(settings.caustic_photons) > 0 else "caustic_photons = 0")
+
+    # -- photon pass -----------------------------------------------------------------------
+    def _trace(self, rng, count, caustic_only):
+        parts_g, parts_c = [], []
+        for lo in range(0, count, PHOTON_BATCH):
+            if self.should_stop():
+                raise Cancelled()
+            n = min(PHOTON_BATCH, count - lo)
+            o, d, flux = emit(self.ctx.lights, n, rng, n_total=count)
+            g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
+                                 caustic_only=caustic_only)
+            parts_g.append(g)
+            parts_c.append(c)
+        return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
+
+    def build_maps(self, pass_index):
+        st = self.stats
+        rng = rng_for(self.settings.seed, pass_index, 1)
+        t0 = time.perf_counter()
+        n_global = int(self.settings.global_photons)
+        global_batch, _ = self._trace(rng, n_global, caustic_only=False)
+        caustic_batch = PhotonBatch.concat([])
+        if self.caustics:
+            _, caustic_batch = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
+        t1 = time.perf_counter()
+        st.add_time("photon_tracing", t1 - t0)
+        gmap = PhotonMap(global_batch)
+        cmap = PhotonMap(caustic_batch)
+        if self.should_stop():
+            raise Cancelled()
+        pre = None
+        if self.settings.precompute_radiance:
+            pre = PrecomputedRadiance(gmap, global_batch, self.scene.materials, self.k, self.r_global)
+        st.add_time("tree_build", time.perf_counter() - t1)
+        st.count("photons_emitted_global", n_global)
+        st.count("photons_stored_global", gmap.count)
+        st.count("photons_emitted_caustic", int(self.settings.caustic_photons) if self.caustics else 0)
+        st.count("photons_stored_caustic", cmap.count)
+        st.counters["bytes_per_photon"] = gmap.bytes_per_photon
+        return gmap, cmap, pre
+
+    # -- camera pass -----------------------------------------------------------------------
+    def render_pass(self, pass_index: int, film) -> None:
+        maps = self.build_maps(pass_index)
+        t0 = time.perf_counter()
+        rng = rng_for(self.settings.seed, pass_index, 0)
+        pixels = np.repeat(np.arange(self.npix, dtype=np.int64), int(self.settings.samples_per_pass))
+        for lo in range(0, len(pixels), self.CHUNK):
+            if self.should_stop():
+                raise Cancelled()
+            chunk = pixels[lo:lo + self.CHUNK]
+            film.add_samples(chunk, self.trace(chunk, rng, *maps))
+        self.stats.add_time("gathering", time.perf_counter() - t0)
+        self.stats.counters["rays"] = self.ctx.accel.rays_traced
+
+    def trace(self, pixels, rng, gmap, cmap, pre):
+        ctx = self.ctx
+        mats = self.scene.materials
+        max_depth = int(self.settings.max_depth)
+        n = len(pixels)
+        o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
+        o = o + d * tmin[:, None]
+        tmax = tmax - tmin
+        radiance = np.zeros((n, 3))
+        beta = np.ones((n, 3))
+        path = np.arange(n)
+        prev_pdf = np.zeros(n)
+        prev_delta = np.ones(n, bool)
+        prev_p = o.copy()
+        for k in range(max_depth + 2):
+            if len(path) == 0:
+                break
+            hits = ctx.accel.intersect(o, d, tmax)
+            surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
+                                               radiance))[0]
+            if k > max_depth or len(surf) == 0:
+                break
+            p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
+            b = beta[surf]
+            pid = path[surf]
+            bsdf = BSDF(mats, mat, -d[surf], ng, ns)
+            wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
+            glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
+            terminal = ~delta & ~glossy
+            if np.any(glossy):
+                g = np.nonzero(glossy)[0]
+                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
+            if np.any(terminal):
+                t = np.nonzero(terminal)[0]
+                self.shade_terminal(bsdf._sub(t), p[t], ng[t], b[t], pid[t], radiance, rng, gmap, cmap, pre)
+            cont = np.nonzero(~terminal)[0]
+            b = b[cont] * weight[cont]
+            alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
+            a = np.nonzero(alive)[0]
+            idx = cont[a]
+            path = pid[idx]
+            beta = b[a]
+            d = wi[idx]
+            o = ctx.accel.spawn(p[idx], ng[idx], d)
+            tmax = np.full(len(idx), np.inf)
+            prev_pdf = pdf[idx]
+            prev_delta = delta[idx]
+            prev_p = p[idx]
+        return radiance
+
+    def shade_terminal(self, bsdf, p, ng, beta, path, radiance, rng, gmap, cmap, pre):
+        nd, p_nd = bsdf.nondelta()
+        scale = beta / np.where(p_nd > 0, p_nd, 1.0)[:, None]
+        local = np.zeros((len(p), 3))
+        rows = np.arange(len(p))
+        next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), rows, local, rng, mis=False)
+        if self.caustics and cmap.count:
+            local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
+        if self.gather_rays > 0 and gmap.count:
+            local += self.final_gather(nd, p, ng, rng, gmap, pre)
+        np.add.at(radiance, path, scale * local)
+
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre):
+        """Mean over N gather rays of f cos / pdf * L_global(y)."""
+        ctx = self.ctx
+        mats = self.scene.materials
+        ng_rays = self.gather_rays
+        rows = np.repeat(np.arange(len(p)), ng_rays)
+        sub = bsdf._sub(rows)
+        wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
+        ok = np.any(weight > 0, axis=1)
+        owner, beta, d = rows[ok], weight[ok], wi[ok]
+        o = ctx.accel.spawn(p[owner], ng[owner], d)
+        out = np.zeros((len(p), 3))
+        for _ in range(GATHER_SPECULAR_DEPTH):
+            if len(owner) == 0:
+                break
+            hits = ctx.accel.intersect(o, d)
+            h = np.nonzero(hits.hit)[0]
+            owner, beta, d = owner[h], beta[h], d[h]
+            y, ny, nsy, maty = ctx.surface(hits.prim[h], hits.u[h], hits.v[h])
+            by = BSDF(mats, maty, -d, ny, nsy)
+            wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
+            # Gather rays reaching a non-delta surface read the global map there; through a
+            # delta lobe they continue (a specular chain inside the gather).
+            stop = ~delta
+            s = np.nonzero(stop)[0]
+            if len(s):
+                if pre is not None:
+                    L = pre.lookup(y[s], by.ng[s], self.r_global)
+                else:
+                    L = gmap.radiance(by._sub(s), y[s], self.k, self.r_global, min_photons=4)
+                # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
+                _, p_nd = by._sub(s).nondelta()
+                L = L / np.where(p_nd > 0, p_nd, 1.0)[:, None]
+                np.add.at(out, owner[s], beta[s] * L)
+            c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
+            owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
+            o = ctx.accel.spawn(y[c], ny[c], d)
+        return out / ng_rays
