@@ -53,7 +53,9 @@ class RenderStats:
 
 
 class Cancelled(Exception):
-    """Raised inside a pass when ``should_stop`` turns true; the pass is discarded."""
+    """Raised inside a pass when ``should_stop`` turns true.  The chunks of the pass already
+    added to the film stay: the film counts samples per pixel, so each pixel is still an
+    unbiased average and a cancelled first pass still shows what it reached."""
 
 
 def render(scene: Scene, settings: RenderSettings,

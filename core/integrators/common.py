@@ -58,7 +58,8 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     lamps, the world and sun disks for escaped rays, and emissive triangles.  Each is
     weighted by the power heuristic against the light-sampling pdf of the same point
     (weight 1 after a camera or delta bounce; ``prev_pdf`` = 0 marks "no MIS partner").
-    Returns the mask of rays that ended on a lamp (they have no surface to shade)."""
+    Lamps do not block rays: as in Cycles, a ray adds the lamp's emission and goes on to the
+    surface or sky behind it.  Returns the mask of rays with a surface to shade."""
     lights = ctx.lights
     lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
     if k == 0 and lights.lights.count:   # lamps seen directly count only when visible to the camera
@@ -67,7 +68,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     if np.any(on_lamp):
         w = np.where(prev_delta[on_lamp], 1.0, power_heuristic(prev_pdf[on_lamp], lamp_pdf[on_lamp]))
         np.add.at(radiance, path[on_lamp], beta[on_lamp] * lamp_rad[on_lamp] * w[:, None])
-    escaped = ~hits.hit & ~on_lamp
+    escaped = ~hits.hit
     if np.any(escaped):
         e = np.nonzero(escaped)[0]
         rad, pdf, suns = lights.escaped(d[e])
@@ -77,7 +78,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
             ws = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], np.full(len(e), sun_pdf)))
             contrib = contrib + np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
         np.add.at(radiance, path[e], beta[e] * contrib)
-    surf = hits.hit & ~on_lamp
+    surf = hits.hit
     s = np.nonzero(surf)[0]
     emission = lights.tri_emission[hits.prim[s]] if len(s) else np.zeros((0, 3))
     emits = np.any(emission > 0.0, axis=1)

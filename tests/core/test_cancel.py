@@ -1,5 +1,6 @@
-"""Cancellation: ``should_stop`` turning true mid-pass ends the render at the next poll,
-discards only the unfinished pass and returns the image of the passes already done."""
+"""Cancellation: ``should_stop`` turning true mid-pass ends the render at the next poll and
+returns the finished passes plus the chunks of the unfinished pass that were completed
+(the film counts samples per pixel, so every pixel stays an unbiased average)."""
 import numpy as np
 
 from kaustika.core.render import render
@@ -44,8 +45,12 @@ def test_cancel_mid_pass_keeps_finished_passes():
     assert stats.cancelled
     assert stats.passes == 2
     assert len(stop.images) == 2
-    # The partial image is exactly the estimate after the last finished pass.
-    np.testing.assert_array_equal(image, stop.images[-1])
+    # The partial image is the estimate after the last finished pass, except for the leading
+    # pixels of the unfinished pass's completed chunks (chunks run over pixels in order).
+    changed = np.any(image != stop.images[-1], axis=-1).ravel()
+    first_same = int(np.argmin(changed)) if not changed.all() else changed.size
+    assert 0 < first_same < changed.size, "the completed chunks should cover a leading run of pixels"
+    assert not changed[first_same:].any(), "pixels the unfinished pass never reached must not change"
     assert np.all(np.isfinite(image))
     assert image[..., :3].mean() > 0.0
     # Prompt: after the first true answer nothing keeps polling (no further chunks/passes).
