@@ -6,11 +6,9 @@ film, so the image refines like the path tracer's (and each pass is independent)
 Pass 1 (photons, core.photons): global map L{S|D}*D with direct light included, caustic
 map LS+D from its own photons, optional precomputed radiance at every 4th global photon.
 
-Pass 2 (camera).  Camera paths follow delta (specular) bounces by recursion.  At a glossy
-surface (roughness below GLOSSY_ROUGHNESS) the path continues as in a path tracer, with
-light sampling and MIS (the lecture's heuristic).  At any other non-delta vertex x
-the radiance is split, with the BSDF restricted to its non-delta lobes (scaled by 1/P_nd,
-the probability the lobe choice gave them):
+Pass 2 (camera, core.integrators.camera_walk): specular recursion and glossy path
+continuation up to the first terminal (diffuse-like) vertex x, where the radiance is split
+(BSDF restricted to its non-delta lobes):
   L(x) = L_emitted + L_direct (light sampling + shadow rays)
        + L_caustic (caustic map, cone filter)
        + L_indirect (final gathering: N BSDF-sampled rays; each follows specular bounces
@@ -27,9 +25,9 @@ from ..bsdf import BSDF
 from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
 from ..render import Cancelled
 from ..sampling import rng_for
-from .common import RenderContext, collect_emission, next_event
+from .camera_walk import walk
+from .common import RenderContext, next_event
 
-GLOSSY_ROUGHNESS = 0.3
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 17
 
@@ -122,66 +120,21 @@ class PhotonMapper:
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels, rng, gmap, cmap, pre):
-        ctx = self.ctx
-        mats = self.scene.materials
-        max_depth = int(self.settings.max_depth)
-        n = len(pixels)
-        o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
-        o = o + d * tmin[:, None]
-        tmax = tmax - tmin
-        radiance = np.zeros((n, 3))
-        beta = np.ones((n, 3))
-        path = np.arange(n)
-        prev_pdf = np.zeros(n)
-        prev_delta = np.ones(n, bool)
-        prev_p = o.copy()
-        for k in range(max_depth + 2):
-            if len(path) == 0:
-                break
-            hits = ctx.accel.intersect(o, d, tmax)
-            surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
-                                               radiance))[0]
-            if k > max_depth or len(surf) == 0:
-                break
-            p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
-            b = beta[surf]
-            pid = path[surf]
-            bsdf = BSDF(mats, mat, -d[surf], ng, ns)
-            wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
-            glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
-            terminal = ~delta & ~glossy
-            if np.any(glossy):
-                g = np.nonzero(glossy)[0]
-                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
-            if np.any(terminal):
-                t = np.nonzero(terminal)[0]
-                self.shade_terminal(bsdf._sub(t), p[t], ng[t], b[t], pid[t], radiance, rng, gmap, cmap, pre)
-            cont = np.nonzero(~terminal)[0]
-            b = b[cont] * weight[cont]
-            alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
-            a = np.nonzero(alive)[0]
-            idx = cont[a]
-            path = pid[idx]
-            beta = b[a]
-            d = wi[idx]
-            o = ctx.accel.spawn(p[idx], ng[idx], d)
-            tmax = np.full(len(idx), np.inf)
-            prev_pdf = pdf[idx]
-            prev_delta = delta[idx]
-            prev_p = p[idx]
-        return radiance
+        out = [None]
 
-    def shade_terminal(self, bsdf, p, ng, beta, path, radiance, rng, gmap, cmap, pre):
-        nd, p_nd = bsdf.nondelta()
-        scale = beta / np.where(p_nd > 0, p_nd, 1.0)[:, None]
-        local = np.zeros((len(p), 3))
-        rows = np.arange(len(p))
-        next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), rows, local, rng, mis=False)
-        if self.caustics and cmap.count:
-            local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
-        if self.gather_rays > 0 and gmap.count:
-            local += self.final_gather(nd, p, ng, rng, gmap, pre)
-        np.add.at(radiance, path, scale * local)
+        def terminal(nd, p, ng, scale, rows, depth):
+            local = np.zeros((len(p), 3))
+            idx = np.arange(len(p))
+            next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), idx, local, rng, mis=False)
+            if self.caustics and cmap.count:
+                local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
+            if self.gather_rays > 0 and gmap.count:
+                local += self.final_gather(nd, p, ng, rng, gmap, pre)
+            np.add.at(out[0], rows, scale * local)
+
+        out[0] = np.zeros((len(pixels), 3))
+        radiance = walk(self.ctx, self.settings, pixels, rng, terminal)
+        return radiance + out[0]
 
     def final_gather(self, bsdf, p, ng, rng, gmap, pre):
         """Mean over N gather rays of f cos / pdf * L_global(y)."""

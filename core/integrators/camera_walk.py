@@ -1,0 +1,73 @@
+"""Camera paths for the photon-based integrators, up to their first "diffuse" vertex.
+
+Camera rays follow delta (specular) bounces by recursion.  At a glossy vertex (roughness
+below GLOSSY_ROUGHNESS and mostly non-diffuse) the path continues as in a path tracer,
+with light sampling and MIS (the lecture's heuristic: density estimation blurs glossy
+reflections).  Any other non-delta vertex is *terminal*: the walk hands it to the
+integrator (final gathering in pm, a visible point in ppm/sppm), with the BSDF restricted
+to its non-delta lobes and the throughput divided by P_nd, the probability the one-sample
+lobe choice gave those lobes.  Emission seen along the way is added to ``radiance``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..bsdf import BSDF
+from .common import collect_emission, next_event
+
+GLOSSY_ROUGHNESS = 0.3
+
+
+def walk(ctx, settings, pixels, rng, on_terminal):
+    """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
+    depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
+    ``beta`` already includes 1 / P_nd).  Returns the radiance the walk itself gathered."""
+    mats = ctx.scene.materials
+    max_depth = int(settings.max_depth)
+    n = len(pixels)
+    o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
+    o = o + d * tmin[:, None]
+    tmax = tmax - tmin
+    radiance = np.zeros((n, 3))
+    beta = np.ones((n, 3))
+    path = np.arange(n)
+    prev_pdf = np.zeros(n)
+    prev_delta = np.ones(n, bool)
+    prev_p = o.copy()
+    for k in range(max_depth + 2):
+        if len(path) == 0:
+            break
+        hits = ctx.accel.intersect(o, d, tmax)
+        surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
+                                           radiance))[0]
+        if k > max_depth or len(surf) == 0:
+            break
+        p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
+        b = beta[surf]
+        pid = path[surf]
+        bsdf = BSDF(mats, mat, -d[surf], ng, ns)
+        wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
+        glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
+        terminal = ~delta & ~glossy
+        if np.any(glossy):
+            g = np.nonzero(glossy)[0]
+            next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
+        if np.any(terminal):
+            t = np.nonzero(terminal)[0]
+            nd, p_nd = bsdf._sub(t).nondelta()
+            scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
+            on_terminal(nd, p[t], ng[t], scale, pid[t], k)
+        cont = np.nonzero(~terminal)[0]
+        b = b[cont] * weight[cont]
+        alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
+        a = np.nonzero(alive)[0]
+        idx = cont[a]
+        path = pid[idx]
+        beta = b[a]
+        d = wi[idx]
+        o = ctx.accel.spawn(p[idx], ng[idx], d)
+        tmax = np.full(len(idx), np.inf)
+        prev_pdf = pdf[idx]
+        prev_delta = delta[idx]
+        prev_p = p[idx]
+    return radiance
