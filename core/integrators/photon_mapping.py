@@ -48,6 +48,7 @@ class PhotonMapper:
         self.settings = settings
         self.stats = stats
         self.should_stop = should_stop
+        from ..budget import check_photon_budget; check_photon_budget(settings, scene)  # refuse before tracing
         self.ctx = ctx or RenderContext(scene, stats)
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
