@@ -99,3 +99,66 @@ def cornell_scene(scale=1.0, size=24, light="area"):
     cam = Camera(to_world=look_at((0.5 * s, 0.02 * s, 0.5 * s), (0.5 * s, 1.0 * s, 0.5 * s)),
                  frame=(-0.45, -0.45, 0.45, 0.45), width=size, height=size, clip_start=1e-3 * s)
     return Scene(geometry=geo, materials=mats, lights=Lights.from_rows(rows), camera=cam)
+
+
+MIRROR = dict(light=(0.0, 0.0, 0.5), intensity=5.0, mirror_x=0.5, mirror_y=(-2.0, 2.0), mirror_z=(0.0, 1.5),
+              albedo=0.5, view=(-1.3, -0.9, 0.5, 0.9))
+
+
+def mirror_caustic_scene(size=32, params=MIRROR):
+    """A point light (radius 0) over a diffuse floor beside a flat vertical mirror at
+    x = mirror_x, seen from above by an orthographic camera."""
+    m = params
+    mx = m["mirror_x"]
+    y0, y1 = m["mirror_y"]
+    z0, z1 = m["mirror_z"]
+    big = 20.0
+    parts = [
+        (quad((-big, -big, 0), (big + mx, 0, 0), (0, 2 * big, 0)), 0),            # floor, up to the mirror
+        (quad((mx, y0, z0), (0, 0, z1 - z0), (0, y1 - y0, 0)), 1),                 # mirror, normal -x
+    ]
+    mats = Materials.from_rows([
+        dict(name="floor", base_color=(m["albedo"],) * 3, specular=0.0),
+        dict(name="mirror", base_color=(1.0, 1.0, 1.0), metallic=1.0, roughness=0.0),
+    ])
+    lights = Lights.from_rows([dict(kind=0, position=m["light"], intensity=(m["intensity"],) * 3)])
+    x0, yv0, x1, yv1 = m["view"]
+    to_world = np.eye(4)
+    to_world[:3, 3] = (0.5 * (x0 + x1), 0.5 * (yv0 + yv1), 3.0)
+    half_w, half_h = 0.5 * (x1 - x0), 0.5 * (yv1 - yv0)
+    cam = Camera(kind="ORTHO", to_world=to_world, frame=(-half_w, -half_h, half_w, half_h),
+                 width=size, height=int(round(size * half_h / half_w)), filter_width=0.0)
+    return Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
+
+
+def mirror_caustic_exact(scene, params=MIRROR, ss=4):
+    """Floor radiance of direct light plus the light's mirror image (one-bounce transport),
+    box-filtered over each pixel with ss x ss sub-samples."""
+    m = params
+    cam = scene.camera
+    fx0, fy0, fx1, fy1 = cam.frame
+    c = cam.to_world[:3, 3]
+    off = (np.arange(ss) + 0.5) / ss
+    px = (np.arange(cam.width)[:, None] + off[None]).ravel() / cam.width
+    py = (np.arange(cam.height)[:, None] + off[None]).ravel() / cam.height
+    X = c[0] + fx0 + px[None, :] * (fx1 - fx0)
+    Y = c[1] + fy1 - py[:, None] * (fy1 - fy0)
+    X, Y = np.broadcast_arrays(X, Y)
+    lx, ly, lz = m["light"]
+    I = m["intensity"]
+
+    def irradiance(sx):
+        d2 = (X - sx) ** 2 + (Y - ly) ** 2 + lz ** 2
+        return I * lz / d2 ** 1.5
+
+    mx = m["mirror_x"]
+    image_x = 2 * mx - lx
+    # The segment from the floor point to the image crosses the mirror plane at x = mx.
+    t = (mx - X) / (image_x - X)
+    yc = Y + t * (ly - Y)
+    zc = t * lz
+    seen = (t > 0) & (t < 1) & (yc > m["mirror_y"][0]) & (yc < m["mirror_y"][1]) & \
+           (zc > m["mirror_z"][0]) & (zc < m["mirror_z"][1]) & (X < mx)
+    E = irradiance(lx) + np.where(seen, irradiance(image_x), 0.0)
+    L = m["albedo"] / np.pi * E
+    return L.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
