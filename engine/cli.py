@@ -3,8 +3,11 @@
     kaustika render SCENE.blend -o OUT.exr|OUT.png [--algorithm A] [--time SECONDS]
         [--passes N] [--resolution WxH] [--seed N] [--frame N] [--stats FILE.json]
         [--set NAME=VALUE ...]
+    kaustika report SCENE.blend -o REPORT_DIR [--budgets 2,4,8,16,32] [--resolution WxH]
+        [--algorithms pt,pm,cycles] [--reference REF.exr | --reference-algorithm A
+        [--reference-time S]] [--seed N] [--set NAME=VALUE ...] [--crop X,Y,W,H]
 
-Renders through Blender's own pipeline (``bpy.ops.render.render``) in this process, like
+``render`` renders through Blender's own pipeline (``bpy.ops.render.render``) in this process, like
 ``blender -b SCENE.blend -E KAUSTIKA -o OUT -f N``.  Exit status: 0 done, 1 the render
 failed, 2 bad input (usage, missing or corrupt file, no camera, unknown setting, invalid
 value) -- always with ONE line ``kaustika: <reason>`` on stderr.  Entry point: :func:`main`.
@@ -56,7 +59,80 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE",
                    help=f"any Kaustika setting ({', '.join(SETTINGS_BY_NAME)}); repeatable")
     r.set_defaults(func=cmd_render)
+    _add_report_parser(sub)
     return parser
+
+
+def _add_report_parser(sub) -> None:
+    from .report import DEFAULT_BUDGETS, REFERENCE_TIME_FACTOR, available_algorithms
+    known = ", ".join(available_algorithms())
+    p = sub.add_parser(
+        "report", help="error vs. time of every algorithm and Cycles on one scene",
+        description="Render SCENE.blend with every available algorithm and with Cycles at a "
+                    "ladder of equal wall-clock budgets, measure each image against a reference "
+                    "and write errors.csv, convergence.png, crop sheets and index.html into "
+                    "REPORT_DIR.")
+    p.add_argument("scene", metavar="SCENE.blend")
+    p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR")
+    p.add_argument("--budgets", default=",".join(f"{b:g}" for b in DEFAULT_BUDGETS),
+                   metavar="S1,S2,...", help="wall-clock budgets in seconds (default %(default)s)")
+    p.add_argument("--resolution", metavar="WxH",
+                   help="override the resolution (default: the file's, or the reference's)")
+    p.add_argument("--algorithms", metavar="A,B,...", help=f"restrict to these (available: {known})")
+    p.add_argument("--reference", metavar="REF.exr", help="compare against this linear EXR")
+    p.add_argument("--reference-algorithm", default="cycles", metavar="A",
+                   help=f"else render a reference first with this algorithm ({known}; default cycles)")
+    p.add_argument("--reference-time", type=float, metavar="S",
+                   help=f"seconds for that reference (default {REFERENCE_TIME_FACTOR:g} x the largest budget)")
+    p.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="seed of the measured renders (the reference uses another)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE",
+                   help="a Kaustika setting for every render (e.g. global_photons=20000); repeatable")
+    p.add_argument("--crop", metavar="X,Y,W,H", help="crop of the sheets (default: the centre)")
+    p.add_argument("--cycles-threads", type=int, metavar="N", help="Cycles threads (default: automatic)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    from .inputs import InputError, check_scene_path, parse_resolution, parse_set
+    from . import report
+    try:
+        check_scene_path(args.scene)
+        config = report.ReportConfig(
+            scene=args.scene, out_dir=args.output, budgets=report.parse_budgets(args.budgets),
+            algorithms=report.parse_algorithms(args.algorithms),
+            resolution=parse_resolution(args.resolution) if args.resolution else None,
+            reference=args.reference, reference_algorithm=(args.reference_algorithm or "").lower(),
+            reference_time=args.reference_time, seed=args.seed,
+            sets=[parse_set(s) for s in args.sets], crop=report.parse_crop(args.crop),
+            threads=args.cycles_threads)
+        if config.seed < 0:
+            raise report.ReportError("--seed must be >= 0")
+        if os.path.exists(args.output) and not os.path.isdir(args.output):
+            raise report.ReportError(f"{os.path.abspath(args.output)}: exists and is not a directory")
+        report._check_config(config)
+    except (InputError, SettingsError, report.ReportError) as ex:
+        _say(str(ex))
+        return 2
+    t0 = time.perf_counter()
+    try:
+        summary = report.run(config, progress=not args.no_progress)
+    except SettingsError as ex:
+        _say(str(ex))
+        return 2
+    except report.ReportError as ex:
+        _say(str(ex))
+        return ex.code
+    except Exception as ex:  # batch.BatchError and anything unexpected
+        _say(f"report failed: {ex}")
+        return getattr(ex, "code", 1)
+    failed = [m for m in summary["measurements"] if m.error]
+    _say(f"wrote {summary['files']['html']} ({len(summary['measurements'])} renders, "
+         f"{time.perf_counter() - t0:.1f} s)")
+    for m in failed:
+        _say(f"warning: {m.algorithm} @ {m.budget_seconds:g} s failed: {m.error}")
+    return 0
 
 
 def _precheck(args) -> None:
