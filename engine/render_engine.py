@@ -18,6 +18,29 @@ from . import export as export_mod
 
 ENGINE_ID = "KAUSTIKA"
 
+# Phases every render reports in its stats (seconds; 0.0 when an algorithm has no such
+# phase).  camera_passes is the whole time of the passes and CONTAINS the photon phases
+# (photon_tracing, tree_build, gathering) of algorithms that run them inside a pass.
+PHASES = ("export", "accel_build", "photon_tracing", "tree_build", "gathering", "camera_passes")
+_PHASE_LABELS = {"export": "export", "accel_build": "accel", "photon_tracing": "photons",
+                 "tree_build": "trees", "gathering": "gather", "camera_passes": "passes"}
+
+
+def phase_summary(phases: dict) -> str:
+    """A short per-phase summary for the status line, e.g.
+    'export 0.01 s, accel 0.02 s, photons 1.2 s, trees 0.4 s, gather 2.1 s, passes 3.8 s'
+    (phases that took no time are left out; unknown phases follow the known ones)."""
+    names = [p for p in PHASES if p in phases] + sorted(p for p in phases if p not in PHASES)
+    parts = []
+    for name in names:
+        seconds = float(phases.get(name) or 0.0)
+        if seconds <= 0.0:
+            continue
+        text = f"{seconds:.2f}" if seconds < 10 else f"{seconds:.1f}" if seconds < 100 else f"{seconds:.0f}"
+        parts.append(f"{_PHASE_LABELS.get(name, name)} {text} s")
+    return ", ".join(parts)
+
+
 # The stats of the last render in this process (dict; see RenderStats.as_dict plus
 # "export", "error", "width", "height"), read by the command line's --stats.
 last_stats: dict | None = None
@@ -107,11 +130,18 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             _write_image(combined, image, rw, rh)
             d = stats.as_dict()
             d["phases"]["export"] = round(float(info.get("seconds", 0.0)), 6)
+            for phase in PHASES:
+                d["phases"].setdefault(phase, 0.0)
             stats_out.update(d)
             stats_out["export"] = info
             for w in stats.warnings:
                 self._warn_once(w)
             self.update_progress(1.0)
+            state = "cancelled" if stats.cancelled else "done"
+            status = (f"Kaustika | {state}: {stats.passes} passes | {stats.algorithm} | "
+                      f"{phase_summary(d['phases'])}")
+            stats_out["status"] = status
+            self.update_stats("", status)
         except Exception as ex:  # never let an exception escape into Blender
             traceback.print_exc()
             msg = f"Kaustika: {type(ex).__name__}: {ex}"
