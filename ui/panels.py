@@ -2,7 +2,8 @@
 
 Settings whose ``Setting.panel`` is "sampling" (the first group) are drawn in the main
 panel; every other group gets its own sub-panel, created at register time, so a setting
-added to :data:`core.settings.SETTINGS` shows up without editing this file.
+added to :data:`core.settings.SETTINGS` shows up without editing this file.  The main
+panel ends with the "Measure accuracy vs. time" button (``ui/operators.py``).
 """
 from __future__ import annotations
 
@@ -50,6 +51,8 @@ class RENDER_PT_kaustika(KaustikaButtonsPanel, bpy.types.Panel):
 
     def draw(self, context):
         _draw_settings(self.layout, context.scene.kaustika, groups()[MAIN_GROUP])
+        from . import operators
+        operators.draw_report_controls(self.layout)
 
 
 def _make_subpanel(group: str, names: list[str]):
@@ -68,6 +71,8 @@ _registered: list = []
 
 
 def register():
+    from . import operators
+    operators.register()   # the panel's "Measure accuracy vs. time" button
     _registered.clear()
     classes = [RENDER_PT_kaustika]
     for group, names in groups().items():
@@ -85,3 +90,5 @@ def unregister():
         except RuntimeError:
             pass
     _registered.clear()
+    from . import operators
+    operators.unregister()
