@@ -298,3 +298,22 @@ print("OK")
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_plots_without_matplotlib(tmp_path, monkeypatch, bpy_session):
+    """Blender does not ship matplotlib: the plot and the sheets fall back to plain rasters."""
+    from kaustika.engine import report
+    from kaustika.engine.batch import read_image
+    monkeypatch.setattr(report, "_mpl", lambda: None)
+    ms = [report.Measurement(a, b, b * 1.05, relmse=e / b) for a, e in (("pt", 0.2), ("cycles", 0.02))
+          for b in (1.0, 2.0, 4.0)]
+    report.write_convergence_plot(str(tmp_path / "c.png"), ms)
+    plot = read_image(str(tmp_path / "c.png"))
+    assert plot.shape[:2] == (440, 640) and (plot[..., :3] < 0.5).any()
+    rng = np.random.default_rng(0)
+    ref = rng.random((20, 30, 4)).astype(np.float32)
+    images = {("pt", 1.0): ref * 1.1, ("pt", 2.0): ref * 0.9}
+    report.write_sheets(str(tmp_path / "i.png"), str(tmp_path / "e.png"), images, ref, ["pt"],
+                        [1.0, 2.0], report.crop_box(ref.shape))
+    assert read_image(str(tmp_path / "i.png")).shape[:2] == (28, 3 * 34 + 4)
+    assert read_image(str(tmp_path / "e.png")).shape[:2] == (28, 2 * 34 + 4)
