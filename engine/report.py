@@ -12,7 +12,8 @@ at a ladder of equal wall-clock budgets, and measures each image against a refer
     images.png        crop sheet: reference | each budget, one row per algorithm
     errors.png        the same crops as per-pixel relative-squared-error maps
     index.html        ties them together (relative links, the CSV as a table)
-    renders/          every render as EXR (linear) and PNG (sRGB preview); reference.exr
+    renders/          every render as EXR (linear) and PNG (sRGB preview), a Kaustika
+                      render's stats (phases, passes, counters) as JSON; reference.exr
     progress.json     {"state", "fraction", "message", ...} while running (read by the
                       Blender operator); blender.log: what Blender printed
 
@@ -424,6 +425,9 @@ def run(config: ReportConfig, stream=None, progress: bool = True) -> dict:
                 m.seconds = wall
                 if algorithm != CYCLES:
                     m.passes = int(stats.get("passes", 0))
+                    with open(os.path.join(renders, name + ".json"), "w", encoding="utf-8") as f:
+                        json.dump(dict(stats, wall_seconds=wall), f, indent=1, sort_keys=True,
+                                  default=str)
                 if img.shape[:2] != reference_img.shape[:2]:
                     raise ReportError(f"the render is {img.shape[1]}x{img.shape[0]}, the reference "
                                       f"{reference_img.shape[1]}x{reference_img.shape[0]}")
@@ -713,6 +717,8 @@ def write_html(path, config, measurements, ref_desc, crop, files, started, shape
     for m in measurements:
         png = m.image[:-4] + ".png" if m.image.endswith(".exr") else m.image
         link = f'<a href="{e(png)}">png</a> <a href="{e(m.image)}">exr</a>' if not m.error else ""
+        if not m.error and m.algorithm != CYCLES:
+            link += f' <a href="{e(m.image[:-4] + ".json")}">stats</a>'
         rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in (
             e(m.algorithm), _fmt(m.budget_seconds), _fmt(m.seconds), _fmt(m.passes),
             _fmt(m.relmse), _fmt(m.rmse), _fmt(m.mean_difference), _fmt(m.flip),

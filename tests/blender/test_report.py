@@ -128,6 +128,8 @@ def test_errors_csv_rows_match_an_independent_recomputation(cornell_report):
             assert r["passes"] == ""
         else:
             assert int(r["passes"]) >= 1
+            st = json.loads((out / r["image"].replace(".exr", ".json")).read_text())
+            assert st["passes"] == int(r["passes"]) and "camera_passes" in st["phases"]
         assert (r["flip"] != "") == metrics.flip_available()
         # a measured render is never the reference itself (independent seeds)
         assert float(r["relmse"]) > 0
