@@ -324,6 +324,22 @@ def mirror_caustic(name, use_kaustika):
     camera(M["camera"])
 
 
+def glass_caustic(name, use_kaustika):
+    G = P.GLASS_CAUSTIC
+    new_scene(name, use_kaustika)
+    s = G["floor"]["size"] / 2
+    floor = material("Floor", "DIFFUSE", (G["floor"]["albedo"],) * 3)
+    quad("Floor", [(-s, -s, 0.0), (s, -s, 0.0), (s, s, 0.0), (-s, s, 0.0)], floor)
+    gs = G["sphere"]
+    glass = material("Glass", "PRINCIPLED", (1.0, 1.0, 1.0), transmission=1.0, roughness=0.0,
+                     ior=gs["ior"], metallic=0.0)
+    sphere_object("GlassBall", gs["location"], gs["radius"], glass, segments=gs["segments"],
+                  rings=gs["rings"])
+    li = G["light"]
+    lamp("Light", "POINT", li["location"], energy=li["power"], shadow_soft_size=li["radius"])
+    camera(G["camera"])
+
+
 BUILDERS = {
     "demo": lambda n, k: cornell_box(n, k, light="lamp", glass=True),
     "cornell": lambda n, k: cornell_box(n, k, light="lamp"),
@@ -334,6 +350,7 @@ BUILDERS = {
     "light_sun": lit_plane,
     "light_area": lit_plane,
     "mirror_caustic": mirror_caustic,
+    "glass_caustic": glass_caustic,
 }
 assert set(BUILDERS) == set(P.SCENE_NAMES)
 

@@ -67,6 +67,23 @@ MIRROR = {
     "camera": {"location": (-0.5, 0.0, 5.0), "type": "ORTHO", "ortho_scale": 3.0},
 }
 
+# --- glass caustic (benchmark scene, issue 3) -----------------------------------------------
+# A smooth glass ball (IOR 1.5, roughness 0) floating over a diffuse floor, lit by a small
+# sphere light behind and above it: the ball focuses the light ~1.5 r beyond its centre
+# (paraxial ball-lens focus n r / (2 (n - 1))), so the floor in front of the ball carries a
+# bright caustic disc.  Light reaches that disc only along L S S D paths through a light of
+# radius 0.08 m: Cycles finds them only when a BSDF-sampled ray from the floor happens to
+# hit the lamp through the ball, photon mapping traces them directly.  No analytic answer;
+# the reference is a long Cycles render (tools/bench.py).
+GLASS_CAUSTIC = {
+    "floor": {"size": 6.0, "albedo": 0.8},
+    "sphere": {"location": (0.0, 0.0, 0.9), "radius": 0.35, "ior": 1.5, "segments": 64, "rings": 32},
+    "light": {"location": (0.0, 1.0, 3.0), "power": 300.0, "radius": 0.08},
+    # Perspective camera in front, 56.7 degrees from straight down, aimed at (0, 0, 0.3).
+    "camera": {"location": (0.0, -3.2, 2.4), "rotation": (math.radians(56.7), 0.0, 0.0),
+               "type": "PERSP", "angle_deg": 40.0},
+}
+
 # --- resolutions ---------------------------------------------------------------------------
 RESOLUTION = {
     "demo": (256, 256),
@@ -78,6 +95,7 @@ RESOLUTION = {
     "light_sun": (64, 64),
     "light_area": (64, 64),
     "mirror_caustic": (64, 64),
+    "glass_caustic": (128, 128),
 }
 
 # Human-readable statement of the exact answer per scene (tests/analytic.py implements it).
