@@ -3,6 +3,7 @@ PYTHON ?= python3.11
 VENV   := .venv
 VPY    := $(VENV)/bin/python
 PYTEST_ARGS ?=
+BENCH_ARGS  ?=
 
 .PHONY: venv scenes demo test test-core test-blender package bench test-compat clean
 
@@ -30,8 +31,9 @@ test-blender: scenes
 package: venv
 	$(VPY) tools/package.py
 
+# Benchmarks -> BENCHMARKS.md (about 15 minutes; e.g. BENCH_ARGS="--budget 10 --quick").
 bench: scenes
-	$(VPY) tools/bench.py
+	$(VPY) tools/bench.py $(BENCH_ARGS)
 
 # Blender-facing tests on bpy 4.2 LTS (Python 3.11) and bpy 5.2 LTS (Python 3.13 built
 # from Debian's source package, cached in ~/.cache/kaustika).  Not part of `make test`.

@@ -1,13 +1,24 @@
-"""`make bench`: measure the foundation's performance numbers and write BENCHMARKS.md.
+"""`make bench`: measure Kaustika's performance beside its peers and write BENCHMARKS.md.
 
-Sections (each independent; a missing dependency prints "not available yet: <reason>"
-instead of failing the run):
-  1. machine: CPU model, cores, Python / bpy / numpy / embreex versions;
-  2. export time of a ~1M-triangle mesh through engine/export.py (goal < 2 s);
-  3. Embree rays/s alone (random rays against the Cornell box triangles) vs. the path
-     tracer's effective rays/s (RenderStats counters["rays"] / render time);
-  4. equal-time relMSE of Kaustika `pt` vs. Cycles on scenes/cornell.blend (same
-     wall-clock budget, same run; reference = a long Cycles render), and the ratio.
+Every speed figure is a ratio to a peer measured in the same run on the same machine:
+Blender's own mesh access for the export, bare Embree for ray throughput, Cycles on the
+same .blend for image error at equal wall-clock time.  Sections (each independent; one that
+cannot run writes "not available: <reason>" instead of failing the run):
+
+  1. machine: CPU model, cores, Python / bpy / numpy / embreex / scipy versions;
+  2. export of a ~1M-triangle mesh through engine/export.py (goal < 2 s), beside Blender's
+     own ``to_mesh`` + ``foreach_get`` of the same arrays;
+  3. bare Embree rays/s vs. the path tracer's effective rays/s, and the share of the
+     tracer's time spent inside ``Accelerator._run`` (timed by wrapping it here);
+  4. equal-time relMSE of ``pt`` vs. Cycles on scenes/cornell.blend;
+  5. photon mapping: photons traced per second (beside bare Embree), cKDTree build and
+     k-NN query rates at 1e6 and 1e7 photons, bytes per photon, and equal-time relMSE of
+     ``pm`` vs. Cycles on the Cornell box and on scenes/glass_caustic.blend.
+
+References are long Cycles renders by the recipe in tests/references.py, rendered as two
+halves with different seeds and cached in .cache/references (keyed on recipe, samples,
+seed, resolution, the .blend and the bpy version).  The halves give the reference's own
+noise, which is subtracted from every relMSE ("corrected" columns).
 
     .venv/bin/python tools/bench.py [--budget SECONDS] [--out BENCHMARKS.md] [--quick]
 """
@@ -25,10 +36,56 @@ import traceback
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
+RES = (128, 128)            # equal-time resolution (both renderers)
+QUICK = False
+
 
 class NotAvailable(Exception):
     pass
 
+
+# --------------------------------------------------------------------------- CPU accounting
+
+def _proc_cpu() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _machine_busy() -> float:
+    """Busy CPU seconds of the whole machine (all processes), from /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()[1:]
+        vals = [int(x) for x in parts]
+        idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
+        return (sum(vals[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError):
+        return float("nan")
+
+
+class Meter:
+    """Wall time, this process's CPU time, and CPU time used by *other* processes."""
+
+    def __enter__(self):
+        self.w0, self.c0, self.m0 = time.perf_counter(), _proc_cpu(), _machine_busy()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.w0
+        self.cpu = _proc_cpu() - self.c0
+        self.others = max(0.0, (_machine_busy() - self.m0) - self.cpu)
+        return False
+
+    def line(self) -> str:
+        cores = os.cpu_count() or 1
+        return (f"Section wall {self.wall:.1f} s; this process {self.cpu:.1f} CPU-s "
+                f"({self.cpu / max(self.wall, 1e-9):.2f} cores of {cores}); other processes on the "
+                f"machine {self.others:.1f} CPU-s ({self.others / max(self.wall, 1e-9):.2f} cores)"
+                + (" — **contended**: figures in this section are pessimistic" if
+                   self.others / max(self.wall, 1e-9) > 0.25 else "") + ".")
+
+
+# --------------------------------------------------------------------------- helpers
 
 def _version(mod_name: str) -> str:
     try:
@@ -38,24 +95,6 @@ def _version(mod_name: str) -> str:
     if mod_name == "bpy":
         return mod.app.version_string
     return getattr(mod, "__version__", None) or getattr(mod, "VERSION_STRING", "?")
-
-
-def section_machine() -> list[str]:
-    model = "?"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    rows = [("CPU", model), ("cores (os.cpu_count)", str(os.cpu_count())),
-            ("usable cores", str(len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else "?"),
-            ("OS", platform.platform()), ("Python", platform.python_version())]
-    for m in ("bpy", "numpy", "embreex", "scipy", "OpenImageIO"):
-        rows.append((m, _version(m)))
-    return ["| item | value |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in rows]
 
 
 def _bpy_with_kaustika():
@@ -71,22 +110,269 @@ def _bpy_with_kaustika():
     return batch
 
 
+def _scene_path(name: str) -> str:
+    import references as R
+    path = R.blend_path(name)
+    if not os.path.exists(path):
+        raise NotAvailable(f"{path} is missing (run `make scenes`)")
+    return path
+
+
+def _core_scene(name: str, resolution=None):
+    """Export a generated .blend to the core scene (optionally at another resolution)."""
+    batch = _bpy_with_kaustika()
+    import bpy
+    from kaustika.engine import export as kexport
+    scene = batch.open_blend(_scene_path(name))
+    if resolution is not None:
+        scene.render.resolution_x, scene.render.resolution_y = resolution
+        scene.render.resolution_percentage = 100
+    return kexport.export(bpy.context.evaluated_depsgraph_get())
+
+
+def _random_rays(lo, hi, n, seed=0):
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    org = rng.uniform(lo, hi, (n, 3)).astype(np.float32)
+    d = rng.normal(size=(n, 3))
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    return org, d
+
+
+def bare_embree(tris, org, d) -> dict:
+    """Rays/s of embreex alone: one call on one thread, and the same 2^15-ray chunks on as
+    many threads as the Accelerator uses (embreex releases the GIL)."""
+    import numpy as np
+    from concurrent.futures import ThreadPoolExecutor
+    from embreex import rtcore_scene, mesh_construction
+    from kaustika.core.accel import Accelerator
+    es = rtcore_scene.EmbreeScene()
+    mesh_construction.TriangleMesh(es, np.ascontiguousarray(tris, np.float32))
+    es.run(org[:1000], d[:1000], output=1)  # warm-up (builds the BVH)
+    n = len(org)
+    t0 = time.perf_counter()
+    es.run(org, d, output=1)
+    one = n / (time.perf_counter() - t0)
+    threads = min(2, os.cpu_count() or 1)
+    chunk = Accelerator.CHUNK
+    bounds = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
+    with ThreadPoolExecutor(threads) as pool:
+        t0 = time.perf_counter()
+        list(pool.map(lambda b: es.run(org[b[0]:b[1]], d[b[0]:b[1]], output=1), bounds))
+        multi = n / (time.perf_counter() - t0)
+    return {"one": one, "multi": multi, "threads": threads, "n": n}
+
+
+class AccelTimer:
+    """Wraps kaustika.core.accel.Accelerator._run (in this process only) to time Embree."""
+
+    def __enter__(self):
+        from kaustika.core import accel
+        self.cls = accel.Accelerator
+        self.orig = self.cls._run
+        self.seconds, self.rays, self.calls = 0.0, 0, 0
+        timer = self
+
+        def timed(acc, origins, dirs, tmax, query):
+            t0 = time.perf_counter()
+            try:
+                return timer.orig(acc, origins, dirs, tmax, query)
+            finally:
+                timer.seconds += time.perf_counter() - t0
+                timer.rays += len(origins)
+                timer.calls += 1
+        self.cls._run = timed
+        return self
+
+    def __exit__(self, *exc):
+        self.cls._run = self.orig
+        return False
+
+
+# --------------------------------------------------------------------------- references
+
+def relmse_map(x, r):
+    import numpy as np
+    x, r = np.asarray(x, np.float64)[..., :3], np.asarray(r, np.float64)[..., :3]
+    return (x - r) ** 2 / (r * r + 0.01)
+
+
+def reference(scene: str, samples: int, resolution=RES, seeds=(1000, 1001)):
+    """(mean image, per-pixel variance of that mean, seconds spent rendering) of a Cycles
+    reference made of two halves of ``samples // 2`` each, cached."""
+    import numpy as np
+    import references as R
+    half = max(1, samples // 2)
+    imgs, spent = [], 0.0
+    for seed in seeds:
+        key = R.recipe_key(scene, half, seed, {"bench_resolution": list(resolution)})
+        path = os.path.join(R.CACHE, f"bench-{scene}-{resolution[0]}x{resolution[1]}-{key}.exr")
+        if not os.path.exists(path):
+            os.makedirs(R.CACHE, exist_ok=True)
+            print(f"bench: rendering the Cycles reference {scene} {half} spp seed {seed} ...", flush=True)
+            t0 = time.perf_counter()
+            tmp = path + ".tmp.exr"
+            R.render_cycles_local(scene, tmp, half, seed, None, tuple(resolution))
+            os.replace(tmp, path)
+            spent += time.perf_counter() - t0
+        imgs.append(R.read_exr(path)[..., :3].astype(np.float64))
+    a, b = imgs
+    return (a + b) / 2, (a - b) ** 2 / 4, spent
+
+
+def score(img, ref, ref_var) -> dict:
+    """relMSE against the reference, raw and with the reference's own noise removed."""
+    import numpy as np
+    import stats as S
+    den = ref * ref + 0.01
+    raw = float(np.mean(relmse_map(img, ref)))
+    noise = float(np.mean(ref_var / den))
+    return {"raw": raw, "ref_noise": noise, "corrected": raw - noise,
+            "mean": float(np.mean(np.asarray(img)[..., :3])), "ref_mean": float(np.mean(ref)),
+            "rmse": float(S.rmse(np.asarray(img)[..., :3], ref)) if hasattr(S, "rmse") else float("nan")}
+
+
+def render_cycles_budget(scene_name: str, budget: float, resolution=RES, seed=1):
+    """Cycles by the recipe, stopped by its own time limit (sample count unbounded)."""
+    _bpy_with_kaustika()
+    import bpy
+    import references as R
+    tmp = tempfile.mkdtemp(prefix="kaustika-bench-")
+    out = os.path.join(tmp, "cycles.exr")
+    bpy.ops.wm.open_mainfile(filepath=_scene_path(scene_name), load_ui=False)
+    scene = bpy.context.scene
+    R.apply_recipe(scene, 1 << 24, seed)
+    scene.cycles.time_limit = budget
+    scene.render.resolution_x, scene.render.resolution_y = resolution
+    scene.render.resolution_percentage = 100
+    im = scene.render.image_settings
+    if hasattr(im, "media_type"):
+        im.media_type = "IMAGE"
+    im.file_format = "OPEN_EXR"
+    im.color_depth = "32"
+    scene.render.filepath = out
+    scene.render.use_file_extension = False
+    t0 = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    wall = time.perf_counter() - t0
+    return R.read_exr(out)[..., :3], wall
+
+
+def render_kaustika_budget(scene_name: str, algorithm: str, budget: float, resolution=RES, seed=1,
+                           sets=()):
+    batch = _bpy_with_kaustika()
+    tmp = tempfile.mkdtemp(prefix="kaustika-bench-")
+    out = os.path.join(tmp, f"{algorithm}.exr")
+    t0 = time.perf_counter()
+    st = batch.render_file(_scene_path(scene_name), out, algorithm=algorithm, passes=0,
+                           time_limit=budget, seed=seed, resolution=resolution, sets=list(sets))
+    wall = time.perf_counter() - t0
+    return batch.read_image(out)[..., :3], wall, st
+
+
+def equal_time(scene_name: str, algorithms, budget: float, ref_spp: int) -> tuple[list[str], dict]:
+    """Render ``scene_name`` with each Kaustika algorithm and with Cycles for ``budget`` s
+    each, score all against the reference; returns markdown lines and the scores."""
+    ref, ref_var, ref_time = reference(scene_name, ref_spp)
+    rows = []
+    for alg in algorithms:
+        img, wall, st = render_kaustika_budget(scene_name, alg, budget)
+        rows.append((f"Kaustika `{alg}`", wall, st.get("passes"), score(img, ref, ref_var), st))
+    img, wall = render_cycles_budget(scene_name, budget)
+    rows.append(("Cycles (recipe, time limit)", wall, "-", score(img, ref, ref_var), None))
+    made = f"rendered in this run in {ref_time:.0f} s" if ref_time else "from the cache"
+    lines = [f"Scene `scenes/{scene_name}.blend` at {RES[0]}x{RES[1]}; budget {budget:g} s of wall-clock "
+             f"time for each renderer, run one after the other in this process. Reference: Cycles "
+             f"{ref_spp} spp as two halves (seeds 1000, 1001; {made}); its own noise, estimated "
+             f"from the halves, is subtracted in the *corrected* column.", "",
+             "| renderer | wall [s] | passes | relMSE raw | relMSE corrected | image mean (ref) |"
+             " efficiency 1/(relMSE·wall) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, wall, passes, sc, _ in rows:
+        eff = 1.0 / (max(sc["corrected"], 1e-12) * wall)
+        lines.append(f"| {name} | {wall:.1f} | {passes} | {sc['raw']:.4g} | {sc['corrected']:.4g} | "
+                     f"{sc['mean']:.4f} ({sc['ref_mean']:.4f}) | {eff:.3g} |")
+    lines.append(f"\nReference noise alone contributes relMSE {rows[0][3]['ref_noise']:.3g} to every raw figure.")
+    cyc = rows[-1]
+    out = {"cycles": cyc[3]["corrected"], "cycles_wall": cyc[1]}
+    for name, wall, passes, sc, st in rows[:-1]:
+        alg = name.split("`")[1]
+        ratio = sc["corrected"] / cyc[3]["corrected"]
+        eff_ratio = (sc["corrected"] * wall) / (cyc[3]["corrected"] * cyc[1])
+        out[alg] = ratio
+        over = wall / max(cyc[1], 1e-9)
+        lines.append(f"- **relMSE ratio {alg} / Cycles at equal budget: {ratio:.3g}** (< 1: Kaustika better); "
+                     f"with Cycles' relMSE scaled to {alg}'s actual wall ({wall:.1f} s vs. {cyc[1]:.1f} s; "
+                     f"Cycles is unbiased, relMSE ∝ 1/t): {eff_ratio:.3g}."
+                     + (f" {alg} overran the budget {over:.1f}x: the time limit is checked between passes."
+                        if over > 1.2 else ""))
+        if st:
+            phases = ", ".join(f"{k} {v:.1f} s" for k, v in (st.get("phases") or {}).items())
+            counters = st.get("counters") or {}
+            lines.append(f"  - {alg} phases: {phases}; counters: "
+                         + ", ".join(f"{k} {v:,}" for k, v in counters.items() if isinstance(v, int)))
+    return lines, out
+
+
+# --------------------------------------------------------------------------- sections
+
+def section_machine() -> list[str]:
+    model = "?"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    rows = [("CPU", model), ("cores (os.cpu_count)", str(os.cpu_count())),
+            ("usable cores", str(len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else "?"),
+            ("memory", _meminfo()), ("OS", platform.platform()), ("Python", platform.python_version())]
+    for m in ("bpy", "numpy", "embreex", "scipy", "OpenImageIO"):
+        rows.append((m, _version(m)))
+    rows.append(("load average at start (1/5/15 min)", " / ".join(f"{x:.2f}" for x in os.getloadavg())))
+    try:
+        import subprocess
+        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        rows.append(("code", f"git {head}" + (" plus uncommitted changes in the work tree" if dirty else "")))
+    except OSError:
+        pass
+    return ["| item | value |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in rows]
+
+
+def _meminfo() -> str:
+    try:
+        with open("/proc/meminfo") as f:
+            kb = int(f.readline().split()[1])
+        return f"{kb / 2**20:.1f} GiB"
+    except (OSError, ValueError, IndexError):
+        return "?"
+
+
 def section_export(quick: bool) -> list[str]:
     _bpy_with_kaustika()
     import bmesh
     import bpy
+    import numpy as np
     try:
         from kaustika.engine import export as kexport
     except Exception as ex:
         raise NotAvailable(f"engine/export.py cannot be imported ({ex})")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    # bmesh's ico sphere with subdivisions s has 20 * 4^(s-1) triangles: 9 -> 1,310,720.
+    # bmesh's ico sphere with subdivisions s has 20 * 4^(s-1) triangles: 8 -> 327,680, 9 -> 1,310,720.
     subdiv = 8 if quick else 9
     me = bpy.data.meshes.new("Big")
     bm = bmesh.new()
-    bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=1.0)
+    try:
+        bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=1.0, calc_uvs=True)
+    except TypeError:
+        bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=1.0)
     bm.to_mesh(me)
     bm.free()
+    me.polygons.foreach_set("use_smooth", np.ones(len(me.polygons), bool))
     ob = bpy.data.objects.new("Big", me)
     bpy.context.scene.collection.objects.link(ob)
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
@@ -94,122 +380,220 @@ def section_export(quick: bool) -> list[str]:
     cam.rotation_euler = (1.5708, 0, 0)
     bpy.context.scene.collection.objects.link(cam)
     bpy.context.scene.camera = cam
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    bpy.context.scene.collection.objects.link(lamp)
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    times, tris = [], 0
+
+    def blender_own():
+        """What any exporter must at least do: to_mesh and foreach_get of the same arrays
+        (vertex positions, triangle vertices and corners, material index, corner normals, UVs)."""
+        ob_eval = ob.evaluated_get(depsgraph)
+        m = ob_eval.to_mesh()
+        nt, nv, nl = len(m.loop_triangles), len(m.vertices), len(m.loops)
+        co = np.empty(nv * 3, np.float32)
+        m.vertices.foreach_get("co", co)
+        tv = np.empty(nt * 3, np.int32)
+        m.loop_triangles.foreach_get("vertices", tv)
+        tl = np.empty(nt * 3, np.int32)
+        m.loop_triangles.foreach_get("loops", tl)
+        mi = np.empty(nt, np.int32)
+        m.loop_triangles.foreach_get("material_index", mi)
+        nrm = np.empty(nl * 3, np.float32)
+        if hasattr(m, "corner_normals"):
+            m.corner_normals.foreach_get("vector", nrm)
+        else:
+            m.loops.foreach_get("normal", nrm)
+        if m.uv_layers.active is not None:
+            uv = np.empty(nl * 2, np.float32)
+            m.uv_layers.active.uv.foreach_get("vector", uv)
+        ob_eval.to_mesh_clear()
+        return nt
+
+    times, base, tris = [], [], 0
     for _ in range(3):
+        t0 = time.perf_counter()
+        blender_own()
+        base.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         scene = kexport.export(depsgraph)
         times.append(time.perf_counter() - t0)
         tris = scene.geometry.count
-    best = min(times)
-    return ["| triangles | export, best of 3 [s] | all runs [s] | goal |", "| --- | --- | --- | --- |",
-            f"| {tris:,} | {best:.3f} | {', '.join(f'{t:.3f}' for t in times)} | < 2 s "
-            f"({'met' if best < 2 else 'NOT met'}) |"]
-
-
-def _cornell_core_scene():
-    batch = _bpy_with_kaustika()
-    import bpy
-    from kaustika.engine import export as kexport
-    scene_path = os.path.join(ROOT, "scenes", "cornell.blend")
-    if not os.path.exists(scene_path):
-        raise NotAvailable("scenes/cornell.blend is missing (run `make scenes`)")
-    batch.open_blend(scene_path)
-    return kexport.export(bpy.context.evaluated_depsgraph_get())
+    best, bbest = min(times), min(base)
+    return ["Mesh: bmesh ico sphere, smooth shaded, with UVs; one object, one point lamp, a camera. "
+            "Export = `engine.export.export(depsgraph)` to the core scene (arrays in world space). "
+            "Blender's own = `to_mesh()` + `foreach_get` of positions, triangle vertices/corners, "
+            "material index, corner normals and UVs into numpy + `to_mesh_clear()` (the floor any "
+            "exporter pays). Alternated, 3 runs each, best reported.", "",
+            "| triangles | Kaustika export, best [s] | all runs [s] | Blender's own, best [s] | ratio export / Blender's own | goal |",
+            "| --- | --- | --- | --- | --- | --- |",
+            f"| {tris:,} | {best:.3f} | {', '.join(f'{t:.3f}' for t in times)} | {bbest:.3f} | "
+            f"**{best / bbest:.2f}** | < 2 s ({'met' if best < 2 else 'NOT met'}) |"]
 
 
 def section_rays(quick: bool) -> list[str]:
     import numpy as np
     try:
         import embreex  # noqa: F401
-        from embreex import rtcore_scene, mesh_construction
     except Exception as ex:
         raise NotAvailable(f"embreex ({ex})")
-    scene = _cornell_core_scene()
-    tris = scene.geometry.vertices.astype(np.float32)
-    es = rtcore_scene.EmbreeScene()
-    mesh_construction.TriangleMesh(es, tris)
-    rng = np.random.default_rng(0)
+    scene = _core_scene("cornell", RES)
     lo, hi = scene.bounds()
-    n = 250_000 if quick else 1_000_000
-    org = rng.uniform(lo, hi, (n, 3)).astype(np.float32)
-    d = rng.normal(size=(n, 3))
-    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-    es.run(org[:1000], d[:1000], output=1)  # warm-up
-    t0 = time.perf_counter()
-    es.run(org, d, output=1)
-    bare = n / (time.perf_counter() - t0)
-    lines = ["| measurement | rays/s |", "| --- | --- |",
-             f"| bare Embree (embreex `scene.run`, output=1, {n:,} random rays, Cornell box, "
-             f"{len(tris)} triangles, one batch) | {bare:,.0f} |"]
-    # The path tracer through the core, with its counters.
+    org, d = _random_rays(lo, hi, 250_000 if quick else 1_000_000)
+    bare = bare_embree(scene.geometry.vertices, org, d)
     from kaustika.core.render import render
     from kaustika.core.settings import RenderSettings
     settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 4 if quick else 16, "seed": 1})
-    t0 = time.perf_counter()
-    _, stats = render(scene, settings)
-    wall = time.perf_counter() - t0
-    rays = stats.counters.get("rays")
-    if not rays:
-        lines.append("| path tracer | not available yet: RenderStats.counters has no 'rays' |")
-        return lines
+    with AccelTimer() as at:
+        t0 = time.perf_counter()
+        c0 = _proc_cpu()
+        _, stats = render(scene, settings)
+        wall = time.perf_counter() - t0
+        cpu = _proc_cpu() - c0
+    rays = stats.counters.get("rays") or at.rays
     eff = rays / wall
-    lines.append(f"| path tracer `pt` (counters['rays'] / wall time, {stats.passes} passes, "
-                 f"{rays:,} rays in {wall:.2f} s) | {eff:,.0f} |")
-    embree_time = rays / bare
-    lines.append("")
-    lines.append(f"Estimated share of the path tracer's time inside Embree (rays / bare rate / wall): "
-                 f"{100 * embree_time / wall:.0f} % (goal: at least 50 %).")
-    phases = ", ".join(f"{k} {v:.2f} s" for k, v in stats.phases.items())
-    lines.append(f"Phases: {phases}.")
+    inside = at.rays / max(at.seconds, 1e-12)
+    lines = [f"Scene: scenes/cornell.blend exported at {RES[0]}x{RES[1]} ({scene.geometry.count} triangles). "
+             f"Bare Embree: embreex `scene.run(..., output=1)` on {bare['n']:,} random rays (uniform origins "
+             f"in the scene bounds, uniform directions). The path tracer runs through `core.render.render` "
+             f"({stats.passes} passes, 1 sample/pixel each, max 12 bounces); its time inside Embree is "
+             f"measured by wrapping `Accelerator._run` (which also converts the arrays to float32 and "
+             f"splits them over {bare['threads']} threads).", "",
+             "| measurement | rays/s | ratio to bare Embree (same threads) |", "| --- | --- | --- |",
+             f"| bare Embree, one call, 1 thread | {bare['one']:,.0f} | - |",
+             f"| bare Embree, 2^15-ray chunks on {bare['threads']} threads (as the Accelerator) | "
+             f"{bare['multi']:,.0f} | 1 |",
+             f"| Embree as called by the path tracer (rays / time inside `Accelerator._run`) | "
+             f"{inside:,.0f} | {inside / bare['multi']:.2f} |",
+             f"| path tracer `pt` effective (counters['rays'] {rays:,} / wall {wall:.2f} s) | {eff:,.0f} | "
+             f"**{eff / bare['multi']:.3f}** |", "",
+             f"Share of the path tracer's wall time inside Embree calls: **{100 * at.seconds / wall:.1f} %** "
+             f"({at.seconds:.2f} s of {wall:.2f} s, {at.calls} calls, mean {at.rays / max(at.calls, 1):,.0f} "
+             f"rays per call; goal: at least 50 %). The tracer used {cpu / wall:.2f} cores on average "
+             f"(CPU {cpu:.1f} s / wall {wall:.1f} s).",
+             "Phases: " + ", ".join(f"{k} {v:.2f} s" for k, v in stats.phases.items()) + "."]
     return lines
 
 
-def section_equal_time(budget: float, quick: bool) -> list[str]:
-    batch = _bpy_with_kaustika()
+def section_equal_time_pt(budget: float, quick: bool, cache: dict) -> list[str]:
+    lines, out = equal_time("cornell", ("pt", "pm"), budget, 512 if quick else 2048)
+    cache["cornell"] = (lines, out)
+    return [l for l in lines if "`pm`" not in l and "pm phases" not in l and "ratio pm" not in l]
+
+
+def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
     import numpy as np
-    import references as R
-    import stats as S
-    scene_path = os.path.join(ROOT, "scenes", "cornell.blend")
-    if not os.path.exists(scene_path):
-        raise NotAvailable("scenes/cornell.blend is missing (run `make scenes`)")
-    ref_spp = 1024 if quick else 8192
-    t0 = time.perf_counter()
-    ref = R.cycles_reference("cornell", ref_spp, 1000)
-    ref_time = time.perf_counter() - t0
-    tmp = tempfile.mkdtemp(prefix="kaustika-bench-")
-    rows = []
-    # Kaustika: time budget, unlimited passes.
-    out = os.path.join(tmp, "kaustika.exr")
-    t0 = time.perf_counter()
-    st = batch.render_file(scene_path, out, algorithm="pt", passes=0, time_limit=budget, seed=1)
-    k_wall = time.perf_counter() - t0
-    k_img = batch.read_image(out)
-    rows.append(("Kaustika pt", k_wall, st.get("passes"), S.relmse(k_img, ref)))
-    # Cycles: the same budget through its own time limit.
-    scene = batch.open_blend(scene_path)
-    out_c = os.path.join(tmp, "cycles.exr")
-    R.apply_recipe(scene, 1 << 20, 1)
-    scene.cycles.time_limit = budget
-    scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.image_settings.color_depth = "32"
-    scene.render.filepath = out_c
-    scene.render.use_file_extension = False
-    import bpy
-    t0 = time.perf_counter()
-    bpy.ops.render.render(write_still=True)
-    c_wall = time.perf_counter() - t0
-    c_img = R.read_exr(out_c)
-    rows.append(("Cycles", c_wall, "-", S.relmse(c_img, ref)))
-    lines = [f"Budget {budget:g} s each, scenes/cornell.blend at its own resolution; reference: Cycles "
-             f"{ref_spp} spp (seed 1000, {ref_time:.0f} s incl. cache lookup), recipe in tests/references.py.",
-             "", "| renderer | wall [s] | passes | relMSE | efficiency 1/(relMSE s) |", "| --- | --- | --- | --- | --- |"]
-    for name, wall, passes, err in rows:
-        lines.append(f"| {name} | {wall:.1f} | {passes} | {err:.4g} | {1 / (err * wall):.3g} |")
-    ratio = rows[0][3] / rows[1][3]
-    lines += ["", f"relMSE ratio Kaustika / Cycles at equal time: **{ratio:.2f}** (< 1 means Kaustika is better)."]
-    mt = S.mean_test(k_img, ref)
-    lines.append(f"Mean check against the reference: {mt}.")
+    from scipy.spatial import cKDTree
+    from kaustika.core import photons as kp
+    from kaustika.core.integrators.common import RenderContext
+    from kaustika.core.render import RenderStats
+    from kaustika.core.sampling import rng_for
+    lines = []
+    # -- photons traced per second ------------------------------------------------------
+    scene = _core_scene("cornell", RES)
+    ctx = RenderContext(scene, RenderStats())
+    lo, hi = scene.bounds()
+    org, d = _random_rays(lo, hi, 250_000 if quick else 1_000_000)
+    bare = bare_embree(scene.geometry.vertices, org, d)
+    n = 100_000 if quick else 400_000
+    rng = rng_for(1, 0, 1)
+    batch = 1 << 17
+    ctx.accel.rays_traced = 0
+    stored = 0
+    with AccelTimer() as at:
+        t0 = time.perf_counter()
+        parts = []
+        for lo_ in range(0, n, batch):
+            m = min(batch, n - lo_)
+            o, dd, flux = kp.emit(ctx.lights, m, rng, n_total=n)
+            g, _c = kp.trace_photons(ctx, o, dd, flux, rng, 12)
+            parts.append(g)
+        wall = time.perf_counter() - t0
+    gbatch = kp.PhotonBatch.concat(parts)
+    stored = len(gbatch)
+    segs = at.rays
+    lines += [f"Photon tracing: {n:,} photons emitted from the Cornell box's area light and traced "
+              f"(`core.photons.emit` + `trace_photons`, max 12 bounces, Russian roulette) in batches of "
+              f"{batch:,}, as `pm` does for its global map.", "",
+              "| measurement | rate /s | ratio to bare Embree rays/s (2 threads) |", "| --- | --- | --- |",
+              f"| bare Embree rays (2^15-ray chunks, {bare['threads']} threads) | {bare['multi']:,.0f} | 1 |",
+              f"| photons emitted and traced to termination | {n / wall:,.0f} | **{n / wall / bare['multi']:.3f}** |",
+              f"| photon records stored ({stored:,} = {stored / n:.2f} per photon) | {stored / wall:,.0f} | "
+              f"{stored / wall / bare['multi']:.3f} |",
+              f"| photon ray segments ({segs:,}) | {segs / wall:,.0f} | {segs / wall / bare['multi']:.3f} |", "",
+              f"Share of the photon tracing time inside Embree: {100 * at.seconds / wall:.1f} % "
+              f"({at.seconds:.2f} s of {wall:.2f} s).", ""]
+    # -- bytes per photon ----------------------------------------------------------------
+    pm = kp.PhotonMap(gbatch)
+    held = {}
+    for name in ("records", "position", "incoming", "flux"):
+        a = getattr(pm, name, None)
+        if isinstance(a, np.ndarray):
+            held[name] = a.nbytes if a.base is None or name == "records" else 0
+    if pm.tree is not None:
+        held["tree data (float64 copy)"] = pm.tree.data.nbytes
+        held["tree indices"] = pm.tree.indices.nbytes
+    total = sum(held.values())
+    lines += [f"Bytes per stored photon: `PhotonMap.bytes_per_photon` = **{pm.bytes_per_photon}** "
+              f"(the compact record: {kp.PHOTON_RECORD}). What a PhotonMap of {pm.count:,} photons actually "
+              f"holds in numpy arrays: {total / max(pm.count, 1):.1f} bytes per photon ("
+              + ", ".join(f"{k} {v / max(pm.count, 1):.1f}" for k, v in held.items() if v)
+              + "; the kd-tree's node array is not counted).", ""]
+    # -- kd-tree build and k-NN query ----------------------------------------------------
+    tris = scene.geometry.vertices.astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    centre, radius = scene.bounding_sphere()
+    r_max = 0.1 * radius                   # PhotonMapper's automatic global radius
+    k = 50
+    nq = 100_000 if not quick else 20_000
+    sizes = (1_000_000,) if quick else (1_000_000, 10_000_000)
+
+    def surface_points(count, seed):
+        g = np.random.default_rng(seed)
+        t = g.choice(len(tris), count, p=area / area.sum())
+        a, b = g.random(count), g.random(count)
+        flip = a + b > 1
+        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+        v = tris[t]
+        return (v[:, 0] + a[:, None] * (v[:, 1] - v[:, 0]) + b[:, None] * (v[:, 2] - v[:, 0])).astype(np.float32)
+
+    q = surface_points(nq, 7)
+    lines += [f"kd-tree: scipy {_version('scipy')} `cKDTree(positions, leafsize=16, balanced_tree=True, "
+              f"compact_nodes=True)` as `PhotonMap` builds it, over float32 positions distributed uniformly "
+              f"over the Cornell box's surfaces (where photons land); queries: {nq:,} surface points, "
+              f"`query(k={k}, distance_upper_bound={r_max:.3f} (= 0.1 x scene radius, pm's automatic global "
+              f"radius), workers=2)`.", "",
+              "| photons | build [s] | build rate [photons/s] | k-NN queries/s (k=50) | photons found per query (mean) |",
+              "| --- | --- | --- | --- | --- |"]
+    for size in sizes:
+        pts = surface_points(size, size)
+        t0 = time.perf_counter()
+        tree = cKDTree(pts, leafsize=16, balanced_tree=True, compact_nodes=True)
+        tb = time.perf_counter() - t0
+        tree.query(q[:1000], k=k, distance_upper_bound=r_max, workers=2)
+        t0 = time.perf_counter()
+        dist, _ = tree.query(q, k=k, distance_upper_bound=r_max, workers=2)
+        tq = time.perf_counter() - t0
+        found = float(np.isfinite(dist).sum(axis=1).mean())
+        lines.append(f"| {size:,} | {tb:.2f} | {size / tb:,.0f} | {nq / tq:,.0f} | {found:.1f} |")
+        del tree, pts, dist
+    lines.append("")
+    # -- equal time ----------------------------------------------------------------------
+    if "cornell" in cache:
+        c_lines, _ = cache["cornell"]
+        lines += ["### Equal time, Cornell box (same run as the `pt` section above)", ""]
+        lines += [l for l in c_lines if "`pt`" not in l and "pt phases" not in l and "ratio pt" not in l]
+    else:
+        c_lines, _ = equal_time("cornell", ("pm",), budget, 512 if quick else 2048)
+        lines += ["### Equal time, Cornell box", ""] + c_lines
+    lines += ["", "### Equal time, glass caustic (goal: `pm` beats Cycles)", "",
+              "Glass ball (IOR 1.5, roughness 0) floating over a diffuse floor, lit by a sphere light "
+              "of radius 0.08 m behind and above it (scenes/params.py GLASS_CAUSTIC). The caustic disc "
+              "in the ball's shadow is lit only by L S S D paths.", ""]
+    g_lines, g_out = equal_time("glass_caustic", ("pm", "pt"), budget, 2048 if quick else 8192)
+    lines += g_lines
+    verdict = "met" if g_out.get("pm", 9) < 1 else "NOT met"
+    lines += ["", f"Goal `pm` beats Cycles on the glass caustic at equal time: **{verdict}** "
+                  f"(ratio {g_out.get('pm', float('nan')):.3g})."]
     return lines
 
 
@@ -217,29 +601,53 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
     ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
-    ap.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    ap.add_argument("--quick", action="store_true", help="smaller sizes and references, for a smoke run")
+    ap.add_argument("--only", default="", help="comma-separated section numbers to run (e.g. 1,3)")
     args = ap.parse_args(argv)
+    cache: dict = {}
     sections = [
-        ("Machine", lambda: section_machine()),
-        ("Export of a ~1M-triangle mesh", lambda: section_export(args.quick)),
-        ("Embree alone vs. the path tracer", lambda: section_rays(args.quick)),
-        (f"Equal-time relMSE on the Cornell box ({args.budget:g} s)", lambda: section_equal_time(args.budget, args.quick)),
+        ("1. Machine", lambda: section_machine()),
+        ("2. Export of a ~1M-triangle mesh", lambda: section_export(args.quick)),
+        ("3. Embree alone vs. the path tracer", lambda: section_rays(args.quick)),
+        (f"4. Equal-time relMSE of `pt` vs. Cycles, Cornell box ({args.budget:g} s)",
+         lambda: section_equal_time_pt(args.budget, args.quick, cache)),
+        (f"5. Photon mapping (`pm`): photon rate, kd-tree, memory, equal time ({args.budget:g} s)",
+         lambda: section_photons(args.budget, args.quick, cache)),
     ]
+    only = {s.strip() for s in args.only.split(",") if s.strip()}
+    t_start, c_start, m_start = time.perf_counter(), _proc_cpu(), _machine_busy()
     doc = ["# Kaustika benchmarks", "",
-           f"Written by `make bench` (tools/bench.py) on {datetime.datetime.now().isoformat(timespec='seconds')}."
-           " Benchmarks are measurements, not tests.", ""]
+           f"Written by `make bench` (`tools/bench.py{' --quick' if args.quick else ''} --budget "
+           f"{args.budget:g}`) on {datetime.datetime.now().isoformat(timespec='seconds')}. "
+           "Benchmarks are measurements, not tests: speed figures are ratios to a peer measured in the "
+           "same run on the same machine (Blender's own mesh access, bare Embree, Cycles on the same "
+           ".blend). relMSE = mean((x - r)^2 / (r^2 + 0.01)) over pixels and RGB. Each section states its "
+           "wall time, its own CPU time and the CPU time other processes took meanwhile (this machine "
+           "is shared; wall > own CPU / threads means contention).", ""]
     for title, fn in sections:
+        if only and title.split(".")[0] not in only:
+            continue
         print(f"bench: {title} ...", flush=True)
         doc += [f"## {title}", ""]
-        try:
-            doc += fn()
-        except NotAvailable as ex:
-            doc.append(f"not available yet: {ex}")
-        except Exception as ex:  # keep the other sections
-            traceback.print_exc()
-            doc.append(f"not available yet: {type(ex).__name__}: {ex}")
-        doc.append("")
-        print("\n".join(doc[-4:]), flush=True)
+        with Meter() as meter:
+            try:
+                doc += fn()
+            except NotAvailable as ex:
+                doc.append(f"not available: {ex}")
+            except Exception as ex:  # keep the other sections
+                traceback.print_exc()
+                doc.append(f"not available: {type(ex).__name__}: {ex}")
+        doc += ["", f"*{meter.line()}*", ""]
+        print("\n".join(doc[-6:]), flush=True)
+        with open(args.out, "w") as f:   # partial results survive an interrupted run
+            f.write("\n".join(doc))
+    wall = time.perf_counter() - t_start
+    cpu = _proc_cpu() - c_start
+    others = max(0.0, _machine_busy() - m_start - cpu)
+    doc += ["## Whole run", "",
+            f"Wall {wall:.0f} s, this process {cpu:.0f} CPU-s, other processes {others:.0f} CPU-s "
+            f"({others / wall:.2f} of {os.cpu_count()} cores on average); load average at the end "
+            + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + ".", ""]
     with open(args.out, "w") as f:
         f.write("\n".join(doc))
     print(f"bench: wrote {args.out}")
