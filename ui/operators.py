@@ -352,7 +352,7 @@ class KAUSTIKA_OT_measure_accuracy(bpy.types.Operator):
         if _job is None:
             return self._finish(context, {"state": "cancelled", "message": "cancelled"})
         if event.type == "ESC" and event.value == "PRESS":
-            _job.cancel()
+            _job.cancel(grace=1.0)
         if event.type in ("TIMER", "ESC") or not _job.running():
             state = _job.poll()
             _status = state
@@ -404,7 +404,7 @@ class KAUSTIKA_OT_measure_accuracy_cancel(bpy.types.Operator):
 
     def execute(self, context):
         if _job is not None:
-            _job.cancel()      # the modal operator sees it at its next timer tick
+            _job.cancel(grace=1.0)   # the modal operator sees it at its next timer tick
         return {"FINISHED"}
 
 
