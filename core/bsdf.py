@@ -98,6 +98,7 @@ class BSDF:
 
     def __init__(self, materials: Materials, mat: np.ndarray, wo: np.ndarray, ng: np.ndarray, ns: np.ndarray):
         self.n = len(mat)
+        self.mat = mat
         self.wo = wo
         cos_og = dot(wo, ng)
         # +1 when wo is on the side the geometric normal points to (outside a closed mesh).

@@ -21,6 +21,9 @@ class Film:
         self.splat = np.zeros((n, 3), np.float64)
         self.samples = np.zeros(n, np.float64)
         self.splat_passes = 0
+        # Progressive photon mapping keeps its own per-pixel estimate (tau / (N_e pi R^2));
+        # it is added on top of the averaged samples (emission and direct light).
+        self.progressive = None
         self.dropped = 0
 
     def _finite(self, values: np.ndarray) -> np.ndarray:
@@ -49,6 +52,8 @@ class Film:
         rgb = self.sum / np.maximum(self.samples, 1.0)[:, None]
         if self.splat_passes:
             rgb = rgb + self.splat / self.splat_passes
+        if self.progressive is not None:
+            rgb = rgb + self.progressive
         out = np.ones((self.height, self.width, 4), np.float32)
         out[..., :3] = rgb.reshape(self.height, self.width, 3)
         return out

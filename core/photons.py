@@ -191,10 +191,12 @@ class PhotonBatch:
         return len(self.position)
 
 
-def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None):
+def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
+                  skip_direct: bool = False):
     """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch.
     With ``caustic_only`` paths end at their first non-delta hit and only LS+D photons are
-    kept (the caustic map's dedicated photons)."""
+    kept (the caustic map's dedicated photons).  ``skip_direct`` stores nothing at the
+    first hit (progressive photon mapping samples direct light at its visible points)."""
     mats = ctx.scene.materials
     accel = ctx.accel
     global_parts, caustic_parts = [], []
@@ -216,6 +218,8 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         wo = -d
         bsdf = BSDF(mats, mat, wo, ng, ns)
         store = ~bsdf.delta_only
+        if skip_direct and depth == 0:
+            store = np.zeros_like(store)
         if np.any(store):
             # The normal is kept facing the side the photon arrived from, so the two sides
             # of a thin surface keep separate radiance.

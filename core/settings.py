@@ -13,6 +13,9 @@ ALGORITHMS = (
     ("auto", "Automatic", "Choose the algorithm from an analysis of the scene"),
     ("pt", "Path Tracing", "Unidirectional path tracing with next-event estimation and MIS"),
     ("pm", "Photon Mapping", "Jensen's photon mapping: caustic and global maps, final gathering"),
+    ("sppm", "Stochastic PPM", "Stochastic progressive photon mapping: new visible points every pass"),
+    ("ppm", "Progressive PM", "Progressive photon mapping with fixed visible points"),
+    ("pppm", "Probabilistic PPM", "Progressive photon mapping with one global radius (Knaus & Zwicker)"),
 )
 
 
@@ -91,6 +94,14 @@ SETTINGS: tuple[Setting, ...] = (
             panel="photons"),
     Setting("photon_max_depth", int, 12, "Photon Max Bounces",
             "Maximum bounces of a photon path", 0, 1024, 64, panel="photons"),
+    Setting("photons_per_pass", int, 200_000, "Photons per Pass",
+            "Photons emitted in each pass of the progressive algorithms", 1, 10**9, 10**7, panel="progressive"),
+    Setting("alpha", float, 0.7, "Alpha",
+            "Fraction of new photons kept per pass; radius shrink rate of the progressive algorithms",
+            0.01, 1.0, panel="progressive"),
+    Setting("initial_radius", float, 0.0, "Initial Radius",
+            "Initial gather radius in scene units (0 = automatic from the photon density)",
+            0.0, 1e30, 1.0, panel="progressive"),
 )
 
 SETTINGS_BY_NAME = {s.name: s for s in SETTINGS}

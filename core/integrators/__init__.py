@@ -21,4 +21,7 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop):
     if algorithm == "pm":
         from .photon_mapping import PhotonMapper
         return PhotonMapper(scene, settings, stats, should_stop)
+    if algorithm in ("ppm", "sppm", "pppm"):
+        from .progressive import ProgressivePhotonMapper
+        return ProgressivePhotonMapper(scene, settings, stats, should_stop, mode=algorithm)
     raise SettingsError(f"setting 'algorithm': {algorithm!r} is not implemented")

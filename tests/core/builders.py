@@ -102,12 +102,14 @@ def cornell_scene(scale=1.0, size=24, light="area"):
 
 
 MIRROR = dict(light=(0.0, 0.0, 0.5), intensity=5.0, mirror_x=0.5, mirror_y=(-2.0, 2.0), mirror_z=(0.0, 1.5),
-              albedo=0.5, view=(-1.3, -0.9, 0.5, 0.9))
+              albedo=0.5, view=(-1.3, -0.9, 0.3, 0.9))
 
 
 def mirror_caustic_scene(size=32, params=MIRROR):
     """A point light (radius 0) over a diffuse floor beside a flat vertical mirror at
-    x = mirror_x, seen from above by an orthographic camera."""
+    x = mirror_x, seen from above by an orthographic camera.  The view stops 0.2 short of
+    the mirror: a gather disc within its radius of the wall is cut by it (boundary bias,
+    which falls only as R ~ N^-(1-alpha)/2), a separate matter from the caustic."""
     m = params
     mx = m["mirror_x"]
     y0, y1 = m["mirror_y"]
@@ -131,10 +133,30 @@ def mirror_caustic_scene(size=32, params=MIRROR):
     return Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
 
 
-def mirror_caustic_exact(scene, params=MIRROR, ss=4):
-    """Floor radiance of direct light plus the light's mirror image (one-bounce transport),
-    box-filtered over each pixel with ss x ss sub-samples."""
+def mirror_floor_radiance(X, Y, params=MIRROR):
+    """Exact floor radiance at floor points (X, Y): direct light plus the light's mirror
+    image where the segment from the point to the image crosses the mirror rectangle."""
     m = params
+    lx, ly, lz = m["light"]
+    intensity = m["intensity"]
+
+    def irradiance(sx):
+        d2 = (X - sx) ** 2 + (Y - ly) ** 2 + lz ** 2
+        return intensity * lz / d2 ** 1.5
+
+    mx = m["mirror_x"]
+    image_x = 2 * mx - lx
+    t = (mx - X) / (image_x - X)
+    yc = Y + t * (ly - Y)
+    zc = t * lz
+    seen = (t > 0) & (t < 1) & (yc > m["mirror_y"][0]) & (yc < m["mirror_y"][1]) & \
+           (zc > m["mirror_z"][0]) & (zc < m["mirror_z"][1]) & (X < mx)
+    E = irradiance(lx) + np.where(seen, irradiance(image_x), 0.0)
+    return m["albedo"] / np.pi * E
+
+
+def mirror_caustic_exact(scene, params=MIRROR, ss=4):
+    """The exact floor image, box-filtered over each pixel with ss x ss sub-samples."""
     cam = scene.camera
     fx0, fy0, fx1, fy1 = cam.frame
     c = cam.to_world[:3, 3]
@@ -144,21 +166,25 @@ def mirror_caustic_exact(scene, params=MIRROR, ss=4):
     X = c[0] + fx0 + px[None, :] * (fx1 - fx0)
     Y = c[1] + fy1 - py[:, None] * (fy1 - fy0)
     X, Y = np.broadcast_arrays(X, Y)
-    lx, ly, lz = m["light"]
-    I = m["intensity"]
-
-    def irradiance(sx):
-        d2 = (X - sx) ** 2 + (Y - ly) ** 2 + lz ** 2
-        return I * lz / d2 ** 1.5
-
-    mx = m["mirror_x"]
-    image_x = 2 * mx - lx
-    # The segment from the floor point to the image crosses the mirror plane at x = mx.
-    t = (mx - X) / (image_x - X)
-    yc = Y + t * (ly - Y)
-    zc = t * lz
-    seen = (t > 0) & (t < 1) & (yc > m["mirror_y"][0]) & (yc < m["mirror_y"][1]) & \
-           (zc > m["mirror_z"][0]) & (zc < m["mirror_z"][1]) & (X < mx)
-    E = irradiance(lx) + np.where(seen, irradiance(image_x), 0.0)
-    L = m["albedo"] / np.pi * E
+    L = mirror_floor_radiance(X, Y, params)
     return L.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
+
+
+def pool_scene(size=24):
+    """SDS: a point light above a glass slab (a "water surface") over a diffuse floor, seen
+    from above through the slab.  Light reaches the floor only through the glass (LSSD) and
+    the camera sees the floor only through it (DSSE), so pt cannot sample it at all."""
+    parts = [
+        (quad((-20, -20, 0), (40, 0, 0), (0, 40, 0)), 0),
+        (box((-1.0, -1.0, 0.1), (1.0, 1.0, 0.4)), 1),
+    ]
+    mats = Materials.from_rows([
+        dict(name="floor", base_color=(0.7, 0.7, 0.7), specular=0.0),
+        dict(name="water", base_color=(1, 1, 1), transmission=1.0, roughness=0.0, ior=1.33),
+    ])
+    lights = Lights.from_rows([dict(kind=0, position=(0.2, 0.1, 1.5), intensity=(10.0,) * 3)])
+    to_world = np.eye(4)
+    to_world[2, 3] = 3.0
+    cam = Camera(kind="ORTHO", to_world=to_world, frame=(-0.8, -0.8, 0.8, 0.8), width=size, height=size,
+                 filter_width=0.0)
+    return Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)

@@ -1,0 +1,236 @@
+"""Progressive photon mapping: PPM, stochastic PPM and the global-radius variant.
+
+All three share the camera walk (specular recursion, glossy continuation) up to a
+*visible point* per pixel, where direct light is sampled (photons are not stored at their
+first hit), and photon passes of ``photons_per_pass`` photons whose flux is Phi_e / p_e
+(normalised by the photons emitted so far, N_e).
+
+ppm  (Hachisuka, Ogaki, Jensen 2008): visible points from one camera pass, kept for ever;
+     each keeps radius R, photon count N and flux tau; after a photon pass that put M
+     photons (flux Phi_M, weighted by f at the point) inside R:
+         N' = N + alpha M,   R' = R sqrt((N + alpha M) / (N + M)),   tau' = (tau + Phi_M) R'^2 / R^2
+     and the pixel reads L = tau / (N_e pi R^2) (plus its sampled direct light).
+sppm (Hachisuka & Jensen 2009): the same statistics per pixel, but new visible points every
+     pass (anti-aliasing, glossy surfaces and depth of field converge too).
+pppm (Knaus & Zwicker 2011, "Progressive photon mapping: a probabilistic approach"): one
+     global radius, r_{i+1}^2 = r_i^2 (i + alpha) / (i + 1), so
+         r_i^2 = r_1^2 Gamma(i + alpha) / (Gamma(1 + alpha) Gamma(i + 1));
+     every pass is an independent estimate and the film averages them.  The radius is a
+     function of the pass index alone, so passes rendered on different machines with the
+     same seed merge exactly by averaging.  Surface MSE falls as N^(-2/3) at alpha = 2/3.
+
+The automatic initial radius (initial_radius = 0) is the median over visible points of the
+distance to the 8th nearest photon of a probe pass (seeded by the seed alone, so every
+machine computes the same radius), capped at 5% of the scene radius.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..bsdf import BSDF
+from ..photons import PhotonBatch, emit, trace_photons
+from ..rangesearch import pairs_within
+from ..render import Cancelled
+from ..sampling import dot, rng_for
+from .camera_walk import walk
+from .common import RenderContext, next_event
+
+PHOTON_BATCH = 1 << 17
+CAMERA_CHUNK = 1 << 15
+PROBE_NEIGHBOURS = 8
+
+
+class VisiblePoints:
+    """Terminal camera vertices of one pass: enough to rebuild their (non-delta) BSDFs."""
+
+    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta")
+
+    def __init__(self, parts=None):
+        parts = parts or []
+        for f in self.FIELDS:
+            setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else np.zeros((0,)))
+
+    def __len__(self):
+        return len(self.pixel)
+
+    def bsdf(self, materials, rows=None):
+        rows = np.arange(len(self)) if rows is None else rows
+        b = BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows])
+        return b.nondelta()[0]
+
+
+class ProgressivePhotonMapper:
+    CHUNK = CAMERA_CHUNK
+
+    def __init__(self, scene, settings, stats, should_stop, mode="sppm", ctx=None):
+        assert mode in ("ppm", "sppm", "pppm")
+        self.name = mode
+        self.mode = mode
+        self.scene = scene
+        self.settings = settings
+        self.stats = stats
+        self.should_stop = should_stop
+        self.ctx = ctx or RenderContext(scene, stats)
+        cam = self.ctx.camera
+        self.npix = cam.region_width * cam.region_height
+        self.alpha = float(settings.alpha)
+        self.photons_per_pass = int(settings.photons_per_pass)
+        self.N = np.zeros(self.npix)
+        self.tau = np.zeros((self.npix, 3))
+        self.R = None
+        self.emitted = 0
+        self.r1 = None
+        self.fixed = None          # ppm: the visible points and walk radiance of pass 0
+
+    # -- pieces ---------------------------------------------------------------------------------
+    def _camera_pass(self, rng_path, rng_light):
+        """Visible points for every pixel (one camera sample each) and the radiance the
+        walk gathered on the way (emission, glossy vertices)."""
+        parts = []
+        radiance = np.zeros((self.npix, 3))
+        pixels_all = np.arange(self.npix, dtype=np.int64)
+        for lo in range(0, self.npix, self.CHUNK):
+            if self.should_stop():
+                raise Cancelled()
+            pixels = pixels_all[lo:lo + self.CHUNK]
+
+            def terminal(nd, p, ng, beta, rows, depth, pixels=pixels):
+                parts.append(dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta))
+
+            radiance[lo:lo + len(pixels)] = walk(self.ctx, self.settings, pixels, rng_path, terminal)
+        return VisiblePoints(parts), radiance
+
+    def _direct(self, vps, rng):
+        """Direct light at the visible points (light sampling, weight 1: photons skip it)."""
+        out = np.zeros((self.npix, 3))
+        if len(vps) == 0:
+            return out
+        for lo in range(0, len(vps), self.CHUNK):
+            rows = np.arange(lo, min(lo + self.CHUNK, len(vps)))
+            nd = vps.bsdf(self.scene.materials, rows)
+            next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], vps.beta[rows], vps.pixel[rows], out, rng, mis=False)
+        return out
+
+    def _photons(self, rng):
+        """Photon batches of this pass (first hits not stored), flux Phi_e / p_e."""
+        n = self.photons_per_pass
+        for lo in range(0, n, PHOTON_BATCH):
+            if self.should_stop():
+                raise Cancelled()
+            m = min(PHOTON_BATCH, n - lo)
+            o, d, flux = emit(self.ctx.lights, m, rng, n_total=1)
+            g, _ = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True)
+            yield g
+
+    def _gather(self, vps, radius_per_vp, photons: PhotonBatch):
+        """Per visible point: sum over photons inside its radius of f(wo, w_p) Phi_p, and
+        their count (photons arriving from behind the surface are ignored)."""
+        flux = np.zeros((len(vps), 3))
+        count = np.zeros(len(vps))
+        if len(photons) == 0 or len(vps) == 0:
+            return flux, count
+        qi, pj, _ = pairs_within(vps.p, radius_per_vp, photons.position.astype(np.float64))
+        if len(qi) == 0:
+            return flux, count
+        w_in = photons.incoming[pj].astype(np.float64)
+        front = dot(w_in, vps.ng[qi]) > 0.0
+        qi, pj, w_in = qi[front], pj[front], w_in[front]
+        for lo in range(0, len(qi), 1 << 20):
+            s = slice(lo, lo + (1 << 20))
+            f, _ = vps.bsdf(self.scene.materials, qi[s]).eval(w_in[s])
+            contrib = f * photons.flux[pj[s]].astype(np.float64)
+            for c in range(3):
+                flux[:, c] += np.bincount(qi[s], weights=contrib[:, c], minlength=len(vps))
+            count += np.bincount(qi[s], minlength=len(vps))
+        return flux, count
+
+    def _initial_radius(self):
+        """Probe pass, seeded by the seed alone: median k-th-photon distance at visible points."""
+        if float(self.settings.initial_radius) > 0:
+            return float(self.settings.initial_radius)
+        cap = 0.05 * self.ctx.radius
+        rng = rng_for(self.settings.seed, 2**20, 7)
+        vps, _ = self._camera_pass(rng, rng)
+        batches = [b for b in self._photons(rng)]
+        photons = PhotonBatch.concat(batches)
+        if len(vps) == 0 or len(photons) < PROBE_NEIGHBOURS:
+            return cap
+        tree = cKDTree(photons.position)
+        dist, _ = tree.query(vps.p, k=PROBE_NEIGHBOURS, distance_upper_bound=cap, workers=2)
+        kth = dist[:, -1]
+        kth = kth[np.isfinite(kth)]
+        return float(np.median(kth)) if len(kth) else cap
+
+    # -- a pass -----------------------------------------------------------------------------------
+    def render_pass(self, pass_index: int, film) -> None:
+        st = self.stats
+        if self.r1 is None:
+            t0 = time.perf_counter()
+            self.r1 = self._initial_radius()
+            self.R = np.full(self.npix, self.r1)
+            st.counters["initial_radius"] = self.r1
+            st.add_time("radius_probe", time.perf_counter() - t0)
+        seed = self.settings.seed
+        rng = rng_for(seed, pass_index, 0)
+        t0 = time.perf_counter()
+        if self.mode == "ppm":
+            if self.fixed is None:
+                fixed_rng = rng_for(seed, 0, 3)
+                self.fixed = self._camera_pass(fixed_rng, fixed_rng)
+            vps, walk_radiance = self.fixed
+        else:
+            vps, walk_radiance = self._camera_pass(rng, rng)
+        direct = self._direct(vps, rng)
+        st.add_time("visible_points", time.perf_counter() - t0)
+
+        if self.mode == "pppm":
+            i = pass_index + 1
+            r2 = self.r1 ** 2 * math.exp(math.lgamma(i + self.alpha) - math.lgamma(1 + self.alpha) - math.lgamma(i + 1))
+            radius = np.full(len(vps), math.sqrt(r2))
+        else:
+            radius = self.R[vps.pixel] if len(vps) else np.zeros(0)
+        flux = np.zeros((len(vps), 3))
+        count = np.zeros(len(vps))
+        t_trace = t_gather = 0.0
+        for photons in self._photons(rng_for(seed, pass_index, 1)):
+            t1 = time.perf_counter()
+            f, c = self._gather(vps, radius, photons)
+            t_gather += time.perf_counter() - t1
+            flux += f
+            count += c
+            st.count("photons_stored", len(photons))
+        st.count("photons_emitted", self.photons_per_pass)
+        st.add_time("gathering", t_gather)
+        self.emitted += self.photons_per_pass
+
+        # Per-pixel flux of this pass (one visible point per pixel at most).
+        pix_flux = np.zeros((self.npix, 3))
+        pix_count = np.zeros(self.npix)
+        if len(vps):
+            weighted = vps.beta * flux
+            for c in range(3):
+                pix_flux[:, c] = np.bincount(vps.pixel, weights=weighted[:, c], minlength=self.npix)
+            pix_count = np.bincount(vps.pixel, weights=count, minlength=self.npix)
+
+        pixels = np.arange(self.npix)
+        if self.mode == "pppm":
+            area = np.pi * radius[0] ** 2 if len(vps) else 1.0
+            estimate = pix_flux / (self.photons_per_pass * area)
+            film.add_samples(pixels, walk_radiance + direct + estimate)
+        else:
+            film.add_samples(pixels, walk_radiance + direct)
+            n_old, m = self.N, pix_count
+            has = m > 0
+            n_new = n_old + self.alpha * m
+            ratio = np.where(has, n_new / np.where(has, n_old + m, 1.0), 1.0)
+            r_new = self.R * np.sqrt(ratio)
+            self.tau = (self.tau + pix_flux) * ratio[:, None]
+            self.N = n_new
+            self.R = r_new
+            film.progressive = self.tau / (self.emitted * np.pi * self.R ** 2)[:, None]
+        st.counters["rays"] = self.ctx.accel.rays_traced
+        st.counters["mean_radius"] = float(np.mean(radius)) if len(radius) else 0.0

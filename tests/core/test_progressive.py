@@ -1,0 +1,103 @@
+"""Progressive photon mapping (ppm, sppm, pppm): convergence to the exact answer, vanishing
+bias, SDS paths, and the global-radius schedule."""
+import math
+
+import numpy as np
+import pytest
+
+from kaustika.core.render import RenderStats, render
+from kaustika.core.settings import RenderSettings
+
+from builders import cornell_scene, mirror_caustic_exact, mirror_caustic_scene, mirror_floor_radiance, pool_scene
+from stats import relmse
+
+PHOTONS = 30_000
+
+
+def run(scene, **kw):
+    kw.setdefault("photons_per_pass", PHOTONS)
+    return render(scene, RenderSettings().replace(**kw))
+
+
+@pytest.mark.parametrize("algorithm", ["sppm", "pppm"])
+def test_relmse_falls_with_passes(algorithm):
+    """16x the passes: at least 4x lower relMSE against the exact image (theory: up to
+    16^(2/3) = 6.3x once the radius dominates)."""
+    scene = mirror_caustic_scene(24)
+    exact = mirror_caustic_exact(scene)
+    few, _ = run(scene, algorithm=algorithm, passes=4, seed=1)
+    many, stats = run(scene, algorithm=algorithm, passes=64, seed=1)
+    e_few, e_many = relmse(few[..., 0], exact), relmse(many[..., 0], exact)
+    assert e_many * 4 <= e_few, (e_few, e_many)
+    assert stats.dropped_samples == 0
+
+
+def test_ppm_converges_at_its_fixed_visible_points():
+    """ppm keeps the visible points of its first pass (no anti-aliasing), so it converges
+    to the exact radiance at those points: 16x the passes, at least 4x lower relMSE."""
+    from kaustika.core.film import Film
+    from kaustika.core.integrators.progressive import ProgressivePhotonMapper
+    scene = mirror_caustic_scene(24)
+    settings = RenderSettings().replace(algorithm="ppm", photons_per_pass=PHOTONS, seed=1)
+    ppm = ProgressivePhotonMapper(scene, settings, RenderStats(), lambda: False, mode="ppm")
+    film = Film(scene.camera.width, scene.camera.height)
+    errors = {}
+    for i in range(64):
+        ppm.render_pass(i, film)
+        if i + 1 in (4, 64):
+            vps = ppm.fixed[0]
+            exact = mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1])
+            errors[i + 1] = relmse(film.image()[..., 0].ravel()[vps.pixel], exact)
+    assert errors[64] * 4 <= errors[4], errors
+
+
+def test_bias_vanishes():
+    """Averaging seeds removes most of the noise and leaves the bias: for sppm it falls as
+    the radii shrink."""
+    scene = mirror_caustic_scene(24)
+    exact = mirror_caustic_exact(scene)
+
+    def seed_mean(**kw):
+        return np.mean([run(scene, seed=s, **kw)[0][..., 0] for s in range(3)], axis=0)
+
+    early = relmse(seed_mean(algorithm="sppm", passes=2), exact)
+    late = relmse(seed_mean(algorithm="sppm", passes=24), exact)
+    assert late < 0.5 * early, (early, late)
+
+
+def test_sds_caustic_seen_through_water():
+    """Floor under a glass slab, lit and seen only through it: sppm resolves it, pt sees black."""
+    scene = pool_scene(16)
+    ref, _ = run(scene, algorithm="sppm", passes=32, seed=7)
+    img, st = run(scene, algorithm="sppm", passes=12, seed=3)
+    region = np.zeros(ref.shape[:2], bool)
+    region[4:12, 4:12] = True                       # floor seen through the slab
+    ref_mean = ref[..., 0][region].mean()
+    assert ref_mean > 0.05
+    assert abs(img[..., 0][region].mean() / ref_mean - 1) < 0.03
+    pt, _ = run(scene, algorithm="pt", passes=32, seed=3)
+    assert pt[..., 0][region].mean() < 0.1 * ref_mean
+
+
+def test_global_radius_schedule_and_exact_merging():
+    """pppm's radius depends on the pass index alone, so passes rendered separately (other
+    seeds streams, other machines) average exactly into the same image."""
+    scene = mirror_caustic_scene(16)
+    whole, st = run(scene, algorithm="pppm", passes=4, seed=5, alpha=2 / 3)
+    r1 = st.counters["initial_radius"]
+    i = 4
+    expect_r = r1 * math.sqrt(math.exp(math.lgamma(i + 2 / 3) - math.lgamma(1 + 2 / 3) - math.lgamma(i + 1)))
+    assert abs(st.counters["mean_radius"] - expect_r) < 1e-9 * expect_r
+    # The product form r_{i+1}^2 = r_i^2 (i + a) / (i + 1) gives the same radius.
+    r2 = r1 ** 2
+    for k in range(1, i):
+        r2 *= (k + 2 / 3) / (k + 1)
+    assert abs(math.sqrt(r2) - expect_r) < 1e-9 * expect_r
+
+
+def test_sppm_cornell_matches_path_tracer():
+    scene = cornell_scene(size=16)
+    ref, _ = render(scene, RenderSettings().replace(algorithm="pt", passes=256, seed=2))
+    img, st = run(scene, algorithm="sppm", passes=16, seed=2)
+    assert abs(img[..., :3].mean() / ref[..., :3].mean() - 1) < 0.03
+    assert np.all(np.isfinite(img)) and st.dropped_samples == 0
