@@ -389,6 +389,14 @@ def main(argv=None) -> int:
         print(f"build.py: unknown scene(s): {', '.join(unknown)}", file=sys.stderr)
         return 2
     build(os.path.abspath(args.out), args.force, args.names or None)
+    # bpy 4.2 crashes (SIGSEGV) at interpreter exit while an add-on's Panel is registered;
+    # unregister as Blender does before quitting.
+    if "KAUSTIKA" in _engine_ids():
+        try:
+            import kaustika
+            kaustika.unregister()
+        except Exception:
+            pass
     return 0
 
 

@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
 # `make test-compat`: the Blender-facing tests (tests/blender) on other Blender LTS lines.
-#   * bpy 4.2.x on Python 3.11            -> .venv-compat/bpy42
+#   * bpy 4.2.x on Python 3.11            -> ~/.cache/kaustika/venvs/bpy42
 #   * bpy 5.2.3 on Python 3.13 (built from Debian's python3.13 source package, as in
-#     SPEC.md; cached in ~/.cache/kaustika/python3.13, outside the repository)
-#                                          -> .venv-compat/bpy52
+#     SPEC.md; cached in ~/.cache/kaustika/python3.13)
+#                                          -> ~/.cache/kaustika/venvs/bpy52
+# The virtual environments live outside the repository: the extension zip that
+# tests/blender/test_package.py builds takes the repository root as its source, and a
+# gigabyte of venv inside it would be packed too.
 # Each Blender version builds its own copy of the scenes (.blend files are not readable by
 # older Blenders) into .cache/compat/<name>/scenes and its own Cycles references.
-# Usage: tools/compat.sh [bpy42] [bpy52]   (default: both)
+# Usage: tools/compat.sh [bpy42] [bpy52] [python313]   (default: bpy42 bpy52;
+#        python313 only builds the interpreter).  PYTEST_ARGS are passed to pytest.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -63,25 +67,28 @@ compat_requirements() {  # $1 = bpy version -> a requirements file on stdout
 }
 
 run_target() {  # $1 = name, $2 = python, $3 = bpy version
+    # Called in an `||` list, where `set -e` does not apply: every step checks itself.
     local name="$1" py="$2" bpyv="$3"
-    local venv="$ROOT/.venv-compat/$name" req="$ROOT/.cache/compat/$name/requirements.txt"
+    local venv="$CACHE/venvs/$name" req="$ROOT/.cache/compat/$name/requirements.txt"
     local scenes="$ROOT/.cache/compat/$name/scenes"
-    mkdir -p "$(dirname "$req")" "$scenes"
-    compat_requirements "$bpyv" > "$req"
-    tools/setup_venv.sh "$venv" "$py" "$req"
+    mkdir -p "$(dirname "$req")" "$scenes" "$CACHE/venvs" || return 1
+    compat_requirements "$bpyv" > "$req" || return 1
+    tools/setup_venv.sh "$venv" "$py" "$req" || { echo "compat: $name: venv setup failed" >&2; return 1; }
     echo "compat: $name ($("$venv/bin/python" -c 'import bpy; print("bpy", bpy.app.version_string)' 2>/dev/null | tail -1))"
-    "$venv/bin/python" scenes/build.py --out "$scenes"
+    "$venv/bin/python" scenes/build.py --out "$scenes" || { echo "compat: $name: scenes/build.py failed" >&2; return 1; }
+    PYTHONPATH="$ROOT/tools${PYTHONPATH:+:$PYTHONPATH}" \
     KAUSTIKA_SCENES_DIR="$scenes" \
     KAUSTIKA_REFERENCE_CACHE="$ROOT/.cache/compat/$name/references" \
-        "$venv/bin/python" -m pytest tests/blender -ra
+        "$venv/bin/python" -m pytest -p compat_pytest tests/blender -ra ${PYTEST_ARGS:-}
 }
 
 status=0
 for t in "${targets[@]}"; do
     case "$t" in
         bpy42) run_target bpy42 python3.11 "$BPY42" || status=1 ;;
-        bpy52) build_python313 && run_target bpy52 "$PY313/bin/python3.13" "$BPY52" || status=1 ;;
-        *) echo "compat: unknown target $t (bpy42, bpy52)" >&2; exit 2 ;;
+        bpy52) { build_python313 && run_target bpy52 "$PY313/bin/python3.13" "$BPY52"; } || status=1 ;;
+        python313) build_python313 || status=1 ;;
+        *) echo "compat: unknown target $t (bpy42, bpy52, python313)" >&2; exit 2 ;;
     esac
 done
 exit $status
