@@ -25,6 +25,7 @@ import numpy as np
 
 from .sampling import INV_PI, cosine_hemisphere, dot, normalize, orthonormal_basis, to_local, to_world
 from .scene import Materials
+from .textures import apply_textures
 
 DELTA_ALPHA = 1.0e-3
 COS_EPS = 1.0e-7
@@ -88,6 +89,15 @@ def ggx_sample_visible(wo: np.ndarray, alpha: np.ndarray, u: np.ndarray) -> np.n
     return normalize(np.stack([alpha * nh[:, 0], alpha * nh[:, 1], np.maximum(nh[:, 2], 1e-9)], axis=1))
 
 
+def _lobe_color(materials, name, mat, base):
+    """Per-lobe colour column (NaN or missing -> the base colour)."""
+    col = getattr(materials, name, None)
+    if col is None or len(col) != materials.count:
+        return base
+    c = col[mat].astype(np.float64)
+    return np.where(np.isnan(c), base, c)
+
+
 def reflect(w: np.ndarray, n: np.ndarray) -> np.ndarray:
     return -w + 2.0 * dot(w, n)[:, None] * n
 
@@ -96,7 +106,10 @@ class BSDF:
     """The material at a batch of hits.  Directions are world-space unit vectors pointing
     away from the surface: ``wo`` towards where the path came from."""
 
-    def __init__(self, materials: Materials, mat: np.ndarray, wo: np.ndarray, ng: np.ndarray, ns: np.ndarray):
+    def __init__(self, materials: Materials, mat: np.ndarray, wo: np.ndarray, ng: np.ndarray, ns: np.ndarray,
+                 uv: np.ndarray | None = None):
+        """``uv`` (N,2): texture coordinates of the hits (textured materials ignore their
+        textures without them)."""
         self.n = len(mat)
         self.mat = mat
         self.wo = wo
@@ -119,7 +132,11 @@ class BSDF:
         trans = materials.transmission[mat].astype(np.float64)
         ior = np.maximum(materials.ior[mat].astype(np.float64), 1e-3)
         spec = materials.specular[mat].astype(np.float64)
+        base, rough, metal = apply_textures(materials, mat, uv, base, rough, metal)
+        self.uv = np.zeros((self.n, 2)) if uv is None else np.asarray(uv, np.float64)
         self.base = base
+        self.metal_color = _lobe_color(materials, "metal_color", mat, base)
+        self.glass_color = _lobe_color(materials, "glass_color", mat, base)
         self.ior = ior
         self.spec = spec
         self.alpha = np.maximum(rough * rough, 0.0)
@@ -136,7 +153,7 @@ class BSDF:
         # Lobe selection probabilities, roughly proportional to each lobe's albedo.
         p_d = np.max(self.diffuse_color, axis=1)
         p_s = self.w_spec * self.e_wo
-        p_m = self.w_metal * np.maximum(np.max(base, axis=1), 0.05)
+        p_m = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
         p_g = self.w_glass
         total = p_d + p_s + p_m + p_g
         empty = total <= 0.0
@@ -179,7 +196,7 @@ class BSDF:
         return np.clip(self.spec * fresnel_dielectric(c, self.ior), 0.0, 1.0)[:, None] * np.ones(3)
 
     def _fresnel_metal(self, c):
-        return self.base + (1.0 - self.base) * ((1.0 - c) ** 5)[:, None]
+        return self.metal_color + (1.0 - self.metal_color) * ((1.0 - c) ** 5)[:, None]
 
     def _sub(self, idx):
         """A view of this BSDF restricted to rows ``idx`` (for lobe-wise evaluation)."""
@@ -282,7 +299,7 @@ class BSDF:
             w_refr = normalize(-sub.wo / eta[:, None] + (cos_i / eta - cos_t)[:, None] * sub.ns)
             w = np.where(refl[:, None], w_refl, w_refr)
             side_ok = np.where(refl, dot(w, sub.ng) > 0.0, dot(w, sub.ng) < 0.0)
-            tint = np.where(refl[:, None], 1.0, sub.base)
+            tint = np.where(refl[:, None], 1.0, sub.glass_color)
             lobe_w = sub.w_glass / np.maximum(sub.p[:, 3], 1e-300)
             val = tint * lobe_w[:, None]
             if adjoint:

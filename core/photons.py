@@ -28,15 +28,32 @@ from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_SUN
 # -- emission ----------------------------------------------------------------------------------
 
 
-def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None):
+@dataclass
+class EmissionPdfs:
+    """What bidirectional MIS needs of each emitted photon (Georgiev 2012, tech report):
+    ``pdf`` is the density of (origin, direction) incl. the emitter's selection
+    probability, per area x solid angle (per disc area x solid angle for the sun and the
+    world); ``cos`` the cosine at the origin (1 for point, sun and world)."""
+    pdf: np.ndarray
+    cos: np.ndarray
+    delta: np.ndarray
+    finite: np.ndarray
+    emitter: np.ndarray
+
+
+def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False):
     """n photons from the scene's emitters: origins, unit directions and flux (N,3).
-    ``n_total`` is the number of emitted photons the flux is shared over (defaults to n)."""
+    ``n_total`` is the number of emitted photons the flux is shared over (defaults to n).
+    With ``with_pdfs`` an EmissionPdfs record comes fourth."""
     n_total = n if n_total is None else n_total
     o = np.zeros((n, 3))
     d = np.zeros((n, 3))
     flux = np.zeros((n, 3))
+    epdf = np.zeros(n)
+    ecos = np.ones(n)
     if lights.empty or n == 0:
-        return o, d, flux
+        rec = EmissionPdfs(epdf, ecos, np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64))
+        return (o, d, flux, rec) if with_pdfs else (o, d, flux)
     u = rng.random((n, 5))
     emitter = sample_discrete(lights.cdf, u[:, 0])
     kind = lights.kind[emitter]
@@ -54,6 +71,8 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         oo = np.zeros((len(rows), 3))
         dd = np.zeros((len(rows), 3))
         ff = np.zeros((len(rows), 3))
+        pp = np.zeros(len(rows))
+        cc = np.ones(len(rows))
         point = (k != LIGHT_SUN) & (k != LIGHT_AREA)
         if np.any(point):
             i = np.nonzero(point)[0]
@@ -70,12 +89,16 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             # flux L * 4 pi r^2 * pi = 4 pi I (the spot cone masks it afterwards).
             nrm = uniform_sphere(uu[i, 1:3])
             t2, s2 = orthonormal_basis(nrm)
-            w_sph = to_world(cosine_hemisphere(uu[i, 3:5]), t2, s2, nrm)
+            local_sph = cosine_hemisphere(uu[i, 3:5])
+            w_sph = to_world(local_sph, t2, s2, nrm)
             oo[i] = lt.position[lj] + np.where(sphere[:, None], nrm * lt.radius[lj][:, None], 0.0)
             dd[i] = np.where(sphere[:, None], w_sph, w_cone)
             mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w_cone))
             power = np.where(sphere, 4.0 * np.pi, solid)[:, None] * lt.intensity[lj]
             ff[i] = power * mask[:, None]
+            r2 = np.maximum(lt.radius[lj], 1e-300) ** 2
+            pp[i] = np.where(sphere, local_sph[:, 2] / (np.pi * 4.0 * np.pi * r2), 1.0 / np.maximum(solid, 1e-300))
+            cc[i] = np.where(sphere, local_sph[:, 2], 1.0)
         sun = k == LIGHT_SUN
         if np.any(sun):
             i = np.nonzero(sun)[0]
@@ -89,6 +112,8 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             oo[i] = centre + wdir * R + disk[:, 0:1] * t2 + disk[:, 1:2] * s2
             dd[i] = -wdir
             ff[i] = lt.intensity[lj] * (np.pi * R * R)
+            cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - lights.sun_cos[lj], 1e-12))
+            pp[i] = np.where(lights.lamp_delta[lj], 1.0, cone) / (np.pi * R * R)
         area = k == LIGHT_AREA
         if np.any(area):
             i = np.nonzero(area)[0]
@@ -98,9 +123,12 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             oo[i] = lt.position[lj] + a[:, 0:1] * lt.axis_u[lj] + a[:, 1:2] * lt.axis_v[lj]
             nrm = lights.area_normal[lj]
             t, s = orthonormal_basis(nrm)
-            dd[i] = to_world(cosine_hemisphere(uu[i, 3:5]), t, s, nrm)
+            local = cosine_hemisphere(uu[i, 3:5])
+            dd[i] = to_world(local, t, s, nrm)
             ff[i] = lights.lamp_radiance[lj] * (np.pi * lights.area[lj])[:, None]
-        o[rows], d[rows], flux[rows] = oo, dd, ff
+            pp[i] = local[:, 2] / (np.pi * np.maximum(lights.area[lj], 1e-300))
+            cc[i] = local[:, 2]
+        o[rows], d[rows], flux[rows], epdf[rows], ecos[rows] = oo, dd, ff, pp, cc
 
     rows = np.nonzero(kind == KIND_TRIANGLE)[0]
     if len(rows):
@@ -112,8 +140,11 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         nrm = lights.accel.tri_normal[tri] * side[:, None]
         t, s = orthonormal_basis(nrm)
         u2 = np.stack([np.where(side > 0, 2 * u[rows, 3], 2 * u[rows, 3] - 1), u[rows, 4]], axis=1)
-        d[rows] = to_world(cosine_hemisphere(np.clip(u2, 0, 1 - 1e-12)), t, s, nrm)
+        local = cosine_hemisphere(np.clip(u2, 0, 1 - 1e-12))
+        d[rows] = to_world(local, t, s, nrm)
         flux[rows] = lights.tri_emission[tri] * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
+        epdf[rows] = local[:, 2] / (2.0 * np.pi * np.maximum(lights.accel.tri_area[tri], 1e-300))
+        ecos[rows] = local[:, 2]
         o[rows] = lights.accel.spawn(o[rows], nrm, d[rows])
 
     rows = np.nonzero(kind == KIND_WORLD)[0]
@@ -124,8 +155,16 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         o[rows] = centre + wdir * R + disk[:, 0:1] * t + disk[:, 1:2] * s
         d[rows] = -wdir
         flux[rows] = lights.world * (4.0 * np.pi * np.pi * R * R)
+        epdf[rows] = 1.0 / (4.0 * np.pi * np.pi * R * R)
     flux /= (sel * n_total)[:, None]
-    return o, d, flux
+    if not with_pdfs:
+        return o, d, flux
+    lamp = kind == KIND_LAMP
+    delta = np.zeros(n, bool)
+    delta[lamp] = lights.lamp_delta[index[lamp]]
+    finite = kind != KIND_WORLD
+    finite[lamp] = lt.kind[index[lamp]] != LIGHT_SUN
+    return o, d, flux, EmissionPdfs(epdf * sel, ecos, delta, finite, emitter)
 
 
 # -- compact records -----------------------------------------------------------------------------
@@ -214,9 +253,9 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             break
         o, d, flux, specular_so_far = o[h], d[h], flux[h], specular_so_far[h]
         prim = hits.prim[h]
-        p, ng, ns, mat = ctx.surface(prim, hits.u[h], hits.v[h])
+        p, ng, ns, mat, uv = ctx.surface(prim, hits.u[h], hits.v[h], with_uv=True)
         wo = -d
-        bsdf = BSDF(mats, mat, wo, ng, ns)
+        bsdf = BSDF(mats, mat, wo, ng, ns, uv)
         store = ~bsdf.delta_only
         if skip_direct and depth == 0:
             store = np.zeros_like(store)

@@ -47,15 +47,26 @@ class Materials:
     # "Specular IOR Level" 0.5 -> 1.0; a pure Diffuse BSDF -> 0.0).
     specular: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     emission: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    # Optional per-lobe colours (NaN = use base_color, textured or not): the metal lobe's
+    # F0 and the glass lobe's transmission tint.  Mixed shaders (Mix Shader of Diffuse and
+    # Glossy, ...) keep each lobe's own colour through them.  Empty arrays = all NaN.
+    metal_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    glass_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    # Texture indices into ``textures`` (core.textures.Texture), -1 = none; empty = none.
+    base_color_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    roughness_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    metallic_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    textures: list = field(default_factory=list)
 
     @property
     def count(self) -> int:
         return len(self.names)
 
     @classmethod
-    def from_rows(cls, rows: list[dict]) -> "Materials":
+    def from_rows(cls, rows: list[dict], textures: list | None = None) -> "Materials":
         """Build from dicts with keys name, base_color, metallic, roughness, transmission,
-        ior, specular, emission (missing keys take grey-diffuse defaults)."""
+        ior, specular, emission, optionally metal_color, glass_color and the *_tex indices
+        into ``textures`` (missing keys take grey-diffuse defaults)."""
         def col(key, default, width=None):
             vals = [r.get(key, default) for r in rows]
             arr = np.asarray(vals, np.float32)
@@ -71,6 +82,12 @@ class Materials:
             ior=col("ior", 1.5),
             specular=col("specular", 0.0),
             emission=col("emission", (0.0, 0.0, 0.0), 3),
+            metal_color=col("metal_color", (np.nan, np.nan, np.nan), 3),
+            glass_color=col("glass_color", (np.nan, np.nan, np.nan), 3),
+            base_color_tex=np.asarray([r.get("base_color_tex", -1) for r in rows], np.int32).reshape(len(rows)),
+            roughness_tex=np.asarray([r.get("roughness_tex", -1) for r in rows], np.int32).reshape(len(rows)),
+            metallic_tex=np.asarray([r.get("metallic_tex", -1) for r in rows], np.int32).reshape(len(rows)),
+            textures=list(textures or []),
         )
 
 

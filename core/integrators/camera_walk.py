@@ -42,10 +42,10 @@ def walk(ctx, settings, pixels, rng, on_terminal):
                                            radiance))[0]
         if k > max_depth or len(surf) == 0:
             break
-        p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
+        p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
         b = beta[surf]
         pid = path[surf]
-        bsdf = BSDF(mats, mat, -d[surf], ng, ns)
+        bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
         wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
         glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
         terminal = ~delta & ~glossy

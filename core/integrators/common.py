@@ -27,8 +27,9 @@ class RenderContext:
             if msg not in stats.warnings:
                 stats.warnings.append(msg)
 
-    def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray):
-        """Hit point, geometric normal, interpolated shading normal and material."""
+    def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, with_uv: bool = False):
+        """Hit point, geometric normal, interpolated shading normal and material (and, with
+        ``with_uv``, the interpolated texture coordinates (N,2) as a fifth value)."""
         geo = self.scene.geometry
         p = self.accel.hit_point(prim, u, v)
         ng = self.accel.tri_normal[prim]
@@ -37,7 +38,17 @@ class RenderContext:
         length = np.linalg.norm(ns, axis=1)
         ns = np.where((length > 1e-12)[:, None] & np.all(np.isfinite(ns), axis=1)[:, None],
                       ns / np.maximum(length, 1e-12)[:, None], ng)
+        if with_uv:
+            return p, ng, ns, geo.material[prim], self.uv(prim, u, v)
         return p, ng, ns, geo.material[prim]
+
+    def uv(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Interpolated UVs (N,2) of hits (zeros for geometry without UVs)."""
+        uvs = self.scene.geometry.uvs
+        if len(uvs) != self.scene.geometry.count:
+            return np.zeros((len(prim), 2))
+        c = uvs[prim].astype(np.float64)
+        return (1.0 - u - v)[:, None] * c[:, 0] + u[:, None] * c[:, 1] + v[:, None] * c[:, 2]
 
     def shadow_rays_visible(self, p, ng, wi, dist):
         """True where the segment from p along wi over dist is unblocked."""

@@ -67,10 +67,10 @@ class PathTracer:
                                                radiance))[0]
             if k > max_depth or len(surf) == 0:
                 break
-            p, ng, ns, mat = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf])
+            p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
             b = beta[surf]
             pid = path[surf]
-            bsdf = BSDF(mats, mat, -d[surf], ng, ns)
+            bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
             next_event(ctx, bsdf, p, ng, b, pid, radiance, rng)
 
             wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))

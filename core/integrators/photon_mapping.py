@@ -155,8 +155,8 @@ class PhotonMapper:
             hits = ctx.accel.intersect(o, d)
             h = np.nonzero(hits.hit)[0]
             owner, beta, d = owner[h], beta[h], d[h]
-            y, ny, nsy, maty = ctx.surface(hits.prim[h], hits.u[h], hits.v[h])
-            by = BSDF(mats, maty, -d, ny, nsy)
+            y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
+            by = BSDF(mats, maty, -d, ny, nsy, uvy)
             wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
             # Gather rays reaching a non-delta surface read the global map there; through a
             # delta lobe they continue (a specular chain inside the gather).

@@ -47,7 +47,7 @@ PROBE_NEIGHBOURS = 8
 class VisiblePoints:
     """Terminal camera vertices of one pass: enough to rebuild their (non-delta) BSDFs."""
 
-    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta")
+    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv")
 
     def __init__(self, parts=None):
         parts = parts or []
@@ -59,7 +59,7 @@ class VisiblePoints:
 
     def bsdf(self, materials, rows=None):
         rows = np.arange(len(self)) if rows is None else rows
-        b = BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows])
+        b = BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows], self.uv[rows])
         return b.nondelta()[0]
 
 
@@ -99,7 +99,7 @@ class ProgressivePhotonMapper:
             pixels = pixels_all[lo:lo + self.CHUNK]
 
             def terminal(nd, p, ng, beta, rows, depth, pixels=pixels):
-                parts.append(dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta))
+                parts.append(dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta, uv=nd.uv))
 
             radiance[lo:lo + len(pixels)] = walk(self.ctx, self.settings, pixels, rng_path, terminal)
         return VisiblePoints(parts), radiance

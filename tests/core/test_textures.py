@@ -1,0 +1,68 @@
+"""core/textures.py and the textured / per-lobe-coloured BSDF (no bpy)."""
+import numpy as np
+
+from kaustika.core.bsdf import BSDF
+from kaustika.core.scene import Materials
+from kaustika.core.textures import Texture, apply_textures, srgb_to_linear
+
+
+def checker():
+    # top-down 2x2: top row red, green; bottom row blue, white
+    img = np.array([[[1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 1, 1]]], np.float32)
+    return Texture.from_top_down(img, name="checker")
+
+
+def test_texel_centres_and_orientation():
+    t = checker()
+    uv = np.array([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])
+    assert np.allclose(t.lookup(uv), [[0, 0, 1], [1, 1, 1], [1, 0, 0], [0, 1, 0]])
+
+
+def test_bilinear_midpoint_and_wrap_modes():
+    t = checker()
+    assert np.allclose(t.lookup(np.array([[0.5, 0.5]])), [[0.5, 0.5, 0.5]])
+    # REPEAT: u = 1.25 is u = 0.25
+    assert np.allclose(t.lookup(np.array([[1.25, 0.25]])), t.lookup(np.array([[0.25, 0.25]])))
+    t.wrap = "EXTEND"
+    assert np.allclose(t.lookup(np.array([[3.0, 0.25]])), [[1, 1, 1]])
+    t.wrap = "CLIP"
+    assert np.allclose(t.lookup(np.array([[1.5, 0.25]])), 0.0)
+    t.wrap = "MIRROR"
+    assert np.allclose(t.lookup(np.array([[1.25, 0.25]])), [[1, 1, 1]])
+    t.interpolation = "Closest"
+    t.wrap = "REPEAT"
+    assert np.allclose(t.lookup(np.array([[0.49, 0.49]])), [[0, 0, 1]])
+
+
+def test_srgb_decode():
+    assert np.allclose(srgb_to_linear(np.array([0.0, 0.5, 1.0])), [0.0, 0.21404, 1.0], atol=1e-4)
+
+
+def test_bsdf_uses_texture_only_with_uv():
+    mats = Materials.from_rows([dict(base_color=(0.2, 0.2, 0.2), specular=0.0, base_color_tex=0),
+                                dict(base_color=(0.3, 0.3, 0.3), specular=0.0)], textures=[checker()])
+    n = 2
+    z = np.tile([0.0, 0.0, 1.0], (n, 1))
+    mat = np.array([0, 1])
+    uv = np.array([[0.25, 0.75], [0.25, 0.75]])
+    b = BSDF(mats, mat, z, z, z, uv)
+    assert np.allclose(b.base, [[1, 0, 0], [0.3, 0.3, 0.3]])
+    b = BSDF(mats, mat, z, z, z)
+    assert np.allclose(b.base, [[0.2] * 3, [0.3] * 3])
+
+
+def test_lobe_colours_override_base():
+    mats = Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5), metallic=0.5, roughness=0.0, specular=0.0,
+                                     metal_color=(1.0, 0.0, 0.0))])
+    z = np.tile([0.0, 0.0, 1.0], (1, 1))
+    b = BSDF(mats, np.zeros(1, np.int64), z, z, z)
+    assert np.allclose(b.metal_color, [[1, 0, 0]]) and np.allclose(b.base, 0.5)
+    # Materials built without the optional columns still work.
+    m2 = Materials(names=["a"], base_color=np.full((1, 3), 0.5, np.float32), metallic=np.zeros(1, np.float32),
+                   roughness=np.zeros(1, np.float32), transmission=np.zeros(1, np.float32),
+                   ior=np.full(1, 1.5, np.float32), specular=np.zeros(1, np.float32),
+                   emission=np.zeros((1, 3), np.float32))
+    b = BSDF(m2, np.zeros(1, np.int64), z, z, z, np.zeros((1, 2)))
+    assert np.allclose(b.metal_color, 0.5)
+    base = np.zeros((1, 3))
+    assert apply_textures(m2, np.zeros(1, np.int64), np.zeros((1, 2)), base, np.zeros(1), np.zeros(1))[0] is base
