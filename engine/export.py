@@ -20,8 +20,6 @@ from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT,
                           LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
 
 TEST_BREAK_EVERY = 64  # instances between engine.test_break() polls
-DEFAULT_MATERIAL_NAME = "Kaustika Default"
-GREY = (0.8, 0.8, 0.8)
 
 
 class ExportError(RuntimeError):
@@ -37,26 +35,9 @@ def _blender_before(major, minor) -> bool:
 
 
 # --------------------------------------------------------------------------- materials
-
-def _diffuse_row(name, color=GREY):
-    return {"name": name, "base_color": tuple(color[:3]), "metallic": 0.0, "roughness": 0.0,
-            "transmission": 0.0, "ior": 1.5, "specular": 0.0, "emission": (0.0, 0.0, 0.0)}
-
-
-def _follow_link(socket):
-    """The node feeding ``socket`` (through reroutes), or None."""
-    seen = 0
-    while socket is not None and socket.is_linked and seen < 64:
-        link = socket.links[0]
-        if getattr(link, "is_muted", False) or not getattr(link, "is_valid", True):
-            return None
-        node = link.from_node
-        if node.type == "REROUTE":
-            socket = node.inputs[0] if len(node.inputs) else None
-            seen += 1
-            continue
-        return node
-    return None
+# Shader node trees are read in engine/materials.py; the names stay importable from here.
+from .materials import (DEFAULT_MATERIAL_NAME, GREY, MaterialTable, convert_material,  # noqa: E402,F401
+                        convert_shader_node, diffuse_row as _diffuse_row, follow_link as _follow_link)
 
 
 def _value(node, names, default, linked: list):
@@ -79,102 +60,6 @@ def _value(node, names, default, linked: list):
 
 def _rgb(value):
     return tuple(float(x) for x in value[:3])
-
-
-def convert_shader_node(mat_name: str, node, warnings: list) -> dict:
-    """One material row from the BSDF node feeding the Material Output's Surface."""
-    linked: list = []
-    kind = node.type
-    row = _diffuse_row(mat_name)
-    if kind == "BSDF_PRINCIPLED":
-        row.update(
-            base_color=_rgb(_value(node, "Base Color", (0.8, 0.8, 0.8, 1.0), linked)),
-            metallic=_value(node, "Metallic", 0.0, linked),
-            roughness=_value(node, "Roughness", 0.5, linked),
-            transmission=_value(node, ("Transmission Weight", "Transmission"), 0.0, linked),
-            ior=_value(node, "IOR", 1.5, linked),
-            specular=2.0 * _value(node, ("Specular IOR Level", "Specular"), 0.5, linked),
-        )
-        ecol = _value(node, ("Emission Color", "Emission"), (0.0, 0.0, 0.0, 1.0), linked)
-        estr = _value(node, "Emission Strength", 1.0, linked)
-        row["emission"] = tuple(c * estr for c in _rgb(ecol))
-        ignored = [n for n in ("Subsurface Weight", "Coat Weight", "Sheen Weight")
-                   if _value(node, n, 0.0, []) not in (0.0, None)]
-        if _value(node, "Alpha", 1.0, []) < 1.0:
-            ignored.append("Alpha")
-        if ignored:
-            warnings.append(f"Material '{mat_name}': Principled BSDF inputs {', '.join(ignored)} "
-                            "are not supported yet; ignored")
-    elif kind == "BSDF_DIFFUSE":
-        row.update(base_color=_rgb(_value(node, "Color", (0.8, 0.8, 0.8, 1.0), linked)),
-                   roughness=0.0, specular=0.0)
-    elif kind == "EMISSION":
-        col = _rgb(_value(node, "Color", (1.0, 1.0, 1.0, 1.0), linked))
-        strength = _value(node, "Strength", 1.0, linked)
-        row.update(base_color=(0.0, 0.0, 0.0), specular=0.0,
-                   emission=tuple(c * strength for c in col))
-    elif kind in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
-        row.update(base_color=_rgb(_value(node, "Color", (0.8, 0.8, 0.8, 1.0), linked)),
-                   metallic=1.0, roughness=_value(node, "Roughness", 0.5, linked), specular=1.0)
-    elif kind == "BSDF_GLASS":
-        row.update(base_color=_rgb(_value(node, "Color", (1.0, 1.0, 1.0, 1.0), linked)),
-                   transmission=1.0, metallic=0.0, ior=_value(node, "IOR", 1.5, linked),
-                   roughness=_value(node, "Roughness", 0.0, linked), specular=1.0)
-    else:
-        warnings.append(f"Material '{mat_name}': node '{node.name}' is not supported; using grey diffuse")
-        return row
-    if linked:
-        warnings.append(f"Material '{mat_name}': linked input(s) {', '.join(linked)} of node "
-                        f"'{node.name}' are not supported yet; using their unlinked values")
-    return row
-
-
-def convert_material(mat, warnings: list) -> dict:
-    if mat is None:
-        return _diffuse_row(DEFAULT_MATERIAL_NAME)
-    name = mat.name
-    tree = mat.node_tree
-    uses_nodes = tree is not None
-    if uses_nodes and _blender_before(5, 0):
-        uses_nodes = bool(mat.use_nodes)
-    if not uses_nodes:
-        # Node-less material: Cycles renders it as a diffuse of the viewport colour.
-        row = _diffuse_row(name, tuple(mat.diffuse_color)[:3])
-        row.update(metallic=float(mat.metallic), roughness=float(mat.roughness))
-        return row
-    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
-    if out is None:
-        warnings.append(f"Material '{name}': no Material Output node; using grey diffuse")
-        return _diffuse_row(name)
-    surface = out.inputs.get("Surface")
-    node = _follow_link(surface) if surface is not None else None
-    if node is None:
-        warnings.append(f"Material '{name}': nothing is connected to the Material Output's "
-                        "Surface; rendering it black")
-        row = _diffuse_row(name, (0.0, 0.0, 0.0))
-        return row
-    return convert_shader_node(name, node, warnings)
-
-
-class MaterialTable:
-    """Global material rows, deduplicated by the original material datablock."""
-
-    def __init__(self, warnings: list):
-        self.rows: list[dict] = []
-        self.index: dict = {}
-        self.warnings = warnings
-
-    def get(self, mat) -> int:
-        key = None if mat is None else mat.original.as_pointer()
-        idx = self.index.get(key)
-        if idx is None:
-            idx = len(self.rows)
-            self.rows.append(convert_material(mat, self.warnings))
-            self.index[key] = idx
-        return idx
-
-    def materials(self) -> Materials:
-        return Materials.from_rows(self.rows)
 
 
 # --------------------------------------------------------------------------- meshes

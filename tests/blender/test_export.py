@@ -200,7 +200,9 @@ def test_principled_and_simple_bsdfs(bpy):
     assert M.ior[i] == pytest.approx(1.33) and M.transmission[i] == pytest.approx(0.75)
     assert M.specular[i] == pytest.approx(1.0)        # Specular IOR Level 0.5 -> 1.0
     assert np.allclose(M.emission[i], (2, 1, 0))
-    assert s.warnings == []
+    # The core's dielectric is smooth: rough transmission is the one approximation here.
+    assert s.warnings == ["Material 'Glassy': Principled BSDF 'Principled BSDF' rough transmission "
+                          "is rendered smooth"]
 
     from kaustika.engine.export import convert_shader_node
     nt = mat.node_tree
@@ -622,3 +624,150 @@ def test_curve_geometry_is_exported_once(bpy):
     info = {}
     s = export(bpy, info)
     assert expected > 0 and s.geometry.count == expected and info["instances"] == 1
+
+
+# --------------------------------------------------------------------------- shader nodes (issue 6)
+
+def node_material(bpy, name):
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        if n.type != "OUTPUT_MATERIAL":
+            nt.nodes.remove(n)
+    out = nt.get_output_node("ALL") or nt.nodes.new("ShaderNodeOutputMaterial")
+    return mat, nt, out
+
+
+def material_row(s, name):
+    i = s.materials.names.index(name)
+    M = s.materials
+    return {k: getattr(M, k)[i] for k in ("base_color", "metallic", "roughness", "transmission", "ior",
+                                          "specular", "emission", "metal_color", "glass_color",
+                                          "base_color_tex", "roughness_tex", "metallic_tex")}
+
+
+def test_mix_and_add_shaders_blend_lobe_by_lobe(bpy):
+    mat, nt, out = node_material(bpy, "Mix")
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (0.8, 0.2, 0.2, 1)
+    g = nt.nodes.new("ShaderNodeBsdfGlossy")
+    g.inputs["Color"].default_value = (0.9, 0.9, 0.9, 1)
+    g.inputs["Roughness"].default_value = 0.3
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    val = nt.nodes.new("ShaderNodeValue")
+    val.outputs[0].default_value = 0.25
+    nt.links.new(val.outputs[0], mix.inputs[0])
+    nt.links.new(d.outputs[0], mix.inputs[1])
+    nt.links.new(g.outputs[0], mix.inputs[2])
+    nt.links.new(mix.outputs[0], out.inputs["Surface"])
+    add_mesh(bpy, "A").data.materials.append(mat)
+
+    mat2, nt2, out2 = node_material(bpy, "AddEmit")
+    d2 = nt2.nodes.new("ShaderNodeBsdfDiffuse")
+    rgb = nt2.nodes.new("ShaderNodeRGB")
+    rgb.outputs[0].default_value = (0.1, 0.5, 0.3, 1)
+    nt2.links.new(rgb.outputs[0], d2.inputs["Color"])
+    e = nt2.nodes.new("ShaderNodeEmission")
+    e.inputs["Strength"].default_value = 2.0
+    add = nt2.nodes.new("ShaderNodeAddShader")
+    nt2.links.new(d2.outputs[0], add.inputs[0])
+    nt2.links.new(e.outputs[0], add.inputs[1])
+    nt2.links.new(add.outputs[0], out2.inputs["Surface"])
+    add_mesh(bpy, "B").data.materials.append(mat2)
+
+    mat3, nt3, out3 = node_material(bpy, "HalfTransparent")
+    d3 = nt3.nodes.new("ShaderNodeBsdfDiffuse")
+    t3 = nt3.nodes.new("ShaderNodeBsdfTransparent")
+    mix3 = nt3.nodes.new("ShaderNodeMixShader")
+    mix3.inputs[0].default_value = 0.5
+    nt3.links.new(d3.outputs[0], mix3.inputs[1])
+    nt3.links.new(t3.outputs[0], mix3.inputs[2])
+    nt3.links.new(mix3.outputs[0], out3.inputs["Surface"])
+    add_mesh(bpy, "C").data.materials.append(mat3)
+
+    s = export(bpy)
+    assert s.warnings == []
+    r = material_row(s, "Mix")
+    assert r["metallic"] == pytest.approx(0.25) and r["transmission"] == pytest.approx(0.0)
+    assert np.allclose(r["base_color"], (0.8, 0.2, 0.2))          # the diffuse lobe's own colour
+    assert np.allclose(r["metal_color"], 0.9)                      # the glossy lobe's own colour
+    assert r["roughness"] == pytest.approx(0.3, abs=1e-6)
+    r = material_row(s, "AddEmit")
+    assert np.allclose(r["base_color"], (0.1, 0.5, 0.3)) and np.allclose(r["emission"], 2.0)
+    r = material_row(s, "HalfTransparent")
+    assert r["transmission"] == pytest.approx(0.5) and r["ior"] == pytest.approx(1.0, abs=1e-6)
+    assert np.allclose(r["base_color"], 0.8) and np.allclose(r["glass_color"], 1.0)
+
+
+def _write_png(path, pixels):
+    import OpenImageIO as oiio
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, "uint8")
+    o = oiio.ImageOutput.create(str(path))
+    o.open(str(path), spec)
+    o.write_image((np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8))
+    o.close()
+
+
+def test_image_texture_colour_spaces_and_missing_file(bpy, tmp_path):
+    png = tmp_path / "half.png"
+    _write_png(png, np.full((4, 4, 3), 128 / 255.0))
+    rows = {}
+    for name, space in (("Srgb", "sRGB"), ("Raw", "Non-Color")):
+        mat, nt, out = node_material(bpy, name)
+        p = nt.nodes.new("ShaderNodeBsdfPrincipled")
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image = bpy.data.images.load(str(png), check_existing=False)
+        tex.image.colorspace_settings.name = space
+        nt.links.new(tex.outputs["Color"], p.inputs["Base Color"])
+        nt.links.new(p.outputs[0], out.inputs["Surface"])
+        add_mesh(bpy, name).data.materials.append(mat)
+        rows[name] = mat
+    mat, nt, out = node_material(bpy, "Missing")
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    img = bpy.data.images.new("gone", 4, 4)
+    img.source = "FILE"
+    img.filepath = str(tmp_path / "does_not_exist.png")
+    tex.image = img
+    nt.links.new(tex.outputs["Color"], d.inputs["Color"])
+    nt.links.new(d.outputs[0], out.inputs["Surface"])
+    add_mesh(bpy, "M").data.materials.append(mat)
+    s = export(bpy)
+    T = s.materials.textures
+    i = material_row(s, "Srgb")["base_color_tex"]
+    j = material_row(s, "Raw")["base_color_tex"]
+    k = material_row(s, "Missing")["base_color_tex"]
+    assert i >= 0 and j >= 0 and k >= 0 and len({i, j, k}) == 3
+    assert np.allclose(T[i].mean(), 0.2158, atol=2e-3)      # sRGB 128/255 -> linear
+    assert np.allclose(T[j].mean(), 128 / 255.0, atol=1e-3)  # Non-Color as is
+    assert np.allclose(T[k].mean(), (1, 0, 1))               # magenta
+    miss = [w for w in s.warnings if "'Missing'" in w]
+    assert len(miss) == 1 and "magenta" in miss[0]
+    assert not any("'Srgb'" in w or "'Raw'" in w for w in s.warnings)
+
+
+def test_one_warning_per_material_naming_every_node(bpy):
+    mat, nt, out = node_material(bpy, "Many")
+    p = nt.nodes.new("ShaderNodeBsdfPrincipled")
+    p.inputs["Coat Weight"].default_value = 0.5
+    p.inputs["Alpha"].default_value = 0.5
+    bump = nt.nodes.new("ShaderNodeBump")
+    nt.links.new(bump.outputs[0], p.inputs["Normal"])
+    tl = nt.nodes.new("ShaderNodeBsdfTranslucent")
+    toon = nt.nodes.new("ShaderNodeBsdfToon") if hasattr(bpy.types, "ShaderNodeBsdfToon") else nt.nodes.new("ShaderNodeHoldout")
+    add1 = nt.nodes.new("ShaderNodeAddShader")
+    add2 = nt.nodes.new("ShaderNodeAddShader")
+    nt.links.new(p.outputs[0], add1.inputs[0])
+    nt.links.new(tl.outputs[0], add1.inputs[1])
+    nt.links.new(add1.outputs[0], add2.inputs[0])
+    nt.links.new(toon.outputs[0], add2.inputs[1])
+    nt.links.new(add2.outputs[0], out.inputs["Surface"])
+    add_mesh(bpy, "X").data.materials.append(mat)
+    s = export(bpy)
+    ws = [w for w in s.warnings if "'Many'" in w]
+    assert len(ws) == 1, s.warnings
+    for word in ("Coat", "Alpha", bump.name, tl.name, toon.name):
+        assert word in ws[0], (word, ws[0])

@@ -1,0 +1,483 @@
+"""Blender shader node trees -> rows of the core's uber material (``core.scene.Materials``).
+
+The surface shader connected to the Material Output is read recursively:
+
+* BSDF nodes map onto the uber parameters (Principled BSDF directly; Diffuse: specular 0;
+  Glossy: metallic 1; Glass / Refraction: transmission 1; Transparent: transmission 1 at
+  IOR 1, which the core's smooth dielectric passes straight through; Emission: black base
+  with emission).
+* Mix Shader and Add Shader combine their inputs *lobe by lobe*: every row is seen as the
+  weights of four lobes -- diffuse D = (1-m)(1-t), metal M = m, glass G = (1-m) t and the
+  dielectric specular layer S = s D -- each with its own colour.  A mix sums f_i times
+  each weight and each weighted colour, so Mix(Diffuse c1, Glossy c2, f) becomes a diffuse
+  lobe of albedo (1-f) c1 plus a metal lobe f c2 exactly as Cycles mixes the closures
+  (roughness and IOR, shared by the lobes in the core, are averaged by the glossy / glass
+  weights).  Add sums the closures the same way (factors 1 and 1) and the emissions.
+* Inputs may be linked to RGB, Value and Image Texture nodes (through reroutes); an Image
+  Texture on Base Color (and Roughness / Metallic) is looked up per hit at the mesh's UVs;
+  elsewhere (a Mix factor, an emission colour) a texture counts with its mean value.
+* Everything else falls back to something close (grey diffuse for an unknown shader, the
+  unlinked value for an unknown input link) and the material gets ONE warning naming
+  every node or input concerned.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+GREY = (0.8, 0.8, 0.8)
+DEFAULT_MATERIAL_NAME = "Kaustika Default"
+LOBES = ("d", "m", "g")      # diffuse, metal, glass (the specular layer rides on diffuse)
+
+
+def diffuse_row(name, color=GREY):
+    return {"name": name, "base_color": tuple(float(c) for c in color[:3]), "metallic": 0.0,
+            "roughness": 0.0, "transmission": 0.0, "ior": 1.5, "specular": 0.0,
+            "emission": (0.0, 0.0, 0.0)}
+
+
+def _blender_before(major, minor) -> bool:
+    import bpy
+    return tuple(bpy.app.version[:2]) < (major, minor)
+
+
+def source(socket):
+    """(node, output socket) feeding ``socket`` through reroutes, or (None, None)."""
+    seen = 0
+    while socket is not None and socket.is_linked and seen < 64:
+        link = socket.links[0]
+        if getattr(link, "is_muted", False) or not getattr(link, "is_valid", True):
+            return None, None
+        node = link.from_node
+        if node.type == "REROUTE":
+            socket = node.inputs[0] if len(node.inputs) else None
+            seen += 1
+            continue
+        if getattr(node, "mute", False):
+            return None, None
+        return node, link.from_socket
+    return None, None
+
+
+def follow_link(socket):
+    return source(socket)[0]
+
+
+# --------------------------------------------------------------------------- textures
+
+class TextureTable:
+    """Images used by the exported materials, each loaded once (core.textures.Texture)."""
+
+    def __init__(self):
+        self.textures: list = []
+        self.messages: list = []     # per texture: what went wrong loading it (or [])
+        self.index: dict = {}
+
+    def get(self, node, note=None) -> int:
+        """Texture index for an Image Texture node; problems go to ``note(msg)``."""
+        image = node.image
+        key = (None if image is None else image.original.as_pointer(), node.extension, node.interpolation)
+        idx = self.index.get(key)
+        if idx is None:
+            idx = len(self.textures)
+            self.warnings = []
+            self.textures.append(self._load(node))
+            self.messages.append(self.warnings)
+            self.index[key] = idx
+        if note is not None:
+            for msg in self.messages[idx]:
+                note(msg)
+        return idx
+
+    def _load(self, node):
+        from ..core.textures import MAGENTA, Texture, srgb_to_linear
+        image = node.image
+        wrap = node.extension if node.extension in ("REPEAT", "EXTEND", "CLIP", "MIRROR") else "REPEAT"
+        interp = "Closest" if node.interpolation == "Closest" else "Linear"
+        if node.interpolation not in ("Closest", "Linear"):
+            self.warnings.append(f"image texture '{node.name}' interpolation {node.interpolation} "
+                                 "is rendered as Linear")
+        if image is None:
+            self.warnings.append(f"image texture '{node.name}' has no image; rendering magenta")
+            return Texture.constant(MAGENTA, node.name)
+        pixels, encoded = load_image_pixels(image)
+        if pixels is None:
+            self.warnings.append(f"image '{image.name}' ({image.filepath}) cannot be loaded; "
+                                 "rendering magenta")
+            return Texture.constant(MAGENTA, image.name)
+        space = image.colorspace_settings.name
+        if encoded and space in ("sRGB",) or (encoded and "sRGB" in space and "Linear" not in space):
+            pixels = srgb_to_linear(pixels[..., :3] if pixels.shape[-1] >= 3 else pixels)
+        elif space not in ("Non-Color", "Raw", "Linear", "Linear Rec.709", "Linear CIE-XYZ E", "sRGB"):
+            self.warnings.append(f"image '{image.name}' colour space '{space}' is read as linear")
+        return Texture.from_top_down(pixels, wrap, interp, image.name)
+
+
+def load_image_pixels(image):
+    """(top-down float32 pixels (H, W, C), encoded) or (None, False).  ``encoded``: the values
+    are the file's own (display-encoded for 8-bit sRGB files), not yet linear.  Files are
+    read with OpenImageIO; packed or generated images through Blender's pixel buffer."""
+    import bpy
+    path = bpy.path.abspath(image.filepath_raw or image.filepath, library=image.library) if image.filepath else ""
+    if image.source == "FILE" and image.packed_file is None and path:
+        if not os.path.exists(path):
+            return None, False
+        try:
+            import OpenImageIO as oiio
+            inp = oiio.ImageInput.open(path)
+            if inp is None:
+                return None, False
+            try:
+                spec = inp.spec()
+                pix = inp.read_image(0, 0, 0, min(spec.nchannels, 4), "float")
+            finally:
+                inp.close()
+            pix = np.asarray(pix, np.float32).reshape(spec.height, spec.width, -1)
+            is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+            return pix, not is_float
+        except Exception:
+            return None, False
+    try:
+        w, h = image.size
+        c = image.channels
+        if w * h == 0:
+            return None, False
+        buf = np.empty(w * h * c, np.float32)
+        image.pixels.foreach_get(buf)
+        # Blender's buffer has row 0 at the bottom; make it top-down like a file.
+        return buf.reshape(h, w, c)[::-1], not image.is_float
+    except Exception:
+        return None, False
+
+
+# --------------------------------------------------------------------------- the reader
+
+class MaterialReader:
+    """Reads one material's node tree; ``notes`` collects everything approximated."""
+
+    def __init__(self, name: str, textures: TextureTable):
+        self.name = name
+        self.textures = textures
+        self.notes: list = []
+
+    def note(self, msg: str):
+        if msg not in self.notes:
+            self.notes.append(msg)
+
+    # -- inputs ------------------------------------------------------------------------
+    def _socket(self, node, names):
+        if isinstance(names, str):
+            names = (names,)
+        for n in names:
+            s = node.inputs.get(n)
+            if s is not None:
+                return s
+        return None
+
+    def input(self, node, names, default, texture_ok=False):
+        """(value, texture index or -1).  Colours as 3-tuples, scalars as floats.  A linked
+        RGB / Value node gives its value; an Image Texture its index where ``texture_ok``
+        (else its mean); anything else the unlinked default value, with a note."""
+        sock = self._socket(node, names)
+        if sock is None:
+            return default, -1
+        is_color = isinstance(default, tuple)
+
+        def shape(v):
+            try:
+                t = tuple(float(x) for x in v)
+                return t[:3] if is_color else float(np.mean(t[:3]))
+            except TypeError:
+                return (float(v),) * 3 if is_color else float(v)
+        value = shape(getattr(sock, "default_value", default))
+        if not sock.is_linked:
+            return value, -1
+        src, out = source(sock)
+        if src is None:
+            return value, -1
+        if src.type in ("RGB", "VALUE"):
+            return shape(out.default_value), -1
+        if src.type == "TEX_IMAGE" and out.name == "Color":
+            self._check_vector(src)
+            idx = self.textures.get(src, self.note)
+            if texture_ok:
+                return value, idx
+            mean = self.textures.textures[idx].mean()
+            self.note(f"image texture '{src.name}' on input {sock.name} of node '{node.name}' "
+                      "is approximated by its mean")
+            return shape(mean), -1
+        if src.type in ("NORMAL_MAP", "BUMP"):
+            self.note(f"node '{src.name}' ({src.bl_label}) on input {sock.name} of node '{node.name}' "
+                      "is not supported yet; ignored")
+            return value, -1
+        self.note(f"linked input(s) {sock.name} of node '{node.name}' (from node '{src.name}') "
+                  "are not supported yet; using their unlinked values")
+        return value, -1
+
+    def _check_vector(self, tex_node):
+        sock = tex_node.inputs.get("Vector")
+        if sock is None or not sock.is_linked:
+            return
+        src, out = source(sock)
+        if src is None:
+            return
+        if src.type == "UVMAP" or (src.type == "TEX_COORD" and out.name == "UV"):
+            return
+        self.note(f"texture coordinates of '{tex_node.name}' from node '{src.name}' are not supported; "
+                  "using the mesh's UV map")
+
+    def _ignored_normal(self, node):
+        sock = node.inputs.get("Normal")
+        if sock is not None and sock.is_linked:
+            self.input(node, "Normal", (0.0, 0.0, 0.0))
+
+    # -- shaders -----------------------------------------------------------------------
+    def shader(self, node, depth=0) -> dict:
+        """Uber row of the closure produced by ``node``."""
+        row = diffuse_row(self.name)
+        if node is None:
+            return diffuse_row(self.name, (0.0, 0.0, 0.0))
+        if depth > 32:
+            self.note(f"shader tree too deep at node '{node.name}'; using grey diffuse")
+            return row
+        kind = node.type
+        if kind == "BSDF_PRINCIPLED":
+            return self.principled(node)
+        if kind == "BSDF_DIFFUSE":
+            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            rough, _ = self.input(node, "Roughness", 0.0)
+            if rough > 0.0:
+                self.note(f"Diffuse BSDF '{node.name}' roughness {rough:g} (Oren-Nayar) is rendered as Lambertian")
+            self._ignored_normal(node)
+            row.update(base_color=c, base_color_tex=tex)
+            return row
+        if kind == "EMISSION":
+            c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
+            s, _ = self.input(node, "Strength", 1.0)
+            # Emission alone scatters nothing: no BSDF weight in a Mix / Add.
+            row.update(base_color=(0.0, 0.0, 0.0), emission=tuple(x * s for x in c), bsdf_weight=0.0)
+            return row
+        if kind in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
+            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            rough, rtex = self.input(node, "Roughness", 0.5, texture_ok=True)
+            dist = getattr(node, "distribution", "GGX")
+            if dist == "ASHIKHMIN_SHIRLEY":
+                self.note(f"Glossy BSDF '{node.name}' distribution Ashikhmin-Shirley is rendered as GGX")
+            aniso, _ = self.input(node, "Anisotropy", 0.0)
+            if aniso != 0.0:
+                self.note(f"Glossy BSDF '{node.name}' anisotropy is not supported; rendered isotropic")
+            self._ignored_normal(node)
+            row.update(base_color=c, base_color_tex=tex, metallic=1.0, roughness=rough,
+                       roughness_tex=rtex, specular=1.0)
+            return row
+        if kind in ("BSDF_GLASS", "BSDF_REFRACTION"):
+            c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
+            rough, _ = self.input(node, "Roughness", 0.0)
+            ior, _ = self.input(node, "IOR", 1.5 if kind == "BSDF_GLASS" else 1.45)
+            if rough > 0.0:
+                self.note(f"{node.bl_label} '{node.name}' roughness {rough:g} is rendered smooth")
+            if kind == "BSDF_REFRACTION":
+                self.note(f"Refraction BSDF '{node.name}' is rendered as Glass (with Fresnel reflection)")
+            self._ignored_normal(node)
+            row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0)
+            return row
+        if kind == "BSDF_TRANSPARENT":
+            c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
+            row.update(base_color=c, transmission=1.0, ior=1.0, roughness=0.0, specular=0.0)
+            return row
+        if kind == "BSDF_TRANSLUCENT":
+            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            self.note(f"Translucent BSDF '{node.name}' (diffuse transmission) is rendered as diffuse reflection")
+            row.update(base_color=c, base_color_tex=tex)
+            return row
+        if kind == "MIX_SHADER":
+            fac, _ = self.input(node, ("Factor", "Fac"), 0.5)
+            fac = float(np.clip(fac, 0.0, 1.0))
+            a = self.shader(follow_link(node.inputs[1]), depth + 1)
+            b = self.shader(follow_link(node.inputs[2]), depth + 1)
+            return combine([(1.0 - fac, a), (fac, b)], self)
+        if kind == "ADD_SHADER":
+            a = self.shader(follow_link(node.inputs[0]), depth + 1)
+            b = self.shader(follow_link(node.inputs[1]), depth + 1)
+            return combine([(1.0, a), (1.0, b)], self)
+        self.note(f"node '{node.name}' is not supported; using grey diffuse")
+        return row
+
+    def principled(self, node) -> dict:
+        row = diffuse_row(self.name)
+        base, btex = self.input(node, "Base Color", GREY, texture_ok=True)
+        metal, mtex = self.input(node, "Metallic", 0.0, texture_ok=True)
+        rough, rtex = self.input(node, "Roughness", 0.5, texture_ok=True)
+        ior, _ = self.input(node, "IOR", 1.5)
+        trans, _ = self.input(node, ("Transmission Weight", "Transmission"), 0.0)
+        level, _ = self.input(node, ("Specular IOR Level", "Specular"), 0.5)
+        ecol, _ = self.input(node, ("Emission Color", "Emission"), (0.0, 0.0, 0.0))
+        estr, _ = self.input(node, "Emission Strength", 1.0)
+        row.update(base_color=base, base_color_tex=btex, metallic=metal, metallic_tex=mtex,
+                   roughness=rough, roughness_tex=rtex, transmission=trans, ior=ior,
+                   specular=2.0 * level, emission=tuple(c * estr for c in ecol))
+        tint, _ = self.input(node, "Specular Tint", (1.0, 1.0, 1.0))
+        if any(abs(t - 1.0) > 1e-6 for t in tint):
+            self.note(f"Principled BSDF '{node.name}' Specular Tint is approximated as white")
+        ignored = []
+        for sock_name, label in (("Subsurface Weight", "Subsurface"), ("Coat Weight", "Coat"),
+                                 ("Sheen Weight", "Sheen"), ("Thin Film Thickness", "Thin Film")):
+            v, _ = self.input(node, sock_name, 0.0)
+            if v not in (0.0, None):
+                ignored.append(label)
+        dr, _ = self.input(node, "Diffuse Roughness", 0.0)
+        if dr > 0.0:
+            ignored.append("Diffuse Roughness")
+        alpha, _ = self.input(node, "Alpha", 1.0)
+        if alpha < 1.0:
+            ignored.append("Alpha")
+        an, _ = self.input(node, "Anisotropic", 0.0)
+        if an > 0.0:
+            ignored.append("Anisotropic")
+        if trans > 0.0 and rough > 0.0:
+            self.note(f"Principled BSDF '{node.name}' rough transmission is rendered smooth")
+        self._ignored_normal(node)
+        if ignored:
+            self.note(f"Principled BSDF inputs {', '.join(ignored)} are not supported yet; ignored")
+        return row
+
+
+# --------------------------------------------------------------------------- combining
+
+def _lobes(row):
+    m = float(row.get("metallic", 0.0))
+    t = float(row.get("transmission", 0.0))
+    base = np.asarray(row.get("base_color", GREY), np.float64)
+    mc = row.get("metal_color")
+    gc = row.get("glass_color")
+    mc = base if mc is None or np.any(np.isnan(mc)) else np.asarray(mc, np.float64)
+    gc = base if gc is None or np.any(np.isnan(gc)) else np.asarray(gc, np.float64)
+    k = float(row.get("bsdf_weight", 1.0))
+    D = (1.0 - m) * (1.0 - t) * k
+    return {"d": (D, base), "m": (m * k, mc), "g": ((1.0 - m) * t * k, gc),
+            "s": D * float(row.get("specular", 0.0))}
+
+
+def combine(parts, reader=None) -> dict:
+    """Sum of closures f_i * row_i (Mix: f = 1-fac, fac; Add: 1, 1) as one uber row."""
+    name = parts[0][1]["name"]
+    W = {k: 0.0 for k in LOBES}
+    C = {k: np.zeros(3) for k in LOBES}
+    S = 0.0
+    emission = np.zeros(3)
+    rough_w = rough_s = ior_w = ior_s = 0.0
+    plain = [0.0, 0.0, 0.0]   # fallbacks when a weight is zero
+    for f, row in parts:
+        if f <= 0.0:
+            continue
+        lobes = _lobes(row)
+        for k in LOBES:
+            w, c = lobes[k]
+            W[k] += f * w
+            C[k] += f * w * c
+        S += f * lobes["s"]
+        emission += f * np.asarray(row.get("emission", (0, 0, 0)), np.float64)
+        gw = f * (lobes["m"][0] + lobes["s"] + 1e-9)
+        rough_w += gw
+        rough_s += gw * float(row.get("roughness", 0.5))
+        iw = f * (lobes["g"][0] + lobes["s"] + 1e-9)
+        ior_w += iw
+        ior_s += iw * float(row.get("ior", 1.5))
+    total = sum(W.values())
+    out = diffuse_row(name)
+    if total <= 0.0:
+        out.update(base_color=(0.0, 0.0, 0.0), emission=tuple(emission), bsdf_weight=0.0)
+        return out
+    if total > 1.0 + 1e-6 and reader is not None:
+        reader.note("Add Shader sums to more than one closure (energy gain, as in Cycles)")
+    n = {k: W[k] / total for k in LOBES}          # normalised lobe weights (sum 1)
+    col = {k: (C[k] / W[k] if W[k] > 0 else np.zeros(3)) * total for k in LOBES}
+    m = n["m"]
+    t = n["g"] / (1.0 - m) if m < 1.0 - 1e-9 else 0.0
+    spec = S / W["d"] if W["d"] > 0 else 0.0
+    base = col["d"] if W["d"] > 0 else (col["m"] if W["m"] > 0 else col["g"])
+    out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec,
+               roughness=rough_s / rough_w, ior=ior_s / ior_w, emission=tuple(emission))
+    if W["m"] > 0 and not np.allclose(col["m"], base):
+        out["metal_color"] = tuple(col["m"])
+    if W["g"] > 0 and not np.allclose(col["g"], base):
+        out["glass_color"] = tuple(col["g"])
+    # Textures: kept when a single part has them; its value then stands for the base.
+    for key in ("base_color_tex", "roughness_tex", "metallic_tex"):
+        ids = {row.get(key, -1) for f, row in parts if f > 0.0} - {-1}
+        if len(ids) == 1:
+            out[key] = ids.pop()
+            if key == "base_color_tex":
+                if (len([1 for f, r in parts if f > 0]) > 1) and reader is not None:
+                    reader.note("a textured shader inside a Mix/Add Shader: the texture replaces the "
+                                "mixed base colour")
+        elif len(ids) > 1 and reader is not None:
+            reader.note(f"several textures mixed on {key[:-4]}; using none")
+    return out
+
+
+# --------------------------------------------------------------------------- materials
+
+def convert_material(mat, warnings: list, textures: TextureTable) -> dict:
+    if mat is None:
+        return diffuse_row(DEFAULT_MATERIAL_NAME)
+    name = mat.name
+    tree = mat.node_tree
+    uses_nodes = tree is not None
+    if uses_nodes and _blender_before(5, 0):
+        uses_nodes = bool(mat.use_nodes)
+    if not uses_nodes:
+        # Node-less material: Cycles renders it as a diffuse of the viewport colour.
+        row = diffuse_row(name, tuple(mat.diffuse_color)[:3])
+        row.update(metallic=float(mat.metallic), roughness=float(mat.roughness))
+        return row
+    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
+    if out is None:
+        warnings.append(f"Material '{name}': no Material Output node; using grey diffuse")
+        return diffuse_row(name)
+    surface = out.inputs.get("Surface")
+    node = follow_link(surface) if surface is not None else None
+    if node is None:
+        warnings.append(f"Material '{name}': nothing is connected to the Material Output's "
+                        "Surface; rendering it black")
+        return diffuse_row(name, (0.0, 0.0, 0.0))
+    reader = MaterialReader(name, textures)
+    row = reader.shader(node)
+    row["name"] = name
+    if reader.notes:
+        warnings.append(f"Material '{name}': " + "; ".join(reader.notes))
+    return row
+
+
+def convert_shader_node(mat_name: str, node, warnings: list, textures: TextureTable | None = None) -> dict:
+    """One material row from the shader node ``node`` (what feeds the output's Surface)."""
+    reader = MaterialReader(mat_name, textures or TextureTable())
+    row = reader.shader(node)
+    row["name"] = mat_name
+    if reader.notes:
+        warnings.append(f"Material '{mat_name}': " + "; ".join(reader.notes))
+    return row
+
+
+class MaterialTable:
+    """Global material rows, deduplicated by the original material datablock."""
+
+    def __init__(self, warnings: list):
+        self.rows: list[dict] = []
+        self.index: dict = {}
+        self.warnings = warnings
+        self.textures = TextureTable()
+
+    def get(self, mat) -> int:
+        key = None if mat is None else mat.original.as_pointer()
+        idx = self.index.get(key)
+        if idx is None:
+            idx = len(self.rows)
+            self.rows.append(convert_material(mat, self.warnings, self.textures))
+            self.index[key] = idx
+        return idx
+
+    def materials(self):
+        from ..core.scene import Materials
+        return Materials.from_rows(self.rows, self.textures.textures)
