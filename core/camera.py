@@ -78,3 +78,45 @@ class CameraRays:
         tmin = cam.clip_start / cos_axis
         tmax = cam.clip_end / cos_axis
         return origins, dirs, tmin, tmax
+
+    # -- the camera as the end of a light path (light tracing, VCM) ----------------------------
+    @property
+    def is_pinhole(self) -> bool:
+        return self.camera.kind != "ORTHO"
+
+    @property
+    def pixel_area(self) -> float:
+        """Area of one pixel on the z = -1 image plane (camera-space units)."""
+        fx0, fy0, fx1, fy1 = self.camera.frame
+        return abs((fx1 - fx0) * (fy1 - fy0)) / (self.camera.width * self.camera.height)
+
+    def pdf_solid_angle(self, cos_axis: np.ndarray) -> np.ndarray:
+        """Density per solid angle of a camera ray through a uniformly sampled point of its
+        pixel: 1 / (A_pixel cos^3) on the plane at distance 1 (SmallVCM's imagePlaneDist^2 /
+        cos^3 in pixel units)."""
+        c = np.maximum(cos_axis, 1e-12)
+        return 1.0 / (self.pixel_area * c * c * c)
+
+    def project(self, p: np.ndarray):
+        """Film pixel (flat index into the region, -1 outside) of world points p for a
+        pinhole camera, the unit direction from p to the camera, the distance and the
+        cosine at the camera (between the view axis and the ray)."""
+        cam = self.camera
+        to_cam = self.position - p
+        dist = np.linalg.norm(to_cam, axis=1)
+        w = to_cam / np.maximum(dist, 1e-300)[:, None]
+        local = (p - self.position) @ self.rotation          # camera-space coordinates
+        depth = -local[:, 2]
+        front = depth > 0.0
+        safe = np.where(front, depth, 1.0)
+        sx, sy = local[:, 0] / safe, local[:, 1] / safe
+        fx0, fy0, fx1, fy1 = cam.frame
+        px = (sx - fx0) / (fx1 - fx0) * cam.width
+        py = (fy1 - sy) / (fy1 - fy0) * cam.height
+        x0, y0, x1, y1 = self.region
+        inside = front & (px >= x0) & (px < x1) & (py >= y0) & (py < y1) & (depth >= cam.clip_start)
+        ix = np.clip(np.floor(px).astype(np.int64), x0, x1 - 1) - x0
+        iy = np.clip(np.floor(py).astype(np.int64), y0, y1 - 1) - y0
+        pixel = np.where(inside, iy * self.region_width + ix, -1)
+        cos_axis = np.where(front, depth / np.maximum(dist, 1e-300), 0.0)
+        return pixel, w, dist, cos_axis

@@ -96,7 +96,7 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w_cone))
             power = np.where(sphere, 4.0 * np.pi, solid)[:, None] * lt.intensity[lj]
             ff[i] = power * mask[:, None]
-            r2 = np.maximum(lt.radius[lj], 1e-300) ** 2
+            r2 = np.where(sphere, lt.radius[lj], 1.0) ** 2
             pp[i] = np.where(sphere, local_sph[:, 2] / (np.pi * 4.0 * np.pi * r2), 1.0 / np.maximum(solid, 1e-300))
             cc[i] = np.where(sphere, local_sph[:, 2], 1.0)
         sun = k == LIGHT_SUN
@@ -357,7 +357,7 @@ class PhotonMap:
                 weight = weight * np.clip(np.where(found, wcone, 0.0), 0.0, 1.0).reshape(-1) / (1.0 - 2.0 / (3.0 * kc))
             contrib = f * self.flux[safe_idx].reshape(-1, 3) * weight[:, None]
             total = contrib.reshape(hi - lo, kk, 3).sum(axis=1)
-            area = np.pi * np.maximum(r, 1e-300) ** 2
+            area = np.pi * np.maximum(r, np.finfo(np.float32).eps * np.abs(x[lo:hi]).max(axis=1) + 1e-150) ** 2  # float32 positions: no finer radius
             enough = (found & front.reshape(hi - lo, kk)).sum(axis=1) >= min_photons
             out[lo:hi] = np.where(enough[:, None], total / area[:, None], 0.0)
         return out
@@ -389,7 +389,7 @@ class PrecomputedRadiance:
             if dist.shape[1] > 1:   # the k-th photon lies on the rim (see PhotonMap.radiance)
                 found[:, -1] = False
             use = found & (cosp > 0.0)
-            e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r, 1e-30) ** 2)[:, None]
+            e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
             enough = use.sum(axis=1) >= min_photons
             self.radiance[lo:hi] = np.where(enough[:, None], albedo[lo:hi] * e / np.pi, 0.0)
         self.tree = cKDTree(self.position, balanced_tree=True, compact_nodes=True)

@@ -16,6 +16,10 @@ ALGORITHMS = (
     ("sppm", "Stochastic PPM", "Stochastic progressive photon mapping: new visible points every pass"),
     ("ppm", "Progressive PM", "Progressive photon mapping with fixed visible points"),
     ("pppm", "Probabilistic PPM", "Progressive photon mapping with one global radius (Knaus & Zwicker)"),
+    ("bpt", "Bidirectional PT", "Bidirectional path tracing (vertex connection) with MIS"),
+    ("vcm", "VCM", "Vertex connection and merging: bidirectional path tracing plus photon merging"),
+    ("bpm", "Bidirectional PM", "Bidirectional photon mapping: merging at every camera vertex"),
+    ("lt", "Light Tracing", "Light tracing: light subpaths connected to the camera"),
 )
 
 
@@ -102,6 +106,17 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("initial_radius", float, 0.0, "Initial Radius",
             "Initial gather radius in scene units (0 = automatic from the photon density)",
             0.0, 1e30, 1.0, panel="progressive"),
+    Setting("light_paths", int, 0, "Light Paths per Pass",
+            "Light subpaths traced per pass by lt/bpt/bpm/vcm (0 = one per pixel)", 0, 10**9, 10**7,
+            panel="bidirectional"),
+    Setting("radius_factor", float, 0.003, "Radius Factor",
+            "Initial merging radius as a fraction of the scene's bounding-sphere radius", 1e-7, 1.0, 0.05,
+            panel="bidirectional"),
+    Setting("vcm_alpha", float, 0.75, "Radius Alpha",
+            "Merging radius shrink rate: r_i = r_0 i^((alpha - 1) / 2)", 0.01, 1.0, panel="bidirectional"),
+    Setting("mis_heuristic", str, "balance", "MIS Heuristic", "Multiple importance sampling heuristic",
+            items=(("balance", "Balance", "Balance heuristic"), ("power", "Power", "Power heuristic, beta = 2")),
+            panel="bidirectional"),
 )
 
 SETTINGS_BY_NAME = {s.name: s for s in SETTINGS}

@@ -24,4 +24,7 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop):
     if algorithm in ("ppm", "sppm", "pppm"):
         from .progressive import ProgressivePhotonMapper
         return ProgressivePhotonMapper(scene, settings, stats, should_stop, mode=algorithm)
+    if algorithm in ("lt", "bpt", "bpm", "vcm"):
+        from .vcm import VertexMerging
+        return VertexMerging(scene, settings, stats, should_stop, mode=algorithm)
     raise SettingsError(f"setting 'algorithm': {algorithm!r} is not implemented")

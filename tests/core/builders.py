@@ -105,7 +105,7 @@ MIRROR = dict(light=(0.0, 0.0, 0.5), intensity=5.0, mirror_x=0.5, mirror_y=(-2.0
               albedo=0.5, view=(-1.3, -0.9, 0.3, 0.9))
 
 
-def mirror_caustic_scene(size=32, params=MIRROR):
+def mirror_caustic_scene(size=32, params=MIRROR, pinhole=False):
     """A point light (radius 0) over a diffuse floor beside a flat vertical mirror at
     x = mirror_x, seen from above by an orthographic camera.  The view stops 0.2 short of
     the mirror: a gather disc within its radius of the wall is cut by it (boundary bias,
@@ -128,7 +128,11 @@ def mirror_caustic_scene(size=32, params=MIRROR):
     to_world = np.eye(4)
     to_world[:3, 3] = (0.5 * (x0 + x1), 0.5 * (yv0 + yv1), 3.0)
     half_w, half_h = 0.5 * (x1 - x0), 0.5 * (yv1 - yv0)
-    cam = Camera(kind="ORTHO", to_world=to_world, frame=(-half_w, -half_h, half_w, half_h),
+    height = to_world[2, 3]
+    # A pinhole camera straight above sees the same floor rectangle (frame scaled to z = -1).
+    scale = 1.0 / height if pinhole else 1.0
+    cam = Camera(kind="PERSP" if pinhole else "ORTHO", to_world=to_world,
+                 frame=(-half_w * scale, -half_h * scale, half_w * scale, half_h * scale),
                  width=size, height=int(round(size * half_h / half_w)), filter_width=0.0)
     return Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
 
@@ -158,8 +162,9 @@ def mirror_floor_radiance(X, Y, params=MIRROR):
 def mirror_caustic_exact(scene, params=MIRROR, ss=4):
     """The exact floor image, box-filtered over each pixel with ss x ss sub-samples."""
     cam = scene.camera
-    fx0, fy0, fx1, fy1 = cam.frame
     c = cam.to_world[:3, 3]
+    k = c[2] if cam.kind == "PERSP" else 1.0    # looking straight down: floor = frame x height
+    fx0, fy0, fx1, fy1 = (f * k for f in cam.frame)
     off = (np.arange(ss) + 0.5) / ss
     px = (np.arange(cam.width)[:, None] + off[None]).ravel() / cam.width
     py = (np.arange(cam.height)[:, None] + off[None]).ravel() / cam.height

@@ -1,0 +1,552 @@
+"""Bidirectional path tracing and vertex connection and merging (VCM).
+
+Georgiev, Krivanek, Davidovic, Slusallek 2012, "Light transport simulation with vertex
+connection and merging", and Georgiev's tech report "Implementing vertex connection and
+merging" (equation numbers below are the report's); SmallVCM's structure, in wavefront form.
+
+Per pass i: N_L light subpaths (one per pixel by default) are traced and their non-delta
+vertices stored; each is connected to the camera (light tracing, splatted); then one camera
+subpath per pixel, where every non-delta vertex does next-event estimation, connects to the
+vertices of the light subpath with the same index, and merges with all light vertices
+within r_i = r_0 i^((alpha-1)/2) (r_0 = radius_factor x scene radius).  MIS weights follow
+from three running quantities per subpath vertex (eqs. 31-36):
+    dVCM, dVC, dVM,   with eta_VCM = pi r_i^2 N_L,
+    mis_vm = Mis(eta_VCM) (if merging), mis_vc = Mis(1 / eta_VCM) (if connecting),
+so each weight costs O(1) per vertex; Mis(x) = x (balance) or x^2 (power heuristic).
+Delta lights and specular vertices are never connected or merged.  Modes from the same
+code: lt (light tracing only), bpt (connections), bpm (merging), vcm (both).
+
+Russian roulette is not folded into the pdfs of the weights: the weights of all techniques
+of a path are still computed from the same pdfs and sum to one, so the estimate stays
+unbiased (only slightly less well weighted).  Camera importance assumes a uniformly
+sampled pixel (the light-tracing splat is box-filtered).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..bsdf import BSDF
+from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
+from ..photons import emit
+from ..rangesearch import pairs_within
+from ..render import Cancelled
+from ..sampling import dot, normalize, rng_for
+from ..scene import LIGHT_AREA, LIGHT_SUN
+from .common import RenderContext
+
+MODES = {  # use_vc, use_vm, light_trace_only
+    "lt": (False, False, True),
+    "bpt": (True, False, False),
+    "bpm": (False, True, False),
+    "vcm": (True, True, False),
+}
+
+
+class LightVertices:
+    """Stored light-subpath vertices (struct of arrays), sorted by subpath."""
+
+    FIELDS = ("p", "beta", "length", "dvcm", "dvc", "dvm", "path", "mat", "wo", "ng", "ns", "uv")
+
+    def __init__(self, parts, n_paths):
+        for f in self.FIELDS:
+            width = {"p": 3, "beta": 3, "wo": 3, "ng": 3, "ns": 3, "uv": 2}.get(f)
+            empty = np.zeros((0, width) if width else 0, np.int64 if f in ("length", "path", "mat") else float)
+            setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else empty)
+        order = np.argsort(self.path, kind="stable")
+        for f in self.FIELDS:
+            setattr(self, f, getattr(self, f)[order])
+        self.count = np.bincount(self.path, minlength=n_paths) if len(self.path) else np.zeros(n_paths, np.int64)
+        self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.int64)
+        self.tree = cKDTree(self.p) if len(self.p) else None
+
+    def __len__(self):
+        return len(self.path)
+
+    def bsdf(self, materials, rows):
+        return BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows], self.uv[rows])
+
+
+def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
+    """For owners with counts c_i and first indices s_i: (owner index, s_i + j) pairs."""
+    total = int(owner_count.sum())
+    owner = np.repeat(np.arange(len(owner_count)), owner_count)
+    offset = np.arange(total) - np.repeat(np.cumsum(owner_count) - owner_count, owner_count)
+    return owner, np.repeat(starts, owner_count) + offset
+
+
+class VertexMerging:
+    CHUNK = 1 << 14
+
+    def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None):
+        self.name = mode
+        self.use_vc, self.use_vm, self.lt_only = MODES[mode]
+        self.scene = scene
+        self.settings = settings
+        self.stats = stats
+        self.should_stop = should_stop
+        self.ctx = ctx or RenderContext(scene, stats)
+        cam = self.ctx.camera
+        self.npix = cam.region_width * cam.region_height
+        self.n_light = int(settings.light_paths) or self.npix
+        self.alpha = float(settings.vcm_alpha)
+        self.r0 = float(settings.radius_factor) * self.ctx.radius
+        self.max_len = int(settings.max_depth) + 2          # segments, as SmallVCM counts them
+        self.power = settings.mis_heuristic == "power"
+        self.pinhole = cam.is_pinhole
+        if not self.pinhole and (self.lt_only or self.use_vc):
+            stats.warnings.append(f"{mode}: an orthographic camera cannot be connected to; "
+                                  "light tracing to the camera is skipped")
+
+    def mis(self, x):
+        return x * x if self.power else x
+
+    # -- emitter pdfs ---------------------------------------------------------------------------
+    def emitter_pdfs(self, emitter, y, w_out, x_from):
+        """For emitter points y radiating along w_out towards x_from: the NEE pdf of
+        picking y from x_from (area measure for finite emitters, solid angle for the sun and
+        world; delta lamps: the selection probability), the emission pdf of (y, w_out),
+        the cosine at the emitter, and the delta / finite flags.  All incl. selection."""
+        L = self.ctx.lights
+        lt = L.lights
+        kind = L.kind[emitter]
+        index = L.index[emitter]
+        sel = L.prob[emitter]
+        n = len(emitter)
+        direct = np.zeros(n)
+        epdf = np.zeros(n)
+        cos_l = np.ones(n)
+        delta = np.zeros(n, bool)
+        finite = kind != KIND_WORLD
+        R = L.scene_radius
+        tri = kind == KIND_TRIANGLE
+        if np.any(tri):
+            t = index[tri]
+            area = np.maximum(self.ctx.accel.tri_area[t], 1e-300)
+            c = np.abs(dot(w_out[tri], self.ctx.accel.tri_normal[t]))
+            direct[tri], epdf[tri], cos_l[tri] = 1.0 / area, c / (2.0 * np.pi * area), c
+        world = kind == KIND_WORLD
+        direct[world] = 1.0 / (4.0 * np.pi)
+        epdf[world] = 1.0 / (4.0 * np.pi * np.pi * R * R)
+        lamp = kind == KIND_LAMP
+        if np.any(lamp):
+            i = np.nonzero(lamp)[0]
+            li = index[i]
+            k = lt.kind[li]
+            sun = k == LIGHT_SUN
+            area = k == LIGHT_AREA
+            sphere = L.lamp_is_sphere[li]
+            dl = L.lamp_delta[li]
+            finite[i] = ~sun
+            delta[i] = dl
+            cone_sun = 1.0 / (2.0 * np.pi * np.maximum(1.0 - L.sun_cos[li], 1e-12))
+            cos_spot = np.where(k == 1, np.cos(np.minimum(lt.spot_half_angle[li], np.pi)), -1.0)
+            solid = 2.0 * np.pi * (1.0 - cos_spot)
+            # area lamps
+            a = np.maximum(L.area[li], 1e-300)
+            c_area = np.maximum(dot(w_out[i], L.area_normal[li]), 0.0)
+            # sphere lamps: NEE samples the cone the sphere subtends from x_from
+            r = np.where(sphere, lt.radius[li], 1.0)
+            nrm = normalize(y[i] - lt.position[li])
+            c_sph = np.maximum(dot(w_out[i], nrm), 0.0)
+            dc = np.linalg.norm(lt.position[li] - x_from[i], axis=1)
+            inside = dc <= r
+            cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - (r / np.maximum(dc, 1e-300)) ** 2)))
+            pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
+            d2 = np.maximum(np.sum((y[i] - x_from[i]) ** 2, axis=1), 1e-300)
+            direct[i] = np.select([sun, area, sphere, dl], [np.where(dl, 1.0, cone_sun), 1.0 / a,
+                                                           pdf_cone * c_sph / d2, 1.0], 1.0)
+            epdf[i] = np.select([sun, area, sphere, dl],
+                                [np.where(dl, 1.0, cone_sun) / (np.pi * R * R), c_area / (np.pi * a),
+                                 c_sph / (4.0 * np.pi * np.pi * r * r), 1.0 / np.maximum(solid, 1e-300)], 0.0)
+            cos_l[i] = np.select([area, sphere], [c_area, c_sph], 1.0)
+        return direct * sel, epdf * sel, cos_l, delta, finite
+
+    # -- a pass -------------------------------------------------------------------------------
+    def begin_pass(self, pass_index):
+        """Pass radius r_i = r_0 i^((alpha-1)/2) and the MIS factors that depend on it."""
+        radius = max(self.r0 * (pass_index + 1) ** ((self.alpha - 1.0) / 2.0), 1e-30)
+        eta = np.pi * radius * radius * self.n_light
+        self.mis_vm = self.mis(eta) if self.use_vm else 0.0
+        self.mis_vc = self.mis(1.0 / eta) if self.use_vc else 0.0
+        self.vm_norm = 1.0 / eta
+        self.radius = radius
+        return radius
+
+    # -- the recursive MIS quantities (tech. report eqs. 31-36) ----------------------------------
+    def light_start(self, rec):
+        """dVC, dVM of a light subpath at its emission (dVCM is set at the first hit)."""
+        safe = np.where(rec.pdf > 0, rec.pdf, 1.0)
+        dvc = np.where(rec.delta, 0.0, self.mis(np.where(rec.finite, rec.cos, 1.0) / safe))
+        return dvc, dvc * self.mis_vc
+
+    def light_first_hit(self, emitter, origin, d, p, t, e_pdf, finite, cos_in, dvc, dvm):
+        """eq. 31 at the first vertex: dVCM = Mis(p_direct_A d^2 / (p_emit cos_in)) (no d^2
+        for the sun and the world); for area-like emitters p_direct_A d^2 = p_direct_W cos_l."""
+        direct = self.emitter_pdfs(emitter, origin, d, p)[0]
+        num = np.where(finite, direct * t * t, direct)
+        c = self.mis(cos_in)
+        return self.mis(num / e_pdf) / c, dvc / c, dvm / c
+
+    def camera_start(self, cos_axis):
+        if not self.pinhole:
+            return np.zeros(len(cos_axis))
+        return self.mis(self.n_light / self.ctx.camera.pdf_solid_angle(cos_axis))
+
+    def arrive(self, dvcm, dvc, dvm, t, cos_in):
+        """eqs. 32-33: a subpath reaches its next vertex over distance t."""
+        c = self.mis(cos_in)
+        return dvcm * self.mis(t * t) / c, dvc / c, dvm / c
+
+    def nee_weight(self, pdf_dir, pdf_rev, light_pdf, direct_pdf_w, emission_pdf, cos_x, cos_l, delta, dvcm, dvc):
+        """eq. 44: 1 / (w_light + 1 + w_camera) for light sampling at a camera vertex."""
+        w_light = np.where(delta, 0.0, self.mis(pdf_dir / light_pdf))
+        w_cam = self.mis(emission_pdf * cos_x / (direct_pdf_w * np.maximum(cos_l, 1e-12))) * \
+            (self.mis_vm + dvcm + dvc * self.mis(pdf_rev))
+        return 1.0 / (w_light + 1.0 + w_cam)
+
+    def camera_connection_weight(self, image_to_surface, dvcm, dvc, pdf_rev):
+        """eq. 46: light tracing, 1 / (w_light + 1)."""
+        if self.lt_only:
+            return np.ones(len(dvcm))
+        w_light = self.mis(image_to_surface / self.n_light) * (self.mis_vm + dvcm + dvc * self.mis(pdf_rev))
+        return 1.0 / (w_light + 1.0)
+
+    def connection_weight(self, pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, l_dvcm, l_dvc, c_dvcm, c_dvc):
+        """eq. 40: vertex connection of a camera and a light vertex (area-measure pdfs)."""
+        w_light = self.mis(pdf_c_a) * (self.mis_vm + l_dvcm + l_dvc * self.mis(pdf_l_rev))
+        w_cam = self.mis(pdf_l_a) * (self.mis_vm + c_dvcm + c_dvc * self.mis(pdf_c_rev))
+        return 1.0 / (w_light + 1.0 + w_cam)
+
+    def merge_weight(self, l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm, pdf_c_rev):
+        """eqs. 37-39: vertex merging."""
+        w_light = l_dvcm * self.mis_vc + l_dvm * self.mis(pdf_c)
+        w_cam = c_dvcm * self.mis_vc + c_dvm * self.mis(pdf_c_rev)
+        return 1.0 / (w_light + 1.0 + w_cam)
+
+    # -- a pass -------------------------------------------------------------------------------
+    def render_pass(self, pass_index, film):
+        st = self.stats
+        radius = self.begin_pass(pass_index)
+        rng = rng_for(self.settings.seed, pass_index, 0)
+        t0 = time.perf_counter()
+        splat = np.zeros((self.npix, 3))
+        lv = self.trace_light_paths(rng, splat)
+        st.add_time("light_paths", time.perf_counter() - t0)
+        film.add_splats(np.arange(self.npix), splat)
+        film.splat_passes += 1
+        t0 = time.perf_counter()
+        pixels = np.arange(self.npix, dtype=np.int64)
+        for lo in range(0, self.npix, self.CHUNK):
+            if self.should_stop():
+                raise Cancelled()
+            chunk = pixels[lo:lo + self.CHUNK]
+            film.add_samples(chunk, self.trace_camera(chunk, rng, lv))
+        st.add_time("camera_paths", time.perf_counter() - t0)
+        st.counters["rays"] = self.ctx.accel.rays_traced
+        st.counters["light_vertices"] = len(lv)
+        st.counters["merge_radius"] = radius
+
+    # -- light subpaths --------------------------------------------------------------------------
+    def trace_light_paths(self, rng, splat):
+        ctx = self.ctx
+        mats = self.scene.materials
+        parts = []
+        for base in range(0, self.n_light, self.CHUNK * 4):
+            if self.should_stop():
+                raise Cancelled()
+            m = min(self.CHUNK * 4, self.n_light - base)
+            o, d, beta, rec = emit(ctx.lights, m, rng, n_total=1, with_pdfs=True)
+            path = base + np.arange(m)
+            safe_e = np.where(rec.pdf > 0, rec.pdf, 1.0)
+            dvc, dvm = self.light_start(rec)
+            dvcm = np.zeros(m)
+            origin, emitter, e_pdf, finite = o.copy(), rec.emitter, safe_e, rec.finite
+            ok = np.any(beta > 0, axis=1) & (rec.pdf > 0)
+            keep = np.nonzero(ok)[0]
+            o, d, beta, path, dvc, dvm, dvcm = o[keep], d[keep], beta[keep], path[keep], dvc[keep], dvm[keep], dvcm[keep]
+            origin, emitter, e_pdf, finite = origin[keep], emitter[keep], e_pdf[keep], finite[keep]
+            length = 1
+            while len(o):
+                hits = ctx.accel.intersect(o, d)
+                h = np.nonzero(hits.hit)[0]
+                if len(h) == 0:
+                    break
+                o, d, beta, path, dvc, dvm, dvcm = o[h], d[h], beta[h], path[h], dvc[h], dvm[h], dvcm[h]
+                p, ng, ns, mat, uv = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
+                t = hits.t[h]
+                wo = -d
+                bsdf = BSDF(mats, mat, wo, ng, ns, uv)
+                cos_in = np.maximum(bsdf.cos_shading(wo), 1e-12)
+                if length == 1:
+                    origin, emitter, e_pdf, finite = origin[h], emitter[h], e_pdf[h], finite[h]
+                    dvcm, dvc, dvm = self.light_first_hit(emitter, origin, d, p, t, e_pdf, finite, cos_in, dvc, dvm)
+                else:
+                    dvcm, dvc, dvm = self.arrive(dvcm, dvc, dvm, t, cos_in)
+                store = ~bsdf.delta_only
+                if np.any(store):
+                    s = np.nonzero(store)[0]
+                    rec_v = dict(p=p[s], beta=beta[s], length=np.full(len(s), length), dvcm=dvcm[s], dvc=dvc[s],
+                                 dvm=dvm[s], path=path[s], mat=mat[s], wo=wo[s], ng=bsdf.ng[s], ns=bsdf.ns[s], uv=uv[s])
+                    if self.use_vc or self.use_vm:
+                        parts.append(rec_v)
+                    if (self.use_vc or self.lt_only) and self.pinhole:
+                        self.connect_to_camera(rec_v, bsdf._sub(s), splat)
+                if length + 2 > self.max_len:
+                    break
+                wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+                dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
+                beta = beta * weight
+                alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
+                if length >= int(self.settings.rr_depth):
+                    q = np.minimum(1.0, np.max(beta, axis=1))
+                    surv = rng.random(len(beta)) < q
+                    beta = beta / np.where(surv, np.maximum(q, 1e-300), 1.0)[:, None]
+                    alive &= surv
+                a = np.nonzero(alive)[0]
+                o = ctx.accel.spawn(p[a], ng[a], wi[a])
+                d, beta, path, dvc, dvm, dvcm = wi[a], beta[a], path[a], dvc[a], dvm[a], dvcm[a]
+                length += 1
+        return LightVertices(parts, self.n_light)
+
+    def scatter_update(self, mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm):
+        """eqs. 34-36 (non-delta) and the specular case (dVCM = 0, dVC, dVM *= Mis(cos_out))."""
+        cos_out = bsdf.cos_shading(wi)
+        pdf_rev = np.zeros(len(wi))
+        nd = np.nonzero(~delta)[0]
+        if len(nd):
+            rev = BSDF(mats, mat[nd], wi[nd], ng[nd], ns[nd], uv[nd])
+            pdf_rev[nd] = rev.eval(wo[nd])[1]
+        safe = np.where(pdf_dir > 0, pdf_dir, 1.0)
+        g = self.mis(cos_out / safe)
+        new_dvc = np.where(delta, dvc * self.mis(cos_out), g * (dvc * self.mis(pdf_rev) + dvcm + self.mis_vm))
+        new_dvm = np.where(delta, dvm * self.mis(cos_out), g * (dvm * self.mis(pdf_rev) + dvcm * self.mis_vc + 1.0))
+        new_dvcm = np.where(delta, 0.0, self.mis(1.0 / safe))
+        return new_dvcm, new_dvc, new_dvm
+
+    def connect_to_camera(self, v, bsdf, splat):
+        """Light tracing (t = 1): the light vertex seen by the pinhole camera."""
+        cam = self.ctx.camera
+        pixel, w, dist, cos_cam = cam.project(v["p"])
+        ok = pixel >= 0
+        if not np.any(ok):
+            return
+        i = np.nonzero(ok)[0]
+        sub = bsdf._sub(i)
+        f, _ = sub.eval(w[i], adjoint=True)
+        cos_to_cam = sub.cos_shading(w[i])
+        rev = BSDF(self.scene.materials, v["mat"][i], w[i], v["ng"][i], v["ns"][i], v["uv"][i])
+        pdf_rev = rev.eval(v["wo"][i])[1]
+        image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
+        weight = self.camera_connection_weight(image_to_surface, v["dvcm"][i], v["dvc"][i], pdf_rev)
+        contrib = v["beta"][i] * f * (weight * image_to_surface / self.n_light)[:, None]
+        useful = np.any(contrib > 0, axis=1)
+        j = np.nonzero(useful)[0]
+        if len(j) == 0:
+            return
+        vis = self.ctx.shadow_rays_visible(v["p"][i[j]], sub.ng[j], w[i[j]], dist[i[j]])
+        np.add.at(splat, pixel[i[j]], np.where(vis[:, None], contrib[j], 0.0))
+
+    # -- camera subpaths ---------------------------------------------------------------------------
+    def emission_weight(self, emitter, y, w_out, x_prev, t, dvcm, dvc, length, specular):
+        """MIS weight of a camera subpath that hits an emitter (eq. 50): 1 / (1 + w_camera).
+        Seen directly it is 1.  With merging but no connections (bpm) only purely specular
+        camera paths keep it (merging handles the rest, as in SmallVCM); light tracing alone
+        keeps only the directly visible emitters."""
+        if self.lt_only:
+            return np.where(length == 1, 1.0, 0.0)
+        if self.use_vm and not self.use_vc:
+            return np.where((length == 1) | specular, 1.0, 0.0)
+        direct, epdf, cos_l, _, finite = self.emitter_pdfs(emitter, y, w_out, x_prev)
+        c = self.mis(np.maximum(cos_l, 1e-12))
+        dvcm_hit = np.where(finite, dvcm * self.mis(t * t) / c, dvcm)
+        dvc_hit = np.where(finite, dvc / c, dvc)
+        w_cam = self.mis(direct) * dvcm_hit + self.mis(epdf) * dvc_hit
+        return np.where(length == 1, 1.0, 1.0 / (1.0 + w_cam))
+
+    def trace_camera(self, pixels, rng, lv):
+        ctx = self.ctx
+        L = ctx.lights
+        lt = L.lights
+        mats = self.scene.materials
+        n = len(pixels)
+        o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
+        o = o + d * tmin[:, None]
+        tmax = tmax - tmin
+        radiance = np.zeros((n, 3))
+        beta = np.ones((n, 3))
+        path = np.arange(n)
+        light_path = pixels % self.n_light
+        dvcm = self.camera_start(dot(d, np.tile(ctx.camera.forward, (n, 1))))
+        dvc = np.zeros(n)
+        dvm = np.zeros(n)
+        prev = o.copy()
+        spec = np.ones(n, bool)       # every bounce so far was specular
+        length = 1
+        while len(path) and length <= self.max_len:
+            lens = np.full(len(path), length)
+            hits = ctx.accel.intersect(o, d, tmax)
+            # Lamps along the segment (they do not block rays, as in Cycles).
+            lamp, t_lamp, lamp_rad, _ = L.intersect_lamps(o, d, hits.t)
+            if length == 1 and lt.count:
+                lamp = np.where((lamp >= 0) & lt.visible_camera[np.maximum(lamp, 0)], lamp, -1)
+            on = np.nonzero(lamp >= 0)[0]
+            if len(on):
+                y = o[on] + d[on] * t_lamp[on][:, None]
+                w = self.emission_weight(lamp[on], y, -d[on], prev[on], t_lamp[on], dvcm[on], dvc[on], lens[on],
+                                         spec[on])
+                np.add.at(radiance, path[on], beta[on] * lamp_rad[on] * w[:, None])
+            esc = np.nonzero(~hits.hit)[0]
+            if len(esc):
+                rad, _, suns = L.escaped(d[esc])
+                contrib = np.zeros((len(esc), 3))
+                if L.has_world:
+                    em = np.full(len(esc), len(L.prob) - 1)
+                    w = self.emission_weight(em, o[esc], -d[esc], prev[esc], np.ones(len(esc)), dvcm[esc], dvc[esc],
+                                             lens[esc], spec[esc])
+                    contrib += rad * w[:, None]
+                for li, (inside, sun_rad, _) in zip(np.nonzero((lt.kind == LIGHT_SUN) & ~L.lamp_delta)[0], suns):
+                    em = np.full(len(esc), li)
+                    w = self.emission_weight(em, o[esc], -d[esc], prev[esc], np.ones(len(esc)), dvcm[esc], dvc[esc],
+                                             lens[esc], spec[esc])
+                    contrib += np.where(inside[:, None], sun_rad[None, :] * w[:, None], 0.0)
+                np.add.at(radiance, path[esc], beta[esc] * contrib)
+            s = np.nonzero(hits.hit)[0]
+            if len(s) == 0:
+                break
+            o, d, beta, path, light_path = o[s], d[s], beta[s], path[s], light_path[s]
+            dvcm, dvc, dvm, prev, lens, spec = dvcm[s], dvc[s], dvm[s], prev[s], lens[s], spec[s]
+            prim = hits.prim[s]
+            t = hits.t[s]
+            p, ng, ns, mat, uv = ctx.surface(prim, hits.u[s], hits.v[s], with_uv=True)
+            wo = -d
+            bsdf = BSDF(mats, mat, wo, ng, ns, uv)
+            cos_in = np.maximum(bsdf.cos_shading(wo), 1e-12)
+            # Emissive triangles (before the vertex update: the weight applies its own).
+            emission = L.tri_emission[prim]
+            e = np.nonzero(np.any(emission > 0, axis=1))[0]
+            if len(e):
+                em = len(lt.names) + np.searchsorted(L.tri_ids, prim[e])
+                w = self.emission_weight(em, p[e], wo[e], prev[e], t[e], dvcm[e], dvc[e], lens[e], spec[e])
+                np.add.at(radiance, path[e], beta[e] * emission[e] * w[:, None])
+            if self.lt_only or length >= self.max_len:
+                break
+            dvcm, dvc, dvm = self.arrive(dvcm, dvc, dvm, t, cos_in)
+            nd = np.nonzero(~bsdf.delta_only)[0]
+            if len(nd):
+                if self.use_vc:
+                    self.next_event(bsdf, nd, p, ng, ns, mat, uv, wo, beta, path, dvcm, dvc, radiance, rng)
+                    self.connect(bsdf, nd, p, mat, uv, wo, ng, ns, beta, path, light_path, dvcm, dvc, length, lv,
+                                 radiance)
+                if self.use_vm and lv.tree is not None:
+                    self.merge(bsdf, nd, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance)
+            wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
+            dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
+            beta = beta * weight
+            alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
+            if length >= int(self.settings.rr_depth):
+                q = np.minimum(1.0, np.max(beta, axis=1))
+                surv = rng.random(len(beta)) < q
+                beta = beta / np.where(surv, np.maximum(q, 1e-300), 1.0)[:, None]
+                alive &= surv
+            a = np.nonzero(alive)[0]
+            o = ctx.accel.spawn(p[a], ng[a], wi[a])
+            d, beta, path, light_path = wi[a], beta[a], path[a], light_path[a]
+            dvcm, dvc, dvm, prev, spec = dvcm[a], dvc[a], dvm[a], p[a], spec[a] & delta[a]
+            tmax = np.full(len(a), np.inf)
+            length += 1
+        return radiance
+
+    def next_event(self, bsdf, rows, p, ng, ns, mat, uv, wo, beta, path, dvcm, dvc, radiance, rng):
+        """eq. 44: light sampling at a camera vertex, weighted against BSDF sampling (w_light)
+        and against all techniques that end the light subpath here (w_camera)."""
+        L = self.ctx.lights
+        if L.empty or self.max_len < 2:
+            return
+        ls = L.sample(p[rows], rng.random((len(rows), 3)))
+        sub = bsdf._sub(rows)
+        f, pdf_dir = sub.eval(ls.wi)
+        cos_x = sub.cos_shading(ls.wi)
+        ok = (ls.pdf > 0) & np.any(f > 0, axis=1) & np.any(ls.radiance > 0, axis=1)
+        i = np.nonzero(ok)[0]
+        if len(i) == 0:
+            return
+        r = rows[i]
+        wi = ls.wi[i]
+        y = p[r] + wi * np.where(np.isfinite(ls.dist[i]), ls.dist[i], 0.0)[:, None]
+        _, epdf, cos_l, delta, finite = self.emitter_pdfs(ls.emitter[i], y, -wi, p[r])
+        rev = BSDF(self.scene.materials, mat[r], wi, ng[r], ns[r], uv[r])
+        pdf_rev = rev.eval(wo[r])[1]
+        # SmallVCM's directPdfW of a delta point light is d^2 (our radiance holds the 1/d^2).
+        d_pdf = np.where(delta & finite, ls.pdf[i] * ls.dist[i] ** 2, ls.pdf[i])
+        w = self.nee_weight(pdf_dir[i], pdf_rev, ls.pdf[i], d_pdf, epdf, cos_x[i], cos_l, delta, dvcm[r], dvc[r])
+        contrib = beta[r] * f[i] * ls.radiance[i] * (w * cos_x[i] / ls.pdf[i])[:, None]
+        vis = self.ctx.shadow_rays_visible(p[r], ng[r], wi, ls.dist[i])
+        np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
+
+    def connect(self, bsdf, rows, p, mat, uv, wo, ng, ns, beta, path, light_path, dvcm, dvc, length, lv, radiance):
+        """eq. 40: connect camera vertices to every vertex of their light subpath."""
+        if len(lv) == 0:
+            return
+        lp = light_path[rows]
+        owner, j = ragged_pairs(lv.count[lp], lv.start[lp])
+        keep = lv.length[j] + 1 + length <= self.max_len
+        owner, j = owner[keep], j[keep]
+        if len(j) == 0:
+            return
+        mats = self.scene.materials
+        for lo in range(0, len(j), 1 << 18):
+            oi, lj = owner[lo:lo + (1 << 18)], j[lo:lo + (1 << 18)]
+            r = rows[oi]
+            x = p[r]
+            yv = lv.p[lj]
+            to_light = yv - x
+            dist2 = np.sum(to_light * to_light, axis=1)
+            dist = np.sqrt(dist2)
+            w = to_light / np.maximum(dist, 1e-300)[:, None]
+            cam = bsdf._sub(r)
+            f_c, pdf_c = cam.eval(w)
+            cos_c = cam.cos_shading(w)
+            lb = lv.bsdf(mats, lj)
+            f_l, pdf_l = lb.eval(-w, adjoint=True)
+            cos_l = lb.cos_shading(-w)
+            ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
+            if not np.any(ok):
+                continue
+            k = np.nonzero(ok)[0]
+            r, lj, w, dist, dist2 = r[k], lj[k], w[k], dist[k], dist2[k]
+            f_c, pdf_c, cos_c, f_l, pdf_l, cos_l = f_c[k], pdf_c[k], cos_c[k], f_l[k], pdf_l[k], cos_l[k]
+            pdf_c_rev = BSDF(mats, mat[r], w, ng[r], ns[r], uv[r]).eval(wo[r])[1]
+            pdf_l_rev = BSDF(mats, lv.mat[lj], -w, lv.ng[lj], lv.ns[lj], lv.uv[lj]).eval(lv.wo[lj])[1]
+            g = cos_l * cos_c / dist2
+            pdf_c_a = pdf_c * cos_l / dist2
+            pdf_l_a = pdf_l * cos_c / dist2
+            weight = self.connection_weight(pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, lv.dvcm[lj], lv.dvc[lj],
+                                            dvcm[r], dvc[r])
+            contrib = beta[r] * lv.beta[lj] * f_c * f_l * (weight * g)[:, None]
+            vis = self.ctx.shadow_rays_visible(p[r], ng[r], w, dist)
+            np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
+
+    def merge(self, bsdf, rows, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance):
+        """eq. 47: merge camera vertices with the light vertices within the pass radius."""
+        qi, lj, _ = pairs_within(p[rows], np.full(len(rows), self.radius), lv.p, lv.tree)
+        keep = lv.length[lj] + length <= self.max_len
+        qi, lj = qi[keep], lj[keep]
+        if len(qi) == 0:
+            return
+        mats = self.scene.materials
+        r = rows[qi]
+        cam = bsdf._sub(r)
+        w_in = lv.wo[lj]
+        f_c, pdf_c = cam.eval(w_in)
+        ok = np.any(f_c > 0, axis=1)
+        k = np.nonzero(ok)[0]
+        if len(k) == 0:
+            return
+        r, lj, f_c, pdf_c, w_in = r[k], lj[k], f_c[k], pdf_c[k], w_in[k]
+        pdf_c_rev = BSDF(mats, mat[r], w_in, ng[r], ns[r], uv[r]).eval(wo[r])[1]
+        weight = self.merge_weight(lv.dvcm[lj], lv.dvm[lj], pdf_c, dvcm[r], dvm[r], pdf_c_rev)
+        contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm)[:, None]
+        np.add.at(radiance, path[r], contrib)

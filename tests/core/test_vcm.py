@@ -1,0 +1,191 @@
+"""Bidirectional path tracing and VCM: the MIS weights of all techniques of one path sum to
+one, and every mode agrees with the path tracer and with exact answers."""
+import numpy as np
+import pytest
+
+from kaustika.core.bsdf import BSDF
+from kaustika.core.photons import EmissionPdfs
+from kaustika.core.render import RenderStats, render
+from kaustika.core.scene import Camera, Lights, Materials, Scene
+from kaustika.core.settings import RenderSettings
+
+from builders import cornell_scene, geometry, look_at, mirror_caustic_exact, mirror_caustic_scene, quad
+
+
+def unit(v):
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+class PathCheck:
+    """Evaluates, with the integrator's own functions, the MIS weight every technique gives
+    one fixed path camera -> x_1 -> ... -> x_k -> y (y on an area light)."""
+
+    def __init__(self, heuristic):
+        floor = quad((-5, -5, 0), (10, 0, 0), (0, 10, 0))
+        wall = quad((1, -5, 0), (0, 10, 0), (0, 0, 5))
+        scene = Scene(geometry=geometry([(floor, 0), (wall, 0)]),
+                      materials=Materials.from_rows([dict(base_color=(0.7, 0.6, 0.5), specular=1.0, roughness=0.6)]),
+                      lights=Lights.from_rows([dict(kind=3, position=(0, 0, 2), direction=(0, 0, -1),
+                                                    axis_u=(0.25, 0, 0), axis_v=(0, 0.25, 0), intensity=(5.0,) * 3)]),
+                      camera=Camera(to_world=look_at((0, -2, 3), (0.2, 0.3, 0)), frame=(-0.5, -0.5, 0.5, 0.5),
+                                    width=64, height=64))
+        from kaustika.core.integrators.vcm import VertexMerging
+        settings = RenderSettings().replace(algorithm="vcm", mis_heuristic=heuristic, radius_factor=0.01)
+        self.vcm = VertexMerging(scene, settings, RenderStats(), lambda: False, mode="vcm")
+        self.vcm.begin_pass(3)
+        self.scene = scene
+        self.cam_pos = scene.camera.to_world[:3, 3]
+
+    def bsdf(self, x, wo, n):
+        return BSDF(self.scene.materials, np.zeros(1, np.int64), wo[None], n[None], n[None])
+
+    def pdf(self, x, n, w_from, w_to):
+        """Solid-angle pdf of sampling w_to at x when arriving from w_from."""
+        return float(self.bsdf(x, w_from, n).eval(w_to[None])[1][0])
+
+    def weights(self, xs, ns, y):
+        v = self.vcm
+        k = len(xs)
+        pts = [self.cam_pos] + list(xs) + [y]
+        ny = np.array([0, 0, -1.0])
+        # Directions and cosines along the path.
+        dirs = [unit(pts[i + 1] - pts[i]) for i in range(k + 1)]   # camera -> ... -> y
+        dist = [np.linalg.norm(pts[i + 1] - pts[i]) for i in range(k + 1)]
+        cos_at = lambda i, w: abs(np.dot(w, ns[i]))                 # at xs[i]
+        arr = lambda a: np.array([a], float)
+
+        # Camera subpath states at x_1..x_k (before scattering there).
+        cam = []
+        cos_axis = np.dot(dirs[0], self.vcm.ctx.camera.forward)
+        state = (v.camera_start(arr(cos_axis)), np.zeros(1), np.zeros(1))
+        for i in range(k):
+            state = v.arrive(*state, arr(dist[i]), arr(cos_at(i, dirs[i])))
+            cam.append(state)
+            if i + 1 < k:
+                pdir = self.pdf(xs[i], ns[i], -dirs[i], dirs[i + 1])
+                bs = self.bsdf(xs[i], -dirs[i], ns[i])
+                state = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), (-dirs[i])[None], ns[i][None],
+                                         ns[i][None], np.zeros((1, 2)), dirs[i + 1][None], arr(pdir), np.zeros(1, bool), bs, *state)
+
+        # Light subpath states at x_k..x_1 (emitted at y towards x_k).
+        emitter = np.zeros(1, np.int64)
+        w_emit = -dirs[k]
+        direct, epdf, cos_l, _, _ = v.emitter_pdfs(emitter, y[None], w_emit[None], xs[-1][None])
+        rec = EmissionPdfs(epdf, cos_l, np.zeros(1, bool), np.ones(1, bool), emitter)
+        lstate = v.light_start(rec)
+        light = {}
+        for j, i in enumerate(range(k - 1, -1, -1)):        # light vertex at xs[i]
+            w_in = -dirs[i + 1]                              # travel direction of the light path
+            if j == 0:
+                lstate = v.light_first_hit(emitter, y[None], w_in[None], xs[i][None], arr(dist[i + 1]), epdf,
+                                           np.ones(1, bool), arr(cos_at(i, w_in)), *lstate)
+            else:
+                lstate = v.arrive(*lstate, arr(dist[i + 1]), arr(cos_at(i, w_in)))
+            light[i] = lstate
+            if i > 0:
+                wo_l = dirs[i + 1]                           # towards where the light came from
+                pdir = self.pdf(xs[i], ns[i], wo_l, -dirs[i])
+                bs = self.bsdf(xs[i], wo_l, ns[i])
+                lstate = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), wo_l[None], ns[i][None],
+                                          ns[i][None], np.zeros((1, 2)), (-dirs[i])[None], arr(pdir), np.zeros(1, bool), bs, *lstate)
+
+        out = {}
+        # (1) the camera path hits the light.
+        dvcm, dvc, dvm = cam[-1]
+        pdir = self.pdf(xs[-1], ns[-1], -dirs[k - 1], dirs[k])
+        bs = self.bsdf(xs[-1], -dirs[k - 1], ns[-1])
+        after = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), (-dirs[k - 1])[None], ns[-1][None],
+                                 ns[-1][None], np.zeros((1, 2)), dirs[k][None], arr(pdir), np.zeros(1, bool), bs, dvcm, dvc, dvm)
+        out["emission"] = v.emission_weight(emitter, y[None], w_emit[None], xs[-1][None], arr(dist[k]), after[0], after[1],
+                                            np.array([k + 1]), np.zeros(1, bool))[0]
+        # (2) light sampling at x_k.
+        light_pdf = direct * dist[k] ** 2 / cos_l
+        pdf_rev = self.pdf(xs[-1], ns[-1], dirs[k], -dirs[k - 1])
+        out["nee"] = v.nee_weight(arr(pdir), arr(pdf_rev), light_pdf, light_pdf, epdf, arr(cos_at(k - 1, dirs[k])),
+                                  cos_l, np.zeros(1, bool), dvcm, dvc)[0]
+        # (3) connections camera x_i <-> light x_{i+1}.
+        for i in range(k - 1):
+            w = dirs[i + 1]
+            d2 = dist[i + 1] ** 2
+            pc = self.pdf(xs[i], ns[i], -dirs[i], w)
+            pl = self.pdf(xs[i + 1], ns[i + 1], dirs[i + 2], -w)
+            pc_rev = self.pdf(xs[i], ns[i], w, -dirs[i])
+            pl_rev = self.pdf(xs[i + 1], ns[i + 1], -w, dirs[i + 2])
+            pc_a = pc * cos_at(i + 1, w) / d2
+            pl_a = pl * cos_at(i, w) / d2
+            l = light[i + 1]
+            c = cam[i]
+            out[f"connect{i + 1}"] = v.connection_weight(arr(pc_a), arr(pl_a), arr(pc_rev), arr(pl_rev), l[0], l[1],
+                                                         c[0], c[1])[0]
+        # (4) light tracing: light vertex x_1 seen by the camera.
+        l = light[0]
+        to_cam = -dirs[0]
+        image_to_surface = v.ctx.camera.pdf_solid_angle(arr(cos_axis)) * cos_at(0, to_cam) / dist[0] ** 2
+        wo_l = dirs[1]
+        pdf_rev = self.pdf(xs[0], ns[0], to_cam, wo_l)
+        out["light_tracing"] = v.camera_connection_weight(image_to_surface, l[0], l[1], arr(pdf_rev))[0]
+        # (5) merging at every x_i.
+        for i in range(k):
+            l, c = light[i], cam[i]
+            w_l = dirs[i + 1]
+            pc = self.pdf(xs[i], ns[i], -dirs[i], w_l)
+            pc_rev = self.pdf(xs[i], ns[i], w_l, -dirs[i])
+            out[f"merge{i + 1}"] = v.merge_weight(l[0], l[2], arr(pc), c[0], c[2], arr(pc_rev))[0]
+        return out
+
+
+@pytest.mark.parametrize("heuristic", ["balance", "power"])
+@pytest.mark.parametrize("length", [1, 2, 3])
+def test_mis_weights_of_all_techniques_sum_to_one(heuristic, length):
+    check = PathCheck(heuristic)
+    up, left = np.array([0, 0, 1.0]), np.array([-1.0, 0, 0])
+    xs = [np.array([0.2, 0.3, 0.0]), np.array([1.0, 0.1, 0.8]), np.array([0.4, -0.2, 0.0])][:length]
+    ns = [up, left, up][:length]
+    y = np.array([0.1, -0.05, 2.0])
+    w = check.weights(xs, ns, y)
+    assert all(np.isfinite(x) and 0.0 <= x <= 1.0 for x in w.values()), w
+    assert abs(sum(w.values()) - 1.0) < 1e-9, w
+    expected = {"emission", "nee", "light_tracing"} | {f"merge{i + 1}" for i in range(length)} | \
+        {f"connect{i + 1}" for i in range(length - 1)}
+    assert set(w) == expected
+
+
+def test_weight_sum_detects_a_wrong_recursion(monkeypatch):
+    """The check can fail: drop the +1 of eq. 36 and the weights no longer sum to one."""
+    from kaustika.core.integrators import vcm as mod
+    check = PathCheck("balance")
+    orig = mod.VertexMerging.merge_weight
+
+    def wrong(self, l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm, pdf_c_rev):
+        return orig(self, l_dvcm, l_dvm * 0.5, pdf_c, c_dvcm, c_dvm, pdf_c_rev)
+    monkeypatch.setattr(mod.VertexMerging, "merge_weight", wrong)
+    xs = [np.array([0.2, 0.3, 0.0]), np.array([1.0, 0.1, 0.8])]
+    w = check.weights(xs, [np.array([0, 0, 1.0]), np.array([-1.0, 0, 0])], np.array([0.1, -0.05, 2.0]))
+    assert abs(sum(w.values()) - 1.0) > 1e-3
+
+
+@pytest.mark.parametrize("algorithm", ["lt", "bpt", "bpm", "vcm"])
+def test_modes_agree_with_path_tracer_on_cornell(algorithm):
+    scene = cornell_scene(size=16)
+    ref, _ = render(scene, RenderSettings().replace(algorithm="pt", passes=256, seed=1))
+    kw = dict(light_paths=4096)
+    if algorithm == "bpm":
+        kw["radius_factor"] = 0.03
+    img, st = render(scene, RenderSettings().replace(algorithm=algorithm, passes=16, seed=2, **kw))
+    ratio = img[..., :3].mean() / ref[..., :3].mean()
+    assert abs(ratio - 1) < (0.02 if algorithm in ("lt", "bpm") else 0.01), ratio
+    assert st.dropped_samples == 0
+
+
+@pytest.mark.parametrize("algorithm", ["bpt", "bpm", "vcm"])
+def test_mirror_caustic_exact_where_pt_fails(algorithm):
+    """Point light beside a mirror, pinhole camera: light tracing / merging find the
+    mirrored light that a path tracer cannot."""
+    scene = mirror_caustic_scene(16, pinhole=True)
+    exact = mirror_caustic_exact(scene)
+    kw = dict(light_paths=4096, radius_factor=0.01)
+    img, _ = render(scene, RenderSettings().replace(algorithm=algorithm, passes=24, seed=1, **kw))
+    assert abs(img[..., 0].mean() / exact.mean() - 1) < 0.03
+    pt, _ = render(scene, RenderSettings().replace(algorithm="pt", passes=24, seed=1))
+    assert pt[..., 0].mean() / exact.mean() < 0.9
