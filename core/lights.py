@@ -192,8 +192,8 @@ class LightSet:
             tn = np.where(inside, b + np.sqrt(disc), b - np.sqrt(disc))
             w = np.where(sphere[:, None], w, axis)
             hit_p = xr[i] + w * tn[:, None]
-            from_light = normalize(np.where(sphere[:, None], xr[i] - c, -axis))
-            mask = spot_mask(lt, li, from_light)
+            # As Cycles: the cone is tested along the sampled ray (for a sphere spot too).
+            mask = spot_mask(lt, li, -w)
             pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
             L_delta = lt.intensity[li] / np.maximum(dc * dc, 1e-300)[:, None]
             out_w[i] = w
@@ -291,8 +291,7 @@ class LightSet:
             p = o[i] + d[i] * best_t[i][:, None]
             is_area = lt.kind[li] == LIGHT_AREA
             c = lt.position[li]
-            from_light = normalize(o[i] - c)
-            mask = spot_mask(lt, li, from_light)
+            mask = spot_mask(lt, li, -d[i])   # along the ray, as in light sampling
             rad[i] = self.lamp_radiance[li] * np.where(is_area, 1.0, mask)[:, None]
             # pdf of the matching NEE strategy
             cos_l = np.abs(dot(d[i], self.area_normal[li]))

@@ -36,6 +36,9 @@ class RenderStats:
     counters: dict = field(default_factory=dict)     # rays traced, photons, ...
     warnings: list = field(default_factory=list)
     dropped_samples: int = 0
+    # Scene analysis: {"enabled": [...], "skipped": [...], "reasons": {name: why}}.
+    effects: dict = field(default_factory=lambda: {"enabled": [], "skipped": [], "reasons": {}})
+    auto_choice: dict = field(default_factory=dict)   # {"algorithm", "reason"} when auto
 
     def add_time(self, phase: str, seconds: float) -> None:
         self.phases[phase] = self.phases.get(phase, 0.0) + seconds
@@ -49,6 +52,8 @@ class RenderStats:
             "phases": {k: round(v, 6) for k, v in self.phases.items()},
             "counters": dict(self.counters), "warnings": list(self.warnings),
             "dropped_samples": self.dropped_samples,
+            "effects": {k: (list(v) if isinstance(v, list) else dict(v)) for k, v in self.effects.items()},
+            "auto": dict(self.auto_choice),
         }
 
 
@@ -99,6 +104,8 @@ def render(scene: Scene, settings: RenderSettings,
             if on_pass is not None:
                 total = f"/{passes_total}" if passes_total else ""
                 msg = f"Pass {pass_index}{total} | {integrator.name} | {elapsed:.1f} s"
+                if stats.auto_choice:
+                    msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
                 if time_limit:
                     msg += f" of {time_limit:.0f} s"
                 on_pass(film.image(), Progress(pass_index, passes_total, elapsed, time_limit, min(fraction, 1.0), msg))

@@ -78,6 +78,9 @@ SETTINGS: tuple[Setting, ...] = (
             "Camera samples per pixel in each pass", 1, 4096, 64),
     Setting("max_depth", int, 12, "Max Bounces",
             "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
+    Setting("scene_analysis", bool, True, "Skip Impossible Effects",
+            "Analyse the scene first and skip the work for effects that cannot occur "
+            "(no caustic map without specular surfaces, no gathering without indirect light, ...)"),
     Setting("rr_depth", int, 3, "Russian Roulette Depth",
             "Bounces before Russian roulette may end a path", 0, 1024, 16),
     Setting("global_photons", int, 200_000, "Global Photons",

@@ -26,6 +26,14 @@ _PHASE_LABELS = {"export": "export", "accel_build": "accel", "photon_tracing": "
                  "tree_build": "trees", "gathering": "gather", "camera_passes": "passes"}
 
 
+def effects_summary(stats: dict) -> str:
+    """What the scene analysis enabled and skipped, for the status line."""
+    fx = stats.get("effects") or {}
+    on = ", ".join(fx.get("enabled", [])) or "-"
+    off = ", ".join(fx.get("skipped", [])) or "-"
+    return f"enabled: {on} | skipped: {off}"
+
+
 def phase_summary(phases: dict) -> str:
     """A short per-phase summary for the status line, e.g.
     'export 0.01 s, accel 0.02 s, photons 1.2 s, trees 0.4 s, gather 2.1 s, passes 3.8 s'
@@ -59,13 +67,13 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
         self._reported: set = set()
 
     # ----------------------------------------------------------------- helpers
-    def _warn_once(self, message: str) -> None:
+    def _warn_once(self, message: str, level: str = "WARNING") -> None:
         reported = getattr(self, "_reported", None)
         if reported is None:
             reported = self._reported = set()
         if message not in reported:
             reported.add(message)
-            self.report({"WARNING"}, message)
+            self.report({level}, message)
 
     def _fail(self, message: str, result=None) -> None:
         self.report({"ERROR"}, message)
@@ -139,7 +147,9 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             self.update_progress(1.0)
             state = "cancelled" if stats.cancelled else "done"
             status = (f"Kaustika | {state}: {stats.passes} passes | {stats.algorithm} | "
-                      f"{phase_summary(d['phases'])}")
+                      f"{phase_summary(d['phases'])} | {effects_summary(d)}")
+            if d.get("auto"):
+                self._warn_once(f"auto chose '{d['auto']['algorithm']}': {d['auto']['reason']}", level="INFO")
             stats_out["status"] = status
             self.update_stats("", status)
         except Exception as ex:  # never let an exception escape into Blender

@@ -6,25 +6,30 @@ from ..settings import RenderSettings, SettingsError
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop):
+    """Build the integrator the settings name, after the scene analysis (core.analysis):
+    ``auto`` picks the algorithm from it, and every algorithm skips the effects that cannot
+    occur.  The analysis and the choice are recorded in ``stats.effects`` and warnings."""
+    from ..analysis import analyse, choose_algorithm
+    from .common import RenderContext
+    ctx = RenderContext(scene, stats)
+    effects = analyse(ctx, settings)
+    stats.effects = effects.as_dict()
     algorithm = settings.algorithm
     if algorithm == "auto":
-        # The scene analysis (issue 7) will choose; until then the path tracer is the
-        # only algorithm and the choice says so.
-        algorithm = "pt"
-        stats.counters.setdefault("auto_choice", 0)
-        note = "auto: chose 'pt' (the only algorithm available yet)"
-        if note not in stats.warnings:
-            stats.warnings.append(note)
+        algorithm, why = choose_algorithm(effects, ctx.camera.is_pinhole)
+        stats.auto_choice = {"algorithm": algorithm, "reason": why}
+    # With the analysis switched off nothing is skipped (the analysis is still reported).
+    kwargs = dict(ctx=ctx, effects=effects if settings.scene_analysis else None)
     if algorithm == "pt":
         from .path_tracer import PathTracer
-        return PathTracer(scene, settings, stats, should_stop)
+        return PathTracer(scene, settings, stats, should_stop, **kwargs)
     if algorithm == "pm":
         from .photon_mapping import PhotonMapper
-        return PhotonMapper(scene, settings, stats, should_stop)
+        return PhotonMapper(scene, settings, stats, should_stop, **kwargs)
     if algorithm in ("ppm", "sppm", "pppm"):
         from .progressive import ProgressivePhotonMapper
-        return ProgressivePhotonMapper(scene, settings, stats, should_stop, mode=algorithm)
+        return ProgressivePhotonMapper(scene, settings, stats, should_stop, mode=algorithm, **kwargs)
     if algorithm in ("lt", "bpt", "bpm", "vcm"):
         from .vcm import VertexMerging
-        return VertexMerging(scene, settings, stats, should_stop, mode=algorithm)
+        return VertexMerging(scene, settings, stats, should_stop, mode=algorithm, **kwargs)
     raise SettingsError(f"setting 'algorithm': {algorithm!r} is not implemented")

@@ -23,7 +23,7 @@ class PathTracer:
     name = "pt"
     CHUNK = 1 << 16
 
-    def __init__(self, scene, settings, stats, should_stop, ctx=None):
+    def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         self.scene = scene
         self.settings = settings
         self.stats = stats

@@ -32,18 +32,11 @@ GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 17
 
 
-def scene_has_specular(materials) -> bool:
-    """A delta lobe exists somewhere: caustics (LS+D) are possible."""
-    rough = materials.roughness.astype(np.float64)
-    mirror = (rough * rough < 1e-3) & ((materials.metallic > 0) | (materials.specular > 0))
-    return bool(np.any(materials.transmission > 0) or np.any(mirror))
-
-
 class PhotonMapper:
     name = "pm"
     CHUNK = 1 << 14
 
-    def __init__(self, scene, settings, stats, should_stop, ctx=None):
+    def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         self.scene = scene
         self.settings = settings
         self.stats = stats
@@ -57,14 +50,23 @@ class PhotonMapper:
         self.r_global = 0.1 * R if auto else float(settings.max_radius)
         self.r_caustic = 0.05 * R if auto else float(settings.max_radius)
         self.k = int(settings.photons_per_estimate)
-        self.caustics = scene_has_specular(scene.materials) and int(settings.caustic_photons) > 0
+        possible = effects.on("caustics") if effects is not None else True   # analysis off: nothing skipped
+        self.caustics = possible and int(settings.caustic_photons) > 0
         self.gather_rays = int(settings.final_gather_rays)
-        effects = stats.__dict__.setdefault("effects", {"enabled": {}, "skipped": {}})
-        if self.caustics:
-            effects["enabled"]["caustics"] = "specular surfaces exist: caustic photon map traced"
-        else:
-            effects["skipped"]["caustics"] = ("no specular surface: no caustic photons traced"
-                                             if int(settings.caustic_photons) > 0 else "caustic_photons = 0")
+        # Without indirect light the global map feeds nothing: no global photons, no gathering.
+        self.indirect = effects.on("indirect") if effects is not None else True
+        if effects is not None:
+            if possible and not self.caustics:
+                effects.enabled.pop("caustics", None)
+                effects.skipped["caustics"] = "caustic_photons = 0"
+            if not self.indirect:
+                self.gather_rays = 0
+                effects.skipped["final_gathering"] = "no indirect light: no global photons, no gather rays"
+            elif self.gather_rays == 0:
+                effects.skipped["final_gathering"] = "final_gather_rays = 0"
+            else:
+                effects.enabled["final_gathering"] = f"{self.gather_rays} gather rays per shading point"
+            stats.effects = effects.as_dict()
 
     # -- photon pass -----------------------------------------------------------------------
     def _trace(self, rng, count, caustic_only):
@@ -84,7 +86,7 @@ class PhotonMapper:
         st = self.stats
         rng = rng_for(self.settings.seed, pass_index, 1)
         t0 = time.perf_counter()
-        n_global = int(self.settings.global_photons)
+        n_global = int(self.settings.global_photons) if self.indirect and self.gather_rays > 0 else 0
         global_batch, _ = self._trace(rng, n_global, caustic_only=False)
         caustic_batch = PhotonBatch.concat([])
         if self.caustics:

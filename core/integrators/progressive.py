@@ -66,7 +66,7 @@ class VisiblePoints:
 class ProgressivePhotonMapper:
     CHUNK = CAMERA_CHUNK
 
-    def __init__(self, scene, settings, stats, should_stop, mode="sppm", ctx=None):
+    def __init__(self, scene, settings, stats, should_stop, mode="sppm", ctx=None, effects=None):
         assert mode in ("ppm", "sppm", "pppm")
         self.name = mode
         self.mode = mode

@@ -80,7 +80,7 @@ def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
 class VertexMerging:
     CHUNK = 1 << 14
 
-    def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None):
+    def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None, effects=None):
         self.name = mode
         self.use_vc, self.use_vm, self.lt_only = MODES[mode]
         self.scene = scene
@@ -96,6 +96,11 @@ class VertexMerging:
         self.max_len = int(settings.max_depth) + 2          # segments, as SmallVCM counts them
         self.power = settings.mis_heuristic == "power"
         self.pinhole = cam.is_pinhole
+        if mode == "vcm" and effects is not None and not effects.on("sds"):
+            # Merging pays where connections fail: specular-diffuse-specular paths.
+            self.use_vm = False
+            effects.skipped["merging"] = "no SDS paths: vcm connects only (bidirectional path tracing)"
+            stats.effects = effects.as_dict()
         if not self.pinhole and (self.lt_only or self.use_vc):
             stats.warnings.append(f"{mode}: an orthographic camera cannot be connected to; "
                                   "light tracing to the camera is skipped")
