@@ -475,7 +475,7 @@ def section_rays(quick: bool) -> list[str]:
 
 
 def section_equal_time_pt(budget: float, quick: bool, cache: dict) -> list[str]:
-    lines, out = equal_time("cornell", ("pt", "pm"), budget, 512 if quick else 2048)
+    lines, out = equal_time("cornell", ("pt", "pm"), budget, 512 if quick else 1024)
     cache["cornell"] = (lines, out)
     return [l for l in lines if "`pm`" not in l and "pm phases" not in l and "ratio pm" not in l]
 
@@ -583,13 +583,13 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
         lines += ["### Equal time, Cornell box (same run as the `pt` section above)", ""]
         lines += [l for l in c_lines if "`pt`" not in l and "pt phases" not in l and "ratio pt" not in l]
     else:
-        c_lines, _ = equal_time("cornell", ("pm",), budget, 512 if quick else 2048)
+        c_lines, _ = equal_time("cornell", ("pm",), budget, 512 if quick else 1024)
         lines += ["### Equal time, Cornell box", ""] + c_lines
     lines += ["", "### Equal time, glass caustic (goal: `pm` beats Cycles)", "",
               "Glass ball (IOR 1.5, roughness 0) floating over a diffuse floor, lit by a sphere light "
               "of radius 0.08 m behind and above it (scenes/params.py GLASS_CAUSTIC). The caustic disc "
               "in the ball's shadow is lit only by L S S D paths.", ""]
-    g_lines, g_out = equal_time("glass_caustic", ("pm", "pt"), budget, 2048 if quick else 8192)
+    g_lines, g_out = equal_time("glass_caustic", ("pm", "pt"), budget, 2048 if quick else 4096)
     lines += g_lines
     verdict = "met" if g_out.get("pm", 9) < 1 else "NOT met"
     lines += ["", f"Goal `pm` beats Cycles on the glass caustic at equal time: **{verdict}** "
