@@ -314,9 +314,20 @@ class MaterialReader:
         level, _ = self.input(node, ("Specular IOR Level", "Specular"), 0.5)
         ecol, _ = self.input(node, ("Emission Color", "Emission"), (0.0, 0.0, 0.0))
         estr, _ = self.input(node, "Emission Strength", 1.0)
+        spec = 2.0 * level
+        if trans == 0.0 and level > 0.0 and abs(level - 0.5) > 1e-6:
+            # Cycles scales F0 by 2 * level and derives the IOR from it (the whole Fresnel
+            # curve moves, grazing reflection stays at 1); do the same instead of scaling F.
+            f0 = ((ior - 1.0) / (ior + 1.0)) ** 2 * spec
+            r = min(np.sqrt(max(f0, 0.0)), 0.999)
+            eta = (1.0 + r) / (1.0 - r)
+            ior, spec = (eta if ior >= 1.0 else 1.0 / eta), 1.0
+        elif trans > 0.0 and abs(level - 0.5) > 1e-6:
+            self.note(f"Principled BSDF '{node.name}' Specular IOR Level with transmission is "
+                      "approximated by scaling the reflection")
         row.update(base_color=base, base_color_tex=btex, metallic=metal, metallic_tex=mtex,
                    roughness=rough, roughness_tex=rtex, transmission=trans, ior=ior,
-                   specular=2.0 * level, emission=tuple(c * estr for c in ecol))
+                   specular=spec, emission=tuple(c * estr for c in ecol))
         tint, _ = self.input(node, "Specular Tint", (1.0, 1.0, 1.0))
         if any(abs(t - 1.0) > 1e-6 for t in tint):
             self.note(f"Principled BSDF '{node.name}' Specular Tint is approximated as white")
