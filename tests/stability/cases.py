@@ -393,6 +393,21 @@ def long_paths() -> list[Case]:
     return cases
 
 
+# --------------------------------------------------------------------------- photon budgets
+
+def photon_extremes() -> list[Case]:
+    """The Cornell box with 1 photon per map, and search radii at the float floor (the
+    smallest subnormal, 5e-324) and huge (1e30): finite, non-negative, within the bound."""
+    out = []
+    for name, st in [("photons_1", dict(global_photons=1, caustic_photons=1, photons_per_pass=1)),
+                     ("radius_float_floor", dict(max_radius=5e-324, initial_radius=5e-324)),
+                     ("radius_huge", dict(max_radius=1e30, initial_radius=1e30))]:
+        c = cornell(1.0, size=8)
+        c.name, c.settings = name, st
+        out.append(c)
+    return out
+
+
 # --------------------------------------------------------------------------- everything
 
 def all_cases() -> list[Case]:
@@ -405,6 +420,7 @@ def all_cases() -> list[Case]:
     cases += zero_emitters() + no_geometry() + [point_light_on_surface()]
     cases += glass_furnace_cases() + [camera_inside_glass()]
     cases += long_paths()
+    cases += photon_extremes()
     return cases
 
 
