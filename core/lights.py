@@ -91,6 +91,11 @@ class LightSet:
         world = np.asarray(scene.world_radiance, np.float64)
         world_power = 4.0 * np.pi ** 2 * radius ** 2 * float(luminance(world[None])[0])
         self.world = world
+        # An HDR environment (lat-long): importance-sampled by its luminance, Phi = pi R^2 int L dw.
+        tex = getattr(scene, "world_texture", None)
+        self.env = EnvironmentMap(tex) if tex is not None else None
+        if self.env is not None:
+            world_power = np.pi * radius ** 2 * self.env.luminance_integral
 
         powers = np.concatenate([np.where(self.lamp_area_ok, power, 0.0), tri_power[self.tri_ids], [world_power]])
         powers = np.where(np.isfinite(powers) & (powers > 0.0), powers, 0.0)
@@ -152,9 +157,13 @@ class LightSet:
             pdf[tri_rows] = np.where(ok, d2 / np.maximum(area * cos_l, 1e-300), 0.0)
         world_rows = np.nonzero(kind == KIND_WORLD)[0]
         if len(world_rows):
-            wi[world_rows] = uniform_sphere(u2[world_rows])
-            rad[world_rows] = self.world
-            pdf[world_rows] = 1.0 / (4.0 * np.pi)
+            if self.env is None:
+                wi[world_rows] = uniform_sphere(u2[world_rows])
+                rad[world_rows] = self.world
+                pdf[world_rows] = 1.0 / (4.0 * np.pi)
+            else:
+                wi[world_rows], pdf[world_rows] = self.env.sample(u2[world_rows])
+                rad[world_rows] = self.env.eval(wi[world_rows])
         pdf = pdf * sel
         return LightSample(wi, dist, rad, pdf, delta, emitter)
 
@@ -249,6 +258,13 @@ class LightSet:
         cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
         return self.tri_prob[tri] * d2 / np.maximum(self.accel.tri_area[tri] * cos_l, 1e-300)
 
+    def world_pdf(self, d: np.ndarray) -> np.ndarray:
+        """Solid-angle pdf (without the selection probability) with which world sampling
+        picks direction d: 1/(4 pi), or the environment map's importance pdf."""
+        if self.env is None:
+            return np.full(len(d), 1.0 / (4.0 * np.pi))
+        return self.env.pdf(d)
+
     def intersect_lamps(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):
         """Nearest sphere or area lamp along each ray closer than tmax, and the sun / world
         seen by rays that escape.  Returns (lamp index or -1, distance, radiance, pdf of NEE
@@ -308,8 +324,8 @@ class LightSet:
     def escaped(self, d: np.ndarray):
         """Radiance and NEE pdf for rays leaving the scene: world plus suns with an angle."""
         n = len(d)
-        rad = np.tile(self.world, (n, 1))
-        pdf = np.full(n, self.world_prob / (4.0 * np.pi)) if self.has_world else np.zeros(n)
+        rad = np.tile(self.world, (n, 1)) if self.env is None else self.env.eval(d)
+        pdf = self.world_prob * self.world_pdf(d) if self.has_world else np.zeros(n)
         # Each term contributes with its own MIS weight, so suns are returned separately.
         suns = []
         lt = self.lights
@@ -318,3 +334,72 @@ class LightSet:
             p = self.lamp_prob[li] / (2.0 * np.pi * max(1.0 - self.sun_cos[li], 1e-12))
             suns.append((inside, self.lamp_radiance[li], p))
         return rad, pdf, suns
+
+
+class EnvironmentMap:
+    """World radiance from an equirectangular (lat-long) image, Cycles' mapping:
+    u = 0.5 - atan2(y, x) / (2 pi), v = 1 - acos(z) / pi (v = 1 at the zenith), looked up
+    bilinearly (``core.textures.Texture``, rows bottom-up).  Sampling: a 2-D piecewise-
+    constant distribution over the texels, weight luminance * sin(theta) (plus a small floor
+    so that texels the bilinear lookup can light never have pdf 0); uniform in (u, v) within
+    a texel, so pdf_w = p_texel W H / (2 pi^2 sin(theta))."""
+
+    def __init__(self, texture):
+        self.tex = texture
+        P = texture.pixels.astype(np.float64)
+        H, W = P.shape[:2]
+        self.H, self.W = H, W
+        theta = np.pi * (1.0 - (np.arange(H) + 0.5) / H)
+        sin_t = np.sin(theta)
+        lum = np.maximum(luminance(P.reshape(-1, 3)).reshape(H, W), 0.0)
+        # int L dw over the sphere, texel by texel (d_omega = sin(theta) dtheta dphi).
+        d_omega = sin_t[:, None] * (np.pi / H) * (2.0 * np.pi / W)
+        self.luminance_integral = float(np.sum(lum * d_omega))
+        self.mean_radiance = np.sum(P * d_omega[..., None], axis=(0, 1)) / (4.0 * np.pi)
+        w = (lum + 1e-3 * max(float(lum.mean()), 1e-30)) * sin_t[:, None]
+        total = float(w.sum())
+        self.texel_p = w / total
+        row = w.sum(axis=1)
+        self.row_p = row / total
+        self.row_cdf = np.cumsum(self.row_p)
+        self.row_cdf[-1] = 1.0
+        self.col_cdf = np.cumsum(w, axis=1) / row[:, None]
+        self.col_cdf[:, -1] = 1.0
+
+    def _uv(self, d):
+        d = normalize(d)
+        u = 0.5 - np.arctan2(d[:, 1], d[:, 0]) / (2.0 * np.pi)
+        v = 1.0 - np.arccos(np.clip(d[:, 2], -1.0, 1.0)) / np.pi
+        return np.mod(u, 1.0), np.clip(v, 0.0, 1.0), d
+
+    def eval(self, d: np.ndarray) -> np.ndarray:
+        u, v, _ = self._uv(d)
+        v = np.clip(v, 0.5 / self.H, 1.0 - 0.5 / self.H)   # no wrap across the poles
+        return self.tex.lookup(np.stack([u, v], axis=1))
+
+    def pdf(self, d: np.ndarray) -> np.ndarray:
+        u, v, dn = self._uv(d)
+        i = np.minimum((u * self.W).astype(np.int64), self.W - 1)
+        j = np.minimum((v * self.H).astype(np.int64), self.H - 1)
+        sin_t = np.sqrt(np.maximum(0.0, 1.0 - dn[:, 2] ** 2))
+        p = self.texel_p[j, i] * self.W * self.H / (2.0 * np.pi * np.pi * np.maximum(sin_t, 1e-12))
+        return np.where(sin_t > 1e-12, p, 0.0)
+
+    def sample(self, u2: np.ndarray):
+        """Directions (N,3) and their solid-angle pdfs from uniform numbers u2 (N,2)."""
+        j = np.minimum(np.searchsorted(self.row_cdf, u2[:, 0], side="right"), self.H - 1)
+        lo = np.where(j > 0, self.row_cdf[np.maximum(j - 1, 0)], 0.0)
+        fv = np.clip((u2[:, 0] - lo) / np.maximum(self.row_p[j], 1e-300), 0.0, 1.0 - 1e-9)
+        cdf = self.col_cdf[j]
+        i = np.minimum(np.sum(cdf <= u2[:, 1:2], axis=1), self.W - 1)
+        clo = np.where(i > 0, cdf[np.arange(len(j)), np.maximum(i - 1, 0)], 0.0)
+        chi = cdf[np.arange(len(j)), i]
+        fu = np.clip((u2[:, 1] - clo) / np.maximum(chi - clo, 1e-300), 0.0, 1.0 - 1e-9)
+        u = (i + fu) / self.W
+        v = (j + fv) / self.H
+        phi = np.pi - 2.0 * np.pi * u
+        theta = np.pi * (1.0 - v)
+        st = np.sin(theta)
+        d = np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1)
+        pdf = self.texel_p[j, i] * self.W * self.H / (2.0 * np.pi * np.pi * np.maximum(st, 1e-12))
+        return d, np.where(st > 1e-12, pdf, 0.0)

@@ -149,13 +149,19 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
 
     rows = np.nonzero(kind == KIND_WORLD)[0]
     if len(rows):
-        wdir = uniform_sphere(u[rows, 1:3])          # where the light comes from
+        env = getattr(lights, "env", None)
+        if env is None:
+            wdir = uniform_sphere(u[rows, 1:3])          # where the light comes from
+            pw = np.full(len(rows), 1.0 / (4.0 * np.pi))
+        else:                                            # an HDR map: by its distribution
+            wdir, pw = env.sample(u[rows, 1:3])
         t, s = orthonormal_basis(wdir)
         disk = concentric_disk(u[rows, 3:5]) * R
         o[rows] = centre + wdir * R + disk[:, 0:1] * t + disk[:, 1:2] * s
         d[rows] = -wdir
-        flux[rows] = lights.world * (4.0 * np.pi * np.pi * R * R)
-        epdf[rows] = 1.0 / (4.0 * np.pi * np.pi * R * R)
+        L_w = lights.world if env is None else env.eval(wdir)
+        flux[rows] = L_w * (np.pi * R * R / np.maximum(pw, 1e-300))[:, None]
+        epdf[rows] = pw / (np.pi * R * R)
     flux /= (sel * n_total)[:, None]
     if not with_pdfs:
         return o, d, flux

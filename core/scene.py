@@ -185,6 +185,9 @@ class Scene:
     lights: Lights = field(default_factory=Lights)
     camera: Camera = field(default_factory=Camera)
     world_radiance: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float64))
+    # Optional HDR environment (core.textures.Texture, lat-long, linear, strength applied);
+    # world_radiance then holds its mean radiance (over solid angle).
+    world_texture: object = None
     warnings: list = field(default_factory=list)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

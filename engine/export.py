@@ -37,7 +37,8 @@ def _blender_before(major, minor) -> bool:
 # --------------------------------------------------------------------------- materials
 # Shader node trees are read in engine/materials.py; the names stay importable from here.
 from .materials import (DEFAULT_MATERIAL_NAME, GREY, MaterialTable, convert_material,  # noqa: E402,F401
-                        convert_shader_node, diffuse_row as _diffuse_row, follow_link as _follow_link)
+                        convert_shader_node, diffuse_row as _diffuse_row, follow_link as _follow_link,
+                        world_environment)
 
 
 def _value(node, names, default, linked: list):
@@ -148,6 +149,20 @@ def convert_light(ob, light, M: np.ndarray, warnings: list) -> dict | None:
     row = {"name": name, "position": pos, "direction": down,
            "visible_camera": bool(getattr(ob, "visible_camera", False))}
     kind = light.type
+    # Per-light toggles: camera visibility is honoured (Lights.visible_camera); the core has
+    # no per-ray-type light visibility, so hidden-from-diffuse/glossy/transmission lamps
+    # still light everything (cast shadows aside, as the spec says).
+    hidden = [label for attr, label in (("visible_diffuse", "diffuse"), ("visible_glossy", "glossy"),
+                                        ("visible_transmission", "transmission"))
+              if not bool(getattr(ob, attr, True))]
+    if hidden:
+        warnings.append(f"Light '{name}': ray visibility off for {', '.join(hidden)} is not supported; "
+                        "the light reaches every ray type")
+    cyc = getattr(light, "cycles", None)
+    max_b = getattr(cyc, "max_bounces", 1024) if cyc is not None else 1024
+    if max_b < 1024:
+        warnings.append(f"Light '{name}': per-light Max Bounces ({max_b}) is not supported; "
+                        "using the render's bounce limit")
     if kind in ("POINT", "SPOT"):
         radius = float(light.shadow_soft_size)
         intensity = strength / (4.0 * math.pi)
@@ -370,9 +385,14 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         table.get(None)  # keep at least one material row
 
     lights = Lights.from_rows(light_rows)
-    world = convert_world(scene.world, warnings)
+    world_tex = world_environment(scene.world, warnings)
+    if world_tex is None:
+        world = convert_world(scene.world, warnings)
+    else:
+        from ..core.lights import EnvironmentMap
+        world = EnvironmentMap(world_tex).mean_radiance
     out = Scene(geometry=geometry, materials=table.materials(), lights=lights, camera=cam,
-                world_radiance=world, warnings=list(dict.fromkeys(warnings)))
+                world_radiance=world, world_texture=world_tex, warnings=list(dict.fromkeys(warnings)))
     if info is not None:
         info.update(triangles=geometry.count, instances=n_instances,
                     meshes=sum(1 for v in meshes.values() if v is not None),

@@ -492,3 +492,50 @@ class MaterialTable:
     def materials(self):
         from ..core.scene import Materials
         return Materials.from_rows(self.rows, self.textures.textures)
+
+
+# --------------------------------------------------------------------------- world
+
+def world_environment(world, warnings: list):
+    """The world's Environment Texture as a core Texture (linear, times the Background
+    strength), when the Background / Emission colour is fed by one; else None."""
+    if world is None or world.node_tree is None:
+        return None
+    if _blender_before(5, 0) and not world.use_nodes:
+        return None
+    tree = world.node_tree
+    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
+    if out is None or out.inputs.get("Surface") is None:
+        return None
+    bg = follow_link(out.inputs["Surface"])
+    if bg is None or bg.type not in ("BACKGROUND", "EMISSION"):
+        return None
+    src, sock = source(bg.inputs["Color"])
+    if src is None or src.type != "TEX_ENVIRONMENT":
+        return None
+    from ..core.textures import MAGENTA, Texture, srgb_to_linear
+    who = f"World '{world.name}'"
+    strength_sock = bg.inputs.get("Strength")
+    strength = float(strength_sock.default_value) if strength_sock is not None else 1.0
+    if strength_sock is not None and strength_sock.is_linked:
+        warnings.append(f"{who}: a linked Strength is not supported; using {strength:g}")
+    if src.projection != "EQUIRECTANGULAR":
+        warnings.append(f"{who}: environment projection {src.projection} is not supported; using equirectangular")
+    vec = src.inputs.get("Vector")
+    if vec is not None and vec.is_linked:
+        warnings.append(f"{who}: the environment texture's Vector input (node "
+                        f"'{follow_link(vec).name if follow_link(vec) else '?'}') is ignored")
+    image = src.image
+    pixels, encoded = (None, False) if image is None else load_image_pixels(image)
+    if pixels is None:
+        warnings.append(f"{who}: environment image '{getattr(image, 'name', None)}' cannot be loaded; "
+                        "rendering magenta")
+        tex = Texture.constant(MAGENTA, "missing")
+    else:
+        space = image.colorspace_settings.name
+        if encoded and "sRGB" in space and "Linear" not in space:
+            pixels = srgb_to_linear(pixels[..., :3])
+        tex = Texture.from_top_down(pixels, "REPEAT", "Closest" if src.interpolation == "Closest" else "Linear",
+                                    image.name)
+    tex.pixels = (tex.pixels * np.float32(strength)).astype(np.float32)
+    return tex

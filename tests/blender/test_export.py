@@ -771,3 +771,33 @@ def test_one_warning_per_material_naming_every_node(bpy):
     assert len(ws) == 1, s.warnings
     for word in ("Coat", "Alpha", bump.name, tl.name, toon.name):
         assert word in ws[0], (word, ws[0])
+
+
+def test_world_environment_texture_and_light_toggles(bpy, tmp_path):
+    import OpenImageIO as oiio
+    path = str(tmp_path / "env.exr")
+    img = np.zeros((8, 16, 3), np.float32)
+    img[:4] = (1.0, 2.0, 3.0)          # upper hemisphere (top-down rows)
+    o = oiio.ImageOutput.create(path)
+    o.open(path, oiio.ImageSpec(16, 8, 3, "float"))
+    o.write_image(img)
+    o.close()
+    world = bpy.data.worlds.new("Env")
+    if world.node_tree is None:
+        world.use_nodes = True
+    nt = world.node_tree
+    bg = next(n for n in nt.nodes if n.type == "BACKGROUND")
+    bg.inputs["Strength"].default_value = 2.0
+    env = nt.nodes.new("ShaderNodeTexEnvironment")
+    env.image = bpy.data.images.load(path)
+    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
+    bpy.context.scene.world = world
+    lamp = add_light(bpy, "Shy", "POINT", 10.0)
+    lamp.visible_glossy = False
+    s = export(bpy)
+    assert s.world_texture is not None
+    assert np.allclose(s.world_texture.pixels.max(axis=(0, 1)), (2, 4, 6))
+    # mean radiance over the sphere: half of it lit -> (1, 2, 3) * 2 / 2
+    assert np.allclose(s.world_radiance, (1, 2, 3), rtol=0.02)
+    assert not any("World" in w for w in s.warnings), s.warnings
+    assert any("'Shy'" in w and "glossy" in w for w in s.warnings)

@@ -66,3 +66,45 @@ def test_lobe_colours_override_base():
     assert np.allclose(b.metal_color, 0.5)
     base = np.zeros((1, 3))
     assert apply_textures(m2, np.zeros(1, np.int64), np.zeros((1, 2)), base, np.zeros(1), np.zeros(1))[0] is base
+
+
+def _env():
+    from kaustika.core.lights import EnvironmentMap
+    rng = np.random.default_rng(3)
+    img = rng.random((16, 32, 3)).astype(np.float32) * 0.2
+    img[3:5, 20:23] = 50.0          # a bright patch (top-down rows: near the zenith)
+    return EnvironmentMap(Texture.from_top_down(img, "REPEAT")), img
+
+
+def test_environment_pdf_matches_sampling_and_integrates_to_one():
+    env, _ = _env()
+    rng = np.random.default_rng(0)
+    d, pdf = env.sample(rng.random((200000, 2)))
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    assert np.allclose(env.pdf(d), pdf, rtol=1e-6)
+    # int pdf dw = 1, by the midpoint rule on a grid 8x finer than the texels
+    from kaustika.core.sampling import uniform_sphere
+    H, W = 16 * 8, 32 * 8
+    th = (np.arange(H) + 0.5) / H * np.pi
+    ph = (np.arange(W) + 0.5) / W * 2 * np.pi
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    g = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1).reshape(-1, 3)
+    integral = np.sum(env.pdf(g) * (np.sin(T) * (np.pi / H) * (2 * np.pi / W)).reshape(-1))
+    assert abs(integral - 1.0) < 1e-3, integral
+    w = uniform_sphere(rng.random((400000, 2)))
+    # E_pdf[L / pdf] = int L dw = luminance_integral (importance-sampled estimate)
+    from kaustika.core.sampling import luminance
+    est = np.mean(luminance(env.eval(d)) / pdf)
+    ref = np.mean(luminance(env.eval(w))) * 4 * np.pi
+    assert abs(est / ref - 1.0) < 0.02, (est, ref)
+    assert abs(env.luminance_integral / ref - 1.0) < 0.05
+
+
+def test_environment_mapping_follows_cycles():
+    env, img = _env()
+    # u = 0.5 - atan2(y, x) / 2pi, v = 1 - acos(z) / pi: +X looks at the image centre column,
+    # +Z at the top row.
+    top = env.eval(np.array([[0.0, 0.0, 1.0]]))[0]
+    assert np.allclose(top, img[0].mean(axis=0), atol=0.1)
+    c = env.eval(np.array([[1.0, 0.0, 0.0]]))[0]
+    assert np.allclose(c, 0.25 * (img[7, 15] + img[7, 16] + img[8, 15] + img[8, 16]), atol=1e-4)
