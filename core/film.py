@@ -53,7 +53,10 @@ class Film:
         if self.splat_passes:
             rgb = rgb + self.splat / self.splat_passes
         if self.progressive is not None:
-            rgb = rgb + self.progressive
+            # The progressive estimate passes the same check as every sample.
+            ok = np.all(np.isfinite(self.progressive), axis=1) & np.all(self.progressive >= 0.0, axis=1)
+            rgb = rgb + np.where(ok[:, None], self.progressive, 0.0)
+            self.progressive_dropped = int(ok.size - np.count_nonzero(ok))
         out = np.ones((self.height, self.width, 4), np.float32)
         out[..., :3] = rgb.reshape(self.height, self.width, 3)
         return out

@@ -75,11 +75,23 @@ def render(scene: Scene, settings: RenderSettings,
     x0, y0, x1, y1 = scene.camera.render_region
     film = Film(x1 - x0, y1 - y0)
     start = time.perf_counter()
-    integrator = make_integrator(scene, settings, stats, should_stop)
-    stats.algorithm = integrator.name
     passes_total = int(settings.passes)
     time_limit = float(settings.time_limit)
     pass_index = 0
+    budget = {"first_pass_done": False, "hit": False}
+
+    def stop_inside_pass() -> bool:
+        """The user's stop, or the time budget once a first pass has finished (a budget
+        shorter than one pass still yields one whole pass, never a black image)."""
+        if should_stop():
+            return True
+        if time_limit and budget["first_pass_done"] and time.perf_counter() - start >= time_limit:
+            budget["hit"] = True
+            return True
+        return False
+
+    integrator = make_integrator(scene, settings, stats, stop_inside_pass)
+    stats.algorithm = integrator.name
     try:
         while True:
             if should_stop():
@@ -89,8 +101,9 @@ def render(scene: Scene, settings: RenderSettings,
             try:
                 integrator.render_pass(pass_index, film)
             except Cancelled:
-                stats.cancelled = True
+                stats.cancelled = not budget["hit"]
                 break
+            budget["first_pass_done"] = True
             stats.add_time("camera_passes", time.perf_counter() - t0)
             pass_index += 1
             stats.passes = pass_index
@@ -112,9 +125,9 @@ def render(scene: Scene, settings: RenderSettings,
             if done:
                 break
     finally:
-        stats.dropped_samples = film.dropped
-        if film.dropped:
-            msg = f"{film.dropped} non-finite or negative samples were discarded"
+        stats.dropped_samples = film.dropped + getattr(film, "progressive_dropped", 0)
+        if stats.dropped_samples:
+            msg = f"{stats.dropped_samples} non-finite or negative samples were discarded"
             if msg not in stats.warnings:
                 stats.warnings.append(msg)
     return film.image(), stats

@@ -85,6 +85,9 @@ class ProgressivePhotonMapper:
         self.emitted = 0
         self.r1 = None
         self.fixed = None          # ppm: the visible points and walk radiance of pass 0
+        # Radii never shrink below what float32 positions resolve (relative to the scene),
+        # so pi R^2 cannot underflow and tau / (N_e pi R^2) stays finite.
+        self.r_floor = 1e-6 * self.ctx.radius
 
     # -- pieces ---------------------------------------------------------------------------------
     def _camera_pass(self, rng_path, rng_light):
@@ -170,7 +173,7 @@ class ProgressivePhotonMapper:
         st = self.stats
         if self.r1 is None:
             t0 = time.perf_counter()
-            self.r1 = self._initial_radius()
+            self.r1 = max(self._initial_radius(), self.r_floor)
             self.R = np.full(self.npix, self.r1)
             st.counters["initial_radius"] = self.r1
             st.add_time("radius_probe", time.perf_counter() - t0)
@@ -190,7 +193,7 @@ class ProgressivePhotonMapper:
         if self.mode == "pppm":
             i = pass_index + 1
             r2 = self.r1 ** 2 * math.exp(math.lgamma(i + self.alpha) - math.lgamma(1 + self.alpha) - math.lgamma(i + 1))
-            radius = np.full(len(vps), math.sqrt(r2))
+            radius = np.full(len(vps), max(math.sqrt(r2), self.r_floor))
         else:
             radius = self.R[vps.pixel] if len(vps) else np.zeros(0)
         flux = np.zeros((len(vps), 3))
@@ -227,7 +230,7 @@ class ProgressivePhotonMapper:
             has = m > 0
             n_new = n_old + self.alpha * m
             ratio = np.where(has, n_new / np.where(has, n_old + m, 1.0), 1.0)
-            r_new = self.R * np.sqrt(ratio)
+            r_new = np.maximum(self.R * np.sqrt(ratio), self.r_floor)
             self.tau = (self.tau + pix_flux) * ratio[:, None]
             self.N = n_new
             self.R = r_new

@@ -303,10 +303,14 @@ class VertexMerging:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
                 dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
+                old = np.max(beta, axis=1)
                 beta = beta * weight
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
-                    q = np.minimum(1.0, np.max(beta, axis=1))
+                    # The photon rule (SPEC): q = max_rgb(new) / max_rgb(old), so survival does
+                    # not depend on the flux's units (a light path's throughput scales with
+                    # the scene's power).
+                    q = np.minimum(1.0, np.max(beta, axis=1) / np.where(old > 0, old, 1.0))
                     surv = rng.random(len(beta)) < q
                     beta = beta / np.where(surv, np.maximum(q, 1e-300), 1.0)[:, None]
                     alive &= surv
