@@ -1,0 +1,520 @@
+"""The conformance scenes (issue 6): one feature each, rendered by Kaustika `pt` and by
+Cycles in ``tests/blender/test_conformance.py``.
+
+    .venv/bin/python scenes/conformance.py [--out DIR] [--force] [names...]
+
+Writes ``<out>/<case>.blend`` (default ``scenes/conformance/``) and the images they use
+(``<out>/textures/``: an sRGB checker PNG, a Non-Color gradient PNG, a small lat-long HDR
+EXR).  A stamp holds a hash of this file, build.py and the bpy version; nothing is rebuilt
+while it matches.
+
+Every material case is the same small stage: a smooth UV sphere (r 0.5) on a grey diffuse
+floor, a square area lamp above and to the side, a dim grey world (so mirrors and glass
+have something to show), 40 x 40 px.  Light cases replace the lamp; texture cases look at
+a textured quad.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import build as B  # noqa: E402
+
+STAMP = ".build-stamp"
+SIZE = 40
+
+
+def _hash() -> str:
+    h = hashlib.sha256()
+    for name in ("conformance.py", "build.py"):
+        with open(os.path.join(HERE, name), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------- images
+
+def write_images(tex_dir: str) -> dict:
+    import numpy as np
+    import OpenImageIO as oiio
+    os.makedirs(tex_dir, exist_ok=True)
+
+    def write(path, pix, fmt):
+        h, w, c = pix.shape
+        out = oiio.ImageOutput.create(path)
+        out.open(path, oiio.ImageSpec(w, h, c, fmt))
+        out.write_image(pix)
+        out.close()
+    paths = {}
+    # 8 x 8 checker of an orange and a blue (display-encoded sRGB bytes), 64 x 64 px.
+    y, x = np.mgrid[0:64, 0:64]
+    odd = ((x // 8 + y // 8) % 2).astype(bool)
+    checker = np.where(odd[..., None], np.array([230, 140, 40]), np.array([40, 90, 200])).astype(np.uint8)
+    paths["checker"] = os.path.join(tex_dir, "checker_srgb.png")
+    write(paths["checker"], checker, "uint8")
+    # Horizontal gradient 0.1 .. 0.9 (data), grey.
+    g = (0.1 + 0.8 * (x + 0.5) / 64.0)
+    grad = np.repeat((g * 255 + 0.5).astype(np.uint8)[..., None], 3, axis=-1)
+    paths["gradient"] = os.path.join(tex_dir, "gradient_data.png")
+    write(paths["gradient"], grad, "uint8")
+    # Lat-long environment 64 x 32: blue-ish sky above, brown ground below, and a small
+    # bright "sun" patch (what importance sampling is for).
+    h, w = 32, 64
+    yy, xx = np.mgrid[0:h, 0:w]
+    theta = (yy + 0.5) / h * math.pi          # 0 at the top (zenith)
+    sky = np.where((theta < math.pi / 2)[..., None], np.array([0.35, 0.5, 0.8]), np.array([0.25, 0.18, 0.1]))
+    env = sky.astype(np.float32)
+    env[5:8, 40:44] = (60.0, 55.0, 45.0)
+    paths["env"] = os.path.join(tex_dir, "env.exr")
+    write(paths["env"], env.astype(np.float32), "float")
+    return paths
+
+
+# --------------------------------------------------------------------------- stage
+
+def begin(name):
+    B.P.RESOLUTION[name] = (SIZE, SIZE)
+    return B.new_scene(name, B.register_kaustika())
+
+
+def stage(name, mat, lamp="area", world=0.15, sphere=True):
+    """The floor, the ball (with ``mat``), lamp, world and camera of the current scene."""
+    scene = B._bpy().context.scene
+    world_bg = scene.world.node_tree.nodes.get("Background")
+    world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    world_bg.inputs["Strength"].default_value = world
+    floor = B.material("Floor", "DIFFUSE", (0.5, 0.5, 0.5))
+    s = 3.0
+    B.quad("Floor", [(-s, -s, 0.0), (s, -s, 0.0), (s, s, 0.0), (-s, s, 0.0)], floor)
+    if sphere:
+        uv_sphere("Ball", (0.0, 0.0, 0.5), 0.5, mat)
+    if lamp == "area":
+        B.lamp("Lamp", "AREA", (1.2, -0.8, 2.2), (math.radians(30), math.radians(25), 0.0),
+               shape="SQUARE", size=1.0, energy=150.0)
+    B.camera({"type": "PERSP", "angle_deg": 30.0, "location": (0.0, -3.0, 1.9),
+              "rotation": (math.radians(62.0), 0.0, 0.0)})
+    return scene
+
+
+def uv_sphere(name, location, radius, mat, segments=32, rings=16):
+    """A smooth UV sphere with its UV map (bmesh's calc_uvs), as Add > UV Sphere makes."""
+    import bmesh
+    bpy = B._bpy()
+    me = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    uv = bm.loops.layers.uv.new("UVMap")
+    bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, radius=radius, calc_uvs=True)
+    del uv
+    bm.to_mesh(me)
+    bm.free()
+    for p in me.polygons:
+        p.use_smooth = True
+    me.materials.append(mat)
+    ob = bpy.data.objects.new(name, me)
+    ob.location = location
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def nodes(mat):
+    nt = mat.node_tree
+    return nt, nt.get_output_node("ALL") or next(n for n in nt.nodes if n.type == "OUTPUT_MATERIAL")
+
+
+def shader_material(name, idname, **inputs):
+    """A material with one shader node ``idname``; ``inputs`` set its socket defaults
+    (underscores for spaces); ``distribution=`` sets that property."""
+    bpy = B._bpy()
+    mat = bpy.data.materials.new(name)
+    B._ensure_nodes(mat)
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    node = nt.nodes.new(idname)
+    for key, value in inputs.items():
+        if key == "distribution":
+            node.distribution = value
+            continue
+        sock = node.inputs[key.replace("_", " ")]
+        if isinstance(value, tuple) and len(value) == 3:
+            value = (*value, 1.0)
+        sock.default_value = value
+    nt.links.new(node.outputs[0], out.inputs["Surface"])
+    return mat, node
+
+
+def mix_material(name, a, b, fac=0.5, add=False, fac_node=None):
+    """Mix (or Add) of two shader nodes given as (idname, inputs) pairs."""
+    mat, _ = shader_material(name, "ShaderNodeMixShader" if not add else "ShaderNodeAddShader")
+    nt, out = nodes(mat)
+    mix = next(n for n in nt.nodes if n.type in ("MIX_SHADER", "ADD_SHADER"))
+    first = 0 if add else 1
+    if not add:
+        mix.inputs[0].default_value = fac
+        if fac_node is not None:
+            nt.links.new(fac_node(nt), mix.inputs[0])
+    for slot, (idname, inputs) in enumerate((a, b)):
+        node = nt.nodes.new(idname)
+        for key, value in inputs.items():
+            if key == "distribution":
+                node.distribution = value
+                continue
+            if isinstance(value, tuple) and len(value) == 3:
+                value = (*value, 1.0)
+            node.inputs[key.replace("_", " ")].default_value = value
+        nt.links.new(node.outputs[0], mix.inputs[first + slot])
+    return mat
+
+
+def image_node(nt, path, colorspace):
+    bpy = B._bpy()
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    tex.image = bpy.data.images.load(path, check_existing=True)
+    tex.image.colorspace_settings.name = colorspace
+    return tex
+
+
+# --------------------------------------------------------------------------- cases
+
+def case(f):
+    """Register a case; the new empty scene exists before its body runs."""
+    def run(name):
+        begin(name)
+        f(name)
+    CASES[f.__name__] = run
+    return f
+
+
+CASES: dict = {}
+IMAGES: dict = {}
+
+ORANGE = (0.8, 0.35, 0.1)
+
+
+@case
+def principled_dielectric(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=ORANGE, Roughness=0.4)
+    stage(name, mat)
+
+
+@case
+def principled_metal(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.9, 0.7, 0.4), Metallic=1.0,
+                             Roughness=0.3)
+    stage(name, mat)
+
+
+@case
+def principled_specular(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.1, 0.3, 0.6), Roughness=0.2,
+                             Specular_IOR_Level=1.0, IOR=1.6)
+    stage(name, mat)
+
+
+@case
+def principled_glass(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(1.0, 1.0, 1.0),
+                             Transmission_Weight=1.0, Roughness=0.0, IOR=1.45)
+    stage(name, mat)
+
+
+@case
+def principled_emission(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.2, 0.2, 0.2),
+                             Emission_Color=(1.0, 0.6, 0.2), Emission_Strength=3.0)
+    stage(name, mat)
+
+
+@case
+def principled_coat(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=ORANGE, Roughness=0.5,
+                             Coat_Weight=1.0, Coat_Roughness=0.05)
+    stage(name, mat)
+
+
+@case
+def principled_sheen(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.1, 0.1, 0.4), Roughness=0.5,
+                             Sheen_Weight=1.0)
+    stage(name, mat)
+
+
+@case
+def diffuse(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfDiffuse", Color=ORANGE, Roughness=0.0)
+    stage(name, mat)
+
+
+@case
+def glossy_ggx(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlossy", Color=(0.8, 0.8, 0.8), Roughness=0.3,
+                             distribution="GGX")
+    stage(name, mat)
+
+
+@case
+def glossy_multiscatter(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlossy", Color=(0.8, 0.8, 0.8), Roughness=0.6,
+                             distribution="MULTI_GGX")
+    stage(name, mat)
+
+
+@case
+def glossy_beckmann(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlossy", Color=(0.8, 0.8, 0.8), Roughness=0.3,
+                             distribution="BECKMANN")
+    stage(name, mat)
+
+
+@case
+def glass(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlass", Color=(1.0, 1.0, 1.0), Roughness=0.0, IOR=1.5)
+    stage(name, mat)
+
+
+@case
+def refraction(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfRefraction", Color=(1.0, 1.0, 1.0), Roughness=0.0, IOR=1.5)
+    stage(name, mat)
+
+
+@case
+def transparent(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfTransparent", Color=(0.9, 0.6, 0.3))
+    stage(name, mat)
+
+
+@case
+def translucent(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfTranslucent", Color=(0.8, 0.8, 0.8))
+    stage(name, mat)
+
+
+@case
+def emission(name):
+    mat, _ = shader_material(name, "ShaderNodeEmission", Color=(0.3, 0.6, 1.0), Strength=2.0)
+    stage(name, mat)
+
+
+@case
+def mix_diffuse_glossy(name):
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", {"Color": ORANGE}),
+                       ("ShaderNodeBsdfGlossy", {"Color": (0.9, 0.9, 0.9), "Roughness": 0.2,
+                                                 "distribution": "GGX"}), fac=0.3)
+    stage(name, mat)
+
+
+@case
+def mix_diffuse_transparent(name):
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", {"Color": ORANGE}),
+                       ("ShaderNodeBsdfTransparent", {"Color": (1.0, 1.0, 1.0)}), fac=0.5)
+    stage(name, mat)
+
+
+@case
+def mix_texture_factor(name):
+    def fac(nt):
+        return image_node(nt, IMAGES["gradient"], "Non-Color").outputs["Color"]
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", {"Color": ORANGE}),
+                       ("ShaderNodeBsdfDiffuse", {"Color": (0.1, 0.3, 0.8)}), fac_node=fac)
+    stage(name, mat)
+
+
+@case
+def add_diffuse_emission(name):
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", {"Color": (0.3, 0.3, 0.3)}),
+                       ("ShaderNodeEmission", {"Color": (1.0, 0.5, 0.2), "Strength": 1.0}), add=True)
+    stage(name, mat)
+
+
+@case
+def rgb_value_inputs(name):
+    mat, node = shader_material(name, "ShaderNodeBsdfPrincipled")
+    nt, _ = nodes(mat)
+    rgb = nt.nodes.new("ShaderNodeRGB")
+    rgb.outputs[0].default_value = (0.2, 0.7, 0.3, 1.0)
+    val = nt.nodes.new("ShaderNodeValue")
+    val.outputs[0].default_value = 0.25
+    nt.links.new(rgb.outputs[0], node.inputs["Base Color"])
+    nt.links.new(val.outputs[0], node.inputs["Roughness"])
+    stage(name, mat)
+
+
+def _textured(name, key, space, socket="Base Color", shader="ShaderNodeBsdfPrincipled", **inputs):
+    mat, node = shader_material(name, shader, **inputs)
+    nt, _ = nodes(mat)
+    tex = image_node(nt, IMAGES[key], space)
+    nt.links.new(tex.outputs["Color"], node.inputs[socket])
+    return mat
+
+
+@case
+def image_srgb(name):
+    stage(name, _textured(name, "checker", "sRGB", Roughness=0.5))
+
+
+@case
+def image_noncolor(name):
+    stage(name, _textured(name, "gradient", "Non-Color", shader="ShaderNodeBsdfDiffuse", socket="Color"))
+
+
+@case
+def image_roughness(name):
+    mat = _textured(name, "gradient", "Non-Color", socket="Roughness", Base_Color=(0.9, 0.9, 0.9), Metallic=1.0)
+    # Single-scatter GGX: this case is about the texture (glossy_multiscatter shows the
+    # multiscatter gap: -2.0 % here with Principled's default MULTI_GGX).
+    next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED").distribution = "GGX"
+    stage(name, mat)
+
+
+@case
+def image_missing(name):
+    bpy = B._bpy()
+    mat, node = shader_material(name, "ShaderNodeBsdfDiffuse")
+    nt, _ = nodes(mat)
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    img = bpy.data.images.new("missing", 4, 4)
+    img.source = "FILE"
+    img.filepath = "//textures/this_file_does_not_exist.png"
+    tex.image = img
+    nt.links.new(tex.outputs["Color"], node.inputs["Color"])
+    stage(name, mat)
+
+
+GREY_BALL = ("ShaderNodeBsdfDiffuse", {"Color": (0.7, 0.7, 0.7)})
+
+
+def grey_ball(name):
+    mat, _ = shader_material(name, "ShaderNodeBsdfDiffuse", Color=(0.7, 0.7, 0.7))
+    return mat
+
+
+@case
+def light_point_radius(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Point", "POINT", (1.0, -1.0, 2.0), energy=200.0, shadow_soft_size=0.25, color=(1.0, 0.9, 0.8))
+
+
+@case
+def light_point_sphere(name):
+    """Soft Falloff off: Cycles' true sphere light, which Kaustika's sphere lamp is."""
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    ob = B.lamp("Point", "POINT", (1.0, -1.0, 2.0), energy=200.0, shadow_soft_size=0.25, color=(1.0, 0.9, 0.8))
+    ob.data.use_soft_falloff = False
+
+
+@case
+def light_spot_blend(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Spot", "SPOT", (0.0, -1.0, 3.0), (math.radians(20), 0.0, 0.0), energy=400.0,
+           shadow_soft_size=0.1, spot_size=math.radians(50), spot_blend=0.4)
+
+
+@case
+def light_sun_angle(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Sun", "SUN", (0.0, 0.0, 3.0), (math.radians(35), math.radians(20), 0.0), energy=3.0,
+           angle=math.radians(10))
+
+
+@case
+def light_area_disk(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Disk", "AREA", (-1.0, -1.0, 2.0), (math.radians(30), math.radians(-30), 0.0), shape="DISK",
+           size=1.0, energy=150.0)
+
+
+@case
+def light_area_ellipse(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Ellipse", "AREA", (0.8, -0.8, 2.0), (math.radians(30), math.radians(30), 0.0), shape="ELLIPSE",
+           size=1.4, size_y=0.5, energy=150.0)
+
+
+@case
+def light_area_rectangle(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    B.lamp("Rect", "AREA", (0.8, -0.8, 2.0), (math.radians(30), math.radians(30), 0.0), shape="RECTANGLE",
+           size=1.4, size_y=0.5, energy=150.0)
+
+
+@case
+def light_emissive_mesh(name):
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    emit = B.material("Emitter", "EMISSION", (1.0, 0.8, 0.6), strength=8.0)
+    # A small quad facing down-ish, and a dimmer, larger one: power-proportional sampling.
+    B.quad("Emitter", [(0.6, -0.9, 1.8), (0.6, -0.3, 1.8), (1.2, -0.3, 1.8), (1.2, -0.9, 1.8)], emit)
+    dim = B.material("DimEmitter", "EMISSION", (0.6, 0.7, 1.0), strength=1.0)
+    B.quad("DimEmitter", [(-2.0, 1.5, 0.0), (-2.0, 1.5, 2.0), (2.0, 1.5, 2.0), (2.0, 1.5, 0.0)], dim)
+
+
+@case
+def world_color(name):
+    stage(name, grey_ball(name), lamp=None, world=1.0)
+    bg = B._bpy().context.scene.world.node_tree.nodes["Background"]
+    bg.inputs["Color"].default_value = (0.6, 0.8, 1.0, 1.0)
+
+
+@case
+def world_hdri(name):
+    bpy = B._bpy()
+    stage(name, grey_ball(name), lamp=None, world=1.0)
+    world = bpy.context.scene.world
+    nt = world.node_tree
+    env = nt.nodes.new("ShaderNodeTexEnvironment")
+    env.image = bpy.data.images.load(IMAGES["env"], check_existing=True)
+    env.image.colorspace_settings.name = "Linear Rec.709"
+    nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
+
+
+def build(out_dir: str, force=False, only=None) -> list:
+    bpy = B._bpy()
+    os.makedirs(out_dir, exist_ok=True)
+    IMAGES.update(write_images(os.path.join(out_dir, "textures")))
+    registered = B.register_kaustika()
+    key = f"{_hash()} bpy={bpy.app.version_string} kaustika={registered}"
+    stamp = os.path.join(out_dir, STAMP)
+    names = only or list(CASES)
+    paths = [os.path.join(out_dir, f"{n}.blend") for n in names]
+    if not force and not only and os.path.exists(stamp) and all(map(os.path.exists, paths)):
+        with open(stamp) as f:
+            if f.read().strip() == key:
+                return paths
+    for name, path in zip(names, paths):
+        CASES[name](name)
+        bpy.ops.wm.save_as_mainfile(filepath=path, compress=False, relative_remap=True)
+    if not only:
+        with open(stamp, "w") as f:
+            f.write(key + "\n")
+    return paths
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=os.path.join(HERE, "conformance"))
+    ap.add_argument("--force", action="store_true")
+    ap.add_argument("names", nargs="*")
+    args = ap.parse_args(argv)
+    bad = [n for n in args.names if n not in CASES]
+    if bad:
+        print(f"conformance.py: unknown case(s) {', '.join(bad)}", file=sys.stderr)
+        return 2
+    paths = build(os.path.abspath(args.out), args.force, args.names or None)
+    print(f"conformance.py: {len(paths)} scenes in {os.path.abspath(args.out)}")
+    if "KAUSTIKA" in B._engine_ids():
+        try:
+            import kaustika
+            kaustika.unregister()
+        except Exception:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

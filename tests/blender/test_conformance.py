@@ -1,0 +1,107 @@
+"""Conformance suite (issue 6): one feature per scene (scenes/conformance.py), Kaustika `pt`
+against Cycles on the same .blend.
+
+Per case: two Kaustika renders (seeds 31, 32) and two cached Cycles references (recipe in
+tests/references.py, seeds 0 and 1).  A case passes when
+* the image means agree within 2 % (relative to Cycles), and
+* the per-pixel difference is within noise: relMSE(mean Kaustika, mean Cycles) at most
+  NOISE_RATIO times what the two renders' own spread predicts (tests/stats.py,
+  ``relmse_noise_ratio``), plus a small floor for the pixel filter's sampling difference.
+
+Where Kaustika approximates a Blender feature the case is marked xfail with the measured
+numbers in the reason (strict: a case that starts passing is reported).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import references
+import stats as S
+
+REPO = references.REPO
+SUBDIR = "conformance"
+PASSES = 16
+SAMPLES_PER_PASS = 4
+SEEDS = (31, 32)
+REF_SPP = 512
+REF_SEEDS = (0, 1)
+MEAN_TOL = 0.02
+NOISE_RATIO = 2.0
+NOISE_FLOOR = 2e-4
+
+# Known approximations: case -> the measured disagreement (Kaustika vs Cycles, this suite).
+XFAIL = {
+    "principled_coat": "Coat is ignored (warned): mean -1.8 %, per-pixel relMSE 2.0x noise",
+    "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
+    "translucent": "Translucent rendered as diffuse reflection (warned): mean +31.7 %, relMSE 57x noise",
+    "refraction": "Refraction BSDF rendered as Glass, Fresnel reflection added (warned): mean +7.2 %, "
+                  "relMSE 7.7x noise",
+    "glossy_multiscatter": "multiscatter GGX (Blender's default) rendered as single-scatter GGX, "
+                           "roughness 0.6: mean -7.0 %, relMSE 2.2x noise",
+    "glossy_beckmann": "Beckmann mapped to GGX: mean -0.3 % but relMSE 11x noise (highlight shape)",
+    "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
+                          "mean -0.3 %, relMSE 4.4x noise",
+}
+# Passing, with a known systematic part (measured): light_point_radius +1.6 % (z = 17) --
+# Cycles' default Soft Falloff makes a point lamp with radius a disk facing the shading
+# point (irradiance x d^2/(d^2+r^2)); Kaustika's is the true sphere, which
+# light_point_sphere (Soft Falloff off) matches: +0.01 %.
+
+CASES = [
+    "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
+    "principled_emission", "principled_coat", "principled_sheen", "diffuse", "glossy_ggx",
+    "glossy_multiscatter", "glossy_beckmann", "glass", "refraction", "transparent", "translucent",
+    "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
+    "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness",
+    "image_missing", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
+    "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
+]
+
+
+@pytest.fixture(scope="module")
+def conformance_scenes(scenes):
+    out = os.path.join(references.scenes_dir(), SUBDIR)
+    subprocess.run([sys.executable, os.path.join(REPO, "scenes", "conformance.py"), "--out", out],
+                   check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def _params():
+    out = []
+    for c in CASES:
+        strict = os.environ.get("KAUSTIKA_CONFORMANCE_MEASURE") is None
+        marks = [pytest.mark.xfail(reason=XFAIL[c], strict=strict)] if c in XFAIL else []
+        out.append(pytest.param(c, marks=marks, id=c))
+    return out
+
+
+def measure(case, kaustika_render, cycles_reference):
+    scene = f"{SUBDIR}/{case}"
+    runs = [kaustika_render(scene, seed=s, passes=PASSES, samples_per_pass=SAMPLES_PER_PASS) for s in SEEDS]
+    xs = [r[0] for r in runs]
+    refs = [cycles_reference(scene, REF_SPP, s) for s in REF_SEEDS]
+    mean = S.mean_test(np.mean(xs, axis=0), np.mean(refs, axis=0))
+    noise = S.relmse_noise_ratio(xs, refs)
+    return mean, noise, runs[0][1]
+
+
+@pytest.mark.parametrize("case", _params())
+def test_conformance(case, conformance_scenes, kaustika_render, cycles_reference):
+    mean, noise, stats = measure(case, kaustika_render, cycles_reference)
+    msg = f"{case}: {mean}; {noise}; warnings {stats.get('warnings', [])}"
+    print(msg)
+    assert abs(mean.relative) <= MEAN_TOL, msg
+    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
+
+
+def test_missing_image_warns_and_renders_magenta(conformance_scenes, kaustika_render):
+    img, stats = kaustika_render(f"{SUBDIR}/image_missing", seed=1, passes=2)
+    assert any("magenta" in w and "image_missing" in w for w in stats.get("warnings", [])), stats.get("warnings")
+    px = S.rgb(img)
+    # The ball is magenta-ish: red and blue well above green somewhere in the frame.
+    assert np.any((px[..., 0] > 2 * px[..., 1] + 0.02) & (px[..., 2] > 2 * px[..., 1] + 0.02))
