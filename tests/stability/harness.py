@@ -23,6 +23,11 @@ if os.environ.get("KAUSTIKA_ALGORITHMS"):
 PHOTON_DEFAULTS = dict(passes=4, global_photons=8_000, caustic_photons=8_000, photons_per_estimate=16,
                        final_gather_rays=4, photons_per_pass=8_000)
 DEFAULTS = {"pt": dict(passes=4)}
+# Light tracing and merging see light only through light subpaths: give them enough of
+# those (and bpm a merge radius) that a 4 x 4 image is more than a handful of samples.
+BIDIRECTIONAL = dict(passes=4, light_paths=4096)
+DEFAULTS.update({"lt": BIDIRECTIONAL, "bpt": BIDIRECTIONAL, "vcm": BIDIRECTIONAL,
+                 "bpm": dict(BIDIRECTIONAL, radius_factor=0.05)})
 
 # How each algorithm counts depth, so a furnace with D camera bounces sums the same
 # sum_{k=0}^{D+1} a^k.  pm: camera path ends at the first diffuse hit (emission + direct
