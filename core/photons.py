@@ -223,14 +223,16 @@ class PhotonBatch:
     flux: np.ndarray
     normal: np.ndarray     # geometric normal at the hit (for the precomputed radiance)
     material: np.ndarray
+    uv: np.ndarray | None = None   # texture coordinates, kept only when the scene has textures
 
     @classmethod
     def concat(cls, parts):
         if not parts:
             z = np.zeros((0, 3), np.float32)
             return cls(z, z, z, z, np.zeros(0, np.int32))
+        uv = None if any(p.uv is None for p in parts) else np.concatenate([p.uv for p in parts])
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                     ("position", "incoming", "flux", "normal", "material")))
+                     ("position", "incoming", "flux", "normal", "material")), uv)
 
     def __len__(self):
         return len(self.position)
@@ -270,13 +272,15 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             # of a thin surface keep separate radiance.
             batch = PhotonBatch(p[store].astype(np.float32), wo[store].astype(np.float32),
                                 flux[store].astype(np.float32), bsdf.ng[store].astype(np.float32),
-                                mat[store].astype(np.int32))
+                                mat[store].astype(np.int32),
+                                uv[store].astype(np.float32) if mats.textures else None)
             if not caustic_only:
                 global_parts.append(batch)
             c = specular_so_far[store]
             if np.any(c):
                 caustic_parts.append(PhotonBatch(*(getattr(batch, f)[c] for f in
-                                                   ("position", "incoming", "flux", "normal", "material"))))
+                                                   ("position", "incoming", "flux", "normal", "material")),
+                                                 None if batch.uv is None else batch.uv[c]))
         if depth == max_depth:
             break
         wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
@@ -382,7 +386,8 @@ class PrecomputedRadiance:
         self.tree = None
         if len(sel) == 0 or pmap.count == 0:
             return
-        albedo = self._diffuse_albedo(materials, batch.material[sel]).astype(np.float32)
+        albedo = self._diffuse_albedo(materials, batch.material[sel],
+                                      None if batch.uv is None else batch.uv[sel]).astype(np.float32)
         normal32 = self.normal.astype(np.float32)
         for lo in range(0, len(sel), chunk):
             hi = min(lo + chunk, len(sel))
@@ -401,11 +406,15 @@ class PrecomputedRadiance:
         self.tree = cKDTree(self.position, balanced_tree=True, compact_nodes=True)
 
     @staticmethod
-    def _diffuse_albedo(materials, mat):
+    def _diffuse_albedo(materials, mat, uv=None):
+        from .bsdf import _lobe_color
+        from .textures import apply_textures
         base = materials.base_color[mat].astype(np.float64)
-        opaque = (1.0 - materials.metallic[mat]) * (1.0 - materials.transmission[mat])
+        metallic = materials.metallic[mat].astype(np.float64)
+        base, _, metallic = apply_textures(materials, mat, uv, base, np.zeros(len(mat)), metallic)
+        opaque = (1.0 - metallic) * (1.0 - materials.transmission[mat])
         # Glossy lobes are folded in as their reflectance (the estimate is diffuse-only).
-        metal = materials.metallic[mat][:, None] * base
+        metal = metallic[:, None] * _lobe_color(materials, "metal_color", mat, base)
         return base * opaque[:, None] + metal
 
     def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4) -> np.ndarray:

@@ -108,3 +108,13 @@ def test_environment_mapping_follows_cycles():
     assert np.allclose(top, img[0].mean(axis=0), atol=0.1)
     c = env.eval(np.array([[1.0, 0.0, 0.0]]))[0]
     assert np.allclose(c, 0.25 * (img[7, 15] + img[7, 16] + img[8, 15] + img[8, 16]), atol=1e-4)
+
+
+def test_precomputed_radiance_albedo_sees_textures_and_lobe_colours():
+    from kaustika.core.photons import PrecomputedRadiance
+    mats = Materials.from_rows([dict(base_color=(0.2, 0.2, 0.2), specular=0.0, base_color_tex=0),
+                                dict(base_color=(0.5, 0.5, 0.5), metallic=0.5, metal_color=(1.0, 0.0, 0.0))],
+                               textures=[checker()])
+    a = PrecomputedRadiance._diffuse_albedo(mats, np.array([0, 1]), np.array([[0.25, 0.75], [0.0, 0.0]]))
+    assert np.allclose(a[0], (1, 0, 0))                       # the texture, not the constant 0.2
+    assert np.allclose(a[1], 0.5 * 0.5 + 0.5 * np.array([1, 0, 0]))
