@@ -118,8 +118,9 @@ def lookup_column(textures, tex_ids: np.ndarray, uv: np.ndarray) -> tuple[np.nda
 
 def apply_textures(materials, mat: np.ndarray, uv, base: np.ndarray, rough: np.ndarray,
                    metal: np.ndarray):
-    """Replace base colour, roughness and metallic by their textures at ``uv`` (in place on
-    the float64 per-hit arrays).  A material without texture columns, or no ``uv``, leaves
+    """Apply the textures at ``uv`` (in place on the float64 per-hit arrays): the base
+    colour is multiplied by its texture (the exporter sets it to 1, or to a Mix / Add
+    weight), roughness and metallic are replaced.  A material without texture columns, or no ``uv``, leaves
     them as they are.  Scalar parameters take the channel mean (R + G + B) / 3 (scalar maps
     are grey; Cycles converts colour to float by luminance, equal on grey)."""
     textures = getattr(materials, "textures", None)
@@ -135,7 +136,7 @@ def apply_textures(materials, mat: np.ndarray, uv, base: np.ndarray, rough: np.n
             continue
         rows, val = lookup_column(textures, ids, uv)
         if target.ndim == 2:
-            target[rows] = val
+            target[rows] = val * target[rows]     # colour: texture x base colour
         else:
             target[rows] = np.clip(val.mean(axis=1), 0.0, 1.0)
     return base, rough, metal

@@ -175,6 +175,13 @@ class MaterialReader:
                 return s
         return None
 
+    def color_input(self, node, names, default):
+        """A colour input that may be textured: (colour, texture index).  With a texture the
+        colour is (1, 1, 1): the core multiplies the texture by the base colour, so Mix and
+        Add weights keep scaling a textured lobe."""
+        c, tex = self.input(node, names, default, texture_ok=True)
+        return ((1.0, 1.0, 1.0) if tex >= 0 else c), tex
+
     def input(self, node, names, default, texture_ok=False):
         """(value, texture index or -1).  Colours as 3-tuples, scalars as floats.  A linked
         RGB / Value node gives its value; an Image Texture its index where ``texture_ok``
@@ -245,7 +252,7 @@ class MaterialReader:
         if kind == "BSDF_PRINCIPLED":
             return self.principled(node)
         if kind == "BSDF_DIFFUSE":
-            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            c, tex = self.color_input(node, "Color", GREY)
             rough, _ = self.input(node, "Roughness", 0.0)
             if rough > 0.0:
                 self.note(f"Diffuse BSDF '{node.name}' roughness {rough:g} (Oren-Nayar) is rendered as Lambertian")
@@ -259,7 +266,7 @@ class MaterialReader:
             row.update(base_color=(0.0, 0.0, 0.0), emission=tuple(x * s for x in c), bsdf_weight=0.0)
             return row
         if kind in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
-            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            c, tex = self.color_input(node, "Color", GREY)
             rough, rtex = self.input(node, "Roughness", 0.5, texture_ok=True)
             dist = getattr(node, "distribution", "GGX")
             if dist == "ASHIKHMIN_SHIRLEY":
@@ -287,7 +294,7 @@ class MaterialReader:
             row.update(base_color=c, transmission=1.0, ior=1.0, roughness=0.0, specular=0.0)
             return row
         if kind == "BSDF_TRANSLUCENT":
-            c, tex = self.input(node, "Color", GREY, texture_ok=True)
+            c, tex = self.color_input(node, "Color", GREY)
             self.note(f"Translucent BSDF '{node.name}' (diffuse transmission) is rendered as diffuse reflection")
             row.update(base_color=c, base_color_tex=tex)
             return row
@@ -306,7 +313,7 @@ class MaterialReader:
 
     def principled(self, node) -> dict:
         row = diffuse_row(self.name)
-        base, btex = self.input(node, "Base Color", GREY, texture_ok=True)
+        base, btex = self.color_input(node, "Base Color", GREY)
         metal, mtex = self.input(node, "Metallic", 0.0, texture_ok=True)
         rough, rtex = self.input(node, "Roughness", 0.5, texture_ok=True)
         ior, _ = self.input(node, "IOR", 1.5)
@@ -417,10 +424,15 @@ def combine(parts, reader=None) -> dict:
     # Textures: kept when a single part has them; its value then stands for the base.
     for key in ("base_color_tex", "roughness_tex", "metallic_tex"):
         ids = {row.get(key, -1) for f, row in parts if f > 0.0} - {-1}
-        if len(ids) == 1:
+        if len(ids) == 1:   # (a textured colour is texture x base_color, see color_input)
             out[key] = ids.pop()
             if key == "base_color_tex":
-                if (len([1 for f, r in parts if f > 0]) > 1) and reader is not None:
+                # Exact when the untextured parts add no diffuse (textured diffuse + glossy,
+                # + glass, + emission): the texture is the diffuse lobe's colour.  Otherwise
+                # their diffuse colours are lost.
+                others = [r for f, r in parts if f > 0 and r.get(key, -1) < 0 and _lobes(r)["d"][0] > 0
+                          and np.any(np.asarray(r.get("base_color", GREY)) > 0)]
+                if others and reader is not None:
                     reader.note("a textured shader inside a Mix/Add Shader: the texture replaces the "
                                 "mixed base colour")
         elif len(ids) > 1 and reader is not None:

@@ -373,6 +373,26 @@ def image_roughness(name):
     stage(name, mat)
 
 
+def _mix_textured(name, other, fac):
+    """Mix(Diffuse with the sRGB checker, ``other``) -- a textured lobe inside a mix."""
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", {}), other, fac=fac)
+    nt, _ = nodes(mat)
+    d = next(n for n in nt.nodes if n.type == "BSDF_DIFFUSE")
+    nt.links.new(image_node(nt, IMAGES["checker"], "sRGB").outputs["Color"], d.inputs["Color"])
+    return mat
+
+
+@case
+def mix_textured_glossy(name):
+    stage(name, _mix_textured(name, ("ShaderNodeBsdfGlossy", {"Color": (0.9, 0.9, 0.9), "Roughness": 0.2,
+                                                              "distribution": "GGX"}), 0.3))
+
+
+@case
+def mix_textured_emission(name):
+    stage(name, _mix_textured(name, ("ShaderNodeEmission", {"Color": (1.0, 0.5, 0.2), "Strength": 2.0}), 0.4))
+
+
 @case
 def image_missing(name):
     bpy = B._bpy()

@@ -57,7 +57,7 @@ CASES = [
     "principled_emission", "principled_coat", "principled_sheen", "diffuse", "glossy_ggx",
     "glossy_multiscatter", "glossy_beckmann", "glass", "refraction", "transparent", "translucent",
     "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
-    "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness",
+    "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
 ]

@@ -39,16 +39,16 @@ def test_srgb_decode():
 
 
 def test_bsdf_uses_texture_only_with_uv():
-    mats = Materials.from_rows([dict(base_color=(0.2, 0.2, 0.2), specular=0.0, base_color_tex=0),
+    mats = Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5), specular=0.0, base_color_tex=0),
                                 dict(base_color=(0.3, 0.3, 0.3), specular=0.0)], textures=[checker()])
     n = 2
     z = np.tile([0.0, 0.0, 1.0], (n, 1))
     mat = np.array([0, 1])
     uv = np.array([[0.25, 0.75], [0.25, 0.75]])
     b = BSDF(mats, mat, z, z, z, uv)
-    assert np.allclose(b.base, [[1, 0, 0], [0.3, 0.3, 0.3]])
+    assert np.allclose(b.base, [[0.5, 0, 0], [0.3, 0.3, 0.3]])    # texture x base colour
     b = BSDF(mats, mat, z, z, z)
-    assert np.allclose(b.base, [[0.2] * 3, [0.3] * 3])
+    assert np.allclose(b.base, [[0.5] * 3, [0.3] * 3])
 
 
 def test_lobe_colours_override_base():
@@ -112,9 +112,9 @@ def test_environment_mapping_follows_cycles():
 
 def test_precomputed_radiance_albedo_sees_textures_and_lobe_colours():
     from kaustika.core.photons import PrecomputedRadiance
-    mats = Materials.from_rows([dict(base_color=(0.2, 0.2, 0.2), specular=0.0, base_color_tex=0),
+    mats = Materials.from_rows([dict(base_color=(1.0, 1.0, 1.0), specular=0.0, base_color_tex=0),
                                 dict(base_color=(0.5, 0.5, 0.5), metallic=0.5, metal_color=(1.0, 0.0, 0.0))],
                                textures=[checker()])
     a = PrecomputedRadiance._diffuse_albedo(mats, np.array([0, 1]), np.array([[0.25, 0.75], [0.0, 0.0]]))
-    assert np.allclose(a[0], (1, 0, 0))                       # the texture, not the constant 0.2
+    assert np.allclose(a[0], (1, 0, 0))                       # the texture, not the constant
     assert np.allclose(a[1], 0.5 * 0.5 + 0.5 * np.array([1, 0, 0]))
