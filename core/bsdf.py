@@ -98,6 +98,53 @@ def _lobe_color(materials, name, mat, base):
     return np.where(np.isnan(c), base, c)
 
 
+_GGX_ALBEDO = None
+
+
+def ggx_albedo_table(n_mu: int = 32, n_alpha: int = 32, samples: int = 256) -> np.ndarray:
+    """E(mu_o, alpha): directional albedo of single-scatter GGX with F = 1, on a grid
+    mu = (i + 0.5) / n, alpha = (j + 0.5) / n, estimated with stratified visible-normal
+    samples (weight G2 / G1).  Computed once per process (~0.3 s), on first use."""
+    global _GGX_ALBEDO
+    if _GGX_ALBEDO is None:
+        mu = (np.arange(n_mu) + 0.5) / n_mu
+        al = (np.arange(n_alpha) + 0.5) / n_alpha
+        M, A = np.meshgrid(mu, al, indexing="ij")
+        m, a = np.repeat(M.ravel(), samples), np.repeat(A.ravel(), samples)
+        k = int(np.sqrt(samples))
+        g = (np.arange(samples) % k + 0.5) / k, (np.arange(samples) // k + 0.5) / (samples // k)
+        u = np.stack([np.tile(g[0], M.size), np.tile(g[1], M.size)], axis=1)
+        wo = np.stack([np.sqrt(1.0 - m * m), np.zeros_like(m), m], axis=1)
+        h = ggx_sample_visible(wo, a, u)
+        wi = reflect(wo, h)
+        a2 = np.maximum(a, DELTA_ALPHA) ** 2
+        lo, li = ggx_lambda(wo, a2), ggx_lambda(wi, a2)
+        w = np.where(wi[:, 2] > 0.0, (1.0 + lo) / (1.0 + lo + li), 0.0)
+        _GGX_ALBEDO = w.reshape(n_mu, n_alpha, samples).mean(axis=2)
+    return _GGX_ALBEDO
+
+
+def _multiscatter_factor(materials, mat, mu_o, alpha, f0):
+    """Energy compensation of the metal lobe for materials flagged ``multiscatter``
+    (Blender's Multiscatter GGX, the default of Glossy and Principled): Turquin et al. 2019,
+    f_ms = f_ss (1 + F0 (1 - E(mu_o)) / E(mu_o)).  1 elsewhere."""
+    col = getattr(materials, "multiscatter", None)
+    n = len(mat)
+    if col is None or len(col) != materials.count or not np.any(col[mat] > 0):
+        return np.ones((n, 1))
+    E = ggx_albedo_table()
+    nm, na = E.shape
+    x = np.clip(mu_o * nm - 0.5, 0.0, nm - 1.0)
+    y = np.clip(alpha * na - 0.5, 0.0, na - 1.0)
+    x0, y0 = np.minimum(x.astype(np.int64), nm - 2), np.minimum(y.astype(np.int64), na - 2)
+    fx, fy = x - x0, y - y0
+    e = ((1 - fx) * (1 - fy) * E[x0, y0] + fx * (1 - fy) * E[x0 + 1, y0]
+         + (1 - fx) * fy * E[x0, y0 + 1] + fx * fy * E[x0 + 1, y0 + 1])
+    e = np.clip(e, 1e-3, 1.0)
+    fac = 1.0 + f0 * ((1.0 - e) / e)[:, None]
+    return np.where((col[mat] > 0)[:, None], fac, 1.0)
+
+
 def reflect(w: np.ndarray, n: np.ndarray) -> np.ndarray:
     return -w + 2.0 * dot(w, n)[:, None] * n
 
@@ -137,6 +184,7 @@ class BSDF:
         self.base = base
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
+        self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
         self.spec = spec
         self.alpha = np.maximum(rough * rough, 0.0)
@@ -230,7 +278,7 @@ class BSDF:
             fs, ps = self._glossy(wol, wil, self.a2, self._fresnel_spec)
             fm, pm = self._glossy(wol, wil, self.a2, self._fresnel_metal)
             r = rough[:, None]
-            f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm, 0.0)
+            f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm * self.ms_metal, 0.0)
             pdf = pdf + np.where(rough, self.p[:, 1] * ps + self.p[:, 2] * pm, 0.0)
         f = np.where(same_side[:, None], f, 0.0)
         pdf = np.where(same_side, pdf, 0.0)

@@ -57,6 +57,8 @@ class Materials:
     roughness_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     metallic_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     textures: list = field(default_factory=list)
+    # 1 = the glossy lobes are Blender's Multiscatter GGX (energy-compensated metal lobe).
+    multiscatter: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def count(self) -> int:
@@ -88,6 +90,7 @@ class Materials:
             roughness_tex=np.asarray([r.get("roughness_tex", -1) for r in rows], np.int32).reshape(len(rows)),
             metallic_tex=np.asarray([r.get("metallic_tex", -1) for r in rows], np.int32).reshape(len(rows)),
             textures=list(textures or []),
+            multiscatter=col("multiscatter", 0.0),
         )
 
 

@@ -276,7 +276,7 @@ class MaterialReader:
                 self.note(f"Glossy BSDF '{node.name}' anisotropy is not supported; rendered isotropic")
             self._ignored_normal(node)
             row.update(base_color=c, base_color_tex=tex, metallic=1.0, roughness=rough,
-                       roughness_tex=rtex, specular=1.0)
+                       roughness_tex=rtex, specular=1.0, multiscatter=float(dist == "MULTI_GGX"))
             return row
         if kind in ("BSDF_GLASS", "BSDF_REFRACTION"):
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -334,7 +334,8 @@ class MaterialReader:
                       "approximated by scaling the reflection")
         row.update(base_color=base, base_color_tex=btex, metallic=metal, metallic_tex=mtex,
                    roughness=rough, roughness_tex=rtex, transmission=trans, ior=ior,
-                   specular=spec, emission=tuple(c * estr for c in ecol))
+                   specular=spec, emission=tuple(c * estr for c in ecol),
+                   multiscatter=float(getattr(node, "distribution", "GGX") == "MULTI_GGX"))
         tint, _ = self.input(node, "Specular Tint", (1.0, 1.0, 1.0))
         if any(abs(t - 1.0) > 1e-6 for t in tint):
             self.note(f"Principled BSDF '{node.name}' Specular Tint is approximated as white")
@@ -415,6 +416,8 @@ def combine(parts, reader=None) -> dict:
     t = n["g"] / (1.0 - m) if m < 1.0 - 1e-9 else 0.0
     spec = S / W["d"] if W["d"] > 0 else 0.0
     base = col["d"] if W["d"] > 0 else (col["m"] if W["m"] > 0 else col["g"])
+    ms = [float(row.get("multiscatter", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["m"][0] > 0]
+    out["multiscatter"] = max(ms) if ms else 0.0
     out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec,
                roughness=rough_s / rough_w, ior=ior_s / ior_w, emission=tuple(emission))
     if W["m"] > 0 and not np.allclose(col["m"], base):

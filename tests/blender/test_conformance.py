@@ -41,12 +41,12 @@ XFAIL = {
     "translucent": "Translucent rendered as diffuse reflection (warned): mean +31.7 %, relMSE 57x noise",
     "refraction": "Refraction BSDF rendered as Glass, Fresnel reflection added (warned): mean +7.2 %, "
                   "relMSE 7.7x noise",
-    "glossy_multiscatter": "multiscatter GGX (Blender's default) rendered as single-scatter GGX, "
-                           "roughness 0.6: mean -7.0 %, relMSE 2.2x noise",
     "glossy_beckmann": "Beckmann mapped to GGX: mean -0.3 % but relMSE 11x noise (highlight shape)",
     "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
                           "mean -0.3 %, relMSE 4.4x noise",
 }
+# glossy_multiscatter passes since the metal lobe's multiscatter energy compensation
+# (single-scatter GGX alone: -7.0 %, relMSE 2.2x noise; compensated: +0.1 %).
 # Passing, with a known systematic part (measured): light_point_radius +1.6 % (z = 17) --
 # Cycles' default Soft Falloff makes a point lamp with radius a disk facing the shading
 # point (irradiance x d^2/(d^2+r^2)); Kaustika's is the true sphere, which

@@ -118,3 +118,21 @@ def test_precomputed_radiance_albedo_sees_textures_and_lobe_colours():
     a = PrecomputedRadiance._diffuse_albedo(mats, np.array([0, 1]), np.array([[0.25, 0.75], [0.0, 0.0]]))
     assert np.allclose(a[0], (1, 0, 0))                       # the texture, not the constant
     assert np.allclose(a[1], 0.5 * 0.5 + 0.5 * np.array([1, 0, 0]))
+
+
+def test_multiscatter_metal_is_a_white_furnace():
+    """Metal with F0 = 1 and Blender's Multiscatter GGX keeps all energy at any roughness
+    (single-scatter GGX loses up to ~50 % at roughness 1)."""
+    from kaustika.core.sampling import cosine_hemisphere
+    rng = np.random.default_rng(0)
+    for mu, rough in ((0.9, 0.5), (0.5, 0.8), (0.2, 1.0)):
+        albedo = []
+        for ms in (0.0, 1.0):
+            m = Materials.from_rows([dict(base_color=(1, 1, 1), metallic=1.0, roughness=rough, specular=0.0,
+                                          multiscatter=ms)])
+            n = 200000
+            wo = np.tile([np.sqrt(1 - mu * mu), 0.0, mu], (n, 1))
+            z = np.tile([0.0, 0.0, 1.0], (n, 1))
+            f, _ = BSDF(m, np.zeros(n, np.int64), wo, z, z).eval(cosine_hemisphere(rng.random((n, 2))))
+            albedo.append(float(np.mean(f[:, 0]) * np.pi))
+        assert albedo[0] < 0.97 and abs(albedo[1] - 1.0) < 0.02, (mu, rough, albedo)
