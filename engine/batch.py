@@ -185,7 +185,7 @@ def render(scene, path: str | None = None) -> str:
     if stats is None:
         raise BatchError("the Kaustika engine did not run", code=1)
     if stats.get("error"):
-        raise BatchError(stats["error"], code=1)
+        raise BatchError(stats["error"], code=2 if stats.get("error_kind") == "settings" else 1)
     return path
 
 

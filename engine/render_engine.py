@@ -27,11 +27,16 @@ _PHASE_LABELS = {"export": "export", "accel_build": "accel", "photon_tracing": "
 
 
 def effects_summary(stats: dict) -> str:
-    """What the scene analysis enabled and skipped, for the status line."""
+    """What the scene analysis enabled and skipped, and the photon counts, for the status line."""
     fx = stats.get("effects") or {}
     on = ", ".join(fx.get("enabled", [])) or "-"
     off = ", ".join(fx.get("skipped", [])) or "-"
-    return f"enabled: {on} | skipped: {off}"
+    c = stats.get("counters") or {}
+    photons = [f"{name} {c.get(f'photons_emitted_{key}', 0):,} emitted / {c.get(f'photons_stored_{key}', 0):,} stored"
+               for name, key in (("global", "global"), ("caustic", "caustic")) if f"photons_emitted_{key}" in c]
+    if "photons_emitted" in c:
+        photons.append(f"{c['photons_emitted']:,} emitted / {c.get('photons_stored', 0):,} stored")
+    return f"enabled: {on} | skipped: {off}" + (f" | photons: {'; '.join(photons)}" if photons else "")
 
 
 def phase_summary(phases: dict) -> str:
@@ -147,11 +152,18 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             self.update_progress(1.0)
             state = "cancelled" if stats.cancelled else "done"
             status = (f"Kaustika | {state}: {stats.passes} passes | {stats.algorithm} | "
-                      f"{phase_summary(d['phases'])} | {effects_summary(d)}")
+                      f"{effects_summary(d)} | {phase_summary(d['phases'])}")
             if d.get("auto"):
                 self._warn_once(f"auto chose '{d['auto']['algorithm']}': {d['auto']['reason']}", level="INFO")
             stats_out["status"] = status
             self.update_stats("", status)
+        except SettingsError as ex:   # refused before any work (e.g. a photon budget too big)
+            stats_out["error"] = str(ex)
+            stats_out["error_kind"] = "settings"
+            try:
+                self._fail(str(ex), result)
+            except Exception:
+                pass
         except Exception as ex:  # never let an exception escape into Blender
             traceback.print_exc()
             msg = f"Kaustika: {type(ex).__name__}: {ex}"

@@ -158,7 +158,8 @@ class VertexMerging:
             c_sph = np.maximum(dot(w_out[i], nrm), 0.0)
             dc = np.linalg.norm(lt.position[li] - x_from[i], axis=1)
             inside = dc <= r
-            cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - (r / np.maximum(dc, 1e-300)) ** 2)))
+            ratio = np.minimum(r / np.maximum(dc, 1e-300), 1.0)
+            cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio)))
             pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
             d2 = np.maximum(np.sum((y[i] - x_from[i]) ** 2, axis=1), 1e-300)
             direct[i] = np.select([sun, area, sphere, dl], [np.where(dl, 1.0, cone_sun), 1.0 / a,
