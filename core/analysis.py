@@ -128,8 +128,7 @@ def _camera_probe(ctx) -> bool:
     py = np.minimum((xs * cam.region_height).astype(np.int64), cam.region_height - 1)
     pixels = (py[:, None] * cam.region_width + px[None, :]).ravel()
     rng = np.random.default_rng(0)
-    o, d, tmin, _ = cam.generate(pixels, rng.random((len(pixels), 2)))
-    o = o + d * tmin[:, None]
+    o, d, _ = cam.primary(pixels, rng.random((len(pixels), 2)))
     mats = ctx.scene.materials
     through = np.zeros(len(o), bool)
     for _ in range(8):

@@ -79,6 +79,11 @@ class CameraRays:
         tmax = cam.clip_end / cos_axis
         return origins, dirs, tmin, tmax
 
+    def primary(self, pixel: np.ndarray, u: np.ndarray):
+        """Camera rays already moved to the near clip plane: origins, directions, tmax."""
+        o, d, tmin, tmax = self.generate(pixel, u)
+        return o + d * tmin[:, None], d, tmax - tmin
+
     # -- the camera as the end of a light path (light tracing, VCM) ----------------------------
     @property
     def is_pinhole(self) -> bool:

@@ -1,4 +1,4 @@
-"""Camera paths for the photon-based integrators, up to their first "diffuse" vertex.
+"""Camera paths: the path tracer, and the photon-based integrators' walk to a "diffuse" vertex.
 
 Camera rays follow delta (specular) bounces by recursion.  At a glossy vertex (roughness
 below GLOSSY_ROUGHNESS and mostly non-diffuse) the path continues as in a path tracer,
@@ -13,26 +13,28 @@ from __future__ import annotations
 import numpy as np
 
 from ..bsdf import BSDF
-from .common import collect_emission, next_event
+from .common import collect_emission, next_event, russian_roulette
 
 GLOSSY_ROUGHNESS = 0.3
 
 
-def walk(ctx, settings, pixels, rng, on_terminal):
+def walk(ctx, settings, pixels, rng, on_terminal=None):
     """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
     depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
-    ``beta`` already includes 1 / P_nd).  Returns the radiance the walk itself gathered."""
+    ``beta`` already includes 1 / P_nd).  Without ``on_terminal`` no vertex is terminal:
+    every non-delta vertex samples a light and the path goes on, which is the path tracer.
+    Russian roulette from rr_depth on (survival min(1, max_rgb(throughput))).  Returns the
+    radiance the walk itself gathered."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
+    rr_depth = int(settings.rr_depth)
     n = len(pixels)
-    o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
-    o = o + d * tmin[:, None]
-    tmax = tmax - tmin
+    o, d, tmax = ctx.camera.primary(pixels, rng.random((n, 2)))
     radiance = np.zeros((n, 3))
     beta = np.ones((n, 3))
     path = np.arange(n)
     prev_pdf = np.zeros(n)
-    prev_delta = np.ones(n, bool)
+    prev_delta = np.ones(n, bool)     # the camera ray counts as a delta "bounce"
     prev_p = o.copy()
     for k in range(max_depth + 2):
         if len(path) == 0:
@@ -46,20 +48,27 @@ def walk(ctx, settings, pixels, rng, on_terminal):
         b = beta[surf]
         pid = path[surf]
         bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
+        if on_terminal is None:
+            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng)
         wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
-        glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
-        terminal = ~delta & ~glossy
-        if np.any(glossy):
-            g = np.nonzero(glossy)[0]
-            next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
-        if np.any(terminal):
-            t = np.nonzero(terminal)[0]
-            nd, p_nd = bsdf._sub(t).nondelta()
-            scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
-            on_terminal(nd, p[t], ng[t], scale, pid[t], k)
+        if on_terminal is None:
+            terminal = np.zeros(len(surf), bool)
+        else:
+            glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
+            terminal = ~delta & ~glossy
+            if np.any(glossy):
+                g = np.nonzero(glossy)[0]
+                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
+            if np.any(terminal):
+                t = np.nonzero(terminal)[0]
+                nd, p_nd = bsdf._sub(t).nondelta()
+                scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
+                on_terminal(nd, p[t], ng[t], scale, pid[t], k)
         cont = np.nonzero(~terminal)[0]
         b = b[cont] * weight[cont]
         alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
+        if k + 1 >= rr_depth:
+            b, alive = russian_roulette(b, rng, alive)
         a = np.nonzero(alive)[0]
         idx = cont[a]
         path = pid[idx]

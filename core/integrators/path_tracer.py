@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..bsdf import BSDF
 from ..render import Cancelled
 from ..sampling import rng_for
-from .common import RenderContext, collect_emission, next_event, russian_roulette
+from .camera_walk import walk
+from .common import RenderContext
 
 
 class PathTracer:
@@ -44,47 +44,4 @@ class PathTracer:
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        ctx = self.ctx
-        mats = self.scene.materials
-        max_depth = int(self.settings.max_depth)
-        rr_depth = int(self.settings.rr_depth)
-        n = len(pixels)
-        o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
-        o = o + d * tmin[:, None]
-        tmax = tmax - tmin
-        radiance = np.zeros((n, 3))
-        beta = np.ones((n, 3))
-        path = np.arange(n)
-        prev_pdf = np.zeros(n)
-        prev_delta = np.ones(n, bool)     # the camera ray counts as a delta "bounce"
-        prev_p = o.copy()
-
-        for k in range(max_depth + 2):
-            if len(path) == 0:
-                break
-            hits = ctx.accel.intersect(o, d, tmax)
-            surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
-                                               radiance))[0]
-            if k > max_depth or len(surf) == 0:
-                break
-            p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
-            b = beta[surf]
-            pid = path[surf]
-            bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
-            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng)
-
-            wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
-            b = b * weight
-            alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
-            if k + 1 >= rr_depth:
-                b, alive = russian_roulette(b, rng, alive)
-            a = np.nonzero(alive)[0]
-            path = pid[a]
-            beta = b[a]
-            d = wi[a]
-            o = ctx.accel.spawn(p[a], ng[a], d)
-            tmax = np.full(len(a), np.inf)
-            prev_pdf = pdf[a]
-            prev_delta = delta[a]
-            prev_p = p[a]
-        return radiance
+        return walk(self.ctx, self.settings, pixels, rng)

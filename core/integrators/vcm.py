@@ -35,7 +35,7 @@ from ..rangesearch import pairs_within
 from ..render import Cancelled
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
-from .common import RenderContext
+from .common import RenderContext, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
     "lt": (False, False, True),
@@ -382,9 +382,7 @@ class VertexMerging:
         lt = L.lights
         mats = self.scene.materials
         n = len(pixels)
-        o, d, tmin, tmax = ctx.camera.generate(pixels, rng.random((n, 2)))
-        o = o + d * tmin[:, None]
-        tmax = tmax - tmin
+        o, d, tmax = ctx.camera.primary(pixels, rng.random((n, 2)))
         radiance = np.zeros((n, 3))
         beta = np.ones((n, 3))
         path = np.arange(n)
@@ -457,10 +455,7 @@ class VertexMerging:
             beta = beta * weight
             alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
             if length >= int(self.settings.rr_depth):
-                q = np.minimum(1.0, np.max(beta, axis=1))
-                surv = rng.random(len(beta)) < q
-                beta = beta / np.where(surv, np.maximum(q, 1e-300), 1.0)[:, None]
-                alive &= surv
+                beta, alive = russian_roulette(beta, rng, alive)
             a = np.nonzero(alive)[0]
             o = ctx.accel.spawn(p[a], ng[a], wi[a])
             d, beta, path, light_path = wi[a], beta[a], path[a], light_path[a]
