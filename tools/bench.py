@@ -597,6 +597,91 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
     return lines
 
 
+def _existing_sections(path: str) -> dict:
+    """Sections of an existing BENCHMARKS.md by number ("## 3. ..." -> "3"), with their lines."""
+    if not os.path.exists(path):
+        return {}
+    out, current = {}, None
+    for line in open(path).read().splitlines():
+        if line.startswith("## "):
+            head = line[3:].split(".")[0]
+            current = head if head.isdigit() else None
+            if current:
+                out[current] = []
+        if current:
+            out[current].append(line)
+    return out
+
+
+def _fit_slope(xs, ys) -> float:
+    """Least-squares slope of log(y) against log(x)."""
+    import numpy as np
+    lx, ly = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+def section_progressive(quick: bool) -> list[str]:
+    """Error vs. passes and vs. seconds of ppm, sppm and pppm against the exact answer."""
+    import numpy as np
+    sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
+    from builders import mirror_caustic_exact, mirror_caustic_scene
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    scene = mirror_caustic_scene(32)
+    exact = mirror_caustic_exact(scene)
+    ladder = [1, 4, 16] if quick else [1, 4, 16, 64]
+    lines = ["Core scene `tests/core/builders.py: mirror_caustic_scene(32)` (a point light beside a mirror "
+             "over a diffuse floor, orthographic view); exact answer = direct light + its mirror image. "
+             "50 000 photons per pass, alpha = 2/3 (the optimum of Knaus & Zwicker) and the default 0.7; "
+             "relMSE over the floor, one seed. Theory: MSE falls as N^(-2/3) at best (alpha = 2/3).", "",
+             "| algorithm | alpha | " + " | ".join(f"relMSE @{n}" for n in ladder) +
+             " | slope vs. passes | slope vs. seconds |", "| --- | --- |" + " --- |" * (len(ladder) + 2)]
+    for alg in ("ppm", "sppm", "pppm"):
+        for alpha in (2 / 3, 0.7):
+            errs, secs = [], []
+            for n in ladder:
+                t0 = time.perf_counter()
+                img, _ = render(scene, RenderSettings().replace(algorithm=alg, passes=n, seed=1, alpha=alpha,
+                                                                photons_per_pass=50_000))
+                secs.append(time.perf_counter() - t0)
+                x = img[..., 0]
+                errs.append(float(np.mean((x - exact) ** 2 / (exact ** 2 + 0.01))))
+            lines.append(f"| `{alg}` | {alpha:.3g} | " + " | ".join(f"{e:.3g}" for e in errs) +
+                         f" | {_fit_slope(ladder, errs):.2f} | {_fit_slope(secs, errs):.2f} |")
+    lines.append("\n`ppm` keeps its first pass's visible points, so against the pixel-averaged exact image it "
+                 "levels off at the sub-pixel sampling error (its own test compares it at its visible points).")
+    return lines
+
+
+SMALLVCM_CPU_S_PER_PASS = (1.4, 2.9)   # ../shared/reference/anchors_algorithms.md, 512^2 VCM iteration
+
+
+def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
+    """One 512^2 VCM pass on the Cornell box beside SmallVCM's figure; equal-time table."""
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    res = (128, 128) if quick else (512, 512)
+    scene = _core_scene("cornell", resolution=res)
+    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False)
+    c0, w0 = time.process_time(), time.perf_counter()
+    _, st = render(scene, settings)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    scale = (512 * 512) / (res[0] * res[1])
+    lo, hi = SMALLVCM_CPU_S_PER_PASS
+    lines = [f"One VCM pass (merging and connections both on) on `scenes/cornell.blend` at {res[0]}x{res[1]}: "
+             f"{st.counters.get('light_vertices', 0):,} light vertices; this process {cpu:.1f} CPU-s "
+             f"({wall:.1f} s wall). SmallVCM (C++, measured here earlier on the same kind of machine, "
+             f"../shared/reference/anchors_algorithms.md): {lo}-{hi} CPU-s per 512^2 VCM iteration.",
+             "", f"- **Kaustika / SmallVCM CPU time per 512^2 pass: {cpu * scale / hi:.1f}x - "
+             f"{cpu * scale / lo:.1f}x** (goal: within 5x)" + (" (scaled from 128^2)" if quick else "")]
+    algorithms = ["pt", "lt", "bpt", "bpm", "vcm", "sppm", "pm"]
+    for name in ("cornell", "glass_caustic"):
+        spp = cache.get(f"{name}_spp", 1024 if quick else 4096)
+        table, _ = equal_time(name, algorithms, budget, spp)
+        lines += ["", f"### Equal time, `{name}` ({budget:g} s each)", ""] + table
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -613,8 +698,12 @@ def main(argv=None) -> int:
          lambda: section_equal_time_pt(args.budget, args.quick, cache)),
         (f"5. Photon mapping (`pm`): photon rate, kd-tree, memory, equal time ({args.budget:g} s)",
          lambda: section_photons(args.budget, args.quick, cache)),
+        ("6. Progressive photon mapping: error vs. passes and seconds", lambda: section_progressive(args.quick)),
+        (f"7. VCM: one 512² pass beside SmallVCM; equal time, all modes and Cycles ({args.budget:g} s)",
+         lambda: section_vcm(args.budget, args.quick, cache)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
+    kept = _existing_sections(args.out) if only else {}
     t_start, c_start, m_start = time.perf_counter(), _proc_cpu(), _machine_busy()
     doc = ["# Kaustika benchmarks", "",
            f"Written by `make bench` (`tools/bench.py{' --quick' if args.quick else ''} --budget "
@@ -626,6 +715,9 @@ def main(argv=None) -> int:
            "is shared; wall > own CPU / threads means contention).", ""]
     for title, fn in sections:
         if only and title.split(".")[0] not in only:
+            number = title.split(".")[0]
+            if number in kept:          # --only: the other sections stay as last measured
+                doc += kept[number]
             continue
         print(f"bench: {title} ...", flush=True)
         doc += [f"## {title}", ""]
