@@ -133,8 +133,10 @@ class VertexMerging:
             c = np.abs(dot(w_out[tri], self.ctx.accel.tri_normal[t]))
             direct[tri], epdf[tri], cos_l[tri] = 1.0 / area, c / (2.0 * np.pi * area), c
         world = kind == KIND_WORLD
-        direct[world] = 1.0 / (4.0 * np.pi)
-        epdf[world] = 1.0 / (4.0 * np.pi * np.pi * R * R)
+        if np.any(world):   # uniform, or the environment map's importance pdf (core.lights)
+            pw = L.world_pdf(-w_out[world])
+            direct[world] = pw
+            epdf[world] = pw / (np.pi * R * R)
         lamp = kind == KIND_LAMP
         if np.any(lamp):
             i = np.nonzero(lamp)[0]
