@@ -11,6 +11,20 @@ from ..lights import LightSet
 from ..sampling import power_heuristic
 
 
+class Integrator:
+    """What every integrator keeps: the scene, its settings, the stats it reports into, the
+    stop callback, the shared RenderContext and the number of film pixels."""
+
+    def __init__(self, scene, settings, stats, should_stop, ctx=None):
+        self.scene = scene
+        self.settings = settings
+        self.stats = stats
+        self.should_stop = should_stop
+        self.ctx = ctx or RenderContext(scene, stats)
+        cam = self.ctx.camera
+        self.npix = cam.region_width * cam.region_height
+
+
 class RenderContext:
     """Built once per render: the Embree scene, the emitter table and the camera."""
 
@@ -125,9 +139,15 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True):
     np.add.at(radiance, path[r], np.where(visible[:, None], contrib, 0.0))
 
 
-def russian_roulette(beta, rng, active):
-    """Survival q = min(1, max_rgb(beta)); survivors are divided by q."""
-    q = np.minimum(1.0, np.max(beta, axis=1))
+def russian_roulette(beta, rng, active, previous=None):
+    """Survival q = min(1, max_rgb(beta)), or with ``previous`` (the throughput before this
+    bounce) the photon rule q = min(1, max_rgb(beta) / max_rgb(previous)), whose survival
+    does not depend on the units of a light path's flux.  Survivors are divided by q."""
+    q = np.max(beta, axis=1)
+    if previous is not None:
+        old = np.max(previous, axis=1)
+        q = q / np.where(old > 0, old, 1.0)
+    q = np.minimum(1.0, q)
     survive = rng.random(len(beta)) < q
     beta = beta / np.where(survive, np.maximum(q, 1e-300), 1.0)[:, None]
     return beta, active & survive

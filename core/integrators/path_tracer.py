@@ -16,21 +16,15 @@ import numpy as np
 from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
-from .common import RenderContext
+from .common import Integrator
 
 
-class PathTracer:
+class PathTracer(Integrator):
     name = "pt"
     CHUNK = 1 << 16
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
-        self.scene = scene
-        self.settings = settings
-        self.stats = stats
-        self.should_stop = should_stop
-        self.ctx = ctx or RenderContext(scene, stats)
-        cam = self.ctx.camera
-        self.npix = cam.region_width * cam.region_height
+        super().__init__(scene, settings, stats, should_stop, ctx)
 
     def render_pass(self, pass_index: int, film) -> None:
         spp = int(self.settings.samples_per_pass)

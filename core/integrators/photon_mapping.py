@@ -26,25 +26,20 @@ from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_p
 from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
-from .common import RenderContext, next_event
+from ..budget import check_photon_budget
+from .common import Integrator, next_event
 
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 17
 
 
-class PhotonMapper:
+class PhotonMapper(Integrator):
     name = "pm"
     CHUNK = 1 << 14
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
-        self.scene = scene
-        self.settings = settings
-        self.stats = stats
-        self.should_stop = should_stop
-        from ..budget import check_photon_budget; check_photon_budget(settings, scene)  # refuse before tracing
-        self.ctx = ctx or RenderContext(scene, stats)
-        cam = self.ctx.camera
-        self.npix = cam.region_width * cam.region_height
+        check_photon_budget(settings, scene)   # refuse before tracing, with the numbers
+        super().__init__(scene, settings, stats, should_stop, ctx)
         R = self.ctx.radius
         auto = float(settings.max_radius) <= 0.0
         self.r_global = 0.1 * R if auto else float(settings.max_radius)

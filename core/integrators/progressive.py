@@ -37,7 +37,7 @@ from ..rangesearch import pairs_within
 from ..render import Cancelled
 from ..sampling import dot, rng_for
 from .camera_walk import walk
-from .common import RenderContext, next_event
+from .common import Integrator, next_event
 
 PHOTON_BATCH = 1 << 17
 CAMERA_CHUNK = 1 << 15
@@ -63,20 +63,14 @@ class VisiblePoints:
         return b.nondelta()[0]
 
 
-class ProgressivePhotonMapper:
+class ProgressivePhotonMapper(Integrator):
     CHUNK = CAMERA_CHUNK
 
     def __init__(self, scene, settings, stats, should_stop, mode="sppm", ctx=None, effects=None):
         assert mode in ("ppm", "sppm", "pppm")
+        super().__init__(scene, settings, stats, should_stop, ctx)
         self.name = mode
         self.mode = mode
-        self.scene = scene
-        self.settings = settings
-        self.stats = stats
-        self.should_stop = should_stop
-        self.ctx = ctx or RenderContext(scene, stats)
-        cam = self.ctx.camera
-        self.npix = cam.region_width * cam.region_height
         self.alpha = float(settings.alpha)
         self.photons_per_pass = int(settings.photons_per_pass)
         self.N = np.zeros(self.npix)

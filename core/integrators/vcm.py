@@ -35,7 +35,7 @@ from ..rangesearch import pairs_within
 from ..render import Cancelled
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
-from .common import RenderContext, russian_roulette
+from .common import Integrator, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
     "lt": (False, False, True),
@@ -77,19 +77,14 @@ def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
     return owner, np.repeat(starts, owner_count) + offset
 
 
-class VertexMerging:
+class VertexMerging(Integrator):
     CHUNK = 1 << 14
 
     def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None, effects=None):
+        super().__init__(scene, settings, stats, should_stop, ctx)
+        cam = self.ctx.camera
         self.name = mode
         self.use_vc, self.use_vm, self.lt_only = MODES[mode]
-        self.scene = scene
-        self.settings = settings
-        self.stats = stats
-        self.should_stop = should_stop
-        self.ctx = ctx or RenderContext(scene, stats)
-        cam = self.ctx.camera
-        self.npix = cam.region_width * cam.region_height
         self.n_light = int(settings.light_paths) or self.npix
         self.alpha = float(settings.vcm_alpha)
         self.r0 = float(settings.radius_factor) * self.ctx.radius
@@ -306,17 +301,12 @@ class VertexMerging:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
                 dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
-                old = np.max(beta, axis=1)
+                previous = beta
                 beta = beta * weight
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
-                    # The photon rule (SPEC): q = max_rgb(new) / max_rgb(old), so survival does
-                    # not depend on the flux's units (a light path's throughput scales with
-                    # the scene's power).
-                    q = np.minimum(1.0, np.max(beta, axis=1) / np.where(old > 0, old, 1.0))
-                    surv = rng.random(len(beta)) < q
-                    beta = beta / np.where(surv, np.maximum(q, 1e-300), 1.0)[:, None]
-                    alive &= surv
+                    # The photon rule (SPEC): a light path's throughput is a flux.
+                    beta, alive = russian_roulette(beta, rng, alive, previous)
                 a = np.nonzero(alive)[0]
                 o = ctx.accel.spawn(p[a], ng[a], wi[a])
                 d, beta, path, dvc, dvm, dvcm = wi[a], beta[a], path[a], dvc[a], dvm[a], dvcm[a]
