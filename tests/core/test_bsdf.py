@@ -1,11 +1,12 @@
 """BSDF sampling against its pdf (Mitsuba's chi-square protocol) and energy bounds."""
 import numpy as np
 import pytest
-from scipy import stats
 
 from kaustika.core.bsdf import BSDF, fresnel_dielectric
 from kaustika.core.sampling import normalize
 from kaustika.core.scene import Materials
+
+from chi2 import chi2_directions
 
 CASES = {
     "diffuse": dict(base_color=(0.8, 0.8, 0.8), specular=0.0),
@@ -28,44 +29,13 @@ def make_bsdf(params, wo, n):
     return BSDF(mats, np.zeros(n, np.int64), wo, z, z)
 
 
-def chi2_test(params, wo, res_theta=50, res_phi=101, samples=200_000, seed=1):
-    """Histogram of sampled directions over (phi, cos theta) vs. the integrated pdf."""
+def chi2_test(params, wo, samples=200_000, seed=1):
+    """The BSDF's sampled directions (non-delta lobes) against its pdf."""
     rng = np.random.default_rng(seed)
     bsdf = make_bsdf(params, wo, samples)
     wi, weight, pdf, delta = bsdf.sample(rng.random((samples, 3)))
     keep = ~delta & np.any(weight > 0, axis=1)
-    wi = wi[keep]
-    phi = np.arctan2(wi[:, 1], wi[:, 0])
-    cos_t = wi[:, 2]
-    hist, _, _ = np.histogram2d(cos_t, phi, bins=[res_theta, res_phi], range=[[-1, 1], [-np.pi, np.pi]])
-    # Expected counts: the pdf integrated over each cell with a 4x4 midpoint rule.
-    ires = 6
-    ct_edges = np.linspace(-1, 1, res_theta + 1)
-    ph_edges = np.linspace(-np.pi, np.pi, res_phi + 1)
-    sub_c = (np.arange(ires) + 0.5) / ires
-    cc = (ct_edges[:-1, None] + np.diff(ct_edges)[:, None] * sub_c[None]).ravel()
-    pp = (ph_edges[:-1, None] + np.diff(ph_edges)[:, None] * sub_c[None]).ravel()
-    C, P = np.meshgrid(cc, pp, indexing="ij")
-    st = np.sqrt(np.maximum(0, 1 - C ** 2))
-    dirs = np.stack([st * np.cos(P), st * np.sin(P), C], axis=-1).reshape(-1, 3)
-    ev = make_bsdf(params, wo, len(dirs))
-    _, p = ev.eval(dirs)
-    cell = (2.0 / res_theta) * (2 * np.pi / res_phi) / (ires * ires)   # dcos dphi = solid angle
-    expected = (p.reshape(res_theta, ires, res_phi, ires).sum(axis=(1, 3)) * cell) * samples
-    assert expected.sum() <= 1.01 * samples
-    assert not np.any((expected == 0) & (hist > 0)), "samples where the pdf is zero"
-    # Pool cells with small expectation (Mitsuba pools until > 5).
-    order = np.argsort(expected.ravel())
-    e, o = expected.ravel()[order], hist.ravel()[order]
-    ce = np.cumsum(e)
-    small = ce < 5.0 * 20
-    terms_e = np.concatenate([[e[small].sum()], e[~small]]) if small.any() else e
-    terms_o = np.concatenate([[o[small].sum()], o[~small]]) if small.any() else o
-    terms_e, terms_o = terms_e[terms_e > 0], terms_o[terms_e > 0]
-    # Scale expectation to the number of non-delta samples actually drawn.
-    terms_e = terms_e * (terms_o.sum() / terms_e.sum())
-    chi2 = np.sum((terms_o - terms_e) ** 2 / terms_e)
-    return stats.chi2.sf(chi2, len(terms_e) - 1)
+    return chi2_directions(wi[keep], lambda d: make_bsdf(params, wo, len(d)).eval(d)[1], samples)
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

@@ -1,0 +1,101 @@
+"""Chi-square tests (Mitsuba's protocol) of light sampling and light emission: the
+directions each routine draws against the pdf it reports."""
+import numpy as np
+import pytest
+
+from kaustika.core.integrators.common import RenderContext
+from kaustika.core.photons import emit
+from kaustika.core.render import RenderStats
+from kaustika.core.scene import Camera, Lights, Materials, Scene
+
+from builders import geometry, quad
+from chi2 import chi2_directions
+
+N = 200_000
+X = np.array([[0.1, -0.2, 0.0]])        # the receiving point of light sampling
+
+LAMPS = {
+    "area_square": dict(kind=3, position=(0.3, 0.2, 1.0), direction=(0, 0, -1), axis_u=(0.6, 0, 0),
+                        axis_v=(0, 0.4, 0), intensity=(1.0,) * 3),
+    "area_disk_tilted": dict(kind=3, position=(-0.5, 0.0, 0.8), direction=(0.6, 0, -0.8), axis_u=(0, 0.5, 0),
+                             axis_v=(0.4, 0, 0.3), shape=1, intensity=(1.0,) * 3),
+    "sphere": dict(kind=0, position=(0.2, 0.4, 0.9), radius=0.3, intensity=(1.0,) * 3),
+    "sun_disk": dict(kind=2, direction=(0.3, 0.2, -0.93), sun_angle=0.6, intensity=(1.0,) * 3),
+}
+
+
+def context(lamps=(), world=(0, 0, 0), geo=None):
+    scene = Scene(geometry=geo if geo is not None else geometry([]), materials=Materials.from_rows([{}]),
+                  lights=Lights.from_rows(list(lamps)), camera=Camera(), world_radiance=np.asarray(world, float))
+    return RenderContext(scene, RenderStats())
+
+
+def nee_pdf(ctx, dirs):
+    """The pdf NEE reports for a direction: lamps by intersection, suns/world on escape."""
+    o = np.repeat(X, len(dirs), axis=0)
+    lamp, _, _, pdf = ctx.lights.intersect_lamps(o, dirs, np.full(len(dirs), np.inf))
+    _, world_pdf, suns = ctx.lights.escaped(dirs)
+    pdf = np.where(lamp >= 0, pdf, 0.0) + world_pdf
+    for inside, _, p in suns:
+        pdf = pdf + np.where(inside, p, 0.0)
+    return pdf
+
+
+@pytest.mark.parametrize("name", sorted(LAMPS))
+def test_light_sampling_matches_its_pdf(name):
+    ctx = context([LAMPS[name]])
+    ls = ctx.lights.sample(np.repeat(X, N, axis=0), np.random.default_rng(2).random((N, 3)))
+    ok = ls.pdf > 0
+    p = chi2_directions(ls.wi[ok], lambda d: nee_pdf(ctx, d), N, ires=16, sharp_edges=True)
+    assert p > 0.01 / len(LAMPS), p
+
+
+def test_world_sampling_matches_its_pdf():
+    ctx = context(world=(0.2, 0.3, 0.4))
+    ls = ctx.lights.sample(np.repeat(X, N, axis=0), np.random.default_rng(3).random((N, 3)))
+    assert chi2_directions(ls.wi, lambda d: nee_pdf(ctx, d), N) > 0.01
+
+
+def test_emissive_triangle_sampling_matches_its_pdf():
+    tri = quad((-0.4, -0.3, 0.7), (0.8, 0.0, 0.1), (0.0, 0.6, 0.0))
+    mats = Materials.from_rows([dict(emission=(1.0, 1.0, 1.0))])
+    scene = Scene(geometry=geometry([(tri, 0)]), materials=mats, lights=Lights(), camera=Camera())
+    ctx = RenderContext(scene, RenderStats())
+    ls = ctx.lights.sample(np.repeat(X, N, axis=0), np.random.default_rng(4).random((N, 3)))
+
+    def pdf(d):
+        hits = ctx.accel.intersect(np.repeat(X, len(d), axis=0), d)
+        out = np.zeros(len(d))
+        h = hits.hit
+        pts = ctx.accel.hit_point(hits.prim[h], hits.u[h], hits.v[h])
+        out[h] = ctx.lights.triangle_pdf(hits.prim[h], np.repeat(X, h.sum(), axis=0), pts)
+        return out
+    ok = ls.pdf > 0
+    assert chi2_directions(ls.wi[ok], pdf, N, ires=16, sharp_edges=True) > 0.01
+
+
+@pytest.mark.parametrize("name", ["area_square", "area_disk_tilted", "sphere"])
+def test_photon_emission_directions_are_cosine_distributed(name):
+    """Emitted directions about the emitter's normal at the origin: cos / pi (area lamps and
+    sphere lamps emit as Lambertian surfaces)."""
+    row = LAMPS[name]
+    ctx = context([row])
+    o, d, _ = emit(ctx.lights, N, np.random.default_rng(5))
+    if row["kind"] == 3:
+        n = np.tile(np.asarray(row["direction"], float) / np.linalg.norm(row["direction"]), (N, 1))
+    else:
+        n = (o - np.asarray(row["position"])) / row["radius"]
+    # Rotate each direction into its origin's normal frame: local z = cos.
+    from kaustika.core.sampling import orthonormal_basis, to_local
+    t, s = orthonormal_basis(n)
+    local = to_local(d, t, s, n)
+    assert chi2_directions(local, lambda w: np.maximum(w[:, 2], 0.0) / np.pi, N) > 0.01 / 3
+
+
+def test_chi2_detects_a_skewed_light_pdf():
+    """The check can fail: the area lamp's pdf tilted by 30% across the sphere is caught."""
+    ctx = context([LAMPS["area_square"]])
+    ls = ctx.lights.sample(np.repeat(X, N, axis=0), np.random.default_rng(2).random((N, 3)))
+    ok = ls.pdf > 0
+    skewed = lambda d: nee_pdf(ctx, d) * (1 + 0.3 * d[:, 0]) * 0.8
+    assert chi2_directions(ls.wi[ok], skewed, N, ires=16, sharp_edges=True) < 1e-6
