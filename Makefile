@@ -15,7 +15,7 @@ scenes: venv
 
 demo: scenes
 	@mkdir -p out
-	$(VENV)/bin/kaustika render scenes/demo.blend -o out/demo.exr --stats out/demo-stats.json
+	$(VENV)/bin/kaustika render scenes/demo.blend -o out/demo.exr --time 60 --stats out/demo-stats.json
 	@$(VPY) tools/exr_to_png.py out/demo.exr out/demo.png
 	@echo "demo: wrote out/demo.exr and out/demo.png"
 

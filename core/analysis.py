@@ -13,7 +13,9 @@ Effects (plain names, as the render stats report them):
   transmission   refractive surfaces
   emissive_meshes, environment
 A probe can miss a rare path; it never invents one, so a skipped effect is cheap to be wrong
-about only where its contribution is tiny.  ``auto`` picks the algorithm from the result.
+about only where its contribution is tiny.  ``auto`` picks the algorithm from the result:
+pt without caustics, pm with caustics, sppm with SDS paths (the best of our algorithms on
+the benchmark's SDS scene at equal time).
 """
 from __future__ import annotations
 
@@ -151,9 +153,9 @@ def _camera_probe(ctx) -> bool:
 def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
     """auto: the algorithm for the effects found, and why."""
     if fx.on("sds"):
-        if pinhole:
-            return "vcm", "caustics are seen through specular surfaces (SDS paths): VCM merges them"
-        return "sppm", "SDS paths with an orthographic camera (no light tracing): stochastic PPM"
+        # Measured (BENCHMARKS.md section 7, glass caustic, equal time): sppm 0.32x Cycles'
+        # relMSE, vcm 0.42x, bpt 1.47x; sppm also needs no camera connection.
+        return "sppm", "caustics are seen through specular surfaces (SDS paths): stochastic PPM resolves them"
     if fx.on("caustics"):
         return "pm", "caustics exist: photon mapping with a caustic map"
     return "pt", "no caustics: path tracing converges without bias and fastest"

@@ -47,7 +47,7 @@ def test_mirror_caustic_auto_keeps_caustics_and_turning_them_off_loses_the_mirro
 def test_sds_scene_is_recognised():
     _, st = run(pool_scene(8), passes=1, photons_per_pass=5_000)
     assert "sds" in st.effects["enabled"], st.effects
-    assert st.algorithm == "sppm"     # orthographic camera: no light tracing, so not vcm
+    assert st.algorithm == "sppm" and "SDS" in st.auto_choice["reason"]
 
 
 def test_vcm_skips_merging_without_sds():
