@@ -408,8 +408,13 @@ def run(config: ReportConfig, stream=None, progress: bool = True) -> dict:
         else:
             ref_desc = os.path.abspath(config.reference)
             _write_exr(os.path.join(renders, "reference.exr"), reference_img)
-        reference_img = np.nan_to_num(np.asarray(reference_img, np.float32), nan=0.0, posinf=0.0,
-                                       neginf=0.0)
+        reference_img = np.asarray(reference_img, np.float32)
+        bad = ~np.isfinite(reference_img)
+        if bad.any():   # said, not hidden: the count goes into the summary and the terminal
+            summary["reference_nonfinite_values"] = int(bad.sum())
+            sys.stderr.write(f"kaustika report: the reference has {int(bad.sum())} non-finite values; "
+                             "they are compared as 0\n")
+            reference_img = np.where(bad, 0.0, reference_img).astype(np.float32)
         summary["reference"] = ref_desc
         _write_png(os.path.join(renders, "reference.png"), metrics.to_display(reference_img))
         images: dict = {}
