@@ -35,12 +35,34 @@ def _engine_class():
     return None
 
 
+_registered_here = False
+
+
 def ensure_registered() -> None:
     """Register the add-on unless an engine KAUSTIKA exists (call BEFORE opening a .blend:
     a file opened while the engine is missing loses its engine setting)."""
+    global _registered_here
     if _engine_class() is None:
         from .. import register
         register()
+        if not _registered_here:
+            import atexit
+            atexit.register(release)   # before the interpreter tears bpy down
+        _registered_here = True
+
+
+def release() -> None:
+    """Unregister what ensure_registered registered.  Blender unregisters add-ons before it
+    quits; a bpy-module process must too: bpy 4.2 crashes (SIGSEGV) at interpreter exit
+    while a Python Panel is still registered, turning a finished render into exit -11."""
+    global _registered_here
+    if _registered_here:
+        from .. import unregister
+        try:
+            unregister()
+        except Exception:
+            pass
+        _registered_here = False
 
 
 def engine_module():

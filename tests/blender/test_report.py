@@ -297,6 +297,7 @@ assert not hasattr(bpy.types, "KAUSTIKA_OT_measure_accuracy")
 kaustika.register()
 assert hasattr(bpy.types, "KAUSTIKA_OT_measure_accuracy")
 print("OK")
+kaustika.unregister()   # as Blender does before quitting (bpy 4.2 crashes at exit otherwise)
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-2000:]
