@@ -36,7 +36,8 @@ NOISE_FLOOR = 2e-4
 
 # Known approximations: case -> the measured disagreement (Kaustika vs Cycles, this suite).
 XFAIL = {
-    "principled_coat": "Coat is ignored (warned): mean -1.8 %, per-pixel relMSE 2.0x noise",
+    "principled_coat": "Coat is ignored (warned): mean -1.8 %, per-pixel relMSE 2.0x noise (bpy 5.0; "
+                       "within tolerance against bpy 5.2's Cycles, so not strict)",
     "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
     "translucent": "Translucent rendered as diffuse reflection (warned): mean +31.7 %, relMSE 57x noise",
     "refraction": "Refraction BSDF rendered as Glass, Fresnel reflection added (warned): mean +7.2 %, "
@@ -71,10 +72,14 @@ def conformance_scenes(scenes):
     return out
 
 
+# Gaps that differ between Blender versions' Cycles: xfail, but a pass is not an error.
+VERSION_DEPENDENT = {"principled_coat"}
+
+
 def _params():
     out = []
     for c in CASES:
-        strict = os.environ.get("KAUSTIKA_CONFORMANCE_MEASURE") is None
+        strict = os.environ.get("KAUSTIKA_CONFORMANCE_MEASURE") is None and c not in VERSION_DEPENDENT
         marks = [pytest.mark.xfail(reason=XFAIL[c], strict=strict)] if c in XFAIL else []
         out.append(pytest.param(c, marks=marks, id=c))
     return out
