@@ -54,6 +54,16 @@ def mean_difference(x, r) -> float:
     return float(x.mean() - r.mean())
 
 
+def split_finite(img) -> tuple[np.ndarray, int]:
+    """The image with non-finite values set to 0, and how many there were.  The report calls
+    this once where an image enters it and reports the count; every metric below then gets
+    finite input (nothing downstream masks anything)."""
+    a = np.asarray(img, np.float32)
+    bad = ~np.isfinite(a)
+    count = int(bad.sum())
+    return (np.where(bad, 0.0, a).astype(np.float32) if count else a), count
+
+
 def flip_available() -> bool:
     try:
         import flip_evaluator  # noqa: F401
@@ -64,16 +74,15 @@ def flip_available() -> bool:
 
 def flip(x, r) -> float | None:
     """Mean HDR-FLIP error (NVIDIA's ``flip-evaluator``) of linear RGB images, or None when
-    the package is missing.  Negative or non-finite values are clipped to 0 (FLIP's HDR
-    mode requires non-negative input)."""
+    the package is missing.  Inputs are finite (see split_finite); negative values are
+    clipped to 0, as FLIP's HDR mode requires non-negative input."""
     try:
         import flip_evaluator
     except Exception:
         return None
     x, r = rgb(x), rgb(r)
     _check(x, r)
-    clean = lambda a: np.ascontiguousarray(np.nan_to_num(np.maximum(a, 0.0), nan=0.0, posinf=0.0),
-                                           np.float32)
+    clean = lambda a: np.ascontiguousarray(np.maximum(a, 0.0), np.float32)
     _, mean, _ = flip_evaluator.evaluate(clean(r), clean(x), "HDR", applyMagma=False)
     return float(mean)
 
@@ -98,6 +107,7 @@ def efficiency(relmse_value: float, seconds: float) -> float | None:
 
 
 def to_display(img, exposure: float = 0.0) -> np.ndarray:
-    """Linear RGB -> 8-bit-ready sRGB in [0, 1] (clipped; the Standard view transform)."""
-    a = np.clip(np.nan_to_num(rgb(img) * (2.0 ** exposure), nan=0.0), 0.0, 1.0)
+    """Linear RGB (finite, see split_finite) -> 8-bit-ready sRGB in [0, 1] (clipped; the
+    Standard view transform)."""
+    a = np.clip(rgb(img) * (2.0 ** exposure), 0.0, 1.0)
     return np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)

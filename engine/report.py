@@ -408,13 +408,11 @@ def run(config: ReportConfig, stream=None, progress: bool = True) -> dict:
         else:
             ref_desc = os.path.abspath(config.reference)
             _write_exr(os.path.join(renders, "reference.exr"), reference_img)
-        reference_img = np.asarray(reference_img, np.float32)
-        bad = ~np.isfinite(reference_img)
-        if bad.any():   # said, not hidden: the count goes into the summary and the terminal
-            summary["reference_nonfinite_values"] = int(bad.sum())
-            sys.stderr.write(f"kaustika report: the reference has {int(bad.sum())} non-finite values; "
+        reference_img, bad = metrics.split_finite(reference_img)
+        if bad:   # said, not hidden: the count goes into the summary and the terminal
+            summary["reference_nonfinite_values"] = bad
+            sys.stderr.write(f"kaustika report: the reference has {bad} non-finite values; "
                              "they are compared as 0\n")
-            reference_img = np.where(bad, 0.0, reference_img).astype(np.float32)
         summary["reference"] = ref_desc
         _write_png(os.path.join(renders, "reference.png"), metrics.to_display(reference_img))
         images: dict = {}
@@ -427,6 +425,11 @@ def run(config: ReportConfig, stream=None, progress: bool = True) -> dict:
             try:
                 with _stdout_to(log_path):
                     img, stats, wall = render_one(config, algorithm, budget, config.seed, path)
+                img, bad = metrics.split_finite(img)
+                if bad:   # a render should never hold any (the film drops them): say so
+                    stats = dict(stats or {}, nonfinite_values=bad)
+                    sys.stderr.write(f"kaustika report: {name} has {bad} non-finite values; "
+                                     "they are compared as 0\n")
                 m.seconds = wall
                 if algorithm != CYCLES:
                     m.passes = int(stats.get("passes", 0))
