@@ -193,6 +193,12 @@ def sphere_object(name, location, radius, mat, kind="UV", subdivisions=3, segmen
             bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, radius=radius)
         except TypeError:
             bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, diameter=radius)
+    return object_from_bmesh(name, me, bm, mat, location, smooth)
+
+
+def object_from_bmesh(name, me, bm, mat, location, smooth):
+    """Write bm into the mesh me, free it, shade, assign mat and link a new object."""
+    bpy = _bpy()
     bm.to_mesh(me)
     bm.free()
     for p in me.polygons:

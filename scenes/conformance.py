@@ -110,15 +110,7 @@ def uv_sphere(name, location, radius, mat, segments=32, rings=16):
     uv = bm.loops.layers.uv.new("UVMap")
     bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, radius=radius, calc_uvs=True)
     del uv
-    bm.to_mesh(me)
-    bm.free()
-    for p in me.polygons:
-        p.use_smooth = True
-    me.materials.append(mat)
-    ob = bpy.data.objects.new(name, me)
-    ob.location = location
-    bpy.context.scene.collection.objects.link(ob)
-    return ob
+    return B.object_from_bmesh(name, me, bm, mat, location, smooth=True)
 
 
 def nodes(mat):
