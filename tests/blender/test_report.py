@@ -152,7 +152,10 @@ def test_index_html_links_resolve_and_show_the_table(cornell_report):
                          for r in rows])
     for algorithm, slope in fit.items():
         assert slope is not None and np.isfinite(slope)
-        assert f"{slope:+.3f}" in page, algorithm
+        # The page fits the full-precision numbers, the CSV keeps 6 significant digits: the
+        # shown slope (3 decimals) may differ from the CSV's by one in the last place.
+        shown = re.findall(rf"<tr><td>{re.escape(algorithm)}</td><td>([+-][0-9.]+)</td></tr>", page)
+        assert shown and abs(float(shown[0]) - slope) <= 1.5e-3, (algorithm, shown, slope)
 
 
 def test_report_against_a_given_reference_takes_its_resolution(cornell_report, scenes, tmp_path):
