@@ -41,10 +41,16 @@ class EmissionPdfs:
     emitter: np.ndarray
 
 
-def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False):
+def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False,
+         aim=None):
     """n photons from the scene's emitters: origins, unit directions and flux (N,3).
     ``n_total`` is the number of emitted photons the flux is shared over (defaults to n).
-    With ``with_pdfs`` an EmissionPdfs record comes fourth."""
+    With ``with_pdfs`` an EmissionPdfs record comes fourth.  With ``aim`` (a
+    core.projection.SpecularTargets) directions from finite emitters, and origins of
+    emitters at infinity, are drawn towards the targets instead, and the flux carries
+    p_emission / p_aimed (see core.projection)."""
+    if aim is not None and with_pdfs:
+        raise ValueError("aimed photons have no bidirectional emission pdfs")
     n_total = n if n_total is None else n_total
     o = np.zeros((n, 3))
     d = np.zeros((n, 3))
@@ -55,6 +61,7 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         rec = EmissionPdfs(epdf, ecos, np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64))
         return (o, d, flux, rec) if with_pdfs else (o, d, flux)
     u = rng.random((n, 5))
+    u_aim = rng.random((n, 3)) if aim is not None else None
     emitter = sample_discrete(lights.cdf, u[:, 0])
     kind = lights.kind[emitter]
     index = lights.index[emitter]
@@ -99,6 +106,15 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             r2 = np.where(sphere, lt.radius[lj], 1.0) ** 2
             pp[i] = np.where(sphere, local_sph[:, 2] / (np.pi * 4.0 * np.pi * r2), 1.0 / np.maximum(solid, 1e-300))
             cc[i] = np.where(sphere, local_sph[:, 2], 1.0)
+            if aim is not None:
+                w, p_aim = aim.sample_direction(oo[i], u_aim[rows][i])
+                # The lamp's own direction density at w: uniform in the spot cone, or the
+                # sphere's cosine lobe about the surface normal.
+                p_own = np.where(sphere, np.maximum(dot(w, nrm), 0.0) / np.pi,
+                                 (dot(w, axis) >= cos_spot) / np.maximum(solid, 1e-300))
+                dd[i] = w
+                mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w))
+                ff[i] = power * (mask * _ratio(p_own, p_aim))[:, None]
         sun = k == LIGHT_SUN
         if np.any(sun):
             i = np.nonzero(sun)[0]
@@ -112,6 +128,9 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             oo[i] = centre + wdir * R + disk[:, 0:1] * t2 + disk[:, 1:2] * s2
             dd[i] = -wdir
             ff[i] = lt.intensity[lj] * (np.pi * R * R)
+            if aim is not None:
+                oo[i], factor = _aim_disc(aim, wdir, centre, R, u_aim[rows][i])
+                ff[i] *= factor[:, None]
             cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - lights.sun_cos[lj], 1e-12))
             pp[i] = np.where(lights.lamp_delta[lj], 1.0, cone) / (np.pi * R * R)
         area = k == LIGHT_AREA
@@ -128,6 +147,10 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             ff[i] = lights.lamp_radiance[lj] * (np.pi * lights.area[lj])[:, None]
             pp[i] = local[:, 2] / (np.pi * np.maximum(lights.area[lj], 1e-300))
             cc[i] = local[:, 2]
+            if aim is not None:
+                w, p_aim = aim.sample_direction(oo[i], u_aim[rows][i])
+                dd[i] = w
+                ff[i] *= _ratio(np.maximum(dot(w, nrm), 0.0) / np.pi, p_aim)[:, None]
         o[rows], d[rows], flux[rows], epdf[rows], ecos[rows] = oo, dd, ff, pp, cc
 
     rows = np.nonzero(kind == KIND_TRIANGLE)[0]
@@ -145,6 +168,11 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         flux[rows] = lights.tri_emission[tri] * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
         epdf[rows] = local[:, 2] / (2.0 * np.pi * np.maximum(lights.accel.tri_area[tri], 1e-300))
         ecos[rows] = local[:, 2]
+        if aim is not None:
+            # Both sides emit: the own density is |cos| / (2 pi), on whichever side w leaves.
+            w, p_aim = aim.sample_direction(o[rows], u_aim[rows])
+            d[rows] = w
+            flux[rows] *= _ratio(np.abs(dot(w, nrm)) / (2.0 * np.pi), p_aim)[:, None]
         o[rows] = lights.accel.spawn(o[rows], nrm, d[rows])
 
     rows = np.nonzero(kind == KIND_WORLD)[0]
@@ -162,6 +190,9 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         L_w = lights.world if env is None else env.eval(wdir)
         flux[rows] = L_w * (np.pi * R * R / np.maximum(pw, 1e-300))[:, None]
         epdf[rows] = pw / (np.pi * R * R)
+        if aim is not None:
+            o[rows], factor = _aim_disc(aim, wdir, centre, R, u_aim[rows])
+            flux[rows] *= factor[:, None]
     flux /= (sel * n_total)[:, None]
     if not with_pdfs:
         return o, d, flux
@@ -171,6 +202,20 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     finite = kind != KIND_WORLD
     finite[lamp] = lt.kind[index[lamp]] != LIGHT_SUN
     return o, d, flux, EmissionPdfs(epdf * sel, ecos, delta, finite, emitter)
+
+
+def _ratio(p_own, p_aim):
+    """Importance weight p_emission / p_aimed of an aimed photon (0 where p_aimed is 0)."""
+    return np.where(p_aim > 0.0, p_own / np.where(p_aim > 0.0, p_aim, 1.0), 0.0)
+
+
+def _aim_disc(aim, wdir, centre, R, u):
+    """Origins on the emission disc (radius R, uniform density 1 / (pi R^2)) of a light at
+    infinity drawn inside the targets' projections; returns origins and p_own / p_aimed."""
+    off, p_aim, t, s = aim.sample_disc_offset(wdir, centre, u)
+    on_disc = np.sum(off * off, axis=1) <= R * R
+    origin = centre + wdir * R + off[:, 0:1] * t + off[:, 1:2] * s
+    return origin, _ratio(on_disc / (np.pi * R * R), p_aim)
 
 
 # -- compact records -----------------------------------------------------------------------------

@@ -88,6 +88,10 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("caustic_photons", int, 200_000, "Caustic Photons",
             "Photons emitted for the caustic map in each pass (0 = no caustic map)", 0, 10**9, 10**7,
             panel="photons"),
+    Setting("aim_caustic_photons", bool, True, "Aim Caustic Photons",
+            "Emit caustic photons only towards surfaces that can scatter specularly "
+            "(Jensen's projection maps); the caustic map is the same, with more photons in it",
+            panel="photons"),
     Setting("photons_per_estimate", int, 50, "Photons per Estimate",
             "Nearest photons used by one radiance estimate (k)", 1, 10_000, 500, panel="photons"),
     Setting("max_radius", float, 0.0, "Max Search Radius",

@@ -4,7 +4,9 @@ Each pass traces fresh photon maps and fresh camera samples; passes are averaged
 film, so the image refines like the path tracer's (and each pass is independent).
 
 Pass 1 (photons, core.photons): global map L{S|D}*D with direct light included, caustic
-map LS+D from its own photons, optional precomputed radiance at every 4th global photon.
+map LS+D from its own photons -- aimed at the surfaces that can scatter specularly
+(core.projection, Jensen's projection maps) --, optional precomputed radiance at every 4th
+global photon.
 
 Pass 2 (camera, core.integrators.camera_walk): specular recursion and glossy path
 continuation up to the first terminal (diffuse-like) vertex x, where the radiance is split
@@ -23,6 +25,7 @@ import numpy as np
 
 from ..bsdf import BSDF
 from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
+from ..projection import SpecularTargets
 from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
@@ -48,6 +51,11 @@ class PhotonMapper(Integrator):
         possible = effects.on("caustics") if effects is not None else True   # analysis off: nothing skipped
         self.caustics = possible and int(settings.caustic_photons) > 0
         self.gather_rays = int(settings.final_gather_rays)
+        # Caustic photons aimed at the specular surfaces (core.projection).
+        self.aim = None
+        if self.caustics and settings.aim_caustic_photons:
+            targets = SpecularTargets.from_scene(scene)
+            self.aim = targets if targets.count else None
         # Without indirect light the global map feeds nothing: no global photons, no gathering.
         self.indirect = effects.on("indirect") if effects is not None else True
         if effects is not None:
@@ -70,7 +78,7 @@ class PhotonMapper(Integrator):
             if self.should_stop():
                 raise Cancelled()
             n = min(PHOTON_BATCH, count - lo)
-            o, d, flux = emit(self.ctx.lights, n, rng, n_total=count)
+            o, d, flux = emit(self.ctx.lights, n, rng, n_total=count, aim=self.aim if caustic_only else None)
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
                                  caustic_only=caustic_only)
             parts_g.append(g)
@@ -100,6 +108,7 @@ class PhotonMapper(Integrator):
         st.count("photons_stored_global", gmap.count)
         st.count("photons_emitted_caustic", int(self.settings.caustic_photons) if self.caustics else 0)
         st.count("photons_stored_caustic", cmap.count)
+        st.counters["caustic_aim_targets"] = self.aim.count if self.aim is not None else 0
         st.counters["bytes_per_photon"] = gmap.bytes_per_photon
         return gmap, cmap, pre
 
