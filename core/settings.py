@@ -100,6 +100,12 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("final_gather_rays", int, 16, "Final Gather Rays",
             "Gather rays per shading point in each pass (0 = read the global map directly)", 0, 4096, 256,
             panel="photons"),
+    Setting("irradiance_cache", bool, True, "Irradiance Cache",
+            "Gather the diffuse indirect light at sparse records and interpolate in between "
+            "(Ward 1988); off = gather rays at every shading point", panel="photons"),
+    Setting("cache_accuracy", float, 0.3, "Cache Accuracy",
+            "Irradiance cache error bound a: smaller places more records (more time, less blur)",
+            0.01, 2.0, panel="photons"),
     Setting("precompute_radiance", bool, True, "Precomputed Radiance",
             "Precompute radiance at a quarter of the global photons so a gather ray needs one lookup",
             panel="photons"),

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..bsdf import BSDF
 from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
+from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..render import Cancelled
 from ..sampling import rng_for
@@ -51,6 +52,12 @@ class PhotonMapper(Integrator):
         possible = effects.on("caustics") if effects is not None else True   # analysis off: nothing skipped
         self.caustics = possible and int(settings.caustic_photons) > 0
         self.gather_rays = int(settings.final_gather_rays)
+        # Irradiance cache for the diffuse lobe's final gather (core.irradiance_cache);
+        # record radii between a few pixels' and a tenth of the scene's size.
+        self.use_cache = bool(settings.irradiance_cache) and self.gather_rays > 0
+        self.record_rays = max(4 * self.gather_rays, 64)
+        self.cache_r_min = 0.005 * R
+        self.cache_r_max = 0.2 * R
         # Caustic photons aimed at the specular surfaces (core.projection).
         self.aim = None
         if self.caustics and settings.aim_caustic_photons:
@@ -118,15 +125,21 @@ class PhotonMapper(Integrator):
         t0 = time.perf_counter()
         rng = rng_for(self.settings.seed, pass_index, 0)
         pixels = np.repeat(np.arange(self.npix, dtype=np.int64), int(self.settings.samples_per_pass))
+        # One cache per pass: fresh records every pass, so its interpolation error is
+        # averaged over the passes like the rest of the noise.
+        cache = IrradianceCache(self.settings.cache_accuracy, self.cache_r_min, self.cache_r_max) \
+            if self.use_cache else None
         for lo in range(0, len(pixels), self.CHUNK):
             if self.should_stop():
                 raise Cancelled()
             chunk = pixels[lo:lo + self.CHUNK]
-            film.add_samples(chunk, self.trace(chunk, rng, *maps))
+            film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache))
         self.stats.add_time("gathering", time.perf_counter() - t0)
+        if cache is not None:
+            self.stats.count("irradiance_cache_records", cache.count)
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
-    def trace(self, pixels, rng, gmap, cmap, pre):
+    def trace(self, pixels, rng, gmap, cmap, pre, cache=None):
         out = [None]
 
         def terminal(nd, p, ng, scale, rows, depth):
@@ -136,30 +149,38 @@ class PhotonMapper(Integrator):
             if self.caustics and cmap.count:
                 local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
             if self.gather_rays > 0 and gmap.count:
-                local += self.final_gather(nd, p, ng, rng, gmap, pre)
+                if cache is not None:
+                    local += self.cached_gather(nd, p, ng, rng, gmap, pre, cache)
+                else:
+                    local += self.final_gather(nd, p, ng, rng, gmap, pre)[0]
             np.add.at(out[0], rows, scale * local)
 
         out[0] = np.zeros((len(pixels), 3))
         radiance = walk(self.ctx, self.settings, pixels, rng, terminal)
         return radiance + out[0]
 
-    def final_gather(self, bsdf, p, ng, rng, gmap, pre):
-        """Mean over N gather rays of f cos / pdf * L_global(y)."""
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None):
+        """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
+        f cos / pdf * L_global(y), and the harmonic mean distance of the rays' first hits
+        (inf where none hit; the irradiance cache's record radius)."""
         ctx = self.ctx
         mats = self.scene.materials
-        ng_rays = self.gather_rays
-        rows = np.repeat(np.arange(len(p)), ng_rays)
+        rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
+        rows = np.repeat(np.arange(len(p)), rays)
         sub = bsdf._sub(rows)
         wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
         ok = np.any(weight > 0, axis=1)
         owner, beta, d = rows[ok], weight[ok], wi[ok]
         o = ctx.accel.spawn(p[owner], ng[owner], d)
         out = np.zeros((len(p), 3))
-        for _ in range(GATHER_SPECULAR_DEPTH):
+        inverse_distance = np.zeros(len(p))
+        for bounce in range(GATHER_SPECULAR_DEPTH):
             if len(owner) == 0:
                 break
             hits = ctx.accel.intersect(o, d)
             h = np.nonzero(hits.hit)[0]
+            if bounce == 0:
+                np.add.at(inverse_distance, owner[h], 1.0 / np.maximum(hits.t[h], 1e-300))
             owner, beta, d = owner[h], beta[h], d[h]
             y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
@@ -180,4 +201,38 @@ class PhotonMapper(Integrator):
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             o = ctx.accel.spawn(y[c], ny[c], d)
-        return out / ng_rays
+        n_rays = np.maximum(rays, 1)
+        harmonic = np.where(inverse_distance > 0, rays / np.where(inverse_distance > 0, inverse_distance, 1.0), np.inf)
+        return out / n_rays[:, None], harmonic
+
+    def cached_gather(self, nd, p, ng, rng, gmap, pre, cache):
+        """Final gathering with the diffuse lobe from the irradiance cache: diffuse_color(x)
+        times the interpolated E of core.irradiance_cache, plus the other non-delta lobes
+        (glossy) by gather rays sampled from them alone, in proportion to their share."""
+        out = np.zeros((len(p), 3))
+        has_diffuse = nd.p[:, 0] > 0.0
+        d = np.nonzero(has_diffuse)[0]
+        if len(d):
+            white = nd._sub(d)
+            white.diffuse_color = np.ones((len(d), 3))
+            white.w_spec = np.zeros(len(d))
+            white.w_metal = np.zeros(len(d))
+            white.p = np.tile([1.0, 0.0, 0.0, 0.0], (len(d), 1))
+
+            def gather(rows):
+                return self.final_gather(white._sub(rows), p[d][rows], ng[d][rows], rng, gmap, pre,
+                                         rays=self.record_rays)
+
+            e = place_records(cache, p[d], white.ns, white.mat, gather, rng)
+            out[d] = nd.diffuse_color[d] * e
+        others = 1.0 - nd.p[:, 0]
+        g = np.nonzero(others > 0.0)[0]
+        if len(g):
+            rest = nd._sub(g)
+            rest.diffuse_color = np.zeros((len(g), 3))
+            rest.p = rest.p.copy()
+            rest.p[:, 0] = 0.0
+            rest.p /= rest.p.sum(axis=1, keepdims=True)
+            rays = np.maximum(1, np.ceil(self.gather_rays * others[g])).astype(np.int64)
+            out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays)[0]
+        return out
