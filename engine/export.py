@@ -19,7 +19,10 @@ import numpy as np
 from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT,
                           LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
 
-TEST_BREAK_EVERY = 64  # instances between engine.test_break() polls
+# engine.test_break() is polled every TEST_BREAK_EVERY instances and after every mesh
+# conversion (to_mesh + loop_triangles + foreach_get, the export's costly step), so the work
+# between two polls is one mesh or 64 instance records; one huge mesh is not interruptible.
+TEST_BREAK_EVERY = 64
 
 
 class ExportError(RuntimeError):
@@ -348,6 +351,7 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
             finally:
                 if me is not None:
                     ob.to_mesh_clear()
+            check_break()          # a conversion is the export's big unit of work: poll after each
             if local is None or len(local["material_index"]) == 0:
                 meshes[key] = None
                 continue

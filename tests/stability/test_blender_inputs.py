@@ -158,3 +158,63 @@ def test_missing_texture_renders_with_a_warning(bpy, tmp_path):
     assert any("missing" in w.lower() or "not found" in w.lower() or "cannot" in w.lower()
                for w in stats["warnings"]), stats["warnings"]
     assert np.all(np.isfinite(batch.read_image(path)))
+
+
+class BreakAfter:
+    """A stand-in for the RenderEngine's test_break(): counts its calls and the mesh
+    conversions between them; turns true at call ``at`` (never, by default)."""
+
+    def __init__(self, at=None):
+        self.at, self.calls, self.after_true = at, 0, 0
+        self.conversions, self.between = 0, []
+
+    def test_break(self):
+        self.between.append(self.conversions)
+        self.conversions = 0
+        self.calls += 1
+        if self.at is not None and self.calls >= self.at:
+            self.after_true += self.calls > self.at
+            return True
+        return False
+
+
+def many_objects(bpy, distinct=20, instances=200):
+    """``distinct`` meshes of their own and ``instances`` objects sharing one mesh."""
+    for i in range(distinct):
+        add_mesh(bpy, f"Own{i}", [(i, 0, 0), (i + 0.5, 0, 0), (i, 0.5, 0)], [(0, 1, 2)])
+    shared = bpy.data.meshes.new("Shared")
+    shared.from_pydata([(0, 0, 1), (0.5, 0, 1), (0, 0.5, 1)], [], [(0, 1, 2)])
+    for i in range(instances):
+        ob = bpy.data.objects.new(f"Inst{i}", shared)
+        ob.location = (0, i * 0.01, 0)
+        bpy.context.scene.collection.objects.link(ob)
+    add_lamp(bpy)
+
+
+def test_export_polls_test_break_after_every_mesh_and_every_64_instances(bpy, monkeypatch):
+    from kaustika.engine import export as ex
+    many_objects(bpy)
+    engine = BreakAfter()
+    real = ex.mesh_arrays
+
+    def counted(me):
+        engine.conversions += 1
+        return real(me)
+
+    monkeypatch.setattr(ex, "mesh_arrays", counted)
+    scene = ex.export(bpy.context.evaluated_depsgraph_get(), engine=engine)
+    assert scene.geometry.count == 20 + 200
+    assert max(engine.between + [engine.conversions]) <= 1, "more than one mesh converted between two polls"
+    assert engine.calls >= 21 + 220 // ex.TEST_BREAK_EVERY
+
+
+@pytest.mark.parametrize("at", [1, 5, 25])
+def test_export_cancelled_at_the_next_poll(bpy, at):
+    """test_break() turning true ends the export at that poll (ExportCancelled, which the
+    engine turns into a cancelled, black result): it is not asked again."""
+    from kaustika.engine import export as ex
+    many_objects(bpy)
+    engine = BreakAfter(at=at)
+    with pytest.raises(ex.ExportCancelled):
+        ex.export(bpy.context.evaluated_depsgraph_get(), engine=engine)
+    assert engine.calls == at and engine.after_true == 0
