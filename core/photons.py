@@ -282,6 +282,10 @@ class PhotonBatch:
     def __len__(self):
         return len(self.position)
 
+    def subset(self, keep) -> "PhotonBatch":
+        return PhotonBatch(*(getattr(self, f)[keep] for f in ("position", "incoming", "flux", "normal", "material")),
+                           None if self.uv is None else self.uv[keep])
+
 
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
                   skip_direct: bool = False):
@@ -323,9 +327,7 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
                 global_parts.append(batch)
             c = specular_so_far[store]
             if np.any(c):
-                caustic_parts.append(PhotonBatch(*(getattr(batch, f)[c] for f in
-                                                   ("position", "incoming", "flux", "normal", "material")),
-                                                 None if batch.uv is None else batch.uv[c]))
+                caustic_parts.append(batch.subset(c))
         if depth == max_depth:
             break
         wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)

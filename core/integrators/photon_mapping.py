@@ -27,6 +27,7 @@ from ..bsdf import BSDF
 from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
+from ..visibility import VisibleCells
 from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
@@ -58,6 +59,11 @@ class PhotonMapper(Integrator):
         self.record_rays = max(4 * self.gather_rays, 64)
         self.cache_r_min = 0.005 * R
         self.cache_r_max = 0.2 * R
+        # Visibility cells (core.visibility): photons are stored only where a lookup can
+        # find them; built by a sparse camera probe at the first pass.
+        self.culling = bool(settings.visibility_culling)
+        self.caustic_cells = self.global_cells = None
+        self._probed = False
         # Caustic photons aimed at the specular surfaces (core.projection).
         self.aim = None
         if self.caustics and settings.aim_caustic_photons:
@@ -76,6 +82,10 @@ class PhotonMapper(Integrator):
                 effects.skipped["final_gathering"] = "final_gather_rays = 0"
             else:
                 effects.enabled["final_gathering"] = f"{self.gather_rays} gather rays per shading point"
+            if self.culling:
+                effects.enabled["visibility_culling"] = "photons stored only near what the camera's lookups reach"
+            else:
+                effects.skipped["visibility_culling"] = "visibility_culling = off"
             stats.effects = effects.as_dict()
 
     # -- photon pass -----------------------------------------------------------------------
@@ -92,8 +102,47 @@ class PhotonMapper(Integrator):
             parts_c.append(c)
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
 
+    def probe_visibility(self):
+        """Visibility cells from a sparse camera pass (every 2nd pixel in x and y above
+        128^2): caustic cells around its terminal vertices, global cells around the first
+        non-delta hits of 4 gather rays from each."""
+        t0 = time.perf_counter()
+        cam = self.ctx.camera
+        w, h = cam.region_width, cam.region_height
+        stride = 2 if w * h > 128 * 128 else 1
+        ys, xs = np.mgrid[0:h:stride, 0:w:stride]
+        pixels = (ys * w + xs).ravel().astype(np.int64)
+        rng = rng_for(self.settings.seed, 0, 7)
+        self.caustic_cells = VisibleCells(self.r_caustic, reach=1) if self.caustics else None
+        gathering = self.indirect and self.gather_rays > 0
+        self.global_cells = VisibleCells(self.r_global, reach=2 if self.settings.precompute_radiance else 1) \
+            if gathering else None
+
+        def on_terminal(nd, p, ng, scale, rows, depth):
+            if self.caustic_cells is not None:
+                self.caustic_cells.add(p)
+            if self.global_cells is not None:
+                for *_, y, _ in self.gather_paths(nd, p, ng, rng, np.full(len(p), 4)):
+                    self.global_cells.add(y)
+
+        for lo in range(0, len(pixels), self.CHUNK):
+            if self.should_stop():
+                raise Cancelled()
+            walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal)
+        self.stats.add_time("visibility_probe", time.perf_counter() - t0)
+
+    def _cull(self, batch, cells, name):
+        if cells is None or len(batch) == 0:
+            return batch
+        keep = cells.contains(batch.position)
+        self.stats.count(f"photons_culled_{name}", int(len(batch) - np.count_nonzero(keep)))
+        return batch.subset(keep)
+
     def build_maps(self, pass_index):
         st = self.stats
+        if self.culling and not self._probed:
+            self._probed = True
+            self.probe_visibility()
         rng = rng_for(self.settings.seed, pass_index, 1)
         t0 = time.perf_counter()
         n_global = int(self.settings.global_photons) if self.indirect and self.gather_rays > 0 else 0
@@ -101,6 +150,8 @@ class PhotonMapper(Integrator):
         caustic_batch = PhotonBatch.concat([])
         if self.caustics:
             _, caustic_batch = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
+        global_batch = self._cull(global_batch, self.global_cells, "global")
+        caustic_batch = self._cull(caustic_batch, self.caustic_cells, "caustic")
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
         gmap = PhotonMap(global_batch)
@@ -137,6 +188,9 @@ class PhotonMapper(Integrator):
         self.stats.add_time("gathering", time.perf_counter() - t0)
         if cache is not None:
             self.stats.count("irradiance_cache_records", cache.count)
+        for name, cells in (("caustic", self.caustic_cells), ("global", self.global_cells)):
+            if cells is not None:
+                self.stats.counters[f"visibility_misses_{name}"] = cells.misses
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels, rng, gmap, cmap, pre, cache=None):
@@ -147,6 +201,8 @@ class PhotonMapper(Integrator):
             idx = np.arange(len(p))
             next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), idx, local, rng, mis=False)
             if self.caustics and cmap.count:
+                if self.caustic_cells is not None:
+                    self.caustic_cells.note_lookups(p)
                 local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
             if self.gather_rays > 0 and gmap.count:
                 if cache is not None:
@@ -159,48 +215,58 @@ class PhotonMapper(Integrator):
         radiance = walk(self.ctx, self.settings, pixels, rng, terminal)
         return radiance + out[0]
 
-    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None):
-        """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
-        f cos / pdf * L_global(y), and the harmonic mean distance of the rays' first hits
-        (inf where none hit; the irradiance cache's record radius)."""
+    def gather_paths(self, bsdf, p, ng, rng, rays):
+        """Gather rays (``rays`` per point) sampled from ``bsdf``, followed through delta
+        bounces to their first non-delta hit.  Yields per bounce (owner and distance of the
+        rays that hit, then for those stopping at a non-delta surface: owner, throughput
+        f cos / pdf, position and BSDF there)."""
         ctx = self.ctx
         mats = self.scene.materials
-        rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
         rows = np.repeat(np.arange(len(p)), rays)
         sub = bsdf._sub(rows)
         wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
         ok = np.any(weight > 0, axis=1)
         owner, beta, d = rows[ok], weight[ok], wi[ok]
         o = ctx.accel.spawn(p[owner], ng[owner], d)
-        out = np.zeros((len(p), 3))
-        inverse_distance = np.zeros(len(p))
-        for bounce in range(GATHER_SPECULAR_DEPTH):
+        for _ in range(GATHER_SPECULAR_DEPTH):
             if len(owner) == 0:
                 break
             hits = ctx.accel.intersect(o, d)
             h = np.nonzero(hits.hit)[0]
-            if bounce == 0:
-                np.add.at(inverse_distance, owner[h], 1.0 / np.maximum(hits.t[h], 1e-300))
+            hit_owner, hit_t = owner[h], hits.t[h]
             owner, beta, d = owner[h], beta[h], d[h]
             y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
             wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
             # Gather rays reaching a non-delta surface read the global map there; through a
             # delta lobe they continue (a specular chain inside the gather).
-            stop = ~delta
-            s = np.nonzero(stop)[0]
-            if len(s):
-                if pre is not None:
-                    L = pre.lookup(y[s], by.ng[s], self.r_global)
-                else:
-                    L = gmap.radiance(by._sub(s), y[s], self.k, self.r_global, min_photons=4)
-                # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
-                _, p_nd = by._sub(s).nondelta()
-                L = L / np.where(p_nd > 0, p_nd, 1.0)[:, None]
-                np.add.at(out, owner[s], beta[s] * L)
-            c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
+            s = np.nonzero(~delta)[0]
+            yield hit_owner, hit_t, owner[s], beta[s], y[s], by._sub(s)
+            c = np.nonzero(delta & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             o = ctx.accel.spawn(y[c], ny[c], d)
+
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None):
+        """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
+        f cos / pdf * L_global(y), and the harmonic mean distance of the rays' first hits
+        (inf where none hit; the irradiance cache's record radius)."""
+        rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
+        out = np.zeros((len(p), 3))
+        inverse_distance = np.zeros(len(p))
+        for bounce, (hit_owner, hit_t, owner, beta, y, by) in enumerate(self.gather_paths(bsdf, p, ng, rng, rays)):
+            if bounce == 0:
+                np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
+            if len(owner) == 0:
+                continue
+            if self.global_cells is not None:
+                self.global_cells.note_lookups(y)
+            if pre is not None:
+                L = pre.lookup(y, by.ng, self.r_global)
+            else:
+                L = gmap.radiance(by, y, self.k, self.r_global, min_photons=4)
+            # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
+            _, p_nd = by.nondelta()
+            np.add.at(out, owner, beta * (L / np.where(p_nd > 0, p_nd, 1.0)[:, None]))
         n_rays = np.maximum(rays, 1)
         harmonic = np.where(inverse_distance > 0, rays / np.where(inverse_distance > 0, inverse_distance, 1.0), np.inf)
         return out / n_rays[:, None], harmonic
