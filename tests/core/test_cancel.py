@@ -97,6 +97,7 @@ POLL_SITES = {
     ("path_tracer.py", "render_pass"): "camera",
     ("photon_mapping.py", "_trace"): "photon_tracing",        # "caustic_tracing" for the caustic map
     ("photon_mapping.py", "build_maps"): "tree_build",        # after the kd-trees are built
+    ("photon_mapping.py", "probe_visibility"): "visibility_probe",
     ("photon_mapping.py", "render_pass"): "gathering",
     ("progressive.py", "_camera_pass"): "visible_points",     # "radius_probe" inside _initial_radius
     ("progressive.py", "_photons"): "photon_passes",          # tracing + gathering of one batch
@@ -114,6 +115,8 @@ PHASES = {
     "bpm": {"light_paths", "camera_paths"},
     "vcm": {"light_paths", "camera_paths"},
 }
+if hasattr(photon_mapping.PhotonMapper, "probe_visibility"):     # pm's camera probe for photon culling
+    PHASES["pm"].add("visibility_probe")
 INTEGRATORS_DIR = os.path.join("core", "integrators") + os.sep
 
 # Small chunks so a 32 x 32 image and 8192 photons make many chunks per phase.
@@ -154,6 +157,7 @@ def max_rays_after_poll(alg: str, phase: str) -> int:
         "camera": camera,
         "photon_tracing": photons, "caustic_tracing": photons,
         "tree_build": 0,                                   # precomputed radiance: k-NN only
+        "visibility_probe": camera + CHUNK * 4 * photon_mapping.GATHER_SPECULAR_DEPTH,   # 4 gather rays
         "gathering": camera + CHUNK * (1 + GATHER * photon_mapping.GATHER_SPECULAR_DEPTH),
         "radius_probe": max(camera, photons),
         "visible_points": camera,
@@ -264,7 +268,8 @@ def test_work_between_polls_is_bounded_by_count(alg, small_chunks):
     # a loop in it that stopped polling would exceed its bound.  (lt's camera subpaths only
     # look for emission seen directly: one ray per pixel, far below the bidirectional bound.)
     for phase in PHASES[alg] - {"tree_build"} - ({"camera_paths"} if alg == "lt" else set()):
-        work = sum(steps[i] for i in range(len(steps)) if rec.polls[i][1] == phase) / 2
+        passes = len({p for p, ph, _ in rec.polls if ph == phase})      # probes run in pass 0 only
+        work = sum(steps[i] for i in range(len(steps)) if rec.polls[i][1] == phase) / passes
         assert work > max_rays_after_poll(alg, phase), \
             f"{alg}: {phase} is too small to tell ({work:.0f} rays per pass)"
 
