@@ -25,7 +25,7 @@ import numpy as np
 
 from .sampling import INV_PI, cosine_hemisphere, dot, normalize, orthonormal_basis, to_local, to_world
 from .scene import Materials
-from .textures import apply_textures
+from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
 COS_EPS = 1.0e-7
@@ -89,6 +89,23 @@ def ggx_sample_visible(wo: np.ndarray, alpha: np.ndarray, u: np.ndarray) -> np.n
     return normalize(np.stack([alpha * nh[:, 0], alpha * nh[:, 1], np.maximum(nh[:, 2], 1e-9)], axis=1))
 
 
+def _material_column(materials, name, mat, default):
+    col = getattr(materials, name, None)
+    if col is None or len(col) != materials.count:
+        return np.full(len(mat), default)
+    return col[mat]
+
+
+def bump_shadowing(alpha2: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+    """G1 of GGX with alpha^2 at |cos| of the light to the unperturbed normal; 1 where
+    alpha2 < 0 (no mapped normal), 0 at grazing light (see BSDF.bump_alpha2)."""
+    c = np.clip(np.abs(cos_i), 0.0, 1.0)
+    t2 = (1.0 - c * c) / np.maximum(c * c, 1e-30)
+    g = 2.0 / (1.0 + np.sqrt(1.0 + np.maximum(alpha2, 0.0) * t2))
+    g = np.where(c < 1e-6, 0.0, g)
+    return np.where((alpha2 < 0.0) | (c >= 1.0), 1.0, g)
+
+
 def _lobe_color(materials, name, mat, base):
     """Per-lobe colour column (NaN or missing -> the base colour)."""
     col = getattr(materials, name, None)
@@ -149,6 +166,33 @@ def reflect(w: np.ndarray, n: np.ndarray) -> np.ndarray:
     return -w + 2.0 * dot(w, n)[:, None] * n
 
 
+def valid_specular_normal(ng: np.ndarray, wo: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The normal closest to ``n`` whose mirror reflection of ``wo`` stays above the surface
+    by min(0.9 wo.ng, 0.01), what Cycles does to bumped / normal-mapped normals of its
+    glossy and glass closures (``ensure_valid_specular_reflection``).  ``ng`` and ``wo`` on
+    the same side, all unit.
+
+    In the plane of ng and X = (n - (n.ng) ng)/|..|, with n' = sin(phi) X + cos(phi) ng,
+    the reflection's height is R.ng = Ix sin(2 phi) + Iz cos(2 phi) (Ix = wo.X,
+    Iz = wo.ng): it equals the threshold t at 2 phi = atan2(Ix, Iz) + acos(t / |(Ix, Iz)|),
+    the valid angle closest to n (phi = 0, n' = ng, always gives Iz >= t)."""
+    iz = np.clip(dot(wo, ng), 0.0, 1.0)
+    t = np.minimum(0.9 * iz, 0.01)
+    bad = dot(reflect(wo, n), ng) < t
+    if not np.any(bad):
+        return n
+    x = n - dot(n, ng)[:, None] * ng
+    xl = np.linalg.norm(x, axis=1)
+    bad &= xl > 1e-12
+    x = x / np.where(xl > 1e-12, xl, 1.0)[:, None]
+    ix = dot(wo, x)
+    length = np.sqrt(ix * ix + iz * iz)
+    psi = np.arctan2(ix, iz) + np.arccos(np.clip(t / np.maximum(length, 1e-30), -1.0, 1.0))
+    phi = np.clip(0.5 * psi, 0.0, 0.5 * np.pi)
+    fixed = np.sin(phi)[:, None] * x + np.cos(phi)[:, None] * ng
+    return np.where(bad[:, None], fixed, n)
+
+
 class BSDF:
     """The material at a batch of hits.  Directions are world-space unit vectors pointing
     away from the surface: ``wo`` towards where the path came from."""
@@ -156,7 +200,8 @@ class BSDF:
     def __init__(self, materials: Materials, mat: np.ndarray, wo: np.ndarray, ng: np.ndarray, ns: np.ndarray,
                  uv: np.ndarray | None = None):
         """``uv`` (N,2): texture coordinates of the hits (textured materials ignore their
-        textures without them)."""
+        textures without them), or (N, SURFACE_ATTRS) surface attributes (core.scene:
+        UV, tangent frame and unperturbed normal) for normal- and bump-mapped materials."""
         self.n = len(mat)
         self.mat = mat
         self.wo = wo
@@ -164,11 +209,34 @@ class BSDF:
         # +1 when wo is on the side the geometric normal points to (outside a closed mesh).
         self.front = np.where(cos_og >= 0.0, 1.0, -1.0)
         self.ng = ng * self.front[:, None]
-        ns_f = ns * (np.sign(dot(ns, ng)) * self.front)[:, None]
+        # Normal / bump maps (needs the surface attributes in ``uv``): the side is decided
+        # by the unperturbed normal, as Cycles flips a back-facing mapped normal.
+        ns, ns_base, mapped = perturb_normals(materials, mat, uv, ns)
+        ns_f = ns * (np.sign(dot(ns_base, ng)) * self.front)[:, None]
+        # Blender's "Bump Map Correction" (material setting, on by default) for mapped normals.
+        corr = mapped & (_material_column(materials, "bump_correction", mat, 1.0) > 0)
+        if np.any(corr):
+            # Cycles keeps mapped normals of glossy / glass closures physically plausible
+            # (its diffuse closures keep the raw one; the core has one shading normal).
+            spec = corr & ((materials.metallic[mat] > 0) | (materials.transmission[mat] > 0)
+                           | (materials.specular[mat] > 0))
+            if np.any(spec):
+                ns_f[spec] = valid_specular_normal(self.ng[spec], wo[spec], ns_f[spec])
         ns_f = np.where((dot(ns_f, self.ng) > 0.0)[:, None], ns_f, self.ng)
         # A shading normal that puts wo below its hemisphere is replaced by the true one.
         ns_f = np.where((dot(wo, ns_f) > COS_EPS)[:, None], ns_f, self.ng)
         self.ns = ns_f
+        # Diffuse light on a mapped normal is softened towards grazing incidence on the
+        # unperturbed surface, as Cycles' bump_shadowing_term (Conty Estevez et al. 2019,
+        # "A microfacet-based shadowing function to solve the bump terminator problem"):
+        # times G1_GGX(alpha^2 = clamp(tan^2(d) / 8), |ns0 . w_light|), d the angle between
+        # the mapped and the unperturbed normal ns0 (measured against Cycles 5.0).  -1 = off.
+        self.bump_alpha2 = np.full(self.n, -1.0)
+        if np.any(corr):
+            cos_d = np.clip(np.abs(dot(ns_base, ns_f)), 0.0, 1.0)
+            tan2 = 1.0 / np.maximum(cos_d * cos_d, 1e-12) - 1.0
+            self.bump_alpha2 = np.where(corr & (cos_d < 1.0), np.clip(0.125 * tan2, 0.0, 1.0), -1.0)
+        self.ns_smooth = ns_base
         self.t, self.s = orthonormal_basis(ns_f)
         self.wo_local = to_local(wo, self.t, self.s, ns_f)
         self.wo_local[:, 2] = np.maximum(self.wo_local[:, 2], COS_EPS)
@@ -272,6 +340,10 @@ class BSDF:
         wol = self.wo_local
         same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
         f = self.diffuse_color * ((1.0 - self._layer_albedo(wil[:, 2])) * INV_PI)[:, None]
+        if np.any(self.bump_alpha2 >= 0.0):
+            # The light's side: wi for radiance, wo for importance (photons, light paths).
+            light = self.wo if adjoint else wi
+            f = f * bump_shadowing(self.bump_alpha2, dot(light, self.ns_smooth))[:, None]
         pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
         rough = ~self.glossy_delta
         if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):

@@ -13,7 +13,7 @@ Units follow Blender as measured against Cycles (SPEC.md, "Blender's light units
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,6 +27,25 @@ LIGHT_KIND_NAMES = {LIGHT_POINT: "point", LIGHT_SPOT: "spot", LIGHT_SUN: "sun", 
 # Area light shapes (Lights.shape).
 AREA_RECTANGLE = 0  # also Blender's SQUARE
 AREA_ELLIPSE = 1    # also Blender's DISK
+
+# Normal Map spaces (Materials.normal_space), as Blender's Normal Map node.
+NORMAL_TANGENT = 0
+NORMAL_WORLD = 1
+NORMAL_BLENDER_WORLD = 2   # Blender's "strange convention": y and z negated
+
+# Per-corner surface attributes (Geometry.uvs columns).  Plain scenes carry the UV only
+# (width 2).  A scene with normal-mapped or bump-mapped materials carries a tangent frame
+# as well (width SURFACE_ATTRS): the triangle's dP/du and dP/dv (world space, constant over
+# the triangle) and the corner's shading normal.  Integrators interpolate every column at
+# a hit the same way (``RenderContext.uv``) and hand the row to the BSDF as its ``uv``, so
+# every algorithm shades with the same perturbed normal, and a BSDF rebuilt from a stored
+# vertex (whose ``ns`` is already the perturbed one) perturbs the unperturbed corner
+# normal again instead of its own output.
+ATTR_UV = slice(0, 2)
+ATTR_DPDU = slice(2, 5)
+ATTR_DPDV = slice(5, 8)
+ATTR_NORMAL = slice(8, 11)
+SURFACE_ATTRS = 11
 
 
 @dataclass
@@ -59,6 +78,21 @@ class Materials:
     textures: list = field(default_factory=list)
     # 1 = the glossy lobes are Blender's Multiscatter GGX (energy-compensated metal lobe).
     multiscatter: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # Shading-normal perturbation (empty = none).  Normal Map: texture index (-1 none),
+    # strength and space (NORMAL_*); the texture holds colours c, the normal is 2c - 1.
+    # Bump: height texture index (-1 none; height = luminance), strength, and the signed
+    # distance (Blender's Distance, negated by Invert).  With both, the bump perturbs the
+    # normal-mapped normal (Blender's Bump node with a Normal Map on its Normal input).
+    normal_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    normal_strength: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    normal_space: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    bump_tex: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    bump_strength: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    bump_distance: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # Blender's material setting "Bump Map Correction" (1 = on, its default): mapped normals
+    # of glossy lobes keep reflections above the surface, diffuse light is softened at the
+    # shadow terminator (core.bsdf).
+    bump_correction: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def count(self) -> int:
@@ -91,7 +125,19 @@ class Materials:
             metallic_tex=np.asarray([r.get("metallic_tex", -1) for r in rows], np.int32).reshape(len(rows)),
             textures=list(textures or []),
             multiscatter=col("multiscatter", 0.0),
+            normal_tex=np.asarray([r.get("normal_tex", -1) for r in rows], np.int32).reshape(len(rows)),
+            normal_strength=col("normal_strength", 1.0),
+            normal_space=np.asarray([r.get("normal_space", NORMAL_TANGENT) for r in rows], np.int32).reshape(len(rows)),
+            bump_tex=np.asarray([r.get("bump_tex", -1) for r in rows], np.int32).reshape(len(rows)),
+            bump_strength=col("bump_strength", 1.0),
+            bump_distance=col("bump_distance", 1.0),
+            bump_correction=col("bump_correction", 1.0),
         )
+
+    @property
+    def perturbs_normals(self) -> bool:
+        """True when some material has a normal map or a bump map."""
+        return any(len(c) == self.count and np.any(c >= 0) for c in (self.normal_tex, self.bump_tex))
 
 
 @dataclass
@@ -105,6 +151,31 @@ class Geometry:
     @property
     def count(self) -> int:
         return int(self.vertices.shape[0])
+
+    def surface_attributes(self) -> np.ndarray:
+        """Per-corner (T, 3, SURFACE_ATTRS) float32: UV, dP/du, dP/dv, shading normal.
+
+        dP/du and dP/dv solve e1 = dPdu du1 + dPdv dv1, e2 = dPdu du2 + dPdv dv2 over the
+        triangle's edges (one tangent frame per triangle, the MikkTSpace frame of a planar
+        face; MikkTSpace additionally averages the frames of the faces around a vertex).
+        Triangles with degenerate UVs get zero vectors: no perturbation there."""
+        t = self.count
+        v = self.vertices.astype(np.float64)
+        uv = self.uvs[..., :2].astype(np.float64) if len(self.uvs) == t else np.zeros((t, 3, 2))
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        d1, d2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+        scale = np.abs(d1).max(axis=1) * np.abs(d2).max(axis=1)
+        ok = np.isfinite(det) & (np.abs(det) > 1e-9 * np.maximum(scale, 1e-30)) & (scale > 0)
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+        dpdu = (d2[:, 1:2] * e1 - d1[:, 1:2] * e2) * inv
+        dpdv = (d1[:, 0:1] * e2 - d2[:, 0:1] * e1) * inv
+        out = np.empty((t, 3, SURFACE_ATTRS), np.float32)
+        out[:, :, ATTR_UV] = uv
+        out[:, :, ATTR_DPDU] = dpdu[:, None]
+        out[:, :, ATTR_DPDV] = dpdv[:, None]
+        out[:, :, ATTR_NORMAL] = self.normals if len(self.normals) == t else 0.0
+        return out
 
 
 @dataclass
@@ -192,6 +263,14 @@ class Scene:
     # world_radiance then holds its mean radiance (over solid angle).
     world_texture: object = None
     warnings: list = field(default_factory=list)
+
+    def __post_init__(self):
+        # Normal / bump maps need the tangent frame at every hit: widen the per-corner
+        # attributes once (see SURFACE_ATTRS); the caller's Geometry is left as it is.
+        geo = self.geometry
+        if (self.materials.perturbs_normals and geo.count
+                and (geo.uvs.ndim != 3 or geo.uvs.shape[-1] < SURFACE_ATTRS)):
+            self.geometry = replace(geo, uvs=geo.surface_attributes())
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds of geometry, lamps and camera (never empty)."""

@@ -140,3 +140,127 @@ def apply_textures(materials, mat: np.ndarray, uv, base: np.ndarray, rough: np.n
         else:
             target[rows] = np.clip(val.mean(axis=1), 0.0, 1.0)
     return base, rough, metal
+
+
+# --------------------------------------------------------------------------- normal / bump maps
+
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   # Rec.709: Cycles' colour -> float
+
+
+def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    ok = (n > 1e-12) & np.all(np.isfinite(v), axis=1, keepdims=True)
+    return np.where(ok, v / np.where(ok, n, 1.0), fallback)
+
+
+def _lookup_rows(textures, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(ids), 3))
+    for t in np.unique(ids):
+        sel = ids == t
+        out[sel] = textures[int(t)].lookup(uv[sel])
+    return out
+
+
+def _height_gradient(textures, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(dh/du, dh/dv) of the height textures (luminance) by central differences in UV
+    space, a quarter texel either side."""
+    grad = np.zeros((len(ids), 2))
+    for t in np.unique(ids):
+        sel = ids == t
+        tex = textures[int(t)]
+        h, w = tex.pixels.shape[:2]
+        base = uv[sel]
+        for axis, size in ((0, w), (1, h)):
+            d = np.zeros(2)
+            d[axis] = 0.25 / size
+            hp = tex.lookup(base + d) @ LUMINANCE
+            hm = tex.lookup(base - d) @ LUMINANCE
+            grad[sel, axis] = (hp - hm) / (2.0 * d[axis])
+    return grad
+
+
+def perturb_normals(materials, mat: np.ndarray, attrs, ns: np.ndarray):
+    """The shading normals of hits on normal- or bump-mapped materials.
+
+    ``attrs`` is the BSDF's ``uv`` argument: the interpolated per-corner surface attributes
+    (core.scene.SURFACE_ATTRS: UV, dP/du, dP/dv, corner normal).  Returns ``(ns', base,
+    rows)``: the perturbed normals (unit, not yet turned towards the viewer), the
+    unperturbed normal they derive from (the interpolated corner normal where perturbed,
+    ``ns`` elsewhere) and the mask of perturbed rows.  Without the tangent columns (plain
+    UVs) nothing is perturbed.
+
+    Normal Map, as Cycles' svm_node_normal_map: c = 2 rgb - 1; tangent space: T is dP/du
+    made orthogonal to the normal N, B = sign * (N x T) with the sign of the UV
+    parameterisation's handedness (dP/dv side), n = normalize(c.x T + c.y B + c.z N);
+    world space: n = normalize(c) (Blender world: y, z negated); strength s:
+    n = normalize(N + s (n - N)).
+
+    Bump, as Cycles' svm_node_set_bump: the surface gradient of the height h, from its UV
+    derivatives and the dual basis of (dP/du, dP/dv) around the normal N_in (the normal-
+    mapped one, if any): grad h = (h_u (dPdv x N_in) + h_v (N_in x dPdu)) / det with
+    det = dPdu . (dPdv x N_in); n = normalize(N_in - distance grad h), then
+    normalize(s n + (1 - s) N_in)."""
+    from .scene import ATTR_DPDU, ATTR_DPDV, ATTR_NORMAL, ATTR_UV, NORMAL_BLENDER_WORLD, NORMAL_TANGENT, \
+        NORMAL_WORLD, SURFACE_ATTRS
+    n = len(mat)
+    none = np.zeros(n, bool)
+    textures = getattr(materials, "textures", None)
+    if attrs is None or not textures or not materials.perturbs_normals:
+        return ns, ns, none
+    attrs = np.asarray(attrs, np.float64)
+    if attrs.ndim != 2 or attrs.shape[1] < SURFACE_ATTRS:
+        return ns, ns, none
+    ntex = _column(materials, "normal_tex")
+    btex = _column(materials, "bump_tex")
+    nid = ntex[mat] if ntex is not None else np.full(n, -1)
+    bid = btex[mat] if btex is not None else np.full(n, -1)
+    rows = (nid >= 0) | (bid >= 0)
+    if not np.any(rows):
+        return ns, ns, none
+    r = np.nonzero(rows)[0]
+    a = attrs[r]
+    uv = a[:, ATTR_UV]
+    dpdu, dpdv = a[:, ATTR_DPDU], a[:, ATTR_DPDV]
+    N = _unit(a[:, ATTR_NORMAL], ns[r])
+    frame_ok = (np.linalg.norm(dpdu, axis=1) > 0) & (np.linalg.norm(dpdv, axis=1) > 0)
+    out = N.copy()
+    m = mat[r]
+
+    has_n = nid[r] >= 0
+    if np.any(has_n):
+        k = np.nonzero(has_n)[0]
+        c = 2.0 * (_lookup_rows(textures, nid[r][k], uv[k]) - 0.5)
+        space = materials.normal_space[m[k]] if len(materials.normal_space) == materials.count \
+            else np.zeros(len(k), np.int32)
+        Nk = N[k]
+        T = _unit(dpdu[k] - Nk * np.sum(Nk * dpdu[k], axis=1, keepdims=True), np.zeros_like(Nk))
+        cross = np.cross(Nk, T)
+        sign = np.where(np.sum(cross * dpdv[k], axis=1) < 0.0, -1.0, 1.0)[:, None]
+        tangent = _unit(c[:, 0:1] * T + c[:, 1:2] * sign * cross + c[:, 2:3] * Nk, Nk)
+        world = _unit(c * np.where((space == NORMAL_BLENDER_WORLD)[:, None], [1.0, -1.0, -1.0], 1.0), Nk)
+        mapped = np.where((space == NORMAL_TANGENT)[:, None] & frame_ok[k, None], tangent,
+                          np.where(((space == NORMAL_WORLD) | (space == NORMAL_BLENDER_WORLD))[:, None], world, Nk))
+        s = np.maximum(materials.normal_strength[m[k]].astype(np.float64), 0.0)[:, None] \
+            if len(materials.normal_strength) == materials.count else 1.0
+        out[k] = _unit(Nk + (mapped - Nk) * s, Nk)
+
+    has_b = (bid[r] >= 0) & frame_ok
+    if np.any(has_b):
+        k = np.nonzero(has_b)[0]
+        nin = out[k]
+        grad_uv = _height_gradient(textures, bid[r][k], uv[k])
+        rx = np.cross(dpdv[k], nin)
+        ry = np.cross(nin, dpdu[k])
+        det = np.sum(dpdu[k] * rx, axis=1)
+        ok = np.abs(det) > 1e-30
+        grad = (grad_uv[:, 0:1] * rx + grad_uv[:, 1:2] * ry) / np.where(ok, det, 1.0)[:, None]
+        dist = materials.bump_distance[m[k]].astype(np.float64)[:, None]
+        s = np.maximum(materials.bump_strength[m[k]].astype(np.float64), 0.0)[:, None]
+        bumped = _unit(nin - dist * grad, nin)
+        out[k] = np.where(ok[:, None], _unit(s * bumped + (1.0 - s) * nin, nin), nin)
+
+    ns_out = ns.copy()
+    base = ns.copy()
+    ns_out[r] = out
+    base[r] = N
+    return ns_out, base, rows

@@ -16,6 +16,9 @@ The surface shader connected to the Material Output is read recursively:
 * Inputs may be linked to RGB, Value and Image Texture nodes (through reroutes); an Image
   Texture on Base Color (and Roughness / Metallic) is looked up per hit at the mesh's UVs;
   elsewhere (a Mix factor, an emission colour) a texture counts with its mean value.
+* A shader's Normal input may come from a Normal Map node (tangent or world space) and / or
+  a Bump node, each on an Image Texture: the core perturbs the shading normal per hit
+  (core.textures.perturb_normals; tangent frames from the mesh's UVs, one per triangle).
 * Everything else falls back to something close (grey diffuse for an unknown shader, the
   unlinked value for an unknown input link) and the material gets ONE warning naming
   every node or input concerned.
@@ -88,6 +91,18 @@ class TextureTable:
         if note is not None:
             for msg in self.messages[idx]:
                 note(msg)
+        return idx
+
+    def constant(self, rgb, name) -> int:
+        """Index of a 1 x 1 texture of colour ``rgb`` (an unlinked Normal Map colour)."""
+        from ..core.textures import Texture
+        key = ("constant", tuple(float(c) for c in rgb[:3]))
+        idx = self.index.get(key)
+        if idx is None:
+            idx = len(self.textures)
+            self.textures.append(Texture.constant(rgb[:3], name))
+            self.messages.append([])
+            self.index[key] = idx
         return idx
 
     def _load(self, node):
@@ -216,7 +231,7 @@ class MaterialReader:
             return shape(mean), -1
         if src.type in ("NORMAL_MAP", "BUMP"):
             self.note(f"node '{src.name}' ({src.bl_label}) on input {sock.name} of node '{node.name}' "
-                      "is not supported yet; ignored")
+                      "is not supported (only on a shader's Normal input); ignored")
             return value, -1
         self.note(f"linked input(s) {sock.name} of node '{node.name}' (from node '{src.name}') "
                   "are not supported yet; using their unlinked values")
@@ -234,10 +249,83 @@ class MaterialReader:
         self.note(f"texture coordinates of '{tex_node.name}' from node '{src.name}' are not supported; "
                   "using the mesh's UV map")
 
-    def _ignored_normal(self, node):
+    def normal_input(self, node) -> dict:
+        """Row keys of what feeds the shader's Normal input: a Normal Map node (tangent or
+        world space) and / or a Bump node, each on an Image Texture (see core.scene.Materials
+        and core.textures.perturb_normals).  Anything else is noted and ignored."""
+        sock = node.inputs.get("Normal")
+        if sock is None or not sock.is_linked:
+            return {}
+        src, _ = source(sock)
+        if src is None:
+            return {}
+        return self._normal_node(src, f"input Normal of node '{node.name}'")
+
+    def _normal_node(self, src, where: str) -> dict:
+        if src.type == "NORMAL_MAP":
+            return self._normal_map(src)
+        if src.type == "BUMP":
+            return self._bump(src)
+        self.note(f"node '{src.name}' ({src.bl_label}) on {where} is not supported yet; ignored")
+        return {}
+
+    def _image_on(self, node, socket_name, what):
+        """Texture index of the Image Texture (Color output) on ``socket_name``; -1 with a
+        note for anything else that is linked, -1 silently when unlinked."""
+        sock = node.inputs.get(socket_name)
+        if sock is None or not sock.is_linked:
+            return -1
+        src, out = source(sock)
+        if src is None:
+            return -1
+        if src.type == "TEX_IMAGE" and out.name == "Color":
+            self._check_vector(src)
+            return self.textures.get(src, self.note)
+        self.note(f"{what} '{node.name}': input {socket_name} from node '{src.name}' is not supported "
+                  "(only an Image Texture's Color); ignored")
+        return -1
+
+    def _normal_map(self, node) -> dict:
+        from ..core.scene import NORMAL_BLENDER_WORLD, NORMAL_TANGENT, NORMAL_WORLD
+        space = {"TANGENT": NORMAL_TANGENT, "WORLD": NORMAL_WORLD,
+                 "BLENDER_WORLD": NORMAL_BLENDER_WORLD}.get(getattr(node, "space", "TANGENT"))
+        if space is None:
+            self.note(f"Normal Map '{node.name}': {node.space.replace('_', ' ').lower()} space is not "
+                      "supported yet (tangent and world are); ignored")
+            return {}
+        strength, _ = self.input(node, "Strength", 1.0)
+        tex = self._image_on(node, "Color", "Normal Map")
+        sock = node.inputs.get("Color")
+        if tex < 0 and sock is not None and not sock.is_linked:
+            rgb = tuple(float(c) for c in sock.default_value[:3])
+            if not np.allclose(rgb, (0.5, 0.5, 1.0)) or space != NORMAL_TANGENT:
+                tex = self.textures.constant(rgb, node.name)
+        if tex < 0:
+            return {}
+        return {"normal_tex": tex, "normal_strength": float(strength), "normal_space": space}
+
+    def _bump(self, node) -> dict:
+        strength, _ = self.input(node, "Strength", 1.0)
+        distance, _ = self.input(node, "Distance", 1.0)
+        if getattr(node, "invert", False):
+            distance = -distance
+        row = {}
         sock = node.inputs.get("Normal")
         if sock is not None and sock.is_linked:
-            self.input(node, "Normal", (0.0, 0.0, 0.0))
+            src, _ = source(sock)
+            if src is not None:
+                inner = self._normal_node(src, f"input Normal of Bump '{node.name}'")
+                if "bump_tex" in inner:
+                    self.note(f"Bump '{node.name}' on another Bump node: only the outer one is kept")
+                    inner = {k: v for k, v in inner.items() if not k.startswith("bump_")}
+                row.update(inner)
+        tex = self._image_on(node, "Height", "Bump")
+        height = node.inputs.get("Height")
+        if tex < 0 and (height is None or not height.is_linked):
+            self.note(f"Bump '{node.name}' has no Height texture: it has no effect")
+        if tex >= 0:
+            row.update(bump_tex=tex, bump_strength=float(strength), bump_distance=float(distance))
+        return row
 
     # -- shaders -----------------------------------------------------------------------
     def shader(self, node, depth=0) -> dict:
@@ -256,8 +344,7 @@ class MaterialReader:
             rough, _ = self.input(node, "Roughness", 0.0)
             if rough > 0.0:
                 self.note(f"Diffuse BSDF '{node.name}' roughness {rough:g} (Oren-Nayar) is rendered as Lambertian")
-            self._ignored_normal(node)
-            row.update(base_color=c, base_color_tex=tex)
+            row.update(base_color=c, base_color_tex=tex, **self.normal_input(node))
             return row
         if kind == "EMISSION":
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -274,9 +361,9 @@ class MaterialReader:
             aniso, _ = self.input(node, "Anisotropy", 0.0)
             if aniso != 0.0:
                 self.note(f"Glossy BSDF '{node.name}' anisotropy is not supported; rendered isotropic")
-            self._ignored_normal(node)
             row.update(base_color=c, base_color_tex=tex, metallic=1.0, roughness=rough,
-                       roughness_tex=rtex, specular=1.0, multiscatter=float(dist == "MULTI_GGX"))
+                       roughness_tex=rtex, specular=1.0, multiscatter=float(dist == "MULTI_GGX"),
+                       **self.normal_input(node))
             return row
         if kind in ("BSDF_GLASS", "BSDF_REFRACTION"):
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -286,8 +373,8 @@ class MaterialReader:
                 self.note(f"{node.bl_label} '{node.name}' roughness {rough:g} is rendered smooth")
             if kind == "BSDF_REFRACTION":
                 self.note(f"Refraction BSDF '{node.name}' is rendered as Glass (with Fresnel reflection)")
-            self._ignored_normal(node)
-            row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0)
+            row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0,
+                       **self.normal_input(node))
             return row
         if kind == "BSDF_TRANSPARENT":
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -296,7 +383,7 @@ class MaterialReader:
         if kind == "BSDF_TRANSLUCENT":
             c, tex = self.color_input(node, "Color", GREY)
             self.note(f"Translucent BSDF '{node.name}' (diffuse transmission) is rendered as diffuse reflection")
-            row.update(base_color=c, base_color_tex=tex)
+            row.update(base_color=c, base_color_tex=tex, **self.normal_input(node))
             return row
         if kind == "MIX_SHADER":
             fac, _ = self.input(node, ("Factor", "Fac"), 0.5)
@@ -356,7 +443,7 @@ class MaterialReader:
             ignored.append("Anisotropic")
         if trans > 0.0 and rough > 0.0:
             self.note(f"Principled BSDF '{node.name}' rough transmission is rendered smooth")
-        self._ignored_normal(node)
+        row.update(self.normal_input(node))
         if ignored:
             self.note(f"Principled BSDF inputs {', '.join(ignored)} are not supported yet; ignored")
         return row
@@ -424,6 +511,16 @@ def combine(parts, reader=None) -> dict:
         out["metal_color"] = tuple(col["m"])
     if W["g"] > 0 and not np.allclose(col["g"], base):
         out["glass_color"] = tuple(col["g"])
+    # Normal / bump maps: the core has one shading normal per material.  Exact when every
+    # scattering part shares one setup (one Normal Map node feeding all the BSDFs).
+    setups = [_normal_setup(row) for f, row in parts if f > 0.0 and float(row.get("bsdf_weight", 1.0)) > 0.0]
+    distinct = list(dict.fromkeys(s for s in setups if s is not None))
+    if distinct:
+        out.update(dict(distinct[0]))
+        if reader is not None and len(distinct) > 1:
+            reader.note("different normal / bump maps inside a Mix/Add Shader: the first one is used for all")
+        elif reader is not None and None in setups:
+            reader.note("a normal / bump map on one shader inside a Mix/Add Shader is applied to the whole mix")
     # Textures: kept when a single part has them; its value then stands for the base.
     for key in ("base_color_tex", "roughness_tex", "metallic_tex"):
         ids = {row.get(key, -1) for f, row in parts if f > 0.0} - {-1}
@@ -441,6 +538,16 @@ def combine(parts, reader=None) -> dict:
         elif len(ids) > 1 and reader is not None:
             reader.note(f"several textures mixed on {key[:-4]}; using none")
     return out
+
+
+NORMAL_KEYS = ("normal_tex", "normal_strength", "normal_space", "bump_tex", "bump_strength", "bump_distance")
+
+
+def _normal_setup(row):
+    """The row's normal / bump keys as a hashable tuple, or None without any."""
+    if row.get("normal_tex", -1) < 0 and row.get("bump_tex", -1) < 0:
+        return None
+    return tuple((k, row[k]) for k in NORMAL_KEYS if k in row)
 
 
 # --------------------------------------------------------------------------- materials
@@ -471,6 +578,8 @@ def convert_material(mat, warnings: list, textures: TextureTable) -> dict:
     reader = MaterialReader(name, textures)
     row = reader.shader(node)
     row["name"] = name
+    cyc = getattr(mat, "cycles", None)
+    row["bump_correction"] = float(bool(getattr(cyc, "use_bump_map_correction", True)))
     if reader.notes:
         warnings.append(f"Material '{name}': " + "; ".join(reader.notes))
     return row

@@ -72,6 +72,23 @@ def write_images(tex_dir: str) -> dict:
     env[5:8, 40:44] = (60.0, 55.0, 45.0)
     paths["env"] = os.path.join(tex_dir, "env.exr")
     write(paths["env"], env.astype(np.float32), "float")
+    # Egg-crate height field over UV [0,1]^2: h = sin(2 pi 3 u) sin(2 pi 3 v), 128 x 128.
+    # Its tangent-space normal map (Non-Color, 8-bit, n = normalize(-s dh/du, -s dh/dv, 1),
+    # tilts up to ~40 degrees) and the height itself as a grey image (Non-Color) for Bump.
+    n = 128
+    c = (np.arange(n) + 0.5) / n
+    U, V = np.meshgrid(c, c[::-1])            # top-down rows: row 0 is v = 1
+    k = 2.0 * math.pi * 3.0
+    slope = 0.045
+    hu = slope * k * np.cos(k * U) * np.sin(k * V)
+    hv = slope * k * np.sin(k * U) * np.cos(k * V)
+    nrm = np.stack([-hu, -hv, np.ones_like(hu)], axis=-1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    paths["normal"] = os.path.join(tex_dir, "eggcrate_normal.png")
+    write(paths["normal"], np.round((0.5 * nrm + 0.5) * 255).astype(np.uint8), "uint8")
+    height = 0.5 + 0.5 * np.sin(k * U) * np.sin(k * V)
+    paths["height"] = os.path.join(tex_dir, "eggcrate_height.png")
+    write(paths["height"], np.repeat(np.round(height * 255).astype(np.uint8)[..., None], 3, axis=-1), "uint8")
     return paths
 
 
@@ -397,6 +414,42 @@ def image_missing(name):
     tex.image = img
     nt.links.new(tex.outputs["Color"], node.inputs["Color"])
     stage(name, mat)
+
+
+def plane_stage(name, mat, size=64):
+    """A 2 m x 2 m plane with the UV map [0,1]^2 (u along +x, v along +y) seen from straight
+    above, lit by a square area lamp low on the +x side (light arriving ~26 degrees over the
+    horizon: normals tilted towards it brighten, away from it darken), dim grey world."""
+    bpy = B._bpy()
+    scene = bpy.context.scene
+    scene.render.resolution_x = scene.render.resolution_y = size
+    bg = scene.world.node_tree.nodes.get("Background")
+    bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    bg.inputs["Strength"].default_value = 0.1
+    ob = B.quad("Plane", [(-1.0, -1.0, 0.0), (1.0, -1.0, 0.0), (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)], mat)
+    uv = ob.data.uv_layers.new(name="UVMap")
+    for loop, corner in zip(ob.data.loops, ((0, 0), (1, 0), (1, 1), (0, 1))):
+        uv.data[loop.index].uv = corner
+    B.lamp("Lamp", "AREA", (2.5, 0.0, 1.2), (0.0, math.radians(64.4), 0.0), shape="SQUARE", size=1.0,
+           energy=300.0)
+    B.camera({"type": "PERSP", "angle_deg": 30.0, "location": (0.0, 0.0, 3.2), "rotation": (0.0, 0.0, 0.0)})
+    return scene
+
+
+def _normal_mapped(name, shader="ShaderNodeBsdfDiffuse", **inputs):
+    mat, node = shader_material(name, shader, **inputs)
+    nt, _ = nodes(mat)
+    nm = nt.nodes.new("ShaderNodeNormalMap")
+    nm.space = "TANGENT"
+    nt.links.new(image_node(nt, IMAGES["normal"], "Non-Color").outputs["Color"], nm.inputs["Color"])
+    nt.links.new(nm.outputs["Normal"], node.inputs["Normal"])
+    return mat
+
+
+@case
+def normal_map(name):
+    """Tangent-space Normal Map on a diffuse plane (the flat plane would be uniform)."""
+    plane_stage(name, _normal_mapped(name, Color=(0.8, 0.8, 0.8)))
 
 
 GREY_BALL = ("ShaderNodeBsdfDiffuse", {"Color": (0.7, 0.7, 0.7)})

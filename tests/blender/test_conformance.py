@@ -59,7 +59,7 @@ CASES = [
     "glossy_multiscatter", "glossy_beckmann", "glass", "refraction", "transparent", "translucent",
     "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
-    "image_missing", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
+    "image_missing", "normal_map", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
 ]
 
@@ -110,3 +110,20 @@ def test_missing_image_warns_and_renders_magenta(conformance_scenes, kaustika_re
     px = S.rgb(img)
     # The ball is magenta-ish: red and blue well above green somewhere in the frame.
     assert np.any((px[..., 0] > 2 * px[..., 1] + 0.02) & (px[..., 2] > 2 * px[..., 1] + 0.02))
+
+
+def test_normal_map_is_exported(conformance_scenes, bpy_session):
+    """The conformance plane's Normal Map (tangent space, Non-Color image) reaches the core
+    material, without a warning, and widens the surface attributes to the tangent frame."""
+    from kaustika.core.scene import NORMAL_TANGENT, SURFACE_ATTRS
+    from kaustika.engine import batch
+    from kaustika.engine.export import export
+    scene = batch.open_blend(os.path.join(conformance_scenes, "normal_map.blend"))
+    s = export(bpy_session.context.evaluated_depsgraph_get())
+    m = s.materials
+    i = m.names.index("normal_map")
+    assert m.normal_tex[i] >= 0 and m.normal_space[i] == NORMAL_TANGENT and m.normal_strength[i] == 1.0
+    assert m.bump_tex[i] == -1 and m.bump_correction[i] == 1.0
+    assert s.geometry.uvs.shape[1:] == (3, SURFACE_ATTRS)
+    assert not [w for w in s.warnings if "normal_map" in w], s.warnings
+    assert scene is not None
