@@ -422,10 +422,13 @@ class PhotonMap:
 
 class PrecomputedRadiance:
     """Christensen's (1999) speed-up: outgoing diffuse radiance precomputed at a subset of
-    photon positions, in its own kd-tree; a final-gather ray then needs one nearest lookup."""
+    photon positions, in its own kd-tree; a final-gather ray then needs one nearest lookup.
+    Every 8th photon (Christensen used every 4th): each value averages k ~ 50 photons over a
+    disc whose radius is ~2.5x the spacing of every 8th photon, so the coarser subset keeps
+    the lookups' neighbourhood below the estimate's own blur and halves the k-NN work."""
 
     def __init__(self, pmap: PhotonMap, batch: PhotonBatch, materials, k: int, r_max: float,
-                 stride: int = 4, min_photons: int = 4, chunk: int = 1 << 14):
+                 stride: int = 8, min_photons: int = 4, chunk: int = 1 << 14):
         sel = np.arange(0, len(batch), stride)
         self.position = batch.position[sel]
         self.normal = batch.normal[sel].astype(np.float64)

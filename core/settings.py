@@ -110,7 +110,7 @@ SETTINGS: tuple[Setting, ...] = (
             "Irradiance cache error bound a: smaller places more records (more time, less blur)",
             0.01, 2.0, panel="photons"),
     Setting("precompute_radiance", bool, True, "Precomputed Radiance",
-            "Precompute radiance at a quarter of the global photons so a gather ray needs one lookup",
+            "Precompute radiance at every 8th global photon so a gather ray needs one lookup",
             panel="photons"),
     Setting("photon_max_depth", int, 12, "Photon Max Bounces",
             "Maximum bounces of a photon path", 0, 1024, 64, panel="photons"),

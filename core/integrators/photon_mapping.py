@@ -5,7 +5,7 @@ film, so the image refines like the path tracer's (and each pass is independent)
 
 Pass 1 (photons, core.photons): global map L{S|D}*D with direct light included, caustic
 map LS+D from its own photons -- aimed at the surfaces that can scatter specularly
-(core.projection, Jensen's projection maps) --, optional precomputed radiance at every 4th
+(core.projection, Jensen's projection maps) --, optional precomputed radiance at every 8th
 global photon.
 
 Pass 2 (camera, core.integrators.camera_walk): specular recursion and glossy path
@@ -36,6 +36,8 @@ from .common import Integrator, next_event
 
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 17
+PROBE_PIXELS = 128 * 128
+PROBE_GATHER_RAYS = 2
 
 
 class PhotonMapper(Integrator):
@@ -103,13 +105,14 @@ class PhotonMapper(Integrator):
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
 
     def probe_visibility(self):
-        """Visibility cells from a sparse camera pass (every 2nd pixel in x and y above
-        128^2): caustic cells around its terminal vertices, global cells around the first
-        non-delta hits of 4 gather rays from each."""
+        """Visibility cells from a sparse camera pass (about PROBE_PIXELS pixels on a
+        regular grid): caustic cells around its terminal vertices, global cells around
+        the first non-delta hits of PROBE_GATHER_RAYS gather rays from each.  Cells are a
+        search radius wide, far coarser than the probe's spacing on the surfaces."""
         t0 = time.perf_counter()
         cam = self.ctx.camera
         w, h = cam.region_width, cam.region_height
-        stride = 2 if w * h > 128 * 128 else 1
+        stride = max(1, int(np.ceil(np.sqrt(w * h / PROBE_PIXELS))))
         ys, xs = np.mgrid[0:h:stride, 0:w:stride]
         pixels = (ys * w + xs).ravel().astype(np.int64)
         rng = rng_for(self.settings.seed, 0, 7)
@@ -122,7 +125,7 @@ class PhotonMapper(Integrator):
             if self.caustic_cells is not None:
                 self.caustic_cells.add(p)
             if self.global_cells is not None:
-                for *_, y, _ in self.gather_paths(nd, p, ng, rng, np.full(len(p), 4)):
+                for *_, y, _ in self.gather_paths(nd, p, ng, rng, np.full(len(p), PROBE_GATHER_RAYS)):
                     self.global_cells.add(y)
 
         for lo in range(0, len(pixels), self.CHUNK):
@@ -241,7 +244,7 @@ class PhotonMapper(Integrator):
             # Gather rays reaching a non-delta surface read the global map there; through a
             # delta lobe they continue (a specular chain inside the gather).
             s = np.nonzero(~delta)[0]
-            yield hit_owner, hit_t, owner[s], beta[s], y[s], by._sub(s)
+            yield hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by._sub(s)
             c = np.nonzero(delta & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             o = ctx.accel.spawn(y[c], ny[c], d)
