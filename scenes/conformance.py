@@ -452,6 +452,34 @@ def normal_map(name):
     plane_stage(name, _normal_mapped(name, Color=(0.8, 0.8, 0.8)))
 
 
+@case
+def normal_map_principled(name):
+    """The normal map under a glossy Principled BSDF (roughness 0.3, metallic 0.5): mapped
+    normals in the specular, metal and diffuse lobes."""
+    plane_stage(name, _normal_mapped(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.8, 0.5, 0.3),
+                                     Roughness=0.3, Metallic=0.5))
+
+
+@case
+def normal_map_glossy(name):
+    """The normal map under a Glossy BSDF (GGX, roughness 0.3): highlights follow the map."""
+    plane_stage(name, _normal_mapped(name, "ShaderNodeBsdfGlossy", Color=(0.9, 0.8, 0.6), Roughness=0.3,
+                                     distribution="GGX"))
+
+
+@case
+def bump(name):
+    """Bump node on the egg-crate height image (Non-Color), Distance 0.1 m: slopes up to
+    ~25 degrees on the diffuse plane."""
+    mat, node = shader_material(name, "ShaderNodeBsdfDiffuse", Color=(0.8, 0.8, 0.8))
+    nt, _ = nodes(mat)
+    b = nt.nodes.new("ShaderNodeBump")
+    b.inputs["Distance"].default_value = 0.1
+    nt.links.new(image_node(nt, IMAGES["height"], "Non-Color").outputs["Color"], b.inputs["Height"])
+    nt.links.new(b.outputs["Normal"], node.inputs["Normal"])
+    plane_stage(name, mat)
+
+
 GREY_BALL = ("ShaderNodeBsdfDiffuse", {"Color": (0.7, 0.7, 0.7)})
 
 

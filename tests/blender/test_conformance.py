@@ -45,6 +45,10 @@ XFAIL = {
     "glossy_beckmann": "Beckmann mapped to GGX: mean -0.3 % but relMSE 11x noise (highlight shape)",
     "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
                           "mean -0.3 %, relMSE 4.4x noise",
+    "normal_map_principled": "the core's diffuse under the specular layer is reciprocal, base (1-E(wo)) "
+                             "(1-E(wi)) / (1-Eavg), Cycles' is base (1-E(wo)): light grazing the mapped "
+                             "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
+                             "layering patched in: -0.1 %, within +-4 % per pixel)",
 }
 # glossy_multiscatter passes since the metal lobe's multiscatter energy compensation
 # (single-scatter GGX alone: -7.0 %, relMSE 2.2x noise; compensated: +0.1 %).
@@ -59,7 +63,7 @@ CASES = [
     "glossy_multiscatter", "glossy_beckmann", "glass", "refraction", "transparent", "translucent",
     "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
-    "image_missing", "normal_map", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
+    "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
 ]
 
@@ -127,3 +131,17 @@ def test_normal_map_is_exported(conformance_scenes, bpy_session):
     assert s.geometry.uvs.shape[1:] == (3, SURFACE_ATTRS)
     assert not [w for w in s.warnings if "normal_map" in w], s.warnings
     assert scene is not None
+
+
+def test_bump_is_exported(conformance_scenes, bpy_session):
+    """The bump case's Bump node (Height from a Non-Color image, Distance 0.1) reaches the
+    core material, without a warning."""
+    from kaustika.engine import batch
+    from kaustika.engine.export import export
+    batch.open_blend(os.path.join(conformance_scenes, "bump.blend"))
+    s = export(bpy_session.context.evaluated_depsgraph_get())
+    m = s.materials
+    i = m.names.index("bump")
+    assert m.bump_tex[i] >= 0 and m.normal_tex[i] == -1
+    assert abs(m.bump_distance[i] - 0.1) < 1e-6 and m.bump_strength[i] == 1.0
+    assert not [w for w in s.warnings if "bump" in w], s.warnings
