@@ -14,6 +14,9 @@ cannot run writes "not available: <reason>" instead of failing the run):
   5. photon mapping: photons traced per second (beside bare Embree), cKDTree build and
      k-NN query rates at 1e6 and 1e7 photons, bytes per photon, and equal-time relMSE of
      ``pm`` vs. Cycles on the Cornell box and on scenes/glass_caustic.blend.
+  8. cancellation: seconds from a stop request at a random time inside each phase (setup,
+     photon tracing, tree build, gathering / camera passes; export) to the return, per
+     algorithm, and the non-interruptible kd-tree build at 1e6 and 1e7 photons.
 
 References are long Cycles renders by the recipe in tests/references.py, rendered as two
 halves with different seeds and cached in .cache/references (keyed on recipe, samples,
@@ -682,6 +685,255 @@ def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
     return lines
 
 
+# --------------------------------------------------------------------------- 8. cancellation
+
+def _latency_stats(values) -> str:
+    import numpy as np
+    if not len(values):
+        return "- | -"
+    return f"{np.median(values):.3f} | {np.max(values):.3f}"
+
+
+def _phase_timeline(scene, settings):
+    """One render with the times (from the render() call) of the first poll and of every
+    ``stats.add_time`` (each called where its phase ends).  Returns the phase windows
+    [(name, start, end)]: ``setup`` (accel build, scene analysis, integrator construction:
+    up to the render loop's first poll), then the phases of pass 0 in the order they end."""
+    from kaustika.core.render import RenderStats, render
+    stats = RenderStats()
+    events, polls = [], []
+    real_add = stats.add_time
+    t0 = time.perf_counter()
+
+    def add_time(phase, seconds):
+        real_add(phase, seconds)
+        events.append((phase, time.perf_counter() - t0))
+
+    def should_stop():
+        polls.append(time.perf_counter() - t0)
+        return False
+
+    stats.add_time = add_time
+    render(scene, settings, should_stop=should_stop, stats=stats)
+    first_poll = polls[0]
+    windows, start = [("setup", 0.0, first_poll)], first_poll
+    in_pass = [(n, t) for n, t in events if n not in ("accel_build", "camera_passes")]
+    if not in_pass:
+        in_pass = [("camera", t) for n, t in events if n == "camera_passes"]
+    for name, t in in_pass:
+        windows.append((name, start, t))
+        start = t
+    return windows
+
+
+def _stop_at(scene, settings, request: float, phases):
+    """Render with should_stop() turning true ``request`` seconds after the call; returns
+    (the phase running at the request, seconds from the request to render() returning,
+    whether the render was cancelled rather than finished first) or None when the render
+    ended before the request."""
+    from kaustika.core.render import RenderStats, render
+    stats = RenderStats()
+    done, polls = [], []
+    real_add = stats.add_time
+    t0 = time.perf_counter()
+
+    def add_time(phase, seconds):
+        real_add(phase, seconds)
+        if phase not in ("accel_build", "camera_passes"):
+            done.append(time.perf_counter() - t0)
+
+    def should_stop():
+        now = time.perf_counter() - t0
+        polls.append(now)
+        return now >= request
+
+    stats.add_time = add_time
+    _, st = render(scene, settings, should_stop=should_stop, stats=stats)
+    back = time.perf_counter() - t0
+    if back < request:
+        return None
+    if polls[0] >= request:
+        phase = "setup"
+    else:
+        finished = sum(1 for t in done if t < request)
+        phase = phases[1 + min(finished, len(phases) - 2)]
+    return phase, back - request, st.cancelled
+
+
+def _cancel_export_rows(quick: bool, trials: int, rng) -> list[str]:
+    """Export latency through engine/export.py with a stand-in engine whose test_break()
+    turns true at a random time; and the one-mesh worst case."""
+    _bpy_with_kaustika()
+    import bmesh
+    import bpy
+    import numpy as np
+    from kaustika.engine import export as kexport
+
+    class Engine:
+        camera_override = None
+
+        def __init__(self, at):
+            self.at, self.t0 = at, time.perf_counter()
+
+        def test_break(self):
+            return time.perf_counter() - self.t0 >= self.at
+
+    def build(objects, subdiv):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        sc = bpy.context.scene
+        for i in range(objects):
+            me = bpy.data.meshes.new(f"M{i}")
+            bm = bmesh.new()
+            bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=0.4)
+            bm.to_mesh(me)
+            bm.free()
+            ob = bpy.data.objects.new(f"O{i}", me)
+            ob.location = (i % 20, i // 20, 0)
+            sc.collection.objects.link(ob)
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        cam.location = (10, -20, 5)
+        sc.collection.objects.link(cam)
+        sc.camera = cam
+        return bpy.context.evaluated_depsgraph_get()
+
+    rows = []
+    # 200 distinct meshes of 5,120 triangles (ico sphere, 5 subdivisions): ~1M triangles.
+    objects = 50 if quick else 200
+    dg = build(objects, 5)
+    t0 = time.perf_counter()
+    geo = kexport.export(dg).geometry
+    total = time.perf_counter() - t0
+    lat = []
+    for _ in range(trials):
+        at = rng.uniform(0, total)
+        eng = Engine(at)
+        try:
+            kexport.export(dg, engine=eng)
+        except kexport.ExportCancelled:
+            lat.append(time.perf_counter() - eng.t0 - at)
+    rows.append(f"| export | {objects} distinct meshes, {geo.count:,} triangles | {total:.2f} | {len(lat)} | "
+                f"{_latency_stats(lat)} | after the next mesh conversion or every {kexport.TEST_BREAK_EVERY} instances |")
+    # One big mesh: its conversion is one unit of work (to_mesh + foreach_get), not interruptible.
+    subdiv = 8 if quick else 9
+    dg = build(1, subdiv)
+    t0 = time.perf_counter()
+    geo = kexport.export(dg).geometry
+    one = time.perf_counter() - t0
+    rows.append(f"| export | one mesh of {geo.count:,} triangles | {one:.2f} | - | {one:.3f} (worst case) | "
+                f"{one:.3f} | not interruptible: one conversion |")
+    return rows
+
+
+def section_cancel_latency(quick: bool) -> list[str]:
+    """Seconds from a stop request to render() returning, per phase and algorithm."""
+    import numpy as np
+    sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
+    from builders import cornell_scene
+    from kaustika.core import photons as kp
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    size = 128 if quick else 512
+    trials = 2 if quick else 5
+    rng = np.random.default_rng(8)
+    scene = cornell_scene(size=size)
+    lines = [f"Core scene `tests/core/builders.py: cornell_scene(size={size})` (diffuse Cornell box, area "
+             "light), default settings (photon counts, chunk sizes, scene analysis on), one pass. For each "
+             "phase a calibration render gives its window (from the render loop's first poll, then from one "
+             "`stats.add_time` to the next); then `should_stop()` turns true at a uniformly random time inside "
+             f"the window, {trials} times, and the latency is the time from that moment to `render()` "
+             "returning. The phase is re-read from each trial's own timeline (a request may land in a "
+             "neighbour phase). `setup` = accel build, scene analysis probes, integrator construction: no "
+             "poll inside, the render loop's first poll ends it.", "",
+             "| algorithm | phase | phase length [s] | trials | latency median [s] | latency max [s] | "
+             "what bounds it |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    what = {
+        "setup": "the first poll of the render loop",
+        "camera": "one chunk of 65,536 camera samples",
+        "photon_tracing": "one batch of 131,072 photons",
+        "visibility_probe": "one camera chunk of the probe (16,384 pixels, 4 gather rays each)",
+        "tree_build": "kd-tree builds, then (after the poll) the precomputed radiance: neither polls",
+        "gathering": "pm: 16,384 camera samples with final gathering; sppm: one photon batch traced and gathered",
+        "radius_probe": "a camera chunk or a photon batch of the probe",
+        "visible_points": "a camera chunk, then the light samples of all visible points (no poll)",
+        "light_paths": "65,536 light subpaths",
+        "camera_paths": "16,384 camera subpaths (connections, merging)",
+    }
+    worst, finished = {}, 0
+    for alg in ("pt", "pm", "sppm", "vcm"):
+        settings = RenderSettings().replace(algorithm=alg, passes=1, seed=1)
+        render(cornell_scene(size=16), settings)          # warm-up: lazy imports, first-call costs
+        windows = _phase_timeline(scene, settings)
+        names = [w[0] for w in windows]
+        got = {n: [] for n in names}
+        for name, a, b in windows:
+            for _ in range(trials):
+                r = _stop_at(scene, settings, a + rng.uniform(0.02, 0.98) * (b - a), names)
+                if r is not None:
+                    got[r[0]].append(r[1])
+                    finished += not r[2]
+        for name, a, b in windows:
+            lines.append(f"| `{alg}` | {name} | {b - a:.2f} | {len(got[name])} | {_latency_stats(got[name])} | "
+                         f"{what.get(name, '')} |")
+            if got[name]:
+                worst[(alg, name)] = max(got[name])
+        print(f"bench:   cancel latency {alg} done", flush=True)
+    # -- the kd-tree (not interruptible) and the precomputed radiance at 1e6 and 1e7 photons
+    import numpy as np
+    from kaustika.core.integrators.common import RenderContext
+    from kaustika.core.render import RenderStats
+    ctx = RenderContext(scene, RenderStats())
+    tris = scene.geometry.vertices.astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    r_max = 0.1 * ctx.radius
+
+    def batch_of(n, seed):
+        g = np.random.default_rng(seed)
+        t = g.choice(len(tris), n, p=area / area.sum())
+        a, b = g.random(n), g.random(n)
+        flip = a + b > 1
+        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+        v = tris[t]
+        pos = (v[:, 0] + a[:, None] * (v[:, 1] - v[:, 0]) + b[:, None] * (v[:, 2] - v[:, 0])).astype(np.float32)
+        nrm = ctx.accel.tri_normal[t].astype(np.float32)
+        flux = np.full((n, 3), 1.0 / n, np.float32)
+        return kp.PhotonBatch(pos, nrm, flux, nrm, scene.geometry.material[t].astype(np.int32))
+
+    lines += ["", "Not interruptible: a `PhotonMap` (kd-tree) build, and `PrecomputedRadiance` (k-NN at every "
+              "4th photon, k = 50, r_max = 0.1 x scene radius) which follows it in `pm`'s tree_build phase; "
+              "photons uniformly on the Cornell box's surfaces. `pm` polls once between the two, so a stop "
+              "waits for whichever is running: these durations are that phase's worst-case latency.", "",
+              "| stored photons | `PhotonMap` build [s] | `PrecomputedRadiance` [s] |", "| --- | --- | --- |"]
+    for n in ((1_000_000,) if quick else (1_000_000, 10_000_000)):
+        b = batch_of(n, 1)
+        t0 = time.perf_counter()
+        pmap = kp.PhotonMap(b)
+        build = time.perf_counter() - t0
+        if n <= 1_000_000:
+            t0 = time.perf_counter()
+            kp.PrecomputedRadiance(pmap, b, scene.materials, 50, r_max)
+            pre = f"{time.perf_counter() - t0:.2f}"
+            pre_1e6 = time.perf_counter() - t0
+        else:
+            pre = f"~{10 * pre_1e6:.0f} (not run: 10 x the 1e6 figure, k-NN cost grows at least linearly)"
+        lines.append(f"| {n:,} | {build:.2f} | {pre} |")
+        del pmap, b
+    ctx.close()
+    # -- export
+    lines += ["", "Export (`engine/export.py`) with a stand-in engine whose `test_break()` turns true at a "
+              "random time inside the export:", "",
+              "| phase | scene | export [s] | trials | latency median [s] | latency max [s] | what bounds it |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    try:
+        lines += _cancel_export_rows(quick, trials, rng)
+    except NotAvailable as ex:
+        lines.append(f"| export | not available: {ex} | | | | | |")
+    over = sorted(((v, k) for k, v in worst.items() if v > 1.0), reverse=True)
+    lines += ["", f"{finished} of the render trials finished their pass before the next poll (counted: "
+              "the render ended that long after the request). Phases whose measured latency exceeded 1 s: " +
+              (", ".join(f"`{a}` {p} ({v:.2f} s)" for v, (a, p) in over) if over else "none") + "."]
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -701,6 +953,8 @@ def main(argv=None) -> int:
         ("6. Progressive photon mapping: error vs. passes and seconds", lambda: section_progressive(args.quick)),
         (f"7. VCM: one 512² pass beside SmallVCM; equal time, all modes and Cycles ({args.budget:g} s)",
          lambda: section_vcm(args.budget, args.quick, cache)),
+        ("8. Cancellation latency: stop request to return, per phase and algorithm",
+         lambda: section_cancel_latency(args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     kept = _existing_sections(args.out) if only else {}
