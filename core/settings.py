@@ -83,6 +83,10 @@ SETTINGS: tuple[Setting, ...] = (
             "(no caustic map without specular surfaces, no gathering without indirect light, ...)"),
     Setting("rr_depth", int, 3, "Russian Roulette Depth",
             "Bounces before Russian roulette may end a path", 0, 1024, 16),
+    Setting("light_samples", int, 4, "Light Samples",
+            "Shadow rays per shading point in each pass where photon mapping reads its maps "
+            "(stratified over the light); path tracing takes one per bounce", 1, 1024, 64,
+            panel="photons"),
     Setting("global_photons", int, 200_000, "Global Photons",
             "Photons emitted for the global map in each pass", 1, 10**9, 10**7, panel="photons"),
     Setting("caustic_photons", int, 200_000, "Caustic Photons",

@@ -116,15 +116,33 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     return surf
 
 
-def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True):
-    """One light sample per shading point (rows of ``bsdf``), shadow-tested, added to
-    ``radiance`` with the power heuristic against the BSDF pdf (or weight 1 when the
-    caller's BSDF-sampled rays do not collect emission, ``mis=False``)."""
+def latin_hypercube(points: int, samples: int, rng) -> np.ndarray:
+    """``samples`` stratified 3-D sample vectors per point, (points * samples, 3) with each
+    point's samples consecutive: a Latin hypercube per point (the light choice and the
+    position on the light), so its shadow rays spread over the lights instead of clumping."""
+    n = points * samples
+    u = rng.random((n, 3))
+    for dim in range(3):
+        strata = np.argsort(rng.random((points, samples)), axis=1).reshape(-1)
+        u[:, dim] = (strata + u[:, dim]) / samples
+    return u
+
+
+def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1):
+    """``samples`` light samples per shading point (rows of ``bsdf``; stratified when more
+    than one), shadow-tested, averaged into ``radiance`` with the power heuristic against
+    the BSDF pdf (or weight 1 when the caller's BSDF-sampled rays do not collect emission,
+    ``mis=False``)."""
     lights = ctx.lights
     rows = np.nonzero(~bsdf.delta_only)[0]
     if len(rows) == 0 or lights.empty:
         return
-    ls = lights.sample(p[rows], rng.random((len(rows), 3)))
+    if samples > 1:
+        u_light = latin_hypercube(len(rows), samples, rng)
+        rows = np.repeat(rows, samples)
+    else:
+        u_light = rng.random((len(rows), 3))
+    ls = lights.sample(p[rows], u_light)
     sub = bsdf._sub(rows)
     f, pdf_b = sub.eval(ls.wi)
     cos = sub.cos_shading(ls.wi)
@@ -135,7 +153,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True):
     r = rows[u]
     visible = ctx.shadow_rays_visible(p[r], ng[r], ls.wi[u], ls.dist[u])
     w = np.where(ls.delta[u] | (not mis), 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
-    contrib = beta[r] * f[u] * ls.radiance[u] * (cos[u] * w / ls.pdf[u])[:, None]
+    contrib = beta[r] * f[u] * ls.radiance[u] * (cos[u] * w / (ls.pdf[u] * samples))[:, None]
     np.add.at(radiance, path[r], np.where(visible[:, None], contrib, 0.0))
 
 

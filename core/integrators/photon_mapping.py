@@ -202,7 +202,8 @@ class PhotonMapper(Integrator):
         def terminal(nd, p, ng, scale, rows, depth):
             local = np.zeros((len(p), 3))
             idx = np.arange(len(p))
-            next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), idx, local, rng, mis=False)
+            next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), idx, local, rng, mis=False,
+                       samples=int(self.settings.light_samples))
             if self.caustics and cmap.count:
                 if self.caustic_cells is not None:
                     self.caustic_cells.note_lookups(p)

@@ -99,3 +99,17 @@ def test_chi2_detects_a_skewed_light_pdf():
     ok = ls.pdf > 0
     skewed = lambda d: nee_pdf(ctx, d) * (1 + 0.3 * d[:, 0]) * 0.8
     assert chi2_directions(ls.wi[ok], skewed, N, ires=16, sharp_edges=True) < 1e-6
+
+
+def test_shadow_samples_are_latin_hypercube_stratified():
+    """next_event's samples of one point fall in distinct strata of every dimension, and
+    the set is still uniform over all points (each dimension's mean 1/2, variance 1/12)."""
+    from kaustika.core.integrators.common import latin_hypercube
+    rng = np.random.default_rng(3)
+    points, samples = 2000, 4
+    u = latin_hypercube(points, samples, rng)
+    assert u.shape == (points * samples, 3) and np.all((u >= 0) & (u < 1))
+    strata = np.floor(u * samples).astype(int).reshape(points, samples, 3)
+    assert np.all(np.sort(strata, axis=1) == np.arange(samples)[None, :, None])
+    se = np.sqrt(1 / 12 / len(u))
+    assert np.all(np.abs(u.mean(axis=0) - 0.5) < 5 * se)
