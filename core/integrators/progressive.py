@@ -107,6 +107,8 @@ class ProgressivePhotonMapper(Integrator):
         if len(vps) == 0:
             return out
         for lo in range(0, len(vps), self.CHUNK):
+            if self.should_stop():
+                raise Cancelled()
             rows = np.arange(lo, min(lo + self.CHUNK, len(vps)))
             nd = vps.bsdf(self.scene.materials, rows)
             next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], vps.beta[rows], vps.pixel[rows], out, rng, mis=False)

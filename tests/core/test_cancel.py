@@ -100,6 +100,7 @@ POLL_SITES = {
     ("photon_mapping.py", "probe_visibility"): "visibility_probe",
     ("photon_mapping.py", "render_pass"): "gathering",
     ("progressive.py", "_camera_pass"): "visible_points",     # "radius_probe" inside _initial_radius
+    ("progressive.py", "_direct"): "visible_points",          # light samples at the visible points
     ("progressive.py", "_photons"): "photon_passes",          # tracing + gathering of one batch
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",
@@ -121,10 +122,11 @@ INTEGRATORS_DIR = os.path.join("core", "integrators") + os.sep
 
 # Small chunks so a 32 x 32 image and 8192 photons make many chunks per phase.
 CHUNK, PHOTON_BATCH = 64, 1024
-DEPTH, GATHER = 3, 4
+DEPTH, GATHER, LIGHT_SAMPLES = 3, 4, 2
 SETTINGS = dict(passes=2, seed=3, scene_analysis=False, max_depth=DEPTH, photon_max_depth=DEPTH,
                 global_photons=8 * PHOTON_BATCH, caustic_photons=8 * PHOTON_BATCH,
-                photons_per_pass=8 * PHOTON_BATCH, final_gather_rays=GATHER, photons_per_estimate=8)
+                photons_per_pass=8 * PHOTON_BATCH, final_gather_rays=GATHER, photons_per_estimate=8,
+                light_samples=LIGHT_SAMPLES)
 # pm's irradiance cache (where it exists) gathers many rays at a few records: bounded too,
 # but not by a bound this small scene can show to be tight; the plain final gather is.
 if "irradiance_cache" in SETTINGS_BY_NAME:
@@ -157,8 +159,8 @@ def max_rays_after_poll(alg: str, phase: str) -> int:
         "camera": camera,
         "photon_tracing": photons, "caustic_tracing": photons,
         "tree_build": 0,                                   # precomputed radiance: k-NN only
-        "visibility_probe": camera + CHUNK * 4 * photon_mapping.GATHER_SPECULAR_DEPTH,   # 4 gather rays
-        "gathering": camera + CHUNK * (1 + GATHER * photon_mapping.GATHER_SPECULAR_DEPTH),
+        "visibility_probe": camera + CHUNK * photon_mapping.PROBE_GATHER_RAYS * photon_mapping.GATHER_SPECULAR_DEPTH,
+        "gathering": camera + CHUNK * (LIGHT_SAMPLES + GATHER * photon_mapping.GATHER_SPECULAR_DEPTH),
         "radius_probe": max(camera, photons),
         "visible_points": camera,
         "photon_passes": photons,
@@ -247,14 +249,7 @@ def test_every_phase_polls(alg, small_chunks):
         assert n >= 2, f"{alg}: {phase} polled only {n} times in 2 passes"
 
 
-# progressive.py's _direct (light sampling at every visible point of the pass) runs over all
-# visible points between two polls: work proportional to the pixel count.
-UNBOUNDED = {alg: "progressive.py _direct: light samples for all visible points between two polls"
-             for alg in ("ppm", "sppm", "pppm")}
-
-
-@pytest.mark.parametrize("alg", [pytest.param(a, marks=pytest.mark.xfail(reason=UNBOUNDED[a], strict=True))
-                                 if a in UNBOUNDED else a for a in PHASES])
+@pytest.mark.parametrize("alg", list(PHASES))
 def test_work_between_polls_is_bounded_by_count(alg, small_chunks):
     rec = recorded_render(alg)
     rays = np.array([r for _, _, r in rec.polls])
