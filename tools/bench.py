@@ -483,6 +483,20 @@ def section_equal_time_pt(budget: float, quick: bool, cache: dict) -> list[str]:
     return [l for l in lines if "`pm`" not in l and "pm phases" not in l and "ratio pm" not in l]
 
 
+def _surface_points(tris, count: int, seed: int):
+    """``count`` points uniform by area over the triangles (T,3,3): float32 positions and
+    the triangle of each (where photons land in a diffuse scene)."""
+    import numpy as np
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    g = np.random.default_rng(seed)
+    t = g.choice(len(tris), count, p=area / area.sum())
+    a, b = g.random(count), g.random(count)
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    v = tris[t]
+    return (v[:, 0] + a[:, None] * (v[:, 1] - v[:, 0]) + b[:, None] * (v[:, 2] - v[:, 0])).astype(np.float32), t
+
+
 def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
     import numpy as np
     from scipy.spatial import cKDTree
@@ -543,7 +557,6 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
               + "; the kd-tree's node array is not counted).", ""]
     # -- kd-tree build and k-NN query ----------------------------------------------------
     tris = scene.geometry.vertices.astype(np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
     centre, radius = scene.bounding_sphere()
     r_max = 0.1 * radius                   # PhotonMapper's automatic global radius
     k = 50
@@ -551,13 +564,7 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
     sizes = (1_000_000,) if quick else (1_000_000, 10_000_000)
 
     def surface_points(count, seed):
-        g = np.random.default_rng(seed)
-        t = g.choice(len(tris), count, p=area / area.sum())
-        a, b = g.random(count), g.random(count)
-        flip = a + b > 1
-        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-        v = tris[t]
-        return (v[:, 0] + a[:, None] * (v[:, 1] - v[:, 0]) + b[:, None] * (v[:, 2] - v[:, 0])).astype(np.float32)
+        return _surface_points(tris, count, seed)[0]
 
     q = surface_points(nq, 7)
     lines += [f"kd-tree: scipy {_version('scipy')} `cKDTree(positions, leafsize=16, balanced_tree=True, "
@@ -883,23 +890,16 @@ def section_cancel_latency(quick: bool) -> list[str]:
     from kaustika.core.render import RenderStats
     ctx = RenderContext(scene, RenderStats())
     tris = scene.geometry.vertices.astype(np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
     r_max = 0.1 * ctx.radius
 
     def batch_of(n, seed):
-        g = np.random.default_rng(seed)
-        t = g.choice(len(tris), n, p=area / area.sum())
-        a, b = g.random(n), g.random(n)
-        flip = a + b > 1
-        a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-        v = tris[t]
-        pos = (v[:, 0] + a[:, None] * (v[:, 1] - v[:, 0]) + b[:, None] * (v[:, 2] - v[:, 0])).astype(np.float32)
+        pos, t = _surface_points(tris, n, seed)
         nrm = ctx.accel.tri_normal[t].astype(np.float32)
         flux = np.full((n, 3), 1.0 / n, np.float32)
         return kp.PhotonBatch(pos, nrm, flux, nrm, scene.geometry.material[t].astype(np.int32))
 
     lines += ["", "Not interruptible: a `PhotonMap` (kd-tree) build, and `PrecomputedRadiance` (k-NN at every "
-              "4th photon, k = 50, r_max = 0.1 x scene radius) which follows it in `pm`'s tree_build phase; "
+              "8th photon, k = 50, r_max = 0.1 x scene radius) which follows it in `pm`'s tree_build phase; "
               "photons uniformly on the Cornell box's surfaces. `pm` polls once between the two, so a stop "
               "waits for whichever is running: these durations are that phase's worst-case latency.", "",
               "| stored photons | `PhotonMap` build [s] | `PrecomputedRadiance` [s] |", "| --- | --- | --- |"]
