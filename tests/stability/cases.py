@@ -397,7 +397,8 @@ def long_paths() -> list[Case]:
 
 def photon_extremes() -> list[Case]:
     """The Cornell box with 1 photon per map, and search radii at the float floor (the
-    smallest subnormal, 5e-324) and huge (1e30): finite, non-negative, within the bound."""
+    smallest subnormal, 5e-324) and huge (1e30): finite, non-negative, within the bound.
+    (1e7 photons: :func:`photons_1e7`, a test of its own.)"""
     out = []
     for name, st in [("photons_1", dict(global_photons=1, caustic_photons=1, photons_per_pass=1)),
                      ("radius_float_floor", dict(max_radius=5e-324, initial_radius=5e-324)),
@@ -406,6 +407,19 @@ def photon_extremes() -> list[Case]:
         c.name, c.settings = name, st
         out.append(c)
     return out
+
+
+def photons_1e7(size: int = 8) -> Case:
+    """The other end of the photon budget: 1e7 global photons in one pass (``pm`` only --
+    tracing them takes ~15 s here, too slow for every algorithm).  The albedo-0.5 furnace
+    with one bounce (photon_max_depth 0 by the suite's depth rule: photons stored at their
+    first hit): L = 1 + 0.5 + 0.25 = 1.75.  No caustic map (nothing specular); the
+    precomputed radiance is off (k-NN at 1/4 of ~4e6 stored photons would add a minute)."""
+    case = furnace(0.5, max_depth=1, size=size)
+    case.name = "photons_1e7"
+    case.settings.update(passes=1, global_photons=10 ** 7, caustic_photons=0, samples_per_pass=16,
+                         precompute_radiance=False)
+    return case
 
 
 # --------------------------------------------------------------------------- everything

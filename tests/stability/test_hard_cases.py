@@ -4,25 +4,43 @@ import numpy as np
 import pytest
 
 import cases as hc
-from harness import (ALGORITHM_NAMES, assert_agrees, assert_bounded, assert_sane, render_passes,
-                     settings_for)
+from harness import (ALGORITHM_NAMES, DEFAULT_REL_BIAS, assert_agrees, assert_bounded, assert_sane,
+                     render_passes, settings_for)
 
 CASES = hc.all_cases()
+
+
+# Light-subpath budgets for cases whose light reaches the visible region rarely: the sun's
+# photons start on a disc covering the scene's bounding sphere (radius ~70 m) and a plane
+# lit at cos 0.01 intercepts 0.64 % of them -- 26 light vertices per pass at the suite's
+# 4096 paths, ~0.2 of them within bpm's merge radius of the 2 m square the camera sees.  At
+# 2^18 paths (1.2 s for the 4 passes) ~11 merge per pass and the estimate agrees within its
+# own variance (6 seeds: within 1.3 of its standard errors).
+LIGHT_BUDGET = {("bpm", "sun_grazing_cos0.01"): dict(light_paths=1 << 18)}
+# What no affordable budget reaches (a variance limit of the technique on the case, not a
+# defect: the expected value is right, the probability of a sample is ~0).
+OUT_OF_REACH = {
+    ("bpm", "sun_grazing_cos0.0001"): "bpm: at cos 1e-4 the plane intercepts 6.4e-5 of the sun's light subpaths and "
+                                     "~1 per pass lands within merge radius of the visible square at 2^20 paths; "
+                                     "an estimate like cos 0.01's needs ~2.6e7 paths per pass (~2 min)",
+    ("lt", "grazing_view_h0.001"): "lt: the asserted pixels see ~1e-4 m^2 of ground within 3 cm of the camera "
+                                   "(1 mm above a 4e6 m^2 plane); a light subpath ends there with probability ~2e-11",
+}
 
 
 @pytest.mark.parametrize("alg", ALGORITHM_NAMES)
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_hard_case(case, alg):
-    if alg == "lt" and (case.scene.camera.kind == "ORTHO" or "glass" in case.name or "dielectric" in case.name):
-        # Inherent to light tracing, not a defect: an orthographic camera cannot be
-        # connected to, and a camera behind glass is reached only through a specular chain.
-        pytest.skip("light tracing cannot reach an orthographic camera or one behind glass")
-    if (alg, case.name.split("_cos")[0].split("_h")[0]) in (("bpm", "sun_grazing"), ("lt", "grazing_view")):
-        # Light subpaths spread over the whole (50 m) plane and reach the small region the
-        # camera sees too rarely at this budget: the estimate is 0 here, a variance limit
-        # of these two techniques on this case, recorded in the stability issue's note.
-        pytest.skip(f"{alg}: too few light subpaths reach the visible region at the suite's budget")
-    settings = settings_for(alg, case.settings)
+    if alg == "lt" and case.scene.camera.kind == "ORTHO":
+        # Inherent to light tracing, not a defect.
+        pytest.skip("lt: an orthographic camera has a delta aperture (one direction per image point): "
+                    "a light vertex connects to it with probability 0")
+    if alg == "lt" and ("glass" in case.name or "dielectric" in case.name):
+        pytest.skip("lt: the camera sees the emitters through glass (paths L S+ E): a connection to the "
+                    "camera cannot cross a specular surface and lt's camera rays only take emitters seen directly")
+    if (alg, case.name) in OUT_OF_REACH:
+        pytest.skip(OUT_OF_REACH[(alg, case.name)])
+    settings = settings_for(alg, dict(case.settings, **LIGHT_BUDGET.get((alg, case.name), {})))
     img, passes, stats = render_passes(case.scene, settings)
     label = f"{alg}/{case.name}"
     assert_sane(img, stats, label)
@@ -72,3 +90,23 @@ def test_scale_invariance(alg):
         # numbers): beyond rounding, the images may differ by their own noise.
         noise = 0.0 if alg == "pt" else 5 * np.hypot(se_mean[scale], se_mean[1.0])
         assert dm <= max(mean_tol, noise), f"{alg}: scale {scale:g} image mean differs by {dm:.3g}"
+
+
+@pytest.mark.slow
+def test_photons_1e7():
+    """1e7 photons in one pass of pm: finite, non-negative, nothing dropped, and the furnace
+    value.  One pass gives no spread over passes, but the exact value is the same in every
+    pixel and the pixels' camera samples are independent, so the pixels are the replicates
+    (the shared photon map correlates them a little; the photon methods' bias allowance,
+    harness.DEFAULT_REL_BIAS, dominates the tolerance anyway)."""
+    case = hc.photons_1e7()
+    settings = settings_for("pm", case.settings)
+    img, _, stats = render_passes(case.scene, settings)
+    assert_sane(img, stats, "pm/photons_1e7")
+    assert stats.counters["photons_emitted_global"] == 10 ** 7
+    assert stats.counters["photons_stored_global"] > 10 ** 6
+    px = img.mean(axis=-1).ravel()
+    se = px.std(ddof=1) / np.sqrt(px.size)
+    tol = 5 * se + DEFAULT_REL_BIAS * case.exact
+    assert abs(px.mean() - case.exact) <= tol, f"pm/photons_1e7: mean {px.mean():.5f} vs exact {case.exact} (tol {tol:.3g})"
+    assert px.max() <= case.bound + 5 * px.std(ddof=1), f"pm/photons_1e7: pixel {px.max():.4f} above the bound"
