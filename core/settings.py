@@ -97,8 +97,8 @@ SETTINGS: tuple[Setting, ...] = (
             "(Jensen's projection maps); the caustic map is the same, with more photons in it",
             panel="photons"),
     Setting("visibility_culling", bool, True, "Visibility Culling",
-            "Store photons only where the camera's lookups can reach them (a sparse camera probe "
-            "marks the cells; LuxCore's visibility particles)", panel="photons"),
+            "Store caustic photons only where the camera's lookups can reach them (a sparse camera "
+            "probe marks the cells; LuxCore's visibility particles)", panel="photons"),
     Setting("photons_per_estimate", int, 50, "Photons per Estimate",
             "Nearest photons used by one radiance estimate (k)", 1, 10_000, 500, panel="photons"),
     Setting("max_radius", float, 0.0, "Max Search Radius",

@@ -2,8 +2,11 @@
 
 A photon map is only ever read near the points the camera's paths reach: the caustic map at
 the camera walk's terminal vertices (within r_caustic), the global map at final-gather hits
-(within r_global, and twice that through precomputed radiance, whose points each average
-the photons within r_global).  ``VisibleCells`` is a sparse uniform grid of cells of one
+(within r_global, and twice that through precomputed radiance).  Only the caustic map is
+culled: its lookups sit where the camera looks, which a sparse probe covers, while gather
+hits land anywhere a diffuse bounce reaches -- a probe of them missed enough cells in a
+closed furnace to darken it by 1.8% (pass 1, without precomputed radiance), so the global
+map keeps every photon.  ``VisibleCells`` is a sparse uniform grid of cells of one
 search radius h marked around such points; photons stored outside the marked cells can never
 be found by a lookup, so they are dropped before the kd-tree is built (the photon tracing
 itself is unchanged: a photon outside the cells may still bounce into them).
@@ -32,8 +35,10 @@ class VisibleCells:
         self.misses = 0
 
     def _cells(self, points):
-        c = np.floor(np.asarray(points, np.float64) / self.cell).astype(np.int64) + _OFFSET
-        return np.clip(c, 0, (1 << _BITS) - 1)
+        # Clipped in floating point before the cast: a search radius at the float floor or
+        # a far point must not overflow the integer (the grid's edge cells take them).
+        c = np.floor(np.nan_to_num(np.asarray(points, np.float64) / self.cell, posinf=_OFFSET, neginf=-_OFFSET))
+        return (np.clip(c, -_OFFSET, _OFFSET - 1) + _OFFSET).astype(np.int64)
 
     @staticmethod
     def _key(c):

@@ -37,7 +37,6 @@ from .common import Integrator, next_event
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 17
 PROBE_PIXELS = 128 * 128
-PROBE_GATHER_RAYS = 2
 
 
 class PhotonMapper(Integrator):
@@ -64,7 +63,7 @@ class PhotonMapper(Integrator):
         # Visibility cells (core.visibility): photons are stored only where a lookup can
         # find them; built by a sparse camera probe at the first pass.
         self.culling = bool(settings.visibility_culling)
-        self.caustic_cells = self.global_cells = None
+        self.caustic_cells = None
         self._probed = False
         # Caustic photons aimed at the specular surfaces (core.projection).
         self.aim = None
@@ -85,7 +84,7 @@ class PhotonMapper(Integrator):
             else:
                 effects.enabled["final_gathering"] = f"{self.gather_rays} gather rays per shading point"
             if self.culling:
-                effects.enabled["visibility_culling"] = "photons stored only near what the camera's lookups reach"
+                effects.enabled["visibility_culling"] = "caustic photons stored only near what the camera sees"
             else:
                 effects.skipped["visibility_culling"] = "visibility_culling = off"
             stats.effects = effects.as_dict()
@@ -106,9 +105,9 @@ class PhotonMapper(Integrator):
 
     def probe_visibility(self):
         """Visibility cells from a sparse camera pass (about PROBE_PIXELS pixels on a
-        regular grid): caustic cells around its terminal vertices, global cells around
-        the first non-delta hits of PROBE_GATHER_RAYS gather rays from each.  Cells are a
-        search radius wide, far coarser than the probe's spacing on the surfaces."""
+        regular grid): caustic cells around its terminal vertices, a search radius wide,
+        far coarser than the probe's spacing on the surfaces (the global map is not culled:
+        see core.visibility)."""
         t0 = time.perf_counter()
         cam = self.ctx.camera
         w, h = cam.region_width, cam.region_height
@@ -117,16 +116,11 @@ class PhotonMapper(Integrator):
         pixels = (ys * w + xs).ravel().astype(np.int64)
         rng = rng_for(self.settings.seed, 0, 7)
         self.caustic_cells = VisibleCells(self.r_caustic, reach=1) if self.caustics else None
-        gathering = self.indirect and self.gather_rays > 0
-        self.global_cells = VisibleCells(self.r_global, reach=2 if self.settings.precompute_radiance else 1) \
-            if gathering else None
+        if self.caustic_cells is None:
+            return
 
         def on_terminal(nd, p, ng, scale, rows, depth):
-            if self.caustic_cells is not None:
-                self.caustic_cells.add(p)
-            if self.global_cells is not None:
-                for *_, y, _ in self.gather_paths(nd, p, ng, rng, np.full(len(p), PROBE_GATHER_RAYS)):
-                    self.global_cells.add(y)
+            self.caustic_cells.add(p)
 
         for lo in range(0, len(pixels), self.CHUNK):
             if self.should_stop():
@@ -153,7 +147,6 @@ class PhotonMapper(Integrator):
         caustic_batch = PhotonBatch.concat([])
         if self.caustics:
             _, caustic_batch = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
-        global_batch = self._cull(global_batch, self.global_cells, "global")
         caustic_batch = self._cull(caustic_batch, self.caustic_cells, "caustic")
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
@@ -191,9 +184,8 @@ class PhotonMapper(Integrator):
         self.stats.add_time("gathering", time.perf_counter() - t0)
         if cache is not None:
             self.stats.count("irradiance_cache_records", cache.count)
-        for name, cells in (("caustic", self.caustic_cells), ("global", self.global_cells)):
-            if cells is not None:
-                self.stats.counters[f"visibility_misses_{name}"] = cells.misses
+        if self.caustic_cells is not None:
+            self.stats.counters["visibility_misses_caustic"] = self.caustic_cells.misses
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels, rng, gmap, cmap, pre, cache=None):
@@ -262,8 +254,6 @@ class PhotonMapper(Integrator):
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if len(owner) == 0:
                 continue
-            if self.global_cells is not None:
-                self.global_cells.note_lookups(y)
             if pre is not None:
                 L = pre.lookup(y, by.ng, self.r_global)
             else:

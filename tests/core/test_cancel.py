@@ -159,7 +159,7 @@ def max_rays_after_poll(alg: str, phase: str) -> int:
         "camera": camera,
         "photon_tracing": photons, "caustic_tracing": photons,
         "tree_build": 0,                                   # precomputed radiance: k-NN only
-        "visibility_probe": camera + CHUNK * photon_mapping.PROBE_GATHER_RAYS * photon_mapping.GATHER_SPECULAR_DEPTH,
+        "visibility_probe": camera,
         "gathering": camera + CHUNK * (LIGHT_SAMPLES + GATHER * photon_mapping.GATHER_SPECULAR_DEPTH),
         "radius_probe": max(camera, photons),
         "visible_points": camera,

@@ -37,20 +37,20 @@ def with_wall(scene):
 
 def test_pm_culls_photons_outside_the_view_and_keeps_the_image():
     """A point light over a 40 x 40 floor seen in a 1.6 x 1.8 window beside a wall:
-    most photons land where neither the camera's nor its gather rays' lookups reach."""
+    many caustic photons land where the camera's lookups cannot reach them."""
     scene = with_wall(mirror_caustic_scene(24))
     base = {"algorithm": "pm", "passes": 3, "seed": 4, "global_photons": 60_000, "caustic_photons": 30_000,
             "max_radius": 0.25}
     on, st_on = render(scene, RenderSettings.from_mapping({**base, "visibility_culling": True}))
     off, st_off = render(scene, RenderSettings.from_mapping({**base, "visibility_culling": False}))
     c_on, c_off = st_on.counters, st_off.counters
-    assert c_on["photons_culled_global"] > 0.5 * c_off["photons_stored_global"], (c_on, c_off)
-    assert c_on["photons_stored_global"] + c_on["photons_culled_global"] == c_off["photons_stored_global"]
-    assert c_on["photons_stored_caustic"] + c_on.get("photons_culled_caustic", 0) == c_off["photons_stored_caustic"]
+    # The caustic map is culled; the global map keeps every photon (see core.visibility).
+    assert c_on["photons_culled_caustic"] > 0.3 * c_off["photons_stored_caustic"], (c_on, c_off)
+    assert c_on["photons_stored_caustic"] + c_on["photons_culled_caustic"] == c_off["photons_stored_caustic"]
+    assert c_on["photons_stored_global"] == c_off["photons_stored_global"] and "photons_culled_global" not in c_on
     # Lookups outside the probe's cells are rare (the probe sees what the passes see).
     assert c_on["visibility_misses_caustic"] < 0.01 * 3 * on.shape[0] * on.shape[1]
     assert "visibility_culling" in st_on.effects["enabled"]
     a, b = on[..., :3], off[..., :3]
-    # Same photons and camera samples: only the precomputed-radiance subset differs.
-    assert abs(a.mean() / b.mean() - 1) < 0.01, (a.mean(), b.mean())
-    assert np.abs(a - b).mean() < 0.02 * b.mean()
+    # Same photons and camera samples, and no lookup finds a culled photon: the same image.
+    assert np.abs(a - b).max() <= 1e-6 * b.max(), np.abs(a - b).max()
