@@ -428,7 +428,7 @@ class PrecomputedRadiance:
     the lookups' neighbourhood below the estimate's own blur and halves the k-NN work."""
 
     def __init__(self, pmap: PhotonMap, batch: PhotonBatch, materials, k: int, r_max: float,
-                 stride: int = 8, min_photons: int = 4, chunk: int = 1 << 14):
+                 stride: int = 8, min_photons: int = 4, chunk: int = 1 << 14, poll=None):
         sel = np.arange(0, len(batch), stride)
         self.position = batch.position[sel]
         self.normal = batch.normal[sel].astype(np.float64)
@@ -440,6 +440,8 @@ class PrecomputedRadiance:
                                       None if batch.uv is None else batch.uv[sel]).astype(np.float32)
         normal32 = self.normal.astype(np.float32)
         for lo in range(0, len(sel), chunk):
+            if poll is not None:
+                poll()          # the caller's stop check (raises to cancel) between chunks
             hi = min(lo + chunk, len(sel))
             dist, idx = pmap.query(self.position[lo:hi], k, r_max)
             found = np.isfinite(dist)

@@ -128,6 +128,10 @@ class PhotonMapper(Integrator):
             walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal)
         self.stats.add_time("visibility_probe", time.perf_counter() - t0)
 
+    def _poll(self):
+        if self.should_stop():
+            raise Cancelled()
+
     def _cull(self, batch, cells, name):
         if cells is None or len(batch) == 0:
             return batch
@@ -156,7 +160,8 @@ class PhotonMapper(Integrator):
             raise Cancelled()
         pre = None
         if self.settings.precompute_radiance:
-            pre = PrecomputedRadiance(gmap, global_batch, self.scene.materials, self.k, self.r_global)
+            pre = PrecomputedRadiance(gmap, global_batch, self.scene.materials, self.k, self.r_global,
+                                      poll=self._poll)
         st.add_time("tree_build", time.perf_counter() - t1)
         st.count("photons_emitted_global", n_global)
         st.count("photons_stored_global", gmap.count)

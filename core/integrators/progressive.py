@@ -39,7 +39,7 @@ from ..sampling import dot, rng_for
 from .camera_walk import walk
 from .common import Integrator, next_event
 
-PHOTON_BATCH = 1 << 17
+PHOTON_BATCH = 1 << 16     # photons traced and gathered between two stop polls (~1 s on 2 cores)
 CAMERA_CHUNK = 1 << 15
 PROBE_NEIGHBOURS = 8
 

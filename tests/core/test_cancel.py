@@ -105,6 +105,7 @@ POLL_SITES = {
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",
 }
+POLL_HELPERS = {("photon_mapping.py", "_poll")}   # called by the loops above (precomputed radiance)
 PHASES = {
     "pt": {"camera"},
     "pm": {"photon_tracing", "caustic_tracing", "tree_build", "gathering"},
@@ -198,6 +199,9 @@ class PollRecorder:
                 integrator = loc["self"] if hasattr(loc.get("self"), "ctx") else loc.get("integrator")
             if INTEGRATORS_DIR in code.co_filename:
                 site = (os.path.basename(code.co_filename), code.co_name)
+                if site in POLL_HELPERS:        # a poll helper: its caller names the phase
+                    frame = frame.f_back
+                    continue
                 if phase is None:
                     assert site in POLL_SITES, f"poll from an unknown place {site}"
                     phase = POLL_SITES[site]
