@@ -14,6 +14,7 @@ caustic map (LS+D).
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -348,13 +349,35 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
 
 # -- the map -----------------------------------------------------------------------------------
 
+def build_tree(points, poll=None, leafsize: int = 16, interval: float = 0.05):
+    """A balanced cKDTree (median splits: Jensen's balanced kd-tree) over ``points``.  With
+    ``poll`` (the caller's stop check, which raises to cancel) the build runs in a worker
+    thread -- scipy releases the GIL while it builds -- and ``poll`` is called every
+    ``interval`` seconds, so a stop is honoured while a 1e7-photon tree (~13 s here) is
+    being built; the abandoned build finishes in the background and is dropped."""
+    def build():
+        return cKDTree(points, leafsize=leafsize, balanced_tree=True, compact_nodes=True)
+
+    if poll is None:
+        return build()
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault("tree", build()), daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(interval)
+        poll()
+    if "tree" not in result:          # the build raised (e.g. out of memory): say so here
+        return build()
+    return result["tree"]
+
+
 class PhotonMap:
     """Photons in compact records plus a balanced kd-tree over their positions.
 
     ``records`` is the storage the lecture describes (float32 position, 2-byte direction,
     4-byte RGBE flux: 18 bytes per photon); the estimate decodes them once per map."""
 
-    def __init__(self, batch: PhotonBatch, leafsize: int = 16):
+    def __init__(self, batch: PhotonBatch, leafsize: int = 16, poll=None):
         self.count = len(batch)
         self.records = np.empty(self.count, PHOTON_RECORD)
         self.records["position"] = batch.position
@@ -364,7 +387,7 @@ class PhotonMap:
         self.incoming = decode_direction(self.records["direction"])
         self.flux = decode_rgbe(self.records["flux"])
         # balanced_tree: median splits (Jensen's balanced kd-tree).
-        self.tree = cKDTree(self.position, leafsize=leafsize, balanced_tree=True, compact_nodes=True) if self.count else None
+        self.tree = build_tree(self.position, poll, leafsize=leafsize) if self.count else None
 
     @property
     def bytes_per_photon(self) -> int:
@@ -455,7 +478,7 @@ class PrecomputedRadiance:
             e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
             enough = use.sum(axis=1) >= min_photons
             self.radiance[lo:hi] = np.where(enough[:, None], albedo[lo:hi] * e / np.pi, 0.0)
-        self.tree = cKDTree(self.position, balanced_tree=True, compact_nodes=True)
+        self.tree = build_tree(self.position, poll)
 
     @staticmethod
     def _diffuse_albedo(materials, mat, uv=None):

@@ -154,8 +154,8 @@ class PhotonMapper(Integrator):
         caustic_batch = self._cull(caustic_batch, self.caustic_cells, "caustic")
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
-        gmap = PhotonMap(global_batch)
-        cmap = PhotonMap(caustic_batch)
+        gmap = PhotonMap(global_batch, poll=self._poll)
+        cmap = PhotonMap(caustic_batch, poll=self._poll)
         if self.should_stop():
             raise Cancelled()
         pre = None

@@ -3,6 +3,7 @@ returns the finished passes plus the chunks of the unfinished pass that were com
 (the film counts samples per pixel, so every pixel stays an unbiased average)."""
 import os
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -298,3 +299,24 @@ def test_stop_requested_in_a_phase_ends_the_render_at_the_next_poll(alg, phase, 
     assert np.all(np.isfinite(image)) and image[..., :3].min() >= 0.0
     if at_pass:
         assert image[..., :3].mean() > 0.0, "the finished pass was lost"
+
+
+def test_kd_tree_build_is_polled_while_it_runs():
+    """The photon map's kd-tree builds in a worker thread (scipy releases the GIL) and the
+    stop check runs while it does: a stop during the build cancels without waiting for it."""
+    from kaustika.core.photons import build_tree
+    from kaustika.core.render import Cancelled
+    points = np.random.default_rng(0).random((2_000_000, 3)).astype(np.float32)
+    seen = []
+
+    def poll():
+        seen.append(threading.active_count())
+        if len(seen) == 2:
+            raise Cancelled()
+
+    before = threading.active_count()
+    with pytest.raises(Cancelled):
+        build_tree(points, poll, interval=0.001)
+    assert len(seen) == 2 and all(n > before for n in seen), "polled while the build thread ran"
+    tree = build_tree(points[:1000], lambda: None)
+    assert tree.n == 1000
