@@ -4,7 +4,8 @@ Lobes (weights from core.scene.Materials):
   diffuse     (1-m)(1-t)                 base_color (1-E(wo)) (1-E(wi)) / (pi (1-Eavg))
   specular    (1-m)(1-t) s               GGX reflection, dielectric Fresnel at the IOR
   metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
-  glass       (1-m) t                    smooth dielectric: Fresnel reflection / refraction
+  glass       (1-m) t                    dielectric: Fresnel reflection / refraction, smooth
+                                         (delta) or GGX microfacet (Walter et al. 2007)
 with m = metallic, t = transmission, s = specular weight.  The diffuse base under the
 specular layer follows Kelemen & Szirmay-Kalos (2001): with E(mu) = s F(mu) the layer's
 directional albedo and Eavg its cosine-weighted average, the base is reciprocal and the
@@ -16,15 +17,18 @@ distribution of visible normals").  alpha below DELTA_ALPHA is a perfect mirror 
 lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
 only enter the cosines, and in the adjoint (photon) direction the shading-normal
 correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
-sec. 5.3).  Refraction carries no 1/eta^2 factor in either direction: photons carry flux,
-and camera paths through closed dielectrics see the factors cancel (Cycles does the same).
+sec. 5.3).  Smooth refraction carries no 1/eta^2 factor in either direction: photons carry
+flux, and camera paths through closed dielectrics see the factors cancel (Cycles does the
+same).  Rough refraction has no 1/eta^2 in radiance (as Cycles) and is its exact transpose
+in the adjoint (1/eta^2 there; see BSDF._rough_glass), so bidirectional connections at a
+rough-glass vertex agree from either subpath.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .sampling import INV_PI, cosine_hemisphere, dot, normalize, orthonormal_basis, to_local, to_world
-from .scene import Materials
+from .scene import ATTR_NORMAL, SURFACE_ATTRS, Materials
 from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
@@ -258,6 +262,18 @@ class BSDF:
         self.alpha = np.maximum(rough * rough, 0.0)
         self.a2 = np.maximum(self.alpha, DELTA_ALPHA) ** 2
         self.glossy_delta = self.alpha < DELTA_ALPHA
+        # eta = n (wi's side of a refraction) / n (wo's side), sides by the geometric normal.
+        # A BSDF rebuilt from a stored vertex gets that vertex's ng, already turned towards
+        # wo; the unperturbed corner normal in the surface attributes (core.scene) keeps the
+        # surface's own orientation and tells the two apart.
+        outside = self.front > 0.0
+        if uv is not None and np.ndim(uv) == 2 and np.shape(uv)[1] >= SURFACE_ATTRS:
+            own = dot(np.asarray(uv, np.float64)[:, ATTR_NORMAL], ng)
+            outside = np.where(own < 0.0, ~outside, outside)
+        self.eta = np.where(outside, ior, 1.0 / ior)
+        # A smooth dielectric, or one of IOR ~ 1 (Transparent BSDF: refraction does not bend,
+        # a rough one would still pass straight through), is a delta lobe.
+        self.glass_delta = self.glossy_delta | (np.abs(ior - 1.0) < 1e-4)
         opaque = (1.0 - metal) * (1.0 - trans)
         self.w_glass = (1.0 - metal) * trans
         self.w_metal = metal
@@ -277,7 +293,8 @@ class BSDF:
         total = np.where(empty, 1.0, total)
         self.p = np.stack([p_d, p_s, p_m, p_g], axis=1) / total[:, None]
         # Every lobe with weight is a delta lobe: next-event estimation is pointless.
-        self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta)
+        self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta) \
+            & ((self.p[:, 3] == 0.0) | self.glass_delta)
 
     # -- helpers ----------------------------------------------------------------------------
     def _layer_albedo(self, cos):
@@ -308,6 +325,51 @@ class BSDF:
         pdf = np.where(valid, g1 * d / (4.0 * wo[:, 2]), 0.0)
         return f, pdf
 
+    def _rough_glass(self, wo, wi, refl, trans, adjoint):
+        """GGX dielectric (Walter et al. 2007): value (no cos, untinted, per unit lobe weight)
+        and pdf of local directions, reflection where ``refl``, refraction where ``trans``.
+
+        Reflection: F D G2 / (4 |wo.z| |wi.z|).  Refraction, with h = normalize(wo + eta wi)
+        on wo's side: (1 - F) D G2 eta^2 |wo.h| |wi.h| / (|wo.z| |wi.z| (wo.h + eta wi.h)^2),
+        i.e. without the radiance's 1/eta^2 (as Cycles and the smooth lobe here).  The adjoint
+        is the exact transpose, f*(wo, wi) = f(wi, wo) = that / eta^2: a path then has one
+        value whichever subpath holds a rough-glass vertex (BPT / VCM connections).  For
+        closed objects the factors cancel between entering and leaving.  Sampling draws h
+        from the visible normals D_wo and reflects with probability F:
+        pdf = F G1 D / (4 wo.z) or (1 - F) G1 (wo.h) D / wo.z * eta^2 |wi.h| / (wo.h + eta wi.h)^2.
+        G2 is height-correlated Smith for both (as Cycles)."""
+        n = len(wo)
+        eta = self.eta
+        a2 = self.a2
+        h = np.where(refl[:, None], wo + wi, wo + eta[:, None] * wi)
+        h = normalize(h)
+        h = h * np.where(h[:, 2] < 0.0, -1.0, 1.0)[:, None]
+        ch_o = dot(wo, h)
+        ch_i = dot(wi, h)
+        d = ggx_d(h, a2)
+        lo = ggx_lambda(wo, a2)
+        li = ggx_lambda(wi, a2)
+        g2 = 1.0 / (1.0 + lo + li)
+        g1 = 1.0 / (1.0 + lo)
+        fr = fresnel_dielectric(np.clip(ch_o, 0.0, 1.0), eta)
+        co = np.maximum(wo[:, 2], COS_EPS)
+        ci = np.maximum(np.abs(wi[:, 2]), COS_EPS)
+        f = np.zeros(n)
+        pdf = np.zeros(n)
+        r = refl & (ch_o > 0.0) & (ch_i > 0.0)
+        f = np.where(r, fr * d * g2 / (4.0 * co * ci), f)
+        pdf = np.where(r, fr * g1 * d / (4.0 * co), pdf)
+        t = trans & (ch_o > 0.0) & (ch_i < 0.0) & (fr < 1.0)
+        den = (ch_o + eta * ch_i) ** 2
+        den = np.where(t & (den > 0.0), den, 1.0)
+        jac = eta * eta * np.abs(ch_i) / den
+        ft = (1.0 - fr) * d * g2 * np.abs(ch_o) * jac / (co * ci)
+        if adjoint:
+            ft = ft / (eta * eta)
+        f = np.where(t, ft, f)
+        pdf = np.where(t, (1.0 - fr) * g1 * np.maximum(ch_o, 0.0) * d / co * jac, pdf)
+        return f, pdf
+
     def _fresnel_spec(self, c):
         return np.clip(self.spec * fresnel_dielectric(c, self.ior), 0.0, 1.0)[:, None] * np.ones(3)
 
@@ -326,7 +388,7 @@ class BSDF:
         """A copy whose lobe choice is restricted to the non-delta lobes, and the
         probability P_nd the full BSDF gives them (final gathering samples only those)."""
         p = self.p.copy()
-        p[:, 3] = 0.0
+        p[:, 3] = np.where(self.glass_delta, 0.0, p[:, 3])
         p[:, 1:3] = np.where(self.glossy_delta[:, None], 0.0, p[:, 1:3])
         total = p.sum(axis=1)
         sub = self._sub(np.arange(self.n))
@@ -354,6 +416,13 @@ class BSDF:
             pdf = pdf + np.where(rough, self.p[:, 1] * ps + self.p[:, 2] * pm, 0.0)
         f = np.where(same_side[:, None], f, 0.0)
         pdf = np.where(same_side, pdf, 0.0)
+        rough_glass = ~self.glass_delta & (self.w_glass > 0)
+        if np.any(rough_glass):
+            trans = rough_glass & (dot(wi, self.ng) < 0.0) & (wil[:, 2] < -COS_EPS)
+            fg, pg = self._rough_glass(wol, wil, same_side & rough_glass, trans, adjoint)
+            tint = np.where(trans[:, None], self.glass_color, 1.0)
+            f = f + (self.w_glass * fg)[:, None] * tint
+            pdf = pdf + self.p[:, 3] * pg
         if adjoint:
             f = f * self._adjoint_factor(wi)[:, None]
         return f, pdf
@@ -372,7 +441,8 @@ class BSDF:
         # Diffuse and rough glossy lobes: sample the chosen lobe, then weight by the whole
         # non-delta mixture (one-sample MIS over lobes).
         glossy_pick = (lobe == 1) | (lobe == 2)
-        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta)
+        rough_glass = (lobe == 3) & ~self.glass_delta
+        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta) | rough_glass
         if np.any(mixture):
             idx = np.nonzero(mixture)[0]
             sub = self._sub(idx)
@@ -381,11 +451,33 @@ class BSDF:
             if np.any(g):
                 m = ggx_sample_visible(sub.wo_local[g], np.sqrt(sub.a2[g]), u[idx[g], 1:])
                 local[g] = reflect(sub.wo_local[g], m)
+            rg = rough_glass[idx]
+            refracted = np.zeros(len(idx), bool)
+            if np.any(rg):
+                # Microfacet normal from D_wo; reflect with probability F, chosen with the
+                # lobe-selection number rescaled to [0, 1) inside the glass lobe's interval.
+                k = idx[rg]
+                wo_l = sub.wo_local[rg]
+                m = ggx_sample_visible(wo_l, np.sqrt(sub.a2[rg]), u[k, 1:])
+                eta = sub.eta[rg]
+                c = np.clip(dot(wo_l, m), 0.0, 1.0)
+                fr = fresnel_dielectric(c, eta)
+                sel = np.clip((u[k, 0] - cdf[k, 2]) / np.maximum(self.p[k, 3], 1e-300), 0.0, 1.0)
+                sin2_t = (1.0 - c * c) / (eta * eta)
+                cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
+                refr = -wo_l / eta[:, None] + (c / eta - cos_t)[:, None] * m
+                local[rg] = np.where((sel < fr)[:, None], reflect(wo_l, m), normalize(refr))
+                refracted[rg] = sel >= fr
             w = to_world(local, sub.t, sub.s, sub.ns)
             f, p = sub.eval(w, adjoint)
-            ok = p > 0.0
+            # A reflection that leaves below the surface (or a refraction above it) is not
+            # where the mixture's pdf counts that lobe: rejected, or the other side's lobe
+            # would be credited with it (rough glass makes both sides non-zero).
+            up = (local[:, 2] > 0.0) & (dot(w, sub.ng) > 0.0)
+            down = (local[:, 2] < 0.0) & (dot(w, sub.ng) < 0.0)
+            ok = (p > 0.0) & np.where(refracted, down, up)
             wi[idx] = w
-            pdf[idx] = p
+            pdf[idx] = np.where(ok, p, 0.0)
             weight[idx] = np.where(ok[:, None], f * (sub.cos_shading(w) / np.where(ok, p, 1.0))[:, None], 0.0)
 
         # Perfect mirrors (specular layer or metal with roughness ~ 0).
@@ -405,11 +497,11 @@ class BSDF:
             delta[idx] = True
 
         # Smooth dielectric: Fresnel-weighted choice of reflection or refraction.
-        glass = lobe == 3
+        glass = (lobe == 3) & self.glass_delta
         if np.any(glass):
             idx = np.nonzero(glass)[0]
             sub = self._sub(idx)
-            eta = np.where(sub.front > 0.0, sub.ior, 1.0 / sub.ior)
+            eta = sub.eta
             cos_i = sub.wo_local[:, 2]
             fr = fresnel_dielectric(cos_i, eta)
             refl = u[idx, 1] < fr

@@ -34,9 +34,9 @@ NORMAL_WORLD = 1
 NORMAL_BLENDER_WORLD = 2   # Blender's "strange convention": y and z negated
 
 # Per-corner surface attributes (Geometry.uvs columns).  Plain scenes carry the UV only
-# (width 2).  A scene with normal-mapped or bump-mapped materials carries a tangent frame
-# as well (width SURFACE_ATTRS): the triangle's dP/du and dP/dv (world space, constant over
-# the triangle) and the corner's shading normal.  Integrators interpolate every column at
+# (width 2).  A scene with normal-mapped, bump-mapped or rough dielectric materials carries
+# a tangent frame as well (width SURFACE_ATTRS): the triangle's dP/du and dP/dv (world
+# space, constant over the triangle) and the corner's shading normal.  Integrators interpolate every column at
 # a hit the same way (``RenderContext.uv``) and hand the row to the BSDF as its ``uv``, so
 # every algorithm shades with the same perturbed normal, and a BSDF rebuilt from a stored
 # vertex (whose ``ns`` is already the perturbed one) perturbs the unperturbed corner
@@ -138,6 +138,24 @@ class Materials:
     def perturbs_normals(self) -> bool:
         """True when some material has a normal map or a bump map."""
         return any(len(c) == self.count and np.any(c >= 0) for c in (self.normal_tex, self.bump_tex))
+
+    @property
+    def rough_dielectric(self) -> bool:
+        """True when some material may be a rough dielectric (core.bsdf: transmission with
+        roughness^2 >= DELTA_ALPHA, or a roughness texture, at an IOR other than 1)."""
+        if not self.count:
+            return False
+        rough = self.roughness.astype(np.float64) ** 2 >= 1.0e-3
+        if len(self.roughness_tex) == self.count:
+            rough |= self.roughness_tex >= 0
+        return bool(np.any((self.transmission > 0) & rough & (np.abs(self.ior - 1.0) >= 1e-4)))
+
+    @property
+    def needs_surface_attributes(self) -> bool:
+        """Normal / bump maps need the tangent frame; rough dielectrics the unperturbed
+        corner normal, whose orientation tells a BSDF rebuilt from a stored vertex (whose
+        ng was turned towards its wo) which side of the surface it is on (the IOR ratio)."""
+        return self.perturbs_normals or self.rough_dielectric
 
 
 @dataclass
@@ -265,10 +283,11 @@ class Scene:
     warnings: list = field(default_factory=list)
 
     def __post_init__(self):
-        # Normal / bump maps need the tangent frame at every hit: widen the per-corner
-        # attributes once (see SURFACE_ATTRS); the caller's Geometry is left as it is.
+        # Normal / bump maps and rough dielectrics need more than the UV at every hit: widen
+        # the per-corner attributes once (see SURFACE_ATTRS); the caller's Geometry is left
+        # as it is.
         geo = self.geometry
-        if (self.materials.perturbs_normals and geo.count
+        if (self.materials.needs_surface_attributes and geo.count
                 and (geo.uvs.ndim != 3 or geo.uvs.shape[-1] < SURFACE_ATTRS)):
             self.geometry = replace(geo, uvs=geo.surface_attributes())
 

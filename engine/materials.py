@@ -327,6 +327,20 @@ class MaterialReader:
             row.update(bump_tex=tex, bump_strength=float(strength), bump_distance=float(distance))
         return row
 
+    def _rough_glass_note(self, node, rough):
+        """Rough transmission is single-scatter GGX (core.bsdf); say what differs."""
+        from ..core.bsdf import DELTA_ALPHA
+        if rough * rough < DELTA_ALPHA:
+            return
+        dist = getattr(node, "distribution", "GGX")
+        if dist == "MULTI_GGX" and rough >= 0.5:
+            # Single-scatter loss (tests/core/test_bsdf.py furnace): <= 1 % up to roughness
+            # 0.3, 2-16 % at 0.6, up to ~50 % at 1 (from inside).
+            self.note(f"{node.bl_label} '{node.name}': rough transmission is single-scatter GGX "
+                      "(no Multiscatter GGX energy compensation; darker at high roughness)")
+        elif dist == "BECKMANN":
+            self.note(f"{node.bl_label} '{node.name}': Beckmann transmission is rendered as GGX")
+
     # -- shaders -----------------------------------------------------------------------
     def shader(self, node, depth=0) -> dict:
         """Uber row of the closure produced by ``node``."""
@@ -369,8 +383,7 @@ class MaterialReader:
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
             rough, _ = self.input(node, "Roughness", 0.0)
             ior, _ = self.input(node, "IOR", 1.5 if kind == "BSDF_GLASS" else 1.45)
-            if rough > 0.0:
-                self.note(f"{node.bl_label} '{node.name}' roughness {rough:g} is rendered smooth")
+            self._rough_glass_note(node, rough)
             if kind == "BSDF_REFRACTION":
                 self.note(f"Refraction BSDF '{node.name}' is rendered as Glass (with Fresnel reflection)")
             row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0,
@@ -441,8 +454,8 @@ class MaterialReader:
         an, _ = self.input(node, "Anisotropic", 0.0)
         if an > 0.0:
             ignored.append("Anisotropic")
-        if trans > 0.0 and rough > 0.0:
-            self.note(f"Principled BSDF '{node.name}' rough transmission is rendered smooth")
+        if trans > 0.0:
+            self._rough_glass_note(node, rough)
         row.update(self.normal_input(node))
         if ignored:
             self.note(f"Principled BSDF inputs {', '.join(ignored)} are not supported yet; ignored")

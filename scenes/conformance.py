@@ -288,6 +288,22 @@ def glass(name):
 
 
 @case
+def glass_rough(name):
+    """GGX (single-scatter) Glass BSDF, roughness 0.4: rough reflection and refraction."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlass", Color=(1.0, 1.0, 1.0), Roughness=0.4, IOR=1.5,
+                             distribution="GGX")
+    stage(name, mat)
+
+
+@case
+def principled_rough_transmission(name):
+    """Principled BSDF, transmission 1, roughness 0.25, its default Multiscatter GGX."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(1.0, 1.0, 1.0),
+                             Transmission_Weight=1.0, Roughness=0.25, IOR=1.45)
+    stage(name, mat)
+
+
+@case
 def refraction(name):
     mat, _ = shader_material(name, "ShaderNodeBsdfRefraction", Color=(1.0, 1.0, 1.0), Roughness=0.0, IOR=1.5)
     stage(name, mat)

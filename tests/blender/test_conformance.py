@@ -60,7 +60,7 @@ XFAIL = {
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
     "principled_emission", "principled_coat", "principled_sheen", "diffuse", "glossy_ggx",
-    "glossy_multiscatter", "glossy_beckmann", "glass", "refraction", "transparent", "translucent",
+    "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "principled_rough_transmission", "refraction", "transparent", "translucent",
     "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",

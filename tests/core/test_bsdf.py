@@ -29,13 +29,13 @@ def make_bsdf(params, wo, n):
     return BSDF(mats, np.zeros(n, np.int64), wo, z, z)
 
 
-def chi2_test(params, wo, samples=200_000, seed=1):
+def chi2_test(params, wo, samples=200_000, seed=1, **grid):
     """The BSDF's sampled directions (non-delta lobes) against its pdf."""
     rng = np.random.default_rng(seed)
     bsdf = make_bsdf(params, wo, samples)
     wi, weight, pdf, delta = bsdf.sample(rng.random((samples, 3)))
     keep = ~delta & np.any(weight > 0, axis=1)
-    return chi2_directions(wi[keep], lambda d: make_bsdf(params, wo, len(d)).eval(d)[1], samples)
+    return chi2_directions(wi[keep], lambda d: make_bsdf(params, wo, len(d)).eval(d)[1], samples, **grid)
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
@@ -102,3 +102,118 @@ def test_fresnel_limits():
     assert np.allclose(fresnel_dielectric(np.array([1.0]), np.array([1.5])), 0.04)
     assert np.allclose(fresnel_dielectric(np.array([0.3]), np.array([1.0])), 0.0)
     assert np.all(fresnel_dielectric(np.array([0.1]), np.array([1 / 1.5])) == 1.0)   # total internal reflection
+
+
+# --------------------------------------------------------------------------- rough dielectric
+
+GLASS = {
+    "glass_r03": dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.3, ior=1.5, specular=1.0),
+    "glass_r06_ior133": dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.6, ior=1.33, specular=1.0),
+    "principled_half_transmission": dict(base_color=(0.8, 0.5, 0.3), transmission=0.5, roughness=0.4,
+                                         ior=1.45, specular=1.0),
+}
+# wo outside (eta = ior) at two angles and inside (eta = 1 / ior, total internal reflection
+# beyond the critical angle).
+GLASS_WO = {"normal": (0.0, 0.2, 1.0), "oblique": (0.7, 0.2, 0.5), "inside": (0.3, -0.2, -0.8)}
+
+
+@pytest.mark.parametrize("case", sorted(GLASS))
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+def test_rough_glass_sampling_matches_pdf(case, wo):
+    """Reflection and refraction of the GGX dielectric, over the whole sphere.  Refraction
+    into the denser side narrows the lobe by ~1/eta: a finer pdf quadrature (12 x 12 points
+    per cell; at 6 x 6 it overestimates the refracted lobe's integral by 2 % at roughness 0.3
+    and normal incidence, where 2M samples agree with the fine quadrature to 0.02 %)."""
+    p_value = chi2_test(GLASS[case], GLASS_WO[wo], ires=12)
+    alpha = 1 - (1 - 0.01) ** (1 / (len(GLASS) * len(GLASS_WO)))
+    assert p_value > alpha, f"chi-square p = {p_value:.2e}"
+
+
+@pytest.mark.parametrize("adjoint", [False, True])
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+def test_rough_glass_weight_is_f_cos_over_pdf(wo, adjoint):
+    rng = np.random.default_rng(4)
+    n = 4000
+    bsdf = make_bsdf(GLASS["glass_r03"], GLASS_WO[wo], n)
+    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), adjoint=adjoint)
+    assert not np.any(delta)
+    below = wi[:, 2] * np.sign(GLASS_WO[wo][2]) < 0
+    assert 0.2 < below.mean() < 1.0 if wo != "inside" else below.mean() > 0.1   # refraction happens
+    f, p = bsdf.eval(wi, adjoint=adjoint)
+    ok = pdf > 0
+    np.testing.assert_allclose(weight[ok], f[ok] * (np.abs(wi[ok, 2]) / p[ok])[:, None], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(pdf[ok], p[ok], rtol=1e-9)
+
+
+def test_rough_glass_adjoint_is_the_transpose():
+    """f*(wo, wi) built at wo equals f(wi, wo) built at wi: for reflection and for refraction
+    in both directions through the interface (ns = ng, so no shading-normal factor)."""
+    rng = np.random.default_rng(6)
+    n = 2000
+    params = GLASS["glass_r03"]
+    for wo in GLASS_WO.values():
+        b = make_bsdf(params, wo, n)
+        wi, weight, _, _ = b.sample(rng.random((n, 3)))
+        ok = np.any(weight > 0, axis=1)
+        f_adj, _ = b.eval(wi, adjoint=True)
+        mats = Materials.from_rows([params])
+        z = np.tile([0.0, 0.0, 1.0], (n, 1))
+        back = BSDF(mats, np.zeros(n, np.int64), wi, z, z)
+        f_rad, _ = back.eval(np.tile(normalize(np.asarray([wo], float)), (n, 1)))
+        np.testing.assert_allclose(f_adj[ok], f_rad[ok], rtol=1e-7, atol=1e-12)
+        # ... and radiance refraction carries no 1/eta^2 (Cycles): f(wo, wi) = eta^2 f(wi, wo).
+        f_fwd, _ = b.eval(wi)
+        t = ok & (np.sign(wi[:, 2]) != np.sign(wo[2]))
+        eta = np.where(wo[2] > 0, 1.5, 1 / 1.5)
+        np.testing.assert_allclose(f_fwd[t], eta ** 2 * f_rad[t], rtol=1e-7)
+
+
+@pytest.mark.parametrize("rough,least", [(0.1, 0.999), (0.3, 0.98), (0.6, 0.8), (1.0, 0.4)])
+def test_rough_glass_furnace(rough, least):
+    """White rough glass never gains energy (radiance weight G2 / G1 <= 1) and loses only its
+    single-scatter GGX share: measured 0.1 %, 1 %, 16 %, 55 % at roughness 0.1 .. 1 for the
+    worst case here (from inside, where facets beyond the critical angle reflect back)."""
+    rng = np.random.default_rng(8)
+    n = 100_000
+    params = dict(GLASS["glass_r03"], roughness=rough)
+    for wo in GLASS_WO.values():
+        _, weight, _, _ = make_bsdf(params, wo, n).sample(rng.random((n, 3)))
+        mean = weight.mean(axis=0)
+        assert np.all(mean <= 1.0 + 1e-9) and np.all(mean > least), (rough, wo, mean)
+
+
+def test_glass_below_delta_roughness_or_at_ior_one_stays_smooth():
+    for params in (dict(GLASS["glass_r03"], roughness=0.01), dict(GLASS["glass_r03"], ior=1.0)):
+        b = make_bsdf(params, GLASS_WO["normal"], 100)
+        _, _, _, delta = b.sample(np.random.default_rng(0).random((100, 3)))
+        assert np.all(delta) and np.all(b.delta_only)
+    assert not np.any(make_bsdf(GLASS["glass_r03"], GLASS_WO["normal"], 4).delta_only)
+
+
+def test_rough_glass_rebuilt_from_a_stored_vertex_keeps_its_side():
+    """VCM's light vertices and SPPM's visible points rebuild BSDFs from the first BSDF's ng
+    and ns, which face wo.  Inside a rough dielectric that alone would look like the outside
+    (eta = ior instead of 1 / ior); the scene's surface attributes (the unflipped corner
+    normal, present whenever a material is a rough dielectric) keep the side."""
+    from kaustika.core.scene import Geometry, Scene
+    mats = Materials.from_rows([GLASS["glass_r03"]])
+    v = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float32)
+    geo = Geometry(vertices=v, normals=np.tile([0, 0, 1], (1, 3, 1)).astype(np.float32),
+                   uvs=np.zeros((1, 3, 2), np.float32), material=np.zeros(1, np.int32))
+    scene = Scene(geometry=geo, materials=mats)
+    from kaustika.core.scene import SURFACE_ATTRS
+    assert scene.geometry.uvs.shape == (1, 3, SURFACE_ATTRS)
+    attrs = scene.geometry.uvs[0].mean(axis=0, keepdims=True).astype(np.float64)
+    rng = np.random.default_rng(9)
+    n = 500
+    z = np.tile([0.0, 0.0, 1.0], (n, 1))
+    a = np.repeat(attrs, n, axis=0)
+    for wo in GLASS_WO.values():
+        w = np.tile(normalize(np.asarray([wo], float)), (n, 1))
+        b = BSDF(scene.materials, np.zeros(n, np.int64), w, z, z, a)
+        stored = BSDF(scene.materials, np.zeros(n, np.int64), w, b.ng, b.ns, a)
+        assert np.allclose(stored.eta, b.eta)
+        wi = normalize(rng.normal(size=(n, 3)))
+        for adjoint in (False, True):
+            np.testing.assert_allclose(stored.eval(wi, adjoint)[0], b.eval(wi, adjoint)[0], rtol=1e-9, atol=1e-12)
+        assert np.allclose(b.eta, 1.5 if wo[2] > 0 else 1 / 1.5)
