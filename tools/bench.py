@@ -607,6 +607,27 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
     return lines
 
 
+def section_auto(budget: float, quick: bool) -> list[str]:
+    """issue 7: on diffuse scenes, is `auto` within 1.5x of the best fixed algorithm's time
+    to a given relMSE?  Efficiency = 1 / (relMSE x wall): for unbiased estimators relMSE x t
+    is constant, so the efficiency ratio is the ratio of times to equal relMSE."""
+    lines = []
+    for scene in ("cornell", "cornell_emissive"):
+        e_lines, _ = equal_time(scene, ("auto", "pt", "pm", "sppm"), budget, 512 if quick else 1024)
+        lines += [f"### `{scene}`", ""] + [l for l in e_lines if not l.startswith("  -")]
+        eff = {}
+        for line in e_lines:
+            if line.startswith("| Kaustika `"):
+                cells = [c.strip() for c in line.strip("|").split("|")]
+                eff[cells[0].split("`")[1]] = float(cells[-1])
+        fixed = {a: e for a, e in eff.items() if a != "auto"}
+        best = max(fixed, key=fixed.get)
+        ratio = fixed[best] / max(eff.get("auto", 0.0), 1e-300)
+        lines += ["", f"Best fixed algorithm: `{best}`; its efficiency over `auto`'s: **{ratio:.2f}x** "
+                      f"(goal <= 1.5: **{'met' if ratio <= 1.5 else 'NOT met'}**).", ""]
+    return lines
+
+
 def _existing_sections(path: str) -> dict:
     """Sections of an existing BENCHMARKS.md by number ("## 3. ..." -> "3"), with their lines."""
     if not os.path.exists(path):
@@ -853,17 +874,21 @@ def section_cancel_latency(quick: bool) -> list[str]:
              "poll inside, the render loop's first poll ends it.", "",
              "| algorithm | phase | phase length [s] | trials | latency median [s] | latency max [s] | "
              "what bounds it |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    from kaustika.core.integrators import path_tracer, photon_mapping, progressive, vcm
+    pm_chunk, pm_batch = photon_mapping.PhotonMapper.CHUNK, photon_mapping.PHOTON_BATCH
     what = {
         "setup": "the first poll of the render loop",
-        "camera": "one chunk of 65,536 camera samples",
-        "photon_tracing": "one batch of 131,072 photons",
-        "visibility_probe": "one camera chunk of the probe (16,384 pixels, 4 gather rays each)",
-        "tree_build": "kd-tree builds, then (after the poll) the precomputed radiance: neither polls",
-        "gathering": "pm: 16,384 camera samples with final gathering; sppm: one photon batch traced and gathered",
+        "camera": f"one chunk of {path_tracer.PathTracer.CHUNK:,} camera samples",
+        "photon_tracing": f"one batch of {pm_batch:,} photons",
+        "visibility_probe": f"one camera chunk of the probe ({pm_chunk:,} pixels)",
+        "tree_build": "the kd-tree build (polled from its worker thread every 50 ms), then one chunk of "
+                      "16,384 precomputed-radiance queries",
+        "gathering": f"pm: {pm_chunk:,} camera samples with final gathering; sppm: one batch of "
+                     f"{progressive.PHOTON_BATCH:,} photons traced and gathered",
         "radius_probe": "a camera chunk or a photon batch of the probe",
-        "visible_points": "a camera chunk, then the light samples of all visible points (no poll)",
-        "light_paths": "65,536 light subpaths",
-        "camera_paths": "16,384 camera subpaths (connections, merging)",
+        "visible_points": f"a camera chunk ({progressive.CAMERA_CHUNK:,}) or its light samples",
+        "light_paths": f"{4 * vcm.VertexMerging.CHUNK:,} light subpaths",
+        "camera_paths": f"{vcm.VertexMerging.CHUNK:,} camera subpaths (connections, merging)",
     }
     worst, finished = {}, 0
     for alg in ("pt", "pm", "sppm", "vcm"):
@@ -898,24 +923,43 @@ def section_cancel_latency(quick: bool) -> list[str]:
         flux = np.full((n, 3), 1.0 / n, np.float32)
         return kp.PhotonBatch(pos, nrm, flux, nrm, scene.geometry.material[t].astype(np.int32))
 
-    lines += ["", "Not interruptible: a `PhotonMap` (kd-tree) build, and `PrecomputedRadiance` (k-NN at every "
-              "8th photon, k = 50, r_max = 0.1 x scene radius) which follows it in `pm`'s tree_build phase; "
-              "photons uniformly on the Cornell box's surfaces. `pm` polls once between the two, so a stop "
-              "waits for whichever is running: these durations are that phase's worst-case latency.", "",
-              "| stored photons | `PhotonMap` build [s] | `PrecomputedRadiance` [s] |", "| --- | --- | --- |"]
+    from kaustika.core.render import Cancelled
+    lines += ["", "`pm`'s tree_build phase at large photon counts: the `PhotonMap` kd-tree builds in a worker "
+              "thread while the stop check runs every 50 ms (`photons.build_tree`), then `PrecomputedRadiance` "
+              "(k-NN at every 8th photon, k = 50, r_max = 0.1 x scene radius) polls between chunks of 16,384 "
+              "queries. Photons uniformly on the Cornell box's surfaces; a stop requested at a random time "
+              "inside the build (latency = request to the exception reaching the caller).", "",
+              "| stored photons | `PhotonMap` build [s] | stop latency in the build [s] | "
+              "`PrecomputedRadiance` [s] | its longest chunk [s] |", "| --- | --- | --- | --- | --- |"]
     for n in ((1_000_000,) if quick else (1_000_000, 10_000_000)):
         b = batch_of(n, 1)
         t0 = time.perf_counter()
         pmap = kp.PhotonMap(b)
         build = time.perf_counter() - t0
-        if n <= 1_000_000:
-            t0 = time.perf_counter()
-            kp.PrecomputedRadiance(pmap, b, scene.materials, 50, r_max)
-            pre = f"{time.perf_counter() - t0:.2f}"
-            pre_1e6 = time.perf_counter() - t0
-        else:
-            pre = f"~{10 * pre_1e6:.0f} (not run: 10 x the 1e6 figure, k-NN cost grows at least linearly)"
-        lines.append(f"| {n:,} | {build:.2f} | {pre} |")
+        request = time.perf_counter() + rng.uniform(0.1, 0.9) * build
+        latency = float("nan")
+
+        def stop_at_request():
+            if time.perf_counter() >= request:
+                raise Cancelled()
+
+        try:
+            kp.build_tree(pmap.position, stop_at_request)
+        except Cancelled:
+            latency = time.perf_counter() - request
+        chunk_times = []
+        last = [time.perf_counter()]
+
+        def time_chunks():
+            now = time.perf_counter()
+            chunk_times.append(now - last[0])
+            last[0] = now
+
+        t0 = time.perf_counter()
+        kp.PrecomputedRadiance(pmap, b, scene.materials, 50, r_max, poll=time_chunks)
+        pre = time.perf_counter() - t0
+        time_chunks()
+        lines.append(f"| {n:,} | {build:.2f} | {latency:.3f} | {pre:.2f} | {max(chunk_times[1:]):.2f} |")
         del pmap, b
     ctx.close()
     # -- export
@@ -955,6 +999,8 @@ def main(argv=None) -> int:
          lambda: section_vcm(args.budget, args.quick, cache)),
         ("8. Cancellation latency: stop request to return, per phase and algorithm",
          lambda: section_cancel_latency(args.quick)),
+        (f"9. `auto` vs. the best fixed algorithm on diffuse scenes ({args.budget / 2:g} s)",
+         lambda: section_auto(args.budget / 2, args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     kept = _existing_sections(args.out) if only else {}

@@ -35,7 +35,7 @@ from ..budget import check_photon_budget
 from .common import Integrator, next_event
 
 GATHER_SPECULAR_DEPTH = 8
-PHOTON_BATCH = 1 << 17
+PHOTON_BATCH = 1 << 16     # photons traced between two stop polls (~1 s on 2 cores)
 PROBE_PIXELS = 128 * 128
 
 

@@ -78,7 +78,7 @@ def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
 
 
 class VertexMerging(Integrator):
-    CHUNK = 1 << 14
+    CHUNK = 1 << 13
 
     def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None, effects=None):
         super().__init__(scene, settings, stats, should_stop, ctx)
