@@ -200,9 +200,8 @@ def test_principled_and_simple_bsdfs(bpy):
     assert M.ior[i] == pytest.approx(1.33) and M.transmission[i] == pytest.approx(0.75)
     assert M.specular[i] == pytest.approx(1.0)        # Specular IOR Level 0.5 -> 1.0
     assert np.allclose(M.emission[i], (2, 1, 0))
-    # The core's dielectric is smooth: rough transmission is the one approximation here.
-    assert s.warnings == ["Material 'Glassy': Principled BSDF 'Principled BSDF' rough transmission "
-                          "is rendered smooth"]
+    # Rough transmission is a GGX dielectric now: nothing here is approximated.
+    assert s.warnings == []
 
     from kaustika.engine.export import convert_shader_node
     nt = mat.node_tree
