@@ -384,6 +384,14 @@ class BSDF:
         sub.n = int(np.count_nonzero(idx)) if idx.dtype == bool else len(idx)
         return sub
 
+    @property
+    def rough_glass_only(self) -> np.ndarray:
+        """Rows whose only lobe is rough (non-delta) glass.  Camera paths, gather rays and
+        caustic photons pass through these as through specular surfaces (the lecture's
+        "glossy: continue the path"): a density estimate there would see one side's photons
+        only, and light reaching a diffuse surface through rough glass is a caustic."""
+        return ~self.glass_delta & (self.w_glass > 0) & (self.p[:, 3] >= 1.0 - 1e-12)
+
     def nondelta(self) -> tuple["BSDF", np.ndarray]:
         """A copy whose lobe choice is restricted to the non-delta lobes, and the
         probability P_nd the full BSDF gives them (final gathering samples only those)."""

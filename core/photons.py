@@ -314,7 +314,10 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         p, ng, ns, mat, uv = ctx.surface(prim, hits.u[h], hits.v[h], with_uv=True)
         wo = -d
         bsdf = BSDF(mats, mat, wo, ng, ns, uv)
-        store = ~bsdf.delta_only
+        # Rough glass is passed through like a specular surface (BSDF.rough_glass_only):
+        # nothing stored on it, and a path through it can still be a caustic.
+        through = bsdf.rough_glass_only
+        store = ~bsdf.delta_only & ~through
         if skip_direct and depth == 0:
             store = np.zeros_like(store)
         if np.any(store):
@@ -336,11 +339,12 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         old_max = np.max(flux, axis=1)
         q = np.minimum(1.0, np.max(new, axis=1) / np.where(old_max > 0, old_max, 1.0))
         survive = (rng.random(len(h)) < q) & (q > 0) & np.all(np.isfinite(new), axis=1)
+        specular = delta | through
         if caustic_only:
-            survive &= delta   # caustic photons end at their first non-specular scattering
+            survive &= specular   # caustic photons end at their first non-specular scattering
         keep = np.nonzero(survive)[0]
         flux = new[keep] / q[keep, None]
-        specular_so_far = np.where(depth == 0, delta[keep], specular_so_far[keep] & delta[keep])
+        specular_so_far = np.where(depth == 0, specular[keep], specular_so_far[keep] & specular[keep])
         d = wi[keep]
         o = accel.spawn(p[keep], ng[keep], d)
         tmax = np.full(len(keep), np.inf)

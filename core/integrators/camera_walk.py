@@ -3,7 +3,8 @@
 Camera rays follow delta (specular) bounces by recursion.  At a glossy vertex (roughness
 below GLOSSY_ROUGHNESS and mostly non-diffuse) the path continues as in a path tracer,
 with light sampling and MIS (the lecture's heuristic: density estimation blurs glossy
-reflections).  Any other non-delta vertex is *terminal*: the walk hands it to the
+reflections), and on rough glass at any roughness (``BSDF.rough_glass_only``).  Any other
+non-delta vertex is *terminal*: the walk hands it to the
 integrator (final gathering in pm, a visible point in ppm/sppm), with the BSDF restricted
 to its non-delta lobes and the throughput divided by P_nd, the probability the one-sample
 lobe choice gave those lobes.  Emission seen along the way is added to ``radiance``.
@@ -54,7 +55,8 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
         else:
-            glossy = ~delta & (mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5)
+            glossy = ~delta & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5))
+                               | bsdf.rough_glass_only)
             terminal = ~delta & ~glossy
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]

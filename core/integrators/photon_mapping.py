@@ -240,10 +240,11 @@ class PhotonMapper(Integrator):
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
             wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
             # Gather rays reaching a non-delta surface read the global map there; through a
-            # delta lobe they continue (a specular chain inside the gather).
-            s = np.nonzero(~delta)[0]
+            # delta lobe, or rough glass, they continue (a specular chain inside the gather).
+            stop = ~delta & ~by.rough_glass_only
+            s = np.nonzero(stop)[0]
             yield hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by._sub(s)
-            c = np.nonzero(delta & np.any(weight > 0, axis=1))[0]
+            c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             o = ctx.accel.spawn(y[c], ny[c], d)
 

@@ -129,3 +129,36 @@ def test_density_estimate_is_unbiased_for_uniform_photons():
     # their mean is far above the 1/sqrt(q k) of independent ones; 1.5% is ~4 sigma here.
     expect = pmap.flux[:, 0].astype(np.float64).sum() / np.pi
     assert abs(L[:, 0].mean() / expect - 1) < 0.015
+
+
+def rough_pool_scene(size=16, roughness=0.4):
+    """pool_scene with a rough water slab and an area light: the floor is lit and seen only
+    through rough glass (pt can sample it: BSDF rays through the slab reach the area light)."""
+    from builders import pool_scene
+    from kaustika.core.scene import Lights, Materials
+    s = pool_scene(size)
+    s.materials = Materials.from_rows([
+        dict(name="floor", base_color=(0.7, 0.7, 0.7), specular=0.0),
+        dict(name="water", base_color=(1, 1, 1), transmission=1.0, roughness=roughness, ior=1.33)])
+    s.lights = Lights.from_rows([dict(kind=3, position=(0.2, 0.1, 1.5), direction=(0, 0, -1),
+                                      axis_u=(0.3, 0, 0), axis_v=(0, 0.3, 0), intensity=(20.0,) * 3)])
+    return s
+
+
+@pytest.mark.parametrize("alg", ["pm", "sppm"])
+def test_light_through_rough_glass_matches_the_path_tracer(alg):
+    """Camera paths, gather rays and caustic photons pass through rough glass (before, the
+    walk stopped on the slab and both read ~8% of pt's image)."""
+    scene = rough_pool_scene()
+    passes = []
+    pt, _ = render(scene, RenderSettings.from_mapping({"algorithm": "pt", "passes": 96, "samples_per_pass": 4,
+                                                       "seed": 5}),
+                   on_pass=lambda im, pr: passes.append(im[..., :3].mean()))
+    # pt's error from its passes' spread (each pass an independent estimate).
+    per_pass = np.diff(np.asarray(passes) * np.arange(1, len(passes) + 1), prepend=0.0)
+    err = per_pass.std(ddof=1) / np.sqrt(len(per_pass))
+    settings = {"algorithm": alg, "passes": 4 if alg == "pm" else 8, "seed": 5}
+    img, _ = render(scene, RenderSettings.from_mapping(settings))
+    ref = pt[..., :3].mean()
+    # Photon methods: a 3% bias allowance (density-estimation blur at the slab's shadow edge).
+    assert abs(img[..., :3].mean() - ref) < 0.03 * ref + 4 * err, (img[..., :3].mean(), ref, err)
