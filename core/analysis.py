@@ -15,7 +15,7 @@ Effects (plain names, as the render stats report them):
 A probe can miss a rare path; it never invents one, so a skipped effect is cheap to be wrong
 about only where its contribution is tiny.  ``auto`` picks the algorithm from the result:
 pt without caustics, pm with caustics, sppm with SDS paths (the best of our algorithms on
-the benchmark's SDS scene at equal time).
+the benchmark's SDS scene at equal time), and pm for indirect light from lamps alone.
 """
 from __future__ import annotations
 
@@ -158,4 +158,12 @@ def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
         return "sppm", "caustics are seen through specular surfaces (SDS paths): stochastic PPM resolves them"
     if fx.on("caustics"):
         return "pm", "caustics exist: photon mapping with a caustic map"
-    return "pt", "no caustics: path tracing converges without bias and fastest"
+    if fx.on("indirect") and not fx.on("emissive_meshes") and not fx.on("environment"):
+        # Measured (BENCHMARKS.md section 9, 15 s): on the lamp-lit Cornell box pm's
+        # efficiency is 2.3x pt's (irradiance cache + stratified light samples); on the
+        # one lit by an emissive quad under the ceiling pt's is 1.5x pm's (photons leak
+        # from the gap behind the emitter into the ceiling's estimate).
+        return "pm", "indirect light from lamps: photon mapping with final gathering and an irradiance cache"
+    return "pt", ("no caustics and the light comes from emissive surfaces or the world: path tracing "
+                  "converges without bias and fastest" if fx.on("indirect") else
+                  "direct light only: path tracing")

@@ -33,6 +33,7 @@ from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
 COS_EPS = 1.0e-7
+DENSITY_GRAZING_COS = 1.0e-3
 
 
 def fresnel_dielectric(cos_i: np.ndarray, eta: np.ndarray) -> np.ndarray:
@@ -383,6 +384,17 @@ class BSDF:
             sub.__dict__[k] = v[idx] if isinstance(v, np.ndarray) and v.shape[:1] == (self.n,) else v
         sub.n = int(np.count_nonzero(idx)) if idx.dtype == bool else len(idx)
         return sub
+
+    def density_cos_ratio(self, wi: np.ndarray) -> np.ndarray:
+        """|ns.wi| / |ng.wi| for a density estimate at this surface (photon gathering,
+        vertex merging): photon density is flux per unit *geometric* area, i.e. irradiance
+        about ng, while the BSDF integrates radiance times |ns.wi| (Veach 1997, section
+        5.3; it matters with normal maps and smooth-shaded meshes).  0 for photons within
+        DENSITY_GRAZING_COS of the geometric plane: their ratio is unbounded (one photon
+        would make a firefly) while their share of the flux density is ~cos, i.e. < 0.1 %."""
+        num = np.abs(dot(wi, self.ns))
+        den = np.abs(dot(wi, self.ng))
+        return np.where(den > DENSITY_GRAZING_COS, num / np.maximum(den, DENSITY_GRAZING_COS), 0.0)
 
     @property
     def rough_glass_only(self) -> np.ndarray:

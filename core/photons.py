@@ -433,6 +433,7 @@ class PhotonMap:
             w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
             sub = bsdf._sub(np.repeat(np.arange(lo, hi), kk))
             f, _ = sub.eval(w_in)
+            f = f * sub.density_cos_ratio(w_in)[:, None]
             front = dot(w_in, sub.ng) > 0.0
             weight = found.reshape(-1) & front
             if cone_filter > 0:

@@ -14,8 +14,9 @@ from scipy.spatial import cKDTree
 
 
 def pairs_within(queries: np.ndarray, radius: np.ndarray, points: np.ndarray, points_tree: cKDTree | None = None,
-                 chunk: int = 1 << 16, workers: int = 2):
-    """Indices (qi, pi) and distances of all pairs with |q - p| < radius[q]."""
+                 chunk: int = 1 << 15, workers: int = 2, poll=None):
+    """Indices (qi, pi) and distances of all pairs with |q - p| < radius[q].  ``poll`` (a
+    stop check that raises to cancel) runs before every chunk of queries."""
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(queries) == 0 or len(points) == 0:
         return empty
@@ -24,6 +25,8 @@ def pairs_within(queries: np.ndarray, radius: np.ndarray, points: np.ndarray, po
     valid = np.isfinite(radius) & (radius > 0)
     out_q, out_p = [], []
     for lo in range(0, len(queries), chunk):      # chunks bound the Python lists' memory
+        if poll is not None:
+            poll()
         rows = np.arange(lo, min(lo + chunk, len(queries)))
         rows = rows[valid[rows]]
         if len(rows) == 0:

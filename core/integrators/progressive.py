@@ -39,7 +39,7 @@ from ..sampling import dot, rng_for
 from .camera_walk import walk
 from .common import Integrator, next_event
 
-PHOTON_BATCH = 1 << 16     # photons traced and gathered between two stop polls (~1 s on 2 cores)
+PHOTON_BATCH = 1 << 16
 CAMERA_CHUNK = 1 << 15
 PROBE_NEIGHBOURS = 8
 
@@ -101,6 +101,10 @@ class ProgressivePhotonMapper(Integrator):
             radiance[lo:lo + len(pixels)] = walk(self.ctx, self.settings, pixels, rng_path, terminal)
         return VisiblePoints(parts), radiance
 
+    def _poll(self):
+        if self.should_stop():
+            raise Cancelled()
+
     def _direct(self, vps, rng):
         """Direct light at the visible points (light sampling, weight 1: photons skip it)."""
         out = np.zeros((self.npix, 3))
@@ -132,7 +136,9 @@ class ProgressivePhotonMapper(Integrator):
         count = np.zeros(len(vps))
         if len(photons) == 0 or len(vps) == 0:
             return flux, count
-        qi, pj, _ = pairs_within(vps.p, radius_per_vp, photons.position.astype(np.float64))
+        # Every visible point is a ball query against this batch's photons: the stop check
+        # runs between chunks of queries (bench section 8: 2.4 s to stop without it).
+        qi, pj, _ = pairs_within(vps.p, radius_per_vp, photons.position.astype(np.float64), poll=self._poll)
         if len(qi) == 0:
             return flux, count
         w_in = photons.incoming[pj].astype(np.float64)
@@ -140,8 +146,9 @@ class ProgressivePhotonMapper(Integrator):
         qi, pj, w_in = qi[front], pj[front], w_in[front]
         for lo in range(0, len(qi), 1 << 20):
             s = slice(lo, lo + (1 << 20))
-            f, _ = vps.bsdf(self.scene.materials, qi[s]).eval(w_in[s])
-            contrib = f * photons.flux[pj[s]].astype(np.float64)
+            at = vps.bsdf(self.scene.materials, qi[s])
+            f, _ = at.eval(w_in[s])
+            contrib = f * (at.density_cos_ratio(w_in[s])[:, None] * photons.flux[pj[s]].astype(np.float64))
             for c in range(3):
                 flux[:, c] += np.bincount(qi[s], weights=contrib[:, c], minlength=len(vps))
             count += np.bincount(qi[s], minlength=len(vps))

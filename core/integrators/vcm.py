@@ -545,5 +545,6 @@ class VertexMerging(Integrator):
         r, lj, f_c, pdf_c, w_in = r[k], lj[k], f_c[k], pdf_c[k], w_in[k]
         pdf_c_rev = BSDF(mats, mat[r], w_in, ng[r], ns[r], uv[r]).eval(wo[r])[1]
         weight = self.merge_weight(lv.dvcm[lj], lv.dvm[lj], pdf_c, dvcm[r], dvm[r], pdf_c_rev)
-        contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm)[:, None]
+        cos_ratio = cam._sub(k).density_cos_ratio(w_in)
+        contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm * cos_ratio)[:, None]
         np.add.at(radiance, path[r], contrib)

@@ -4,20 +4,40 @@ import numpy as np
 from kaustika.core.render import render
 from kaustika.core.settings import RenderSettings
 
-from builders import MIRROR, cornell_scene, mirror_caustic_exact, mirror_caustic_scene, pool_scene
+from builders import MIRROR, cornell_scene, geometry, mirror_caustic_exact, mirror_caustic_scene, pool_scene, quad
 
 
 def run(scene, **kw):
     return render(scene, RenderSettings().replace(**kw))
 
 
-def test_diffuse_scene_skips_caustics_and_auto_picks_path_tracing():
+def test_diffuse_scene_skips_caustics_and_auto_picks_photon_mapping_for_lamps():
     _, st = run(cornell_scene(size=8), passes=1)
     fx = st.effects
     assert "caustics" in fx["skipped"] and "sds" in fx["skipped"]
     assert "indirect" in fx["enabled"] and "direct_area" in fx["enabled"]
     assert all(name in fx["reasons"] for name in fx["enabled"] + fx["skipped"])
-    assert st.algorithm == "pt" and "no caustics" in st.auto_choice["reason"]
+    assert st.algorithm == "pm" and "lamps" in st.auto_choice["reason"]
+    assert st.counters["photons_stored_caustic"] == 0 and "caustics" in fx["skipped"]
+
+
+def test_auto_picks_path_tracing_for_emissive_surfaces_and_direct_light():
+    from kaustika.core.scene import Lights, Materials
+    scene = cornell_scene(size=8)
+    scene.lights = Lights.from_rows([])
+    glow = quad((0.4, 0.4, 0.97), (0, 0.2, 0), (0.2, 0, 0))          # facing down
+    extra = geometry([(glow, 3)])
+    g = scene.geometry
+    for f in ("vertices", "normals", "uvs", "material"):
+        setattr(g, f, np.concatenate([getattr(g, f), getattr(extra, f)]))
+    rows = [dict(name=n, base_color=c, specular=0.0) for n, c in
+            (("white", (0.73,) * 3), ("red", (0.65, 0.05, 0.05)), ("green", (0.12, 0.45, 0.15)))]
+    scene.materials = Materials.from_rows(rows + [dict(name="glow", base_color=(0, 0, 0), emission=(5, 5, 5))])
+    _, st = run(scene, passes=1)
+    assert "emissive_meshes" in st.effects["enabled"]
+    assert st.algorithm == "pt" and "emissive" in st.auto_choice["reason"]
+    _, st = run(cornell_scene(size=8), passes=1, max_depth=0)     # direct light only
+    assert st.algorithm == "pt" and "direct light only" in st.auto_choice["reason"]
 
 
 def test_skipping_caustics_changes_nothing_where_there_are_none():

@@ -44,7 +44,7 @@ class StopAfter:
 def test_cancel_mid_pass_keeps_finished_passes():
     scene = cornell_scene(size=64)
     # 64 x 64 x 48 samples = 196608 per pass: several chunks, so polls happen mid-pass.
-    settings = RenderSettings.from_mapping({"passes": 50, "samples_per_pass": 48, "seed": 5})
+    settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 50, "samples_per_pass": 48, "seed": 5})
     stop = StopAfter(passes_done=2, polls=2)
     image, stats = render(scene, settings, on_pass=stop.on_pass, should_stop=stop)
     assert stop.stopped, "the stop request was never polled"
@@ -103,10 +103,11 @@ POLL_SITES = {
     ("progressive.py", "_camera_pass"): "visible_points",     # "radius_probe" inside _initial_radius
     ("progressive.py", "_direct"): "visible_points",          # light samples at the visible points
     ("progressive.py", "_photons"): "photon_passes",          # tracing + gathering of one batch
+    ("progressive.py", "_gather"): "photon_passes",           # between chunks of visible-point queries
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",
 }
-POLL_HELPERS = {("photon_mapping.py", "_poll")}   # called by the loops above (precomputed radiance)
+POLL_HELPERS = {("photon_mapping.py", "_poll"), ("progressive.py", "_poll")}   # called by the loops above
 PHASES = {
     "pt": {"camera"},
     "pm": {"photon_tracing", "caustic_tracing", "tree_build", "gathering"},

@@ -162,3 +162,31 @@ def test_light_through_rough_glass_matches_the_path_tracer(alg):
     ref = pt[..., :3].mean()
     # Photon methods: a 3% bias allowance (density-estimation blur at the slab's shadow edge).
     assert abs(img[..., :3].mean() - ref) < 0.03 * ref + 4 * err, (img[..., :3].mean(), ref, err)
+
+
+def test_density_estimate_uses_the_shading_normal():
+    """Photons of one direction l spread uniformly over a normal-mapped diffuse plane: their
+    density is irradiance about the geometric normal, E_g; the surface reflects
+    f(wo, l) E_g |n'.l| / |ng.l| (Veach's shading-normal correction).  The k-NN estimate
+    must read that (without the ratio it read 0.68 of it here: n' tilted 27 degrees)."""
+    from kaustika.core.bsdf import BSDF
+    from test_textures import _attrs, _mapped_scene, _normal_colour
+    n = normalize(np.array([[0.5, 0.0, 1.0]]))[0]
+    scene = _mapped_scene([dict(normal_tex=0, base_color=(0.8,) * 3, specular=0.0)], [_normal_colour(n)])
+    rng = np.random.default_rng(4)
+    m, area, E_g = 200_000, 4.0, 2.0
+    l = normalize(np.array([[-0.3, 0.2, 1.0]]))               # towards where the photons come from
+    pos = np.column_stack([rng.uniform(-1, 1, m), rng.uniform(-1, 1, m), np.zeros(m)]).astype(np.float32)
+    batch = PhotonBatch(pos, np.repeat(l, m, 0).astype(np.float32), np.full((m, 3), E_g * area / m, np.float32),
+                        np.tile([0, 0, 1], (m, 1)).astype(np.float32), np.zeros(m, np.int32))
+    pmap = PhotonMap(batch)
+    q = 400
+    x = np.column_stack([rng.uniform(-0.5, 0.5, q), rng.uniform(-0.5, 0.5, q), np.zeros(q)])
+    z = np.tile([0.0, 0.0, 1.0], (q, 1))
+    wo = np.tile(normalize(np.array([[0.1, -0.2, 1.0]])), (q, 1))
+    bsdf = BSDF(scene.materials, np.zeros(q, np.int64), wo, z, z, np.repeat(_attrs(scene), q, 0))
+    L = pmap.radiance(bsdf, x, 100, 0.5, min_photons=4)
+    f, _ = bsdf.eval(np.repeat(l, q, 0))
+    expect = f[:, 0] * E_g * float(abs(bsdf.ns[0] @ l[0]) / abs(l[0, 2]))
+    # Each estimate averages ~99 photons (relative std ~0.1); 400 of them: ~0.5 %.
+    assert abs(L[:, 0].mean() / expect.mean() - 1) < 0.02, L[:, 0].mean() / expect.mean()
