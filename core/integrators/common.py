@@ -8,6 +8,7 @@ import numpy as np
 from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
+from ..render import Cancelled
 from ..sampling import power_heuristic
 
 
@@ -23,6 +24,13 @@ class Integrator:
         self.ctx = ctx or RenderContext(scene, stats)
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
+
+    def poll(self) -> None:
+        """The stop check between chunks of work (also handed to kd-tree builds, range
+        searches and the precomputed radiance): raises Cancelled when ``should_stop`` says
+        so; core.render keeps what the pass finished."""
+        if self.should_stop():
+            raise Cancelled()
 
 
 class RenderContext:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
 from .common import Integrator
@@ -31,8 +30,7 @@ class PathTracer(Integrator):
         rng = rng_for(self.settings.seed, pass_index, 0)
         pixels = np.repeat(np.arange(self.npix, dtype=np.int64), spp)
         for lo in range(0, len(pixels), self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
             film.add_samples(chunk, self.trace(chunk, rng))
         self.stats.counters["rays"] = self.ctx.accel.rays_traced

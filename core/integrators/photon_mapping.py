@@ -28,7 +28,6 @@ from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_p
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..visibility import VisibleCells
-from ..render import Cancelled
 from ..sampling import rng_for
 from .camera_walk import walk
 from ..budget import check_photon_budget
@@ -93,8 +92,7 @@ class PhotonMapper(Integrator):
     def _trace(self, rng, count, caustic_only):
         parts_g, parts_c = [], []
         for lo in range(0, count, PHOTON_BATCH):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             n = min(PHOTON_BATCH, count - lo)
             o, d, flux = emit(self.ctx.lights, n, rng, n_total=count, aim=self.aim if caustic_only else None)
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
@@ -123,14 +121,9 @@ class PhotonMapper(Integrator):
             self.caustic_cells.add(p)
 
         for lo in range(0, len(pixels), self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal)
         self.stats.add_time("visibility_probe", time.perf_counter() - t0)
-
-    def _poll(self):
-        if self.should_stop():
-            raise Cancelled()
 
     def _cull(self, batch, cells, name):
         if cells is None or len(batch) == 0:
@@ -154,14 +147,13 @@ class PhotonMapper(Integrator):
         caustic_batch = self._cull(caustic_batch, self.caustic_cells, "caustic")
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
-        gmap = PhotonMap(global_batch, poll=self._poll)
-        cmap = PhotonMap(caustic_batch, poll=self._poll)
-        if self.should_stop():
-            raise Cancelled()
+        gmap = PhotonMap(global_batch, poll=self.poll)
+        cmap = PhotonMap(caustic_batch, poll=self.poll)
+        self.poll()
         pre = None
         if self.settings.precompute_radiance:
             pre = PrecomputedRadiance(gmap, global_batch, self.scene.materials, self.k, self.r_global,
-                                      poll=self._poll)
+                                      poll=self.poll)
         st.add_time("tree_build", time.perf_counter() - t1)
         st.count("photons_emitted_global", n_global)
         st.count("photons_stored_global", gmap.count)
@@ -182,8 +174,7 @@ class PhotonMapper(Integrator):
         cache = IrradianceCache(self.settings.cache_accuracy, self.cache_r_min, self.cache_r_max) \
             if self.use_cache else None
         for lo in range(0, len(pixels), self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
             film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache))
         self.stats.add_time("gathering", time.perf_counter() - t0)

@@ -34,7 +34,6 @@ from scipy.spatial import cKDTree
 from ..bsdf import BSDF
 from ..photons import PhotonBatch, emit, trace_photons
 from ..rangesearch import pairs_within
-from ..render import Cancelled
 from ..sampling import dot, rng_for
 from .camera_walk import walk
 from .common import Integrator, next_event
@@ -91,8 +90,7 @@ class ProgressivePhotonMapper(Integrator):
         radiance = np.zeros((self.npix, 3))
         pixels_all = np.arange(self.npix, dtype=np.int64)
         for lo in range(0, self.npix, self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             pixels = pixels_all[lo:lo + self.CHUNK]
 
             def terminal(nd, p, ng, beta, rows, depth, pixels=pixels):
@@ -101,18 +99,13 @@ class ProgressivePhotonMapper(Integrator):
             radiance[lo:lo + len(pixels)] = walk(self.ctx, self.settings, pixels, rng_path, terminal)
         return VisiblePoints(parts), radiance
 
-    def _poll(self):
-        if self.should_stop():
-            raise Cancelled()
-
     def _direct(self, vps, rng):
         """Direct light at the visible points (light sampling, weight 1: photons skip it)."""
         out = np.zeros((self.npix, 3))
         if len(vps) == 0:
             return out
         for lo in range(0, len(vps), self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             rows = np.arange(lo, min(lo + self.CHUNK, len(vps)))
             nd = vps.bsdf(self.scene.materials, rows)
             next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], vps.beta[rows], vps.pixel[rows], out, rng, mis=False)
@@ -122,8 +115,7 @@ class ProgressivePhotonMapper(Integrator):
         """Photon batches of this pass (first hits not stored), flux Phi_e / p_e."""
         n = self.photons_per_pass
         for lo in range(0, n, PHOTON_BATCH):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             m = min(PHOTON_BATCH, n - lo)
             o, d, flux = emit(self.ctx.lights, m, rng, n_total=1)
             g, _ = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True)
@@ -138,7 +130,7 @@ class ProgressivePhotonMapper(Integrator):
             return flux, count
         # Every visible point is a ball query against this batch's photons: the stop check
         # runs between chunks of queries (bench section 8: 2.4 s to stop without it).
-        qi, pj, _ = pairs_within(vps.p, radius_per_vp, photons.position.astype(np.float64), poll=self._poll)
+        qi, pj, _ = pairs_within(vps.p, radius_per_vp, photons.position.astype(np.float64), poll=self.poll)
         if len(qi) == 0:
             return flux, count
         w_in = photons.incoming[pj].astype(np.float64)

@@ -32,7 +32,6 @@ from ..bsdf import BSDF
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..photons import emit
 from ..rangesearch import pairs_within
-from ..render import Cancelled
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
 from .common import Integrator, russian_roulette
@@ -243,8 +242,7 @@ class VertexMerging(Integrator):
         t0 = time.perf_counter()
         pixels = np.arange(self.npix, dtype=np.int64)
         for lo in range(0, self.npix, self.CHUNK):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
             film.add_samples(chunk, self.trace_camera(chunk, rng, lv))
         st.add_time("camera_paths", time.perf_counter() - t0)
@@ -258,8 +256,7 @@ class VertexMerging(Integrator):
         mats = self.scene.materials
         parts = []
         for base in range(0, self.n_light, self.CHUNK * 4):
-            if self.should_stop():
-                raise Cancelled()
+            self.poll()
             m = min(self.CHUNK * 4, self.n_light - base)
             o, d, beta, rec = emit(ctx.lights, m, rng, n_total=1, with_pdfs=True)
             path = base + np.arange(m)

@@ -107,7 +107,7 @@ POLL_SITES = {
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",
 }
-POLL_HELPERS = {("photon_mapping.py", "_poll"), ("progressive.py", "_poll")}   # called by the loops above
+POLL_HELPERS = {("common.py", "poll")}   # Integrator.poll, called by the loops above
 PHASES = {
     "pt": {"camera"},
     "pm": {"photon_tracing", "caustic_tracing", "tree_build", "gathering"},
