@@ -422,6 +422,7 @@ def section_export(quick: bool) -> list[str]:
         times.append(time.perf_counter() - t0)
         tris = scene.geometry.count
     best, bbest = min(times), min(base)
+    many = _export_many_materials(kexport, quick)
     return ["Mesh: bmesh ico sphere, smooth shaded, with UVs; one object, one point lamp, a camera. "
             "Export = `engine.export.export(depsgraph)` to the core scene (arrays in world space). "
             "Blender's own = `to_mesh()` + `foreach_get` of positions, triangle vertices/corners, "
@@ -430,7 +431,55 @@ def section_export(quick: bool) -> list[str]:
             "| triangles | Kaustika export, best [s] | all runs [s] | Blender's own, best [s] | ratio export / Blender's own | goal |",
             "| --- | --- | --- | --- | --- | --- |",
             f"| {tris:,} | {best:.3f} | {', '.join(f'{t:.3f}' for t in times)} | {bbest:.3f} | "
-            f"**{best / bbest:.2f}** | < 2 s ({'met' if best < 2 else 'NOT met'}) |"]
+            f"**{best / bbest:.2f}** | < 2 s ({'met' if best < 2 else 'NOT met'}) |"] + many
+
+
+def _export_many_materials(kexport, quick: bool) -> list[str]:
+    """issue 6: a ~1M-triangle scene of 50 objects, each with its own Principled BSDF
+    material (base colour, roughness, metallic, transmission varied), under 3 s."""
+    import bmesh
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sc = bpy.context.scene
+    objects, subdiv = (50, 5) if quick else (50, 6)          # 20 * 4^(s-1) triangles each
+    for i in range(objects):
+        me = bpy.data.meshes.new(f"M{i}")
+        bm = bmesh.new()
+        bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=0.4)
+        bm.to_mesh(me)
+        bm.free()
+        mat = bpy.data.materials.new(f"Mat{i}")
+        mat.use_nodes = True
+        bsdf = mat.node_tree.nodes["Principled BSDF"]
+        bsdf.inputs["Base Color"].default_value = ((i * 37 % 100) / 100, (i * 53 % 100) / 100, 0.5, 1.0)
+        bsdf.inputs["Roughness"].default_value = (i % 10) / 10
+        bsdf.inputs["Metallic"].default_value = float(i % 3 == 0)
+        name = "Transmission Weight" if "Transmission Weight" in bsdf.inputs else "Transmission"
+        bsdf.inputs[name].default_value = float(i % 7 == 0)
+        me.materials.append(mat)
+        ob = bpy.data.objects.new(f"O{i}", me)
+        ob.location = (i % 10, i // 10, 0)
+        sc.collection.objects.link(ob)
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    cam.location = (5, -15, 5)
+    sc.collection.objects.link(cam)
+    sc.camera = cam
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    sc.collection.objects.link(lamp)
+    dg = bpy.context.evaluated_depsgraph_get()
+    times, tris, mats = [], 0, 0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        scene = kexport.export(dg)
+        times.append(time.perf_counter() - t0)
+        tris, mats = scene.geometry.count, scene.materials.count
+    best = min(times)
+    return ["", f"{objects} objects (ico spheres), each with its own Principled BSDF material (base colour, "
+            "roughness, metallic and transmission varied), one point lamp: the scene issue 6 names. "
+            "3 runs, best reported.", "",
+            "| triangles | materials | Kaustika export, best [s] | all runs [s] | goal |", "| --- | --- | --- | --- | --- |",
+            f"| {tris:,} | {mats} | {best:.3f} | {', '.join(f'{t:.3f}' for t in times)} | "
+            f"< 3 s ({'met' if best < 3 else 'NOT met'}) |"]
 
 
 def section_rays(quick: bool) -> list[str]:
