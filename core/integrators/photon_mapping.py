@@ -173,6 +173,11 @@ class PhotonMapper(Integrator):
         # averaged over the passes like the rest of the noise.
         cache = IrradianceCache(self.settings.cache_accuracy, self.cache_r_min, self.cache_r_max) \
             if self.use_cache else None
+        if cache is not None:
+            # Chunks of pixels in scanline order would each place their own records, and the
+            # interpolation error would change from chunk to chunk: bands 32 rows high.  In a
+            # random order the first chunk's records spread over the whole image.
+            pixels = pixels[np.random.default_rng([int(self.settings.seed), pass_index, 5]).permutation(len(pixels))]
         for lo in range(0, len(pixels), self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
