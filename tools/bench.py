@@ -434,20 +434,41 @@ def section_export(quick: bool) -> list[str]:
             f"**{best / bbest:.2f}** | < 2 s ({'met' if best < 2 else 'NOT met'}) |"] + many
 
 
-def _export_many_materials(kexport, quick: bool) -> list[str]:
-    """issue 6: a ~1M-triangle scene of 50 objects, each with its own Principled BSDF
-    material (base colour, roughness, metallic, transmission varied), under 3 s."""
+def _sphere_grid(objects: int, subdiv: int, per_row: int, material=None):
+    """A fresh Blender scene of ``objects`` ico spheres (20 * 4^(subdiv-1) triangles each)
+    on a grid, a camera and a point lamp; ``material(i)`` may give each sphere a material.
+    Returns the evaluated depsgraph."""
     import bmesh
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene
-    objects, subdiv = (50, 5) if quick else (50, 6)          # 20 * 4^(s-1) triangles each
     for i in range(objects):
         me = bpy.data.meshes.new(f"M{i}")
         bm = bmesh.new()
         bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=0.4)
         bm.to_mesh(me)
         bm.free()
+        if material is not None:
+            me.materials.append(material(i))
+        ob = bpy.data.objects.new(f"O{i}", me)
+        ob.location = (i % per_row, i // per_row, 0)
+        sc.collection.objects.link(ob)
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    cam.location = (per_row / 2, -2 * per_row, 5)
+    sc.collection.objects.link(cam)
+    sc.camera = cam
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    sc.collection.objects.link(lamp)
+    return bpy.context.evaluated_depsgraph_get()
+
+
+def _export_many_materials(kexport, quick: bool) -> list[str]:
+    """issue 6: a ~1M-triangle scene of 50 objects, each with its own Principled BSDF
+    material (base colour, roughness, metallic, transmission varied), under 3 s."""
+    import bpy
+    objects, subdiv = (50, 5) if quick else (50, 6)          # 20 * 4^(s-1) triangles each
+
+    def principled(i):
         mat = bpy.data.materials.new(f"Mat{i}")
         mat.use_nodes = True
         bsdf = mat.node_tree.nodes["Principled BSDF"]
@@ -456,17 +477,9 @@ def _export_many_materials(kexport, quick: bool) -> list[str]:
         bsdf.inputs["Metallic"].default_value = float(i % 3 == 0)
         name = "Transmission Weight" if "Transmission Weight" in bsdf.inputs else "Transmission"
         bsdf.inputs[name].default_value = float(i % 7 == 0)
-        me.materials.append(mat)
-        ob = bpy.data.objects.new(f"O{i}", me)
-        ob.location = (i % 10, i // 10, 0)
-        sc.collection.objects.link(ob)
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    cam.location = (5, -15, 5)
-    sc.collection.objects.link(cam)
-    sc.camera = cam
-    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
-    sc.collection.objects.link(lamp)
-    dg = bpy.context.evaluated_depsgraph_get()
+        return mat
+
+    dg = _sphere_grid(objects, subdiv, 10, principled)
     times, tris, mats = [], 0, 0
     for _ in range(3):
         t0 = time.perf_counter()
@@ -856,22 +869,7 @@ def _cancel_export_rows(quick: bool, trials: int, rng) -> list[str]:
             return time.perf_counter() - self.t0 >= self.at
 
     def build(objects, subdiv):
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        sc = bpy.context.scene
-        for i in range(objects):
-            me = bpy.data.meshes.new(f"M{i}")
-            bm = bmesh.new()
-            bmesh.ops.create_icosphere(bm, subdivisions=subdiv, radius=0.4)
-            bm.to_mesh(me)
-            bm.free()
-            ob = bpy.data.objects.new(f"O{i}", me)
-            ob.location = (i % 20, i // 20, 0)
-            sc.collection.objects.link(ob)
-        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-        cam.location = (10, -20, 5)
-        sc.collection.objects.link(cam)
-        sc.camera = cam
-        return bpy.context.evaluated_depsgraph_get()
+        return _sphere_grid(objects, subdiv, 20)
 
     rows = []
     # 200 distinct meshes of 5,120 triangles (ico sphere, 5 subdivisions): ~1M triangles.
