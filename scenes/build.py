@@ -395,15 +395,19 @@ def main(argv=None) -> int:
         print(f"build.py: unknown scene(s): {', '.join(unknown)}", file=sys.stderr)
         return 2
     build(os.path.abspath(args.out), args.force, args.names or None)
-    # bpy 4.2 crashes (SIGSEGV) at interpreter exit while an add-on's Panel is registered;
-    # unregister as Blender does before quitting.
+    unregister_kaustika()
+    return 0
+
+
+def unregister_kaustika():
+    """bpy 4.2 crashes (SIGSEGV) at interpreter exit while an add-on's Panel is registered;
+    unregister as Blender does before quitting."""
     if "KAUSTIKA" in _engine_ids():
         try:
             import kaustika
             kaustika.unregister()
         except Exception:
             pass
-    return 0
 
 
 if __name__ == "__main__":

@@ -616,12 +616,7 @@ def main(argv=None) -> int:
         return 2
     paths = build(os.path.abspath(args.out), args.force, args.names or None)
     print(f"conformance.py: {len(paths)} scenes in {os.path.abspath(args.out)}")
-    if "KAUSTIKA" in B._engine_ids():
-        try:
-            import kaustika
-            kaustika.unregister()
-        except Exception:
-            pass
+    B.unregister_kaustika()
     return 0
 
 
