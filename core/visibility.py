@@ -33,12 +33,22 @@ class VisibleCells:
         self.core = np.zeros(0, np.int64)      # sorted unique keys of cells holding probe points
         self.marked = np.zeros(0, np.int64)    # core dilated by ``reach`` cells
         self.misses = 0
+        self.non_finite = 0    # points with a NaN/Inf coordinate seen (never marked, never kept)
 
     def _cells(self, points):
-        # Clipped in floating point before the cast: a search radius at the float floor or
-        # a far point must not overflow the integer (the grid's edge cells take them).
-        c = np.floor(np.nan_to_num(np.asarray(points, np.float64) / self.cell, posinf=_OFFSET, neginf=-_OFFSET))
-        return (np.clip(c, -_OFFSET, _OFFSET - 1) + _OFFSET).astype(np.int64)
+        """Integer cells of the points and which points are finite.  Clipped in floating
+        point before the cast: a search radius at the float floor or a far point must not
+        overflow the integer (the grid's edge cells take them).  Non-finite points are
+        counted in ``non_finite`` and get a placeholder cell the caller discards."""
+        p = np.asarray(points, np.float64)
+        finite = np.all(np.isfinite(p), axis=1)
+        bad = int(len(p) - np.count_nonzero(finite))
+        if bad:
+            self.non_finite += bad
+            p = np.where(finite[:, None], p, 0.0)
+        with np.errstate(over="ignore"):         # |p| / cell beyond float range clips to the edge
+            c = np.floor(p / self.cell)
+        return (np.clip(c, -_OFFSET, _OFFSET - 1) + _OFFSET).astype(np.int64), finite
 
     @staticmethod
     def _key(c):
@@ -54,7 +64,10 @@ class VisibleCells:
     def add(self, points) -> None:
         if len(points) == 0:
             return
-        cells = np.unique(self._cells(points), axis=0)
+        cells, finite = self._cells(points)
+        cells = np.unique(cells[finite], axis=0)
+        if len(cells) == 0:
+            return
         keys = self._key(cells)
         new = ~self._has(self.core, keys)
         if not np.any(new):
@@ -68,13 +81,15 @@ class VisibleCells:
 
     def contains(self, points) -> np.ndarray:
         """Photons at ``points`` that some lookup from a core cell can find."""
-        return self._has(self.marked, self._key(self._cells(points)))
+        cells, finite = self._cells(points)
+        return self._has(self.marked, self._key(cells)) & finite
 
     def note_lookups(self, points) -> None:
         """Lookups at ``points``: those outside the core cells are misses; their cells join."""
         if len(points) == 0:
             return
-        outside = ~self._has(self.core, self._key(self._cells(points)))
+        cells, finite = self._cells(points)
+        outside = ~self._has(self.core, self._key(cells)) & finite
         if np.any(outside):
             self.misses += int(np.count_nonzero(outside))
             self.add(np.asarray(points)[outside])

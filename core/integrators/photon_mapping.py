@@ -187,6 +187,8 @@ class PhotonMapper(Integrator):
             self.stats.count("irradiance_cache_records", cache.count)
         if self.caustic_cells is not None:
             self.stats.counters["visibility_misses_caustic"] = self.caustic_cells.misses
+            if self.caustic_cells.non_finite:
+                self.stats.counters["visibility_non_finite_points"] = self.caustic_cells.non_finite
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels, rng, gmap, cmap, pre, cache=None):

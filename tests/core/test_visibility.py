@@ -24,6 +24,12 @@ def test_cells_mark_the_search_disc_of_every_core_point():
     assert cells.misses == 0
     cells.note_lookups(np.array([[5.0, 5.0, 5.0]]))
     assert cells.misses == 1 and cells.contains(np.array([[5.05, 5.0, 5.0]])).all()
+    # Non-finite points are counted, never marked and never kept; huge finite ones are fine.
+    odd = np.array([[np.nan, 0, 0], [np.inf, 0, 0], [1e308, 0, 0], [0.0, 0.0, 0.0]])
+    cells.add(odd)
+    cells.note_lookups(odd)
+    kept = cells.contains(odd)
+    assert not kept[:2].any() and kept[3] and cells.non_finite == 6
 
 
 def with_wall(scene):
