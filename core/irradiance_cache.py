@@ -35,9 +35,8 @@ class IrradianceCache:
     def __init__(self, accuracy: float, r_min: float, r_max: float):
         self.accuracy = float(accuracy)
         self.r_min, self.r_max = float(r_min), float(r_max)
-        self._parts = []        # (position, normal, material, value, radius) per add()
         self._tree = None
-        self._arrays = None
+        self._arrays = None     # (position, normal, material, value, radius) of all records
 
     @property
     def count(self) -> int:
@@ -45,9 +44,10 @@ class IrradianceCache:
 
     def add(self, position, normal, material, value, harmonic_distance):
         radius = np.clip(harmonic_distance, self.r_min, self.r_max)
-        self._parts.append((np.asarray(position, np.float64), np.asarray(normal, np.float64),
-                            np.asarray(material), np.asarray(value, np.float64), radius))
-        self._arrays = tuple(np.concatenate([p[k] for p in self._parts]) for k in range(5))
+        new = (np.asarray(position, np.float64), np.asarray(normal, np.float64),
+               np.asarray(material), np.asarray(value, np.float64), radius)
+        self._arrays = new if self._arrays is None else \
+            tuple(np.concatenate([old, add]) for old, add in zip(self._arrays, new))
         self._tree = cKDTree(self._arrays[0]) if self.count else None
 
     def lookup(self, x, n, material):
