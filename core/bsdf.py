@@ -281,23 +281,29 @@ class BSDF:
         self.w_spec = opaque * spec
         e_avg = np.clip(spec * material_fresnel_average(materials)[mat], 0.0, 1.0 - 1e-6)
         self.e_wo = self._layer_albedo(self.wo_local[:, 2])
-        self.diffuse_color = base * (opaque * (1.0 - self.e_wo) / (1.0 - e_avg))[:, None]
+        # The base under the layer without its (1 - E(wo)) factor, and its largest channel.
+        self.diffuse_base = base * (opaque / (1.0 - e_avg))[:, None]
+        self.diffuse_base_max = np.max(self.diffuse_base, axis=1)
+        self.diffuse_color = self.diffuse_base * (1.0 - self.e_wo)[:, None]
+        self.p = self._lobe_probabilities(self.e_wo)
+        # Every lobe with weight is a delta lobe: next-event estimation is pointless.
+        self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta) \
+            & ((self.p[:, 3] == 0.0) | self.glass_delta)
 
-        # Lobe selection probabilities, roughly proportional to each lobe's albedo.
-        p_d = np.max(self.diffuse_color, axis=1)
-        p_s = self.w_spec * self.e_wo
+    # -- helpers ----------------------------------------------------------------------------
+    def _lobe_probabilities(self, e_out):
+        """Lobe selection probabilities (N, 4) for an outgoing direction whose layer albedo
+        is ``e_out``: roughly proportional to each lobe's albedo."""
+        p_d = self.diffuse_base_max * (1.0 - e_out)
+        p_s = self.w_spec * e_out
         p_m = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
         p_g = self.w_glass
         total = p_d + p_s + p_m + p_g
         empty = total <= 0.0
         p_d = np.where(empty, 1.0, p_d)
         total = np.where(empty, 1.0, total)
-        self.p = np.stack([p_d, p_s, p_m, p_g], axis=1) / total[:, None]
-        # Every lobe with weight is a delta lobe: next-event estimation is pointless.
-        self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta) \
-            & ((self.p[:, 3] == 0.0) | self.glass_delta)
+        return np.stack([p_d, p_s, p_m, p_g], axis=1) / total[:, None]
 
-    # -- helpers ----------------------------------------------------------------------------
     def _layer_albedo(self, cos):
         return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
 
@@ -313,20 +319,23 @@ class BSDF:
         den = np.abs(dot(self.wo, self.ng)) * np.abs(dot(wi, self.ns))
         return np.where(den > COS_EPS * COS_EPS, num / np.maximum(den, 1e-300), 0.0)
 
-    def _glossy(self, wo, wi, a2, fresnel):
-        """GGX reflection value (without cos) and pdf for local directions, per lobe."""
+    def _glossy(self, wo, wi, a2, reverse=False):
+        """GGX reflection values (without cos) of the specular and the metal lobe, and the
+        visible-normal sampling pdf of wi (both lobes share it) and, with ``reverse``, of wo
+        from wi: G1(wo) D / (4 wo.z) (Heitz 2018, eq. 17 with the reflection Jacobian)."""
         h = normalize(wo + wi)
         d = ggx_d(h, a2)
         lo = ggx_lambda(wo, a2)
         li = ggx_lambda(wi, a2)
         g2 = 1.0 / (1.0 + lo + li)
-        g1 = 1.0 / (1.0 + lo)
         valid = (wi[:, 2] > COS_EPS) & (wo[:, 2] > COS_EPS)
-        f = fresnel(np.clip(dot(wo, h), 0.0, 1.0)) * np.where(valid, d * g2 / (4.0 * wo[:, 2] * np.maximum(wi[:, 2], COS_EPS)), 0.0)[:, None]
-        pdf = np.where(valid, g1 * d / (4.0 * wo[:, 2]), 0.0)
-        return f, pdf
+        c = np.clip(dot(wo, h), 0.0, 1.0)
+        value = np.where(valid, d * g2 / (4.0 * wo[:, 2] * np.maximum(wi[:, 2], COS_EPS)), 0.0)[:, None]
+        pdf = np.where(valid, d / ((1.0 + lo) * 4.0 * wo[:, 2]), 0.0)
+        pdf_rev = np.where(valid, d / ((1.0 + li) * 4.0 * np.maximum(wi[:, 2], COS_EPS)), 0.0) if reverse else None
+        return self._fresnel_spec(c) * value, self._fresnel_metal(c) * value, pdf, pdf_rev
 
-    def _rough_glass(self, wo, wi, refl, trans, adjoint):
+    def _rough_glass(self, wo, wi, refl, trans, adjoint, eta=None):
         """GGX dielectric (Walter et al. 2007): value (no cos, untinted, per unit lobe weight)
         and pdf of local directions, reflection where ``refl``, refraction where ``trans``.
 
@@ -338,9 +347,10 @@ class BSDF:
         closed objects the factors cancel between entering and leaving.  Sampling draws h
         from the visible normals D_wo and reflects with probability F:
         pdf = F G1 D / (4 wo.z) or (1 - F) G1 (wo.h) D / wo.z * eta^2 |wi.h| / (wo.h + eta wi.h)^2.
-        G2 is height-correlated Smith for both (as Cycles)."""
+        G2 is height-correlated Smith for both (as Cycles).  ``eta`` overrides the relative
+        IOR (the reverse pdf across the interface sees 1 / eta)."""
         n = len(wo)
-        eta = self.eta
+        eta = self.eta if eta is None else eta
         a2 = self.a2
         h = np.where(refl[:, None], wo + wi, wo + eta[:, None] * wi)
         h = normalize(h)
@@ -378,12 +388,25 @@ class BSDF:
         return self.metal_color + (1.0 - self.metal_color) * ((1.0 - c) ** 5)[:, None]
 
     def _sub(self, idx):
-        """A view of this BSDF restricted to rows ``idx`` (for lobe-wise evaluation)."""
+        """A view of this BSDF restricted to rows ``idx`` (for lobe-wise evaluation).  Its
+        per-row arrays are gathered from the parent when first used: callers that evaluate
+        one pdf for millions of pairs (VCM merging) would otherwise copy ~30 arrays each."""
         sub = object.__new__(BSDF)
-        for k, v in self.__dict__.items():
-            sub.__dict__[k] = v[idx] if isinstance(v, np.ndarray) and v.shape[:1] == (self.n,) else v
+        sub.__dict__["_parent"] = self
+        sub.__dict__["_rows"] = idx
         sub.n = int(np.count_nonzero(idx)) if idx.dtype == bool else len(idx)
         return sub
+
+    def __getattr__(self, name):
+        # Only reached for attributes a view has not gathered yet (see _sub).
+        parent = self.__dict__.get("_parent")
+        if parent is None or name.startswith("__"):
+            raise AttributeError(name)
+        value = getattr(parent, name)
+        if isinstance(value, np.ndarray) and value.shape[:1] == (parent.n,):
+            value = value[self.__dict__["_rows"]]
+        self.__dict__[name] = value
+        return value
 
     def density_cos_ratio(self, wi: np.ndarray) -> np.ndarray:
         """|ns.wi| / |ng.wi| for a density estimate at this surface (photon gathering,
@@ -416,8 +439,17 @@ class BSDF:
         return sub, total
 
     # -- evaluation -----------------------------------------------------------------------------
-    def eval(self, wi: np.ndarray, adjoint: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf."""
+    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False):
+        """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi.
+
+        With ``reverse`` also the reverse pdf: the density with which this surface, reached
+        from wi, would sample wo (Veach's p<-, SmallVCM's reverse pdf; VCM's MIS needs it at
+        every vertex).  It is computed in this hit's frame, without building a second BSDF:
+        the lobe choice as if wi were the outgoing direction (the layer albedo E(wi) sets the
+        diffuse and specular shares), every lobe's pdf with the two directions swapped, and
+        across a refraction both flipped to wi's side with the relative IOR 1 / eta.  It is
+        what a BSDF built at this hit with wo = wi gives wherever the shading normal is
+        valid for both directions (always, without normal maps or smooth shading)."""
         wil = self._local(wi)
         wol = self.wo_local
         same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
@@ -427,24 +459,39 @@ class BSDF:
             light = self.wo if adjoint else wi
             f = f * bump_shadowing(self.bump_alpha2, dot(light, self.ns_smooth))[:, None]
         pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
+        if reverse:
+            p_rev = self._lobe_probabilities(self._layer_albedo(wil[:, 2]))
+            pdf_rev = p_rev[:, 0] * wol[:, 2] * INV_PI
         rough = ~self.glossy_delta
         if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):
-            fs, ps = self._glossy(wol, wil, self.a2, self._fresnel_spec)
-            fm, pm = self._glossy(wol, wil, self.a2, self._fresnel_metal)
+            fs, fm, pg, pg_rev = self._glossy(wol, wil, self.a2, reverse)
             r = rough[:, None]
             f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm * self.ms_metal, 0.0)
-            pdf = pdf + np.where(rough, self.p[:, 1] * ps + self.p[:, 2] * pm, 0.0)
+            pdf = pdf + np.where(rough, (self.p[:, 1] + self.p[:, 2]) * pg, 0.0)
+            if reverse:
+                pdf_rev = pdf_rev + np.where(rough, (p_rev[:, 1] + p_rev[:, 2]) * pg_rev, 0.0)
         f = np.where(same_side[:, None], f, 0.0)
         pdf = np.where(same_side, pdf, 0.0)
+        if reverse:
+            pdf_rev = np.where(same_side, pdf_rev, 0.0)
         rough_glass = ~self.glass_delta & (self.w_glass > 0)
         if np.any(rough_glass):
+            refl = same_side & rough_glass
             trans = rough_glass & (dot(wi, self.ng) < 0.0) & (wil[:, 2] < -COS_EPS)
-            fg, pg = self._rough_glass(wol, wil, same_side & rough_glass, trans, adjoint)
+            fg, pg = self._rough_glass(wol, wil, refl, trans, adjoint)
             tint = np.where(trans[:, None], self.glass_color, 1.0)
             f = f + (self.w_glass * fg)[:, None] * tint
             pdf = pdf + self.p[:, 3] * pg
+            if reverse:
+                flip = np.ones((self.n, 3))
+                flip[:, 2] = np.where(trans, -1.0, 1.0)
+                _, pg_rev = self._rough_glass(wil * flip, wol * flip, refl, trans, adjoint,
+                                              eta=np.where(trans, 1.0 / self.eta, self.eta))
+                pdf_rev = pdf_rev + p_rev[:, 3] * pg_rev
         if adjoint:
             f = f * self._adjoint_factor(wi)[:, None]
+        if reverse:
+            return f, pdf, pdf_rev
         return f, pdf
 
     def sample(self, u: np.ndarray, adjoint: bool = False):

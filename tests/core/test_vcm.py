@@ -189,3 +189,27 @@ def test_mirror_caustic_exact_where_pt_fails(algorithm):
     assert abs(img[..., 0].mean() / exact.mean() - 1) < 0.03
     pt, _ = render(scene, RenderSettings().replace(algorithm="pt", passes=24, seed=1))
     assert pt[..., 0].mean() / exact.mean() < 0.9
+
+
+def test_reverse_pdf_equals_a_bsdf_built_from_the_other_side():
+    """BSDF.eval(reverse=True), which VCM uses at every vertex, against the pdf of a second
+    BSDF built at the same hit with wo and wi swapped: diffuse under a specular layer, metal,
+    smooth and rough glass, a mixture; random directions on both sides."""
+    rng = np.random.default_rng(3)
+    n = 20000
+    materials = Materials.from_rows([
+        dict(base_color=(0.8, 0.5, 0.2), specular=1.0, roughness=0.5, ior=1.45),
+        dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.3),
+        dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.4, ior=1.5),
+        dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.2, ior=1.33),
+        dict(base_color=(0.3, 0.6, 0.9), metallic=0.3, transmission=0.5, roughness=0.6, ior=1.6, specular=0.5)])
+    mat = rng.integers(0, 5, n)
+    ng = np.array([unit(v) for v in rng.normal(size=(n, 3))])
+    wo = np.array([unit(v) for v in rng.normal(size=(n, 3))])
+    wi = np.array([unit(v) for v in rng.normal(size=(n, 3))])
+    _, pdf, pdf_rev = BSDF(materials, mat, wo, ng, ng.copy()).eval(wi, reverse=True)
+    _, rebuilt = BSDF(materials, mat, wi, ng, ng.copy()).eval(wo)
+    assert np.count_nonzero(rebuilt) > n // 3                  # both sides and every lobe occur
+    np.testing.assert_allclose(pdf_rev, rebuilt, rtol=1e-9, atol=1e-12)
+    _, forward = BSDF(materials, mat, wo, ng, ng.copy()).eval(wi)
+    np.testing.assert_array_equal(pdf, forward)
