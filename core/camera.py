@@ -72,8 +72,10 @@ class CameraRays:
             local_o = np.zeros((n, 3))
             local_d = normalize(np.stack([sx, sy, -np.ones(n)], axis=1))
             cos_axis = -local_d[:, 2]
-        origins = local_o @ self.rotation.T + self.position
-        dirs = normalize(local_d @ self.rotation.T)
+        # einsum, not @: numpy's matmul hands (N,3) products to multithreaded OpenBLAS,
+        # whose idle threads then spin (measured: +50 % process CPU time on a VCM pass).
+        origins = np.einsum("ij,kj->ik", local_o, self.rotation) + self.position
+        dirs = normalize(np.einsum("ij,kj->ik", local_d, self.rotation))
         # Clipping distances are along the view axis (as Blender's clip planes).
         tmin = cam.clip_start / cos_axis
         tmax = cam.clip_end / cos_axis

@@ -276,13 +276,14 @@ class LightSet:
         for li in range(lt.count):
             if lt.kind[li] == LIGHT_AREA and self.area[li] > 0:
                 nrm = self.area_normal[li]
-                den = d @ nrm
+                # einsum, not @ (see core.camera: OpenBLAS's spinning threads).
+                den = np.einsum("ij,j->i", d, nrm)
                 safe = np.where(np.abs(den) > 1e-12, den, 1.0)
-                t = ((lt.position[li] - o) @ nrm) / safe
+                t = np.einsum("ij,j->i", lt.position[li] - o, nrm) / safe
                 q = o + d * t[:, None] - lt.position[li]
                 au, av = lt.axis_u[li], lt.axis_v[li]
-                a = (q @ au) / (au @ au)
-                b = (q @ av) / (av @ av)
+                a = np.einsum("ij,j->i", q, au) / float(np.dot(au, au))
+                b = np.einsum("ij,j->i", q, av) / float(np.dot(av, av))
                 inside = (a * a + b * b <= 1.0) if lt.shape[li] == AREA_ELLIPSE else ((np.abs(a) <= 1.0) & (np.abs(b) <= 1.0))
                 ok = (den < -1e-12) & (t > 0) & inside & (t < best_t)   # hit from the emitting side only
             elif self.lamp_is_sphere[li]:

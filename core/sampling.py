@@ -25,7 +25,8 @@ def normalize(v: np.ndarray) -> np.ndarray:
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
-    return rgb @ np.array([0.2126, 0.7152, 0.0722])
+    # einsum, not @ (see core.camera: OpenBLAS's spinning threads).
+    return np.einsum("...j,j->...", rgb, np.array([0.2126, 0.7152, 0.0722]))
 
 
 def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

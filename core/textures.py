@@ -173,8 +173,8 @@ def _height_gradient(textures, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
         for axis, size in ((0, w), (1, h)):
             d = np.zeros(2)
             d[axis] = 0.25 / size
-            hp = tex.lookup(base + d) @ LUMINANCE
-            hm = tex.lookup(base - d) @ LUMINANCE
+            hp = np.einsum("ij,j->i", tex.lookup(base + d), LUMINANCE)   # not @: see core.camera
+            hm = np.einsum("ij,j->i", tex.lookup(base - d), LUMINANCE)
             grad[sel, axis] = (hp - hm) / (2.0 * d[axis])
     return grad
 
