@@ -60,12 +60,16 @@ class LightVertices:
         self.count = np.bincount(self.path, minlength=n_paths) if len(self.path) else np.zeros(n_paths, np.int64)
         self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.int64)
         self.tree = cKDTree(self.p) if len(self.p) else None
+        self._bsdf = None
 
     def __len__(self):
         return len(self.path)
 
-    def bsdf(self, materials, rows):
-        return BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows], self.uv[rows])
+    def bsdf(self, materials):
+        """The BSDF at every stored vertex, built once per pass (connections take views)."""
+        if self._bsdf is None:
+            self._bsdf = BSDF(materials, self.mat, self.wo, self.ng, self.ns, self.uv)
+        return self._bsdf
 
 
 def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
@@ -297,7 +301,7 @@ class VertexMerging(Integrator):
                 if length + 2 > self.max_len:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
-                dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
+                dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
                 previous = beta
                 beta = beta * weight
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
@@ -310,14 +314,13 @@ class VertexMerging(Integrator):
                 length += 1
         return LightVertices(parts, self.n_light)
 
-    def scatter_update(self, mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm):
+    def scatter_update(self, bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm):
         """eqs. 34-36 (non-delta) and the specular case (dVCM = 0, dVC, dVM *= Mis(cos_out))."""
         cos_out = bsdf.cos_shading(wi)
         pdf_rev = np.zeros(len(wi))
         nd = np.nonzero(~delta)[0]
         if len(nd):
-            rev = BSDF(mats, mat[nd], wi[nd], ng[nd], ns[nd], uv[nd])
-            pdf_rev[nd] = rev.eval(wo[nd])[1]
+            pdf_rev[nd] = bsdf._sub(nd).eval(wi[nd], reverse=True)[2]
         safe = np.where(pdf_dir > 0, pdf_dir, 1.0)
         g = self.mis(cos_out / safe)
         new_dvc = np.where(delta, dvc * self.mis(cos_out), g * (dvc * self.mis(pdf_rev) + dvcm + self.mis_vm))
@@ -334,10 +337,8 @@ class VertexMerging(Integrator):
             return
         i = np.nonzero(ok)[0]
         sub = bsdf._sub(i)
-        f, _ = sub.eval(w[i], adjoint=True)
+        f, _, pdf_rev = sub.eval(w[i], adjoint=True, reverse=True)
         cos_to_cam = sub.cos_shading(w[i])
-        rev = BSDF(self.scene.materials, v["mat"][i], w[i], v["ng"][i], v["ns"][i], v["uv"][i])
-        pdf_rev = rev.eval(v["wo"][i])[1]
         image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
         weight = self.camera_connection_weight(image_to_surface, v["dvcm"][i], v["dvc"][i], pdf_rev)
         contrib = v["beta"][i] * f * (weight * image_to_surface / self.n_light)[:, None]
@@ -440,7 +441,7 @@ class VertexMerging(Integrator):
                 if self.use_vm and lv.tree is not None:
                     self.merge(bsdf, nd, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance)
             wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
-            dvcm, dvc, dvm = self.scatter_update(mats, mat, wo, ng, ns, uv, wi, pdf_dir, delta, bsdf, dvcm, dvc, dvm)
+            dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
             beta = beta * weight
             alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
             if length >= int(self.settings.rr_depth):
@@ -461,7 +462,7 @@ class VertexMerging(Integrator):
             return
         ls = L.sample(p[rows], rng.random((len(rows), 3)))
         sub = bsdf._sub(rows)
-        f, pdf_dir = sub.eval(ls.wi)
+        f, pdf_dir, pdf_rev = sub.eval(ls.wi, reverse=True)
         cos_x = sub.cos_shading(ls.wi)
         ok = (ls.pdf > 0) & np.any(f > 0, axis=1) & np.any(ls.radiance > 0, axis=1)
         i = np.nonzero(ok)[0]
@@ -471,8 +472,7 @@ class VertexMerging(Integrator):
         wi = ls.wi[i]
         y = p[r] + wi * np.where(np.isfinite(ls.dist[i]), ls.dist[i], 0.0)[:, None]
         _, epdf, cos_l, delta, finite = self.emitter_pdfs(ls.emitter[i], y, -wi, p[r])
-        rev = BSDF(self.scene.materials, mat[r], wi, ng[r], ns[r], uv[r])
-        pdf_rev = rev.eval(wo[r])[1]
+        pdf_rev = pdf_rev[i]
         # SmallVCM's directPdfW of a delta point light is d^2 (our radiance holds the 1/d^2).
         d_pdf = np.where(delta & finite, ls.pdf[i] * ls.dist[i] ** 2, ls.pdf[i])
         w = self.nee_weight(pdf_dir[i], pdf_rev, ls.pdf[i], d_pdf, epdf, cos_x[i], cos_l, delta, dvcm[r], dvc[r])
@@ -501,10 +501,10 @@ class VertexMerging(Integrator):
             dist = np.sqrt(dist2)
             w = to_light / np.maximum(dist, 1e-300)[:, None]
             cam = bsdf._sub(r)
-            f_c, pdf_c = cam.eval(w)
+            f_c, pdf_c, pdf_c_rev = cam.eval(w, reverse=True)
             cos_c = cam.cos_shading(w)
-            lb = lv.bsdf(mats, lj)
-            f_l, pdf_l = lb.eval(-w, adjoint=True)
+            lb = lv.bsdf(mats)._sub(lj)
+            f_l, pdf_l, pdf_l_rev = lb.eval(-w, adjoint=True, reverse=True)
             cos_l = lb.cos_shading(-w)
             ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
             if not np.any(ok):
@@ -512,8 +512,7 @@ class VertexMerging(Integrator):
             k = np.nonzero(ok)[0]
             r, lj, w, dist, dist2 = r[k], lj[k], w[k], dist[k], dist2[k]
             f_c, pdf_c, cos_c, f_l, pdf_l, cos_l = f_c[k], pdf_c[k], cos_c[k], f_l[k], pdf_l[k], cos_l[k]
-            pdf_c_rev = BSDF(mats, mat[r], w, ng[r], ns[r], uv[r]).eval(wo[r])[1]
-            pdf_l_rev = BSDF(mats, lv.mat[lj], -w, lv.ng[lj], lv.ns[lj], lv.uv[lj]).eval(lv.wo[lj])[1]
+            pdf_c_rev, pdf_l_rev = pdf_c_rev[k], pdf_l_rev[k]
             g = cos_l * cos_c / dist2
             pdf_c_a = pdf_c * cos_l / dist2
             pdf_l_a = pdf_l * cos_c / dist2
@@ -525,7 +524,7 @@ class VertexMerging(Integrator):
 
     def merge(self, bsdf, rows, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance):
         """eq. 47: merge camera vertices with the light vertices within the pass radius."""
-        qi, lj, _ = pairs_within(p[rows], np.full(len(rows), self.radius), lv.p, lv.tree)
+        qi, lj, _ = pairs_within(p[rows], self.radius, lv.p, lv.tree)
         keep = lv.length[lj] + length <= self.max_len
         qi, lj = qi[keep], lj[keep]
         if len(qi) == 0:
@@ -534,13 +533,12 @@ class VertexMerging(Integrator):
         r = rows[qi]
         cam = bsdf._sub(r)
         w_in = lv.wo[lj]
-        f_c, pdf_c = cam.eval(w_in)
+        f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True)
         ok = np.any(f_c > 0, axis=1)
         k = np.nonzero(ok)[0]
         if len(k) == 0:
             return
-        r, lj, f_c, pdf_c, w_in = r[k], lj[k], f_c[k], pdf_c[k], w_in[k]
-        pdf_c_rev = BSDF(mats, mat[r], w_in, ng[r], ns[r], uv[r]).eval(wo[r])[1]
+        r, lj, f_c, pdf_c, pdf_c_rev, w_in = r[k], lj[k], f_c[k], pdf_c[k], pdf_c_rev[k], w_in[k]
         weight = self.merge_weight(lv.dvcm[lj], lv.dvm[lj], pdf_c, dvcm[r], dvm[r], pdf_c_rev)
         cos_ratio = cam._sub(k).density_cos_ratio(w_in)
         contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm * cos_ratio)[:, None]

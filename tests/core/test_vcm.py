@@ -65,8 +65,7 @@ class PathCheck:
             if i + 1 < k:
                 pdir = self.pdf(xs[i], ns[i], -dirs[i], dirs[i + 1])
                 bs = self.bsdf(xs[i], -dirs[i], ns[i])
-                state = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), (-dirs[i])[None], ns[i][None],
-                                         ns[i][None], np.zeros((1, 2)), dirs[i + 1][None], arr(pdir), np.zeros(1, bool), bs, *state)
+                state = v.scatter_update(bs, dirs[i + 1][None], arr(pdir), np.zeros(1, bool), *state)
 
         # Light subpath states at x_k..x_1 (emitted at y towards x_k).
         emitter = np.zeros(1, np.int64)
@@ -87,16 +86,14 @@ class PathCheck:
                 wo_l = dirs[i + 1]                           # towards where the light came from
                 pdir = self.pdf(xs[i], ns[i], wo_l, -dirs[i])
                 bs = self.bsdf(xs[i], wo_l, ns[i])
-                lstate = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), wo_l[None], ns[i][None],
-                                          ns[i][None], np.zeros((1, 2)), (-dirs[i])[None], arr(pdir), np.zeros(1, bool), bs, *lstate)
+                lstate = v.scatter_update(bs, (-dirs[i])[None], arr(pdir), np.zeros(1, bool), *lstate)
 
         out = {}
         # (1) the camera path hits the light.
         dvcm, dvc, dvm = cam[-1]
         pdir = self.pdf(xs[-1], ns[-1], -dirs[k - 1], dirs[k])
         bs = self.bsdf(xs[-1], -dirs[k - 1], ns[-1])
-        after = v.scatter_update(self.scene.materials, np.zeros(1, np.int64), (-dirs[k - 1])[None], ns[-1][None],
-                                 ns[-1][None], np.zeros((1, 2)), dirs[k][None], arr(pdir), np.zeros(1, bool), bs, dvcm, dvc, dvm)
+        after = v.scatter_update(bs, dirs[k][None], arr(pdir), np.zeros(1, bool), dvcm, dvc, dvm)
         out["emission"] = v.emission_weight(emitter, y[None], w_emit[None], xs[-1][None], arr(dist[k]), after[0], after[1],
                                             np.array([k + 1]), np.zeros(1, bool))[0]
         # (2) light sampling at x_k.
