@@ -534,12 +534,12 @@ class VertexMerging(Integrator):
         cam = bsdf._sub(r)
         w_in = lv.wo[lj]
         f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True)
+        cos_ratio = cam.density_cos_ratio(w_in)
         ok = np.any(f_c > 0, axis=1)
         k = np.nonzero(ok)[0]
         if len(k) == 0:
             return
-        r, lj, f_c, pdf_c, pdf_c_rev, w_in = r[k], lj[k], f_c[k], pdf_c[k], pdf_c_rev[k], w_in[k]
+        r, lj, f_c, pdf_c, pdf_c_rev, cos_ratio = r[k], lj[k], f_c[k], pdf_c[k], pdf_c_rev[k], cos_ratio[k]
         weight = self.merge_weight(lv.dvcm[lj], lv.dvm[lj], pdf_c, dvcm[r], dvm[r], pdf_c_rev)
-        cos_ratio = cam._sub(k).density_cos_ratio(w_in)
         contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm * cos_ratio)[:, None]
         np.add.at(radiance, path[r], contrib)
