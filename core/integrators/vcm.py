@@ -34,6 +34,7 @@ from ..photons import emit
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
+from ..settings import SettingsError
 from .common import Integrator, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
@@ -99,7 +100,12 @@ class VertexMerging(Integrator):
             self.use_vm = False
             effects.skipped["merging"] = "no SDS paths: vcm connects only (bidirectional path tracing)"
             stats.effects = effects.as_dict()
-        if not self.pinhole and (self.lt_only or self.use_vc):
+        if not self.pinhole and self.lt_only:
+            raise SettingsError("lt (light tracing) cannot render through an orthographic camera: its aperture is "
+                                "a delta (one direction per image point), so a light vertex connects to it with "
+                                "probability 0 and the image would hold only the emitters seen directly; "
+                                "use bpt or vcm (or pt), or a perspective camera")
+        if not self.pinhole and self.use_vc:
             stats.warnings.append(f"{mode}: an orthographic camera cannot be connected to; "
                                   "light tracing to the camera is skipped")
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import cases as hc
+from kaustika.core.settings import SettingsError
 from harness import (ALGORITHM_NAMES, DEFAULT_REL_BIAS, assert_agrees, assert_bounded, assert_sane,
                      render_passes, settings_for)
 
@@ -32,9 +33,11 @@ OUT_OF_REACH = {
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_hard_case(case, alg):
     if alg == "lt" and case.scene.camera.kind == "ORTHO":
-        # Inherent to light tracing, not a defect.
-        pytest.skip("lt: an orthographic camera has a delta aperture (one direction per image point): "
-                    "a light vertex connects to it with probability 0")
+        # Inherent to light tracing: an orthographic camera has a delta aperture, a light
+        # vertex connects to it with probability 0.  Refused with the reason, not rendered black.
+        with pytest.raises(SettingsError, match="orthographic camera"):
+            render_passes(case.scene, settings_for(alg, case.settings))
+        return
     if alg == "lt" and ("glass" in case.name or "dielectric" in case.name):
         pytest.skip("lt: the camera sees the emitters through glass (paths L S+ E): a connection to the "
                     "camera cannot cross a specular surface and lt's camera rays only take emitters seen directly")

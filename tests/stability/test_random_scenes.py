@@ -2,10 +2,12 @@
 never crash and never produce a non-finite, negative or dropped sample, for every
 algorithm.  Derandomized (fixed seed database-free examples) so CI is reproducible."""
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kaustika.core.scene import Camera, Geometry, Lights, Materials, Scene
+from kaustika.core.settings import SettingsError
 
 from builders import look_at
 from harness import ALGORITHM_NAMES, assert_sane, render_passes, settings_for
@@ -70,6 +72,10 @@ def scenes(draw):
 def _check(scene, alg):
     s = settings_for(alg, dict(passes=1, max_depth=6, global_photons=500, caustic_photons=500,
                                photons_per_estimate=8, final_gather_rays=2))
+    if alg == "lt" and scene.camera.kind == "ORTHO":
+        with pytest.raises(SettingsError, match="orthographic camera"):   # refused with the reason
+            render_passes(scene, s)
+        return
     img, _, stats = render_passes(scene, s)
     assert_sane(img, stats, alg)
 
