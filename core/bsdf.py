@@ -17,11 +17,14 @@ distribution of visible normals").  alpha below DELTA_ALPHA is a perfect mirror 
 lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
 only enter the cosines, and in the adjoint (photon) direction the shading-normal
 correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
-sec. 5.3).  Smooth refraction carries no 1/eta^2 factor in either direction: photons carry
-flux, and camera paths through closed dielectrics see the factors cancel (Cycles does the
-same).  Rough refraction has no 1/eta^2 in radiance (as Cycles) and is its exact transpose
-in the adjoint (1/eta^2 there; see BSDF._rough_glass), so bidirectional connections at a
-rough-glass vertex agree from either subpath.
+sec. 5.3).  Refraction, smooth or rough, carries no 1/eta^2 in radiance (as Cycles: camera
+paths through closed dielectrics see the factors cancel, and one crossing an open surface
+gets Cycles' answer), and its adjoint is the exact transpose, the radiance value over
+eta^2 (eta = n on wi's side / n on wo's side; see BSDF._rough_glass).  Photons and light
+subpaths then carry what the radiance convention implies, so photon mapping, bidirectional
+connections and the path tracer agree at an open interface too (a floor lit and seen
+through a water surface: tests/core/test_open_interface.py); through closed objects the
+factors cancel between entering and leaving, and photons keep carrying flux.
 """
 from __future__ import annotations
 
@@ -408,6 +411,17 @@ class BSDF:
         self.__dict__[name] = value
         return value
 
+    def refraction_flux_ratio(self, wi: np.ndarray) -> np.ndarray:
+        """eta^2 where wi leaves through a dielectric (the other side of the surface of a
+        material with a glass lobe), 1 elsewhere: the adjoint weight times this is what the
+        photon would carry if refraction conserved flux.  Russian roulette on photons uses
+        it (core.photons): the adjoint's 1/eta^2 is a change of convention, not a loss, and
+        rouletting on it would kill 1 - 1/eta^2 of the photons entering glass (56 % at IOR
+        1.5) to give the survivors eta^2 the power on the way out, doubling the caustic
+        map's variance behind a glass object."""
+        through = (dot(wi, self.ng) < 0.0) & (self.w_glass > 0.0)
+        return np.where(through, self.eta * self.eta, 1.0)
+
     def density_cos_ratio(self, wi: np.ndarray) -> np.ndarray:
         """|ns.wi| / |ng.wi| for a density estimate at this surface (photon gathering,
         vertex merging): photon density is flux per unit *geometric* area, i.e. irradiance
@@ -582,7 +596,8 @@ class BSDF:
             lobe_w = sub.w_glass / np.maximum(sub.p[:, 3], 1e-300)
             val = tint * lobe_w[:, None]
             if adjoint:
-                val = val * sub._adjoint_factor(w)[:, None]
+                # The transpose of the radiance lobe (module docstring): refraction / eta^2.
+                val = val * (sub._adjoint_factor(w) / np.where(refl, 1.0, eta * eta))[:, None]
             wi[idx] = w
             weight[idx] = np.where(side_ok[:, None], val, 0.0)
             delta[idx] = True

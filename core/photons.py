@@ -337,7 +337,10 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
         new = flux * weight
         old_max = np.max(flux, axis=1)
-        q = np.minimum(1.0, np.max(new, axis=1) / np.where(old_max > 0, old_max, 1.0))
+        # Survival from the weight as if refraction conserved flux (BSDF.refraction_flux_ratio:
+        # the adjoint's 1/eta^2 into glass is a convention, not absorption).
+        conserved = new * bsdf.refraction_flux_ratio(wi)[:, None]
+        q = np.minimum(1.0, np.max(conserved, axis=1) / np.where(old_max > 0, old_max, 1.0))
         survive = (rng.random(len(h)) < q) & (q > 0) & np.all(np.isfinite(new), axis=1)
         specular = delta | through
         if caustic_only:

@@ -217,3 +217,22 @@ def test_rough_glass_rebuilt_from_a_stored_vertex_keeps_its_side():
         for adjoint in (False, True):
             np.testing.assert_allclose(stored.eval(wi, adjoint)[0], b.eval(wi, adjoint)[0], rtol=1e-9, atol=1e-12)
         assert np.allclose(b.eta, 1.5 if wo[2] > 0 else 1 / 1.5)
+
+
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+def test_smooth_glass_adjoint_refraction_is_the_transpose(wo):
+    """Smooth refraction: radiance weight (1 - F) / P(refract) x tint without 1/eta^2 (as
+    Cycles), adjoint weight that over eta^2 (eta = n on wi's side / n on wo's side), as the
+    rough lobe's transpose; reflection is the same both ways."""
+    params = dict(GLASS["glass_r03"], roughness=0.0)
+    n = 4000
+    u = np.random.default_rng(10).random((n, 3))
+    b = make_bsdf(params, GLASS_WO[wo], n)
+    wi, w_rad, _, delta = b.sample(u)
+    wi_adj, w_adj, _, _ = b.sample(u, adjoint=True)
+    assert np.all(delta) and np.allclose(wi, wi_adj)
+    refracted = np.sign(wi[:, 2]) != np.sign(GLASS_WO[wo][2])
+    eta = 1.5 if GLASS_WO[wo][2] > 0 else 1 / 1.5
+    assert refracted.any() or wo == "inside"
+    np.testing.assert_allclose(w_adj[refracted], w_rad[refracted] / eta ** 2, rtol=1e-12)
+    np.testing.assert_allclose(w_adj[~refracted], w_rad[~refracted], rtol=1e-12)
