@@ -8,7 +8,8 @@ Per pass i: N_L light subpaths (one per pixel by default) are traced and their n
 vertices stored; each is connected to the camera (light tracing, splatted); then one camera
 subpath per pixel, where every non-delta vertex does next-event estimation, connects to the
 vertices of the light subpath with the same index, and merges with all light vertices
-within r_i = r_0 i^((alpha-1)/2) (r_0 = radius_factor x scene radius).  MIS weights follow
+within r_i = r_0 i^((alpha-1)/2) (r_0 = radius_factor x the radius of the sphere around the
+geometry, as SmallVCM's scene sphere).  MIS weights follow
 from three running quantities per subpath vertex (eqs. 31-36):
     dVCM, dVC, dVM,   with eta_VCM = pi r_i^2 N_L,
     mis_vm = Mis(eta_VCM) (if merging), mis_vc = Mis(1 / eta_VCM) (if connecting),
@@ -73,6 +74,18 @@ class LightVertices:
         return self._bsdf
 
 
+def geometry_radius(scene, fallback: float) -> float:
+    """Radius of the sphere around the scene's geometry: SmallVCM's scene sphere, which the
+    merge radius is a fraction of.  The camera and lamps stay out (core.scene.bounds has
+    them): the merge radius must not grow when the camera steps back."""
+    v = scene.geometry.vertices.reshape(-1, 3).astype(np.float64)
+    v = v[np.all(np.isfinite(v), axis=1)]
+    if len(v) == 0:
+        return fallback
+    r = 0.5 * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    return r if r > 0 else fallback
+
+
 def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
     """For owners with counts c_i and first indices s_i: (owner index, s_i + j) pairs."""
     total = int(owner_count.sum())
@@ -91,7 +104,7 @@ class VertexMerging(Integrator):
         self.use_vc, self.use_vm, self.lt_only = MODES[mode]
         self.n_light = int(settings.light_paths) or self.npix
         self.alpha = float(settings.vcm_alpha)
-        self.r0 = float(settings.radius_factor) * self.ctx.radius
+        self.r0 = float(settings.radius_factor) * geometry_radius(scene, self.ctx.radius)
         self.max_len = int(settings.max_depth) + 2          # segments, as SmallVCM counts them
         self.power = settings.mis_heuristic == "power"
         self.pinhole = cam.is_pinhole
