@@ -6,7 +6,10 @@ Lobes (weights from core.scene.Materials):
   metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
   glass       (1-m) t                    dielectric: Fresnel reflection / refraction, smooth
                                          (delta) or GGX microfacet (Walter et al. 2007)
-with m = metallic, t = transmission, s = specular weight.  The diffuse base under the
+  translucent (1-m)(1-t) l               diffuse transmission, color / pi on the other side
+                                         (Cycles' bsdf_translucent), cosine sampled
+with m = metallic, t = transmission, s = specular weight, l = translucent share; the
+diffuse and specular weights above are then times (1 - l).  The diffuse base under the
 specular layer follows Kelemen & Szirmay-Kalos (2001): with E(mu) = s F(mu) the layer's
 directional albedo and Eavg its cosine-weighted average, the base is reciprocal and the
 pair never reflects more than 1 (albedo E(wo) + base (1 - E(wo))).
@@ -35,6 +38,7 @@ from .scene import ATTR_NORMAL, SURFACE_ATTRS, Materials
 from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
+LOBE_TRANSLUCENT = 4      # column of BSDF.p after diffuse, specular, metal, glass
 COS_EPS = 1.0e-7
 DENSITY_GRAZING_COS = 1.0e-3
 
@@ -260,6 +264,7 @@ class BSDF:
         self.base = base
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
+        self.translucent_color = _lobe_color(materials, "translucent_color", mat, base)
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
         self.spec = spec
@@ -278,7 +283,10 @@ class BSDF:
         # A smooth dielectric, or one of IOR ~ 1 (Transparent BSDF: refraction does not bend,
         # a rough one would still pass straight through), is a delta lobe.
         self.glass_delta = self.glossy_delta | (np.abs(ior - 1.0) < 1e-4)
-        opaque = (1.0 - metal) * (1.0 - trans)
+        translucent = np.clip(_material_column(materials, "translucent", mat, 0.0).astype(np.float64), 0.0, 1.0)
+        self.w_translucent = (1.0 - metal) * (1.0 - trans) * translucent
+        # The diffuse base and its specular layer share the opaque part with the translucent lobe.
+        opaque = (1.0 - metal) * (1.0 - trans) * (1.0 - translucent)
         self.w_glass = (1.0 - metal) * trans
         self.w_metal = metal
         self.w_spec = opaque * spec
@@ -291,21 +299,29 @@ class BSDF:
         self.p = self._lobe_probabilities(self.e_wo)
         # Every lobe with weight is a delta lobe: next-event estimation is pointless.
         self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta) \
-            & ((self.p[:, 3] == 0.0) | self.glass_delta)
+            & ((self.p[:, 3] == 0.0) | self.glass_delta) & (self.p[:, LOBE_TRANSLUCENT] == 0.0)
 
     # -- helpers ----------------------------------------------------------------------------
     def _lobe_probabilities(self, e_out):
-        """Lobe selection probabilities (N, 4) for an outgoing direction whose layer albedo
-        is ``e_out``: roughly proportional to each lobe's albedo."""
+        """Lobe selection probabilities (N, 5) -- diffuse, specular, metal, glass,
+        translucent -- for an outgoing direction whose layer albedo is ``e_out``: roughly
+        proportional to each lobe's albedo."""
         p_d = self.diffuse_base_max * (1.0 - e_out)
         p_s = self.w_spec * e_out
         p_m = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
         p_g = self.w_glass
-        total = p_d + p_s + p_m + p_g
+        p_t = self.w_translucent * np.max(self.translucent_color, axis=1)
+        total = p_d + p_s + p_m + p_g + p_t
         empty = total <= 0.0
         p_d = np.where(empty, 1.0, p_d)
         total = np.where(empty, 1.0, total)
-        return np.stack([p_d, p_s, p_m, p_g], axis=1) / total[:, None]
+        return np.stack([p_d, p_s, p_m, p_g, p_t], axis=1) / total[:, None]
+
+    def _p_translucent(self, p):
+        """The translucent column of lobe probabilities ``p``; 0 for a (N, 4) table set by a
+        caller that restricts the lobe choice to the first four (the irradiance cache's
+        diffuse-only view in core.integrators.photon_mapping)."""
+        return p[:, LOBE_TRANSLUCENT] if p.shape[1] > LOBE_TRANSLUCENT else np.zeros(len(p))
 
     def _layer_albedo(self, cos):
         return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
@@ -488,10 +504,18 @@ class BSDF:
         pdf = np.where(same_side, pdf, 0.0)
         if reverse:
             pdf_rev = np.where(same_side, pdf_rev, 0.0)
+        other_side = (dot(wi, self.ng) < 0.0) & (wil[:, 2] < -COS_EPS)
+        if np.any(self.w_translucent > 0):
+            # Diffuse transmission: symmetric in wo and wi, cosine-distributed about -ns.
+            tl = other_side & (self.w_translucent > 0)
+            f = f + np.where(tl[:, None], self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
+            pdf = pdf + np.where(tl, self._p_translucent(self.p) * -wil[:, 2] * INV_PI, 0.0)
+            if reverse:
+                pdf_rev = pdf_rev + np.where(tl, p_rev[:, LOBE_TRANSLUCENT] * wol[:, 2] * INV_PI, 0.0)
         rough_glass = ~self.glass_delta & (self.w_glass > 0)
         if np.any(rough_glass):
             refl = same_side & rough_glass
-            trans = rough_glass & (dot(wi, self.ng) < 0.0) & (wil[:, 2] < -COS_EPS)
+            trans = rough_glass & other_side
             fg, pg = self._rough_glass(wol, wil, refl, trans, adjoint)
             tint = np.where(trans[:, None], self.glass_color, 1.0)
             f = f + (self.w_glass * fg)[:, None] * tint
@@ -513,7 +537,8 @@ class BSDF:
         samples) and a delta flag.  Samples that fail have weight 0."""
         n = self.n
         cdf = np.cumsum(self.p, axis=1)
-        lobe = np.minimum(np.sum(u[:, :1] >= cdf[:, :3], axis=1), 3)
+        last = self.p.shape[1] - 1
+        lobe = np.minimum(np.sum(u[:, :1] >= cdf[:, :last], axis=1), last)
         wi = np.zeros((n, 3))
         weight = np.zeros((n, 3))
         pdf = np.zeros(n)
@@ -523,7 +548,8 @@ class BSDF:
         # non-delta mixture (one-sample MIS over lobes).
         glossy_pick = (lobe == 1) | (lobe == 2)
         rough_glass = (lobe == 3) & ~self.glass_delta
-        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta) | rough_glass
+        translucent = lobe == LOBE_TRANSLUCENT
+        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta) | rough_glass | translucent
         if np.any(mixture):
             idx = np.nonzero(mixture)[0]
             sub = self._sub(idx)
@@ -533,7 +559,8 @@ class BSDF:
                 m = ggx_sample_visible(sub.wo_local[g], np.sqrt(sub.a2[g]), u[idx[g], 1:])
                 local[g] = reflect(sub.wo_local[g], m)
             rg = rough_glass[idx]
-            refracted = np.zeros(len(idx), bool)
+            refracted = translucent[idx].copy()
+            local[refracted, 2] *= -1.0          # translucent: the cosine lobe about -ns
             if np.any(rg):
                 # Microfacet normal from D_wo; reflect with probability F, chosen with the
                 # lobe-selection number rescaled to [0, 1) inside the glass lobe's interval.

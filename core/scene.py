@@ -93,6 +93,12 @@ class Materials:
     # of glossy lobes keep reflections above the surface, diffuse light is softened at the
     # shadow terminator (core.bsdf).
     bump_correction: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # Diffuse transmission (Blender's Translucent BSDF, core.bsdf): the share ``translucent``
+    # of the opaque dielectric part (1 - metallic)(1 - transmission) that scatters to the
+    # other side, of colour ``translucent_color`` (NaN = base_color, textured or not); the
+    # rest is the diffuse base under the specular layer.  Empty = none.
+    translucent: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    translucent_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
     @property
     def count(self) -> int:
@@ -132,6 +138,8 @@ class Materials:
             bump_strength=col("bump_strength", 1.0),
             bump_distance=col("bump_distance", 1.0),
             bump_correction=col("bump_correction", 1.0),
+            translucent=col("translucent", 0.0),
+            translucent_color=col("translucent_color", (np.nan, np.nan, np.nan), 3),
         )
 
     @property

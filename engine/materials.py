@@ -4,11 +4,12 @@ The surface shader connected to the Material Output is read recursively:
 
 * BSDF nodes map onto the uber parameters (Principled BSDF directly; Diffuse: specular 0;
   Glossy: metallic 1; Glass / Refraction: transmission 1; Transparent: transmission 1 at
-  IOR 1, which the core's smooth dielectric passes straight through; Emission: black base
-  with emission).
+  IOR 1, which the core's smooth dielectric passes straight through; Translucent: the
+  core's diffuse-transmission lobe, translucent 1; Emission: black base with emission).
 * Mix Shader and Add Shader combine their inputs *lobe by lobe*: every row is seen as the
-  weights of four lobes -- diffuse D = (1-m)(1-t), metal M = m, glass G = (1-m) t and the
-  dielectric specular layer S = s D -- each with its own colour.  A mix sums f_i times
+  weights of five lobes -- diffuse D = (1-m)(1-t)(1-l), metal M = m, glass G = (1-m) t,
+  translucent L = (1-m)(1-t) l and the dielectric specular layer S = s D -- each with its
+  own colour.  A mix sums f_i times
   each weight and each weighted colour, so Mix(Diffuse c1, Glossy c2, f) becomes a diffuse
   lobe of albedo (1-f) c1 plus a metal lobe f c2 exactly as Cycles mixes the closures
   (roughness and IOR, shared by the lobes in the core, are averaged by the glossy / glass
@@ -31,7 +32,7 @@ import numpy as np
 
 GREY = (0.8, 0.8, 0.8)
 DEFAULT_MATERIAL_NAME = "Kaustika Default"
-LOBES = ("d", "m", "g")      # diffuse, metal, glass (the specular layer rides on diffuse)
+LOBES = ("d", "m", "g", "l")   # diffuse, metal, glass, translucent (the specular layer rides on diffuse)
 
 
 def diffuse_row(name, color=GREY):
@@ -395,8 +396,10 @@ class MaterialReader:
             return row
         if kind == "BSDF_TRANSLUCENT":
             c, tex = self.color_input(node, "Color", GREY)
-            self.note(f"Translucent BSDF '{node.name}' (diffuse transmission) is rendered as diffuse reflection")
-            row.update(base_color=c, base_color_tex=tex, **self.normal_input(node))
+            # Roughness does not shape the lobe; 1 keeps the photon integrators' camera walk
+            # from taking it for a sharp glossy surface (core.integrators.camera_walk).
+            row.update(base_color=c, base_color_tex=tex, translucent=1.0, roughness=1.0,
+                       **self.normal_input(node))
             return row
         if kind == "MIX_SHADER":
             fac, _ = self.input(node, ("Factor", "Fac"), 0.5)
@@ -472,9 +475,13 @@ def _lobes(row):
     gc = row.get("glass_color")
     mc = base if mc is None or np.any(np.isnan(mc)) else np.asarray(mc, np.float64)
     gc = base if gc is None or np.any(np.isnan(gc)) else np.asarray(gc, np.float64)
+    lc = row.get("translucent_color")
+    lc = base if lc is None or np.any(np.isnan(lc)) else np.asarray(lc, np.float64)
     k = float(row.get("bsdf_weight", 1.0))
-    D = (1.0 - m) * (1.0 - t) * k
-    return {"d": (D, base), "m": (m * k, mc), "g": ((1.0 - m) * t * k, gc),
+    opaque = (1.0 - m) * (1.0 - t) * k
+    tl = float(row.get("translucent", 0.0))
+    D = opaque * (1.0 - tl)
+    return {"d": (D, base), "m": (m * k, mc), "g": ((1.0 - m) * t * k, gc), "l": (opaque * tl, lc),
             "s": D * float(row.get("specular", 0.0))}
 
 
@@ -514,16 +521,20 @@ def combine(parts, reader=None) -> dict:
     col = {k: (C[k] / W[k] if W[k] > 0 else np.zeros(3)) * total for k in LOBES}
     m = n["m"]
     t = n["g"] / (1.0 - m) if m < 1.0 - 1e-9 else 0.0
+    opaque = n["d"] + n["l"]
+    tl = n["l"] / opaque if opaque > 1e-12 else 0.0
     spec = S / W["d"] if W["d"] > 0 else 0.0
-    base = col["d"] if W["d"] > 0 else (col["m"] if W["m"] > 0 else col["g"])
+    base = next(col[k] for k in ("d", "m", "g", "l") if W[k] > 0)
     ms = [float(row.get("multiscatter", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["m"][0] > 0]
     out["multiscatter"] = max(ms) if ms else 0.0
-    out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec,
+    out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec, translucent=tl,
                roughness=rough_s / rough_w, ior=ior_s / ior_w, emission=tuple(emission))
     if W["m"] > 0 and not np.allclose(col["m"], base):
         out["metal_color"] = tuple(col["m"])
     if W["g"] > 0 and not np.allclose(col["g"], base):
         out["glass_color"] = tuple(col["g"])
+    if W["l"] > 0 and not np.allclose(col["l"], base):
+        out["translucent_color"] = tuple(col["l"])
     # Normal / bump maps: the core has one shading normal per material.  Exact when every
     # scattering part shares one setup (one Normal Map node feeding all the BSDFs).
     setups = [_normal_setup(row) for f, row in parts if f > 0.0 and float(row.get("bsdf_weight", 1.0)) > 0.0]

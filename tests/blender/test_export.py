@@ -210,6 +210,7 @@ def test_principled_and_simple_bsdfs(bpy):
         "ShaderNodeBsdfGlossy": dict(metallic=1.0, base_color=(0.8, 0.8, 0.8), roughness=0.5),
         "ShaderNodeBsdfGlass": dict(transmission=1.0, ior=1.45, base_color=(1, 1, 1)),
         "ShaderNodeBsdfDiffuse": dict(specular=0.0, roughness=0.0, base_color=(0.8, 0.8, 0.8)),
+        "ShaderNodeBsdfTranslucent": dict(translucent=1.0, base_color=(0.8, 0.8, 0.8)),
     }
     for idname, expect in cases.items():
         node = nt.nodes.new(idname)
@@ -643,7 +644,8 @@ def material_row(s, name):
     i = s.materials.names.index(name)
     M = s.materials
     return {k: getattr(M, k)[i] for k in ("base_color", "metallic", "roughness", "transmission", "ior",
-                                          "specular", "emission", "metal_color", "glass_color",
+                                          "specular", "emission", "metal_color", "glass_color", "translucent",
+                                          "translucent_color",
                                           "base_color_tex", "roughness_tex", "metallic_tex")}
 
 
@@ -686,8 +688,23 @@ def test_mix_and_add_shaders_blend_lobe_by_lobe(bpy):
     nt3.links.new(mix3.outputs[0], out3.inputs["Surface"])
     add_mesh(bpy, "C").data.materials.append(mat3)
 
+    mat4, nt4, out4 = node_material(bpy, "QuarterTranslucent")
+    d4 = nt4.nodes.new("ShaderNodeBsdfDiffuse")
+    d4.inputs["Color"].default_value = (0.8, 0.2, 0.2, 1)
+    t4 = nt4.nodes.new("ShaderNodeBsdfTranslucent")
+    t4.inputs["Color"].default_value = (0.2, 0.8, 0.2, 1)
+    mix4 = nt4.nodes.new("ShaderNodeMixShader")
+    mix4.inputs[0].default_value = 0.25
+    nt4.links.new(d4.outputs[0], mix4.inputs[1])
+    nt4.links.new(t4.outputs[0], mix4.inputs[2])
+    nt4.links.new(mix4.outputs[0], out4.inputs["Surface"])
+    add_mesh(bpy, "D").data.materials.append(mat4)
+
     s = export(bpy)
     assert s.warnings == []
+    r = material_row(s, "QuarterTranslucent")
+    assert r["translucent"] == pytest.approx(0.25) and r["transmission"] == pytest.approx(0.0)
+    assert np.allclose(r["base_color"], (0.8, 0.2, 0.2)) and np.allclose(r["translucent_color"], (0.2, 0.8, 0.2))
     r = material_row(s, "Mix")
     assert r["metallic"] == pytest.approx(0.25) and r["transmission"] == pytest.approx(0.0)
     assert np.allclose(r["base_color"], (0.8, 0.2, 0.2))          # the diffuse lobe's own colour
@@ -755,7 +772,7 @@ def test_one_warning_per_material_naming_every_node(bpy):
     p.inputs["Alpha"].default_value = 0.5
     bump = nt.nodes.new("ShaderNodeBump")
     nt.links.new(bump.outputs[0], p.inputs["Normal"])
-    tl = nt.nodes.new("ShaderNodeBsdfTranslucent")
+    tl = nt.nodes.new("ShaderNodeSubsurfaceScattering")
     toon = nt.nodes.new("ShaderNodeBsdfToon") if hasattr(bpy.types, "ShaderNodeBsdfToon") else nt.nodes.new("ShaderNodeHoldout")
     add1 = nt.nodes.new("ShaderNodeAddShader")
     add2 = nt.nodes.new("ShaderNodeAddShader")

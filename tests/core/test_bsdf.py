@@ -15,6 +15,11 @@ CASES = {
     "metal_r03": dict(base_color=(0.9, 0.6, 0.3), metallic=1.0, roughness=0.3),
     "metal_r035": dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.35),
     "half_metal": dict(base_color=(0.7, 0.7, 0.7), metallic=0.5, roughness=0.4, specular=1.0),
+    # Translucent BSDF (diffuse transmission) alone, and under a Principled-style specular
+    # layer beside a diffuse base (a Mix of Diffuse / Translucent / Glossy).
+    "translucent": dict(base_color=(0.8, 0.6, 0.4), translucent=1.0),
+    "translucent_layered": dict(base_color=(0.5, 0.5, 0.5), translucent_color=(0.2, 0.7, 0.3), translucent=0.4,
+                                roughness=0.5, specular=1.0),
 }
 # Roughness >= 0.3 (alpha >= 0.09): sharper lobes need a finer pdf quadrature than this
 # grid's 6x6 points per cell (at alpha = 0.04 and grazing view it overestimates the pdf
@@ -75,6 +80,8 @@ def test_sample_weight_is_f_cos_over_pdf(case):
     (dict(base_color=(1, 1, 1), specular=0.0), 1.0),                       # Lambert, albedo 1
     (dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.0, ior=1.5), 1.0),   # clear glass
     (dict(base_color=(1, 1, 1), metallic=1.0, roughness=0.0), 1.0),        # perfect mirror
+    (dict(base_color=(1, 1, 1), translucent=1.0), 1.0),                    # white translucent
+    (dict(base_color=(1, 1, 1), translucent=0.3), 1.0),                    # diffuse + translucent
 ])
 def test_white_furnace_lossless(params, expect):
     """Lossless materials return all energy: E[weight] = 1 exactly up to noise."""
@@ -236,3 +243,42 @@ def test_smooth_glass_adjoint_refraction_is_the_transpose(wo):
     assert refracted.any() or wo == "inside"
     np.testing.assert_allclose(w_adj[refracted], w_rad[refracted] / eta ** 2, rtol=1e-12)
     np.testing.assert_allclose(w_adj[~refracted], w_rad[~refracted], rtol=1e-12)
+
+
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+def test_translucent_albedo_and_side(wo):
+    """Translucent of colour c: everything leaves on the other side with mean weight c
+    (Cycles: albedo = colour), from either side; the adjoint equals the radiance BSDF
+    (diffuse transmission is symmetric) with flat normals."""
+    rng = np.random.default_rng(11)
+    n = 100_000
+    color = np.array([0.8, 0.6, 0.4], np.float32).astype(np.float64)   # Materials holds float32
+    b = make_bsdf(dict(base_color=tuple(color), translucent=1.0), GLASS_WO[wo], n)
+    wi, weight, pdf, delta = b.sample(rng.random((n, 3)))
+    assert not np.any(delta) and np.all(pdf > 0)
+    assert np.all(np.sign(wi[:, 2]) != np.sign(GLASS_WO[wo][2]))
+    np.testing.assert_allclose(weight, np.tile(color, (n, 1)), rtol=1e-9)
+    f, p = b.eval(wi)
+    f_adj, _ = b.eval(wi, adjoint=True)
+    np.testing.assert_allclose(f, np.tile(color / np.pi, (n, 1)), rtol=1e-9)
+    np.testing.assert_allclose(f_adj, f, rtol=1e-9)
+    np.testing.assert_allclose(p, np.abs(wi[:, 2]) / np.pi, rtol=1e-9)
+    # Nothing on wo's side.
+    f_same, p_same = b.eval(wi * np.array([1.0, 1.0, -1.0]))
+    assert np.all(f_same == 0) and np.all(p_same == 0)
+
+
+@pytest.mark.parametrize("case", ["translucent", "translucent_layered"])
+def test_translucent_reverse_pdf_is_the_swapped_pdf(case):
+    """eval(reverse=True) (VCM's reverse pdf) equals the pdf of a BSDF built with wo and wi
+    swapped, across the surface too (flat normals)."""
+    rng = np.random.default_rng(14)
+    n = 5000
+    mats = Materials.from_rows([CASES[case]])
+    z = np.tile([0.0, 0.0, 1.0], (n, 1))
+    wo = normalize(rng.normal(size=(n, 3)))
+    wi = normalize(rng.normal(size=(n, 3)))
+    _, _, rev = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, reverse=True)
+    _, swapped = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
+    np.testing.assert_allclose(rev, swapped, rtol=1e-9, atol=1e-12)
+    assert np.any((np.sign(wo[:, 2]) != np.sign(wi[:, 2])) & (rev > 0))
