@@ -6,6 +6,8 @@ Lobes (weights from core.scene.Materials):
   metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
   glass       (1-m) t                    dielectric: Fresnel reflection / refraction, smooth
                                          (delta) or GGX microfacet (Walter et al. 2007)
+                                         or refraction alone ("refraction_only", Cycles'
+                                         Refraction BSDF: no Fresnel factor, none at TIR)
   translucent (1-m)(1-t) l               diffuse transmission, color / pi on the other side
                                          (Cycles' bsdf_translucent), cosine sampled
 with m = metallic, t = transmission, s = specular weight, l = translucent share; the
@@ -264,6 +266,7 @@ class BSDF:
         self.base = base
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
+        self.refraction_only = _material_column(materials, "refraction_only", mat, 0.0) > 0
         self.translucent_color = _lobe_color(materials, "translucent_color", mat, base)
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
@@ -367,7 +370,12 @@ class BSDF:
         from the visible normals D_wo and reflects with probability F:
         pdf = F G1 D / (4 wo.z) or (1 - F) G1 (wo.h) D / wo.z * eta^2 |wi.h| / (wo.h + eta wi.h)^2.
         G2 is height-correlated Smith for both (as Cycles).  ``eta`` overrides the relative
-        IOR (the reverse pdf across the interface sees 1 / eta)."""
+        IOR (the reverse pdf across the interface sees 1 / eta).
+
+        Rows with ``refraction_only`` (Blender's Refraction BSDF) have no reflection and no
+        (1 - F) in the value or the pdf: Cycles' refraction closure has Fresnel NONE, every
+        visible facet refracts, and a facet at total internal reflection gives nothing
+        (bsdf_microfacet.h, the refractive closure's ``valid = ... fresnel != 1``)."""
         n = len(wo)
         eta = self.eta if eta is None else eta
         a2 = self.a2
@@ -386,10 +394,12 @@ class BSDF:
         ci = np.maximum(np.abs(wi[:, 2]), COS_EPS)
         f = np.zeros(n)
         pdf = np.zeros(n)
-        r = refl & (ch_o > 0.0) & (ch_i > 0.0)
+        only = self.refraction_only
+        r = refl & (ch_o > 0.0) & (ch_i > 0.0) & ~only
         f = np.where(r, fr * d * g2 / (4.0 * co * ci), f)
         pdf = np.where(r, fr * g1 * d / (4.0 * co), pdf)
         t = trans & (ch_o > 0.0) & (ch_i < 0.0) & (fr < 1.0)
+        fr = np.where(only, 0.0, fr)        # refraction alone: no (1 - F) below
         den = (ch_o + eta * ch_i) ** 2
         den = np.where(t & (den > 0.0), den, 1.0)
         jac = eta * eta * np.abs(ch_i) / den
@@ -560,6 +570,7 @@ class BSDF:
                 local[g] = reflect(sub.wo_local[g], m)
             rg = rough_glass[idx]
             refracted = translucent[idx].copy()
+            failed = np.zeros(len(idx), bool)
             local[refracted, 2] *= -1.0          # translucent: the cosine lobe about -ns
             if np.any(rg):
                 # Microfacet normal from D_wo; reflect with probability F, chosen with the
@@ -574,8 +585,13 @@ class BSDF:
                 sin2_t = (1.0 - c * c) / (eta * eta)
                 cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
                 refr = -wo_l / eta[:, None] + (c / eta - cos_t)[:, None] * m
-                local[rg] = np.where((sel < fr)[:, None], reflect(wo_l, m), normalize(refr))
-                refracted[rg] = sel >= fr
+                # Refraction alone always refracts; a facet in total internal reflection gives
+                # it nothing (the sample fails).
+                only = sub.refraction_only[rg]
+                refl_pick = (sel < fr) & ~only
+                local[rg] = np.where(refl_pick[:, None], reflect(wo_l, m), normalize(refr))
+                refracted[rg] = ~refl_pick
+                failed[rg] = only & (fr >= 1.0)
             w = to_world(local, sub.t, sub.s, sub.ns)
             f, p = sub.eval(w, adjoint)
             # A reflection that leaves below the surface (or a refraction above it) is not
@@ -583,7 +599,7 @@ class BSDF:
             # would be credited with it (rough glass makes both sides non-zero).
             up = (local[:, 2] > 0.0) & (dot(w, sub.ng) > 0.0)
             down = (local[:, 2] < 0.0) & (dot(w, sub.ng) < 0.0)
-            ok = (p > 0.0) & np.where(refracted, down, up)
+            ok = (p > 0.0) & np.where(refracted, down, up) & ~failed
             wi[idx] = w
             pdf[idx] = np.where(ok, p, 0.0)
             weight[idx] = np.where(ok[:, None], f * (sub.cos_shading(w) / np.where(ok, p, 1.0))[:, None], 0.0)
@@ -612,13 +628,16 @@ class BSDF:
             eta = sub.eta
             cos_i = sub.wo_local[:, 2]
             fr = fresnel_dielectric(cos_i, eta)
-            refl = u[idx, 1] < fr
+            refl = (u[idx, 1] < fr) & ~sub.refraction_only
             w_refl = reflect(sub.wo, sub.ns)
             sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
             cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
             w_refr = normalize(-sub.wo / eta[:, None] + (cos_i / eta - cos_t)[:, None] * sub.ns)
             w = np.where(refl[:, None], w_refl, w_refr)
             side_ok = np.where(refl, dot(w, sub.ng) > 0.0, dot(w, sub.ng) < 0.0)
+            # Refraction alone (Cycles' sharp refraction closure): weight 1 without the
+            # Fresnel choice, nothing at total internal reflection.
+            side_ok &= ~(sub.refraction_only & (fr >= 1.0))
             tint = np.where(refl[:, None], 1.0, sub.glass_color)
             lobe_w = sub.w_glass / np.maximum(sub.p[:, 3], 1e-300)
             val = tint * lobe_w[:, None]

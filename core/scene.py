@@ -99,6 +99,9 @@ class Materials:
     # rest is the diffuse base under the specular layer.  Empty = none.
     translucent: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     translucent_color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    # 1 = the glass lobe only refracts (Blender's Refraction BSDF: no Fresnel reflection and
+    # no (1 - F) on the refracted light, nothing at total internal reflection).  Empty = 0.
+    refraction_only: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def count(self) -> int:
@@ -140,6 +143,7 @@ class Materials:
             bump_correction=col("bump_correction", 1.0),
             translucent=col("translucent", 0.0),
             translucent_color=col("translucent_color", (np.nan, np.nan, np.nan), 3),
+            refraction_only=col("refraction_only", 0.0),
         )
 
     @property

@@ -3,7 +3,8 @@
 The surface shader connected to the Material Output is read recursively:
 
 * BSDF nodes map onto the uber parameters (Principled BSDF directly; Diffuse: specular 0;
-  Glossy: metallic 1; Glass / Refraction: transmission 1; Transparent: transmission 1 at
+  Glossy: metallic 1; Glass / Refraction: transmission 1 (Refraction without reflection,
+  ``refraction_only``); Transparent: transmission 1 at
   IOR 1, which the core's smooth dielectric passes straight through; Translucent: the
   core's diffuse-transmission lobe, translucent 1; Emission: black base with emission).
 * Mix Shader and Add Shader combine their inputs *lobe by lobe*: every row is seen as the
@@ -385,10 +386,10 @@ class MaterialReader:
             rough, _ = self.input(node, "Roughness", 0.0)
             ior, _ = self.input(node, "IOR", 1.5 if kind == "BSDF_GLASS" else 1.45)
             self._rough_glass_note(node, rough)
-            if kind == "BSDF_REFRACTION":
-                self.note(f"Refraction BSDF '{node.name}' is rendered as Glass (with Fresnel reflection)")
+            # Refraction: the core's glass lobe without reflection and without the Fresnel
+            # factor on the refracted light (Cycles' refraction closure has Fresnel NONE).
             row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0,
-                       **self.normal_input(node))
+                       refraction_only=float(kind == "BSDF_REFRACTION"), **self.normal_input(node))
             return row
         if kind == "BSDF_TRANSPARENT":
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -527,6 +528,12 @@ def combine(parts, reader=None) -> dict:
     base = next(col[k] for k in ("d", "m", "g", "l") if W[k] > 0)
     ms = [float(row.get("multiscatter", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["m"][0] > 0]
     out["multiscatter"] = max(ms) if ms else 0.0
+    # The glass lobe refracts only when every dielectric part is a Refraction BSDF.
+    refr = {float(row.get("refraction_only", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["g"][0] > 0}
+    out["refraction_only"] = 1.0 if refr == {1.0} else 0.0
+    if len(refr) > 1 and reader is not None:
+        reader.note("a Refraction BSDF mixed with a Glass / Principled transmission: rendered as Glass "
+                    "(with Fresnel reflection)")
     out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec, translucent=tl,
                roughness=rough_s / rough_w, ior=ior_s / ior_w, emission=tuple(emission))
     if W["m"] > 0 and not np.allclose(col["m"], base):

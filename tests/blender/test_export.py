@@ -211,6 +211,7 @@ def test_principled_and_simple_bsdfs(bpy):
         "ShaderNodeBsdfGlass": dict(transmission=1.0, ior=1.45, base_color=(1, 1, 1)),
         "ShaderNodeBsdfDiffuse": dict(specular=0.0, roughness=0.0, base_color=(0.8, 0.8, 0.8)),
         "ShaderNodeBsdfTranslucent": dict(translucent=1.0, base_color=(0.8, 0.8, 0.8)),
+        "ShaderNodeBsdfRefraction": dict(transmission=1.0, refraction_only=1.0, ior=1.45),
     }
     for idname, expect in cases.items():
         node = nt.nodes.new(idname)

@@ -118,6 +118,9 @@ GLASS = {
     "glass_r06_ior133": dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.6, ior=1.33, specular=1.0),
     "principled_half_transmission": dict(base_color=(0.8, 0.5, 0.3), transmission=0.5, roughness=0.4,
                                          ior=1.45, specular=1.0),
+    # Blender's Refraction BSDF: refraction alone, no Fresnel factor.
+    "refraction_r03": dict(base_color=(1, 1, 1), transmission=1.0, roughness=0.3, ior=1.5, specular=1.0,
+                           refraction_only=1.0),
 }
 # wo outside (eta = ior) at two angles and inside (eta = 1 / ior, total internal reflection
 # beyond the critical angle).
@@ -152,12 +155,13 @@ def test_rough_glass_weight_is_f_cos_over_pdf(wo, adjoint):
     np.testing.assert_allclose(pdf[ok], p[ok], rtol=1e-9)
 
 
-def test_rough_glass_adjoint_is_the_transpose():
+@pytest.mark.parametrize("case", ["glass_r03", "refraction_r03"])
+def test_rough_glass_adjoint_is_the_transpose(case):
     """f*(wo, wi) built at wo equals f(wi, wo) built at wi: for reflection and for refraction
     in both directions through the interface (ns = ng, so no shading-normal factor)."""
     rng = np.random.default_rng(6)
     n = 2000
-    params = GLASS["glass_r03"]
+    params = GLASS[case]
     for wo in GLASS_WO.values():
         b = make_bsdf(params, wo, n)
         wi, weight, _, _ = b.sample(rng.random((n, 3)))
@@ -266,6 +270,38 @@ def test_translucent_albedo_and_side(wo):
     # Nothing on wo's side.
     f_same, p_same = b.eval(wi * np.array([1.0, 1.0, -1.0]))
     assert np.all(f_same == 0) and np.all(p_same == 0)
+
+
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+@pytest.mark.parametrize("roughness", [0.0, 0.3])
+def test_refraction_bsdf_only_refracts_without_fresnel(wo, roughness):
+    """Refraction BSDF (Cycles' refraction closure, Fresnel NONE): every sample leaves on the
+    other side; a smooth one carries weight 1 (no 1 - F) except at total internal
+    reflection, where it has nothing; a rough one never gains energy, and refracts more
+    than the Glass BSDF's refracted part."""
+    params = dict(GLASS["refraction_r03"], roughness=roughness)
+    n = 100_000
+    u = np.random.default_rng(12).random((n, 3))
+    b = make_bsdf(params, GLASS_WO[wo], n)
+    wi, weight, pdf, delta = b.sample(u)
+    ok = np.any(weight > 0, axis=1)
+    assert np.all(np.sign(wi[ok, 2]) != np.sign(GLASS_WO[wo][2]))
+    cos_o = abs(normalize(np.asarray([GLASS_WO[wo]], float))[0, 2])
+    tir = GLASS_WO[wo][2] < 0 and 1.5 ** 2 * (1 - cos_o ** 2) >= 1
+    mean = weight.mean(axis=0)
+    if roughness == 0.0:
+        assert np.all(delta)
+        np.testing.assert_allclose(weight, 0.0 if tir else 1.0, atol=1e-6)
+    else:
+        assert not np.any(delta) and np.all(mean <= 1.0 + 1e-9)
+        glass = make_bsdf(dict(params, refraction_only=0.0), GLASS_WO[wo], n)
+        wi_g, w_g, _, _ = glass.sample(u)
+        through = np.sign(wi_g[:, 2]) != np.sign(GLASS_WO[wo][2])
+        assert np.all(mean > w_g[through].sum(axis=0) / n)
+    # Nothing is reflected: f = 0 on wo's side.
+    same = normalize(np.random.default_rng(13).normal(size=(n, 3)))
+    same[:, 2] = np.abs(same[:, 2]) * np.sign(GLASS_WO[wo][2])
+    assert np.all(b.eval(same)[0] == 0)
 
 
 @pytest.mark.parametrize("case", ["translucent", "translucent_layered"])
