@@ -18,7 +18,9 @@ pair never reflects more than 1 (albedo E(wo) + base (1 - E(wo))).
 
 GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
-distribution of visible normals").  alpha below DELTA_ALPHA is a perfect mirror (a delta
+distribution of visible normals"); or, for the reflection lobes of materials flagged
+``beckmann``, the Beckmann distribution with Cycles' rational Smith Lambda, sampled by
+D(h) cos (Walter et al. 2007).  alpha below DELTA_ALPHA is a perfect mirror (a delta
 lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
 only enter the cosines, and in the adjoint (photon) direction the shading-normal
 correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
@@ -83,6 +85,36 @@ def ggx_lambda(w: np.ndarray, a2: np.ndarray) -> np.ndarray:
     c2 = np.maximum(w[:, 2] ** 2, COS_EPS)
     t2 = np.maximum(1.0 - c2, 0.0) / c2
     return 0.5 * (np.sqrt(1.0 + a2 * t2) - 1.0)
+
+
+def beckmann_d(h: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """Beckmann normal distribution exp(-tan^2 / a^2) / (pi a^2 cos^4) (Walter et al. 2007,
+    eq. 25; alpha = roughness^2 as Blender)."""
+    c2 = np.maximum(h[:, 2] ** 2, 1e-300)
+    t2 = np.maximum(1.0 - c2, 0.0) / c2
+    return np.where(h[:, 2] > 0.0, np.exp(-t2 / a2) / (np.pi * a2 * c2 * c2), 0.0)
+
+
+def beckmann_lambda(w: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """Smith Lambda of Beckmann in the rational approximation Cycles uses (Walter et al.
+    2007, below eq. 27, in a = 1 / (alpha tan): 0 for a >= 1.6; bsdf_microfacet.h,
+    bsdf_lambda_from_sqr_alpha_tan_n), within 0.4 % of the erf form."""
+    c2 = np.maximum(w[:, 2] ** 2, COS_EPS)
+    s2 = a2 * np.maximum(1.0 - c2, 0.0) / c2          # (alpha tan)^2
+    a = 1.0 / np.sqrt(np.maximum(s2, 1e-300))
+    lam = ((0.396 * a - 1.259) * a + 1.0) / ((2.181 * a + 3.535) * a)
+    return np.where(s2 < 0.39, 0.0, lam)              # s2 < 0.39 <=> a > 1.6
+
+
+def beckmann_sample(alpha: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A microfacet normal with density D(h) h.z (Walter et al. 2007, eqs. 28-29:
+    tan^2 = -alpha^2 ln(1 - u1), phi = 2 pi u2).  Not Cycles' visible-normal sampling, but its
+    pdf is exact (no Lambda approximation), so the estimator stays unbiased."""
+    t2 = -(alpha * alpha) * np.log1p(-np.clip(u[:, 0], 0.0, 1.0 - 1e-16))
+    cos_t = 1.0 / np.sqrt(1.0 + t2)
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    phi = 2.0 * np.pi * u[:, 1]
+    return np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=1)
 
 
 def ggx_sample_visible(wo: np.ndarray, alpha: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -267,6 +299,9 @@ class BSDF:
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
         self.refraction_only = _material_column(materials, "refraction_only", mat, 0.0) > 0
+        # Beckmann microfacets for the specular and metal lobes (Blender's Glossy BSDF
+        # distribution Beckmann); glass stays GGX.
+        self.beckmann = _material_column(materials, "beckmann", mat, 0.0) > 0
         self.translucent_color = _lobe_color(materials, "translucent_color", mat, base)
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
@@ -344,17 +379,30 @@ class BSDF:
     def _glossy(self, wo, wi, a2, reverse=False):
         """GGX reflection values (without cos) of the specular and the metal lobe, and the
         visible-normal sampling pdf of wi (both lobes share it) and, with ``reverse``, of wo
-        from wi: G1(wo) D / (4 wo.z) (Heitz 2018, eq. 17 with the reflection Jacobian)."""
+        from wi: G1(wo) D / (4 wo.z) (Heitz 2018, eq. 17 with the reflection Jacobian).
+        Rows flagged ``beckmann`` use the Beckmann D and Lambda instead, and the pdf of
+        beckmann_sample, D h.z / (4 wo.h), which is its own reverse (wo.h = wi.h)."""
         h = normalize(wo + wi)
         d = ggx_d(h, a2)
         lo = ggx_lambda(wo, a2)
         li = ggx_lambda(wi, a2)
-        g2 = 1.0 / (1.0 + lo + li)
         valid = (wi[:, 2] > COS_EPS) & (wo[:, 2] > COS_EPS)
         c = np.clip(dot(wo, h), 0.0, 1.0)
-        value = np.where(valid, d * g2 / (4.0 * wo[:, 2] * np.maximum(wi[:, 2], COS_EPS)), 0.0)[:, None]
+        ci = np.maximum(wi[:, 2], COS_EPS)
         pdf = np.where(valid, d / ((1.0 + lo) * 4.0 * wo[:, 2]), 0.0)
-        pdf_rev = np.where(valid, d / ((1.0 + li) * 4.0 * np.maximum(wi[:, 2], COS_EPS)), 0.0) if reverse else None
+        pdf_rev = np.where(valid, d / ((1.0 + li) * 4.0 * ci), 0.0) if reverse else None
+        if np.any(self.beckmann):
+            b = self.beckmann
+            db = beckmann_d(h, a2)
+            d = np.where(b, db, d)
+            lo = np.where(b, beckmann_lambda(wo, a2), lo)
+            li = np.where(b, beckmann_lambda(wi, a2), li)
+            pb = np.where(valid, db * h[:, 2] / (4.0 * np.maximum(c, COS_EPS)), 0.0)
+            pdf = np.where(b, pb, pdf)
+            if reverse:
+                pdf_rev = np.where(b, pb, pdf_rev)
+        g2 = 1.0 / (1.0 + lo + li)
+        value = np.where(valid, d * g2 / (4.0 * wo[:, 2] * ci), 0.0)[:, None]
         return self._fresnel_spec(c) * value, self._fresnel_metal(c) * value, pdf, pdf_rev
 
     def _rough_glass(self, wo, wi, refl, trans, adjoint, eta=None):
@@ -567,6 +615,9 @@ class BSDF:
             g = glossy_pick[idx]
             if np.any(g):
                 m = ggx_sample_visible(sub.wo_local[g], np.sqrt(sub.a2[g]), u[idx[g], 1:])
+                bk = sub.beckmann[g]
+                if np.any(bk):
+                    m[bk] = beckmann_sample(np.sqrt(sub.a2[g][bk]), u[idx[g][bk], 1:])
                 local[g] = reflect(sub.wo_local[g], m)
             rg = rough_glass[idx]
             refracted = translucent[idx].copy()

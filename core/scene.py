@@ -102,6 +102,9 @@ class Materials:
     # 1 = the glass lobe only refracts (Blender's Refraction BSDF: no Fresnel reflection and
     # no (1 - F) on the refracted light, nothing at total internal reflection).  Empty = 0.
     refraction_only: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # 1 = the specular and metal lobes use the Beckmann distribution (Blender's Glossy BSDF
+    # distribution Beckmann), 0 = GGX.  Empty = 0.
+    beckmann: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def count(self) -> int:
@@ -144,6 +147,7 @@ class Materials:
             translucent=col("translucent", 0.0),
             translucent_color=col("translucent_color", (np.nan, np.nan, np.nan), 3),
             refraction_only=col("refraction_only", 0.0),
+            beckmann=col("beckmann", 0.0),
         )
 
     @property

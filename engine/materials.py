@@ -379,7 +379,7 @@ class MaterialReader:
                 self.note(f"Glossy BSDF '{node.name}' anisotropy is not supported; rendered isotropic")
             row.update(base_color=c, base_color_tex=tex, metallic=1.0, roughness=rough,
                        roughness_tex=rtex, specular=1.0, multiscatter=float(dist == "MULTI_GGX"),
-                       **self.normal_input(node))
+                       beckmann=float(dist == "BECKMANN"), **self.normal_input(node))
             return row
         if kind in ("BSDF_GLASS", "BSDF_REFRACTION"):
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -528,6 +528,12 @@ def combine(parts, reader=None) -> dict:
     base = next(col[k] for k in ("d", "m", "g", "l") if W[k] > 0)
     ms = [float(row.get("multiscatter", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["m"][0] > 0]
     out["multiscatter"] = max(ms) if ms else 0.0
+    # One microfacet distribution per row: Beckmann when every glossy part is Beckmann.
+    glossy = {float(row.get("beckmann", 0.0)) for f, row in parts
+              if f > 0.0 and (_lobes(row)["m"][0] > 0 or _lobes(row)["s"] > 0)}
+    out["beckmann"] = 1.0 if glossy == {1.0} else 0.0
+    if len(glossy) > 1 and reader is not None:
+        reader.note("Beckmann and GGX glossy shaders in one Mix/Add Shader: all rendered as GGX")
     # The glass lobe refracts only when every dielectric part is a Refraction BSDF.
     refr = {float(row.get("refraction_only", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["g"][0] > 0}
     out["refraction_only"] = 1.0 if refr == {1.0} else 0.0

@@ -39,7 +39,6 @@ XFAIL = {
     "principled_coat": "Coat is ignored (warned): mean -1.8 %, per-pixel relMSE 2.0x noise (bpy 5.0; "
                        "within tolerance against bpy 5.2's Cycles, so not strict)",
     "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
-    "glossy_beckmann": "Beckmann mapped to GGX: mean -0.3 % but relMSE 11x noise (highlight shape)",
     "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
                           "mean -0.3 %, relMSE 4.4x noise",
     "normal_map_principled": "the core's diffuse under the specular layer is reciprocal, base (1-E(wo)) "
@@ -47,6 +46,8 @@ XFAIL = {
                              "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
                              "layering patched in: -0.1 %, within +-4 % per pixel)",
 }
+# glossy_beckmann passes since the Beckmann distribution of the reflection lobes (mapped to
+# GGX before: mean -0.3 % but relMSE 11x noise; now +0.25 %, 0.93x).
 # refraction passes since the glass lobe's refraction-only mode (Cycles' refraction closure,
 # no Fresnel factor; rendered as Glass before: +7.2 %, relMSE 7.7x noise; now +0.58 %, 0.90x).
 # translucent passes since the core's diffuse-transmission lobe (rendered as diffuse

@@ -213,6 +213,10 @@ def test_principled_and_simple_bsdfs(bpy):
         "ShaderNodeBsdfTranslucent": dict(translucent=1.0, base_color=(0.8, 0.8, 0.8)),
         "ShaderNodeBsdfRefraction": dict(transmission=1.0, refraction_only=1.0, ior=1.45),
     }
+    beckmann = nt.nodes.new("ShaderNodeBsdfGlossy")
+    beckmann.distribution = "BECKMANN"
+    warnings = []
+    assert convert_shader_node("X", beckmann, warnings)["beckmann"] == 1.0 and warnings == []
     for idname, expect in cases.items():
         node = nt.nodes.new(idname)
         if idname == "ShaderNodeEmission":

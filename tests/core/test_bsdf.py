@@ -17,6 +17,10 @@ CASES = {
     "half_metal": dict(base_color=(0.7, 0.7, 0.7), metallic=0.5, roughness=0.4, specular=1.0),
     # Translucent BSDF (diffuse transmission) alone, and under a Principled-style specular
     # layer beside a diffuse base (a Mix of Diffuse / Translucent / Glossy).
+    # Glossy BSDF with the Beckmann distribution (metal lobe), and a Beckmann specular layer.
+    "beckmann_metal_r04": dict(base_color=(0.9, 0.6, 0.3), metallic=1.0, roughness=0.4, beckmann=1.0),
+    "beckmann_metal_r06": dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.6, beckmann=1.0),
+    "beckmann_principled_r04": dict(base_color=(0.3, 0.3, 0.3), roughness=0.4, specular=1.0, beckmann=1.0),
     "translucent": dict(base_color=(0.8, 0.6, 0.4), translucent=1.0),
     "translucent_layered": dict(base_color=(0.5, 0.5, 0.5), translucent_color=(0.2, 0.7, 0.3), translucent=0.4,
                                 roughness=0.5, specular=1.0),
@@ -304,8 +308,9 @@ def test_refraction_bsdf_only_refracts_without_fresnel(wo, roughness):
     assert np.all(b.eval(same)[0] == 0)
 
 
-@pytest.mark.parametrize("case", ["translucent", "translucent_layered"])
-def test_translucent_reverse_pdf_is_the_swapped_pdf(case):
+@pytest.mark.parametrize("case", ["translucent", "translucent_layered", "beckmann_metal_r04",
+                                  "beckmann_principled_r04"])
+def test_reverse_pdf_is_the_swapped_pdf(case):
     """eval(reverse=True) (VCM's reverse pdf) equals the pdf of a BSDF built with wo and wi
     swapped, across the surface too (flat normals)."""
     rng = np.random.default_rng(14)
@@ -317,4 +322,46 @@ def test_translucent_reverse_pdf_is_the_swapped_pdf(case):
     _, _, rev = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, reverse=True)
     _, swapped = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
     np.testing.assert_allclose(rev, swapped, rtol=1e-9, atol=1e-12)
-    assert np.any((np.sign(wo[:, 2]) != np.sign(wi[:, 2])) & (rev > 0))
+    if case.startswith("translucent"):
+        assert np.any((np.sign(wo[:, 2]) != np.sign(wi[:, 2])) & (rev > 0))
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.3, 0.6, 1.0])
+def test_beckmann_distribution_and_smith_lambda(alpha):
+    """The Beckmann D is a distribution of normals (int D cos = 1); Cycles' rational Lambda
+    (Walter et al. 2007, eq. 27 as 1 / G1 - 1) is within 0.5 % of the exact erf form in G1;
+    and with it the visible normals of a direction integrate to ~1 (int G1 (wo.h)+ D / wo.z)."""
+    from scipy.special import erf
+    from kaustika.core.bsdf import beckmann_d, beckmann_lambda
+    a2 = np.full(1, alpha * alpha)
+    theta = (np.arange(20000) + 0.5) / 20000 * (np.pi / 2)
+    h = np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], axis=1)
+    d = beckmann_d(h, np.full(len(h), alpha * alpha))
+    total = np.sum(d * np.cos(theta) * np.sin(theta)) * 2 * np.pi * (np.pi / 2) / len(theta)
+    assert abs(total - 1.0) < 1e-4, total
+    cos_o = np.linspace(0.05, 1.0, 40)
+    w = np.stack([np.sqrt(1 - cos_o ** 2), np.zeros_like(cos_o), cos_o], axis=1)
+    a = cos_o / (alpha * np.sqrt(np.maximum(1 - cos_o ** 2, 1e-30)))
+    exact = 0.5 * (erf(a) - 1.0) + np.exp(-a * a) / (2.0 * a * np.sqrt(np.pi))
+    g1_exact, g1 = 1 / (1 + exact), 1 / (1 + beckmann_lambda(w, np.full(len(w), alpha * alpha)))
+    assert np.all(np.abs(g1 / g1_exact - 1) < 5e-3), np.max(np.abs(g1 / g1_exact - 1))
+    # Visible-normal normalisation for one grazing and one steep direction (MC over h ~ D cos).
+    from kaustika.core.bsdf import beckmann_sample
+    u = np.random.default_rng(15).random((400_000, 2))
+    m = beckmann_sample(np.full(len(u), alpha), u)       # density D(h) h.z
+    for wo in ((0.9, 0.0, np.sqrt(1 - 0.81)), (0.3, 0.0, np.sqrt(1 - 0.09))):
+        wo = np.asarray(wo)
+        lam = beckmann_lambda(wo[None], a2)[0]
+        proj = np.maximum(m @ wo, 0.0) / m[:, 2]         # (wo.h)+ / h.z, to integrate against D h.z
+        assert abs(proj.mean() / ((1 + lam) * wo[2]) - 1) < 0.01
+
+
+def test_beckmann_is_not_ggx():
+    """At the same roughness Beckmann's highlight is narrower in the tails than GGX's: the
+    two lobes differ (the conformance highlight was 11x the noise when Beckmann was GGX)."""
+    n = 2000
+    wi = normalize(np.random.default_rng(16).normal(size=(n, 3)) * [1, 1, 0.2] + [0, 0, 1])
+    params = CASES["beckmann_metal_r04"]
+    fb = make_bsdf(params, WO["normal"], n).eval(wi)[0]
+    fg = make_bsdf(dict(params, beckmann=0.0), WO["normal"], n).eval(wi)[0]
+    assert np.max(np.abs(fb - fg) / np.maximum(fg, 1e-12)) > 0.3
