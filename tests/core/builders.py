@@ -105,7 +105,7 @@ MIRROR = dict(light=(0.0, 0.0, 0.5), intensity=5.0, mirror_x=0.5, mirror_y=(-2.0
               albedo=0.5, view=(-1.3, -0.9, 0.3, 0.9))
 
 
-def mirror_caustic_scene(size=32, params=MIRROR, pinhole=False):
+def mirror_caustic_scene(size=32, params=MIRROR, pinhole=False, floor=(-20.0, -20.0, 20.0)):
     """A point light (radius 0) over a diffuse floor beside a flat vertical mirror at
     x = mirror_x, seen from above by an orthographic camera.  The view stops 0.2 short of
     the mirror: a gather disc within its radius of the wall is cut by it (boundary bias,
@@ -114,9 +114,9 @@ def mirror_caustic_scene(size=32, params=MIRROR, pinhole=False):
     mx = m["mirror_x"]
     y0, y1 = m["mirror_y"]
     z0, z1 = m["mirror_z"]
-    big = 20.0
+    fx0, fy0, fy1 = floor      # the floor: x from fx0 up to the mirror, y from fy0 to fy1
     parts = [
-        (quad((-big, -big, 0), (big + mx, 0, 0), (0, 2 * big, 0)), 0),            # floor, up to the mirror
+        (quad((fx0, fy0, 0), (mx - fx0, 0, 0), (0, fy1 - fy0, 0)), 0),
         (quad((mx, y0, z0), (0, 0, z1 - z0), (0, y1 - y0, 0)), 1),                 # mirror, normal -x
     ]
     mats = Materials.from_rows([
@@ -173,6 +173,58 @@ def mirror_caustic_exact(scene, params=MIRROR, ss=4):
     X, Y = np.broadcast_arrays(X, Y)
     L = mirror_floor_radiance(X, Y, params)
     return L.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
+
+
+# A floor of the mirror's width: the scene sphere, which VCM's merge radius is a fraction
+# of, then measures the scene rather than a 40 m ground plane.
+SDS_FLOOR = (-2.5, -2.0, 2.0)
+
+
+def mirror_sds_scene(size=32, params=MIRROR):
+    """SDS with an exact answer: the mirror caustic scene seen *in the mirror* by a pinhole
+    camera in front of it.  The point light's mirror image lights the floor (L S D), and
+    the camera sees most of that floor only via the mirror (D S E): paths L S D S E, which
+    neither a path tracer nor bidirectional connections can sample with a point light;
+    the rest of the frame sees the floor directly (L S D E and L D E)."""
+    scene = mirror_caustic_scene(size, params, pinhole=True, floor=SDS_FLOOR)
+    cam = Camera(kind="PERSP", to_world=look_at((-1.2, 0.0, 1.0), (params["mirror_x"], 0.0, 0.3)),
+                 frame=(-0.5, -0.5, 0.5, 0.5), width=size, height=size, filter_width=0.0)
+    return Scene(geometry=scene.geometry, materials=scene.materials, lights=scene.lights, camera=cam)
+
+
+def mirror_sds_exact(scene, params=MIRROR, ss=4, with_mirror_share=False):
+    """Exact image of mirror_sds_scene, box-filtered over ss x ss stratified sub-pixel rays
+    (the core camera's own ray generation): each ray is followed analytically to the floor,
+    via the mirror rectangle when it hits that first (reflectance 1), and the floor's exact
+    radiance (mirror_floor_radiance) is taken there.  With ``with_mirror_share`` also the
+    share of each pixel's sub-pixel rays that see the floor via the mirror."""
+    from kaustika.core.camera import CameraRays
+    cam = scene.camera
+    rays = CameraRays(cam, filter_width=0.0)
+    n_pix = cam.width * cam.height
+    off = (np.arange(ss) + 0.5) / ss
+    u = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+    pixel = np.repeat(np.arange(n_pix), len(u))
+    o, d, _ = rays.primary(pixel, np.tile(u, (n_pix, 1)))
+    m = params
+    mx = m["mirror_x"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_m = np.where(d[:, 0] > 0, (mx - o[:, 0]) / d[:, 0], np.inf)
+        hm = o + d * np.where(np.isfinite(t_m), t_m, 0.0)[:, None]
+        t_f = np.where(d[:, 2] < 0, -o[:, 2] / d[:, 2], np.inf)
+        on_mirror = np.isfinite(t_m) & (t_m < t_f) & (hm[:, 1] > m["mirror_y"][0]) & (hm[:, 1] < m["mirror_y"][1]) \
+            & (hm[:, 2] > m["mirror_z"][0]) & (hm[:, 2] < m["mirror_z"][1])
+        d2 = np.where(on_mirror[:, None], d * np.array([-1.0, 1.0, 1.0]), d)
+        o2 = np.where(on_mirror[:, None], hm, o)
+        t2 = np.where(d2[:, 2] < 0, -o2[:, 2] / d2[:, 2], np.inf)
+        floor = o2 + d2 * np.where(np.isfinite(t2), t2, 0.0)[:, None]
+    fx0, fy0, fy1 = SDS_FLOOR
+    on_floor = np.isfinite(t2) & (floor[:, 0] < mx) & (floor[:, 0] > fx0) & (floor[:, 1] > fy0) & (floor[:, 1] < fy1)
+    L = np.where(on_floor, mirror_floor_radiance(floor[:, 0], floor[:, 1], params), 0.0)
+    image = L.reshape(cam.height, cam.width, len(u)).mean(axis=-1)
+    if with_mirror_share:
+        return image, (on_mirror & on_floor).reshape(cam.height, cam.width, len(u)).mean(axis=-1)
+    return image
 
 
 def pool_scene(size=24):

@@ -9,7 +9,8 @@ from kaustika.core.render import RenderStats, render
 from kaustika.core.scene import Camera, Lights, Materials, Scene
 from kaustika.core.settings import RenderSettings
 
-from builders import cornell_scene, geometry, look_at, mirror_caustic_exact, mirror_caustic_scene, quad
+from builders import (cornell_scene, geometry, look_at, mirror_caustic_exact, mirror_caustic_scene, mirror_sds_exact,
+                      mirror_sds_scene, quad)
 
 
 def unit(v):
@@ -210,3 +211,18 @@ def test_reverse_pdf_equals_a_bsdf_built_from_the_other_side():
     np.testing.assert_allclose(pdf_rev, rebuilt, rtol=1e-9, atol=1e-12)
     _, forward = BSDF(materials, mat, wo, ng, ng.copy()).eval(wi)
     np.testing.assert_array_equal(pdf, forward)
+
+
+def test_sds_seen_in_a_mirror_exact_with_vcm_not_bpt():
+    """Caustics seen in a mirror (L S D S E, point light): merging finds them, connections
+    cannot.  Over the pixels that see the floor via the mirror, 8 seeds of this vcm setting
+    gave 0.9957 +- 0.0029 (the larger radius factor's bias and 1 sd) and bpt 0.80."""
+    scene = mirror_sds_scene(32)
+    exact, via_mirror = mirror_sds_exact(scene, with_mirror_share=True)
+    m = via_mirror == 1
+    assert m.sum() > 200
+    kw = dict(passes=32, light_paths=16384, radius_factor=0.01, seed=3)
+    vcm, _ = render(scene, RenderSettings().replace(algorithm="vcm", **kw))
+    assert abs(vcm[..., 0][m].mean() / exact[m].mean() - 1) < 0.02
+    bpt, _ = render(scene, RenderSettings().replace(algorithm="bpt", passes=8, light_paths=4096, seed=3))
+    assert bpt[..., 0][m].mean() / exact[m].mean() < 0.85
