@@ -10,11 +10,16 @@ Lobes (weights from core.scene.Materials):
                                          Refraction BSDF: no Fresnel factor, none at TIR)
   translucent (1-m)(1-t) l               diffuse transmission, color / pi on the other side
                                          (Cycles' bsdf_translucent), cosine sampled
+  coat        c, on top of all the above GGX reflection, dielectric Fresnel at the coat IOR
 with m = metallic, t = transmission, s = specular weight, l = translucent share; the
-diffuse and specular weights above are then times (1 - l).  The diffuse base under the
-specular layer follows Kelemen & Szirmay-Kalos (2001): with E(mu) = s F(mu) the layer's
-directional albedo and Eavg its cosine-weighted average, the base is reciprocal and the
-pair never reflects more than 1 (albedo E(wo) + base (1 - E(wo))).
+diffuse and specular weights above are then times (1 - l).  The coat layers as Cycles'
+Principled BSDF does (svm closure.h): everything under it is attenuated by
+A(v) = (1 - c F_coat(v.n)) (1 - c + c tint^(1 / cos_t(v))), v the view direction (wo for
+radiance; wi in the adjoint, which is the transpose), cos_t the view refracted into the
+coat.  The diffuse base under the specular layer follows Kelemen & Szirmay-Kalos (2001):
+with E(mu) = s F(mu) the layer's directional albedo and Eavg its cosine-weighted average,
+the base is reciprocal and the pair never reflects more than 1 (albedo E(wo) + base
+(1 - E(wo))).
 
 GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
@@ -42,7 +47,8 @@ from .scene import ATTR_NORMAL, SURFACE_ATTRS, Materials
 from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
-LOBE_TRANSLUCENT = 4      # column of BSDF.p after diffuse, specular, metal, glass
+LOBE_TRANSLUCENT = 4      # columns of BSDF.p after diffuse, specular, metal, glass
+LOBE_COAT = 5
 COS_EPS = 1.0e-7
 DENSITY_GRAZING_COS = 1.0e-3
 
@@ -303,6 +309,17 @@ class BSDF:
         # distribution Beckmann); glass stays GGX.
         self.beckmann = _material_column(materials, "beckmann", mat, 0.0) > 0
         self.translucent_color = _lobe_color(materials, "translucent_color", mat, base)
+        # Principled coat: weight, GGX alpha (roughness^2), IOR and tint.
+        self.w_coat = np.clip(_material_column(materials, "coat", mat, 0.0).astype(np.float64), 0.0, 1.0)
+        coat_rough = _material_column(materials, "coat_roughness", mat, 0.03).astype(np.float64)
+        self.coat_alpha = coat_rough * coat_rough
+        self.coat_a2 = np.maximum(self.coat_alpha, DELTA_ALPHA) ** 2
+        self.coat_delta = self.coat_alpha < DELTA_ALPHA
+        self.coat_ior = np.maximum(_material_column(materials, "coat_ior", mat, 1.5).astype(np.float64), 1.0)
+        tint = getattr(materials, "coat_tint", None)
+        self.coat_tint = (np.ones((self.n, 3)) if tint is None or len(tint) != materials.count
+                          else np.clip(tint[mat].astype(np.float64), 0.0, None))
+        self.coated = self.w_coat > 0.0
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
         self.spec = spec
@@ -334,32 +351,71 @@ class BSDF:
         self.diffuse_base = base * (opaque / (1.0 - e_avg))[:, None]
         self.diffuse_base_max = np.max(self.diffuse_base, axis=1)
         self.diffuse_color = self.diffuse_base * (1.0 - self.e_wo)[:, None]
-        self.p = self._lobe_probabilities(self.e_wo)
+        self.coat_wo = self._coat_attenuation(self.wo_local[:, 2])
+        self.p = self._lobe_probabilities(self.wo_local[:, 2])
         # Every lobe with weight is a delta lobe: next-event estimation is pointless.
         self.delta_only = (self.p[:, 0] == 0.0) & ((self.p[:, 1] + self.p[:, 2] == 0.0) | self.glossy_delta) \
-            & ((self.p[:, 3] == 0.0) | self.glass_delta) & (self.p[:, LOBE_TRANSLUCENT] == 0.0)
+            & ((self.p[:, 3] == 0.0) | self.glass_delta) & (self.p[:, LOBE_TRANSLUCENT] == 0.0) \
+            & ((self.p[:, LOBE_COAT] == 0.0) | self.coat_delta)
 
     # -- helpers ----------------------------------------------------------------------------
-    def _lobe_probabilities(self, e_out):
-        """Lobe selection probabilities (N, 5) -- diffuse, specular, metal, glass,
-        translucent -- for an outgoing direction whose layer albedo is ``e_out``: roughly
-        proportional to each lobe's albedo."""
+    def _lobe_probabilities(self, cos_out):
+        """Lobe selection probabilities (N, 6) -- diffuse, specular, metal, glass,
+        translucent, coat -- for an outgoing direction at cosine ``cos_out`` to the shading
+        normal: roughly proportional to each lobe's albedo (the base lobes' times the coat's
+        attenuation)."""
+        e_out = self._layer_albedo(cos_out)
         p_d = self.diffuse_base_max * (1.0 - e_out)
         p_s = self.w_spec * e_out
         p_m = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
         p_g = self.w_glass
         p_t = self.w_translucent * np.max(self.translucent_color, axis=1)
-        total = p_d + p_s + p_m + p_g + p_t
+        base = np.stack([p_d, p_s, p_m, p_g, p_t], axis=1)
+        p_c = np.zeros(self.n)
+        if np.any(self.coated):
+            base = base * np.max(self._coat_attenuation(cos_out), axis=1)[:, None]
+            p_c = self.w_coat * fresnel_dielectric(np.abs(cos_out), self.coat_ior)
+        total = base.sum(axis=1) + p_c
         empty = total <= 0.0
-        p_d = np.where(empty, 1.0, p_d)
+        base[:, 0] = np.where(empty, 1.0, base[:, 0])
         total = np.where(empty, 1.0, total)
-        return np.stack([p_d, p_s, p_m, p_g, p_t], axis=1) / total[:, None]
+        return np.concatenate([base, p_c[:, None]], axis=1) / total[:, None]
 
-    def _p_translucent(self, p):
-        """The translucent column of lobe probabilities ``p``; 0 for a (N, 4) table set by a
-        caller that restricts the lobe choice to the first four (the irradiance cache's
+    @staticmethod
+    def _p_column(p, k):
+        """Column ``k`` of lobe probabilities ``p``; 0 for a narrower table set by a caller
+        that restricts the lobe choice to the first four lobes (the irradiance cache's
         diffuse-only view in core.integrators.photon_mapping)."""
-        return p[:, LOBE_TRANSLUCENT] if p.shape[1] > LOBE_TRANSLUCENT else np.zeros(len(p))
+        return p[:, k] if p.shape[1] > k else np.zeros(len(p))
+
+    def _coat_attenuation(self, cos_view):
+        """A(v) (N, 3): what the coat passes to the layers under it for a view at cosine
+        ``cos_view`` (module docstring; Cycles: closure_layering_weight of the coat's albedo
+        c F(v.n), and Beer's law through the coat, tint^(optical depth 1 / cos_t))."""
+        if not np.any(self.coated):
+            return np.ones((self.n, 3))
+        c = np.clip(np.abs(cos_view), 0.0, 1.0)
+        reflect_share = self.w_coat * fresnel_dielectric(c, self.coat_ior)
+        cos_t = np.sqrt(np.maximum(1.0 - (1.0 - c * c) / (self.coat_ior * self.coat_ior), 1e-12))
+        absorb = self.coat_tint ** (1.0 / cos_t)[:, None]
+        return (1.0 - reflect_share)[:, None] * (1.0 - self.w_coat[:, None] + self.w_coat[:, None] * absorb)
+
+    def _coat(self, wo, wi, reverse=False):
+        """The coat lobe: GGX reflection (alpha = coat roughness^2) with dielectric Fresnel at
+        the coat IOR, value (no cos, times the coat weight) and its visible-normal pdf of wi
+        (and of wo from wi)."""
+        h = normalize(wo + wi)
+        a2 = self.coat_a2
+        d = ggx_d(h, a2)
+        lo = ggx_lambda(wo, a2)
+        li = ggx_lambda(wi, a2)
+        valid = (wi[:, 2] > COS_EPS) & (wo[:, 2] > COS_EPS) & self.coated & ~self.coat_delta
+        ci = np.maximum(wi[:, 2], COS_EPS)
+        fr = fresnel_dielectric(np.clip(dot(wo, h), 0.0, 1.0), self.coat_ior)
+        value = np.where(valid, self.w_coat * fr * d / ((1.0 + lo + li) * 4.0 * wo[:, 2] * ci), 0.0)
+        pdf = np.where(valid, d / ((1.0 + lo) * 4.0 * wo[:, 2]), 0.0)
+        pdf_rev = np.where(valid, d / ((1.0 + li) * 4.0 * ci), 0.0) if reverse else None
+        return value, pdf, pdf_rev
 
     def _layer_albedo(self, cos):
         return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
@@ -521,6 +577,8 @@ class BSDF:
         p = self.p.copy()
         p[:, 3] = np.where(self.glass_delta, 0.0, p[:, 3])
         p[:, 1:3] = np.where(self.glossy_delta[:, None], 0.0, p[:, 1:3])
+        if p.shape[1] > LOBE_COAT:
+            p[:, LOBE_COAT] = np.where(self.coat_delta, 0.0, p[:, LOBE_COAT])
         total = p.sum(axis=1)
         sub = self._sub(np.arange(self.n))
         sub.p = p / np.where(total > 0, total, 1.0)[:, None]
@@ -548,7 +606,7 @@ class BSDF:
             f = f * bump_shadowing(self.bump_alpha2, dot(light, self.ns_smooth))[:, None]
         pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
         if reverse:
-            p_rev = self._lobe_probabilities(self._layer_albedo(wil[:, 2]))
+            p_rev = self._lobe_probabilities(wil[:, 2])
             pdf_rev = p_rev[:, 0] * wol[:, 2] * INV_PI
         rough = ~self.glossy_delta
         if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):
@@ -567,7 +625,7 @@ class BSDF:
             # Diffuse transmission: symmetric in wo and wi, cosine-distributed about -ns.
             tl = other_side & (self.w_translucent > 0)
             f = f + np.where(tl[:, None], self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
-            pdf = pdf + np.where(tl, self._p_translucent(self.p) * -wil[:, 2] * INV_PI, 0.0)
+            pdf = pdf + np.where(tl, self._p_column(self.p, LOBE_TRANSLUCENT) * -wil[:, 2] * INV_PI, 0.0)
             if reverse:
                 pdf_rev = pdf_rev + np.where(tl, p_rev[:, LOBE_TRANSLUCENT] * wol[:, 2] * INV_PI, 0.0)
         rough_glass = ~self.glass_delta & (self.w_glass > 0)
@@ -584,6 +642,16 @@ class BSDF:
                 _, pg_rev = self._rough_glass(wil * flip, wol * flip, refl, trans, adjoint,
                                               eta=np.where(trans, 1.0 / self.eta, self.eta))
                 pdf_rev = pdf_rev + p_rev[:, 3] * pg_rev
+        if np.any(self.coated):
+            # The base under the coat, attenuated for the view: wo, or wi in the adjoint.
+            f = f * (self._coat_attenuation(wil[:, 2]) if adjoint else self.coat_wo)
+            p_c = self._p_column(self.p, LOBE_COAT)
+            # (a view whose lobe choice leaves the coat out -- p_c = 0 -- evaluates its base only)
+            fc, pc, pc_rev = self._coat(wol, wil, reverse)
+            f = f + np.where(same_side & (p_c > 0), fc, 0.0)[:, None]
+            pdf = pdf + np.where(same_side, p_c * pc, 0.0)
+            if reverse:
+                pdf_rev = pdf_rev + np.where(same_side, p_rev[:, LOBE_COAT] * pc_rev, 0.0)
         if adjoint:
             f = f * self._adjoint_factor(wi)[:, None]
         if reverse:
@@ -607,7 +675,9 @@ class BSDF:
         glossy_pick = (lobe == 1) | (lobe == 2)
         rough_glass = (lobe == 3) & ~self.glass_delta
         translucent = lobe == LOBE_TRANSLUCENT
-        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta) | rough_glass | translucent
+        coat_pick = lobe == LOBE_COAT
+        mixture = (lobe == 0) | (glossy_pick & ~self.glossy_delta) | rough_glass | translucent \
+            | (coat_pick & ~self.coat_delta)
         if np.any(mixture):
             idx = np.nonzero(mixture)[0]
             sub = self._sub(idx)
@@ -619,6 +689,10 @@ class BSDF:
                 if np.any(bk):
                     m[bk] = beckmann_sample(np.sqrt(sub.a2[g][bk]), u[idx[g][bk], 1:])
                 local[g] = reflect(sub.wo_local[g], m)
+            cp = coat_pick[idx]
+            if np.any(cp):
+                m = ggx_sample_visible(sub.wo_local[cp], np.sqrt(sub.coat_a2[cp]), u[idx[cp], 1:])
+                local[cp] = reflect(sub.wo_local[cp], m)
             rg = rough_glass[idx]
             refracted = translucent[idx].copy()
             failed = np.zeros(len(idx), bool)
@@ -668,7 +742,22 @@ class BSDF:
             p_lobe = np.where(is_spec, sub.p[:, 1], sub.p[:, 2])
             ok = (dot(w, sub.ng) > 0.0) & (p_lobe > 0.0)
             wi[idx] = w
+            # Under the coat (for a mirror, A(wi) = A(wo)).
+            fres = fres * sub.coat_wo
             weight[idx] = np.where(ok[:, None], fres / np.where(ok, p_lobe, 1.0)[:, None], 0.0)
+            delta[idx] = True
+
+        # A perfectly smooth coat.
+        coat_mirror = coat_pick & self.coat_delta
+        if np.any(coat_mirror):
+            idx = np.nonzero(coat_mirror)[0]
+            sub = self._sub(idx)
+            w = reflect(sub.wo, sub.ns)
+            fres = sub.w_coat * fresnel_dielectric(sub.wo_local[:, 2], sub.coat_ior)
+            p_lobe = sub.p[:, LOBE_COAT]
+            ok = (dot(w, sub.ng) > 0.0) & (p_lobe > 0.0)
+            wi[idx] = w
+            weight[idx] = np.where(ok, fres / np.where(ok, p_lobe, 1.0), 0.0)[:, None] * np.ones(3)
             delta[idx] = True
 
         # Smooth dielectric: Fresnel-weighted choice of reflection or refraction.
@@ -692,6 +781,9 @@ class BSDF:
             tint = np.where(refl[:, None], 1.0, sub.glass_color)
             lobe_w = sub.w_glass / np.maximum(sub.p[:, 3], 1e-300)
             val = tint * lobe_w[:, None]
+            if np.any(sub.coated):
+                # Under the coat: the view is wo, or wi in the adjoint (the transpose).
+                val = val * (sub._coat_attenuation(dot(w, sub.ns)) if adjoint else sub.coat_wo)
             if adjoint:
                 # The transpose of the radiance lobe (module docstring): refraction / eta^2.
                 val = val * (sub._adjoint_factor(w) / np.where(refl, 1.0, eta * eta))[:, None]

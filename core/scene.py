@@ -105,6 +105,12 @@ class Materials:
     # 1 = the specular and metal lobes use the Beckmann distribution (Blender's Glossy BSDF
     # distribution Beckmann), 0 = GGX.  Empty = 0.
     beckmann: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # Principled coat (core.bsdf): weight 0..1, roughness, IOR and tint (RGB), layered over
+    # every other lobe as Cycles does.  Empty = no coat.
+    coat: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    coat_roughness: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    coat_ior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    coat_tint: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
     @property
     def count(self) -> int:
@@ -148,6 +154,10 @@ class Materials:
             translucent_color=col("translucent_color", (np.nan, np.nan, np.nan), 3),
             refraction_only=col("refraction_only", 0.0),
             beckmann=col("beckmann", 0.0),
+            coat=col("coat", 0.0),
+            coat_roughness=col("coat_roughness", 0.03),
+            coat_ior=col("coat_ior", 1.5),
+            coat_tint=col("coat_tint", (1.0, 1.0, 1.0), 3),
         )
 
     @property

@@ -443,8 +443,21 @@ class MaterialReader:
         tint, _ = self.input(node, "Specular Tint", (1.0, 1.0, 1.0))
         if any(abs(t - 1.0) > 1e-6 for t in tint):
             self.note(f"Principled BSDF '{node.name}' Specular Tint is approximated as white")
+        coat, _ = self.input(node, ("Coat Weight", "Coat"), 0.0)
+        if coat > 0.0:
+            # Layered over the rest as Cycles does (core.bsdf: the coat lobe, and the base
+            # attenuated by the coat's reflection and tint).
+            coat_rough, _ = self.input(node, "Coat Roughness", 0.03)
+            coat_ior, _ = self.input(node, "Coat IOR", 1.5)
+            coat_tint, _ = self.input(node, "Coat Tint", (1.0, 1.0, 1.0))
+            row.update(coat=float(np.clip(coat, 0.0, 1.0)), coat_roughness=float(np.clip(coat_rough, 0.0, 1.0)),
+                       coat_ior=float(max(coat_ior, 1.0)), coat_tint=tuple(max(0.0, float(t)) for t in coat_tint))
+            coat_normal = node.inputs.get("Coat Normal")
+            if coat_normal is not None and coat_normal.is_linked:
+                self.note(f"Principled BSDF '{node.name}' Coat Normal is not supported; the coat uses "
+                          "the shading normal")
         ignored = []
-        for sock_name, label in (("Subsurface Weight", "Subsurface"), ("Coat Weight", "Coat"),
+        for sock_name, label in (("Subsurface Weight", "Subsurface"),
                                  ("Sheen Weight", "Sheen"), ("Thin Film Thickness", "Thin Film")):
             v, _ = self.input(node, sock_name, 0.0)
             if v not in (0.0, None):
@@ -528,6 +541,21 @@ def combine(parts, reader=None) -> dict:
     base = next(col[k] for k in ("d", "m", "g", "l") if W[k] > 0)
     ms = [float(row.get("multiscatter", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["m"][0] > 0]
     out["multiscatter"] = max(ms) if ms else 0.0
+    # One coat per row: the parts' coats averaged by their closure weights (exact when one
+    # part is coated alone, or all alike).
+    coats = [(f * float(row.get("bsdf_weight", 1.0)), row) for f, row in parts if f > 0.0]
+    coat_w = sum(w for w, _ in coats)
+    if coat_w > 0 and any(float(row.get("coat", 0.0)) > 0 for _, row in coats):
+        def mean(key, default):
+            return np.sum([w * np.asarray(row.get(key, default), np.float64) for w, row in coats], axis=0) / coat_w
+        out["coat"] = float(mean("coat", 0.0))
+        coated = [(w * float(row.get("coat", 0.0)), row) for w, row in coats if float(row.get("coat", 0.0)) > 0]
+        cw = sum(w for w, _ in coated)
+        for key, default in (("coat_roughness", 0.03), ("coat_ior", 1.5), ("coat_tint", (1.0, 1.0, 1.0))):
+            v = np.sum([w * np.asarray(row.get(key, default), np.float64) for w, row in coated], axis=0) / cw
+            out[key] = tuple(v) if np.ndim(v) else float(v)
+        if len(coated) < len(coats) and reader is not None:
+            reader.note("a coated Principled BSDF inside a Mix/Add Shader: its coat covers the whole mix")
     # One microfacet distribution per row: Beckmann when every glossy part is Beckmann.
     glossy = {float(row.get("beckmann", 0.0)) for f, row in parts
               if f > 0.0 and (_lobes(row)["m"][0] > 0 or _lobes(row)["s"] > 0)}

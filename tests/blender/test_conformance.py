@@ -36,8 +36,6 @@ NOISE_FLOOR = 2e-4
 
 # Known approximations: case -> the measured disagreement (Kaustika vs Cycles, this suite).
 XFAIL = {
-    "principled_coat": "Coat is ignored (warned): mean -1.8 %, per-pixel relMSE 2.0x noise (bpy 5.0; "
-                       "within tolerance against bpy 5.2's Cycles, so not strict)",
     "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
     "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
                           "mean -0.3 %, relMSE 4.4x noise",
@@ -46,6 +44,8 @@ XFAIL = {
                              "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
                              "layering patched in: -0.1 %, within +-4 % per pixel)",
 }
+# principled_coat passes since the coat lobe layered as Cycles' (ignored before: -1.8 %,
+# relMSE 2.0x noise; now -0.51 %, 1.2x).
 # glossy_beckmann passes since the Beckmann distribution of the reflection lobes (mapped to
 # GGX before: mean -0.3 % but relMSE 11x noise; now +0.25 %, 0.93x).
 # refraction passes since the glass lobe's refraction-only mode (Cycles' refraction closure,
@@ -79,7 +79,7 @@ def conformance_scenes(scenes):
 
 
 # Gaps that differ between Blender versions' Cycles: xfail, but a pass is not an error.
-VERSION_DEPENDENT = {"principled_coat"}
+VERSION_DEPENDENT = set()
 
 
 def _params():

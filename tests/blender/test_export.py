@@ -213,6 +213,15 @@ def test_principled_and_simple_bsdfs(bpy):
         "ShaderNodeBsdfTranslucent": dict(translucent=1.0, base_color=(0.8, 0.8, 0.8)),
         "ShaderNodeBsdfRefraction": dict(transmission=1.0, refraction_only=1.0, ior=1.45),
     }
+    coated = nt.nodes.new("ShaderNodeBsdfPrincipled")
+    coated.inputs["Coat Weight"].default_value = 0.7
+    coated.inputs["Coat Roughness"].default_value = 0.2
+    coated.inputs["Coat IOR"].default_value = 1.6
+    coated.inputs["Coat Tint"].default_value = (0.9, 0.5, 0.2, 1)
+    warnings = []
+    row = convert_shader_node("X", coated, warnings)
+    assert warnings == [] and row["coat"] == pytest.approx(0.7) and row["coat_roughness"] == pytest.approx(0.2)
+    assert row["coat_ior"] == pytest.approx(1.6) and np.allclose(row["coat_tint"], (0.9, 0.5, 0.2))
     beckmann = nt.nodes.new("ShaderNodeBsdfGlossy")
     beckmann.distribution = "BECKMANN"
     warnings = []
@@ -773,7 +782,7 @@ def test_image_texture_colour_spaces_and_missing_file(bpy, tmp_path):
 def test_one_warning_per_material_naming_every_node(bpy):
     mat, nt, out = node_material(bpy, "Many")
     p = nt.nodes.new("ShaderNodeBsdfPrincipled")
-    p.inputs["Coat Weight"].default_value = 0.5
+    p.inputs["Sheen Weight"].default_value = 0.5
     p.inputs["Alpha"].default_value = 0.5
     bump = nt.nodes.new("ShaderNodeBump")
     nt.links.new(bump.outputs[0], p.inputs["Normal"])
@@ -790,7 +799,7 @@ def test_one_warning_per_material_naming_every_node(bpy):
     s = export(bpy)
     ws = [w for w in s.warnings if "'Many'" in w]
     assert len(ws) == 1, s.warnings
-    for word in ("Coat", "Alpha", bump.name, tl.name, toon.name):
+    for word in ("Sheen", "Alpha", bump.name, tl.name, toon.name):
         assert word in ws[0], (word, ws[0])
 
 

@@ -21,6 +21,10 @@ CASES = {
     "beckmann_metal_r04": dict(base_color=(0.9, 0.6, 0.3), metallic=1.0, roughness=0.4, beckmann=1.0),
     "beckmann_metal_r06": dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.6, beckmann=1.0),
     "beckmann_principled_r04": dict(base_color=(0.3, 0.3, 0.3), roughness=0.4, specular=1.0, beckmann=1.0),
+    # Principled coat over a dielectric base, and a tinted half coat over a metal.
+    "coat_principled": dict(base_color=(0.8, 0.4, 0.1), roughness=0.5, specular=1.0, coat=1.0, coat_roughness=0.4),
+    "coat_tinted_metal": dict(base_color=(0.9, 0.6, 0.3), metallic=1.0, roughness=0.5, coat=0.5,
+                              coat_roughness=0.35, coat_tint=(0.8, 0.5, 0.3)),
     "translucent": dict(base_color=(0.8, 0.6, 0.4), translucent=1.0),
     "translucent_layered": dict(base_color=(0.5, 0.5, 0.5), translucent_color=(0.2, 0.7, 0.3), translucent=0.4,
                                 roughness=0.5, specular=1.0),
@@ -309,7 +313,7 @@ def test_refraction_bsdf_only_refracts_without_fresnel(wo, roughness):
 
 
 @pytest.mark.parametrize("case", ["translucent", "translucent_layered", "beckmann_metal_r04",
-                                  "beckmann_principled_r04"])
+                                  "beckmann_principled_r04", "coat_principled", "coat_tinted_metal"])
 def test_reverse_pdf_is_the_swapped_pdf(case):
     """eval(reverse=True) (VCM's reverse pdf) equals the pdf of a BSDF built with wo and wi
     swapped, across the surface too (flat normals)."""
@@ -365,3 +369,44 @@ def test_beckmann_is_not_ggx():
     fb = make_bsdf(params, WO["normal"], n).eval(wi)[0]
     fg = make_bsdf(dict(params, beckmann=0.0), WO["normal"], n).eval(wi)[0]
     assert np.max(np.abs(fb - fg) / np.maximum(fg, 1e-12)) > 0.3
+
+
+@pytest.mark.parametrize("case", ["coat_principled", "coat_tinted_metal"])
+def test_coat_adjoint_is_the_transpose(case):
+    """The coat attenuates the base for the view direction (Cycles; not reciprocal): the
+    adjoint, built at wo, equals the radiance BSDF built at wi with the roles swapped."""
+    rng = np.random.default_rng(17)
+    n = 5000
+    mats = Materials.from_rows([CASES[case]])
+    z = np.tile([0.0, 0.0, 1.0], (n, 1))
+    wo = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
+    wi = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
+    f_adj, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, adjoint=True)
+    f_rad, _ = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
+    np.testing.assert_allclose(f_adj, f_rad, rtol=1e-9, atol=1e-12)
+    f_fwd, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi)
+    assert np.max(np.abs(f_fwd - f_rad)) > 1e-3          # ... and it is not symmetric
+
+
+def test_coat_layers_as_cycles():
+    """At normal view: the coat's share of the lobe choice follows c F(1) and everything
+    under it is times A = (1 - c F(1)) (1 - c + c tint^1) (no refraction at normal view);
+    a smooth coat (roughness < sqrt(DELTA_ALPHA)) is a delta lobe of weight c F(cos)."""
+    n = 200_000
+    rng = np.random.default_rng(18)
+    plain = dict(base_color=(0.5, 0.5, 0.5), specular=0.0)
+    tint = np.array([0.8, 0.5, 0.3])
+    coated = dict(plain, coat=0.6, coat_roughness=0.0, coat_ior=1.5, coat_tint=tuple(tint))
+    f0 = 0.04
+    u = rng.random((n, 3))
+    b = make_bsdf(coated, (0.0, 0.0, 1.0), n)
+    wi, w, pdf, delta = b.sample(u)
+    a = (1 - 0.6 * f0) * (1 - 0.6 + 0.6 * tint)
+    expect = 0.6 * f0 + 0.5 * a                      # coat mirror + attenuated Lambert
+    mean, err = w.mean(axis=0), w.std(axis=0) / np.sqrt(n)
+    assert np.all(np.abs(mean - expect) < 5 * err + 1e-6), (mean, expect)      # float32 colours
+    assert np.any(delta) and np.allclose(w[delta], 0.6 * f0 / b.p[0, 5], rtol=1e-6)
+    assert not np.all(b.delta_only)
+    f_plain, _ = make_bsdf(plain, (0.0, 0.0, 1.0), 10).eval(wi[~delta][:10])
+    f_coated, _ = make_bsdf(coated, (0.0, 0.0, 1.0), 10).eval(wi[~delta][:10])
+    np.testing.assert_allclose(f_coated, f_plain * a, rtol=1e-5)
