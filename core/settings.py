@@ -129,8 +129,9 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("light_paths", int, 0, "Light Paths per Pass",
             "Light subpaths traced per pass by lt/bpt/bpm/vcm (0 = one per pixel)", 0, 10**9, 10**7,
             panel="bidirectional"),
-    Setting("radius_factor", float, 0.003, "Radius Factor",
-            "Initial merging radius as a fraction of the radius of the sphere around the geometry", 1e-7, 1.0, 0.05,
+    Setting("radius_factor", float, 0.0, "Radius Factor",
+            "Initial merging radius as a fraction of the radius of the sphere around the geometry "
+            "(0 = automatic from the light vertices' density; SmallVCM uses 0.003)", 0.0, 1.0, 0.05,
             panel="bidirectional"),
     Setting("vcm_alpha", float, 0.75, "Radius Alpha",
             "Merging radius shrink rate: r_i = r_0 i^((alpha - 1) / 2)", 0.01, 1.0, panel="bidirectional"),

@@ -755,13 +755,15 @@ def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
     from kaustika.core.settings import RenderSettings
     res = (128, 128) if quick else (512, 512)
     scene = _core_scene("cornell", resolution=res)
-    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False)
+    # SmallVCM's merge radius rule (0.003 of the scene sphere's radius), for the same work.
+    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False, radius_factor=0.003)
     c0, w0 = time.process_time(), time.perf_counter()
     _, st = render(scene, settings)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     scale = (512 * 512) / (res[0] * res[1])
     lo, hi = SMALLVCM_CPU_S_PER_PASS
-    lines = [f"One VCM pass (merging and connections both on) on `scenes/cornell.blend` at {res[0]}x{res[1]}: "
+    lines = [f"One VCM pass (merging and connections both on) on `scenes/cornell.blend` at {res[0]}x{res[1]}, "
+             f"SmallVCM's radius rule (radius_factor 0.003: r0 = {st.counters.get('merge_radius', 0):.4g}): "
              f"{st.counters.get('light_vertices', 0):,} light vertices; this process {cpu:.1f} CPU-s "
              f"({wall:.1f} s wall). SmallVCM (C++, measured here earlier on the same kind of machine, "
              f"../shared/reference/anchors_algorithms.md): {lo}-{hi} CPU-s per 512^2 VCM iteration.",
@@ -772,6 +774,42 @@ def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
         spp = cache.get(f"{name}_spp", 1024 if quick else 4096)
         table, _ = equal_time(name, algorithms, budget, spp)
         lines += ["", f"### Equal time, `{name}` ({budget:g} s each)", ""] + table
+    lines += ["", f"### Equal time against the exact answer, caustics seen in a mirror ({budget:g} s each)", ""]
+    lines += equal_time_sds_exact(["pt", "bpt", "bpm", "vcm", "sppm", "pm"], budget, 64 if quick else 128)
+    return lines
+
+
+def equal_time_sds_exact(algorithms, budget: float, size: int) -> list[str]:
+    """Equal wall time on the core scene tests/core/builders.py: mirror_sds_scene, whose
+    exact image is known (no reference render, so no reference noise or missing caustic)."""
+    import numpy as np
+    sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
+    from builders import mirror_sds_exact, mirror_sds_scene
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    scene = mirror_sds_scene(size)
+    exact, via_mirror = mirror_sds_exact(scene, with_mirror_share=True)
+    m = via_mirror == 1
+    lines = [f"Core scene `mirror_sds_scene({size})` ({size}x{size}): a point light beside a mirror over a "
+             f"diffuse floor, seen by a pinhole camera partly in the mirror: {int(m.sum()):,} of {m.size:,} pixels "
+             "see the floor via the mirror, where the mirror image of the light makes paths L S D S E that pt and "
+             "bpt cannot sample; the others see the floor directly (L D E, L S D E). Exact image: analytic, "
+             "box-filtered. Default settings, seed 1, one after the other in this process.", "",
+             "| algorithm | wall [s] | passes | relMSE | relMSE via the mirror | mean / exact | "
+             "efficiency 1/(relMSE·wall) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    best = {}
+    for alg in algorithms:
+        t0 = time.perf_counter()
+        img, st = render(scene, RenderSettings().replace(algorithm=alg, seed=1, passes=0, time_limit=budget))
+        wall = time.perf_counter() - t0
+        err = np.mean((img[..., :3] - exact[..., None]) ** 2 / (exact[..., None] ** 2 + 0.01), axis=-1)
+        rel, rel_m = float(err.mean()), float(err[m].mean())
+        best[alg] = rel
+        lines.append(f"| `{alg}` | {wall:.1f} | {st.passes} | {rel:.4g} | {rel_m:.4g} | "
+                     f"{img[..., :3].mean() / exact.mean():.4f} | {1.0 / (max(rel, 1e-12) * wall):.3g} |")
+    if "vcm" in best:
+        others = ", ".join(f"{a} {best[a] / best['vcm']:.2g}x" for a in best if a != "vcm")
+        lines.append(f"\n- **relMSE of each algorithm / vcm's** (> 1: vcm better): {others}")
     return lines
 
 

@@ -94,6 +94,11 @@ def ragged_pairs(owner_count: np.ndarray, starts: np.ndarray):
     return owner, np.repeat(starts, owner_count) + offset
 
 
+# The automatic merge radius (radius_factor = 0): light vertices within it per camera vertex.
+RADIUS_PROBE_NEIGHBOURS = 3
+RADIUS_PROBE_PIXELS = 1 << 14
+
+
 class VertexMerging(Integrator):
     CHUNK = 1 << 13
 
@@ -104,7 +109,9 @@ class VertexMerging(Integrator):
         self.use_vc, self.use_vm, self.lt_only = MODES[mode]
         self.n_light = int(settings.light_paths) or self.npix
         self.alpha = float(settings.vcm_alpha)
-        self.r0 = float(settings.radius_factor) * geometry_radius(scene, self.ctx.radius)
+        self.geometry_radius = geometry_radius(scene, self.ctx.radius)
+        factor = float(settings.radius_factor)
+        self.r0 = factor * self.geometry_radius if factor > 0 else None     # None: probed in pass 0
         self.max_len = int(settings.max_depth) + 2          # segments, as SmallVCM counts them
         self.power = settings.mis_heuristic == "power"
         self.pinhole = cam.is_pinhole
@@ -190,8 +197,37 @@ class VertexMerging(Integrator):
         return direct * sel, epdf * sel, cos_l, delta, finite
 
     # -- a pass -------------------------------------------------------------------------------
+    def probe_radius(self) -> float:
+        """The automatic initial radius: the median, over the first diffuse camera vertices of
+        a strided pixel subset, of the distance to the RADIUS_PROBE_NEIGHBOURS-th nearest
+        light vertex of one probe pass of light subpaths; seeded by the seed alone, so every
+        machine gets the same radius.  A fixed fraction of the scene (SmallVCM's rule) is
+        too small at preview resolutions (fewer light paths per pass) and too large for a
+        scene with a huge ground plane; this follows the light vertices' actual density.
+        Capped at 5 % of the geometry's radius, as sppm's."""
+        from .camera_walk import walk
+        cap = 0.05 * self.geometry_radius
+        self.r0 = 0.003 * self.geometry_radius      # provisional, for the probe's MIS quantities
+        self.begin_pass(0)
+        rng = rng_for(self.settings.seed, 2**20, 11)
+        lv = self.trace_light_paths(rng, None, keep_all=True)
+        points = []
+        pixels = np.arange(0, self.npix, max(1, self.npix // RADIUS_PROBE_PIXELS), dtype=np.int64)
+        walk(self.ctx, self.settings, pixels, rng, lambda nd, p, ng, beta, rows, depth: points.append(p))
+        if lv.tree is None or not points or len(lv) < RADIUS_PROBE_NEIGHBOURS:
+            return cap
+        dist = lv.tree.query(np.concatenate(points), k=RADIUS_PROBE_NEIGHBOURS, distance_upper_bound=cap)[0]
+        kth = dist.reshape(len(dist), -1)[:, -1]
+        kth = kth[np.isfinite(kth)]
+        return float(np.median(kth)) if len(kth) else cap
+
     def begin_pass(self, pass_index):
         """Pass radius r_i = r_0 i^((alpha-1)/2) and the MIS factors that depend on it."""
+        if self.r0 is None:
+            t0 = time.perf_counter()
+            self.r0 = self.probe_radius() if self.use_vm else 0.003 * self.geometry_radius
+            self.stats.add_time("radius_probe", time.perf_counter() - t0)
+            self.stats.counters["initial_radius"] = self.r0
         radius = max(self.r0 * (pass_index + 1) ** ((self.alpha - 1.0) / 2.0), 1e-30)
         eta = np.pi * radius * radius * self.n_light
         self.mis_vm = self.mis(eta) if self.use_vm else 0.0
@@ -274,7 +310,10 @@ class VertexMerging(Integrator):
         st.counters["merge_radius"] = radius
 
     # -- light subpaths --------------------------------------------------------------------------
-    def trace_light_paths(self, rng, splat):
+    def trace_light_paths(self, rng, splat, keep_all=False):
+        """Light subpaths of one pass: their stored vertices, and the light-tracing splats into
+        ``splat`` (None: no camera connections; ``keep_all``: store the vertices whatever
+        the mode, for the radius probe)."""
         ctx = self.ctx
         mats = self.scene.materials
         parts = []
@@ -313,9 +352,9 @@ class VertexMerging(Integrator):
                     s = np.nonzero(store)[0]
                     rec_v = dict(p=p[s], beta=beta[s], length=np.full(len(s), length), dvcm=dvcm[s], dvc=dvc[s],
                                  dvm=dvm[s], path=path[s], mat=mat[s], wo=wo[s], ng=bsdf.ng[s], ns=bsdf.ns[s], uv=uv[s])
-                    if self.use_vc or self.use_vm:
+                    if self.use_vc or self.use_vm or keep_all:
                         parts.append(rec_v)
-                    if (self.use_vc or self.lt_only) and self.pinhole:
+                    if (self.use_vc or self.lt_only) and self.pinhole and splat is not None:
                         self.connect_to_camera(rec_v, bsdf._sub(s), splat)
                 if length + 2 > self.max_len:
                     break

@@ -226,3 +226,25 @@ def test_sds_seen_in_a_mirror_exact_with_vcm_not_bpt():
     assert abs(vcm[..., 0][m].mean() / exact[m].mean() - 1) < 0.02
     bpt, _ = render(scene, RenderSettings().replace(algorithm="bpt", passes=8, light_paths=4096, seed=3))
     assert bpt[..., 0][m].mean() / exact[m].mean() < 0.85
+
+
+def test_probed_merge_radius_follows_the_light_vertex_density():
+    """radius_factor = 0: r0 is the median distance to the 3rd-nearest light vertex of a
+    seeded probe pass, so it is the same on every run and, on surfaces, falls as
+    1 / sqrt(light paths per pass); a fixed factor gives that fraction of the scene."""
+    from kaustika.core.integrators.vcm import VertexMerging
+    scene = cornell_scene(size=32)
+
+    def r0(**kw):
+        it = VertexMerging(scene, RenderSettings().replace(algorithm="vcm", seed=5, **kw), RenderStats(),
+                           lambda: False, mode="vcm")
+        it.begin_pass(0)
+        return it.r0, it
+
+    a, _ = r0(light_paths=4096)
+    b, _ = r0(light_paths=4096)
+    c, _ = r0(light_paths=16384)
+    assert a == b
+    assert 0.4 < c / a < 0.6, c / a
+    fixed, it = r0(light_paths=4096, radius_factor=0.003)
+    assert fixed == pytest.approx(0.003 * it.geometry_radius)
