@@ -346,6 +346,18 @@ class BSDF:
         self.w_metal = metal
         self.w_spec = opaque * spec
         e_avg = np.clip(spec * material_fresnel_average(materials)[mat], 0.0, 1.0 - 1e-6)
+        # Which lobes occur in this batch at all: evaluation skips the others (a view of a
+        # few rows keeps its parent's flags, which only costs it the skipped work).
+        self.has_layer = bool(np.any(spec > 0.0))
+        self.has_bump = bool(np.any(self.bump_alpha2 >= 0.0))
+        self.has_glossy = bool(np.any(~self.glossy_delta & ((self.w_spec > 0) | (self.w_metal > 0))))
+        self.has_rough_glass = bool(np.any(~self.glass_delta & (self.w_glass > 0)))
+        self.has_translucent = bool(np.any(self.w_translucent > 0))
+        self.has_coat = bool(np.any(self.coated))
+        # The direction-independent shares of the lobe choice (see _lobe_probabilities).
+        self.p_metal_raw = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
+        self.p_glass_raw = self.w_glass
+        self.p_translucent_raw = self.w_translucent * np.max(self.translucent_color, axis=1)
         self.e_wo = self._layer_albedo(self.wo_local[:, 2])
         # The base under the layer without its (1 - E(wo)) factor, and its largest channel.
         self.diffuse_base = base * (opaque / (1.0 - e_avg))[:, None]
@@ -359,27 +371,28 @@ class BSDF:
             & ((self.p[:, LOBE_COAT] == 0.0) | self.coat_delta)
 
     # -- helpers ----------------------------------------------------------------------------
-    def _lobe_probabilities(self, cos_out):
+    def _lobe_probabilities(self, cos_out, e_out=None):
         """Lobe selection probabilities (N, 6) -- diffuse, specular, metal, glass,
         translucent, coat -- for an outgoing direction at cosine ``cos_out`` to the shading
         normal: roughly proportional to each lobe's albedo (the base lobes' times the coat's
         attenuation)."""
-        e_out = self._layer_albedo(cos_out)
-        p_d = self.diffuse_base_max * (1.0 - e_out)
-        p_s = self.w_spec * e_out
-        p_m = self.w_metal * np.maximum(np.max(self.metal_color, axis=1), 0.05)
-        p_g = self.w_glass
-        p_t = self.w_translucent * np.max(self.translucent_color, axis=1)
-        base = np.stack([p_d, p_s, p_m, p_g, p_t], axis=1)
-        p_c = np.zeros(self.n)
-        if np.any(self.coated):
-            base = base * np.max(self._coat_attenuation(cos_out), axis=1)[:, None]
-            p_c = self.w_coat * fresnel_dielectric(np.abs(cos_out), self.coat_ior)
-        total = base.sum(axis=1) + p_c
+        e_out = self._layer_albedo(cos_out) if e_out is None else e_out
+        p = np.empty((self.n, 6))        # filled column by column: VCM asks for millions of rows
+        p[:, 0] = self.diffuse_base_max * (1.0 - e_out)
+        p[:, 1] = self.w_spec * e_out
+        p[:, 2] = self.p_metal_raw
+        p[:, 3] = self.p_glass_raw
+        p[:, 4] = self.p_translucent_raw
+        if self.has_coat:
+            p[:, :5] *= np.max(self._coat_attenuation(cos_out), axis=1)[:, None]
+            p[:, 5] = self.w_coat * fresnel_dielectric(np.abs(cos_out), self.coat_ior)
+        else:
+            p[:, 5] = 0.0
+        total = p.sum(axis=1)
         empty = total <= 0.0
-        base[:, 0] = np.where(empty, 1.0, base[:, 0])
-        total = np.where(empty, 1.0, total)
-        return np.concatenate([base, p_c[:, None]], axis=1) / total[:, None]
+        p[:, 0] = np.where(empty, 1.0, p[:, 0])
+        p /= np.where(empty, 1.0, total)[:, None]
+        return p
 
     @staticmethod
     def _p_column(p, k):
@@ -392,7 +405,7 @@ class BSDF:
         """A(v) (N, 3): what the coat passes to the layers under it for a view at cosine
         ``cos_view`` (module docstring; Cycles: closure_layering_weight of the coat's albedo
         c F(v.n), and Beer's law through the coat, tint^(optical depth 1 / cos_t))."""
-        if not np.any(self.coated):
+        if not self.has_coat:
             return np.ones((self.n, 3))
         c = np.clip(np.abs(cos_view), 0.0, 1.0)
         reflect_share = self.w_coat * fresnel_dielectric(c, self.coat_ior)
@@ -418,6 +431,8 @@ class BSDF:
         return value, pdf, pdf_rev
 
     def _layer_albedo(self, cos):
+        if not self.has_layer:
+            return np.zeros(len(cos))
         return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
 
     def _local(self, w):
@@ -599,17 +614,18 @@ class BSDF:
         wil = self._local(wi)
         wol = self.wo_local
         same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
-        f = self.diffuse_color * ((1.0 - self._layer_albedo(wil[:, 2])) * INV_PI)[:, None]
-        if np.any(self.bump_alpha2 >= 0.0):
+        e_wi = self._layer_albedo(wil[:, 2])
+        f = self.diffuse_color * ((1.0 - e_wi) * INV_PI)[:, None]
+        if self.has_bump:
             # The light's side: wi for radiance, wo for importance (photons, light paths).
             light = self.wo if adjoint else wi
             f = f * bump_shadowing(self.bump_alpha2, dot(light, self.ns_smooth))[:, None]
         pdf = self.p[:, 0] * np.maximum(wil[:, 2], 0.0) * INV_PI
         if reverse:
-            p_rev = self._lobe_probabilities(wil[:, 2])
+            p_rev = self._lobe_probabilities(wil[:, 2], e_wi)
             pdf_rev = p_rev[:, 0] * wol[:, 2] * INV_PI
-        rough = ~self.glossy_delta
-        if np.any(rough & ((self.w_spec > 0) | (self.w_metal > 0))):
+        if self.has_glossy:
+            rough = ~self.glossy_delta
             fs, fm, pg, pg_rev = self._glossy(wol, wil, self.a2, reverse)
             r = rough[:, None]
             f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm * self.ms_metal, 0.0)
@@ -621,15 +637,15 @@ class BSDF:
         if reverse:
             pdf_rev = np.where(same_side, pdf_rev, 0.0)
         other_side = (dot(wi, self.ng) < 0.0) & (wil[:, 2] < -COS_EPS)
-        if np.any(self.w_translucent > 0):
+        if self.has_translucent:
             # Diffuse transmission: symmetric in wo and wi, cosine-distributed about -ns.
             tl = other_side & (self.w_translucent > 0)
             f = f + np.where(tl[:, None], self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
             pdf = pdf + np.where(tl, self._p_column(self.p, LOBE_TRANSLUCENT) * -wil[:, 2] * INV_PI, 0.0)
             if reverse:
                 pdf_rev = pdf_rev + np.where(tl, p_rev[:, LOBE_TRANSLUCENT] * wol[:, 2] * INV_PI, 0.0)
-        rough_glass = ~self.glass_delta & (self.w_glass > 0)
-        if np.any(rough_glass):
+        if self.has_rough_glass:
+            rough_glass = ~self.glass_delta & (self.w_glass > 0)
             refl = same_side & rough_glass
             trans = rough_glass & other_side
             fg, pg = self._rough_glass(wol, wil, refl, trans, adjoint)
@@ -642,7 +658,7 @@ class BSDF:
                 _, pg_rev = self._rough_glass(wil * flip, wol * flip, refl, trans, adjoint,
                                               eta=np.where(trans, 1.0 / self.eta, self.eta))
                 pdf_rev = pdf_rev + p_rev[:, 3] * pg_rev
-        if np.any(self.coated):
+        if self.has_coat:
             # The base under the coat, attenuated for the view: wo, or wi in the adjoint.
             f = f * (self._coat_attenuation(wil[:, 2]) if adjoint else self.coat_wo)
             p_c = self._p_column(self.p, LOBE_COAT)
