@@ -148,6 +148,21 @@ def _material_column(materials, name, mat, default):
     return col[mat]
 
 
+def _optional_column(materials, name, mat, default):
+    """Column ``name`` per hit as float64; a read-only constant view when no material row
+    differs from ``default`` (cached per Materials object), so scenes without translucent,
+    coated, Beckmann or refraction-only materials gather nothing for them per hit."""
+    uses = materials.__dict__.setdefault("_optional_columns_used", {})
+    col = getattr(materials, name, None)
+    key = (name, None if col is None else len(col))
+    if key not in uses:
+        uses[key] = bool(col is not None and len(col) == materials.count and materials.count > 0
+                         and np.any(np.asarray(col) != default))
+    if not uses[key]:
+        return np.broadcast_to(np.float64(default), (len(mat),))
+    return col[mat].astype(np.float64)
+
+
 def bump_shadowing(alpha2: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
     """G1 of GGX with alpha^2 at |cos| of the light to the unperturbed normal; 1 where
     alpha2 < 0 (no mapped normal), 0 at grazing light (see BSDF.bump_alpha2)."""
@@ -304,22 +319,29 @@ class BSDF:
         self.base = base
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
-        self.refraction_only = _material_column(materials, "refraction_only", mat, 0.0) > 0
+        self.refraction_only = _optional_column(materials, "refraction_only", mat, 0.0) > 0
         # Beckmann microfacets for the specular and metal lobes (Blender's Glossy BSDF
         # distribution Beckmann); glass stays GGX.
-        self.beckmann = _material_column(materials, "beckmann", mat, 0.0) > 0
-        self.translucent_color = _lobe_color(materials, "translucent_color", mat, base)
+        self.beckmann = _optional_column(materials, "beckmann", mat, 0.0) > 0
+        translucent = np.clip(_optional_column(materials, "translucent", mat, 0.0), 0.0, 1.0)
+        self.translucent_color = (_lobe_color(materials, "translucent_color", mat, base)
+                                  if np.any(translucent > 0) else base)
         # Principled coat: weight, GGX alpha (roughness^2), IOR and tint.
-        self.w_coat = np.clip(_material_column(materials, "coat", mat, 0.0).astype(np.float64), 0.0, 1.0)
-        coat_rough = _material_column(materials, "coat_roughness", mat, 0.03).astype(np.float64)
+        self.w_coat = np.clip(_optional_column(materials, "coat", mat, 0.0), 0.0, 1.0)
+        self.coated = self.w_coat > 0.0
+        if np.any(self.coated):
+            coat_rough = _material_column(materials, "coat_roughness", mat, 0.03).astype(np.float64)
+            self.coat_ior = np.maximum(_material_column(materials, "coat_ior", mat, 1.5).astype(np.float64), 1.0)
+            tint = getattr(materials, "coat_tint", None)
+            self.coat_tint = (np.ones((self.n, 3)) if tint is None or len(tint) != materials.count
+                              else np.clip(tint[mat].astype(np.float64), 0.0, None))
+        else:
+            coat_rough = np.broadcast_to(0.0, (self.n,))
+            self.coat_ior = np.broadcast_to(1.5, (self.n,))
+            self.coat_tint = np.broadcast_to(1.0, (self.n, 3))
         self.coat_alpha = coat_rough * coat_rough
         self.coat_a2 = np.maximum(self.coat_alpha, DELTA_ALPHA) ** 2
         self.coat_delta = self.coat_alpha < DELTA_ALPHA
-        self.coat_ior = np.maximum(_material_column(materials, "coat_ior", mat, 1.5).astype(np.float64), 1.0)
-        tint = getattr(materials, "coat_tint", None)
-        self.coat_tint = (np.ones((self.n, 3)) if tint is None or len(tint) != materials.count
-                          else np.clip(tint[mat].astype(np.float64), 0.0, None))
-        self.coated = self.w_coat > 0.0
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
         self.spec = spec
@@ -338,7 +360,6 @@ class BSDF:
         # A smooth dielectric, or one of IOR ~ 1 (Transparent BSDF: refraction does not bend,
         # a rough one would still pass straight through), is a delta lobe.
         self.glass_delta = self.glossy_delta | (np.abs(ior - 1.0) < 1e-4)
-        translucent = np.clip(_material_column(materials, "translucent", mat, 0.0).astype(np.float64), 0.0, 1.0)
         self.w_translucent = (1.0 - metal) * (1.0 - trans) * translucent
         # The diffuse base and its specular layer share the opaque part with the translucent lobe.
         opaque = (1.0 - metal) * (1.0 - trans) * (1.0 - translucent)
