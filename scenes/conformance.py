@@ -248,6 +248,14 @@ def principled_coat(name):
 
 
 @case
+def principled_coat_tinted(name):
+    """A rougher, tinted coat of another IOR, weight 0.8 (the base partly uncoated)."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.8, 0.35, 0.1), Roughness=0.5,
+                             Coat_Weight=0.8, Coat_Roughness=0.2, Coat_IOR=1.6, Coat_Tint=(0.6, 0.8, 1.0))
+    stage(name, mat)
+
+
+@case
 def principled_sheen(name):
     mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.1, 0.1, 0.4), Roughness=0.5,
                              Sheen_Weight=1.0)
@@ -310,6 +318,14 @@ def refraction(name):
 
 
 @case
+def refraction_rough(name):
+    """Refraction BSDF, GGX roughness 0.3: rough transmission without Fresnel reflection."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfRefraction", Color=(1.0, 1.0, 1.0), Roughness=0.3, IOR=1.5,
+                             distribution="GGX")
+    stage(name, mat)
+
+
+@case
 def transparent(name):
     mat, _ = shader_material(name, "ShaderNodeBsdfTransparent", Color=(0.9, 0.6, 0.3))
     stage(name, mat)
@@ -318,6 +334,14 @@ def transparent(name):
 @case
 def translucent(name):
     mat, _ = shader_material(name, "ShaderNodeBsdfTranslucent", Color=(0.8, 0.8, 0.8))
+    stage(name, mat)
+
+
+@case
+def mix_diffuse_translucent(name):
+    """Mix of a red Diffuse and a green Translucent (0.4): both lobes with their own colours."""
+    mat = mix_material(name, ("ShaderNodeBsdfDiffuse", dict(Color=(0.8, 0.2, 0.2))),
+                       ("ShaderNodeBsdfTranslucent", dict(Color=(0.2, 0.8, 0.3))), fac=0.4)
     stage(name, mat)
 
 

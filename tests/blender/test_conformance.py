@@ -61,9 +61,10 @@ XFAIL = {
 
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
-    "principled_emission", "principled_coat", "principled_sheen", "diffuse", "glossy_ggx",
-    "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "principled_rough_transmission", "refraction", "transparent", "translucent",
-    "emission", "mix_diffuse_glossy", "mix_diffuse_transparent", "mix_texture_factor",
+    "principled_emission", "principled_coat", "principled_coat_tinted", "principled_sheen", "diffuse",
+    "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "principled_rough_transmission",
+    "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",
+    "mix_diffuse_transparent", "mix_diffuse_translucent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
