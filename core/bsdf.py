@@ -510,7 +510,8 @@ class BSDF:
         from the visible normals D_wo and reflects with probability F:
         pdf = F G1 D / (4 wo.z) or (1 - F) G1 (wo.h) D / wo.z * eta^2 |wi.h| / (wo.h + eta wi.h)^2.
         G2 is height-correlated Smith for both (as Cycles).  ``eta`` overrides the relative
-        IOR (the reverse pdf across the interface sees 1 / eta).
+        IOR (the reverse pdf across the interface sees 1 / eta).  Rows flagged ``beckmann``
+        use the Beckmann D and Lambda and draw h with density D h.z instead.
 
         Rows with ``refraction_only`` (Blender's Refraction BSDF) have no reflection and no
         (1 - F) in the value or the pdf: Cycles' refraction closure has Fresnel NONE, every
@@ -527,17 +528,26 @@ class BSDF:
         d = ggx_d(h, a2)
         lo = ggx_lambda(wo, a2)
         li = ggx_lambda(wi, a2)
-        g2 = 1.0 / (1.0 + lo + li)
-        g1 = 1.0 / (1.0 + lo)
-        fr = fresnel_dielectric(np.clip(ch_o, 0.0, 1.0), eta)
         co = np.maximum(wo[:, 2], COS_EPS)
+        # Density of the sampled facet normal: visible normals G1 (wo.h)+ D / wo.z for GGX;
+        # D h.z for Beckmann rows (beckmann_sample; Cycles' Glass node distribution Beckmann).
+        facet = np.maximum(ch_o, 0.0) * d / ((1.0 + lo) * co)
+        if np.any(self.beckmann):
+            b = self.beckmann
+            db = beckmann_d(h, a2)
+            d = np.where(b, db, d)
+            lo = np.where(b, beckmann_lambda(wo, a2), lo)
+            li = np.where(b, beckmann_lambda(wi, a2), li)
+            facet = np.where(b, db * h[:, 2], facet)
+        g2 = 1.0 / (1.0 + lo + li)
+        fr = fresnel_dielectric(np.clip(ch_o, 0.0, 1.0), eta)
         ci = np.maximum(np.abs(wi[:, 2]), COS_EPS)
         f = np.zeros(n)
         pdf = np.zeros(n)
         only = self.refraction_only
         r = refl & (ch_o > 0.0) & (ch_i > 0.0) & ~only
         f = np.where(r, fr * d * g2 / (4.0 * co * ci), f)
-        pdf = np.where(r, fr * g1 * d / (4.0 * co), pdf)
+        pdf = np.where(r, fr * facet / (4.0 * np.maximum(ch_o, COS_EPS)), pdf)
         t = trans & (ch_o > 0.0) & (ch_i < 0.0) & (fr < 1.0)
         fr = np.where(only, 0.0, fr)        # refraction alone: no (1 - F) below
         den = (ch_o + eta * ch_i) ** 2
@@ -547,7 +557,7 @@ class BSDF:
         if adjoint:
             ft = ft / (eta * eta)
         f = np.where(t, ft, f)
-        pdf = np.where(t, (1.0 - fr) * g1 * np.maximum(ch_o, 0.0) * d / co * jac, pdf)
+        pdf = np.where(t, (1.0 - fr) * facet * jac, pdf)
         return f, pdf
 
     def _fresnel_spec(self, c):
@@ -740,6 +750,9 @@ class BSDF:
                 k = idx[rg]
                 wo_l = sub.wo_local[rg]
                 m = ggx_sample_visible(wo_l, np.sqrt(sub.a2[rg]), u[k, 1:])
+                bk = sub.beckmann[rg]
+                if np.any(bk):
+                    m[bk] = beckmann_sample(np.sqrt(sub.a2[rg][bk]), u[k[bk], 1:])
                 eta = sub.eta[rg]
                 c = np.clip(dot(wo_l, m), 0.0, 1.0)
                 fr = fresnel_dielectric(c, eta)
@@ -753,7 +766,8 @@ class BSDF:
                 refl_pick = (sel < fr) & ~only
                 local[rg] = np.where(refl_pick[:, None], reflect(wo_l, m), normalize(refr))
                 refracted[rg] = ~refl_pick
-                failed[rg] = only & (fr >= 1.0)
+                # (a Beckmann facet facing away from wo neither reflects nor refracts it)
+                failed[rg] = (only & (fr >= 1.0)) | (dot(wo_l, m) <= 0.0)
             w = to_world(local, sub.t, sub.s, sub.ns)
             f, p = sub.eval(w, adjoint)
             # A reflection that leaves below the surface (or a refraction above it) is not

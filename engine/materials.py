@@ -340,8 +340,6 @@ class MaterialReader:
             # 0.3, 2-16 % at 0.6, up to ~50 % at 1 (from inside).
             self.note(f"{node.bl_label} '{node.name}': rough transmission is single-scatter GGX "
                       "(no Multiscatter GGX energy compensation; darker at high roughness)")
-        elif dist == "BECKMANN":
-            self.note(f"{node.bl_label} '{node.name}': Beckmann transmission is rendered as GGX")
 
     # -- shaders -----------------------------------------------------------------------
     def shader(self, node, depth=0) -> dict:
@@ -389,7 +387,9 @@ class MaterialReader:
             # Refraction: the core's glass lobe without reflection and without the Fresnel
             # factor on the refracted light (Cycles' refraction closure has Fresnel NONE).
             row.update(base_color=c, transmission=1.0, ior=ior, roughness=rough, specular=1.0,
-                       refraction_only=float(kind == "BSDF_REFRACTION"), **self.normal_input(node))
+                       refraction_only=float(kind == "BSDF_REFRACTION"),
+                       beckmann=float(getattr(node, "distribution", "GGX") == "BECKMANN"),
+                       **self.normal_input(node))
             return row
         if kind == "BSDF_TRANSPARENT":
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
@@ -556,12 +556,12 @@ def combine(parts, reader=None) -> dict:
             out[key] = tuple(v) if np.ndim(v) else float(v)
         if len(coated) < len(coats) and reader is not None:
             reader.note("a coated Principled BSDF inside a Mix/Add Shader: its coat covers the whole mix")
-    # One microfacet distribution per row: Beckmann when every glossy part is Beckmann.
+    # One microfacet distribution per row: Beckmann when every glossy / glass part is Beckmann.
     glossy = {float(row.get("beckmann", 0.0)) for f, row in parts
-              if f > 0.0 and (_lobes(row)["m"][0] > 0 or _lobes(row)["s"] > 0)}
+              if f > 0.0 and (_lobes(row)["m"][0] > 0 or _lobes(row)["s"] > 0 or _lobes(row)["g"][0] > 0)}
     out["beckmann"] = 1.0 if glossy == {1.0} else 0.0
     if len(glossy) > 1 and reader is not None:
-        reader.note("Beckmann and GGX glossy shaders in one Mix/Add Shader: all rendered as GGX")
+        reader.note("Beckmann and GGX shaders in one Mix/Add Shader: all rendered as GGX")
     # The glass lobe refracts only when every dielectric part is a Refraction BSDF.
     refr = {float(row.get("refraction_only", 0.0)) for f, row in parts if f > 0.0 and _lobes(row)["g"][0] > 0}
     out["refraction_only"] = 1.0 if refr == {1.0} else 0.0

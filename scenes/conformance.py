@@ -304,6 +304,14 @@ def glass_rough(name):
 
 
 @case
+def glass_beckmann(name):
+    """Glass BSDF with the Beckmann distribution, roughness 0.4."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlass", Color=(1.0, 1.0, 1.0), Roughness=0.4, IOR=1.5,
+                             distribution="BECKMANN")
+    stage(name, mat)
+
+
+@case
 def principled_rough_transmission(name):
     """Principled BSDF, transmission 1, roughness 0.25, its default Multiscatter GGX."""
     mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(1.0, 1.0, 1.0),

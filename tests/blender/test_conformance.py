@@ -62,7 +62,8 @@ XFAIL = {
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
     "principled_emission", "principled_coat", "principled_coat_tinted", "principled_sheen", "diffuse",
-    "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "principled_rough_transmission",
+    "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "glass_beckmann",
+    "principled_rough_transmission",
     "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",
     "mix_diffuse_transparent", "mix_diffuse_translucent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",

@@ -410,3 +410,15 @@ def test_coat_layers_as_cycles():
     f_plain, _ = make_bsdf(plain, (0.0, 0.0, 1.0), 10).eval(wi[~delta][:10])
     f_coated, _ = make_bsdf(coated, (0.0, 0.0, 1.0), 10).eval(wi[~delta][:10])
     np.testing.assert_allclose(f_coated, f_plain * a, rtol=1e-5)
+
+
+@pytest.mark.parametrize("case", ["glass_r03", "refraction_r03"])
+@pytest.mark.parametrize("wo", sorted(GLASS_WO))
+def test_beckmann_glass_sampling_matches_pdf(case, wo):
+    """Glass / Refraction BSDF with the Beckmann distribution (facets drawn with density
+    D h.z, which can face away from wo: those samples fail).  At normal incidence the
+    refracted lobe is narrow (Beckmann has short tails): a 24 x 24 quadrature per cell."""
+    params = dict(GLASS[case], beckmann=1.0, roughness=0.4)
+    p_value = chi2_test(params, GLASS_WO[wo], ires=24 if wo == "normal" else 12)
+    alpha = 1 - (1 - 0.01) ** (1 / 6)
+    assert p_value > alpha, f"chi-square p = {p_value:.2e}"
