@@ -23,9 +23,9 @@ the base is reciprocal and the pair never reflects more than 1 (albedo E(wo) + b
 
 GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
-distribution of visible normals"); or, for the reflection lobes of materials flagged
-``beckmann``, the Beckmann distribution with Cycles' rational Smith Lambda, sampled by
-D(h) cos (Walter et al. 2007).  alpha below DELTA_ALPHA is a perfect mirror (a delta
+distribution of visible normals"); or, for the specular, metal and glass lobes of materials
+flagged ``beckmann`` (the coat stays GGX), the Beckmann distribution with Cycles' rational
+Smith Lambda, sampled by D(h) cos (Walter et al. 2007).  alpha below DELTA_ALPHA is a perfect mirror (a delta
 lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
 only enter the cosines, and in the adjoint (photon) direction the shading-normal
 correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
@@ -320,8 +320,8 @@ class BSDF:
         self.metal_color = _lobe_color(materials, "metal_color", mat, base)
         self.glass_color = _lobe_color(materials, "glass_color", mat, base)
         self.refraction_only = _optional_column(materials, "refraction_only", mat, 0.0) > 0
-        # Beckmann microfacets for the specular and metal lobes (Blender's Glossy BSDF
-        # distribution Beckmann); glass stays GGX.
+        # Beckmann microfacets for the specular, metal and glass lobes (Blender's Glossy,
+        # Glass and Refraction BSDF distribution Beckmann).
         self.beckmann = _optional_column(materials, "beckmann", mat, 0.0) > 0
         translucent = np.clip(_optional_column(materials, "translucent", mat, 0.0), 0.0, 1.0)
         self.translucent_color = (_lobe_color(materials, "translucent_color", mat, base)
