@@ -686,21 +686,19 @@ def _sheet(path, tiles, rows, cols, title) -> None:
 def _write_png(path: str, img) -> None:
     """8-bit RGB PNG of an image whose values are already display-referred in [0, 1]."""
     import OpenImageIO as oiio
-    a = np.ascontiguousarray(np.clip(np.asarray(img, np.float32)[..., :3], 0, 1))
-    spec = oiio.ImageSpec(a.shape[1], a.shape[0], 3, oiio.UINT8)
-    o = oiio.ImageOutput.create(path)
-    if o is None or not o.open(path, spec):
-        raise ReportError(f"{path}: cannot write: {oiio.geterror()}", code=1)
-    try:
-        o.write_image(a)
-    finally:
-        o.close()
+    _write_image(path, np.clip(np.asarray(img, np.float32)[..., :3], 0, 1), oiio.UINT8)
 
 
 def _write_exr(path: str, img) -> None:
     import OpenImageIO as oiio
-    a = np.ascontiguousarray(np.asarray(img, np.float32))
-    spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2] if a.ndim == 3 else 1, oiio.FLOAT)
+    _write_image(path, np.asarray(img, np.float32), oiio.FLOAT)
+
+
+def _write_image(path: str, pixels: np.ndarray, pixel_type) -> None:
+    """One image file through OpenImageIO (format from the file name), in ``pixel_type``."""
+    import OpenImageIO as oiio
+    a = np.ascontiguousarray(pixels)
+    spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2] if a.ndim == 3 else 1, pixel_type)
     o = oiio.ImageOutput.create(path)
     if o is None or not o.open(path, spec):
         raise ReportError(f"{path}: cannot write: {oiio.geterror()}", code=1)
