@@ -437,7 +437,10 @@ class PhotonMap:
             sub = bsdf._sub(np.repeat(np.arange(lo, hi), kk))
             f, _ = sub.eval(w_in)
             f = f * sub.density_cos_ratio(w_in)[:, None]
-            front = dot(w_in, sub.ng) > 0.0
+            # Photons from behind the surface count only where light passes through it
+            # diffusely (Translucent); elsewhere the BSDF is 0 there anyway, but they would
+            # count towards min_photons.
+            front = (dot(w_in, sub.ng) > 0.0) | (sub.w_translucent > 0.0)
             weight = found.reshape(-1) & front
             if cone_filter > 0:
                 kc = cone_filter
@@ -464,6 +467,9 @@ class PrecomputedRadiance:
         self.position = batch.position[sel]
         self.normal = batch.normal[sel].astype(np.float64)
         self.radiance = np.zeros((len(sel), 3), np.float32)
+        # Each value's own estimate radius: a lookup farther away than that (a dark region
+        # with no photons nearby) must not borrow a bright neighbour's value.
+        self.coverage = np.zeros(len(sel), np.float32)
         self.tree = None
         if len(sel) == 0 or pmap.count == 0:
             return
@@ -486,6 +492,7 @@ class PrecomputedRadiance:
             e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
             enough = use.sum(axis=1) >= min_photons
             self.radiance[lo:hi] = np.where(enough[:, None], albedo[lo:hi] * e / np.pi, 0.0)
+            self.coverage[lo:hi] = r
         self.tree = build_tree(self.position, poll)
 
     @staticmethod
@@ -500,19 +507,21 @@ class PrecomputedRadiance:
         metal = metallic[:, None] * _lobe_color(materials, "metal_color", mat, base)
         return base * opaque[:, None] + metal
 
-    def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4) -> np.ndarray:
-        """Radiance of the nearest precomputed point whose normal faces the same way."""
+    def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4):
+        """Radiance of the nearest precomputed point whose normal faces the same way and
+        whose own estimate disc reaches x, and the mask of the points that had one (the
+        others need the photon map itself)."""
         out = np.zeros((len(x), 3))
         if self.tree is None or len(x) == 0:
-            return out
+            return out, np.zeros(len(x), bool)
         k = min(k, len(self.position))
         dist, idx = self.tree.query(x, k=k, distance_upper_bound=r_max, workers=2)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         found = np.isfinite(dist)
         safe = np.where(found, idx, 0)
-        agree = found & (np.einsum("qkc,qc->qk", self.normal[safe], n) > 0.9)
+        agree = found & (np.einsum("qkc,qc->qk", self.normal[safe], n) > 0.9) & (dist <= self.coverage[safe])
         first = np.argmax(agree, axis=1)
         any_ok = agree[np.arange(len(x)), first]
         pick = safe[np.arange(len(x)), first]
-        return np.where(any_ok[:, None], self.radiance[pick], 0.0)
+        return np.where(any_ok[:, None], self.radiance[pick], 0.0), any_ok

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..bsdf import BSDF
+from ..bsdf import BSDF, LOBE_TRANSLUCENT
 from .common import collect_emission, next_event, russian_roulette
 
 GLOSSY_ROUGHNESS = 0.3
@@ -55,7 +55,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
         else:
-            glossy = ~delta & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (bsdf.p[:, 0] < 0.5))
+            # Diffuse-like share: the diffuse and the translucent lobe.
+            diffuse_like = bsdf.p[:, 0] + BSDF._p_column(bsdf.p, LOBE_TRANSLUCENT)
+            glossy = ~delta & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (diffuse_like < 0.5))
                                | bsdf.rough_glass_only)
             terminal = ~delta & ~glossy
             if np.any(glossy):

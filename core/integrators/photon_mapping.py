@@ -259,7 +259,12 @@ class PhotonMapper(Integrator):
             if len(owner) == 0:
                 continue
             if pre is not None:
-                L = pre.lookup(y, by.ng, self.r_global)
+                # Precomputed values are diffuse reflection only: translucent surfaces, and
+                # points no precomputed disc reaches, read the photon map itself.
+                L, ok = pre.lookup(y, by.ng, self.r_global)
+                miss = np.nonzero(~ok | (by.w_translucent > 0.0))[0]
+                if len(miss):
+                    L[miss] = gmap.radiance(by._sub(miss), y[miss], self.k, self.r_global, min_photons=4)
             else:
                 L = gmap.radiance(by, y, self.k, self.r_global, min_photons=4)
             # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
@@ -281,7 +286,9 @@ class PhotonMapper(Integrator):
             white.diffuse_color = np.ones((len(d), 3))
             white.w_spec = np.zeros(len(d))
             white.w_metal = np.zeros(len(d))
-            white.p = np.tile([1.0, 0.0, 0.0, 0.0], (len(d), 1))
+            white.w_translucent = np.zeros(len(d))     # the gather rays' other lobes (below)
+            white.w_coat = np.zeros(len(d))
+            white.p = np.tile([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], (len(d), 1))
 
             def gather(rows):
                 return self.final_gather(white._sub(rows), p[d][rows], ng[d][rows], rng, gmap, pre,

@@ -43,6 +43,14 @@ CAMERA_CHUNK = 1 << 15
 PROBE_NEIGHBOURS = 8
 
 
+def translucent_rows(materials, mat: np.ndarray) -> np.ndarray:
+    """Rows whose material has a Translucent share (core.scene.Materials.translucent)."""
+    col = getattr(materials, "translucent", None)
+    if col is None or len(col) != materials.count:
+        return np.zeros(len(mat), bool)
+    return col[mat] > 0.0
+
+
 class VisiblePoints:
     """Terminal camera vertices of one pass: enough to rebuild their (non-delta) BSDFs."""
 
@@ -123,7 +131,8 @@ class ProgressivePhotonMapper(Integrator):
 
     def _gather(self, vps, radius_per_vp, photons: PhotonBatch):
         """Per visible point: sum over photons inside its radius of f(wo, w_p) Phi_p, and
-        their count (photons arriving from behind the surface are ignored)."""
+        their count (photons arriving from behind the surface are ignored, except on
+        Translucent materials, whose diffuse transmission takes them)."""
         flux = np.zeros((len(vps), 3))
         count = np.zeros(len(vps))
         if len(photons) == 0 or len(vps) == 0:
@@ -134,7 +143,8 @@ class ProgressivePhotonMapper(Integrator):
         if len(qi) == 0:
             return flux, count
         w_in = photons.incoming[pj].astype(np.float64)
-        front = dot(w_in, vps.ng[qi]) > 0.0
+        # Photons from behind count only where the surface lets light through diffusely.
+        front = (dot(w_in, vps.ng[qi]) > 0.0) | translucent_rows(self.scene.materials, vps.mat[qi])
         qi, pj, w_in = qi[front], pj[front], w_in[front]
         for lo in range(0, len(qi), 1 << 20):
             s = slice(lo, lo + (1 << 20))

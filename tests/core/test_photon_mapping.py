@@ -190,3 +190,24 @@ def test_density_estimate_uses_the_shading_normal():
     expect = f[:, 0] * E_g * float(abs(bsdf.ns[0] @ l[0]) / abs(l[0, 2]))
     # Each estimate averages ~99 photons (relative std ~0.1); 400 of them: ~0.5 %.
     assert abs(L[:, 0].mean() / expect.mean() - 1) < 0.02, L[:, 0].mean() / expect.mean()
+
+
+def test_translucent_sheet_lit_by_indirect_light_from_behind():
+    """A Translucent sheet seen from below, lit only by a ceiling that a spot lamp lights
+    from above it: all its light is photons arriving from behind.  pt 0.1509; measured pm
+    0.1545, sppm 0.1481.  Before: sppm ignored photons from behind (0) and pm's precomputed
+    radiance lent the ceiling's bright spot to its dark parts (2.02x)."""
+    from builders import geometry, look_at, quad
+    from kaustika.core.scene import Camera, Lights, Materials, Scene
+    sheet = quad((-2, -2, 1.0), (4, 0, 0), (0, 4, 0))
+    ceiling = quad((-5, -5, 3.0), (0, 10, 0), (10, 0, 0))
+    mats = Materials.from_rows([dict(name="sheet", base_color=(0.8,) * 3, specular=0.0, translucent=1.0),
+                                dict(name="ceiling", base_color=(0.5,) * 3, specular=0.0)])
+    lights = Lights.from_rows([dict(kind=1, position=(0.3, 0.2, 2.0), direction=(0, 0, 1), spot_half_angle=0.6,
+                                    intensity=(20.0,) * 3)])
+    cam = Camera(to_world=look_at((0.0, -0.5, 0.2), (0.0, 0.3, 1.0)), frame=(-0.6, -0.6, 0.6, 0.6), width=24, height=24)
+    scene = Scene(geometry=geometry([(sheet, 0), (ceiling, 1)]), materials=mats, lights=lights, camera=cam)
+    ref, _ = render(scene, RenderSettings().replace(algorithm="pt", passes=64, seed=2))
+    for alg, passes in (("pm", 4), ("sppm", 8)):
+        img, _ = render(scene, RenderSettings().replace(algorithm=alg, passes=passes, seed=2))
+        assert abs(img[..., 0].mean() / ref[..., 0].mean() - 1) < 0.06, alg
