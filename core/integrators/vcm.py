@@ -364,8 +364,11 @@ class VertexMerging(Integrator):
                 beta = beta * weight
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
-                    # The photon rule (SPEC): a light path's throughput is a flux.
-                    beta, alive = russian_roulette(beta, rng, alive, previous)
+                    # The photon rule (SPEC): a light path's throughput is a flux.  Survival
+                    # as if refraction conserved it (BSDF.refraction_flux_ratio, as core.photons):
+                    # the adjoint's 1/eta^2 into glass is a convention, not a loss.
+                    ratio = bsdf.refraction_flux_ratio(wi)[:, None]
+                    beta, alive = russian_roulette(beta, rng, alive, previous / ratio)
                 a = np.nonzero(alive)[0]
                 o = ctx.accel.spawn(p[a], ng[a], wi[a])
                 d, beta, path, dvc, dvm, dvcm = wi[a], beta[a], path[a], dvc[a], dvm[a], dvcm[a]
