@@ -49,6 +49,14 @@ from .textures import apply_textures, perturb_normals
 DELTA_ALPHA = 1.0e-3
 LOBE_TRANSLUCENT = 4      # columns of BSDF.p after diffuse, specular, metal, glass
 LOBE_COAT = 5
+# Cycles' BsdfEval categories, as bits of the ``hidden`` mask of BSDF.eval (a lamp's ray
+# visibility toggles, core.scene.Lights): diffuse = the diffuse and translucent lobes
+# (Cycles' CLOSURE_IS_BSDF_DIFFUSE range includes Translucent), glossy = the specular,
+# metal and coat lobes and glass where wi is on the normal's side, transmission = glass
+# refraction (bsdf_eval_accum in Cycles' kernel/closure/bsdf_util / integrator/shade_surface).
+HIDE_DIFFUSE = 1
+HIDE_GLOSSY = 2
+HIDE_TRANSMISSION = 4
 COS_EPS = 1.0e-7
 DENSITY_GRAZING_COS = 1.0e-3
 
@@ -631,8 +639,13 @@ class BSDF:
         return sub, total
 
     # -- evaluation -----------------------------------------------------------------------------
-    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False):
+    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False, hidden=None):
         """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi.
+
+        ``hidden`` (an int per row of HIDE_* bits, or None) leaves the lobes of those
+        categories out of f only; the pdfs stay those of the whole BSDF, as Cycles' light
+        sampling does for a lamp hidden from some ray types (surface_shader_bsdf_eval:
+        excluded closures add their pdf but not their eval).
 
         With ``reverse`` also the reverse pdf: the density with which this surface, reached
         from wi, would sample wo (Veach's p<-, SmallVCM's reverse pdf; VCM's MIS needs it at
@@ -646,7 +659,14 @@ class BSDF:
         wol = self.wo_local
         same_side = (dot(wi, self.ng) > 0.0) & (wil[:, 2] > COS_EPS)
         e_wi = self._layer_albedo(wil[:, 2])
+        if hidden is not None:
+            hidden = np.asarray(hidden)
+            keep_diffuse = ((hidden & HIDE_DIFFUSE) == 0)[:, None]
+            keep_glossy = ((hidden & HIDE_GLOSSY) == 0)[:, None]
+            keep_transmission = ((hidden & HIDE_TRANSMISSION) == 0)[:, None]
         f = self.diffuse_color * ((1.0 - e_wi) * INV_PI)[:, None]
+        if hidden is not None:
+            f = np.where(keep_diffuse, f, 0.0)
         if self.has_bump:
             # The light's side: wi for radiance, wo for importance (photons, light paths).
             light = self.wo if adjoint else wi
@@ -658,7 +678,7 @@ class BSDF:
         if self.has_glossy:
             rough = ~self.glossy_delta
             fs, fm, pg, pg_rev = self._glossy(wol, wil, self.a2, reverse)
-            r = rough[:, None]
+            r = rough[:, None] if hidden is None else rough[:, None] & keep_glossy
             f = f + np.where(r, self.w_spec[:, None] * fs + self.w_metal[:, None] * fm * self.ms_metal, 0.0)
             pdf = pdf + np.where(rough, (self.p[:, 1] + self.p[:, 2]) * pg, 0.0)
             if reverse:
@@ -671,7 +691,8 @@ class BSDF:
         if self.has_translucent:
             # Diffuse transmission: symmetric in wo and wi, cosine-distributed about -ns.
             tl = other_side & (self.w_translucent > 0)
-            f = f + np.where(tl[:, None], self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
+            tl_f = tl[:, None] if hidden is None else tl[:, None] & keep_diffuse
+            f = f + np.where(tl_f, self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
             pdf = pdf + np.where(tl, self._p_column(self.p, LOBE_TRANSLUCENT) * -wil[:, 2] * INV_PI, 0.0)
             if reverse:
                 pdf_rev = pdf_rev + np.where(tl, p_rev[:, LOBE_TRANSLUCENT] * wol[:, 2] * INV_PI, 0.0)
@@ -681,6 +702,8 @@ class BSDF:
             trans = rough_glass & other_side
             fg, pg = self._rough_glass(wol, wil, refl, trans, adjoint)
             tint = np.where(trans[:, None], self.glass_color, 1.0)
+            if hidden is not None:
+                tint = np.where(np.where(trans[:, None], keep_transmission, keep_glossy), tint, 0.0)
             f = f + (self.w_glass * fg)[:, None] * tint
             pdf = pdf + self.p[:, 3] * pg
             if reverse:
@@ -695,7 +718,8 @@ class BSDF:
             p_c = self._p_column(self.p, LOBE_COAT)
             # (a view whose lobe choice leaves the coat out -- p_c = 0 -- evaluates its base only)
             fc, pc, pc_rev = self._coat(wol, wil, reverse)
-            f = f + np.where(same_side & (p_c > 0), fc, 0.0)[:, None]
+            coat_f = np.where(same_side & (p_c > 0), fc, 0.0)[:, None]
+            f = f + (coat_f if hidden is None else np.where(keep_glossy, coat_f, 0.0))
             pdf = pdf + np.where(same_side, p_c * pc, 0.0)
             if reverse:
                 pdf_rev = pdf_rev + np.where(same_side, p_rev[:, LOBE_COAT] * pc_rev, 0.0)

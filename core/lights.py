@@ -81,6 +81,12 @@ class LightSet:
         self.lamp_is_sphere = sphere
         self.lamp_delta = ((lt.kind == LIGHT_POINT) | (lt.kind == LIGHT_SPOT)) & ~sphere | ((lt.kind == LIGHT_SUN) & (half <= 0))
         self.lamp_area_ok = (lt.kind != LIGHT_AREA) | (self.area > 0.0)
+        # Ray visibility toggles as core.bsdf HIDE_* bits per lamp; ``hides_any`` keeps the
+        # common case (every lamp seen by every ray type) free of the per-category work.
+        self.lamp_hidden = lt.hidden_categories()
+        self.hides_any = bool(np.any(self.lamp_hidden))
+        # The lamps of the sun disks escaped() returns, in its order.
+        self.sun_disk_lamps = np.nonzero((lt.kind == LIGHT_SUN) & ~self.lamp_delta)[0] if L else np.zeros(0, np.int64)
 
         mats = scene.materials
         geo = scene.geometry
@@ -117,6 +123,13 @@ class LightSet:
     @property
     def empty(self) -> bool:
         return self.total_power <= 0.0
+
+    def emitter_hidden(self, emitter: np.ndarray) -> np.ndarray:
+        """HIDE_* bits of the emitters ``emitter`` (LightSample.emitter): a lamp's toggles,
+        0 for emissive triangles and the world."""
+        lamp = self.kind[emitter] == KIND_LAMP
+        return np.where(lamp, self.lamp_hidden[np.where(lamp, self.index[emitter], 0)] if len(self.lamp_hidden)
+                        else 0, 0)
 
     # -- next-event estimation -------------------------------------------------------------------
     def sample(self, x: np.ndarray, u: np.ndarray) -> LightSample:
@@ -330,7 +343,7 @@ class LightSet:
         # Each term contributes with its own MIS weight, so suns are returned separately.
         suns = []
         lt = self.lights
-        for li in np.nonzero((lt.kind == LIGHT_SUN) & ~self.lamp_delta)[0] if lt.count else []:
+        for li in self.sun_disk_lamps:
             inside = dot(d, np.tile(-normalize(lt.direction[li][None])[0], (n, 1))) >= self.sun_cos[li]
             p = self.lamp_prob[li] / (2.0 * np.pi * max(1.0 - self.sun_cos[li], 1e-12))
             suns.append((inside, self.lamp_radiance[li], p))

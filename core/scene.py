@@ -243,10 +243,25 @@ class Lights:
     sun_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))    # angular diameter [rad]
     # Blender's object ray visibility: lamps are hidden from camera rays by default.
     visible_camera: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # Blender's per-light ray visibility (Object > Visibility > Ray Visibility): a lamp
+    # hidden from diffuse / glossy / transmission rays lights nothing through those BSDF
+    # lobes (core.bsdf HIDE_*; honoured on camera paths, see core.integrators.common).
+    visible_diffuse: np.ndarray = field(default_factory=lambda: np.ones(0, bool))
+    visible_glossy: np.ndarray = field(default_factory=lambda: np.ones(0, bool))
+    visible_transmission: np.ndarray = field(default_factory=lambda: np.ones(0, bool))
 
     @property
     def count(self) -> int:
         return int(self.kind.shape[0])
+
+    def hidden_categories(self) -> np.ndarray:
+        """Per lamp, the BSDF categories it is hidden from as core.bsdf HIDE_* bits (1
+        diffuse, 2 glossy, 4 transmission; 0 for a lamp every ray type sees).  Columns left
+        at their zero-length default (a Lights built field by field) mean visible."""
+        def hidden(column):
+            return ~column if len(column) == self.count else np.zeros(self.count, bool)
+        return (hidden(self.visible_diffuse) * 1 + hidden(self.visible_glossy) * 2
+                + hidden(self.visible_transmission) * 4).astype(np.int64)
 
     @classmethod
     def from_rows(cls, rows: list[dict]) -> "Lights":
@@ -267,6 +282,9 @@ class Lights:
             spot_blend=col("spot_blend", 0.0),
             sun_angle=col("sun_angle", 0.0),
             visible_camera=col("visible_camera", False, dtype=bool),
+            visible_diffuse=col("visible_diffuse", True, dtype=bool),
+            visible_glossy=col("visible_glossy", True, dtype=bool),
+            visible_transmission=col("visible_transmission", True, dtype=bool),
         )
 
 

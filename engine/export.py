@@ -149,18 +149,16 @@ def convert_light(ob, light, M: np.ndarray, warnings: list) -> dict | None:
     down = _unit(A @ np.array([0.0, 0.0, -1.0]))   # the light's local -Z in world space
     normalize = bool(getattr(light, "normalize", True))
     name = ob.name
+    # Per-light ray visibility (Object > Visibility > Ray Visibility): camera, diffuse,
+    # glossy and transmission go to core.scene.Lights; cast shadows aside, as the spec says.
+    # Which algorithms honour the last three, and the warnings for those that do not fully,
+    # is decided where the algorithm is known (core.integrators.common.light_visibility_warnings).
     row = {"name": name, "position": pos, "direction": down,
-           "visible_camera": bool(getattr(ob, "visible_camera", False))}
+           "visible_camera": bool(getattr(ob, "visible_camera", False)),
+           "visible_diffuse": bool(getattr(ob, "visible_diffuse", True)),
+           "visible_glossy": bool(getattr(ob, "visible_glossy", True)),
+           "visible_transmission": bool(getattr(ob, "visible_transmission", True))}
     kind = light.type
-    # Per-light toggles: camera visibility is honoured (Lights.visible_camera); the core has
-    # no per-ray-type light visibility, so hidden-from-diffuse/glossy/transmission lamps
-    # still light everything (cast shadows aside, as the spec says).
-    hidden = [label for attr, label in (("visible_diffuse", "diffuse"), ("visible_glossy", "glossy"),
-                                        ("visible_transmission", "transmission"))
-              if not bool(getattr(ob, attr, True))]
-    if hidden:
-        warnings.append(f"Light '{name}': ray visibility off for {', '.join(hidden)} is not supported; "
-                        "the light reaches every ray type")
     cyc = getattr(light, "cycles", None)
     max_b = getattr(cyc, "max_bounces", 1024) if cyc is not None else 1024
     if max_b < 1024:

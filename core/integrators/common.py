@@ -9,7 +9,8 @@ from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
 from ..render import Cancelled
-from ..sampling import power_heuristic
+from ..bsdf import HIDE_GLOSSY, HIDE_TRANSMISSION
+from ..sampling import dot, power_heuristic
 
 
 class Integrator:
@@ -22,6 +23,10 @@ class Integrator:
         self.stats = stats
         self.should_stop = should_stop
         self.ctx = ctx or RenderContext(scene, stats)
+        algorithm = stats.auto_choice.get("algorithm") or settings.algorithm
+        for msg in light_visibility_warnings(scene.lights, algorithm):
+            if msg not in stats.warnings:
+                stats.warnings.append(msg)
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
 
@@ -31,6 +36,33 @@ class Integrator:
         so; core.render keeps what the pass finished."""
         if self.should_stop():
             raise Cancelled()
+
+
+# Where the per-light ray visibility toggles (Lights.visible_diffuse / glossy /
+# transmission) are honoured: pt everywhere; the photon mappers on their camera paths
+# (camera_walk, final gathering and visible points use next_event / collect_emission) but
+# not on photon paths; the bidirectional family (core.integrators.vcm) has its own vertex
+# code, which does not read them yet.
+CAMERA_SIDE_VISIBILITY = ("pm", "ppm", "sppm", "pppm")
+
+
+def light_visibility_warnings(lights, algorithm: str) -> list[str]:
+    """One warning per lamp with a ray visibility toggle off that ``algorithm`` does not
+    fully honour (nothing for pt)."""
+    if algorithm == "pt" or not lights.count:
+        return []
+    hidden = lights.hidden_categories()
+    out = []
+    for i in np.nonzero(hidden)[0]:
+        kinds = ", ".join(label for bit, label in ((1, "diffuse"), (2, "glossy"), (4, "transmission"))
+                          if hidden[i] & bit)
+        if algorithm in CAMERA_SIDE_VISIBILITY:
+            out.append(f"Light '{lights.names[i]}': ray visibility off for {kinds} is honoured on the camera "
+                       f"side only with {algorithm}; its photons still reach every ray type")
+        else:
+            out.append(f"Light '{lights.names[i]}': ray visibility off for {kinds} is not supported by "
+                       f"{algorithm}; the light reaches every ray type (pt honours it)")
+    return out
 
 
 class RenderContext:
@@ -86,30 +118,77 @@ class RenderContext:
         self.accel.close()
 
 
-def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance):
+def light_visibility_correction(prev_bsdf, d, prev_delta, hidden):
+    """What of a BSDF-sampled ray's throughput a lamp hidden from the categories ``hidden``
+    (core.bsdf HIDE_* bits per ray) may light: per channel, f with those lobes left out over
+    the whole f of the previous vertex at the scattered direction d (0 where f is 0), as
+    Cycles' light_visibility_correction (kernel/integrator/shade_light / shade_background)
+    does with its BsdfEval.  A delta bounce's one lobe is glossy when d leaves on the
+    geometric normal's side (mirrors, coat, glass reflection) and transmission otherwise."""
+    f_all, _ = prev_bsdf.eval(d)
+    f_seen, _ = prev_bsdf.eval(d, hidden=hidden)
+    ratio = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
+    reflected = dot(d, prev_bsdf.ng) > 0.0
+    delta_hidden = np.where(reflected, hidden & HIDE_GLOSSY, hidden & HIDE_TRANSMISSION) != 0
+    return np.where(prev_delta[:, None], np.where(delta_hidden, 0.0, 1.0)[:, None], ratio)
+
+
+def _lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
+    """(N,3) factors for rays ``rows`` that hit lamps ``lamp`` after a bounce: 1 for lamps
+    every ray type sees; for the others the Cycles correction when the caller hands over
+    the previous vertex's BSDF, and otherwise 0 after a non-delta bounce (next_event then
+    gives those lamps weight 1: light sampling alone is their estimator) and 1 after a
+    delta one (which the caller cannot classify without the BSDF)."""
+    hidden = lights.lamp_hidden[lamp]
+    factor = np.ones((len(rows), 3))
+    h = np.nonzero(hidden != 0)[0]
+    if len(h) == 0:
+        return factor
+    r = rows[h]
+    if prev_bsdf is not None:
+        factor[h] = light_visibility_correction(prev_bsdf._sub(r), d[r], prev_delta[r], hidden[h])
+    else:
+        factor[h] = np.where(prev_delta[r], 1.0, 0.0)[:, None]
+    return factor
+
+
+def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance, prev_bsdf=None):
     """Add what the rays (o, d) see of the emitters before or at their hit: sphere and area
     lamps, the world and sun disks for escaped rays, and emissive triangles.  Each is
     weighted by the power heuristic against the light-sampling pdf of the same point
     (weight 1 after a camera or delta bounce; ``prev_pdf`` = 0 marks "no MIS partner").
     Lamps do not block rays: as in Cycles, a ray adds the lamp's emission and goes on to the
-    surface or sky behind it.  Returns the mask of rays with a surface to shade."""
+    surface or sky behind it.  Lamps hidden from some ray types (Lights.visible_diffuse ...)
+    light only through the previous vertex's other lobes: ``prev_bsdf`` (that vertex's BSDF,
+    one row per ray, needed only when ``ctx.lights.hides_any``) gives Cycles' correction;
+    without it such lamps are left to light sampling (see next_event's
+    ``visibility_corrected``).  Returns the mask of rays with a surface to shade."""
     lights = ctx.lights
     lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
     if k == 0 and lights.lights.count:   # lamps seen directly count only when visible to the camera
         lamp = np.where((lamp >= 0) & lights.lights.visible_camera[np.maximum(lamp, 0)], lamp, -1)
     on_lamp = lamp >= 0
+    correct = k > 0 and lights.hides_any
     if np.any(on_lamp):
         w = np.where(prev_delta[on_lamp], 1.0, power_heuristic(prev_pdf[on_lamp], lamp_pdf[on_lamp]))
-        np.add.at(radiance, path[on_lamp], beta[on_lamp] * lamp_rad[on_lamp] * w[:, None])
+        contrib = beta[on_lamp] * lamp_rad[on_lamp] * w[:, None]
+        if correct:
+            rows = np.nonzero(on_lamp)[0]
+            contrib = contrib * _lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
+        np.add.at(radiance, path[on_lamp], contrib)
     escaped = ~hits.hit
     if np.any(escaped):
         e = np.nonzero(escaped)[0]
         rad, pdf, suns = lights.escaped(d[e])
         w = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], pdf))
         contrib = rad * w[:, None]
-        for inside, sun_rad, sun_pdf in suns:
+        for sun, (inside, sun_rad, sun_pdf) in zip(lights.sun_disk_lamps, suns):
             ws = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], np.full(len(e), sun_pdf)))
-            contrib = contrib + np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
+            sun_contrib = np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
+            if correct and lights.lamp_hidden[sun]:
+                sun_contrib = sun_contrib * _lamp_visibility(lights, np.full(len(e), sun), e, d, prev_bsdf,
+                                                             prev_delta)
+            contrib = contrib + sun_contrib
         np.add.at(radiance, path[e], beta[e] * contrib)
     surf = hits.hit
     s = np.nonzero(surf)[0]
@@ -136,11 +215,18 @@ def latin_hypercube(points: int, samples: int, rng) -> np.ndarray:
     return u
 
 
-def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1):
+def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1, visibility_corrected=False):
     """``samples`` light samples per shading point (rows of ``bsdf``; stratified when more
     than one), shadow-tested, averaged into ``radiance`` with the power heuristic against
     the BSDF pdf (or weight 1 when the caller's BSDF-sampled rays do not collect emission,
-    ``mis=False``)."""
+    ``mis=False``).
+
+    A lamp hidden from some ray types lights through the other lobes only: f is evaluated
+    without them, the MIS pdf stays the whole BSDF's (Cycles' surface_shader_bsdf_eval with
+    the light's shader exclude flags).  Its samples keep MIS when the caller's
+    collect_emission corrects BSDF-sampled hits of such lamps (``visibility_corrected``: it
+    hands over prev_bsdf); otherwise they get weight 1, as collect_emission then leaves those
+    hits out."""
     lights = ctx.lights
     rows = np.nonzero(~bsdf.delta_only)[0]
     if len(rows) == 0 or lights.empty:
@@ -152,7 +238,8 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1)
         u_light = rng.random((len(rows), 3))
     ls = lights.sample(p[rows], u_light)
     sub = bsdf._sub(rows)
-    f, pdf_b = sub.eval(ls.wi)
+    hidden = lights.emitter_hidden(ls.emitter) if lights.hides_any else None
+    f, pdf_b = sub.eval(ls.wi, hidden=hidden)
     cos = sub.cos_shading(ls.wi)
     useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
     u = np.nonzero(useful)[0]
@@ -160,7 +247,10 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1)
         return
     r = rows[u]
     visible = ctx.shadow_rays_visible(p[r], ng[r], ls.wi[u], ls.dist[u])
-    w = np.where(ls.delta[u] | (not mis), 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
+    no_partner = ls.delta[u] | (not mis)
+    if hidden is not None and not visibility_corrected:
+        no_partner = no_partner | (hidden[u] != 0)
+    w = np.where(no_partner, 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
     contrib = beta[r] * f[u] * ls.radiance[u] * (cos[u] * w / (ls.pdf[u] * samples))[:, None]
     np.add.at(radiance, path[r], np.where(visible[:, None], contrib, 0.0))
 
