@@ -585,6 +585,27 @@ def light_area_rectangle(name):
            size=1.4, size_y=0.5, energy=150.0)
 
 
+def _hidden_lamp_stage(name, toggle):
+    """A Principled ball with a strong rough specular layer under the stage's area lamp with
+    one ray visibility toggle off (Object > Visibility > Ray Visibility)."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=ORANGE, Roughness=0.3,
+                             Specular_IOR_Level=1.0)
+    scene = stage(name, mat)
+    setattr(scene.objects["Lamp"], toggle, False)
+
+
+@case
+def light_hidden_diffuse(name):
+    """The lamp lights the ball's specular layer only; the floor sees the world and the ball."""
+    _hidden_lamp_stage(name, "visible_diffuse")
+
+
+@case
+def light_hidden_glossy(name):
+    """The lamp lights diffuse surfaces only: no highlight on the ball."""
+    _hidden_lamp_stage(name, "visible_glossy")
+
+
 @case
 def light_emissive_mesh(name):
     stage(name, grey_ball(name), lamp=None, world=0.0)

@@ -68,7 +68,7 @@ CASES = [
     "mix_diffuse_transparent", "mix_diffuse_translucent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
-    "light_area_ellipse", "light_area_rectangle", "light_emissive_mesh", "world_color", "world_hdri",
+    "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_emissive_mesh", "world_color", "world_hdri",
 ]
 
 

@@ -160,3 +160,18 @@ def test_algorithms_that_do_not_fully_honour_the_toggles_warn_at_setup():
     assert not any("Shy" in w for w in stats.warnings), stats.warnings
     _, stats = render(scene, RenderSettings().replace(algorithm="sppm", passes=1))
     assert any("'Shy'" in w and "glossy" in w and "camera side only" in w for w in stats.warnings), stats.warnings
+
+
+@pytest.mark.parametrize("toggle, seen", [("visible_glossy", False), ("visible_diffuse", True),
+                                          ("visible_transmission", True)])
+def test_lamp_seen_in_a_mirror_is_glossy(toggle, seen):
+    """A delta bounce's lobe is classified by its side: a perfect mirror's reflection of the
+    lamp is glossy (gone with visible_glossy off, kept with the others off)."""
+    mirror = dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.0)
+    full = direct_light(plane_scene(mirror, AREA), 4, True)
+    hidden = direct_light(plane_scene(mirror, dict(AREA, **{toggle: False})), 4, True)
+    assert full.mean() > 0.1
+    if seen:
+        np.testing.assert_allclose(hidden, full, rtol=1e-12)
+    else:
+        assert np.all(hidden == 0.0)
