@@ -607,6 +607,16 @@ def light_hidden_glossy(name):
 
 
 @case
+def light_hidden_transmission(name):
+    """A rough glass ball under a lamp hidden from transmission: its reflections stay, what
+    reaches the ball's inside and the floor through it does not."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfGlass", Color=(1.0, 1.0, 1.0), Roughness=0.2, IOR=1.45,
+                             distribution="GGX")
+    scene = stage(name, mat)
+    scene.objects["Lamp"].visible_transmission = False
+
+
+@case
 def light_emissive_mesh(name):
     stage(name, grey_ball(name), lamp=None, world=0.0)
     emit = B.material("Emitter", "EMISSION", (1.0, 0.8, 0.6), strength=8.0)

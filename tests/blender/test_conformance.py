@@ -43,6 +43,13 @@ XFAIL = {
                              "(1-E(wi)) / (1-Eavg), Cycles' is base (1-E(wo)): light grazing the mapped "
                              "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
                              "layering patched in: -0.1 %, within +-4 % per pixel)",
+    "light_hidden_transmission": "Cycles 4.x/5.x does not apply the toggles by BSDF lobe the way the "
+                                 "core does: light sampling drops a Glass closure only when glossy and "
+                                 "transmission are both hidden (surface_shader.h _surface_shader_exclude), "
+                                 "while BSDF-sampled rays drop a hidden lamp by the sampled bounce's label "
+                                 "(light/common.h is_light_shader_visible_to_path); the core removes the "
+                                 "glass refraction from both: mean -2.4 %, relMSE 2.4x noise (toggle "
+                                 "ignored: +10.9 %, 3.5x)",
 }
 # principled_coat passes since the coat lobe layered as Cycles' (ignored before: -1.8 %,
 # relMSE 2.0x noise; now -0.51 %, 1.2x).
@@ -68,7 +75,7 @@ CASES = [
     "mix_diffuse_transparent", "mix_diffuse_translucent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
-    "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_emissive_mesh", "world_color", "world_hdri",
+    "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
 ]
 
 

@@ -175,3 +175,18 @@ def test_lamp_seen_in_a_mirror_is_glossy(toggle, seen):
         np.testing.assert_allclose(hidden, full, rtol=1e-12)
     else:
         assert np.all(hidden == 0.0)
+
+
+@pytest.mark.parametrize("toggle, seen", [("visible_transmission", False), ("visible_glossy", True),
+                                          ("visible_diffuse", True)])
+def test_lamp_seen_through_smooth_glass_is_transmission(toggle, seen):
+    """A lamp under a smooth glass plane, seen through it: the refraction is transmission."""
+    glass = dict(base_color=(1.0, 1.0, 1.0), transmission=1.0, roughness=0.0, ior=1.5)
+    below = dict(AREA, position=(0.3, 0.0, -0.6), direction=(0, 0, 1))
+    full = direct_light(plane_scene(glass, below), 4, True)
+    hidden = direct_light(plane_scene(glass, dict(below, **{toggle: False})), 4, True)
+    assert full.mean() > 0.1
+    if seen:
+        np.testing.assert_allclose(hidden, full, rtol=1e-12)
+    else:
+        assert np.all(hidden == 0.0)
