@@ -17,7 +17,9 @@ The surface shader connected to the Material Output is read recursively:
   weights).  Add sums the closures the same way (factors 1 and 1) and the emissions.
 * Inputs may be linked to RGB, Value and Image Texture nodes (through reroutes); an Image
   Texture on Base Color (and Roughness / Metallic) is looked up per hit at the mesh's UVs;
-  elsewhere (a Mix factor, an emission colour) a texture counts with its mean value.
+  on a Mix factor between shaders that differ in colour alone it becomes a texture of the
+  mixed colour (exact); elsewhere (other Mix factors, an emission colour) a texture counts
+  with its mean value.
 * A shader's Normal input may come from a Normal Map node (tangent or world space) and / or
   a Bump node, each on an Image Texture: the core perturbs the shading normal per hit
   (core.textures.perturb_normals; tangent frames from the mesh's UVs, one per triangle).
@@ -32,6 +34,7 @@ import os
 import numpy as np
 
 GREY = (0.8, 0.8, 0.8)
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   # Cycles' colour-to-float (Rec. 709)
 DEFAULT_MATERIAL_NAME = "Kaustika Default"
 LOBES = ("d", "m", "g", "l")   # diffuse, metal, glass, translucent (the specular layer rides on diffuse)
 
@@ -103,6 +106,17 @@ class TextureTable:
         if idx is None:
             idx = len(self.textures)
             self.textures.append(Texture.constant(rgb[:3], name))
+            self.messages.append([])
+            self.index[key] = idx
+        return idx
+
+    def derived(self, pixels, wrap, interpolation, name, key) -> int:
+        """Index of a texture computed from others (bottom-up pixels, as Texture keeps them)."""
+        from ..core.textures import Texture
+        idx = self.index.get(key)
+        if idx is None:
+            idx = len(self.textures)
+            self.textures.append(Texture(np.ascontiguousarray(pixels, np.float32), wrap, interpolation, name))
             self.messages.append([])
             self.index[key] = idx
         return idx
@@ -403,10 +417,17 @@ class MaterialReader:
                        **self.normal_input(node))
             return row
         if kind == "MIX_SHADER":
-            fac, _ = self.input(node, ("Factor", "Fac"), 0.5)
-            fac = float(np.clip(fac, 0.0, 1.0))
+            fac, fac_tex = self.input(node, ("Factor", "Fac"), 0.5, texture_ok=True)
             a = self.shader(follow_link(node.inputs[1]), depth + 1)
             b = self.shader(follow_link(node.inputs[2]), depth + 1)
+            if fac_tex >= 0:
+                mixed = self._textured_colour_mix(a, b, fac_tex)
+                if mixed is not None:
+                    return mixed
+                fac = float(self.textures.textures[fac_tex].mean() @ LUMINANCE)
+                self.note(f"the image texture on the Factor of Mix Shader '{node.name}' is approximated by "
+                          "its mean (exact only between shaders that differ in their colour alone)")
+            fac = float(np.clip(fac, 0.0, 1.0))
             return combine([(1.0 - fac, a), (fac, b)], self)
         if kind == "ADD_SHADER":
             a = self.shader(follow_link(node.inputs[0]), depth + 1)
@@ -414,6 +435,28 @@ class MaterialReader:
             return combine([(1.0, a), (1.0, b)], self)
         self.note(f"node '{node.name}' is not supported; using grey diffuse")
         return row
+
+    def _textured_colour_mix(self, a: dict, b: dict, fac_tex: int):
+        """Mix(a, b, factor texture) where a and b differ only in their (untextured) base
+        colour -- two Diffuse BSDFs, say: the mix is one shader whose colour is
+        a (1 - F) + b F per texel, F the factor image as a float (Cycles' colour-to-float
+        conversion, Rec. 709 luminance).  A texture lookup interpolates linearly, so the
+        derived texture is exact at every hit.  None when the rows differ otherwise."""
+        ignore = {"base_color", "name"}
+        if set(a) != set(b) or any(k not in ignore and not np.array_equal(np.asarray(a[k]), np.asarray(b[k]))
+                                   for k in a):
+            return None
+        if a.get("base_color_tex", -1) >= 0 or np.any(np.asarray(a.get("emission", (0, 0, 0))) > 0):
+            return None
+        fac = self.textures.textures[fac_tex]
+        f = np.clip(fac.pixels.astype(np.float64) @ LUMINANCE, 0.0, 1.0)[..., None]
+        pixels = np.asarray(a["base_color"], np.float64) * (1.0 - f) + np.asarray(b["base_color"], np.float64) * f
+        out = dict(a)
+        out.update(base_color=(1.0, 1.0, 1.0),
+                   base_color_tex=self.textures.derived(pixels, fac.wrap, fac.interpolation,
+                                                        f"{fac.name} (mixed colour)", ("mix", fac_tex,
+                                                        tuple(a["base_color"]), tuple(b["base_color"]))))
+        return out
 
     def principled(self, node) -> dict:
         row = diffuse_row(self.name)
