@@ -213,7 +213,10 @@ class VertexMerging(Integrator):
         lv = self.trace_light_paths(rng, None, keep_all=True)
         points = []
         pixels = np.arange(0, self.npix, max(1, self.npix // RADIUS_PROBE_PIXELS), dtype=np.int64)
-        walk(self.ctx, self.settings, pixels, rng, lambda nd, p, ng, beta, rows, depth: points.append(p))
+        for lo in range(0, len(pixels), self.CHUNK):
+            self.poll()
+            walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng,
+                 lambda nd, p, ng, beta, rows, depth: points.append(p))
         if lv.tree is None or not points or len(lv) < RADIUS_PROBE_NEIGHBOURS:
             return cap
         dist = lv.tree.query(np.concatenate(points), k=RADIUS_PROBE_NEIGHBOURS, distance_upper_bound=cap)[0]
@@ -332,6 +335,7 @@ class VertexMerging(Integrator):
             origin, emitter, e_pdf, finite = origin[keep], emitter[keep], e_pdf[keep], finite[keep]
             length = 1
             while len(o):
+                self.poll()
                 hits = ctx.accel.intersect(o, d)
                 h = np.nonzero(hits.hit)[0]
                 if len(h) == 0:
@@ -445,6 +449,9 @@ class VertexMerging(Integrator):
         spec = np.ones(n, bool)       # every bounce so far was specular
         length = 1
         while len(path) and length <= self.max_len:
+            # A stop check per bounce: with merging, one bounce of a chunk can take ~0.5 s
+            # (bench section 8 measured 1.8 s to stop with one check per chunk).
+            self.poll()
             lens = np.full(len(path), length)
             hits = ctx.accel.intersect(o, d, tmax)
             # Lamps along the segment (they do not block rays, as in Cycles).

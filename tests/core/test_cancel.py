@@ -106,6 +106,8 @@ POLL_SITES = {
     ("progressive.py", "_gather"): "photon_passes",           # between chunks of visible-point queries
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",
+    ("vcm.py", "trace_camera"): "camera_paths",               # per bounce of a chunk
+    ("vcm.py", "probe_radius"): "radius_probe",               # camera chunks of the merge-radius probe
 }
 POLL_HELPERS = {("common.py", "poll")}   # Integrator.poll, called by the loops above
 PHASES = {
@@ -116,8 +118,8 @@ PHASES = {
     "pppm": {"radius_probe", "visible_points", "photon_passes"},
     "lt": {"light_paths", "camera_paths"},
     "bpt": {"light_paths", "camera_paths"},
-    "bpm": {"light_paths", "camera_paths"},
-    "vcm": {"light_paths", "camera_paths"},
+    "bpm": {"radius_probe", "light_paths", "camera_paths"},    # the probed merge radius
+    "vcm": {"radius_probe", "light_paths", "camera_paths"},
 }
 if hasattr(photon_mapping.PhotonMapper, "probe_visibility"):     # pm's camera probe for photon culling
     PHASES["pm"].add("visibility_probe")
@@ -209,7 +211,7 @@ class PollRecorder:
                     phase = POLL_SITES[site]
                     if phase == "photon_tracing" and frame.f_locals.get("caustic_only"):
                         phase = "caustic_tracing"
-                if code.co_name == "_initial_radius":
+                if code.co_name in ("_initial_radius", "probe_radius"):
                     phase = "radius_probe"
             frame = frame.f_back
         return phase or "between_passes", integrator
