@@ -146,8 +146,9 @@ class ProgressivePhotonMapper(Integrator):
         # Photons from behind count only where the surface lets light through diffusely.
         front = (dot(w_in, vps.ng[qi]) > 0.0) | translucent_rows(self.scene.materials, vps.mat[qi])
         qi, pj, w_in = qi[front], pj[front], w_in[front]
-        for lo in range(0, len(qi), 1 << 20):
-            s = slice(lo, lo + (1 << 20))
+        for lo in range(0, len(qi), 1 << 19):
+            self.poll()          # also between chunks of pairs (bench section 8: up to 1.3 s without)
+            s = slice(lo, lo + (1 << 19))
             at = vps.bsdf(self.scene.materials, qi[s])
             f, _ = at.eval(w_in[s])
             contrib = f * (at.density_cos_ratio(w_in[s])[:, None] * photons.flux[pj[s]].astype(np.float64))
