@@ -49,11 +49,17 @@ from .textures import apply_textures, perturb_normals
 DELTA_ALPHA = 1.0e-3
 LOBE_TRANSLUCENT = 4      # columns of BSDF.p after diffuse, specular, metal, glass
 LOBE_COAT = 5
-# Cycles' BsdfEval categories, as bits of the ``hidden`` mask of BSDF.eval (a lamp's ray
-# visibility toggles, core.scene.Lights): diffuse = the diffuse and translucent lobes
-# (Cycles' CLOSURE_IS_BSDF_DIFFUSE range includes Translucent), glossy = the specular,
-# metal and coat lobes and glass where wi is on the normal's side, transmission = glass
-# refraction (bsdf_eval_accum in Cycles' kernel/closure/bsdf_util / integrator/shade_surface).
+# A lamp's ray visibility toggles (core.scene.Lights) as bits of the ``hidden`` mask of
+# BSDF.eval.  Cycles applies them in two ways, both followed here:
+#  * light sampling leaves out the closures of the hidden types (surface_shader.h,
+#    _surface_shader_exclude): diffuse = the diffuse and translucent lobes (Cycles' diffuse
+#    closure range includes Translucent), glossy = the specular, metal and coat lobes,
+#    transmission = Refraction-only glass; a Glass closure, glossy and transmissive, goes
+#    only when both are hidden;
+#  * a BSDF-sampled ray that hits the lamp counts unless its bounce is of a hidden type
+#    (light/common.h, is_light_shader_visible_to_path): diffuse bounces (diffuse and
+#    translucent), glossy reflections (specular, metal, coat, glass reflection) and any
+#    transmission (glass refraction, Refraction, translucent) -- ``by_bounce`` in eval.
 HIDE_DIFFUSE = 1
 HIDE_GLOSSY = 2
 HIDE_TRANSMISSION = 4
@@ -639,13 +645,16 @@ class BSDF:
         return sub, total
 
     # -- evaluation -----------------------------------------------------------------------------
-    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False, hidden=None):
+    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False, hidden=None,
+             by_bounce: bool = False):
         """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi.
 
         ``hidden`` (an int per row of HIDE_* bits, or None) leaves the lobes of those
         categories out of f only; the pdfs stay those of the whole BSDF, as Cycles' light
         sampling does for a lamp hidden from some ray types (surface_shader_bsdf_eval:
-        excluded closures add their pdf but not their eval).
+        excluded closures add their pdf but not their eval).  The lobes are classified as
+        Cycles' light sampling classifies closures, or with ``by_bounce`` as the bounce a
+        sample of wi would be (see HIDE_DIFFUSE).
 
         With ``reverse`` also the reverse pdf: the density with which this surface, reached
         from wi, would sample wo (Veach's p<-, SmallVCM's reverse pdf; VCM's MIS needs it at
@@ -664,6 +673,8 @@ class BSDF:
             keep_diffuse = ((hidden & HIDE_DIFFUSE) == 0)[:, None]
             keep_glossy = ((hidden & HIDE_GLOSSY) == 0)[:, None]
             keep_transmission = ((hidden & HIDE_TRANSMISSION) == 0)[:, None]
+            both = HIDE_GLOSSY | HIDE_TRANSMISSION
+            keep_glass = ((hidden & both) != both)[:, None]
         f = self.diffuse_color * ((1.0 - e_wi) * INV_PI)[:, None]
         if hidden is not None:
             f = np.where(keep_diffuse, f, 0.0)
@@ -692,6 +703,8 @@ class BSDF:
             # Diffuse transmission: symmetric in wo and wi, cosine-distributed about -ns.
             tl = other_side & (self.w_translucent > 0)
             tl_f = tl[:, None] if hidden is None else tl[:, None] & keep_diffuse
+            if hidden is not None and by_bounce:
+                tl_f = tl_f & keep_transmission        # a diffuse transmission bounce
             f = f + np.where(tl_f, self.translucent_color * (self.w_translucent * INV_PI)[:, None], 0.0)
             pdf = pdf + np.where(tl, self._p_column(self.p, LOBE_TRANSLUCENT) * -wil[:, 2] * INV_PI, 0.0)
             if reverse:
@@ -703,7 +716,11 @@ class BSDF:
             fg, pg = self._rough_glass(wol, wil, refl, trans, adjoint)
             tint = np.where(trans[:, None], self.glass_color, 1.0)
             if hidden is not None:
-                tint = np.where(np.where(trans[:, None], keep_transmission, keep_glossy), tint, 0.0)
+                if by_bounce:
+                    keep = np.where(trans[:, None], keep_transmission, keep_glossy)
+                else:
+                    keep = np.where(self.refraction_only[:, None], keep_transmission, keep_glass)
+                tint = np.where(keep, tint, 0.0)
             f = f + (self.w_glass * fg)[:, None] * tint
             pdf = pdf + self.p[:, 3] * pg
             if reverse:

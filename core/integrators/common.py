@@ -120,13 +120,16 @@ class RenderContext:
 
 def light_visibility_correction(prev_bsdf, d, prev_delta, hidden):
     """What of a BSDF-sampled ray's throughput a lamp hidden from the categories ``hidden``
-    (core.bsdf HIDE_* bits per ray) may light: per channel, f with those lobes left out over
-    the whole f of the previous vertex at the scattered direction d (0 where f is 0), as
-    Cycles' light_visibility_correction (kernel/integrator/shade_light / shade_background)
-    does with its BsdfEval.  A delta bounce's one lobe is glossy when d leaves on the
-    geometric normal's side (mirrors, coat, glass reflection) and transmission otherwise."""
+    (core.bsdf HIDE_* bits per ray) may light: per channel, f of the lobes whose bounce is
+    not of a hidden type over the whole f of the previous vertex at the scattered direction
+    d (0 where f is 0).  Cycles drops the hit when the sampled bounce is of a hidden type
+    (light/common.h, is_light_shader_visible_to_path); this is its expected value when the
+    lobe choice goes with f, exact where the side decides the bounce (glass), and costs no
+    lobe bookkeeping in the walk (the ratio is also the light_visibility_correction of
+    Cycles forks with path guiding).  A delta bounce's one lobe is glossy when d leaves on
+    the geometric normal's side (mirrors, coat, glass reflection), transmission otherwise."""
     f_all, _ = prev_bsdf.eval(d)
-    f_seen, _ = prev_bsdf.eval(d, hidden=hidden)
+    f_seen, _ = prev_bsdf.eval(d, hidden=hidden, by_bounce=True)
     ratio = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
     reflected = dot(d, prev_bsdf.ng) > 0.0
     delta_hidden = np.where(reflected, hidden & HIDE_GLOSSY, hidden & HIDE_TRANSMISSION) != 0
@@ -239,7 +242,12 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     ls = lights.sample(p[rows], u_light)
     sub = bsdf._sub(rows)
     hidden = lights.emitter_hidden(ls.emitter) if lights.hides_any else None
-    f, pdf_b = sub.eval(ls.wi, hidden=hidden)
+    # With BSDF-sampled hits corrected, Cycles' two rules apply (closures for light sampling,
+    # bounces for BSDF-sampled hits; core.bsdf HIDE_*).  Without, light sampling alone
+    # carries the lamp, by the bounce rule: the closure rule keeps a Glass closure whole for
+    # light sampling, which only Cycles' dropped refracted hits make up for (measured on
+    # light_hidden_transmission: by closure alone +10.9 %, by bounce -2.4 %).
+    f, pdf_b = sub.eval(ls.wi, hidden=hidden, by_bounce=not visibility_corrected)
     cos = sub.cos_shading(ls.wi)
     useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
     u = np.nonzero(useful)[0]

@@ -37,19 +37,18 @@ NOISE_FLOOR = 2e-4
 # Known approximations: case -> the measured disagreement (Kaustika vs Cycles, this suite).
 XFAIL = {
     "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
-    "mix_texture_factor": "a texture-driven Mix factor is replaced by the texture's mean (warned): "
-                          "mean -0.3 %, relMSE 4.4x noise",
     "normal_map_principled": "the core's diffuse under the specular layer is reciprocal, base (1-E(wo)) "
                              "(1-E(wi)) / (1-Eavg), Cycles' is base (1-E(wo)): light grazing the mapped "
                              "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
                              "layering patched in: -0.1 %, within +-4 % per pixel)",
-    "light_hidden_transmission": "Cycles 4.x/5.x does not apply the toggles by BSDF lobe the way the "
-                                 "core does: light sampling drops a Glass closure only when glossy and "
-                                 "transmission are both hidden (surface_shader.h _surface_shader_exclude), "
-                                 "while BSDF-sampled rays drop a hidden lamp by the sampled bounce's label "
-                                 "(light/common.h is_light_shader_visible_to_path); the core removes the "
-                                 "glass refraction from both: mean -2.4 %, relMSE 2.4x noise (toggle "
-                                 "ignored: +10.9 %, 3.5x)",
+    "light_hidden_transmission": "Cycles keeps a Glass closure in light sampling unless glossy and "
+                                 "transmission are both hidden (surface_shader.h _surface_shader_exclude) "
+                                 "and drops BSDF-sampled hits of refracted bounces (light/common.h "
+                                 "is_light_shader_visible_to_path); the core does both only when the camera "
+                                 "walk hands collect_emission the previous BSDF (prev_bsdf), which "
+                                 "camera_walk does not yet: light sampling alone, glass refraction left "
+                                 "out, mean -2.4 %, relMSE 2.4x noise (with prev_bsdf: -0.51 %, 1.01x; "
+                                 "toggle ignored: +10.9 %, 3.5x)",
 }
 # principled_coat passes since the coat lobe layered as Cycles' (ignored before: -1.8 %,
 # relMSE 2.0x noise; now -0.51 %, 1.2x).

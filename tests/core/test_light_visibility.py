@@ -46,38 +46,69 @@ def mean_and_error(img):
     return red.mean(), red.std() / np.sqrt(red.size)
 
 
-def test_eval_categories_add_up_to_the_whole_bsdf():
-    """With each category alone visible, the three f's sum to the full f, pdfs unchanged;
-    glass reflection is glossy, its refraction transmission, translucency diffuse."""
-    rows = [dict(base_color=(0.7, 0.5, 0.3), specular=0.5, roughness=0.4, translucent=0.3, coat=0.5,
-                 coat_roughness=0.3),
-            dict(base_color=(0.9, 0.9, 0.9), transmission=1.0, roughness=0.3),
-            dict(base_color=(0.9, 0.8, 0.7), metallic=1.0, roughness=0.3)]
-    mats = Materials.from_rows(rows)
-    rng = np.random.default_rng(4)
-    n = 3000
-    mat = np.repeat(np.arange(3), n // 3)
+ROWS = [dict(base_color=(0.7, 0.5, 0.3), specular=0.5, roughness=0.4, coat=0.5, coat_roughness=0.3),
+        dict(base_color=(0.9, 0.9, 0.9), transmission=1.0, roughness=0.3),
+        dict(base_color=(0.9, 0.8, 0.7), metallic=1.0, roughness=0.3),
+        dict(base_color=(0.6, 0.7, 0.8), translucent=1.0),
+        dict(base_color=(0.9, 0.9, 0.9), transmission=1.0, roughness=0.3, refraction_only=1.0)]
+EVERYTHING = HIDE_DIFFUSE | HIDE_GLOSSY | HIDE_TRANSMISSION
+
+
+def random_bsdf(n=5000, seed=4):
+    rng = np.random.default_rng(seed)
+    mat = np.repeat(np.arange(len(ROWS)), n // len(ROWS))
+    n = len(mat)
     z = np.tile([0.0, 0.0, 1.0], (n, 1))
     wo = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.5] + [0, 0, 0.8])
     wo[:, 2] = np.abs(wo[:, 2])
     wi = normalize(rng.normal(size=(n, 3)))
-    bsdf = BSDF(mats, mat, wo, z, z)
-    everything = HIDE_DIFFUSE | HIDE_GLOSSY | HIDE_TRANSMISSION
+    return BSDF(Materials.from_rows(ROWS), mat, wo, z, z), wi, mat
+
+
+def test_eval_by_bounce_splits_the_bsdf():
+    """Classified by bounce, each category alone visible gives a part of f, pdfs unchanged;
+    the parts add up to f except translucency (a diffuse transmission bounce, hidden by
+    either toggle); glass reflection is glossy, its refraction transmission."""
+    bsdf, wi, mat = random_bsdf()
+    n = len(mat)
     f_all, pdf_all = bsdf.eval(wi)
     parts = {}
     for bit in (HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION):
-        parts[bit], pdf = bsdf.eval(wi, hidden=np.full(n, everything & ~bit))
+        parts[bit], pdf = bsdf.eval(wi, hidden=np.full(n, EVERYTHING & ~bit), by_bounce=True)
         np.testing.assert_array_equal(pdf, pdf_all)
-    np.testing.assert_allclose(sum(parts.values()), f_all, rtol=1e-12, atol=1e-15)
-    f_none, _ = bsdf.eval(wi, hidden=np.full(n, everything))
-    assert np.all(f_none == 0.0)
+    translucent = mat == 3
+    np.testing.assert_allclose(sum(parts.values())[~translucent], f_all[~translucent], rtol=1e-12, atol=1e-15)
+    assert np.all(sum(parts.values())[translucent] == 0) and np.any(f_all[translucent] > 0)
+    translucent_seen, _ = bsdf.eval(wi, hidden=np.full(n, HIDE_GLOSSY), by_bounce=True)
+    np.testing.assert_array_equal(translucent_seen[translucent], f_all[translucent])
+    assert np.all(bsdf.eval(wi, hidden=np.full(n, EVERYTHING), by_bounce=True)[0] == 0.0)
     below = wi[:, 2] < 0
-    glass = mat == 1
-    # Every category carries something where it should, and nothing where it should not.
+    glass = (mat == 1) | (mat == 4)
     assert np.all(parts[HIDE_TRANSMISSION][~below] == 0) and np.any(parts[HIDE_TRANSMISSION][glass & below] > 0)
-    assert np.any(parts[HIDE_GLOSSY][glass & ~below] > 0) and np.all(parts[HIDE_GLOSSY][below] == 0)
-    assert np.any(parts[HIDE_DIFFUSE][(mat == 0) & below] > 0)          # translucent
-    assert np.all(parts[HIDE_DIFFUSE][mat == 2] == 0)                   # metal is glossy only
+    assert np.any(parts[HIDE_GLOSSY][(mat == 1) & ~below] > 0) and np.all(parts[HIDE_GLOSSY][below] == 0)
+    assert np.all(parts[HIDE_DIFFUSE][(mat == 2) | glass] == 0)          # metal and glass are not diffuse
+
+
+def test_eval_by_closure_keeps_glass_unless_glossy_and_transmission_are_hidden():
+    """Cycles' light-sampling rule (_surface_shader_exclude): Glass goes only with both of
+    glossy and transmission hidden, Refraction with transmission, Translucent with diffuse."""
+    bsdf, wi, mat = random_bsdf()
+    n = len(mat)
+    f_all, _ = bsdf.eval(wi)
+
+    def seen(bits):
+        return bsdf.eval(wi, hidden=np.full(n, bits))[0]
+
+    glass, refraction, translucent, metal = mat == 1, mat == 4, mat == 3, mat == 2
+    for bits in (HIDE_GLOSSY, HIDE_TRANSMISSION, HIDE_DIFFUSE):
+        np.testing.assert_array_equal(seen(bits)[glass], f_all[glass])
+    assert np.all(seen(HIDE_GLOSSY | HIDE_TRANSMISSION)[glass] == 0)
+    assert np.all(seen(HIDE_TRANSMISSION)[refraction] == 0)
+    np.testing.assert_array_equal(seen(HIDE_GLOSSY)[refraction], f_all[refraction])
+    assert np.all(seen(HIDE_DIFFUSE)[translucent] == 0)
+    np.testing.assert_array_equal(seen(HIDE_TRANSMISSION)[translucent], f_all[translucent])
+    assert np.all(seen(HIDE_GLOSSY)[metal] == 0)
+    np.testing.assert_array_equal(seen(HIDE_DIFFUSE)[metal], f_all[metal])
 
 
 def test_point_lamp_hidden_from_diffuse_lights_only_the_glossy_layer():
