@@ -37,12 +37,15 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
     prev_pdf = np.zeros(n)
     prev_delta = np.ones(n, bool)     # the camera ray counts as a delta "bounce"
     prev_p = o.copy()
+    # The previous vertex's BSDF, for lamps hidden from some ray types (collect_emission
+    # classifies the bounce that reached the lamp); kept only when some lamp is.
+    prev_bsdf = None
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
         hits = ctx.accel.intersect(o, d, tmax)
         surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
-                                           radiance))[0]
+                                           radiance, prev_bsdf))[0]
         if k > max_depth or len(surf) == 0:
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
@@ -50,7 +53,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         pid = path[surf]
         bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
         if on_terminal is None:
-            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng)
+            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng, visibility_corrected=True)
         wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
@@ -62,7 +65,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
             terminal = ~delta & ~glossy
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]
-                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng)
+                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng, visibility_corrected=True)
             if np.any(terminal):
                 t = np.nonzero(terminal)[0]
                 nd, p_nd = bsdf._sub(t).nondelta()
@@ -83,4 +86,5 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         prev_pdf = pdf[idx]
         prev_delta = delta[idx]
         prev_p = p[idx]
+        prev_bsdf = bsdf._sub(idx) if ctx.lights.hides_any else None
     return radiance

@@ -41,14 +41,6 @@ XFAIL = {
                              "(1-E(wi)) / (1-Eavg), Cycles' is base (1-E(wo)): light grazing the mapped "
                              "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
                              "layering patched in: -0.1 %, within +-4 % per pixel)",
-    "light_hidden_transmission": "Cycles keeps a Glass closure in light sampling unless glossy and "
-                                 "transmission are both hidden (surface_shader.h _surface_shader_exclude) "
-                                 "and drops BSDF-sampled hits of refracted bounces (light/common.h "
-                                 "is_light_shader_visible_to_path); the core does both only when the camera "
-                                 "walk hands collect_emission the previous BSDF (prev_bsdf), which "
-                                 "camera_walk does not yet: light sampling alone, glass refraction left "
-                                 "out, mean -2.4 %, relMSE 2.4x noise (with prev_bsdf: -0.51 %, 1.01x; "
-                                 "toggle ignored: +10.9 %, 3.5x)",
 }
 # principled_coat passes since the coat lobe layered as Cycles' (ignored before: -1.8 %,
 # relMSE 2.0x noise; now -0.51 %, 1.2x).
