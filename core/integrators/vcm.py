@@ -62,16 +62,28 @@ class LightVertices:
         self.count = np.bincount(self.path, minlength=n_paths) if len(self.path) else np.zeros(n_paths, np.int64)
         self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.int64)
         self.tree = cKDTree(self.p) if len(self.p) else None
-        self._bsdf = None
+        self._bsdf = {}
 
     def __len__(self):
         return len(self.path)
 
-    def bsdf(self, materials):
-        """The BSDF at every stored vertex, built once per pass (connections take views)."""
-        if self._bsdf is None:
-            self._bsdf = BSDF(materials, self.mat, self.wo, self.ng, self.ns, self.uv)
-        return self._bsdf
+    BSDF_ROWS = 1 << 16
+
+    def bsdf_views(self, materials, rows, poll=None):
+        """(positions in ``rows``, a BSDF view of those vertices) per block of BSDF_ROWS
+        stored vertices.  Each block's BSDF is built once per pass, when first needed, with
+        a stop check before: one BSDF over all vertices (723k at 512^2) took ~0.9 s
+        without one (bench section 8)."""
+        block = rows // self.BSDF_ROWS
+        for b in np.unique(block):
+            sel = np.nonzero(block == b)[0]
+            if b not in self._bsdf:
+                if poll is not None:
+                    poll()
+                lo, hi = b * self.BSDF_ROWS, min((b + 1) * self.BSDF_ROWS, len(self))
+                self._bsdf[b] = BSDF(materials, self.mat[lo:hi], self.wo[lo:hi], self.ng[lo:hi], self.ns[lo:hi],
+                                     self.uv[lo:hi])
+            yield sel, self._bsdf[b]._sub(rows[sel] - b * self.BSDF_ROWS)
 
 
 def geometry_radius(scene, fallback: float) -> float:
@@ -571,9 +583,11 @@ class VertexMerging(Integrator):
             cam = bsdf._sub(r)
             f_c, pdf_c, pdf_c_rev = cam.eval(w, reverse=True)
             cos_c = cam.cos_shading(w)
-            lb = lv.bsdf(mats)._sub(lj)
-            f_l, pdf_l, pdf_l_rev = lb.eval(-w, adjoint=True, reverse=True)
-            cos_l = lb.cos_shading(-w)
+            f_l = np.zeros((len(lj), 3))
+            pdf_l, pdf_l_rev, cos_l = np.zeros(len(lj)), np.zeros(len(lj)), np.zeros(len(lj))
+            for sel, lb in lv.bsdf_views(mats, lj, self.poll):
+                f_l[sel], pdf_l[sel], pdf_l_rev[sel] = lb.eval(-w[sel], adjoint=True, reverse=True)
+                cos_l[sel] = lb.cos_shading(-w[sel])
             ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
             if not np.any(ok):
                 continue

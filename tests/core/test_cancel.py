@@ -108,6 +108,7 @@ POLL_SITES = {
     ("vcm.py", "render_pass"): "camera_paths",
     ("vcm.py", "trace_camera"): "camera_paths",               # per bounce of a chunk
     ("vcm.py", "probe_radius"): "radius_probe",               # camera chunks of the merge-radius probe
+    ("vcm.py", "bsdf_views"): "camera_paths",                 # a block of light-vertex BSDFs built
 }
 POLL_HELPERS = {("common.py", "poll")}   # Integrator.poll, called by the loops above
 PHASES = {
