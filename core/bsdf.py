@@ -482,6 +482,17 @@ class BSDF:
         den = np.abs(dot(self.wo, self.ng)) * np.abs(dot(wi, self.ns))
         return np.where(den > COS_EPS * COS_EPS, num / np.maximum(den, 1e-300), 0.0)
 
+    def _distribution(self, h, wo, wi, a2):
+        """D(h), Lambda(wo), Lambda(wi): GGX, or Beckmann on rows flagged ``beckmann``; and
+        the Beckmann D for those rows' sampling densities (None when no row has it)."""
+        d, lo, li = ggx_d(h, a2), ggx_lambda(wo, a2), ggx_lambda(wi, a2)
+        if not np.any(self.beckmann):
+            return d, lo, li, None
+        b = self.beckmann
+        db = beckmann_d(h, a2)
+        return (np.where(b, db, d), np.where(b, beckmann_lambda(wo, a2), lo),
+                np.where(b, beckmann_lambda(wi, a2), li), db)
+
     def _glossy(self, wo, wi, a2, reverse=False):
         """GGX reflection values (without cos) of the specular and the metal lobe, and the
         visible-normal sampling pdf of wi (both lobes share it) and, with ``reverse``, of wo
@@ -489,20 +500,14 @@ class BSDF:
         Rows flagged ``beckmann`` use the Beckmann D and Lambda instead, and the pdf of
         beckmann_sample, D h.z / (4 wo.h), which is its own reverse (wo.h = wi.h)."""
         h = normalize(wo + wi)
-        d = ggx_d(h, a2)
-        lo = ggx_lambda(wo, a2)
-        li = ggx_lambda(wi, a2)
+        d, lo, li, db = self._distribution(h, wo, wi, a2)
         valid = (wi[:, 2] > COS_EPS) & (wo[:, 2] > COS_EPS)
         c = np.clip(dot(wo, h), 0.0, 1.0)
         ci = np.maximum(wi[:, 2], COS_EPS)
         pdf = np.where(valid, d / ((1.0 + lo) * 4.0 * wo[:, 2]), 0.0)
         pdf_rev = np.where(valid, d / ((1.0 + li) * 4.0 * ci), 0.0) if reverse else None
-        if np.any(self.beckmann):
+        if db is not None:
             b = self.beckmann
-            db = beckmann_d(h, a2)
-            d = np.where(b, db, d)
-            lo = np.where(b, beckmann_lambda(wo, a2), lo)
-            li = np.where(b, beckmann_lambda(wi, a2), li)
             pb = np.where(valid, db * h[:, 2] / (4.0 * np.maximum(c, COS_EPS)), 0.0)
             pdf = np.where(b, pb, pdf)
             if reverse:
@@ -539,20 +544,13 @@ class BSDF:
         h = h * np.where(h[:, 2] < 0.0, -1.0, 1.0)[:, None]
         ch_o = dot(wo, h)
         ch_i = dot(wi, h)
-        d = ggx_d(h, a2)
-        lo = ggx_lambda(wo, a2)
-        li = ggx_lambda(wi, a2)
+        d, lo, li, db = self._distribution(h, wo, wi, a2)
         co = np.maximum(wo[:, 2], COS_EPS)
         # Density of the sampled facet normal: visible normals G1 (wo.h)+ D / wo.z for GGX;
         # D h.z for Beckmann rows (beckmann_sample; Cycles' Glass node distribution Beckmann).
         facet = np.maximum(ch_o, 0.0) * d / ((1.0 + lo) * co)
-        if np.any(self.beckmann):
-            b = self.beckmann
-            db = beckmann_d(h, a2)
-            d = np.where(b, db, d)
-            lo = np.where(b, beckmann_lambda(wo, a2), lo)
-            li = np.where(b, beckmann_lambda(wi, a2), li)
-            facet = np.where(b, db * h[:, 2], facet)
+        if db is not None:
+            facet = np.where(self.beckmann, db * h[:, 2], facet)
         g2 = 1.0 / (1.0 + lo + li)
         fr = fresnel_dielectric(np.clip(ch_o, 0.0, 1.0), eta)
         ci = np.maximum(np.abs(wi[:, 2]), COS_EPS)
