@@ -515,11 +515,11 @@ class VertexMerging(Integrator):
             nd = np.nonzero(~bsdf.delta_only)[0]
             if len(nd):
                 if self.use_vc:
-                    self.next_event(bsdf, nd, p, ng, ns, mat, uv, wo, beta, path, dvcm, dvc, radiance, rng)
-                    self.connect(bsdf, nd, p, mat, uv, wo, ng, ns, beta, path, light_path, dvcm, dvc, length, lv,
+                    self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, rng)
+                    self.connect(bsdf, nd, p, ng, beta, path, light_path, dvcm, dvc, length, lv,
                                  radiance)
                 if self.use_vm and lv.tree is not None:
-                    self.merge(bsdf, nd, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance)
+                    self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance)
             wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
             dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
             beta = beta * weight
@@ -534,7 +534,7 @@ class VertexMerging(Integrator):
             length += 1
         return radiance
 
-    def next_event(self, bsdf, rows, p, ng, ns, mat, uv, wo, beta, path, dvcm, dvc, radiance, rng):
+    def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, rng):
         """eq. 44: light sampling at a camera vertex, weighted against BSDF sampling (w_light)
         and against all techniques that end the light subpath here (w_camera)."""
         L = self.ctx.lights
@@ -560,7 +560,7 @@ class VertexMerging(Integrator):
         vis = self.ctx.shadow_rays_visible(p[r], ng[r], wi, ls.dist[i])
         np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
 
-    def connect(self, bsdf, rows, p, mat, uv, wo, ng, ns, beta, path, light_path, dvcm, dvc, length, lv, radiance):
+    def connect(self, bsdf, rows, p, ng, beta, path, light_path, dvcm, dvc, length, lv, radiance):
         """eq. 40: connect camera vertices to every vertex of their light subpath."""
         if len(lv) == 0:
             return
@@ -604,14 +604,13 @@ class VertexMerging(Integrator):
             vis = self.ctx.shadow_rays_visible(p[r], ng[r], w, dist)
             np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
 
-    def merge(self, bsdf, rows, p, mat, uv, wo, ng, ns, beta, path, dvcm, dvm, length, lv, radiance):
+    def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance):
         """eq. 47: merge camera vertices with the light vertices within the pass radius."""
         qi, lj, _ = pairs_within(p[rows], self.radius, lv.p, lv.tree)
         keep = lv.length[lj] + length <= self.max_len
         qi, lj = qi[keep], lj[keep]
         if len(qi) == 0:
             return
-        mats = self.scene.materials
         r = rows[qi]
         cam = bsdf._sub(r)
         w_in = lv.wo[lj]
