@@ -244,7 +244,7 @@ def lamp(name, kind, location=(0.0, 0.0, 0.0), rotation=(0.0, 0.0, 0.0), **props
 # ---------------------------------------------------------------------------------------
 # scenes
 
-def cornell_box(name, use_kaustika, light="lamp", glass=False):
+def cornell_box(name, use_kaustika, light="lamp", glass=False, spheres=False):
     B = P.BOX
     new_scene(name, use_kaustika)
     white = material("White", "DIFFUSE", B["white"])
@@ -257,16 +257,25 @@ def cornell_box(name, use_kaustika, light="lamp", glass=False):
     quad("Back", [(x0, y1, z0), (x1, y1, z0), (x1, y1, z1), (x0, y1, z1)], white)
     quad("Left", [(x0, y0, z0), (x0, y1, z0), (x0, y1, z1), (x0, y0, z1)], red)
     quad("Right", [(x1, y0, z0), (x1, y0, z1), (x1, y1, z1), (x1, y1, z0)], green)
-    tb = B["tall_block"]
-    box_object("TallBlock", tb["location"], tb["size"], tb["rotation_z_deg"], white)
-    if glass:
-        gs = B["glass_sphere"]
+    if spheres:
+        S = B["spheres"]
+        mirror = material("Mirror", "PRINCIPLED", (1.0, 1.0, 1.0), roughness=0.0, metallic=1.0)
         glass_mat = material("Glass", "PRINCIPLED", (1.0, 1.0, 1.0), transmission=1.0,
-                             roughness=0.0, ior=gs["ior"], metallic=0.0)
-        sphere_object("GlassSphere", gs["location"], gs["radius"], glass_mat)
+                             roughness=0.0, ior=S["glass"]["ior"], metallic=0.0)
+        for key, m in (("mirror", mirror), ("glass", glass_mat)):
+            sphere_object(f"{key.title()}Ball", S[key]["location"], S[key]["radius"], m,
+                          segments=S["segments"], rings=S["rings"])
     else:
-        sb = B["short_block"]
-        box_object("ShortBlock", sb["location"], sb["size"], sb["rotation_z_deg"], white)
+        tb = B["tall_block"]
+        box_object("TallBlock", tb["location"], tb["size"], tb["rotation_z_deg"], white)
+        if glass:
+            gs = B["glass_sphere"]
+            glass_mat = material("Glass", "PRINCIPLED", (1.0, 1.0, 1.0), transmission=1.0,
+                                 roughness=0.0, ior=gs["ior"], metallic=0.0)
+            sphere_object("GlassSphere", gs["location"], gs["radius"], glass_mat)
+        else:
+            sb = B["short_block"]
+            box_object("ShortBlock", sb["location"], sb["size"], sb["rotation_z_deg"], white)
     if light == "lamp":
         al = B["area_light"]
         lamp("AreaLight", "AREA", al["location"], shape="SQUARE", size=al["size"], energy=al["power"])
@@ -350,6 +359,7 @@ BUILDERS = {
     "demo": lambda n, k: cornell_box(n, k, light="lamp", glass=True),
     "cornell": lambda n, k: cornell_box(n, k, light="lamp"),
     "cornell_emissive": lambda n, k: cornell_box(n, k, light="emissive"),
+    "cornell_spheres": lambda n, k: cornell_box(n, k, light="lamp", spheres=True),
     "furnace": furnace,
     "light_point": lit_plane,
     "light_spot": lit_plane,

@@ -26,6 +26,14 @@ BOX = {
     "tall_block": {"location": (-0.33, 0.3, 0.6), "size": (0.55, 0.55, 1.2), "rotation_z_deg": 17.0},
     "short_block": {"location": (0.35, -0.3, 0.3), "size": (0.55, 0.55, 0.6), "rotation_z_deg": -17.0},
     "glass_sphere": {"location": (-0.4, -0.25, 0.38), "radius": 0.38, "ior": 1.5},
+    # cornell_spheres (SmallVCM's test scene, issue 5): the box with its ceiling lamp, no
+    # blocks, a mirror ball at the back left and a glass ball at the front right.  The glass
+    # ball's caustic on the floor is seen directly (L S S D E), in the mirror ball
+    # (L S S D S E) and through the glass (L S S D S S E): specular-diffuse-specular paths
+    # beside ordinary diffuse interreflection.
+    "spheres": {"mirror": {"location": (-0.45, 0.35, 0.4), "radius": 0.4},
+                "glass": {"location": (0.45, -0.3, 0.4), "radius": 0.4, "ior": 1.5},
+                "segments": 64, "rings": 32},
 }
 
 # --- the lit-plane scenes --------------------------------------------------------------
@@ -96,6 +104,7 @@ RESOLUTION = {
     "light_area": (64, 64),
     "mirror_caustic": (64, 64),
     "glass_caustic": (128, 128),
+    "cornell_spheres": (128, 128),
 }
 
 # Human-readable statement of the exact answer per scene (tests/analytic.py implements it).
