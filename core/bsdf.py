@@ -1,7 +1,7 @@
 """The surface scattering model, vectorised over hits: one Principled-style material.
 
 Lobes (weights from core.scene.Materials):
-  diffuse     (1-m)(1-t)                 base_color (1-E(wo)) (1-E(wi)) / (pi (1-Eavg))
+  diffuse     (1-m)(1-t)                 base_color (1 - E(v)) / pi, v the camera-side direction
   specular    (1-m)(1-t) s               GGX reflection, dielectric Fresnel at the IOR
   metal       m                          GGX reflection, Schlick Fresnel with F0 = base_color
   glass       (1-m) t                    dielectric: Fresnel reflection / refraction, smooth
@@ -16,10 +16,14 @@ diffuse and specular weights above are then times (1 - l).  The coat layers as C
 Principled BSDF does (svm closure.h): everything under it is attenuated by
 A(v) = (1 - c F_coat(v.n)) (1 - c + c tint^(1 / cos_t(v))), v the view direction (wo for
 radiance; wi in the adjoint, which is the transpose), cos_t the view refracted into the
-coat.  The diffuse base under the specular layer follows Kelemen & Szirmay-Kalos (2001):
-with E(mu) = s F(mu) the layer's directional albedo and Eavg its cosine-weighted average,
-the base is reciprocal and the pair never reflects more than 1 (albedo E(wo) + base
-(1 - E(wo))).
+coat.  The diffuse base under the specular layer is layered as Cycles' Principled BSDF does
+it (svm closure.h: closure_layering_weight of the specular closure's albedo, estimated for
+the view sd->wi only): with E(v) = s R(v) the layer's directional albedo (s F(mu) for a
+mirror; for a rough lobe its Fresnel-weighted albedo over its albedo with F = 1, as Cycles'
+bsdf_microfacet_estimate_albedo, from layer_albedo_table), the base is times (1 - E(v)) for
+the camera-side direction v alone -- wo for radiance, wi in the adjoint (photons, light
+subpaths), which is the transpose f*(wo, wi) = f(wi, wo).  Not reciprocal, but the pair
+never reflects more than 1 (the lobe's albedo is at most E(wo), the base's base (1 - E(wo))).
 
 GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated Smith
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
@@ -222,6 +226,82 @@ def ggx_albedo_table(n_mu: int = 32, n_alpha: int = 32, samples: int = 256) -> n
     return _GGX_ALBEDO
 
 
+_LAYER_TABLES = {}
+LAYER_TABLE_SHAPE = (16, 32, 16)      # roughness, cos, z = (|ior - 1| / (ior + 1))^(1/2)
+
+
+def layer_albedo_table(beckmann: bool = False, samples: int = 1024) -> np.ndarray:
+    """rho(r, mu, z) = R / F(mu, eta): the directional albedo R of the specular layer (a GGX,
+    or Beckmann, reflection lobe with dielectric Fresnel and weight 1) relative to the smooth
+    surface's F(mu), on the grid r = i / 15 (roughness, alpha = r^2), mu = j / 31, z = k / 15
+    (eta = (1 + z^2) / (1 - z^2), i.e. F0 = z^4; Cycles' parametrisation).
+
+    R is the lobe's Fresnel-weighted albedo over its albedo with F = 1 (when that is below
+    1), which is what Cycles' bsdf_microfacet_estimate_albedo tabulates for the layering of
+    an energy-preserving (multiscatter) lobe; it is never below the single-scatter lobe's
+    own albedo, so the base (1 - s R) under it never adds energy.  Stratified samples of the
+    lobe's own sampling, computed once per process (~1 s)."""
+    key = bool(beckmann)
+    if key in _LAYER_TABLES:
+        return _LAYER_TABLES[key]
+    nr, nm, nz = LAYER_TABLE_SHAPE
+    r = np.arange(nr) / (nr - 1.0)
+    mu = np.clip(np.arange(nm) / (nm - 1.0), 1e-3, 1.0)
+    z = np.clip(np.arange(nz) / (nz - 1.0), 1e-4, 0.99)
+    eta_z = (1.0 + z * z) / (1.0 - z * z)
+    R, M = np.meshgrid(r, mu, indexing="ij")                  # (nr, nm)
+    cells = R.size
+    k = int(np.sqrt(samples))
+    # Jittered strata (midpoints alone miss the lobe's tail, where F rises: -0.7 % at
+    # roughness 0.4); a fixed seed keeps the table the same in every process.
+    jitter = np.random.default_rng(20261213).random((cells * k * k, 2))
+    g0, g1 = np.arange(k * k) % k, np.arange(k * k) // k
+    u = (np.stack([np.tile(g0, cells), np.tile(g1, cells)], axis=1) + jitter) / k
+    m = np.repeat(M.ravel(), k * k)
+    alpha = np.maximum(np.repeat(R.ravel(), k * k) ** 2, 1e-4)
+    a2 = alpha * alpha
+    wo = np.stack([np.sqrt(1.0 - m * m), np.zeros_like(m), m], axis=1)
+    if beckmann:
+        h = beckmann_sample(alpha, u)
+        wi = reflect(wo, h)
+        lo, li = beckmann_lambda(wo, a2), beckmann_lambda(wi, a2)
+        c = dot(wo, h)
+        w1 = np.where((wi[:, 2] > 0.0) & (c > 0.0), c / ((1.0 + lo + li) * m * h[:, 2]), 0.0)
+    else:
+        h = ggx_sample_visible(wo, alpha, u)
+        wi = reflect(wo, h)
+        lo, li = ggx_lambda(wo, a2), ggx_lambda(wi, a2)
+        c = dot(wo, h)
+        w1 = np.where(wi[:, 2] > 0.0, (1.0 + lo) / (1.0 + lo + li), 0.0)
+    e1 = w1.reshape(cells, k * k).mean(axis=1)
+    c = np.clip(c, 0.0, 1.0).reshape(cells, k * k)
+    w1 = w1.reshape(cells, k * k)
+    table = np.empty((nr, nm, nz))
+    for iz, eta in enumerate(eta_z):        # 16 slices of the whole (r, mu) grid
+        ef = (fresnel_dielectric(c, eta) * w1).mean(axis=1)
+        rr = ef / np.clip(e1, 1e-12, 1.0)
+        table[:, :, iz] = (rr / fresnel_dielectric(M.ravel(), eta)).reshape(nr, nm)
+    table[0] = 1.0                          # roughness 0: the mirror's F(mu) itself
+    _LAYER_TABLES[key] = table
+    return table
+
+
+def _trilinear(table, x, y, z):
+    """``table`` at fractional indices x, y, z (clamped to the grid)."""
+    out = 0.0
+    idx = []
+    for v, n in zip((x, y, z), table.shape):
+        v = np.clip(v, 0.0, n - 1.0)
+        i0 = np.minimum(v.astype(np.int64), n - 2)
+        idx.append((i0, v - i0))
+    (x0, fx), (y0, fy), (z0, fz) = idx
+    for dx, wx in ((0, 1.0 - fx), (1, fx)):
+        for dy, wy in ((0, 1.0 - fy), (1, fy)):
+            for dz, wz in ((0, 1.0 - fz), (1, fz)):
+                out = out + wx * wy * wz * table[x0 + dx, y0 + dy, z0 + dz]
+    return out
+
+
 def _multiscatter_factor(materials, mat, mu_o, alpha, f0):
     """Energy compensation of the metal lobe for materials flagged ``multiscatter``
     (Blender's Multiscatter GGX, the default of Glossy and Principled): Turquin et al. 2019,
@@ -380,10 +460,17 @@ class BSDF:
         self.w_glass = (1.0 - metal) * trans
         self.w_metal = metal
         self.w_spec = opaque * spec
-        e_avg = np.clip(spec * material_fresnel_average(materials)[mat], 0.0, 1.0 - 1e-6)
         # Which lobes occur in this batch at all: evaluation skips the others (a view of a
         # few rows keeps its parent's flags, which only costs it the skipped work).
         self.has_layer = bool(np.any(spec > 0.0))
+        # Where the layer is a rough lobe: fractional indices of its roughness and IOR in
+        # layer_albedo_table (IOR < 1, only reachable by hand, keeps the smooth F).
+        self.layer_rough = (spec > 0.0) & ~self.glossy_delta & (ior >= 1.0)
+        self.layer_rough_rows = bool(np.any(self.layer_rough))
+        if self.layer_rough_rows:
+            nr, _, nz = LAYER_TABLE_SHAPE
+            self.layer_x = np.sqrt(self.alpha) * (nr - 1.0)
+            self.layer_z = np.sqrt(np.abs(ior - 1.0) / (ior + 1.0)) * (nz - 1.0)
         self.has_bump = bool(np.any(self.bump_alpha2 >= 0.0))
         self.has_glossy = bool(np.any(~self.glossy_delta & ((self.w_spec > 0) | (self.w_metal > 0))))
         self.has_rough_glass = bool(np.any(~self.glass_delta & (self.w_glass > 0)))
@@ -394,8 +481,10 @@ class BSDF:
         self.p_glass_raw = self.w_glass
         self.p_translucent_raw = self.w_translucent * np.max(self.translucent_color, axis=1)
         self.e_wo = self._layer_albedo(self.wo_local[:, 2])
-        # The base under the layer without its (1 - E(wo)) factor, and its largest channel.
-        self.diffuse_base = base * (opaque / (1.0 - e_avg))[:, None]
+        # The base under the layer without its (1 - E(v)) factor, and its largest channel;
+        # diffuse_color is the radiance value's, times (1 - E(wo)) (views of the irradiance
+        # cache override it; the adjoint uses diffuse_base and E(wi)).
+        self.diffuse_base = base * opaque[:, None]
         self.diffuse_base_max = np.max(self.diffuse_base, axis=1)
         self.diffuse_color = self.diffuse_base * (1.0 - self.e_wo)[:, None]
         self.coat_wo = self._coat_attenuation(self.wo_local[:, 2])
@@ -466,9 +555,22 @@ class BSDF:
         return value, pdf, pdf_rev
 
     def _layer_albedo(self, cos):
+        """E(v) = s R(v): the specular layer's directional albedo at cosine ``cos`` (s F(mu)
+        for a mirror, the rough lobe's from layer_albedo_table otherwise, as Cycles estimates
+        it for closure_layering_weight)."""
         if not self.has_layer:
             return np.zeros(len(cos))
-        return np.clip(self.spec * fresnel_dielectric(np.abs(cos), self.ior), 0.0, 1.0)
+        c = np.abs(cos)
+        e = self.spec * fresnel_dielectric(c, self.ior)
+        if self.layer_rough_rows:
+            nm = LAYER_TABLE_SHAPE[1]
+            y = c * (nm - 1.0)
+            rho = _trilinear(layer_albedo_table(False), self.layer_x, y, self.layer_z)
+            if np.any(self.beckmann):
+                rho = np.where(self.beckmann, _trilinear(layer_albedo_table(True), self.layer_x, y,
+                                                          self.layer_z), rho)
+            e = e * np.where(self.layer_rough, rho, 1.0)
+        return np.clip(e, 0.0, 1.0)
 
     def _local(self, w):
         return to_local(w, self.t, self.s, self.ns)
@@ -673,7 +775,13 @@ class BSDF:
             keep_transmission = ((hidden & HIDE_TRANSMISSION) == 0)[:, None]
             both = HIDE_GLOSSY | HIDE_TRANSMISSION
             keep_glass = ((hidden & both) != both)[:, None]
-        f = self.diffuse_color * ((1.0 - e_wi) * INV_PI)[:, None]
+        # The base under the specular layer, attenuated for the camera-side view only:
+        # (1 - E(wo)) for radiance, (1 - E(wi)) in the adjoint (the transpose; see the
+        # module docstring).
+        if adjoint:
+            f = self.diffuse_base * ((1.0 - e_wi) * INV_PI)[:, None]
+        else:
+            f = self.diffuse_color * INV_PI
         if hidden is not None:
             f = np.where(keep_diffuse, f, 0.0)
         if self.has_bump:

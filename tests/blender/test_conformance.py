@@ -36,12 +36,11 @@ NOISE_FLOOR = 2e-4
 
 # Known approximations: case -> the measured disagreement (Kaustika vs Cycles, this suite).
 XFAIL = {
-    "principled_sheen": "Sheen is ignored (warned): mean -6.7 %, per-pixel relMSE 8.2x noise",
-    "normal_map_principled": "the core's diffuse under the specular layer is reciprocal, base (1-E(wo)) "
-                             "(1-E(wi)) / (1-Eavg), Cycles' is base (1-E(wo)): light grazing the mapped "
-                             "normals is up to 24 % darker; mean -0.4 %, relMSE 3.4x noise (with Cycles' "
-                             "layering patched in: -0.1 %, within +-4 % per pixel)",
+    "principled_sheen": "Sheen is ignored (warned): mean -6.5 %, per-pixel relMSE 7.3x noise",
 }
+# normal_map_principled passes since the diffuse base under the specular layer is weighted
+# for the camera-side view only, by the rough lobe's albedo, as Cycles' Principled (reciprocal
+# base (1-E(wo))(1-E(wi))/(1-Eavg) before: -0.42 %, relMSE 3.4x noise; now -0.19 %, 1.00x).
 # principled_coat passes since the coat lobe layered as Cycles' (ignored before: -1.8 %,
 # relMSE 2.0x noise; now -0.51 %, 1.2x).
 # glossy_beckmann passes since the Beckmann distribution of the reflection lobes (mapped to

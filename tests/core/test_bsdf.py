@@ -422,3 +422,67 @@ def test_beckmann_glass_sampling_matches_pdf(case, wo):
     p_value = chi2_test(params, GLASS_WO[wo], ires=24 if wo == "normal" else 12)
     alpha = 1 - (1 - 0.01) ** (1 / 6)
     assert p_value > alpha, f"chi-square p = {p_value:.2e}"
+
+
+@pytest.mark.parametrize("case", ["principled_r05", "principled_r03", "beckmann_principled_r04",
+                                  "translucent_layered", "coat_principled"])
+def test_layered_diffuse_adjoint_is_the_transpose(case):
+    """The diffuse base under the specular layer is attenuated for the camera-side direction
+    only, as Cycles' Principled BSDF (closure_layering_weight of the layer's albedo at the
+    view): not reciprocal, and the adjoint (photons, light subpaths), built at wo, equals the
+    radiance BSDF built at wi with the roles swapped (flat normals)."""
+    rng = np.random.default_rng(19)
+    n = 5000
+    mats = Materials.from_rows([CASES[case]])
+    z = np.tile([0.0, 0.0, 1.0], (n, 1))
+    wo = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
+    wi = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
+    f_adj, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, adjoint=True)
+    f_rad, _ = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
+    np.testing.assert_allclose(f_adj, f_rad, rtol=1e-9, atol=1e-12)
+    f_fwd, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi)
+    assert np.max(np.abs(f_fwd - f_rad)) > 1e-3          # ... and it is not symmetric
+
+
+@pytest.mark.parametrize("wo", sorted(WO))
+def test_layered_diffuse_as_cycles(wo):
+    """Under a smooth specular layer (a mirror: eval is the diffuse base alone) the base is
+    Lambertian in wi with weight base (1 - s F(wo)) for radiance, and base (1 - s F(wi)) in the
+    adjoint: Cycles' Principled diffuse closure, weighted once for the view."""
+    params = dict(base_color=(0.5, 0.3, 0.2), roughness=0.0, specular=1.0, ior=1.5)
+    n = 2000
+    b = make_bsdf(params, WO[wo], n)
+    wi = normalize(np.random.default_rng(20).normal(size=(n, 3)) * [1, 1, 0.5])
+    wi[:, 2] = np.abs(wi[:, 2]) + 1e-3
+    wi = normalize(wi)
+    base = np.array([0.5, 0.3, 0.2], np.float32).astype(np.float64)
+    cos_o = normalize(np.asarray([WO[wo]], float))[0, 2]
+    f, _ = b.eval(wi)
+    expect = base / np.pi * (1.0 - fresnel_dielectric(np.array([cos_o]), np.array([1.5])))[0]
+    np.testing.assert_allclose(f, np.tile(expect, (n, 1)), rtol=1e-9)
+    f_adj, _ = b.eval(wi, adjoint=True)
+    expect_adj = base[None] / np.pi * (1.0 - fresnel_dielectric(wi[:, 2], np.full(n, 1.5)))[:, None]
+    np.testing.assert_allclose(f_adj, expect_adj, rtol=1e-9)
+
+
+@pytest.mark.parametrize("params", [CASES["principled_r05"], CASES["beckmann_principled_r04"],
+                                    dict(CASES["principled_r03"], ior=1.33)])
+def test_layer_albedo_is_the_rough_lobes(params):
+    """E(v), the layer albedo the base is attenuated by, is the rough lobe's Fresnel-weighted
+    albedo over its albedo with F = 1 (Cycles' estimate for an energy-preserving lobe): within
+    0.3 % of a 400k-sample estimate at a steep view and 2 % at a grazing one (the table's
+    interpolation: +1.1 % at cos 0.16, roughness 0.5), and never below the single-scatter
+    lobe's own albedo (so a white base never gains energy)."""
+    rng = np.random.default_rng(21)
+    n = 400_000
+    for wo in ((0.3, 0.0, 0.95), (0.95, 0.0, 0.15)):
+        lobe = make_bsdf(dict(params, base_color=(0, 0, 0)), wo, n)
+        _, w, _, _ = lobe.sample(rng.random((n, 3)))
+        white = make_bsdf(dict(params, base_color=(0, 0, 0), ior=1e6), wo, n)     # F = 1
+        _, w1, _, _ = white.sample(rng.random((n, 3)))
+        e_ss, e_1 = w[:, 0].mean() * 1.0, w1[:, 0].mean()
+        expect = e_ss / min(e_1, 1.0)
+        tol = 3e-3 if wo[2] > 0.5 else 2e-2
+        assert abs(lobe.e_wo[0] / expect - 1.0) < tol, (wo, lobe.e_wo[0], expect)
+        assert lobe.e_wo[0] >= e_ss - 4.0 * w[:, 0].std() / np.sqrt(n)     # (equal where e_1 >= 1)
+
