@@ -11,6 +11,22 @@ its power.  No eta^2 at refraction: photons carry flux, not radiance.  Storage. 
 is stored at every interaction with a non-delta BSDF (absorbed ones too), in the global map
 (L{S|D}*D) and, if every bounce before was specular and there was at least one, the
 caustic map (LS+D).
+
+Ray visibility toggles (core.scene.Lights visible_diffuse / glossy / transmission, as
+core.bsdf HIDE_* bits; Cycles' rule: the segment from the lamp to the first surface vertex
+x counts as the ray type of the closure scattering at x).  A photon carries its lamp's bits
+(emit ``with_hidden``) up to its first hit and no further.  Stored there (a direct photon
+of the global map) it keeps them (PhotonBatch.hidden, a byte beside the compact record),
+and density estimation evaluates f at the photon without the hidden lobes, classified by
+the bounce (BSDF.eval ``by_bounce``: the photon leaves towards the gather ray, which is
+what pm's camera side and next_event without a corrected walk do too).  Scattered on, the
+sampled direction's weight is scaled by the share of f the visible lobes give there
+(first_scatter_visibility: f_seen / f, Cycles' light_visibility_correction for the
+adjoint, a delta bounce glossy on the geometric normal's side, transmission otherwise):
+the expected value of dropping the samples of hidden lobes, so a photon whose only lobes
+there are hidden dies at the roulette.  Caustic photons are never stored at their first
+hit, so their maps need no bits.  None of this runs unless some lamp hides a ray type
+(``LightSet.hides_any``).
 """
 from __future__ import annotations
 
@@ -20,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .bsdf import BSDF
+from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
                        to_world, uniform_cone, uniform_sphere, uniform_triangle)
@@ -43,10 +59,12 @@ class EmissionPdfs:
 
 
 def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False,
-         aim=None):
+         aim=None, with_hidden: bool = False):
     """n photons from the scene's emitters: origins, unit directions and flux (N,3).
     ``n_total`` is the number of emitted photons the flux is shared over (defaults to n).
-    With ``with_pdfs`` an EmissionPdfs record comes fourth.  With ``aim`` (a
+    With ``with_pdfs`` an EmissionPdfs record comes fourth.  With ``with_hidden`` the
+    photons' HIDE_* bits (uint8, their lamp's ray visibility toggles; trace_photons'
+    ``hidden``) come last, or None when no lamp hides any ray type.  With ``aim`` (a
     core.projection.SpecularTargets) directions from finite emitters, and origins of
     emitters at infinity, are drawn towards the targets instead, and the flux carries
     p_emission / p_aimed (see core.projection)."""
@@ -60,7 +78,8 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     ecos = np.ones(n)
     if lights.empty or n == 0:
         rec = EmissionPdfs(epdf, ecos, np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64))
-        return (o, d, flux, rec) if with_pdfs else (o, d, flux)
+        out = (o, d, flux, rec) if with_pdfs else (o, d, flux)
+        return out + (None,) if with_hidden else out
     u = rng.random((n, 5))
     u_aim = rng.random((n, 3)) if aim is not None else None
     emitter = sample_discrete(lights.cdf, u[:, 0])
@@ -195,14 +214,15 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             o[rows], factor = _aim_disc(aim, wdir, centre, R, u_aim[rows])
             flux[rows] *= factor[:, None]
     flux /= (sel * n_total)[:, None]
+    hidden = (lights.emitter_hidden(emitter).astype(np.uint8) if lights.hides_any else None,) if with_hidden else ()
     if not with_pdfs:
-        return o, d, flux
+        return (o, d, flux) + hidden
     lamp = kind == KIND_LAMP
     delta = np.zeros(n, bool)
     delta[lamp] = lights.lamp_delta[index[lamp]]
     finite = kind != KIND_WORLD
     finite[lamp] = lt.kind[index[lamp]] != LIGHT_SUN
-    return o, d, flux, EmissionPdfs(epdf * sel, ecos, delta, finite, emitter)
+    return (o, d, flux, EmissionPdfs(epdf * sel, ecos, delta, finite, emitter)) + hidden
 
 
 def _ratio(p_own, p_aim):
@@ -270,6 +290,9 @@ class PhotonBatch:
     normal: np.ndarray     # geometric normal at the hit (for the precomputed radiance)
     material: np.ndarray
     uv: np.ndarray | None = None   # texture coordinates, kept only when the scene has textures
+    # HIDE_* bits (uint8) of photons stored at their first hit by a lamp that hides some ray
+    # types (0 for the others); None when no stored photon has any.
+    hidden: np.ndarray | None = None
 
     @classmethod
     def concat(cls, parts):
@@ -277,23 +300,51 @@ class PhotonBatch:
             z = np.zeros((0, 3), np.float32)
             return cls(z, z, z, z, np.zeros(0, np.int32))
         uv = None if any(p.uv is None for p in parts) else np.concatenate([p.uv for p in parts])
+        hidden = None
+        if any(p.hidden is not None for p in parts):
+            hidden = np.concatenate([np.zeros(len(p), np.uint8) if p.hidden is None else p.hidden for p in parts])
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                     ("position", "incoming", "flux", "normal", "material")), uv)
+                     ("position", "incoming", "flux", "normal", "material")), uv, hidden)
 
     def __len__(self):
         return len(self.position)
 
     def subset(self, keep) -> "PhotonBatch":
         return PhotonBatch(*(getattr(self, f)[keep] for f in ("position", "incoming", "flux", "normal", "material")),
-                           None if self.uv is None else self.uv[keep])
+                           None if self.uv is None else self.uv[keep],
+                           None if self.hidden is None else self.hidden[keep])
+
+
+def first_scatter_visibility(bsdf: BSDF, wi: np.ndarray, delta: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """(N,3) factors for photons that leave their first hit along wi (sampled by
+    ``bsdf.sample(adjoint=True)``; ``delta`` its flag) and came from lamps hiding the
+    HIDE_* bits ``hidden``: f of the lobes whose bounce is not of a hidden type over the
+    whole f at wi, both in the adjoint (0 where f is 0) -- the expected value of Cycles'
+    dropping the samples of hidden lobes, so the photon stays unbiased for the visible
+    lobes.  A delta bounce is glossy on the geometric normal's side and transmission
+    otherwise, by core.integrators.common.light_visibility_correction itself."""
+    from .integrators.common import light_visibility_correction   # (core.integrators imports this module)
+    out = np.ones((len(wi), 3))
+    nd = np.nonzero(~delta)[0]
+    if len(nd):
+        sub = bsdf._sub(nd)
+        f_all, _ = sub.eval(wi[nd], adjoint=True)
+        f_seen, _ = sub.eval(wi[nd], adjoint=True, hidden=hidden[nd], by_bounce=True)
+        out[nd] = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
+    dl = np.nonzero(delta)[0]
+    if len(dl):
+        out[dl] = light_visibility_correction(bsdf._sub(dl), wi[dl], np.ones(len(dl), bool), hidden[dl])
+    return out
 
 
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
-                  skip_direct: bool = False):
+                  skip_direct: bool = False, hidden=None):
     """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch.
     With ``caustic_only`` paths end at their first non-delta hit and only LS+D photons are
     kept (the caustic map's dedicated photons).  ``skip_direct`` stores nothing at the
-    first hit (progressive photon mapping samples direct light at its visible points)."""
+    first hit (progressive photon mapping samples direct light at its visible points).
+    ``hidden`` (HIDE_* bits per photon, from emit ``with_hidden``; None: every ray type sees
+    every lamp) applies the lamps' ray visibility at the first hit (module docstring)."""
     mats = ctx.scene.materials
     accel = ctx.accel
     global_parts, caustic_parts = [], []
@@ -310,6 +361,12 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         if len(h) == 0:
             break
         o, d, flux, specular_so_far = o[h], d[h], flux[h], specular_so_far[h]
+        # The lamp's bits matter up to the first hit only, and only for photons with some.
+        first_hidden = None
+        if depth == 0 and hidden is not None:
+            first_hidden = np.asarray(hidden)[h]
+            if not np.any(first_hidden):
+                first_hidden = None
         prim = hits.prim[h]
         p, ng, ns, mat, uv = ctx.surface(prim, hits.u[h], hits.v[h], with_uv=True)
         wo = -d
@@ -326,7 +383,8 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             batch = PhotonBatch(p[store].astype(np.float32), wo[store].astype(np.float32),
                                 flux[store].astype(np.float32), bsdf.ng[store].astype(np.float32),
                                 mat[store].astype(np.int32),
-                                uv[store].astype(np.float32) if mats.textures else None)
+                                uv[store].astype(np.float32) if mats.textures else None,
+                                None if first_hidden is None else first_hidden[store].astype(np.uint8))
             if not caustic_only:
                 global_parts.append(batch)
             c = specular_so_far[store]
@@ -335,6 +393,10 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         if depth == max_depth:
             break
         wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+        if first_hidden is not None:
+            # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
+            r = np.nonzero(first_hidden)[0]
+            weight[r] = weight[r] * first_scatter_visibility(bsdf._sub(r), wi[r], delta[r], first_hidden[r])
         new = flux * weight
         old_max = np.max(flux, axis=1)
         # Survival from the weight as if refraction conserved flux (BSDF.refraction_flux_ratio:
@@ -393,6 +455,10 @@ class PhotonMap:
         self.position = self.records["position"]
         self.incoming = decode_direction(self.records["direction"])
         self.flux = decode_rgbe(self.records["flux"])
+        # Direct photons' lamp visibility bits beside the record (a byte, only when some
+        # stored photon has any; see the module docstring).
+        hidden = batch.hidden
+        self.hidden = hidden if hidden is not None and len(hidden) == self.count and np.any(hidden) else None
         # balanced_tree: median splits (Jensen's balanced kd-tree).
         self.tree = build_tree(self.position, poll, leafsize=leafsize) if self.count else None
 
@@ -435,7 +501,12 @@ class PhotonMap:
             kk = dist.shape[1]
             w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
             sub = bsdf._sub(np.repeat(np.arange(lo, hi), kk))
-            f, _ = sub.eval(w_in)
+            if self.hidden is None:
+                f, _ = sub.eval(w_in)
+            else:
+                # A direct photon from a lamp hiding some ray types lights through the other
+                # lobes only, classified by the bounce it makes here towards wo.
+                f, _ = sub.eval(w_in, hidden=self.hidden[safe_idx].reshape(-1), by_bounce=True)
             f = f * sub.density_cos_ratio(w_in)[:, None]
             # Photons from behind the surface count only where light passes through it
             # diffusely (Translucent); elsewhere the BSDF is 0 there anyway, but they would
@@ -473,8 +544,15 @@ class PrecomputedRadiance:
         self.tree = None
         if len(sel) == 0 or pmap.count == 0:
             return
-        albedo = self._diffuse_albedo(materials, batch.material[sel],
-                                      None if batch.uv is None else batch.uv[sel]).astype(np.float32)
+        uv = None if batch.uv is None else batch.uv[sel]
+        if pmap.hidden is None:
+            albedo = self._diffuse_albedo(materials, batch.material[sel], uv).astype(np.float32)
+        else:
+            # Direct photons from lamps hidden from diffuse (glossy) rays light only the
+            # glossy (diffuse) part: irradiance summed per part.
+            albedo_d, albedo_g = (a.astype(np.float32) for a in self._albedo_parts(materials, batch.material[sel], uv))
+            see_d = ((pmap.hidden & HIDE_DIFFUSE) == 0).astype(np.float32)
+            see_g = ((pmap.hidden & HIDE_GLOSSY) == 0).astype(np.float32)
         normal32 = self.normal.astype(np.float32)
         for lo in range(0, len(sel), chunk):
             if poll is not None:
@@ -489,14 +567,28 @@ class PrecomputedRadiance:
             if dist.shape[1] > 1:   # the k-th photon lies on the rim (see PhotonMap.radiance)
                 found[:, -1] = False
             use = found & (cosp > 0.0)
-            e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
+            area = (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
             enough = use.sum(axis=1) >= min_photons
-            self.radiance[lo:hi] = np.where(enough[:, None], albedo[lo:hi] * e / np.pi, 0.0)
+            if pmap.hidden is None:
+                e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / area
+                value = albedo[lo:hi] * e
+            else:
+                e_d = np.einsum("qkc,qk->qc", pmap.flux[safe], use * see_d[safe]) / area
+                e_g = np.einsum("qkc,qk->qc", pmap.flux[safe], use * see_g[safe]) / area
+                value = albedo_d[lo:hi] * e_d + albedo_g[lo:hi] * e_g
+            self.radiance[lo:hi] = np.where(enough[:, None], value / np.pi, 0.0)
             self.coverage[lo:hi] = r
         self.tree = build_tree(self.position, poll)
 
     @staticmethod
     def _diffuse_albedo(materials, mat, uv=None):
+        diffuse, glossy = PrecomputedRadiance._albedo_parts(materials, mat, uv)
+        return diffuse + glossy
+
+    @staticmethod
+    def _albedo_parts(materials, mat, uv=None):
+        """The albedo the precomputed value uses, as its diffuse part and its glossy (metal)
+        part."""
         from .bsdf import _lobe_color
         from .textures import apply_textures
         base = materials.base_color[mat].astype(np.float64)
@@ -505,7 +597,7 @@ class PrecomputedRadiance:
         opaque = (1.0 - metallic) * (1.0 - materials.transmission[mat])
         # Glossy lobes are folded in as their reflectance (the estimate is diffuse-only).
         metal = metallic[:, None] * _lobe_color(materials, "metal_color", mat, base)
-        return base * opaque[:, None] + metal
+        return base * opaque[:, None], metal
 
     def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4):
         """Radiance of the nearest precomputed point whose normal faces the same way and

@@ -16,6 +16,13 @@ continuation up to the first terminal (diffuse-like) vertex x, where the radianc
        + L_indirect (final gathering: N BSDF-sampled rays; each follows specular bounces
          to its first non-delta hit y and reads the global map there -- L at y already
          contains y's direct light, so gather rays collect no emission).
+
+Lamps hidden from some ray types (core.photons, module docstring): photons carry their
+lamp's bits to the first hit, where the global map keeps them for the direct photons (the
+estimate at y drops the hidden lobes, as does the precomputed radiance) and the first
+bounce's lobe decides whether the photon goes on.  The caustic map stores no first hits,
+and the irradiance cache interpolates final-gather values whose photon lookups already
+honour the bits, so neither needs more; direct light at x is next_event's.
 """
 from __future__ import annotations
 
@@ -94,9 +101,10 @@ class PhotonMapper(Integrator):
         for lo in range(0, count, PHOTON_BATCH):
             self.poll()
             n = min(PHOTON_BATCH, count - lo)
-            o, d, flux = emit(self.ctx.lights, n, rng, n_total=count, aim=self.aim if caustic_only else None)
+            o, d, flux, hidden = emit(self.ctx.lights, n, rng, n_total=count,
+                                      aim=self.aim if caustic_only else None, with_hidden=True)
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
-                                 caustic_only=caustic_only)
+                                 caustic_only=caustic_only, hidden=hidden)
             parts_g.append(g)
             parts_c.append(c)
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)

@@ -22,6 +22,10 @@ pppm (Knaus & Zwicker 2011, "Progressive photon mapping: a probabilistic approac
 The automatic initial radius (initial_radius = 0) is the median over visible points of the
 distance to the 8th nearest photon of a probe pass (seeded by the seed alone, so every
 machine computes the same radius), capped at 5% of the scene radius.
+
+Lamps hidden from some ray types: direct light at the visible points is next_event's (f
+without the hidden lobes), and photons, never stored at their first hit here, go on from
+it only through the lobes their lamp lights (core.photons, module docstring).
 """
 from __future__ import annotations
 
@@ -125,8 +129,9 @@ class ProgressivePhotonMapper(Integrator):
         for lo in range(0, n, PHOTON_BATCH):
             self.poll()
             m = min(PHOTON_BATCH, n - lo)
-            o, d, flux = emit(self.ctx.lights, m, rng, n_total=1)
-            g, _ = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True)
+            o, d, flux, hidden = emit(self.ctx.lights, m, rng, n_total=1, with_hidden=True)
+            g, _ = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True,
+                                 hidden=hidden)
             yield g
 
     def _gather(self, vps, radius_per_vp, photons: PhotonBatch):
