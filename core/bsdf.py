@@ -51,6 +51,10 @@ from .scene import ATTR_NORMAL, SURFACE_ATTRS, Materials
 from .textures import apply_textures, perturb_normals
 
 DELTA_ALPHA = 1.0e-3
+# The coat is a perfect mirror only below this alpha (alpha^2 <= 1e-7, where Cycles' microfacet
+# closures stop evaluating): Blender's default coat roughness 0.03 (alpha 9e-4) is a sharp GGX
+# lobe there, whose highlight of a point or spot lamp a mirror would lose.
+COAT_DELTA_ALPHA = 3.2e-4
 LOBE_TRANSLUCENT = 4      # columns of BSDF.p after diffuse, specular, metal, glass
 LOBE_COAT = 5
 # A lamp's ray visibility toggles (core.scene.Lights) as bits of the ``hidden`` mask of
@@ -434,8 +438,8 @@ class BSDF:
             self.coat_ior = np.broadcast_to(1.5, (self.n,))
             self.coat_tint = np.broadcast_to(1.0, (self.n, 3))
         self.coat_alpha = coat_rough * coat_rough
-        self.coat_a2 = np.maximum(self.coat_alpha, DELTA_ALPHA) ** 2
-        self.coat_delta = self.coat_alpha < DELTA_ALPHA
+        self.coat_a2 = np.maximum(self.coat_alpha, COAT_DELTA_ALPHA) ** 2
+        self.coat_delta = self.coat_alpha < COAT_DELTA_ALPHA
         self.ms_metal = _multiscatter_factor(materials, mat, self.wo_local[:, 2], rough * rough, self.metal_color)
         self.ior = ior
         self.spec = spec

@@ -248,6 +248,16 @@ def principled_coat(name):
 
 
 @case
+def principled_coat_default(name):
+    """Blender's default coat roughness 0.03 (alpha 9e-4: a sharp GGX lobe in Cycles, not a
+    mirror) lit by a point lamp of radius 0, whose highlight only that lobe can show."""
+    mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=ORANGE, Roughness=0.5,
+                             Coat_Weight=1.0)
+    stage(name, mat, lamp=None, world=0.05)
+    B.lamp("Point", "POINT", (1.0, -1.0, 2.0), energy=200.0, shadow_soft_size=0.0, color=(1.0, 0.9, 0.8))
+
+
+@case
 def principled_coat_tinted(name):
     """A rougher, tinted coat of another IOR, weight 0.8 (the base partly uncoated)."""
     mat, _ = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.8, 0.35, 0.1), Roughness=0.5,

@@ -58,7 +58,7 @@ XFAIL = {
 
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
-    "principled_emission", "principled_coat", "principled_coat_tinted", "principled_sheen", "diffuse",
+    "principled_emission", "principled_coat", "principled_coat_default", "principled_coat_tinted", "principled_sheen", "diffuse",
     "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "glass_beckmann",
     "principled_rough_transmission",
     "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",

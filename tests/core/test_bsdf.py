@@ -486,3 +486,34 @@ def test_layer_albedo_is_the_rough_lobes(params):
         assert abs(lobe.e_wo[0] / expect - 1.0) < tol, (wo, lobe.e_wo[0], expect)
         assert lobe.e_wo[0] >= e_ss - 4.0 * w[:, 0].std() / np.sqrt(n)     # (equal where e_1 >= 1)
 
+
+def test_default_coat_is_a_sharp_ggx_lobe():
+    """Blender's default coat roughness 0.03 (alpha 9e-4, below DELTA_ALPHA) is a GGX lobe, as
+    in Cycles (only alpha^2 <= 1e-7 is singular there): light sampling sees its highlight of a
+    point lamp, c F D G2 / (4 cos_o cos_i) at the mirror direction, where a mirror had nothing;
+    and it reflects what the mirror did (c F(cos), within 0.5 %) for the light it samples."""
+    from kaustika.core.bsdf import COAT_DELTA_ALPHA, DELTA_ALPHA, ggx_d, ggx_lambda
+    alpha = 0.03 ** 2
+    assert COAT_DELTA_ALPHA < alpha < DELTA_ALPHA
+    coated = dict(base_color=(0.0, 0.0, 0.0), specular=0.0, coat=1.0, coat_roughness=0.03, coat_ior=1.5)
+    n = 200_000
+    for wo in ((0.0, 0.0, 1.0), (0.6, 0.0, 0.8)):
+        wo = normalize(np.asarray([wo], float))
+        b = make_bsdf(coated, wo[0], n)
+        assert not np.any(b.coat_delta) and not np.any(b.delta_only)
+        mirror = wo * [-1.0, -1.0, 1.0]
+        f, pdf = b._sub(np.arange(1)).eval(mirror)
+        c = wo[0, 2]
+        h = np.array([[0.0, 0.0, 1.0]])
+        lam = ggx_lambda(wo, np.array([alpha * alpha]))
+        peak = (fresnel_dielectric(np.array([c]), np.array([1.5])) * ggx_d(h, np.array([alpha * alpha]))
+                / ((1.0 + 2.0 * lam) * 4.0 * c * c))[0]
+        np.testing.assert_allclose(f[0], peak, rtol=1e-6)
+        assert peak > 1e3 and pdf[0] > 1e4
+        _, w, _, delta = b.sample(np.random.default_rng(22).random((n, 3)))
+        assert not np.any(delta)
+        expect = fresnel_dielectric(np.array([c]), np.array([1.5]))[0]
+        assert abs(w[:, 0].mean() / expect - 1.0) < 5e-3, (w[:, 0].mean(), expect)
+    # A coat below COAT_DELTA_ALPHA stays a mirror.
+    smooth = make_bsdf(dict(coated, coat_roughness=0.01), (0.0, 0.0, 1.0), 10)
+    assert np.all(smooth.coat_delta)
