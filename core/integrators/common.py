@@ -39,17 +39,19 @@ class Integrator:
 
 
 # Where the per-light ray visibility toggles (Lights.visible_diffuse / glossy /
-# transmission) are honoured: pt everywhere; the photon mappers on their camera paths
-# (camera_walk, final gathering and visible points use next_event / collect_emission) but
-# not on photon paths; the bidirectional family (core.integrators.vcm) has its own vertex
-# code, which does not read them yet.
-CAMERA_SIDE_VISIBILITY = ("pm", "ppm", "sppm", "pppm")
+# transmission) are honoured: pt, and the photon mappers on camera paths (camera_walk,
+# final gathering and visible points use next_event / collect_emission) and on photon
+# paths (core.photons: a photon keeps its lamp's bits to its first hit).  The
+# bidirectional family (core.integrators.vcm) has its own vertex code, which does not read
+# them yet.
+FULL_VISIBILITY = ("pt", "pm", "ppm", "sppm", "pppm")
+CAMERA_SIDE_VISIBILITY = ()    # algorithms that honour them on camera paths only: none now
 
 
 def light_visibility_warnings(lights, algorithm: str) -> list[str]:
     """One warning per lamp with a ray visibility toggle off that ``algorithm`` does not
-    fully honour (nothing for pt)."""
-    if algorithm == "pt" or not lights.count:
+    fully honour (nothing for pt and the photon mappers)."""
+    if algorithm in FULL_VISIBILITY or not lights.count:
         return []
     hidden = lights.hidden_categories()
     out = []

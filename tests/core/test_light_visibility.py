@@ -189,8 +189,11 @@ def test_algorithms_that_do_not_fully_honour_the_toggles_warn_at_setup():
     scene = plane_scene(PLANE, dict(POINT, name="Shy", visible_glossy=False), size=4)
     _, stats = render(scene, RenderSettings().replace(algorithm="pt", passes=1))
     assert not any("Shy" in w for w in stats.warnings), stats.warnings
+    # The photon mappers honour the toggles on photon paths too (test_light_visibility_photons).
     _, stats = render(scene, RenderSettings().replace(algorithm="sppm", passes=1))
-    assert any("'Shy'" in w and "glossy" in w and "camera side only" in w for w in stats.warnings), stats.warnings
+    assert not any("Shy" in w for w in stats.warnings), stats.warnings
+    _, stats = render(scene, RenderSettings().replace(algorithm="bpt", passes=1))
+    assert any("'Shy'" in w and "glossy" in w and "not supported" in w for w in stats.warnings), stats.warnings
 
 
 @pytest.mark.parametrize("toggle, seen", [("visible_glossy", False), ("visible_diffuse", True),

@@ -11,9 +11,9 @@ test_light_visibility.py) in small closed rooms where photons carry most of the 
       lights nothing through the slab.
 
 The tolerance is four standard errors of the difference (from the spread of each
-estimator's image mean over fixed seeds) plus 2 % of pt for the density estimates' bias,
-which is under 1 % in these rooms with every ray type visible (measured: pm / pt
-1.002, sppm / pt 1.006 in the mirror room).  Each case also renders with the photons' bits
+estimator's image mean over fixed seeds) plus 2 % of pt for the density estimates' bias.
+With every ray type visible these settings measured pm / pt 0.998 and sppm / pt 1.026
+(+- 0.009) in the mirror room, 1.037 (+- 0.006) and 1.014 (+- 0.016) in the glass room.  Each case also renders with the photons' bits
 dropped (the behaviour before, one seed), which must miss pt by more than the tolerance plus
 four of its own standard errors."""
 import functools
@@ -127,6 +127,17 @@ def test_photon_mappers_agree_with_path_tracer(kind, toggle, algorithm, monkeypa
     print(f"    photons ignoring the toggle: {ignored:.5f} (ratio {ignored / ref:.4f})")
     # (one seed: its own standard error is sqrt(3) times that of the mean over three)
     assert abs(ignored - ref) > tol + 4.0 * np.sqrt(len(SEEDS)) * err, (ignored, ref, tol)
+
+
+def test_no_warning_for_the_photon_mappers():
+    scene = room("mirror", dict(lamp("visible_glossy"), name="Shy"), size=4)
+    for algorithm in ("pm", "ppm", "sppm", "pppm"):
+        _, stats = render(scene, RenderSettings().replace(algorithm=algorithm, passes=1, global_photons=2000,
+                                                          caustic_photons=2000, photons_per_pass=2000))
+        assert not any("Shy" in w for w in stats.warnings), (algorithm, stats.warnings)
+    from kaustika.core.integrators.common import light_visibility_warnings
+    lights = RenderContext(scene, RenderStats()).lights.lights
+    assert any("'Shy'" in w and "glossy" in w for w in light_visibility_warnings(lights, "bpt"))
 
 
 def test_emit_carries_the_lamp_bits_only_when_some_lamp_hides():
