@@ -29,18 +29,19 @@ GGX (Trowbridge-Reitz) with alpha = roughness^2 as in Blender, height-correlated
 masking-shadowing (Heitz 2014) and visible-normal sampling (Heitz 2018, "Sampling the GGX
 distribution of visible normals"); or, for the specular, metal and glass lobes of materials
 flagged ``beckmann`` (the coat stays GGX), the Beckmann distribution with Cycles' rational
-Smith Lambda, sampled by D(h) cos (Walter et al. 2007).  alpha below DELTA_ALPHA is a perfect mirror (a delta
-lobe).  Reflection vs. transmission is decided by the geometric normal; shading normals
-only enter the cosines, and in the adjoint (photon) direction the shading-normal
-correction |wo.ns||wi.ng| / (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997,
-sec. 5.3).  Refraction, smooth or rough, carries no 1/eta^2 in radiance (as Cycles: camera
-paths through closed dielectrics see the factors cancel, and one crossing an open surface
-gets Cycles' answer), and its adjoint is the exact transpose, the radiance value over
-eta^2 (eta = n on wi's side / n on wo's side; see BSDF._rough_glass).  Photons and light
-subpaths then carry what the radiance convention implies, so photon mapping, bidirectional
-connections and the path tracer agree at an open interface too (a floor lit and seen
-through a water surface: tests/core/test_open_interface.py); through closed objects the
-factors cancel between entering and leaving, and photons keep carrying flux.
+Smith Lambda, sampled by D(h) cos (Walter et al. 2007).  alpha below DELTA_ALPHA is a
+perfect mirror (a delta lobe); the coat's limit is the lower COAT_DELTA_ALPHA.  Reflection
+vs. transmission is decided by the geometric normal; shading normals only enter the
+cosines, and in the adjoint (photon) direction the shading-normal correction |wo.ns||wi.ng|
+/ (|wo.ng||wi.ns|) keeps light transport symmetric (Veach 1997, sec. 5.3).  Refraction,
+smooth or rough, carries no 1/eta^2 in radiance (as Cycles: camera paths through closed
+dielectrics see the factors cancel, and one crossing an open surface gets Cycles' answer),
+and its adjoint is the exact transpose, the radiance value over eta^2 (eta = n on wi's side
+/ n on wo's side; see BSDF._rough_glass).  Photons and light subpaths then carry what the
+radiance convention implies, so photon mapping, bidirectional connections and the path
+tracer agree at an open interface too (a floor lit and seen through a water surface:
+tests/core/test_open_interface.py); through closed objects the factors cancel between
+entering and leaving, and photons keep carrying flux.
 """
 from __future__ import annotations
 

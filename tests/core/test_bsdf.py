@@ -71,13 +71,15 @@ def test_chi2_detects_a_wrong_pdf(monkeypatch):
     assert chi2_test(CASES["diffuse"], WO["normal"]) < 1e-6
 
 
+@pytest.mark.parametrize("adjoint", [False, True])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_sample_weight_is_f_cos_over_pdf(case):
+def test_sample_weight_is_f_cos_over_pdf(case, adjoint):
+    """... for radiance and in the adjoint (whose layered diffuse differs: (1 - E(wi)))."""
     rng = np.random.default_rng(3)
     n = 4000
     bsdf = make_bsdf(CASES[case], WO["normal"], n)
-    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)))
-    f, p = bsdf.eval(wi)
+    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), adjoint=adjoint)
+    f, p = bsdf.eval(wi, adjoint=adjoint)
     ok = ~delta & (pdf > 0)
     expect = f[ok] * (np.abs(wi[ok, 2]) / p[ok])[:, None]
     np.testing.assert_allclose(weight[ok], expect, rtol=1e-9, atol=1e-12)
