@@ -17,6 +17,14 @@ so each weight costs O(1) per vertex; Mis(x) = x (balance) or x^2 (power heurist
 Delta lights and specular vertices are never connected or merged.  Modes from the same
 code: lt (light tracing only), bpt (connections), bpm (merging), vcm (both).
 
+Blender's per-lamp ray visibility (visible_diffuse / glossy / transmission) by Cycles'
+bounce rule: the segment from a lamp to a vertex counts as the type of the scattering
+there.  A light subpath's first bounce keeps only its visible share
+(common.light_visibility_correction), the first light vertex's BSDF (camera connections,
+connections) or the camera BSDF merging with it leave the hidden lobes out, light sampling
+at camera vertices does the same and camera rays that hit such a lamp are corrected by their
+last bounce; pdfs and MIS weights stay those of the whole BSDFs.
+
 Russian roulette is not folded into the pdfs of the weights: the weights of all techniques
 of a path are still computed from the same pdfs and sum to one, so the estimate stays
 unbiased (only slightly less well weighted).  Camera importance assumes a uniformly
@@ -36,7 +44,7 @@ from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
 from ..settings import SettingsError
-from .common import Integrator, russian_roulette
+from .common import Integrator, _lamp_visibility, light_visibility_correction, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
     "lt": (False, False, True),
@@ -49,12 +57,14 @@ MODES = {  # use_vc, use_vm, light_trace_only
 class LightVertices:
     """Stored light-subpath vertices (struct of arrays), sorted by subpath."""
 
-    FIELDS = ("p", "beta", "length", "dvcm", "dvc", "dvm", "path", "mat", "wo", "ng", "ns", "uv")
+    # ``hidden``: the HIDE_* bits of the lamp that lit a first vertex (0 on later vertices).
+    FIELDS = ("p", "beta", "length", "dvcm", "dvc", "dvm", "path", "mat", "wo", "ng", "ns", "uv", "hidden")
 
     def __init__(self, parts, n_paths):
         for f in self.FIELDS:
             width = {"p": 3, "beta": 3, "wo": 3, "ng": 3, "ns": 3, "uv": 2}.get(f)
-            empty = np.zeros((0, width) if width else 0, np.int64 if f in ("length", "path", "mat") else float)
+            empty = np.zeros((0, width) if width else 0,
+                             np.int64 if f in ("length", "path", "mat", "hidden") else float)
             setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else empty)
         order = np.argsort(self.path, kind="stable")
         for f in self.FIELDS:
@@ -143,6 +153,16 @@ class VertexMerging(Integrator):
 
     def mis(self, x):
         return x * x if self.power else x
+
+    @staticmethod
+    def _hiding(hidden):
+        """BSDF.eval keywords that leave out the lobes lamps hide (HIDE_* bits per row), by
+        the bounce rule for every technique (camera BSDF-sampled hits use the same rule, see
+        common.light_visibility_correction), so all techniques of a path agree on its value;
+        the pdfs, and so the MIS weights, stay those of the whole BSDF."""
+        if hidden is None or not np.any(hidden):
+            return {}
+        return {"hidden": hidden, "by_bounce": True}
 
     # -- emitter pdfs ---------------------------------------------------------------------------
     def emitter_pdfs(self, emitter, y, w_out, x_from):
@@ -361,13 +381,16 @@ class VertexMerging(Integrator):
                 if length == 1:
                     origin, emitter, e_pdf, finite = origin[h], emitter[h], e_pdf[h], finite[h]
                     dvcm, dvc, dvm = self.light_first_hit(emitter, origin, d, p, t, e_pdf, finite, cos_in, dvc, dvm)
+                    hidden = (ctx.lights.emitter_hidden(emitter).astype(np.int64) if ctx.lights.hides_any
+                              else np.zeros(len(h), np.int64))
                 else:
                     dvcm, dvc, dvm = self.arrive(dvcm, dvc, dvm, t, cos_in)
                 store = ~bsdf.delta_only
                 if np.any(store):
                     s = np.nonzero(store)[0]
                     rec_v = dict(p=p[s], beta=beta[s], length=np.full(len(s), length), dvcm=dvcm[s], dvc=dvc[s],
-                                 dvm=dvm[s], path=path[s], mat=mat[s], wo=wo[s], ng=bsdf.ng[s], ns=bsdf.ns[s], uv=uv[s])
+                                 dvm=dvm[s], path=path[s], mat=mat[s], wo=wo[s], ng=bsdf.ng[s], ns=bsdf.ns[s], uv=uv[s],
+                                 hidden=hidden[s] if length == 1 else np.zeros(len(s), np.int64))
                     if self.use_vc or self.use_vm or keep_all:
                         parts.append(rec_v)
                     if (self.use_vc or self.lt_only) and self.pinhole and splat is not None:
@@ -378,6 +401,11 @@ class VertexMerging(Integrator):
                 dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
                 previous = beta
                 beta = beta * weight
+                if length == 1 and np.any(hidden):
+                    # The lamp-to-here segment is of the type of the bounce taken here
+                    # (Cycles' rule; common.light_visibility_correction).
+                    hv = np.nonzero(hidden)[0]
+                    beta[hv] *= light_visibility_correction(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv])
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
                     # The photon rule (SPEC): a light path's throughput is a flux.  Survival
@@ -414,7 +442,7 @@ class VertexMerging(Integrator):
             return
         i = np.nonzero(ok)[0]
         sub = bsdf._sub(i)
-        f, _, pdf_rev = sub.eval(w[i], adjoint=True, reverse=True)
+        f, _, pdf_rev = sub.eval(w[i], adjoint=True, reverse=True, **self._hiding(v["hidden"][i]))
         cos_to_cam = sub.cos_shading(w[i])
         image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
         weight = self.camera_connection_weight(image_to_surface, v["dvcm"][i], v["dvc"][i], pdf_rev)
@@ -459,6 +487,9 @@ class VertexMerging(Integrator):
         dvm = np.zeros(n)
         prev = o.copy()
         spec = np.ones(n, bool)       # every bounce so far was specular
+        # The previous vertex's BSDF and delta flag, for lamps hidden from some ray types.
+        hides = L.hides_any
+        prev_bsdf, prev_delta = None, np.ones(n, bool)
         length = 1
         while len(path) and length <= self.max_len:
             # A stop check per bounce: with merging, one bounce of a chunk can take ~0.5 s
@@ -475,7 +506,10 @@ class VertexMerging(Integrator):
                 y = o[on] + d[on] * t_lamp[on][:, None]
                 w = self.emission_weight(lamp[on], y, -d[on], prev[on], t_lamp[on], dvcm[on], dvc[on], lens[on],
                                          spec[on])
-                np.add.at(radiance, path[on], beta[on] * lamp_rad[on] * w[:, None])
+                contrib = beta[on] * lamp_rad[on] * w[:, None]
+                if hides and length > 1:
+                    contrib *= _lamp_visibility(L, lamp[on], on, d, prev_bsdf, prev_delta)
+                np.add.at(radiance, path[on], contrib)
             esc = np.nonzero(~hits.hit)[0]
             if len(esc):
                 rad, _, suns = L.escaped(d[esc])
@@ -489,7 +523,10 @@ class VertexMerging(Integrator):
                     em = np.full(len(esc), li)
                     w = self.emission_weight(em, o[esc], -d[esc], prev[esc], np.ones(len(esc)), dvcm[esc], dvc[esc],
                                              lens[esc], spec[esc])
-                    contrib += np.where(inside[:, None], sun_rad[None, :] * w[:, None], 0.0)
+                    sun = np.where(inside[:, None], sun_rad[None, :] * w[:, None], 0.0)
+                    if hides and length > 1 and L.lamp_hidden[li]:
+                        sun *= _lamp_visibility(L, em, esc, d, prev_bsdf, prev_delta)
+                    contrib += sun
                 np.add.at(radiance, path[esc], beta[esc] * contrib)
             s = np.nonzero(hits.hit)[0]
             if len(s) == 0:
@@ -530,6 +567,7 @@ class VertexMerging(Integrator):
             o = ctx.accel.spawn(p[a], ng[a], wi[a])
             d, beta, path, light_path = wi[a], beta[a], path[a], light_path[a]
             dvcm, dvc, dvm, prev, spec = dvcm[a], dvc[a], dvm[a], p[a], spec[a] & delta[a]
+            prev_bsdf, prev_delta = (bsdf._sub(a) if hides else None), delta[a]
             tmax = np.full(len(a), np.inf)
             length += 1
         return radiance
@@ -542,7 +580,8 @@ class VertexMerging(Integrator):
             return
         ls = L.sample(p[rows], rng.random((len(rows), 3)))
         sub = bsdf._sub(rows)
-        f, pdf_dir, pdf_rev = sub.eval(ls.wi, reverse=True)
+        hidden = L.emitter_hidden(ls.emitter) if L.hides_any else None
+        f, pdf_dir, pdf_rev = sub.eval(ls.wi, reverse=True, **self._hiding(hidden))
         cos_x = sub.cos_shading(ls.wi)
         ok = (ls.pdf > 0) & np.any(f > 0, axis=1) & np.any(ls.radiance > 0, axis=1)
         i = np.nonzero(ok)[0]
@@ -586,7 +625,8 @@ class VertexMerging(Integrator):
             f_l = np.zeros((len(lj), 3))
             pdf_l, pdf_l_rev, cos_l = np.zeros(len(lj)), np.zeros(len(lj)), np.zeros(len(lj))
             for sel, lb in lv.bsdf_views(mats, lj, self.poll):
-                f_l[sel], pdf_l[sel], pdf_l_rev[sel] = lb.eval(-w[sel], adjoint=True, reverse=True)
+                f_l[sel], pdf_l[sel], pdf_l_rev[sel] = lb.eval(-w[sel], adjoint=True, reverse=True,
+                                                               **self._hiding(lv.hidden[lj[sel]]))
                 cos_l[sel] = lb.cos_shading(-w[sel])
             ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
             if not np.any(ok):
@@ -614,7 +654,7 @@ class VertexMerging(Integrator):
         r = rows[qi]
         cam = bsdf._sub(r)
         w_in = lv.wo[lj]
-        f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True)
+        f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True, **self._hiding(lv.hidden[lj]))
         cos_ratio = cam.density_cos_ratio(w_in)
         ok = np.any(f_c > 0, axis=1)
         k = np.nonzero(ok)[0]

@@ -1,5 +1,7 @@
 """Bidirectional path tracing and VCM: the MIS weights of all techniques of one path sum to
 one, and every mode agrees with the path tracer and with exact answers."""
+import functools
+
 import numpy as np
 import pytest
 
@@ -248,3 +250,44 @@ def test_probed_merge_radius_follows_the_light_vertex_density():
     assert 0.4 < c / a < 0.6, c / a
     fixed, it = r0(light_paths=4096, radius_factor=0.003)
     assert fixed == pytest.approx(0.003 * it.geometry_radius)
+
+
+def lamp_toggle_scene(lamp_kw, size=16):
+    """A floor with a diffuse base under a rough specular layer, a diffuse back wall, an
+    area lamp over them; pinhole camera (lt can connect to it)."""
+    floor = quad((-2, -2, 0), (4, 0, 0), (0, 4, 0))
+    wall = quad((-2, 1, 0), (4, 0, 0), (0, 0, 2))
+    mats = Materials.from_rows([dict(base_color=(0.6, 0.6, 0.6), specular=1.0, roughness=0.4, ior=1.5),
+                                dict(base_color=(0.8, 0.8, 0.8), specular=0.0)])
+    lamp = dict(kind=3, position=(0.0, 0.0, 1.2), direction=(0, 0, -1), axis_u=(0.6, 0, 0), axis_v=(0, 0.6, 0),
+                intensity=(3.0,) * 3, **lamp_kw)
+    cam = Camera(to_world=look_at((0, -2.5, 1.2), (0, 0.3, 0.3)), frame=(-0.4, -0.4, 0.4, 0.4), width=size,
+                 height=size)
+    return Scene(geometry=geometry([(floor, 0), (wall, 1)]), materials=mats, lights=Lights.from_rows([lamp]),
+                 camera=cam)
+
+
+@functools.lru_cache(maxsize=None)
+def pt_lamp_toggle_mean(toggle, passes, seed):
+    img, _ = render(lamp_toggle_scene({toggle: False} if toggle else {}),
+                    RenderSettings().replace(algorithm="pt", passes=passes, seed=seed))
+    return float(img[..., :3].mean())
+
+
+@pytest.mark.parametrize("algorithm, toggle, tol", [
+    ("lt", "visible_diffuse", 0.08), ("bpt", "visible_diffuse", 0.08), ("bpm", "visible_diffuse", 0.08),
+    ("vcm", "visible_diffuse", 0.08), ("vcm", "visible_glossy", 0.015)])
+def test_modes_honour_lamp_ray_visibility_as_the_path_tracer(algorithm, toggle, tol):
+    """A lamp hidden from one ray type lights every technique's paths as pt's (which
+    matches Cycles, conformance light_hidden_*): light subpaths take the type of their
+    first bounce, connections and merges of first light vertices leave the hidden lobes out,
+    camera rays that hit the lamp are corrected by their last bounce.  Tolerances are 4x
+    the standard error of the mean measured over three seeds (hidden diffuse, lt: 2.2 %;
+    hidden glossy, vcm: 0.2 %, bpm 0.5 %); the toggle moves the image by 27x and 3.7 %."""
+    ref = pt_lamp_toggle_mean(toggle, 64, 1)
+    img, st = render(lamp_toggle_scene({toggle: False}),
+                     RenderSettings().replace(algorithm=algorithm, passes=16, seed=2, light_paths=4096))
+    ratio = img[..., :3].mean() / ref
+    assert abs(ratio - 1) < tol, ratio
+    assert abs(pt_lamp_toggle_mean(None, 16, 3) / ref - 1) > 2 * tol
+    assert not any("ray visibility" in w for w in st.warnings), st.warnings
