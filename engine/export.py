@@ -151,8 +151,7 @@ def convert_light(ob, light, M: np.ndarray, warnings: list) -> dict | None:
     name = ob.name
     # Per-light ray visibility (Object > Visibility > Ray Visibility): camera, diffuse,
     # glossy and transmission go to core.scene.Lights; cast shadows aside, as the spec says.
-    # Which algorithms honour the last three, and the warnings for those that do not fully,
-    # is decided where the algorithm is known (core.integrators.common.light_visibility_warnings).
+    # Every algorithm honours them (camera paths, photons and light subpaths alike).
     row = {"name": name, "position": pos, "direction": down,
            "visible_camera": bool(getattr(ob, "visible_camera", False)),
            "visible_diffuse": bool(getattr(ob, "visible_diffuse", True)),

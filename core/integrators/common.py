@@ -23,10 +23,6 @@ class Integrator:
         self.stats = stats
         self.should_stop = should_stop
         self.ctx = ctx or RenderContext(scene, stats)
-        algorithm = stats.auto_choice.get("algorithm") or settings.algorithm
-        for msg in light_visibility_warnings(scene.lights, algorithm):
-            if msg not in stats.warnings:
-                stats.warnings.append(msg)
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
 
@@ -37,34 +33,6 @@ class Integrator:
         if self.should_stop():
             raise Cancelled()
 
-
-# Where the per-light ray visibility toggles (Lights.visible_diffuse / glossy /
-# transmission) are honoured: pt, and the photon mappers on camera paths (camera_walk,
-# final gathering and visible points use next_event / collect_emission) and on photon
-# paths (core.photons: a photon keeps its lamp's bits to its first hit).  The
-# bidirectional family (core.integrators.vcm) has its own vertex code, which does not read
-# them yet.
-FULL_VISIBILITY = ("pt", "pm", "ppm", "sppm", "pppm")
-CAMERA_SIDE_VISIBILITY = ()    # algorithms that honour them on camera paths only: none now
-
-
-def light_visibility_warnings(lights, algorithm: str) -> list[str]:
-    """One warning per lamp with a ray visibility toggle off that ``algorithm`` does not
-    fully honour (nothing for pt and the photon mappers)."""
-    if algorithm in FULL_VISIBILITY or not lights.count:
-        return []
-    hidden = lights.hidden_categories()
-    out = []
-    for i in np.nonzero(hidden)[0]:
-        kinds = ", ".join(label for bit, label in ((1, "diffuse"), (2, "glossy"), (4, "transmission"))
-                          if hidden[i] & bit)
-        if algorithm in CAMERA_SIDE_VISIBILITY:
-            out.append(f"Light '{lights.names[i]}': ray visibility off for {kinds} is honoured on the camera "
-                       f"side only with {algorithm}; its photons still reach every ray type")
-        else:
-            out.append(f"Light '{lights.names[i]}': ray visibility off for {kinds} is not supported by "
-                       f"{algorithm}; the light reaches every ray type (pt honours it)")
-    return out
 
 
 class RenderContext:

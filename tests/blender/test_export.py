@@ -830,14 +830,8 @@ def test_world_environment_texture_and_light_toggles(bpy, tmp_path):
     # mean radiance over the sphere: half of it lit -> (1, 2, 3) * 2 / 2
     assert np.allclose(s.world_radiance, (1, 2, 3), rtol=0.02)
     assert not any("World" in w for w in s.warnings), s.warnings
-    # The toggle is exported (pt honours it); the photon and bidirectional algorithms warn
-    # at setup, where the algorithm is known (core.integrators.common).
+    # The toggle is exported; every algorithm honours it (tests/core/test_light_visibility*.py).
     i = s.lights.names.index("Shy")
     assert not s.lights.visible_glossy[i] and s.lights.visible_diffuse[i] and s.lights.visible_transmission[i]
     assert s.lights.hidden_categories()[i] == 2
     assert not any("'Shy'" in w for w in s.warnings), s.warnings
-    from kaustika.core.integrators.common import light_visibility_warnings
-    assert light_visibility_warnings(s.lights, "pt") == []
-    for algorithm in ("sppm", "vcm"):
-        (msg,) = light_visibility_warnings(s.lights, algorithm)
-        assert "'Shy'" in msg and "glossy" in msg and algorithm in msg

@@ -185,15 +185,13 @@ def test_path_tracer_area_lamp_hidden_from_diffuse():
     assert abs(m - m_ref) < 4 * np.hypot(e, e_ref), (m, m_ref, e, e_ref)
 
 
-def test_algorithms_that_do_not_fully_honour_the_toggles_warn_at_setup():
+def test_no_algorithm_warns_about_the_toggles():
+    """Every algorithm honours them: pt here, the photon mappers in
+    test_light_visibility_photons, the bidirectional family in test_vcm."""
     scene = plane_scene(PLANE, dict(POINT, name="Shy", visible_glossy=False), size=4)
-    _, stats = render(scene, RenderSettings().replace(algorithm="pt", passes=1))
-    assert not any("Shy" in w for w in stats.warnings), stats.warnings
-    # The photon mappers honour the toggles on photon paths too (test_light_visibility_photons).
-    _, stats = render(scene, RenderSettings().replace(algorithm="sppm", passes=1))
-    assert not any("Shy" in w for w in stats.warnings), stats.warnings
-    _, stats = render(scene, RenderSettings().replace(algorithm="bpt", passes=1))
-    assert any("'Shy'" in w and "glossy" in w and "not supported" in w for w in stats.warnings), stats.warnings
+    for algorithm in ("pt", "sppm", "bpt"):
+        _, stats = render(scene, RenderSettings().replace(algorithm=algorithm, passes=1))
+        assert not any("Shy" in w for w in stats.warnings), (algorithm, stats.warnings)
 
 
 @pytest.mark.parametrize("toggle, seen", [("visible_glossy", False), ("visible_diffuse", True),

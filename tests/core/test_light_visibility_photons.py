@@ -135,9 +135,6 @@ def test_no_warning_for_the_photon_mappers():
         _, stats = render(scene, RenderSettings().replace(algorithm=algorithm, passes=1, global_photons=2000,
                                                           caustic_photons=2000, photons_per_pass=2000))
         assert not any("Shy" in w for w in stats.warnings), (algorithm, stats.warnings)
-    from kaustika.core.integrators.common import light_visibility_warnings
-    lights = RenderContext(scene, RenderStats()).lights.lights
-    assert any("'Shy'" in w and "glossy" in w for w in light_visibility_warnings(lights, "bpt"))
 
 
 def test_emit_carries_the_lamp_bits_only_when_some_lamp_hides():
