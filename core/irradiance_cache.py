@@ -5,10 +5,11 @@ Indirect diffuse light changes slowly over a surface, so the final gather for th
 lobe is computed at a sparse set of *records* and interpolated in between.  A record i at
 x_i with shading normal n_i stores
 
-    E_i = 1/pi * integral (1 - E_spec(cos)) L(x_i, w) cos dw
+    E_i = 1/pi * integral L(x_i, w) cos dw
 
-(the layered diffuse lobe's incident-light integral, so diffuse_color(x) * E_i is exactly
-what the diffuse lobe of the Principled BSDF reflects) and R_i, the harmonic mean distance
+(the diffuse lobe's incident-light integral: the Principled BSDF's layered diffuse is
+base (1 - E_spec(wo)) / pi, as Cycles', which depends on the viewing direction only, so
+BSDF.diffuse_color(x) = base (1 - E_spec(wo)) times E_i is exactly what it reflects) and R_i, the harmonic mean distance
 of its gather rays' hits.  A point x with normal n uses the records of its own material
 whose weight (Ward's error metric)
 
