@@ -194,29 +194,24 @@ def test_no_algorithm_warns_about_the_toggles():
         assert not any("Shy" in w for w in stats.warnings), (algorithm, stats.warnings)
 
 
-@pytest.mark.parametrize("toggle, seen", [("visible_glossy", False), ("visible_diffuse", True),
-                                          ("visible_transmission", True)])
-def test_lamp_seen_in_a_mirror_is_glossy(toggle, seen):
+MIRROR = dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.0)
+SMOOTH_GLASS = dict(base_color=(1.0, 1.0, 1.0), transmission=1.0, roughness=0.0, ior=1.5)
+LAMP_BELOW = dict(AREA, position=(0.3, 0.0, -0.6), direction=(0, 0, 1))
+
+
+@pytest.mark.parametrize("material, lamp, toggle, seen", [
+    (MIRROR, AREA, "visible_glossy", False), (MIRROR, AREA, "visible_diffuse", True),
+    (MIRROR, AREA, "visible_transmission", True),
+    (SMOOTH_GLASS, LAMP_BELOW, "visible_transmission", False), (SMOOTH_GLASS, LAMP_BELOW, "visible_glossy", True),
+    (SMOOTH_GLASS, LAMP_BELOW, "visible_diffuse", True)],
+    ids=["mirror-glossy", "mirror-diffuse", "mirror-transmission", "glass-transmission", "glass-glossy",
+         "glass-diffuse"])
+def test_delta_bounce_is_classified_by_its_side(material, lamp, toggle, seen):
     """A delta bounce's lobe is classified by its side: a perfect mirror's reflection of the
-    lamp is glossy (gone with visible_glossy off, kept with the others off)."""
-    mirror = dict(base_color=(0.9, 0.9, 0.9), metallic=1.0, roughness=0.0)
-    full = direct_light(plane_scene(mirror, AREA), 4, True)
-    hidden = direct_light(plane_scene(mirror, dict(AREA, **{toggle: False})), 4, True)
-    assert full.mean() > 0.1
-    if seen:
-        np.testing.assert_allclose(hidden, full, rtol=1e-12)
-    else:
-        assert np.all(hidden == 0.0)
-
-
-@pytest.mark.parametrize("toggle, seen", [("visible_transmission", False), ("visible_glossy", True),
-                                          ("visible_diffuse", True)])
-def test_lamp_seen_through_smooth_glass_is_transmission(toggle, seen):
-    """A lamp under a smooth glass plane, seen through it: the refraction is transmission."""
-    glass = dict(base_color=(1.0, 1.0, 1.0), transmission=1.0, roughness=0.0, ior=1.5)
-    below = dict(AREA, position=(0.3, 0.0, -0.6), direction=(0, 0, 1))
-    full = direct_light(plane_scene(glass, below), 4, True)
-    hidden = direct_light(plane_scene(glass, dict(below, **{toggle: False})), 4, True)
+    lamp is glossy, a lamp under a smooth glass plane seen through it is transmission
+    (gone with that toggle off, kept with the others off)."""
+    full = direct_light(plane_scene(material, lamp), 4, True)
+    hidden = direct_light(plane_scene(material, dict(lamp, **{toggle: False})), 4, True)
     assert full.mean() > 0.1
     if seen:
         np.testing.assert_allclose(hidden, full, rtol=1e-12)
