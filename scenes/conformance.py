@@ -655,6 +655,32 @@ def world_hdri(name):
     nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
 
 
+@case
+def user_scene(name):
+    """Several features at once, as a Blender user builds a scene (issue 6's check): Principled
+    BSDFs at their defaults but for an sRGB image texture on one ball's base colour and a
+    Non-Color one on a metal ball's roughness, the HDRI world, and four lamp types (the
+    stage's area lamp, a point lamp with radius, a spot with blend, a sun with angle)."""
+    bpy = B._bpy()
+    stage(name, None, world=0.4, sphere=False)
+    checker = _textured(name + "_checker", "checker", "sRGB")
+    uv_sphere("CheckerBall", (-0.55, 0.1, 0.45), 0.45, checker)
+    metal = _textured(name + "_metal", "gradient", "Non-Color", socket="Roughness", Base_Color=(0.9, 0.75, 0.5),
+                      Metallic=1.0)
+    uv_sphere("MetalBall", (0.6, 0.3, 0.45), 0.45, metal)
+    world = bpy.context.scene.world
+    nt = world.node_tree
+    env = nt.nodes.new("ShaderNodeTexEnvironment")
+    env.image = bpy.data.images.load(IMAGES["env"], check_existing=True)
+    env.image.colorspace_settings.name = "Linear Rec.709"
+    nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
+    B.lamp("Point", "POINT", (-1.2, -1.0, 1.6), energy=80.0, shadow_soft_size=0.2, color=(1.0, 0.85, 0.7))
+    B.lamp("Spot", "SPOT", (0.8, -1.5, 2.5), (math.radians(35), 0.0, math.radians(20)), energy=250.0,
+           shadow_soft_size=0.1, spot_size=math.radians(45), spot_blend=0.3)
+    B.lamp("Sun", "SUN", (0.0, 0.0, 3.0), (math.radians(50), 0.0, math.radians(-40)), energy=1.0,
+           angle=math.radians(5), color=(0.9, 0.95, 1.0))
+
+
 def build(out_dir: str, force=False, only=None) -> list:
     bpy = B._bpy()
     os.makedirs(out_dir, exist_ok=True)

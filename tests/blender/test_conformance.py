@@ -30,6 +30,10 @@ SAMPLES_PER_PASS = 4
 SEEDS = (31, 32)
 REF_SPP = 512
 REF_SEEDS = (0, 1)
+# user_scene (four lamps, the HDRI's sun patch in a rough metal ball) is the noisiest: at 16
+# passes its mean's standard error was 0.86 % (measured -1.66 %, z = -1.9, where 64 passes
+# x 16 samples read -0.19 %); 4x the passes halve it.
+CASE_PASSES = {"user_scene": 64}
 MEAN_TOL = 0.02
 NOISE_RATIO = 2.0
 NOISE_FLOOR = 2e-4
@@ -66,6 +70,7 @@ CASES = [
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
+    "user_scene",
 ]
 
 
@@ -92,7 +97,8 @@ def _params():
 
 def measure(case, kaustika_render, cycles_reference):
     scene = f"{SUBDIR}/{case}"
-    runs = [kaustika_render(scene, seed=s, passes=PASSES, samples_per_pass=SAMPLES_PER_PASS) for s in SEEDS]
+    passes = CASE_PASSES.get(case, PASSES)
+    runs = [kaustika_render(scene, seed=s, passes=passes, samples_per_pass=SAMPLES_PER_PASS) for s in SEEDS]
     xs = [r[0] for r in runs]
     refs = [cycles_reference(scene, REF_SPP, s) for s in REF_SEEDS]
     mean = S.mean_test(np.mean(xs, axis=0), np.mean(refs, axis=0))
