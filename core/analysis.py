@@ -117,8 +117,11 @@ def analyse(ctx, settings) -> SceneEffects:
 def _photon_probe(ctx, settings) -> int:
     from .photons import emit, trace_photons
     rng = rng_for(settings.seed, 2**21, 11)
-    o, d, flux = emit(ctx.lights, PROBE_PHOTONS, rng)
-    _, caustic = trace_photons(ctx, o, d, flux, rng, min(int(settings.photon_max_depth), 8), caustic_only=True)
+    # With the lamps' ray visibility bits: a caustic only lamps hidden from its bounces make
+    # does not turn the caustic work on.
+    o, d, flux, hidden = emit(ctx.lights, PROBE_PHOTONS, rng, with_hidden=True)
+    _, caustic = trace_photons(ctx, o, d, flux, rng, min(int(settings.photon_max_depth), 8), caustic_only=True,
+                               hidden=hidden)
     return len(caustic)
 
 

@@ -106,7 +106,7 @@ def light_visibility_correction(prev_bsdf, d, prev_delta, hidden):
     return np.where(prev_delta[:, None], np.where(delta_hidden, 0.0, 1.0)[:, None], ratio)
 
 
-def _lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
+def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
     """(N,3) factors for rays ``rows`` that hit lamps ``lamp`` after a bounce: 1 for lamps
     every ray type sees; for the others the Cycles correction when the caller hands over
     the previous vertex's BSDF, and otherwise 0 after a non-delta bounce (next_event then
@@ -147,7 +147,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
         contrib = beta[on_lamp] * lamp_rad[on_lamp] * w[:, None]
         if correct:
             rows = np.nonzero(on_lamp)[0]
-            contrib = contrib * _lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
+            contrib = contrib * lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
         np.add.at(radiance, path[on_lamp], contrib)
     escaped = ~hits.hit
     if np.any(escaped):
@@ -159,7 +159,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
             ws = np.where(prev_delta[e], 1.0, power_heuristic(prev_pdf[e], np.full(len(e), sun_pdf)))
             sun_contrib = np.where(inside[:, None], sun_rad[None, :] * ws[:, None], 0.0)
             if correct and lights.lamp_hidden[sun]:
-                sun_contrib = sun_contrib * _lamp_visibility(lights, np.full(len(e), sun), e, d, prev_bsdf,
+                sun_contrib = sun_contrib * lamp_visibility(lights, np.full(len(e), sun), e, d, prev_bsdf,
                                                              prev_delta)
             contrib = contrib + sun_contrib
         np.add.at(radiance, path[e], beta[e] * contrib)

@@ -19,8 +19,8 @@ code: lt (light tracing only), bpt (connections), bpm (merging), vcm (both).
 
 Blender's per-lamp ray visibility (visible_diffuse / glossy / transmission) by Cycles'
 bounce rule: the segment from a lamp to a vertex counts as the type of the scattering
-there.  A light subpath's first bounce keeps only its visible share
-(common.light_visibility_correction), the first light vertex's BSDF (camera connections,
+there.  A light subpath's first bounce keeps only its visible share (as a photon's,
+core.photons.first_scatter_visibility), the first light vertex's BSDF (camera connections,
 connections) or the camera BSDF merging with it leave the hidden lobes out, light sampling
 at camera vertices does the same and camera rays that hit such a lamp are corrected by their
 last bounce; pdfs and MIS weights stay those of the whole BSDFs.
@@ -39,12 +39,12 @@ from scipy.spatial import cKDTree
 
 from ..bsdf import BSDF
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
-from ..photons import emit
+from ..photons import emit, first_scatter_visibility
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
 from ..settings import SettingsError
-from .common import Integrator, _lamp_visibility, light_visibility_correction, russian_roulette
+from .common import Integrator, lamp_visibility, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
     "lt": (False, False, True),
@@ -403,9 +403,9 @@ class VertexMerging(Integrator):
                 beta = beta * weight
                 if length == 1 and np.any(hidden):
                     # The lamp-to-here segment is of the type of the bounce taken here
-                    # (Cycles' rule; common.light_visibility_correction).
+                    # (Cycles' rule), as for a photon's first scattering.
                     hv = np.nonzero(hidden)[0]
-                    beta[hv] *= light_visibility_correction(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv])
+                    beta[hv] *= first_scatter_visibility(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv])
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
                     # The photon rule (SPEC): a light path's throughput is a flux.  Survival
@@ -508,7 +508,7 @@ class VertexMerging(Integrator):
                                          spec[on])
                 contrib = beta[on] * lamp_rad[on] * w[:, None]
                 if hides and length > 1:
-                    contrib *= _lamp_visibility(L, lamp[on], on, d, prev_bsdf, prev_delta)
+                    contrib *= lamp_visibility(L, lamp[on], on, d, prev_bsdf, prev_delta)
                 np.add.at(radiance, path[on], contrib)
             esc = np.nonzero(~hits.hit)[0]
             if len(esc):
@@ -525,7 +525,7 @@ class VertexMerging(Integrator):
                                              lens[esc], spec[esc])
                     sun = np.where(inside[:, None], sun_rad[None, :] * w[:, None], 0.0)
                     if hides and length > 1 and L.lamp_hidden[li]:
-                        sun *= _lamp_visibility(L, em, esc, d, prev_bsdf, prev_delta)
+                        sun *= lamp_visibility(L, em, esc, d, prev_bsdf, prev_delta)
                     contrib += sun
                 np.add.at(radiance, path[esc], beta[esc] * contrib)
             s = np.nonzero(hits.hit)[0]
