@@ -373,23 +373,6 @@ def test_beckmann_is_not_ggx():
     assert np.max(np.abs(fb - fg) / np.maximum(fg, 1e-12)) > 0.3
 
 
-@pytest.mark.parametrize("case", ["coat_principled", "coat_tinted_metal"])
-def test_coat_adjoint_is_the_transpose(case):
-    """The coat attenuates the base for the view direction (Cycles; not reciprocal): the
-    adjoint, built at wo, equals the radiance BSDF built at wi with the roles swapped."""
-    rng = np.random.default_rng(17)
-    n = 5000
-    mats = Materials.from_rows([CASES[case]])
-    z = np.tile([0.0, 0.0, 1.0], (n, 1))
-    wo = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
-    wi = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
-    f_adj, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, adjoint=True)
-    f_rad, _ = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
-    np.testing.assert_allclose(f_adj, f_rad, rtol=1e-9, atol=1e-12)
-    f_fwd, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi)
-    assert np.max(np.abs(f_fwd - f_rad)) > 1e-3          # ... and it is not symmetric
-
-
 def test_coat_layers_as_cycles():
     """At normal view: the coat's share of the lobe choice follows c F(1) and everything
     under it is times A = (1 - c F(1)) (1 - c + c tint^1) (no refraction at normal view);
@@ -427,12 +410,13 @@ def test_beckmann_glass_sampling_matches_pdf(case, wo):
 
 
 @pytest.mark.parametrize("case", ["principled_r05", "principled_r03", "beckmann_principled_r04",
-                                  "translucent_layered", "coat_principled"])
-def test_layered_diffuse_adjoint_is_the_transpose(case):
-    """The diffuse base under the specular layer is attenuated for the camera-side direction
-    only, as Cycles' Principled BSDF (closure_layering_weight of the layer's albedo at the
-    view): not reciprocal, and the adjoint (photons, light subpaths), built at wo, equals the
-    radiance BSDF built at wi with the roles swapped (flat normals)."""
+                                  "translucent_layered", "coat_principled", "coat_tinted_metal"])
+def test_layered_adjoint_is_the_transpose(case):
+    """The diffuse base under the specular layer, and the base under a coat, are attenuated
+    for the camera-side direction only, as Cycles' Principled BSDF (closure_layering_weight
+    of the layer's albedo at the view): not reciprocal, and the adjoint (photons, light
+    subpaths), built at wo, equals the radiance BSDF built at wi with the roles swapped (flat
+    normals)."""
     rng = np.random.default_rng(19)
     n = 5000
     mats = Materials.from_rows([CASES[case]])
