@@ -643,16 +643,21 @@ def world_color(name):
     bg.inputs["Color"].default_value = (0.6, 0.8, 1.0, 1.0)
 
 
-@case
-def world_hdri(name):
+def hdri_world():
+    """The lat-long HDR image (linear) as the world's Background colour."""
     bpy = B._bpy()
-    stage(name, grey_ball(name), lamp=None, world=1.0)
     world = bpy.context.scene.world
     nt = world.node_tree
     env = nt.nodes.new("ShaderNodeTexEnvironment")
     env.image = bpy.data.images.load(IMAGES["env"], check_existing=True)
     env.image.colorspace_settings.name = "Linear Rec.709"
     nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
+
+
+@case
+def world_hdri(name):
+    stage(name, grey_ball(name), lamp=None, world=1.0)
+    hdri_world()
 
 
 @case
@@ -661,19 +666,13 @@ def user_scene(name):
     BSDFs at their defaults but for an sRGB image texture on one ball's base colour and a
     Non-Color one on a metal ball's roughness, the HDRI world, and four lamp types (the
     stage's area lamp, a point lamp with radius, a spot with blend, a sun with angle)."""
-    bpy = B._bpy()
     stage(name, None, world=0.4, sphere=False)
     checker = _textured(name + "_checker", "checker", "sRGB")
     uv_sphere("CheckerBall", (-0.55, 0.1, 0.45), 0.45, checker)
     metal = _textured(name + "_metal", "gradient", "Non-Color", socket="Roughness", Base_Color=(0.9, 0.75, 0.5),
                       Metallic=1.0)
     uv_sphere("MetalBall", (0.6, 0.3, 0.45), 0.45, metal)
-    world = bpy.context.scene.world
-    nt = world.node_tree
-    env = nt.nodes.new("ShaderNodeTexEnvironment")
-    env.image = bpy.data.images.load(IMAGES["env"], check_existing=True)
-    env.image.colorspace_settings.name = "Linear Rec.709"
-    nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
+    hdri_world()
     B.lamp("Point", "POINT", (-1.2, -1.0, 1.6), energy=80.0, shadow_soft_size=0.2, color=(1.0, 0.85, 0.7))
     B.lamp("Spot", "SPOT", (0.8, -1.5, 2.5), (math.radians(35), 0.0, math.radians(20)), energy=250.0,
            shadow_soft_size=0.1, spot_size=math.radians(45), spot_blend=0.3)
