@@ -6,6 +6,7 @@ after every pass, ``should_stop()`` is polled between passes and inside long one
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -13,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .film import Film
+from .processes import MIN_REMAINING_SECONDS, PassWorkers, process_count, worker_payload
 from .scene import Scene
 from .settings import RenderSettings
 
@@ -92,11 +94,73 @@ def render(scene: Scene, settings: RenderSettings,
 
     integrator = make_integrator(scene, settings, stats, stop_inside_pass)
     stats.algorithm = integrator.name
+    # Passes are handed out by index: to this process, and to worker processes once the
+    # first pass shows the render is long enough to pay for starting them (core.processes).
+    spare = process_count(settings.processes) - 1 if integrator.independent_passes else 0
+    workers = None
+    queue = {"next": 0, "retry": []}
+    done_passes = 0
+
+    def take():
+        """The next pass index to render, or None when all are handed out."""
+        if queue["retry"]:
+            return queue["retry"].pop(0)
+        if passes_total and queue["next"] >= passes_total:
+            return None
+        queue["next"] += 1
+        return queue["next"] - 1
+
+    def feed():
+        for worker in workers.wanting():
+            index = take()
+            if index is None:
+                return
+            worker.give(index)
+
+    def merge(added):
+        nonlocal done_passes
+        complete = sum(1 for _, whole in added if whole)
+        done_passes += complete
+        stats.count("worker_passes", complete)
+        queue["retry"] += workers.lost_passes()
+        return bool(added)
+
+    def report(elapsed):
+        if on_pass is None:
+            return
+        fraction = 0.0
+        if passes_total:
+            fraction = done_passes / passes_total
+        if time_limit:
+            fraction = max(fraction, elapsed / time_limit)
+        total = f"/{passes_total}" if passes_total else ""
+        msg = f"Pass {done_passes}{total} | {integrator.name} | {elapsed:.1f} s"
+        if stats.auto_choice:
+            msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
+        if time_limit:
+            msg += f" of {time_limit:.0f} s"
+        if workers is not None and workers.workers:
+            msg += f" | {1 + sum(w.alive for w in workers.workers)} processes"
+        on_pass(film.image(), Progress(done_passes, passes_total, elapsed, time_limit, min(fraction, 1.0), msg))
+
     try:
         while True:
             if should_stop():
                 stats.cancelled = True
                 break
+            if workers is not None:
+                merge(workers.collect(film))
+                feed()
+            pass_index = take()
+            if pass_index is None:
+                # Every pass is handed out: wait for the workers' last ones.
+                if workers is None or workers.outstanding == 0:
+                    break
+                if merge(workers.collect(film, timeout=0.05)):
+                    report(time.perf_counter() - start)
+                if time_limit and time.perf_counter() - start >= time_limit:
+                    break
+                continue
             t0 = time.perf_counter()
             try:
                 integrator.render_pass(pass_index, film)
@@ -104,27 +168,35 @@ def render(scene: Scene, settings: RenderSettings,
                 stats.cancelled = not budget["hit"]
                 break
             budget["first_pass_done"] = True
-            stats.add_time("camera_passes", time.perf_counter() - t0)
-            pass_index += 1
-            stats.passes = pass_index
+            seconds = time.perf_counter() - t0
+            stats.add_time("camera_passes", seconds)
+            done_passes += 1
             elapsed = time.perf_counter() - start
-            fraction = 0.0
-            if passes_total:
-                fraction = pass_index / passes_total
-            if time_limit:
-                fraction = max(fraction, elapsed / time_limit)
-            done = (passes_total and pass_index >= passes_total) or (time_limit and elapsed >= time_limit)
-            if on_pass is not None:
-                total = f"/{passes_total}" if passes_total else ""
-                msg = f"Pass {pass_index}{total} | {integrator.name} | {elapsed:.1f} s"
-                if stats.auto_choice:
-                    msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
+            if spare > 0 and workers is None:
+                remaining = (passes_total - queue["next"]) * seconds if passes_total else float("inf")
                 if time_limit:
-                    msg += f" of {time_limit:.0f} s"
-                on_pass(film.image(), Progress(pass_index, passes_total, elapsed, time_limit, min(fraction, 1.0), msg))
-            if done:
+                    remaining = min(remaining, time_limit - elapsed)
+                if remaining >= MIN_REMAINING_SECONDS:
+                    workers = PassWorkers(min(spare, passes_total - queue["next"]) if passes_total else spare,
+                                          worker_payload(scene, settings, integrator))
+                    feed()
+            if workers is not None:
+                merge(workers.collect(film))
+            stats.passes = done_passes
+            report(elapsed)
+            if (passes_total and done_passes >= passes_total) or (time_limit and elapsed >= time_limit):
                 break
     finally:
+        if workers is not None:
+            merge(workers.close(film, wait=not stats.cancelled))
+            stats.counters["processes"] = 1 + len(workers.workers)
+            stats.counters["rays"] = stats.counters.get("rays", 0) + workers.counters.get("rays", 0)
+            for failure in workers.failures:
+                stats.warnings.append(failure)
+            if not workers.workers:
+                stats.warnings.append("no Python interpreter to start render processes in "
+                                      f"(sys.executable is {sys.executable!r}): rendered in one process")
+        stats.passes = done_passes
         stats.dropped_samples = film.dropped + getattr(film, "progressive_dropped", 0)
         if stats.dropped_samples:
             msg = f"{stats.dropped_samples} non-finite or negative samples were discarded"

@@ -78,6 +78,11 @@ SETTINGS: tuple[Setting, ...] = (
             "Camera samples per pixel in each pass", 1, 4096, 64),
     Setting("max_depth", int, 12, "Max Bounces",
             "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
+    Setting("processes", int, 0, "Processes",
+            "Processes that render passes side by side (0 = one per CPU; in Blender, as its Threads "
+            "setting, e.g. blender -t N). Path tracing, photon mapping and the bidirectional algorithms "
+            "share out their passes; the progressive photon mappers refine one estimate in one process",
+            0, 1024, 64, panel="performance"),
     Setting("scene_analysis", bool, True, "Skip Impossible Effects",
             "Analyse the scene first and skip the work for effects that cannot occur "
             "(no caustic map without specular surfaces, no gathering without indirect light, ...)"),

@@ -107,6 +107,10 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 self._fail(str(ex), result)
                 stats_out["error"] = str(ex)
                 return
+            if settings.processes == 0:
+                # Automatic: as many as Blender's own Threads setting (Performance panel,
+                # or ``blender -t N`` on a farm), which is the CPU count when automatic.
+                settings = settings.replace(processes=max(1, int(render.threads)))
             stats_out["settings"] = dict(settings.values)
 
             self.update_stats("", "Kaustika | exporting scene")

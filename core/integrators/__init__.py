@@ -5,14 +5,17 @@ from __future__ import annotations
 from ..settings import RenderSettings, SettingsError
 
 
-def make_integrator(scene, settings: RenderSettings, stats, should_stop):
+def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None):
     """Build the integrator the settings name, after the scene analysis (core.analysis):
     ``auto`` picks the algorithm from it, and every algorithm skips the effects that cannot
-    occur.  The analysis and the choice are recorded in ``stats.effects`` and warnings."""
+    occur.  The analysis and the choice are recorded in ``stats.effects`` and warnings.
+    ``effects``: an analysis already made (a worker process gets the main process's,
+    core.processes); the integrator keeps it as ``scene_effects``."""
     from ..analysis import analyse, choose_algorithm
     from .common import RenderContext
     ctx = RenderContext(scene, stats)
-    effects = analyse(ctx, settings)
+    if effects is None:
+        effects = analyse(ctx, settings)
     stats.effects = effects.as_dict()
     algorithm = settings.algorithm
     if algorithm == "auto":
@@ -20,6 +23,12 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop):
         stats.auto_choice = {"algorithm": algorithm, "reason": why}
     # With the analysis switched off nothing is skipped (the analysis is still reported).
     kwargs = dict(ctx=ctx, effects=effects if settings.scene_analysis else None)
+    integrator = _construct(algorithm, scene, settings, stats, should_stop, kwargs)
+    integrator.scene_effects = effects
+    return integrator
+
+
+def _construct(algorithm, scene, settings, stats, should_stop, kwargs):
     if algorithm == "pt":
         from .path_tracer import PathTracer
         return PathTracer(scene, settings, stats, should_stop, **kwargs)

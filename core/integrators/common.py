@@ -17,6 +17,10 @@ class Integrator:
     """What every integrator keeps: the scene, its settings, the stats it reports into, the
     stop callback, the shared RenderContext and the number of film pixels."""
 
+    # True where every pass is an estimate of its own, seeded by its index alone: then
+    # passes may be rendered by other processes and their films added (core.processes).
+    independent_passes = False
+
     def __init__(self, scene, settings, stats, should_stop, ctx=None):
         self.scene = scene
         self.settings = settings
@@ -32,6 +36,15 @@ class Integrator:
         so; core.render keeps what the pass finished."""
         if self.should_stop():
             raise Cancelled()
+
+    def shared_state(self) -> dict:
+        """What an earlier pass fixed for all later ones (a probed radius, ...): a worker
+        process adopts it before its first pass, so its passes equal this process's."""
+        return {}
+
+    def adopt_shared_state(self, state: dict) -> None:
+        for name, value in state.items():
+            setattr(self, name, value)
 
 
 

@@ -21,6 +21,7 @@ from .common import Integrator
 class PathTracer(Integrator):
     name = "pt"
     CHUNK = 1 << 16
+    independent_passes = True
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         super().__init__(scene, settings, stats, should_stop, ctx)

@@ -48,6 +48,8 @@ PROBE_PIXELS = 128 * 128
 class PhotonMapper(Integrator):
     name = "pm"
     CHUNK = 1 << 14
+    # Fresh maps and cache every pass; the visibility probe is seeded by the seed alone.
+    independent_passes = True
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         check_photon_budget(settings, scene)   # refuse before tracing, with the numbers
@@ -108,6 +110,10 @@ class PhotonMapper(Integrator):
             parts_g.append(g)
             parts_c.append(c)
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
+
+    def shared_state(self) -> dict:
+        """The visibility cells pass 0 probed (the probe is seeded by the seed alone)."""
+        return {"caustic_cells": self.caustic_cells, "_probed": self._probed}
 
     def probe_visibility(self):
         """Visibility cells from a sparse camera pass (about PROBE_PIXELS pixels on a

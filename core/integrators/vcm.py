@@ -123,6 +123,7 @@ RADIUS_PROBE_PIXELS = 1 << 14
 
 class VertexMerging(Integrator):
     CHUNK = 1 << 13
+    independent_passes = True     # r_i depends on the pass index alone, r_0 on pass 0's probe
 
     def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None, effects=None):
         super().__init__(scene, settings, stats, should_stop, ctx)
@@ -150,6 +151,9 @@ class VertexMerging(Integrator):
         if not self.pinhole and self.use_vc:
             stats.warnings.append(f"{mode}: an orthographic camera cannot be connected to; "
                                   "light tracing to the camera is skipped")
+
+    def shared_state(self) -> dict:
+        return {"r0": self.r0}
 
     def mis(self, x):
         return x * x if self.power else x

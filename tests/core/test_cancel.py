@@ -44,7 +44,8 @@ class StopAfter:
 def test_cancel_mid_pass_keeps_finished_passes():
     scene = cornell_scene(size=64)
     # 64 x 64 x 48 samples = 196608 per pass: several chunks, so polls happen mid-pass.
-    settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 50, "samples_per_pass": 48, "seed": 5})
+    settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 50, "samples_per_pass": 48, "seed": 5,
+                                         "processes": 1})   # worker processes: test_processes
     stop = StopAfter(passes_done=2, polls=2)
     image, stats = render(scene, settings, on_pass=stop.on_pass, should_stop=stop)
     assert stop.stopped, "the stop request was never polled"
@@ -129,7 +130,7 @@ INTEGRATORS_DIR = os.path.join("core", "integrators") + os.sep
 # Small chunks so a 32 x 32 image and 8192 photons make many chunks per phase.
 CHUNK, PHOTON_BATCH = 64, 1024
 DEPTH, GATHER, LIGHT_SAMPLES = 3, 4, 2
-SETTINGS = dict(passes=2, seed=3, scene_analysis=False, max_depth=DEPTH, photon_max_depth=DEPTH,
+SETTINGS = dict(passes=2, seed=3, processes=1, scene_analysis=False, max_depth=DEPTH, photon_max_depth=DEPTH,
                 global_photons=8 * PHOTON_BATCH, caustic_photons=8 * PHOTON_BATCH,
                 photons_per_pass=8 * PHOTON_BATCH, final_gather_rays=GATHER, photons_per_estimate=8,
                 light_samples=LIGHT_SAMPLES)

@@ -1,0 +1,106 @@
+"""Passes rendered in worker processes (core.processes): real processes, real pipes.
+
+The passes of pt, pm and the bidirectional family are seeded by their index alone, so a
+render whose passes were shared out between processes must give the image one process
+gives, up to the rounding of the float64 sums (float32 output: equal to ~1e-6).  A worker
+that dies, or an interpreter that cannot be started, costs speed, never passes or the
+image.  The start-up threshold (a worker starts only if the render has MIN_REMAINING_SECONDS
+left after its first pass) is set to 0 here, so the tiny scenes use workers too."""
+import numpy as np
+import pytest
+
+import kaustika.core.render as core_render
+from kaustika.core import processes
+from kaustika.core.render import render
+from kaustika.core.settings import RenderSettings, SettingsError
+
+from builders import cornell_scene, mirror_sds_scene
+
+
+@pytest.fixture
+def start_workers_at_once(monkeypatch):
+    monkeypatch.setattr(core_render, "MIN_REMAINING_SECONDS", 0.0)
+
+
+def _render(scene, **values):
+    return render(scene, RenderSettings.from_mapping({"seed": 4, **values}))
+
+
+@pytest.mark.parametrize("algorithm,scene,extra", [
+    ("pt", "cornell", {}),
+    ("vcm", "sds", {}),
+    ("bpt", "cornell", {}),
+    ("pm", "sds", {"global_photons": 4000, "caustic_photons": 4000, "final_gather_rays": 4}),
+])
+def test_shared_passes_give_the_single_process_image(start_workers_at_once, algorithm, scene, extra):
+    scene = cornell_scene(size=16) if scene == "cornell" else mirror_sds_scene(size=16)
+    one, st1 = _render(scene, algorithm=algorithm, passes=6, processes=1, **extra)
+    two, st2 = _render(scene, algorithm=algorithm, passes=6, processes=2, **extra)
+    assert "processes" not in st1.counters
+    assert st2.counters["processes"] == 2
+    assert st2.counters["worker_passes"] >= 1, "the worker rendered no pass"
+    assert st1.passes == st2.passes == 6
+    assert not st2.warnings, st2.warnings
+    assert np.all(np.isfinite(two))
+    np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6 * float(np.max(one)))
+    # Every ray is counted, wherever it was traced.
+    assert st2.counters["rays"] == st1.counters["rays"]
+
+
+def test_progressive_photon_mapping_stays_in_one_process(start_workers_at_once):
+    _, st = _render(cornell_scene(size=12), algorithm="sppm", passes=3, photons_per_pass=2000, processes=2)
+    assert "processes" not in st.counters and st.passes == 3
+
+
+def test_a_dying_worker_costs_no_pass(start_workers_at_once, monkeypatch):
+    """The worker exits at once; the main process renders the passes it was given."""
+    monkeypatch.setattr(processes, "BOOTSTRAP", "import sys; sys.exit(3)")
+    scene = cornell_scene(size=16)
+    one, _ = _render(scene, algorithm="pt", passes=5, processes=1)
+    two, st = _render(scene, algorithm="pt", passes=5, processes=2)
+    assert st.passes == 5
+    assert any("render process 1 failed" in w for w in st.warnings), st.warnings
+    np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6 * float(np.max(one)))
+
+
+def test_a_worker_error_is_reported_with_its_reason(start_workers_at_once, monkeypatch):
+    monkeypatch.setattr(processes, "BOOTSTRAP", "raise RuntimeError('no numpy here')")
+    _, st = _render(cornell_scene(size=12), algorithm="pt", passes=3, processes=2)
+    assert st.passes == 3
+    assert any("render process 1 failed" in w for w in st.warnings), st.warnings
+
+
+def test_no_interpreter_renders_in_one_process(start_workers_at_once, monkeypatch):
+    monkeypatch.setattr(processes, "python_executable", lambda: None)
+    _, st = _render(cornell_scene(size=12), algorithm="pt", passes=3, processes=2)
+    assert st.passes == 3
+    assert any("rendered in one process" in w for w in st.warnings), st.warnings
+
+
+def test_time_budget_with_workers_ends_and_counts_their_passes(start_workers_at_once):
+    image, st = _render(cornell_scene(size=24), algorithm="vcm", passes=0, time_limit=2.0, processes=2)
+    assert not st.cancelled
+    assert st.counters["processes"] == 2
+    assert st.passes >= 1
+    assert np.all(np.isfinite(image)) and float(np.mean(image[..., :3])) > 0.0
+
+
+def test_cancel_with_workers_returns_promptly_and_finite(start_workers_at_once):
+    calls = {"n": 0}
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] > 40
+
+    image, st = render(cornell_scene(size=24), RenderSettings.from_mapping(
+        {"algorithm": "pt", "passes": 1000, "samples_per_pass": 4, "processes": 2, "seed": 1}), should_stop=stop)
+    assert st.cancelled
+    assert 1 <= st.passes < 1000
+    assert np.all(np.isfinite(image))
+
+
+def test_processes_setting_is_checked():
+    with pytest.raises(SettingsError, match="processes"):
+        RenderSettings.from_mapping({"processes": -1})
+    assert processes.process_count(0) == processes.cpu_count() >= 1
+    assert processes.process_count(3) == 3
