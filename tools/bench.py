@@ -238,6 +238,13 @@ def score(img, ref, ref_var) -> dict:
             "rmse": float(S.rmse(np.asarray(img)[..., :3], ref)) if hasattr(S, "rmse") else float("nan")}
 
 
+def _cycles_threads() -> int:
+    """The threads Cycles renders with here (Blender's automatic count)."""
+    _bpy_with_kaustika()
+    import bpy
+    return int(bpy.context.scene.render.threads)
+
+
 def render_cycles_budget(scene_name: str, budget: float, resolution=RES, seed=1):
     """Cycles by the recipe, stopped by its own time limit (sample count unbounded)."""
     _bpy_with_kaustika()
@@ -290,13 +297,16 @@ def equal_time(scene_name: str, algorithms, budget: float, ref_spp: int) -> tupl
     lines = [f"Scene `scenes/{scene_name}.blend` at {RES[0]}x{RES[1]}; budget {budget:g} s of wall-clock "
              f"time for each renderer, run one after the other in this process. Reference: Cycles "
              f"{ref_spp} spp as two halves (seeds 1000, 1001; {made}); its own noise, estimated "
-             f"from the halves, is subtracted in the *corrected* column.", "",
-             "| renderer | wall [s] | passes | relMSE raw | relMSE corrected | image mean (ref) |"
+             f"from the halves, is subtracted in the *corrected* column. Kaustika renders with its "
+             f"automatic process count (Blender's Threads, as Cycles' threads); the progressive photon "
+             f"mappers use one process (core.processes).", "",
+             "| renderer | wall [s] | passes | processes | relMSE raw | relMSE corrected | image mean (ref) |"
              " efficiency 1/(relMSE·wall) | share of raw error in the worst 1 % of pixels |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for name, wall, passes, sc, _ in rows:
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, wall, passes, sc, st in rows:
         eff = 1.0 / (max(sc["corrected"], 1e-12) * wall)
-        lines.append(f"| {name} | {wall:.1f} | {passes} | {sc['raw']:.4g} | {sc['corrected']:.4g} | "
+        procs = (st.get("counters") or {}).get("processes", 1) if st else f"{_cycles_threads()} threads"
+        lines.append(f"| {name} | {wall:.1f} | {passes} | {procs} | {sc['raw']:.4g} | {sc['corrected']:.4g} | "
                      f"{sc['mean']:.4f} ({sc['ref_mean']:.4f}) | {eff:.3g} | {sc['top1']:.0%} |")
     lines.append(f"\nReference noise alone contributes relMSE {rows[0][3]['ref_noise']:.3g} to every raw figure.")
     cyc = rows[-1]
@@ -759,17 +769,27 @@ def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
     from kaustika.core.settings import RenderSettings
     res = (128, 128) if quick else (512, 512)
     scene = _core_scene("cornell", resolution=res)
-    # SmallVCM's merge radius rule (0.003 of the scene sphere's radius), for the same work.
-    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False, radius_factor=0.003)
-    c0, w0 = time.process_time(), time.perf_counter()
-    _, st = render(scene, settings)
-    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    # The same work as SmallVCM's iteration: its merge radius rule (0.003 of the scene
+    # sphere's radius) and its maximum path length of 10 segments (max_depth 8, see
+    # core.integrators.vcm), in one process.  Its figure is CPU time per iteration of a long
+    # run, so the set-up (imports, Embree build, scene analysis) is left out: the CPU time of
+    # a 3-pass render minus a 1-pass render's, over the 2 passes between.
+    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False, radius_factor=0.003,
+                                        max_depth=8, processes=1)
+    cpus = {}
+    for passes in (1, 3):
+        c0, w0 = time.process_time(), time.perf_counter()
+        _, st = render(scene, settings.replace(passes=passes))
+        cpus[passes] = (time.process_time() - c0, time.perf_counter() - w0)
+    cpu, wall = (cpus[3][0] - cpus[1][0]) / 2.0, (cpus[3][1] - cpus[1][1]) / 2.0
     scale = (512 * 512) / (res[0] * res[1])
     lo, hi = SMALLVCM_CPU_S_PER_PASS
     lines = [f"One VCM pass (merging and connections both on) on `scenes/cornell.blend` at {res[0]}x{res[1]}, "
-             f"SmallVCM's radius rule (radius_factor 0.003: r0 = {st.counters.get('merge_radius', 0):.4g}): "
-             f"{st.counters.get('light_vertices', 0):,} light vertices; this process {cpu:.1f} CPU-s "
-             f"({wall:.1f} s wall). SmallVCM (C++, measured here earlier on the same kind of machine, "
+             f"SmallVCM's radius rule (radius_factor 0.003: r0 = {st.counters.get('merge_radius', 0):.4g}) and "
+             f"maximum path length (10 segments, max_depth 8): {st.counters.get('light_vertices', 0):,} light "
+             f"vertices; one process, {cpu:.1f} CPU-s ({wall:.1f} s wall) per pass (a 3-pass render's CPU time "
+             f"minus a 1-pass render's, over 2: set-up excluded; the 1-pass render took {cpus[1][0]:.1f} CPU-s). "
+             f"SmallVCM (C++, measured here earlier on the same kind of machine, "
              f"../shared/reference/anchors_algorithms.md): {lo}-{hi} CPU-s per 512^2 VCM iteration.",
              "", f"- **Kaustika / SmallVCM CPU time per 512^2 pass: {cpu * scale / hi:.1f}x - "
              f"{cpu * scale / lo:.1f}x** (goal: within 5x)" + (" (scaled from 128^2)" if quick else "")]
