@@ -85,6 +85,19 @@ def process_count(requested: int) -> int:
     return cpu_count() if int(requested) <= 0 else int(requested)
 
 
+def affordable_workers(wanted: int, pass_bytes: int, available: int | None = None) -> int:
+    """How many of ``wanted`` workers fit in memory beside this process when a pass takes
+    ``pass_bytes`` at its peak (core.budget's estimate and limit, MEMORY_FRACTION of what
+    the kernel says is available, with one pass left for this process)."""
+    from .budget import MEMORY_FRACTION, available_memory
+    if pass_bytes <= 0:
+        return wanted
+    avail = available_memory() if available is None else available
+    if avail is None:
+        return wanted
+    return max(0, min(wanted, int(MEMORY_FRACTION * avail // pass_bytes) - 1))
+
+
 def python_executable() -> str | None:
     """The interpreter a worker runs in, or None when there is none to run (an embedding
     program whose sys.executable is not a Python, e.g. an old Blender's own binary)."""

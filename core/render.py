@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .film import Film
-from .processes import MIN_REMAINING_SECONDS, PassWorkers, process_count, worker_payload
+from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .scene import Scene
 from .settings import RenderSettings
 
@@ -177,9 +177,16 @@ def render(scene: Scene, settings: RenderSettings,
                 if time_limit:
                     remaining = min(remaining, time_limit - elapsed)
                 if remaining >= MIN_REMAINING_SECONDS:
-                    workers = PassWorkers(min(spare, passes_total - queue["next"]) if passes_total else spare,
-                                          worker_payload(scene, settings, integrator))
-                    feed()
+                    wanted = min(spare, passes_total - queue["next"]) if passes_total else spare
+                    count = affordable_workers(wanted, integrator.pass_bytes())
+                    if count < wanted:
+                        stats.warnings.append(
+                            f"{1 + count} of {1 + wanted} processes: a {integrator.name} pass needs about "
+                            f"{integrator.pass_bytes() / 1e9:.2f} GB, and each process renders passes of its own")
+                    spare = 0
+                    if count > 0:
+                        workers = PassWorkers(count, worker_payload(scene, settings, integrator))
+                        feed()
             if workers is not None:
                 merge(workers.collect(film))
             stats.passes = done_passes

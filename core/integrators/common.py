@@ -42,6 +42,11 @@ class Integrator:
         process adopts it before its first pass, so its passes equal this process's."""
         return {}
 
+    def pass_bytes(self) -> int:
+        """Peak memory of one pass where it is large (0: small or unknown); a worker process
+        renders passes of its own, so each costs this much again (core.processes)."""
+        return 0
+
     def adopt_shared_state(self, state: dict) -> None:
         for name, value in state.items():
             setattr(self, name, value)

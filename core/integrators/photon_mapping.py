@@ -37,7 +37,7 @@ from ..projection import SpecularTargets
 from ..visibility import VisibleCells
 from ..sampling import rng_for
 from .camera_walk import walk
-from ..budget import check_photon_budget
+from ..budget import check_photon_budget, photon_pass_bytes
 from .common import Integrator, next_event
 
 GATHER_SPECULAR_DEPTH = 8
@@ -110,6 +110,9 @@ class PhotonMapper(Integrator):
             parts_g.append(g)
             parts_c.append(c)
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
+
+    def pass_bytes(self) -> int:
+        return photon_pass_bytes(self.settings, self.scene.materials)[0]
 
     def shared_state(self) -> dict:
         """The visibility cells pass 0 probed (the probe is seeded by the seed alone)."""

@@ -104,3 +104,20 @@ def test_processes_setting_is_checked():
         RenderSettings.from_mapping({"processes": -1})
     assert processes.process_count(0) == processes.cpu_count() >= 1
     assert processes.process_count(3) == 3
+
+
+def test_workers_are_limited_by_the_memory_of_a_photon_pass(start_workers_at_once, monkeypatch):
+    """Each process builds photon maps of its own: where memory holds only this process's
+    pass, no worker starts, and the render says why."""
+    from kaustika.core import budget
+    settings = {"algorithm": "pm", "passes": 3, "global_photons": 4000, "caustic_photons": 0,
+                "final_gather_rays": 4, "processes": 3}
+    scene = cornell_scene(size=12)
+    need = budget.photon_pass_bytes(RenderSettings.from_mapping(settings), scene.materials)[0]
+    monkeypatch.setattr(budget, "available_memory", lambda: int(1.5 * need / budget.MEMORY_FRACTION))
+    _, st = render(scene, RenderSettings.from_mapping(settings))
+    assert st.passes == 3 and "processes" not in st.counters
+    assert any("1 of 3 processes" in w for w in st.warnings), st.warnings
+    # Room for two passes beside this process's: two workers.
+    assert processes.affordable_workers(2, need, int(3.01 * need / budget.MEMORY_FRACTION)) == 2
+    assert processes.affordable_workers(2, 0, 1) == 2           # no estimate: no limit
