@@ -761,38 +761,64 @@ def section_progressive(quick: bool) -> list[str]:
 
 
 SMALLVCM_CPU_S_PER_PASS = (1.4, 2.9)   # ../shared/reference/anchors_algorithms.md, 512^2 VCM iteration
+# Its per-scene figures (``vcm -i 64``: CPU seconds / 64 iterations, same file, section 1.10).
+# Scene 1 is the one lit as ours are, by an area light under the ceiling (its "light box"),
+# in the same Cornell box; scene 3's constant sky enters through the open front.
+SMALLVCM_SCENE_CPU_S = {"s0 sun": 133 / 64, "s1 area light": 185 / 64, "s2 point": 148 / 64, "s3 sky": 88 / 64}
+SMALLVCM_SAME_SCENE = "s1 area light"
+
+
+def vcm_pass_cpu(name: str, res) -> tuple[list[float], dict]:
+    """CPU seconds of VCM passes 1 and 2 (pass 0 warms up) on scene ``name``, as SmallVCM's
+    iteration: its merge radius rule (0.003 of the scene sphere's radius) and maximum path
+    length of 10 segments (max_depth 8, see core.integrators.vcm), one process, set-up
+    (imports, Embree build, scene analysis) left out as in its per-iteration figure."""
+    from kaustika.core.film import Film
+    from kaustika.core.integrators import make_integrator
+    from kaustika.core.render import RenderStats
+    from kaustika.core.settings import RenderSettings
+    scene = _core_scene(name, resolution=res)
+    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False, radius_factor=0.003,
+                                        max_depth=8, processes=1)
+    stats = RenderStats()
+    integrator = make_integrator(scene, settings, stats, lambda: False)
+    film = Film(*res)
+    cpu = []
+    for index in range(3):
+        c0 = time.process_time()
+        integrator.render_pass(index, film)
+        cpu.append(time.process_time() - c0)
+    return cpu[1:], stats.counters
 
 
 def section_vcm(budget: float, quick: bool, cache: dict) -> list[str]:
-    """One 512^2 VCM pass on the Cornell box beside SmallVCM's figure; equal-time table."""
-    from kaustika.core.render import render
-    from kaustika.core.settings import RenderSettings
+    """One 512^2 VCM pass on the Cornell boxes beside SmallVCM's figure; equal-time table."""
     res = (128, 128) if quick else (512, 512)
-    scene = _core_scene("cornell", resolution=res)
-    # The same work as SmallVCM's iteration: its merge radius rule (0.003 of the scene
-    # sphere's radius) and its maximum path length of 10 segments (max_depth 8, see
-    # core.integrators.vcm), in one process.  Its figure is CPU time per iteration of a long
-    # run, so the set-up (imports, Embree build, scene analysis) is left out: the CPU time of
-    # a 3-pass render minus a 1-pass render's, over the 2 passes between.
-    settings = RenderSettings().replace(algorithm="vcm", passes=1, seed=1, scene_analysis=False, radius_factor=0.003,
-                                        max_depth=8, processes=1)
-    cpus = {}
-    for passes in (1, 3):
-        c0, w0 = time.process_time(), time.perf_counter()
-        _, st = render(scene, settings.replace(passes=passes))
-        cpus[passes] = (time.process_time() - c0, time.perf_counter() - w0)
-    cpu, wall = (cpus[3][0] - cpus[1][0]) / 2.0, (cpus[3][1] - cpus[1][1]) / 2.0
     scale = (512 * 512) / (res[0] * res[1])
     lo, hi = SMALLVCM_CPU_S_PER_PASS
-    lines = [f"One VCM pass (merging and connections both on) on `scenes/cornell.blend` at {res[0]}x{res[1]}, "
-             f"SmallVCM's radius rule (radius_factor 0.003: r0 = {st.counters.get('merge_radius', 0):.4g}) and "
-             f"maximum path length (10 segments, max_depth 8): {st.counters.get('light_vertices', 0):,} light "
-             f"vertices; one process, {cpu:.1f} CPU-s ({wall:.1f} s wall) per pass (a 3-pass render's CPU time "
-             f"minus a 1-pass render's, over 2: set-up excluded; the 1-pass render took {cpus[1][0]:.1f} CPU-s). "
-             f"SmallVCM (C++, measured here earlier on the same kind of machine, "
-             f"../shared/reference/anchors_algorithms.md): {lo}-{hi} CPU-s per 512^2 VCM iteration.",
-             "", f"- **Kaustika / SmallVCM CPU time per 512^2 pass: {cpu * scale / hi:.1f}x - "
-             f"{cpu * scale / lo:.1f}x** (goal: within 5x)" + (" (scaled from 128^2)" if quick else "")]
+    same = SMALLVCM_SCENE_CPU_S[SMALLVCM_SAME_SCENE]
+    lines = [f"CPU time of one VCM pass (merging and connections both on) at {res[0]}x{res[1]}, as SmallVCM's "
+             "iteration: its radius rule (radius_factor 0.003) and maximum path length (10 segments, max_depth 8), "
+             "one process, passes 1 and 2 of a render (pass 0 and the set-up left out). SmallVCM (C++, measured "
+             "here earlier on the same kind of machine, ../shared/reference/anchors_algorithms.md; CPU-s per 512^2 "
+             "iteration of `vcm -i 64`): " + ", ".join(f"{k} {v:.2f}" for k, v in SMALLVCM_SCENE_CPU_S.items())
+             + f". Its scene {SMALLVCM_SAME_SCENE.split()[0]} is the one lit as ours: an area light under the "
+             "ceiling of the Cornell box.", "",
+             "| scene | light vertices | merge radius | CPU-s per pass (passes 1, 2) | / SmallVCM "
+             f"{SMALLVCM_SAME_SCENE} | / SmallVCM {lo}-{hi} |", "| --- | --- | --- | --- | --- | --- |"]
+    worst = 0.0
+    for name in ("cornell", "cornell_spheres"):
+        cpu, counters = vcm_pass_cpu(name, res)
+        per = max(cpu) * scale
+        worst = max(worst, per)
+        lines.append(f"| `scenes/{name}.blend` | {counters.get('light_vertices', 0):,} | "
+                     f"{counters.get('merge_radius', 0):.4g} | {', '.join(f'{c * scale:.1f}' for c in cpu)} | "
+                     f"{per / same:.1f}x | {per / hi:.1f}x - {per / lo:.1f}x |")
+    lines += ["", f"- **Kaustika / SmallVCM CPU time per 512^2 pass, the slower of the two passes and scenes: "
+              f"{worst / same:.1f}x its area-lit scene ({worst / hi:.1f}x - {worst / lo:.1f}x its range over all "
+              f"four scenes); goal within 5x: {'met' if worst / same <= 5 else 'not met'} for the same scene, "
+              f"{'met' if worst / lo <= 5 else 'not met'} for its fastest (sky-lit) one**"
+              + (" (scaled from 128^2)" if quick else "")]
     algorithms = ["pt", "lt", "bpt", "bpm", "vcm", "sppm", "pm"]
     # cornell_spheres: its caustics seen in the mirror ball and through the glass ball are
     # the noisiest part of a Cycles render, so its reference gets 4x the samples.
