@@ -994,3 +994,31 @@ class BSDF:
             weight[idx] = np.where(side_ok[:, None], val, 0.0)
             delta[idx] = True
         return wi, weight, pdf, delta
+
+
+def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarray,
+                  adjoint: bool = False) -> np.ndarray:
+    """(N,3): what of a scattering into ``w`` (sampled by ``bsdf``; ``delta`` its flag)
+    a lamp hiding the HIDE_* categories ``hidden`` may still light, per channel: f of the
+    lobes whose bounce is not of a hidden type over the whole f at w (0 where f is 0), in
+    the radiance direction (a camera path's bounce before it hits the lamp) or, with
+    ``adjoint``, the importance one (the first bounce of a photon or light subpath, which
+    keeps its visible share).  Cycles drops the sample when its bounce is of a hidden type
+    (light/common.h, is_light_shader_visible_to_path); this is the expected value of that
+    when the lobe choice goes with f, exact where the side decides the bounce (glass), and
+    needs no lobe bookkeeping (it is also Cycles' light_visibility_correction of path
+    guiding).  A delta bounce's one lobe is glossy when w leaves on the geometric normal's
+    side (mirrors, coat, glass reflection), transmission otherwise."""
+    share = np.ones((len(w), 3))
+    nd = np.nonzero(~delta)[0]
+    if len(nd):
+        sub = bsdf._sub(nd)
+        f_all, _ = sub.eval(w[nd], adjoint=adjoint)
+        f_seen, _ = sub.eval(w[nd], adjoint=adjoint, hidden=hidden[nd], by_bounce=True)
+        share[nd] = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
+    dl = np.nonzero(delta)[0]
+    if len(dl):
+        reflected = dot(w[dl], bsdf.ng[dl]) > 0.0
+        bits = np.where(reflected, hidden[dl] & HIDE_GLOSSY, hidden[dl] & HIDE_TRANSMISSION)
+        share[dl] = np.where(bits != 0, 0.0, 1.0)[:, None]
+    return share

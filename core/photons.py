@@ -21,7 +21,7 @@ and density estimation evaluates f at the photon without the hidden lobes, class
 the bounce (BSDF.eval ``by_bounce``: the photon leaves towards the gather ray, which is
 what pm's camera side and next_event without a corrected walk do too).  Scattered on, the
 sampled direction's weight is scaled by the share of f the visible lobes give there
-(first_scatter_visibility: f_seen / f, Cycles' light_visibility_correction for the
+(core.bsdf.visible_share: f_seen / f, Cycles' light_visibility_correction for the
 adjoint, a delta bounce glossy on the geometric normal's side, transmission otherwise):
 the expected value of dropping the samples of hidden lobes, so a photon whose only lobes
 there are hidden dies at the roulette.  Caustic photons are never stored at their first
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY
+from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, visible_share
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
                        to_world, uniform_cone, uniform_sphere, uniform_triangle)
@@ -315,28 +315,6 @@ class PhotonBatch:
                            None if self.hidden is None else self.hidden[keep])
 
 
-def first_scatter_visibility(bsdf: BSDF, wi: np.ndarray, delta: np.ndarray, hidden: np.ndarray) -> np.ndarray:
-    """(N,3) factors for photons that leave their first hit along wi (sampled by
-    ``bsdf.sample(adjoint=True)``; ``delta`` its flag) and came from lamps hiding the
-    HIDE_* bits ``hidden``: f of the lobes whose bounce is not of a hidden type over the
-    whole f at wi, both in the adjoint (0 where f is 0) -- the expected value of Cycles'
-    dropping the samples of hidden lobes, so the photon stays unbiased for the visible
-    lobes.  A delta bounce is glossy on the geometric normal's side and transmission
-    otherwise, by core.integrators.common.light_visibility_correction itself."""
-    from .integrators.common import light_visibility_correction   # (core.integrators imports this module)
-    out = np.ones((len(wi), 3))
-    nd = np.nonzero(~delta)[0]
-    if len(nd):
-        sub = bsdf._sub(nd)
-        f_all, _ = sub.eval(wi[nd], adjoint=True)
-        f_seen, _ = sub.eval(wi[nd], adjoint=True, hidden=hidden[nd], by_bounce=True)
-        out[nd] = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
-    dl = np.nonzero(delta)[0]
-    if len(dl):
-        out[dl] = light_visibility_correction(bsdf._sub(dl), wi[dl], np.ones(len(dl), bool), hidden[dl])
-    return out
-
-
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
                   skip_direct: bool = False, hidden=None):
     """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch.
@@ -396,7 +374,7 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         if first_hidden is not None:
             # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
             r = np.nonzero(first_hidden)[0]
-            weight[r] = weight[r] * first_scatter_visibility(bsdf._sub(r), wi[r], delta[r], first_hidden[r])
+            weight[r] = weight[r] * visible_share(bsdf._sub(r), wi[r], delta[r], first_hidden[r], adjoint=True)
         new = flux * weight
         old_max = np.max(flux, axis=1)
         # Survival from the weight as if refraction conserved flux (BSDF.refraction_flux_ratio:

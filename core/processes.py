@@ -21,7 +21,8 @@ reproduce the main process's passes exactly.
 Messages are pickled tuples over the worker's stdin and a copy of its stdout (its own
 prints and C libraries' output go to stderr):
     main -> worker:  ("job", payload), then ("pass", index) ..., ("stop",)
-    worker -> main:  ("ready",), ("film", index, complete, arrays), ("done", counters),
+    worker -> main:  ("ready",), ("film", index, complete, arrays), ("done", counters that
+                     add up over passes: rays, photons, ...),
                      ("error", text)
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ from __future__ import annotations
 import os
 import pickle
 import queue
+import signal
 import subprocess
 import sys
 import threading
@@ -203,9 +205,15 @@ class PassWorkers:
     def __init__(self, count: int, payload: dict):
         self.inbox: queue.Queue = queue.Queue()
         exe = python_executable()
-        self.workers = [Worker(exe, payload, self.inbox, k + 1) for k in range(count)] if exe else []
+        self.interpreter = exe
         self.failures: list[str] = []
         self.counters: dict = {}
+        self.workers = []
+        for number in range(1, count + 1 if exe else 1):
+            try:
+                self.workers.append(Worker(exe, payload, self.inbox, number))
+            except OSError as ex:
+                self.failures.append(f"render process {number} could not be started ({ex}): rendered without it")
 
     @property
     def outstanding(self) -> int:
@@ -280,6 +288,8 @@ class PassWorkers:
 
 def serve() -> None:
     """A worker's life: the job, then one film per pass index until told to stop."""
+    # Ctrl-C in a terminal reaches the whole process group: the main process decides.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)                   # C libraries' and our own prints go to stderr
     sys.stdout = sys.stderr
@@ -330,6 +340,6 @@ def serve() -> None:
             except Cancelled:
                 complete = False      # the chunks it finished are kept, as in the main process
             _send(out, ("film", index, complete, _film_arrays(film)))
-        _send(out, ("done", {"rays": int(integrator.ctx.accel.rays_traced)}))
+        _send(out, ("done", {**stats.summed_counters(), "rays": int(integrator.ctx.accel.rays_traced)}))
     except Exception:
         _send(out, ("error", traceback.format_exc(limit=4)))

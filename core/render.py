@@ -41,12 +41,18 @@ class RenderStats:
     # Scene analysis: {"enabled": [...], "skipped": [...], "reasons": {name: why}}.
     effects: dict = field(default_factory=lambda: {"enabled": [], "skipped": [], "reasons": {}})
     auto_choice: dict = field(default_factory=dict)   # {"algorithm", "reason"} when auto
+    summed: set = field(default_factory=set)          # counters that add up over passes
 
     def add_time(self, phase: str, seconds: float) -> None:
         self.phases[phase] = self.phases.get(phase, 0.0) + seconds
 
     def count(self, name: str, amount: int) -> None:
         self.counters[name] = self.counters.get(name, 0) + int(amount)
+        self.summed.add(name)
+
+    def summed_counters(self) -> dict:
+        """The counters that add up over passes (kept by ``count``)."""
+        return {name: self.counters[name] for name in self.summed}
 
     def as_dict(self) -> dict:
         return {
@@ -79,7 +85,6 @@ def render(scene: Scene, settings: RenderSettings,
     start = time.perf_counter()
     passes_total = int(settings.passes)
     time_limit = float(settings.time_limit)
-    pass_index = 0
     budget = {"first_pass_done": False, "hit": False}
 
     def stop_inside_pass() -> bool:
@@ -197,10 +202,11 @@ def render(scene: Scene, settings: RenderSettings,
         if workers is not None:
             merge(workers.close(film, wait=not stats.cancelled))
             stats.counters["processes"] = 1 + len(workers.workers)
-            stats.counters["rays"] = stats.counters.get("rays", 0) + workers.counters.get("rays", 0)
+            for name, value in workers.counters.items():    # rays, photons, ... of every process
+                stats.counters[name] = stats.counters.get(name, 0) + value
             for failure in workers.failures:
                 stats.warnings.append(failure)
-            if not workers.workers:
+            if workers.interpreter is None:
                 stats.warnings.append("no Python interpreter to start render processes in "
                                       f"(sys.executable is {sys.executable!r}): rendered in one process")
         stats.passes = done_passes

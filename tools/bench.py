@@ -692,10 +692,13 @@ def section_auto(budget: float, quick: bool) -> list[str]:
         e_lines, _ = equal_time(scene, ("auto", "pt", "pm", "sppm"), budget, 512 if quick else 1024)
         lines += [f"### `{scene}`", ""] + [l for l in e_lines if not l.startswith("  -")]
         eff = {}
+        column = None
         for line in e_lines:
-            if line.startswith("| Kaustika `"):
-                cells = [c.strip() for c in line.strip("|").split("|")]
-                eff[cells[0].split("`")[1]] = float(cells[-1])
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if line.startswith("| renderer |"):
+                column = next(i for i, c in enumerate(cells) if c.startswith("efficiency"))
+            elif line.startswith("| Kaustika `"):
+                eff[cells[0].split("`")[1]] = float(cells[column])
         fixed = {a: e for a, e in eff.items() if a != "auto"}
         best = max(fixed, key=fixed.get)
         ratio = fixed[best] / max(eff.get("auto", 0.0), 1e-300)

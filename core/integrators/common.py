@@ -9,8 +9,8 @@ from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
 from ..render import Cancelled
-from ..bsdf import HIDE_GLOSSY, HIDE_TRANSMISSION
-from ..sampling import dot, power_heuristic
+from ..bsdf import visible_share
+from ..sampling import power_heuristic
 
 
 class Integrator:
@@ -106,27 +106,10 @@ class RenderContext:
         self.accel.close()
 
 
-def light_visibility_correction(prev_bsdf, d, prev_delta, hidden):
-    """What of a BSDF-sampled ray's throughput a lamp hidden from the categories ``hidden``
-    (core.bsdf HIDE_* bits per ray) may light: per channel, f of the lobes whose bounce is
-    not of a hidden type over the whole f of the previous vertex at the scattered direction
-    d (0 where f is 0).  Cycles drops the hit when the sampled bounce is of a hidden type
-    (light/common.h, is_light_shader_visible_to_path); this is its expected value when the
-    lobe choice goes with f, exact where the side decides the bounce (glass), and costs no
-    lobe bookkeeping in the walk (the ratio is also the light_visibility_correction of
-    Cycles forks with path guiding).  A delta bounce's one lobe is glossy when d leaves on
-    the geometric normal's side (mirrors, coat, glass reflection), transmission otherwise."""
-    f_all, _ = prev_bsdf.eval(d)
-    f_seen, _ = prev_bsdf.eval(d, hidden=hidden, by_bounce=True)
-    ratio = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
-    reflected = dot(d, prev_bsdf.ng) > 0.0
-    delta_hidden = np.where(reflected, hidden & HIDE_GLOSSY, hidden & HIDE_TRANSMISSION) != 0
-    return np.where(prev_delta[:, None], np.where(delta_hidden, 0.0, 1.0)[:, None], ratio)
-
-
 def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
     """(N,3) factors for rays ``rows`` that hit lamps ``lamp`` after a bounce: 1 for lamps
-    every ray type sees; for the others the Cycles correction when the caller hands over
+    every ray type sees; for the others their visible share (core.bsdf.visible_share) of
+    the bounce before when the caller hands over
     the previous vertex's BSDF, and otherwise 0 after a non-delta bounce (next_event then
     gives those lamps weight 1: light sampling alone is their estimator) and 1 after a
     delta one (which the caller cannot classify without the BSDF)."""
@@ -137,7 +120,7 @@ def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
         return factor
     r = rows[h]
     if prev_bsdf is not None:
-        factor[h] = light_visibility_correction(prev_bsdf._sub(r), d[r], prev_delta[r], hidden[h])
+        factor[h] = visible_share(prev_bsdf._sub(r), d[r], prev_delta[r], hidden[h])
     else:
         factor[h] = np.where(prev_delta[r], 1.0, 0.0)[:, None]
     return factor

@@ -115,7 +115,9 @@ class PhotonMapper(Integrator):
         return photon_pass_bytes(self.settings, self.scene.materials)[0]
 
     def shared_state(self) -> dict:
-        """The visibility cells pass 0 probed (the probe is seeded by the seed alone)."""
+        """The visibility cells pass 0 probed (the probe is seeded by the seed alone).  They
+        grow with the lookups that miss them (core.visibility), in each process from its
+        own lookups: a worker may cull a few caustic photons this process would keep."""
         return {"caustic_cells": self.caustic_cells, "_probed": self._probed}
 
     def probe_visibility(self):

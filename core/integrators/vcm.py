@@ -20,7 +20,7 @@ code: lt (light tracing only), bpt (connections), bpm (merging), vcm (both).
 Blender's per-lamp ray visibility (visible_diffuse / glossy / transmission) by Cycles'
 bounce rule: the segment from a lamp to a vertex counts as the type of the scattering
 there.  A light subpath's first bounce keeps only its visible share (as a photon's,
-core.photons.first_scatter_visibility), the first light vertex's BSDF (camera connections,
+core.bsdf.visible_share), the first light vertex's BSDF (camera connections,
 connections) or the camera BSDF merging with it leave the hidden lobes out, light sampling
 at camera vertices does the same and camera rays that hit such a lamp are corrected by their
 last bounce; pdfs and MIS weights stay those of the whole BSDFs.
@@ -37,9 +37,9 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..bsdf import BSDF
+from ..bsdf import BSDF, visible_share
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
-from ..photons import emit, first_scatter_visibility
+from ..photons import emit
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
@@ -162,7 +162,7 @@ class VertexMerging(Integrator):
     def _hiding(hidden):
         """BSDF.eval keywords that leave out the lobes lamps hide (HIDE_* bits per row), by
         the bounce rule for every technique (camera BSDF-sampled hits use the same rule, see
-        common.light_visibility_correction), so all techniques of a path agree on its value;
+        core.bsdf.visible_share), so all techniques of a path agree on its value;
         the pdfs, and so the MIS weights, stay those of the whole BSDF."""
         if hidden is None or not np.any(hidden):
             return {}
@@ -409,7 +409,7 @@ class VertexMerging(Integrator):
                     # The lamp-to-here segment is of the type of the bounce taken here
                     # (Cycles' rule), as for a photon's first scattering.
                     hv = np.nonzero(hidden)[0]
-                    beta[hv] *= first_scatter_visibility(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv])
+                    beta[hv] *= visible_share(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv], adjoint=True)
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
                     # The photon rule (SPEC): a light path's throughput is a flux.  Survival

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from kaustika.core import photons as kp
-from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION
+from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION, visible_share
 from kaustika.core.integrators import photon_mapping, progressive
 from kaustika.core.integrators.common import RenderContext
 from kaustika.core.render import RenderStats, render
@@ -217,11 +217,11 @@ def test_first_scatter_classifies_delta_bounces_by_side():
     assert np.all(delta)
     reflected = wi[:, 2] > 0
     assert 0 < reflected.sum() < n
-    no_transmission = kp.first_scatter_visibility(bsdf, wi, delta, np.full(n, HIDE_TRANSMISSION, np.uint8))
-    no_glossy = kp.first_scatter_visibility(bsdf, wi, delta, np.full(n, HIDE_GLOSSY, np.uint8))
+    no_transmission = visible_share(bsdf, wi, delta, np.full(n, HIDE_TRANSMISSION, np.uint8))
+    no_glossy = visible_share(bsdf, wi, delta, np.full(n, HIDE_GLOSSY, np.uint8))
     np.testing.assert_array_equal(no_transmission[:, 0], reflected.astype(float))
     np.testing.assert_array_equal(no_glossy[:, 0], (~reflected).astype(float))
-    np.testing.assert_array_equal(kp.first_scatter_visibility(bsdf, wi, delta, np.full(n, HIDE_DIFFUSE, np.uint8)),
+    np.testing.assert_array_equal(visible_share(bsdf, wi, delta, np.full(n, HIDE_DIFFUSE, np.uint8)),
                                   np.ones((n, 3)))
 
 

@@ -43,8 +43,12 @@ def test_shared_passes_give_the_single_process_image(start_workers_at_once, algo
     assert not st2.warnings, st2.warnings
     assert np.all(np.isfinite(two))
     np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6 * float(np.max(one)))
-    # Every ray is counted, wherever it was traced.
+    # Every ray and photon is counted, wherever it was traced.
     assert st2.counters["rays"] == st1.counters["rays"]
+    # (pm's visibility cells grow with each process's own lookups, core.visibility: which
+    # caustic photons are culled may differ where a pass looks up outside the probed cells.)
+    for name in st1.summed - {"photons_stored_caustic", "photons_culled_caustic"}:
+        assert st2.counters[name] == st1.counters[name], name
 
 
 def test_progressive_photon_mapping_stays_in_one_process(start_workers_at_once):
@@ -68,6 +72,15 @@ def test_a_worker_error_is_reported_with_its_reason(start_workers_at_once, monke
     _, st = _render(cornell_scene(size=12), algorithm="pt", passes=3, processes=2)
     assert st.passes == 3
     assert any("render process 1 failed" in w for w in st.warnings), st.warnings
+
+
+def test_an_interpreter_that_cannot_start_is_reported(start_workers_at_once, monkeypatch, tmp_path):
+    not_executable = tmp_path / "python3"
+    not_executable.write_text("")
+    monkeypatch.setattr(processes, "python_executable", lambda: str(not_executable))
+    _, st = _render(cornell_scene(size=12), algorithm="pt", passes=3, processes=2)
+    assert st.passes == 3
+    assert any("could not be started" in w for w in st.warnings), st.warnings
 
 
 def test_no_interpreter_renders_in_one_process(start_workers_at_once, monkeypatch):
