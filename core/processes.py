@@ -16,11 +16,13 @@ then renders the pass indices the main process hands it, sending back each pass'
 sums.  Indices are handed out one or two at a time, so a process that is slower (the main
 one also serves Blender) simply renders fewer.  State one pass fixes for all (the merging
 radius VCM probes in pass 0) travels with the job (Integrator.shared_state), so workers
-reproduce the main process's passes exactly.
+reproduce the main process's passes exactly (pm's visibility cells, which grow with the
+lookups that miss them, grow in each process from its own).
 
 Messages are pickled tuples over the worker's stdin and a copy of its stdout (its own
 prints and C libraries' output go to stderr):
-    main -> worker:  ("job", payload), then ("pass", index) ..., ("stop",)
+    main -> worker:  ("path", sys.path), ("job", payload), then ("pass", index) ...,
+                     ("stop",)
     worker -> main:  ("ready",), ("film", index, complete, arrays), ("done", counters that
                      add up over passes: rays, photons, ...),
                      ("error", text)
