@@ -48,6 +48,7 @@ class Integrator:
         return 0
 
     def adopt_shared_state(self, state: dict) -> None:
+        """Take over another process's shared_state (a worker, before its first pass)."""
         for name, value in state.items():
             setattr(self, name, value)
 
@@ -108,11 +109,11 @@ class RenderContext:
 
 def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
     """(N,3) factors for rays ``rows`` that hit lamps ``lamp`` after a bounce: 1 for lamps
-    every ray type sees; for the others their visible share (core.bsdf.visible_share) of
-    the bounce before when the caller hands over
-    the previous vertex's BSDF, and otherwise 0 after a non-delta bounce (next_event then
-    gives those lamps weight 1: light sampling alone is their estimator) and 1 after a
-    delta one (which the caller cannot classify without the BSDF)."""
+    every ray type sees; for the others the visible share of the bounce before
+    (core.bsdf.visible_share) when the caller hands over the previous vertex's BSDF, and
+    otherwise 0 after a non-delta bounce (next_event then gives those lamps weight 1: light
+    sampling alone is their estimator) and 1 after a delta one (which the caller cannot
+    classify without the BSDF)."""
     hidden = lights.lamp_hidden[lamp]
     factor = np.ones((len(rows), 3))
     h = np.nonzero(hidden != 0)[0]
