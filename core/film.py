@@ -47,6 +47,20 @@ class Film:
         for c in range(3):
             self.splat[:, c] += np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size)
 
+    def sums(self) -> dict:
+        """What another film of the same size adds up with (a worker process's passes,
+        core.processes): the sums, sample counts, splat passes and dropped samples."""
+        return {"sum": self.sum, "splat": self.splat, "samples": self.samples,
+                "splat_passes": self.splat_passes, "dropped": self.dropped}
+
+    def add_sums(self, sums: dict) -> None:
+        """Add another film's ``sums()`` to this one."""
+        self.sum += sums["sum"]
+        self.splat += sums["splat"]
+        self.samples += sums["samples"]
+        self.splat_passes += int(sums["splat_passes"])
+        self.dropped += int(sums["dropped"])
+
     def image(self) -> np.ndarray:
         """Current estimate as float32 RGBA, shape (height, width, 4), row 0 at the top."""
         rgb = self.sum / np.maximum(self.samples, 1.0)[:, None]

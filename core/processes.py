@@ -111,20 +111,6 @@ def python_executable() -> str | None:
     return exe
 
 
-def _film_arrays(film) -> dict:
-    return {"sum": film.sum, "splat": film.splat, "samples": film.samples,
-            "splat_passes": film.splat_passes, "dropped": film.dropped}
-
-
-def add_film(film, arrays: dict) -> None:
-    """Add a worker's pass (the sums of core.film.Film) to ``film``."""
-    film.sum += arrays["sum"]
-    film.splat += arrays["splat"]
-    film.samples += arrays["samples"]
-    film.splat_passes += int(arrays["splat_passes"])
-    film.dropped += int(arrays["dropped"])
-
-
 def _send(stream, message) -> None:
     pickle.dump(message, stream, protocol=pickle.HIGHEST_PROTOCOL)
     stream.flush()
@@ -240,7 +226,7 @@ class PassWorkers:
                 worker.ready = True
             elif kind == "film":
                 _, index, complete, arrays = message
-                add_film(film, arrays)
+                film.add_sums(arrays)
                 if index in worker.queued:
                     worker.queued.remove(index)
                 added.append((index, bool(complete)))
@@ -341,7 +327,7 @@ def serve() -> None:
                 complete = True
             except Cancelled:
                 complete = False      # the chunks it finished are kept, as in the main process
-            _send(out, ("film", index, complete, _film_arrays(film)))
+            _send(out, ("film", index, complete, film.sums()))
         _send(out, ("done", {**stats.summed_counters(), "rays": int(integrator.ctx.accel.rays_traced)}))
     except Exception:
         _send(out, ("error", traceback.format_exc(limit=4)))

@@ -153,9 +153,6 @@ def render(scene: Scene, settings: RenderSettings,
             if should_stop():
                 stats.cancelled = True
                 break
-            if workers is not None:
-                merge(workers.collect(film))
-                feed()
             pass_index = take()
             if pass_index is None:
                 # Every pass is handed out: wait for the workers' last ones.
@@ -183,17 +180,18 @@ def render(scene: Scene, settings: RenderSettings,
                     remaining = min(remaining, time_limit - elapsed)
                 if remaining >= MIN_REMAINING_SECONDS:
                     wanted = min(spare, passes_total - queue["next"]) if passes_total else spare
-                    count = affordable_workers(wanted, integrator.pass_bytes())
+                    need = integrator.pass_bytes()
+                    count = affordable_workers(wanted, need)
                     if count < wanted:
                         stats.warnings.append(
                             f"{1 + count} of {1 + wanted} processes: a {integrator.name} pass needs about "
-                            f"{integrator.pass_bytes() / 1e9:.2f} GB, and each process renders passes of its own")
+                            f"{need / 1e9:.2f} GB, and each process renders passes of its own")
                     spare = 0
                     if count > 0:
                         workers = PassWorkers(count, worker_payload(scene, settings, integrator))
-                        feed()
             if workers is not None:
                 merge(workers.collect(film))
+                feed()
             stats.passes = done_passes
             report(elapsed)
             if (passes_total and done_passes >= passes_total) or (time_limit and elapsed >= time_limit):
