@@ -290,10 +290,21 @@ class VertexMerging(Integrator):
         c = self.mis(cos_in)
         return self.mis(num / e_pdf) / c, dvc / c, dvm / c
 
-    def camera_start(self, cos_axis):
+    def first_camera_vertex(self, o, d, t, cos_in):
+        """MIS quantities at the first vertex of camera subpaths whose rays start at o (on the
+        near clip plane) along d and hit after t: eq. 31's dVCM = Mis(N_L / p_cam_W) carried
+        over the whole segment from the aperture, where the camera's solid-angle pdf (and
+        light tracing's image_to_surface) is defined, not over the part after the clip
+        plane.  (Measuring from the clip plane made bpt and vcm 3.5 % too bright with
+        Blender's 0.1 m clip start and the camera 0.8 m from a Cornell box.)"""
+        n = len(d)
+        zero = np.zeros(n)
         if not self.pinhole:
-            return np.zeros(len(cos_axis))
-        return self.mis(self.n_light / self.ctx.camera.pdf_solid_angle(cos_axis))
+            return zero, zero, zero.copy()
+        cam = self.ctx.camera
+        dvcm = self.mis(self.n_light / cam.pdf_solid_angle(dot(d, np.tile(cam.forward, (n, 1)))))
+        aperture = np.linalg.norm(o - cam.position, axis=1)
+        return self.arrive(dvcm, zero, zero.copy(), t + aperture, cos_in)
 
     def arrive(self, dvcm, dvc, dvm, t, cos_in):
         """eqs. 32-33: a subpath reaches its next vertex over distance t."""
@@ -486,9 +497,8 @@ class VertexMerging(Integrator):
         beta = np.ones((n, 3))
         path = np.arange(n)
         light_path = pixels % self.n_light
-        dvcm = self.camera_start(dot(d, np.tile(ctx.camera.forward, (n, 1))))
-        dvc = np.zeros(n)
-        dvm = np.zeros(n)
+        ray_o, ray_d = o, d
+        dvcm, dvc, dvm = np.zeros(n), np.zeros(n), np.zeros(n)    # set at the first hit (first_camera_vertex)
         prev = o.copy()
         spec = np.ones(n, bool)       # every bounce so far was specular
         # The previous vertex's BSDF and delta flag, for lamps hidden from some ray types.
@@ -552,7 +562,10 @@ class VertexMerging(Integrator):
                 np.add.at(radiance, path[e], beta[e] * emission[e] * w[:, None])
             if self.lt_only or length >= self.max_len:
                 break
-            dvcm, dvc, dvm = self.arrive(dvcm, dvc, dvm, t, cos_in)
+            if length == 1:
+                dvcm, dvc, dvm = self.first_camera_vertex(ray_o[s], ray_d[s], t, cos_in)
+            else:
+                dvcm, dvc, dvm = self.arrive(dvcm, dvc, dvm, t, cos_in)
             nd = np.nonzero(~bsdf.delta_only)[0]
             if len(nd):
                 if self.use_vc:

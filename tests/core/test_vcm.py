@@ -24,15 +24,15 @@ class PathCheck:
     """Evaluates, with the integrator's own functions, the MIS weight every technique gives
     one fixed path camera -> x_1 -> ... -> x_k -> y (y on an area light)."""
 
-    def __init__(self, heuristic):
+    def __init__(self, heuristic, eye=(0, -2, 3), target=(0.2, 0.3, 0), clip_start=0.1, frame=0.5):
         floor = quad((-5, -5, 0), (10, 0, 0), (0, 10, 0))
         wall = quad((1, -5, 0), (0, 10, 0), (0, 0, 5))
         scene = Scene(geometry=geometry([(floor, 0), (wall, 0)]),
                       materials=Materials.from_rows([dict(base_color=(0.7, 0.6, 0.5), specular=1.0, roughness=0.6)]),
                       lights=Lights.from_rows([dict(kind=3, position=(0, 0, 2), direction=(0, 0, -1),
                                                     axis_u=(0.25, 0, 0), axis_v=(0, 0.25, 0), intensity=(5.0,) * 3)]),
-                      camera=Camera(to_world=look_at((0, -2, 3), (0.2, 0.3, 0)), frame=(-0.5, -0.5, 0.5, 0.5),
-                                    width=64, height=64))
+                      camera=Camera(to_world=look_at(eye, target), frame=(-frame, -frame, frame, frame),
+                                    width=64, height=64, clip_start=clip_start))
         from kaustika.core.integrators.vcm import VertexMerging
         settings = RenderSettings().replace(algorithm="vcm", mis_heuristic=heuristic, radius_factor=0.01)
         self.vcm = VertexMerging(scene, settings, RenderStats(), lambda: False, mode="vcm")
@@ -61,9 +61,16 @@ class PathCheck:
         # Camera subpath states at x_1..x_k (before scattering there).
         cam = []
         cos_axis = np.dot(dirs[0], self.vcm.ctx.camera.forward)
-        state = (v.camera_start(arr(cos_axis)), np.zeros(1), np.zeros(1))
+        # The camera ray starts on the near clip plane, as the integrator's do.
+        t_clip = self.scene.camera.clip_start / cos_axis
+        assert t_clip < dist[0], "the first vertex lies before the near clip plane"
+        o_clip = self.cam_pos + dirs[0] * t_clip
         for i in range(k):
-            state = v.arrive(*state, arr(dist[i]), arr(cos_at(i, dirs[i])))
+            if i == 0:
+                state = v.first_camera_vertex(o_clip[None], dirs[0][None], arr(dist[0] - t_clip),
+                                              arr(cos_at(0, dirs[0])))
+            else:
+                state = v.arrive(*state, arr(dist[i]), arr(cos_at(i, dirs[i])))
             cam.append(state)
             if i + 1 < k:
                 pdir = self.pdf(xs[i], ns[i], -dirs[i], dirs[i + 1])
@@ -149,6 +156,74 @@ def test_mis_weights_of_all_techniques_sum_to_one(heuristic, length):
     expected = {"emission", "nee", "light_tracing"} | {f"merge{i + 1}" for i in range(length)} | \
         {f"connect{i + 1}" for i in range(length - 1)}
     assert set(w) == expected
+
+
+def through_pixel(check, fx, fy, plane):
+    """The point where the camera ray through the image point (fx, fy) (fractions of the
+    frame, 0..1 from the top left) meets the floor z = 0 or the wall x = 1."""
+    cam = check.vcm.ctx.camera
+    x0, y0, x1, y1 = check.scene.camera.frame
+    local = unit([x0 + fx * (x1 - x0), y1 - fy * (y1 - y0), -1.0])
+    d = cam.rotation @ local
+    o = check.cam_pos
+    t = -o[2] / d[2] if plane == "floor" else (1.0 - o[0]) / d[0]
+    assert t > 0
+    return o + t * d
+
+
+# Cameras close to the geometry with a large near clip, vertices at the image border and on
+# the wall: where Blender's Cornell box put them when bpt measured the first camera segment
+# from the clip plane (issue 15).
+BORDER_CASES = {
+    "far": dict(eye=(0, -2, 3), target=(0.2, 0.3, 0), clip_start=0.1, frame=0.5, pixel=(0.5, 0.5, "floor")),
+    "corner": dict(eye=(0, -2, 3), target=(0.2, 0.3, 0), clip_start=0.1, frame=0.5, pixel=(0.01, 0.99, "floor")),
+    "close_wide": dict(eye=(0.3, -0.4, 0.6), target=(0.6, 0.3, 0.1), clip_start=0.3, frame=0.9,
+                       pixel=(0.98, 0.4, "wall")),
+    "close_edge": dict(eye=(0.3, -0.4, 0.6), target=(0.6, 0.3, 0.1), clip_start=0.25, frame=0.9,
+                       pixel=(0.02, 0.97, "floor")),
+}
+
+
+def border_path(case, heuristic, length):
+    c = dict(BORDER_CASES[case])
+    fx, fy, plane = c.pop("pixel")
+    check = PathCheck(heuristic, **c)
+    first = through_pixel(check, fx, fy, plane)
+    up, left = np.array([0, 0, 1.0]), np.array([-1.0, 0, 0])
+    n_first = up if plane == "floor" else left
+    if plane == "floor":     # floor -> wall -> floor
+        rest = [(np.array([1.0, 0.4, 0.7]), left), (np.array([0.3, 0.9, 0.0]), up)]
+    else:                    # wall -> floor -> wall
+        rest = [(np.array([0.5, 0.6, 0.0]), up), (np.array([1.0, 0.9, 1.1]), left)]
+    xs = [first] + [x for x, _ in rest][:length - 1]
+    ns = [n_first] + [n for _, n in rest][:length - 1]
+    return check, xs, ns, np.array([0.3, 0.2, 2.0])
+
+
+@pytest.mark.parametrize("heuristic", ["balance", "power"])
+@pytest.mark.parametrize("length", [1, 2, 3])
+@pytest.mark.parametrize("case", sorted(BORDER_CASES))
+def test_mis_weights_sum_to_one_near_the_camera_and_the_border(case, heuristic, length):
+    check, xs, ns, y = border_path(case, heuristic, length)
+    w = check.weights(xs, ns, y)
+    assert all(np.isfinite(x) and 0.0 <= x <= 1.0 for x in w.values()), w
+    assert abs(sum(w.values()) - 1.0) < 1e-9, w
+
+
+def test_weight_sum_detects_a_camera_segment_from_the_clip_plane(monkeypatch):
+    """The check can fail: the first camera segment measured from the near clip plane (the
+    fault behind issue 15's +3.5 % in bpt and vcm) breaks the sum."""
+    from kaustika.core.integrators import vcm as mod
+
+    def from_clip_plane(self, o, d, t, cos_in):
+        n = len(d)
+        cam = self.ctx.camera
+        dvcm = self.mis(self.n_light / cam.pdf_solid_angle(d @ cam.forward))
+        return self.arrive(dvcm, np.zeros(n), np.zeros(n), t, cos_in)
+    monkeypatch.setattr(mod.VertexMerging, "first_camera_vertex", from_clip_plane)
+    check, xs, ns, y = border_path("close_wide", "balance", 2)
+    w = check.weights(xs, ns, y)
+    assert abs(sum(w.values()) - 1.0) > 1e-3, w
 
 
 def test_weight_sum_detects_a_wrong_recursion(monkeypatch):
