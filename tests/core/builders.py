@@ -245,3 +245,39 @@ def pool_scene(size=24):
     cam = Camera(kind="ORTHO", to_world=to_world, frame=(-0.8, -0.8, 0.8, 0.8), width=size, height=size,
                  filter_width=0.0)
     return Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
+
+
+def open_cornell_scene(size=32, camera_distance=0.8, scale=1.0, lamp=(0.13, 0.105), clip_start=0.1, vfov=39.3):
+    """Cornell's measured box (0.556 x 0.559 x 0.549 m, open front) seen from outside
+    through its opening, as Blender users build it: camera ``camera_distance`` in front of
+    the opening with vertical field of view ``vfov`` degrees and Blender's default near clip
+    of 0.1 m; a small area lamp just under the ceiling (``lamp`` its edges, m), or a point
+    lamp of radius 0 there (``lamp="point"``).  Everything but the clip start scales with
+    ``scale``."""
+    s = scale
+    W, D, H = 0.556 * s, 0.559 * s, 0.549 * s
+    white, red, green = 0, 1, 2
+    parts = [
+        (quad((0, 0, 0), (W, 0, 0), (0, D, 0)), white),          # floor
+        (quad((0, 0, H), (0, D, 0), (W, 0, 0)), white),          # ceiling
+        (quad((0, D, 0), (W, 0, 0), (0, 0, H)), white),          # back wall
+        (quad((0, 0, 0), (0, 0, H), (0, D, 0)), red),            # left wall
+        (quad((W, 0, 0), (0, D, 0), (0, 0, H)), green),          # right wall
+        (box((0.13 * s, 0.07 * s, 0), (0.29 * s, 0.23 * s, 0.165 * s)), white),
+    ]
+    mats = Materials.from_rows([
+        dict(name="white", base_color=(0.73, 0.73, 0.73), specular=0.0),
+        dict(name="red", base_color=(0.65, 0.05, 0.05), specular=0.0),
+        dict(name="green", base_color=(0.12, 0.45, 0.15), specular=0.0),
+    ])
+    if lamp == "point":
+        rows = [dict(kind=0, position=(0.5 * W, 0.5 * D, 0.9 * H), intensity=(0.3 * s * s,) * 3)]
+    else:
+        area = lamp[0] * lamp[1] * s * s
+        rows = [dict(kind=3, position=(0.5 * W, 0.5 * D, H - 0.001 * s), direction=(0, 0, -1),
+                     axis_u=(0.5 * lamp[0] * s, 0, 0), axis_v=(0, 0.5 * lamp[1] * s, 0),
+                     intensity=(10.0 / (np.pi * area),) * 3)]
+    t = np.tan(np.radians(vfov) / 2)
+    cam = Camera(to_world=look_at((0.5 * W, -camera_distance * s, 0.5 * H), (0.5 * W, D, 0.5 * H)),
+                 frame=(-t, -t, t, t), width=size, height=size, clip_start=clip_start)
+    return Scene(geometry=geometry(parts), materials=mats, lights=Lights.from_rows(rows), camera=cam)

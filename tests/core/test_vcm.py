@@ -11,8 +11,9 @@ from kaustika.core.render import RenderStats, render
 from kaustika.core.scene import Camera, Lights, Materials, Scene
 from kaustika.core.settings import RenderSettings
 
+import stats as S
 from builders import (cornell_scene, geometry, look_at, mirror_caustic_exact, mirror_caustic_scene, mirror_sds_exact,
-                      mirror_sds_scene, quad)
+                      mirror_sds_scene, open_cornell_scene, quad)
 
 
 def unit(v):
@@ -250,6 +251,34 @@ def test_modes_agree_with_path_tracer_on_cornell(algorithm):
     img, st = render(scene, RenderSettings().replace(algorithm=algorithm, passes=16, seed=2, **kw))
     ratio = img[..., :3].mean() / ref[..., :3].mean()
     assert abs(ratio - 1) < (0.02 if algorithm in ("lt", "bpm") else 0.01), ratio
+    assert st.dropped_samples == 0
+
+
+# Scenes unlike the closed box the integrator grew up on (issue 15): Cornell's measured box
+# seen from outside through Blender's 0.1 m near clip, a close camera with a larger lamp,
+# and the whole scene (clip included) scaled by 3.6 with a point lamp.  With the first
+# camera segment measured from the clip plane, bpt and vcm were +4.1 % (z = 7.2) and
+# +4.3 % (z = 8.2) on the first two.
+OPEN_CORNELL = {
+    "measured": dict(),
+    "close_big_lamp": dict(camera_distance=0.3, lamp=(0.25, 0.25)),
+    "scaled_point_lamp": dict(scale=3.6, lamp="point", camera_distance=0.5, clip_start=0.36),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def open_cornell_pt(case):
+    scene = open_cornell_scene(size=24, **OPEN_CORNELL[case])
+    return scene, render(scene, RenderSettings().replace(algorithm="pt", passes=128, seed=1, processes=1))[0]
+
+
+@pytest.mark.parametrize("algorithm", ["lt", "bpt", "bpm", "vcm"])
+@pytest.mark.parametrize("case", sorted(OPEN_CORNELL))
+def test_modes_agree_with_path_tracer_on_an_open_cornell_box(case, algorithm):
+    scene, ref = open_cornell_pt(case)
+    img, st = render(scene, RenderSettings().replace(algorithm=algorithm, passes=32, seed=2, processes=1))
+    t = S.mean_test(img, ref)
+    assert t.ok(rel_tol=0.03, z_max=4.0), f"{case} {algorithm}: {t}"
     assert st.dropped_samples == 0
 
 
