@@ -42,6 +42,8 @@ class RenderStats:
     effects: dict = field(default_factory=lambda: {"enabled": [], "skipped": [], "reasons": {}})
     auto_choice: dict = field(default_factory=dict)   # {"algorithm", "reason"} when auto
     summed: set = field(default_factory=set)          # counters that add up over passes
+    pass_indices: list = field(default_factory=list)  # global indices of the passes completed
+    partial_passes: list = field(default_factory=list)  # passes cut short (their chunks are kept)
 
     def add_time(self, phase: str, seconds: float) -> None:
         self.phases[phase] = self.phases.get(phase, 0.0) + seconds
@@ -76,7 +78,22 @@ def render(scene: Scene, settings: RenderSettings,
            should_stop: Callable[[], bool] = lambda: False,
            stats: RenderStats | None = None) -> tuple[np.ndarray, RenderStats]:
     """Render ``scene``; returns the final RGBA image (row 0 on top) and the stats."""
+    film, stats = render_film(scene, settings, on_pass, should_stop, stats)
+    return film.image(), stats
+
+
+def render_film(scene: Scene, settings: RenderSettings,
+                on_pass: Callable[[np.ndarray, Progress], None] | None = None,
+                should_stop: Callable[[], bool] = lambda: False,
+                stats: RenderStats | None = None) -> tuple[Film, RenderStats]:
+    """:func:`render`, returning the film itself (its sums make a part file, core.parts).
+
+    With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
+    passes part_index-1, part_index-1+part_count, ... of ``passes``, by global index), and
+    only algorithms with independent passes accept it."""
     from .integrators import make_integrator
+    from .parts import PartSpec
+    from .settings import SettingsError
 
     stats = stats or RenderStats()
     stats.warnings.extend(w for w in scene.warnings if w not in stats.warnings)
@@ -99,21 +116,30 @@ def render(scene: Scene, settings: RenderSettings,
 
     integrator = make_integrator(scene, settings, stats, stop_inside_pass)
     stats.algorithm = integrator.name
+    part = PartSpec.from_settings(settings)
+    if part is not None and not integrator.independent_passes:
+        raise SettingsError(
+            f"{integrator.name} cannot be split into parts: its passes refine per-pixel statistics "
+            "(radius, photon count, flux) from the passes before, so a pass needs all earlier ones; "
+            "pppm is the same estimator with independent passes")
+    # A part renders every part_count-th pass from its first; the whole render is part 1/1.
+    part = part or PartSpec(1, 1)
+    passes_wanted = part.share(passes_total) if passes_total else 0
     # Passes are handed out by index: to this process, and to worker processes once the
     # first pass shows the render is long enough to pay for starting them (core.processes).
     spare = process_count(settings.processes) - 1 if integrator.independent_passes else 0
     workers = None
-    queue = {"next": 0, "retry": []}
+    queue = {"next": 0, "retry": []}     # next: how many of this part's passes are handed out
     done_passes = 0
 
     def take():
-        """The next pass index to render, or None when all are handed out."""
+        """The next (global) pass index to render, or None when all are handed out."""
         if queue["retry"]:
             return queue["retry"].pop(0)
-        if passes_total and queue["next"] >= passes_total:
+        if passes_total and queue["next"] >= passes_wanted:
             return None
         queue["next"] += 1
-        return queue["next"] - 1
+        return part.pass_index(queue["next"] - 1)
 
     def feed():
         for worker in workers.wanting():
@@ -126,6 +152,8 @@ def render(scene: Scene, settings: RenderSettings,
         nonlocal done_passes
         complete = sum(1 for _, whole in added if whole)
         done_passes += complete
+        for index, whole in added:
+            (stats.pass_indices if whole else stats.partial_passes).append(index)
         stats.count("worker_passes", complete)
         queue["retry"] += workers.lost_passes()
         return bool(added)
@@ -135,18 +163,20 @@ def render(scene: Scene, settings: RenderSettings,
             return
         fraction = 0.0
         if passes_total:
-            fraction = done_passes / passes_total
+            fraction = done_passes / passes_wanted
         if time_limit:
             fraction = max(fraction, elapsed / time_limit)
-        total = f"/{passes_total}" if passes_total else ""
+        total = f"/{passes_wanted}" if passes_total else ""
         msg = f"Pass {done_passes}{total} | {integrator.name} | {elapsed:.1f} s"
+        if part.count > 1:
+            msg += f" | part {part}"
         if stats.auto_choice:
             msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
         if time_limit:
             msg += f" of {time_limit:.0f} s"
         if workers is not None and workers.workers:
             msg += f" | {1 + sum(w.alive for w in workers.workers)} processes"
-        on_pass(film.image(), Progress(done_passes, passes_total, elapsed, time_limit, min(fraction, 1.0), msg))
+        on_pass(film.image(), Progress(done_passes, passes_wanted, elapsed, time_limit, min(fraction, 1.0), msg))
 
     try:
         while True:
@@ -168,18 +198,20 @@ def render(scene: Scene, settings: RenderSettings,
                 integrator.render_pass(pass_index, film)
             except Cancelled:
                 stats.cancelled = not budget["hit"]
+                stats.partial_passes.append(pass_index)
                 break
+            stats.pass_indices.append(pass_index)
             budget["first_pass_done"] = True
             seconds = time.perf_counter() - t0
             stats.add_time("camera_passes", seconds)
             done_passes += 1
             elapsed = time.perf_counter() - start
             if spare > 0 and workers is None:
-                remaining = (passes_total - queue["next"]) * seconds if passes_total else float("inf")
+                remaining = (passes_wanted - queue["next"]) * seconds if passes_total else float("inf")
                 if time_limit:
                     remaining = min(remaining, time_limit - elapsed)
                 if remaining >= MIN_REMAINING_SECONDS:
-                    wanted = min(spare, passes_total - queue["next"]) if passes_total else spare
+                    wanted = min(spare, passes_wanted - queue["next"]) if passes_total else spare
                     need = integrator.pass_bytes()
                     count = affordable_workers(wanted, need)
                     if count < wanted:
@@ -194,7 +226,7 @@ def render(scene: Scene, settings: RenderSettings,
                 feed()
             stats.passes = done_passes
             report(elapsed)
-            if (passes_total and done_passes >= passes_total) or (time_limit and elapsed >= time_limit):
+            if (passes_total and done_passes >= passes_wanted) or (time_limit and elapsed >= time_limit):
                 break
     finally:
         if workers is not None:
@@ -213,4 +245,6 @@ def render(scene: Scene, settings: RenderSettings,
             msg = f"{stats.dropped_samples} non-finite or negative samples were discarded"
             if msg not in stats.warnings:
                 stats.warnings.append(msg)
-    return film.image(), stats
+    stats.pass_indices.sort()
+    stats.partial_passes.sort()
+    return film, stats

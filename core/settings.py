@@ -80,8 +80,8 @@ SETTINGS: tuple[Setting, ...] = (
             "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
     Setting("processes", int, 0, "Processes",
             "Processes that render passes side by side (0 = one per CPU; in Blender, as its Threads "
-            "setting, e.g. blender -t N). Path tracing, photon mapping and the bidirectional algorithms "
-            "share out their passes; the progressive photon mappers refine one estimate in one process",
+            "setting, e.g. blender -t N). Path tracing, photon mapping, pppm and the bidirectional "
+            "algorithms share out their passes; sppm and ppm refine one estimate in one process",
             0, 1024, 64, panel="performance"),
     Setting("scene_analysis", bool, True, "Skip Impossible Effects",
             "Analyse the scene first and skip the work for effects that cannot occur "
@@ -143,6 +143,13 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("mis_heuristic", str, "balance", "MIS Heuristic", "Multiple importance sampling heuristic",
             items=(("balance", "Balance", "Balance heuristic"), ("power", "Power", "Power heuristic, beta = 2")),
             panel="bidirectional"),
+    Setting("part_count", int, 0, "Parts",
+            "Split the render into this many parts, each rendered on its own machine and merged by "
+            "'kaustika merge' (0 = no split: a normal render). A part writes its film's sums to a "
+            "part file next to the output image", 0, 2**20, 64, panel="farm"),
+    Setting("part_index", int, 1, "Part",
+            "Which part this machine renders (1..Parts): passes Part-1, Part-1+Parts, ... of the whole "
+            "render, each seeded by its global pass index", 1, 2**20, 64, panel="farm"),
 )
 
 SETTINGS_BY_NAME = {s.name: s for s in SETTINGS}
@@ -180,3 +187,9 @@ def validate(settings: RenderSettings) -> None:
         s.check(settings.values[s.name])
     if settings.values["passes"] == 0 and settings.values["time_limit"] == 0:
         raise SettingsError("passes and time_limit are both 0: the render would never stop; set one of them")
+    count, index, passes = (settings.values[n] for n in ("part_count", "part_index", "passes"))
+    if count and index > count:
+        raise SettingsError(f"setting 'part_index': {index} is above part_count {count}")
+    if count and passes and index > passes:
+        raise SettingsError(f"part {index}/{count} of {passes} passes would render no pass: "
+                            f"use at most {passes} parts")

@@ -2,12 +2,15 @@
 
     kaustika render SCENE.blend -o OUT.exr|OUT.png [--algorithm A] [--time SECONDS]
         [--passes N] [--resolution WxH] [--seed N] [--frame N] [--stats FILE.json]
-        [--set NAME=VALUE ...]
+        [--set NAME=VALUE ...] [--part K/N]
+    kaustika merge PART.kpart.npz ... -o OUT.exr [--stats FILE.json]
     kaustika report SCENE.blend -o REPORT_DIR [--budgets 2,4,8,16,32] [--resolution WxH]
         [--algorithms pt,pm,cycles] [--reference REF.exr | --reference-algorithm A
         [--reference-time S]] [--seed N] [--set NAME=VALUE ...] [--crop X,Y,W,H]
 
-``render`` renders through Blender's own pipeline (``bpy.ops.render.render``) in this process, like
+``render --part K/N -o PART.kpart.npz`` renders the passes K-1, K-1+N, ... of the whole render
+and writes the film's sums (core.parts); ``merge`` adds parts up into the image one machine
+rendering every pass gives.  ``render`` renders through Blender's own pipeline (``bpy.ops.render.render``) in this process, like
 ``blender -b SCENE.blend -E KAUSTIKA -o OUT -f N``.  Exit status: 0 done, 1 the render
 failed, 2 bad input (usage, missing or corrupt file, no camera, unknown setting, invalid
 value) -- always with ONE line ``kaustika: <reason>`` on stderr.  Entry point: :func:`main`.
@@ -58,9 +61,39 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stats", metavar="FILE.json", help="write timings, passes, rays and warnings as JSON")
     r.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE",
                    help=f"any Kaustika setting ({', '.join(SETTINGS_BY_NAME)}); repeatable")
+    r.add_argument("--part", metavar="K/N",
+                   help="render part K of N (passes K-1, K-1+N, ... of --passes) and write the film's sums "
+                        "to -o PART.kpart.npz for 'kaustika merge'")
     r.set_defaults(func=cmd_render)
+    m = sub.add_parser("merge", help="merge part files into one image",
+                       description="Add the film sums of parts rendered with 'render --part K/N' (on one "
+                                   "machine or many) into the image one machine rendering every pass gives.")
+    m.add_argument("parts", nargs="*", metavar="PART.kpart.npz")
+    m.add_argument("-o", "--output", required=True, metavar="OUT.exr", help="linear float RGBA EXR")
+    m.add_argument("--stats", metavar="FILE.json", help="passes merged, missing parts, the parts' counters summed")
+    m.set_defaults(func=cmd_merge)
     _add_report_parser(sub)
     return parser
+
+
+def cmd_merge(args) -> int:
+    """Merge part files (no Blender needed); exit 2 with one line for parts that do not
+    belong together."""
+    from ..core.parts import PartError, merge_and_write
+    try:
+        if not args.parts:
+            raise PartError("no PART files given (kaustika merge PART.kpart.npz ... -o OUT.exr)")
+        merged = merge_and_write(args.parts, args.output, args.stats)
+    except PartError as ex:
+        _say(str(ex))
+        return 2
+    except OSError as ex:
+        _say(f"cannot write: {ex.strerror or ex}")
+        return 1
+    for line in merged.report():
+        _say(line)
+    _say(f"wrote {os.path.abspath(args.output)}")
+    return 0
 
 
 def _add_report_parser(sub) -> None:
@@ -149,6 +182,15 @@ def _precheck(args) -> None:
         parse_resolution(args.resolution)
     for item in args.sets:
         parse_set(item)
+    if args.part is not None:
+        from ..core.parts import PART_SUFFIX, PartError, PartSpec
+        try:
+            PartSpec.parse(args.part)
+        except PartError as ex:
+            raise InputError(f"--part: {ex}") from None
+        if not args.output.endswith(".npz"):
+            raise InputError(f"{os.path.abspath(args.output)}: with --part the output is the part file "
+                             f"for 'kaustika merge': end it in {PART_SUFFIX}")
 
 
 def cmd_render(args) -> int:
@@ -160,14 +202,31 @@ def cmd_render(args) -> int:
         return 2
     t0 = time.perf_counter()
     from . import batch  # loads bpy
+    import shutil
+    import tempfile
+    sets = list(args.sets)
+    if args.part is not None:
+        from ..core.parts import PartSpec
+        part = PartSpec.parse(args.part)
+        sets += [("part_count", part.count), ("part_index", part.index)]
     try:
-        batch.ensure_registered()
-        scene = batch.open_blend(args.scene)
-        batch.apply_overrides(scene, resolution=args.resolution, frame=args.frame, seed=args.seed,
-                              algorithm=args.algorithm, passes=args.passes,
-                              time_limit=args.time, sets=args.sets)
-        out = batch.set_output(scene, args.output)
-        batch.render(scene)
+        with tempfile.TemporaryDirectory(prefix="kaustika-part-") as preview_dir:
+            batch.ensure_registered()
+            scene = batch.open_blend(args.scene)
+            batch.apply_overrides(scene, resolution=args.resolution, frame=args.frame, seed=args.seed,
+                                  algorithm=args.algorithm, passes=args.passes,
+                                  time_limit=args.time, sets=sets)
+            if args.part is None:
+                out = batch.set_output(scene, args.output)
+                batch.render(scene)
+            else:
+                # Blender writes an image of every render: the part's own average goes to a
+                # scratch file, and its part file (written beside it) is what we keep.
+                batch.set_output(scene, os.path.join(preview_dir, "part.exr"))
+                batch.render(scene)
+                out = os.path.abspath(args.output)
+                os.makedirs(os.path.dirname(out), exist_ok=True)
+                shutil.move(batch.last_stats()["part_file"], out)
     except SettingsError as ex:
         _say(str(ex))
         return 2

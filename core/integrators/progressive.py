@@ -82,6 +82,10 @@ class ProgressivePhotonMapper(Integrator):
         super().__init__(scene, settings, stats, should_stop, ctx)
         self.name = mode
         self.mode = mode
+        # pppm's passes are estimates of their own (radius from the pass index, r_1 from a
+        # probe seeded by the seed alone): other processes and machines may render some.
+        # ppm and sppm carry per-pixel statistics from pass to pass.
+        self.independent_passes = mode == "pppm"
         self.alpha = float(settings.alpha)
         self.photons_per_pass = int(settings.photons_per_pass)
         self.N = np.zeros(self.npix)
@@ -93,6 +97,10 @@ class ProgressivePhotonMapper(Integrator):
         # Radii never shrink below what float32 positions resolve (relative to the scene),
         # so pi R^2 cannot underflow and tau / (N_e pi R^2) stays finite.
         self.r_floor = 1e-6 * self.ctx.radius
+
+    def shared_state(self) -> dict:
+        """pppm: the probed initial radius (a worker would probe the same, at a cost)."""
+        return {"r1": self.r1} if self.mode == "pppm" and self.r1 is not None else {}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _camera_pass(self, rng_path, rng_light):
