@@ -233,6 +233,7 @@ class Merged:
     missing: list = field(default_factory=list)      # PartSpec of parts not given
     missing_passes: list = field(default_factory=list)
     counters: dict = field(default_factory=dict)
+    absent_files: list = field(default_factory=list)  # paths given that do not exist
 
     def report(self) -> list[str]:
         """One line per fact a user should see: what was merged, what is missing."""
@@ -244,6 +245,8 @@ class Merged:
         if self.partial_passes:
             lines.append(f"{len(self.partial_passes)} pass(es) cut short by a time budget are included "
                          "(their pixels' samples are counted)")
+        for path in self.absent_files:
+            lines.append(f"{path}: no such part file, merged without it")
         for spec in self.missing:
             lines.append(f"part {spec} is missing: the image lacks its passes")
         return lines
@@ -254,6 +257,7 @@ class Merged:
                 "partial_passes": self.partial_passes,
                 "parts": [str(p) for p in self.parts], "missing_parts": [str(p) for p in self.missing],
                 "missing_passes": self.missing_passes, "counters": dict(self.counters),
+                "absent_files": list(self.absent_files),
                 "dropped_samples": int(self.film.dropped), "width": self.film.width,
                 "height": self.film.height, "warnings": self.report()[1:]}
 
@@ -262,7 +266,12 @@ def merge_parts(paths) -> Merged:
     """Add the parts' film sums; refuses parts of different renders (PartError)."""
     if not paths:
         raise PartError("no part files given")
-    parts = [read_part(p) for p in paths]
+    # A part that never arrived (a failed machine) leaves the others a valid image: the
+    # film averages the samples it has.  A file that is there but unreadable is refused.
+    absent = [p for p in paths if not os.path.exists(p)]
+    if len(absent) == len(paths):
+        raise PartError(f"{absent[0]}: no such part file" + (f" (nor {len(absent) - 1} others)" if len(absent) > 1 else ""))
+    parts = [read_part(p) for p in paths if p not in absent]
     first = parts[0]
     seen: dict[int, Part] = {}
     for part in parts:
@@ -289,7 +298,7 @@ def merge_parts(paths) -> Merged:
     return Merged(film, first.header, sorted((p.spec for p in parts), key=lambda s: s.index),
                   sorted(i for p in parts for i in p.header["passes"]),
                   sorted(i for p in parts for i in p.header["partial_passes"]),
-                  missing, missing_passes, counters)
+                  missing, missing_passes, counters, absent)
 
 
 def write_exr(path: str, image: np.ndarray, metadata: dict | None = None) -> str:

@@ -172,7 +172,8 @@ def _precheck(args) -> None:
     """Everything that can be checked without loading Blender (fast, quiet failures)."""
     from .inputs import check_output, check_scene_path
     check_scene_path(args.scene)
-    check_output(args.output)
+    if args.part is None:
+        check_output(args.output)
     for name, value in (("algorithm", args.algorithm), ("passes", args.passes),
                         ("time_limit", args.time), ("seed", args.seed)):
         if value is not None:

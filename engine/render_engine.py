@@ -4,6 +4,8 @@ render(depsgraph): export the evaluated scene, run ``core.render.render`` pass b
 write the whole current estimate into ONE RenderResult after every pass (one flat float32
 ``foreach_set``, rows flipped: Blender's row 0 is the bottom, the core's the top).
 Nothing escapes ``render``: every failure becomes ``report({'ERROR'})`` + ``error_set``.
+A part render (settings part_count / part_index, core.parts) also writes its film's sums to
+a part file next to the frame's output path, for ``kaustika merge``.
 """
 from __future__ import annotations
 
@@ -86,6 +88,19 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
         if result is not None:
             _write_black(result)
 
+    # ----------------------------------------------------------------- farm
+    # Called from the command line's --python-expr once the class is found registered
+    # (engine/farm.py): a farm's Blender reaches the add-on through the engine it renders.
+    @staticmethod
+    def farm_setup():
+        from . import farm
+        farm.setup()
+
+    @staticmethod
+    def farm_merge():
+        from . import farm
+        farm.merge()
+
     # ----------------------------------------------------------------- render
     def render(self, depsgraph):
         global last_stats
@@ -142,9 +157,12 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 self.update_progress(float(progress.fraction))
                 self.update_stats("", f"Kaustika | {progress.message}")
 
-            image, stats = core_render.render(core_scene, settings, on_pass=on_pass,
-                                              should_stop=self.test_break)
+            film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass,
+                                                  should_stop=self.test_break)
+            image = film.image()
             _write_image(combined, image, rw, rh)
+            if settings.part_count:
+                stats_out["part_file"] = _write_part_file(self, scene, film, core_scene, settings, stats)
             d = stats.as_dict()
             d["phases"]["export"] = round(float(info.get("seconds", 0.0)), 6)
             for phase in PHASES:
@@ -182,6 +200,22 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 list(stats_out.get("warnings", [])) + sorted(getattr(self, "_reported", ()))))
             if result is not None:
                 self.end_result(result)
+
+
+def _write_part_file(engine, scene, film, core_scene, settings, stats) -> str:
+    """The part file beside the output image (core.parts.part_file_for): the frame's path
+    (``#`` replaced by the frame) when rendering frames (``blender -f N``), the output path
+    itself for a still (F12, ``render.render(write_still=True)``)."""
+    from ..core.parts import part_file_for, write_part
+    render = scene.render
+    if engine.is_animation:
+        image_path = render.frame_path(frame=scene.frame_current)
+    else:
+        image_path = render.filepath
+        if render.use_file_extension:
+            image_path = bpy.path.ensure_ext(image_path, render.file_extension)
+    return write_part(part_file_for(bpy.path.abspath(image_path)), film, core_scene, settings, stats,
+                      {"frame": int(scene.frame_current)})
 
 
 def _combined_pass(result):

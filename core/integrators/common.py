@@ -20,6 +20,10 @@ class Integrator:
     # True where every pass is an estimate of its own, seeded by its index alone: then
     # passes may be rendered by other processes and their films added (core.processes).
     independent_passes = False
+    # False where a pass also depends on what this process's earlier passes learnt (pm's
+    # visibility cells grow with the lookups that missed them): passes rendered elsewhere
+    # then differ slightly from this process's, and a merge of parts is not exact.
+    exact_across_processes = True
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None):
         self.scene = scene

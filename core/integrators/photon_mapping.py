@@ -73,6 +73,7 @@ class PhotonMapper(Integrator):
         self.culling = bool(settings.visibility_culling)
         self.caustic_cells = None
         self._probed = False
+        self.exact_across_processes = not (self.culling and self.caustics)
         # Caustic photons aimed at the specular surfaces (core.projection).
         self.aim = None
         if self.caustics and settings.aim_caustic_photons:

@@ -23,7 +23,9 @@ from builders import cornell_scene, mirror_sds_scene
 
 PASSES = 6
 # Small photon counts: the parts must be cheap, not converged.
-EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4},
+# pm's visibility cells grow with each machine's own lookups: exact with culling off
+# (test_pm_with_visibility_culling_merges_within_its_culling below).
+EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4, "visibility_culling": False},
          "pppm": {"photons_per_pass": 3000}}
 INDEPENDENT = ("pt", "pm", "pppm", "lt", "bpt", "bpm", "vcm")
 
@@ -215,9 +217,13 @@ def test_merge_command_refuses_bad_input_with_one_line(reference_parts, tmp_path
 
 
 def test_merge_command_reports_a_missing_part(tmp_path, capsys):
+    """Not given, or given but absent (a machine that failed): reported, the rest merged."""
     paths = _write_parts(tmp_path, cornell_scene(size=12), "pt", count=3, only=(1, 3))
     out = tmp_path / "m.exr"
-    assert cli.main(["merge", *paths, "-o", str(out)]) == 0
-    err = capsys.readouterr().err
-    assert "merged 4 of 6 passes from 2 of 3 parts" in err and "part 2/3 is missing" in err
+    absent = str(tmp_path / "pt-2of3.kpart.npz")
+    for given in (paths, [paths[0], absent, paths[1]]):
+        assert cli.main(["merge", *given, "-o", str(out)]) == 0
+        err = capsys.readouterr().err
+        assert "merged 4 of 6 passes from 2 of 3 parts" in err and "part 2/3 is missing" in err
+        assert (absent in err) == (absent in given)
     assert out.exists()
