@@ -88,6 +88,12 @@ SETTINGS: tuple[Setting, ...] = (
             "(no caustic map without specular surfaces, no gathering without indirect light, ...)"),
     Setting("rr_depth", int, 3, "Russian Roulette Depth",
             "Bounces before Russian roulette may end a path", 0, 1024, 16),
+    Setting("viewport_passes", int, 32, "Viewport Passes",
+            "Passes the rendered viewport renders before it stops (after a first pass at a "
+            "quarter of the resolution)", 1, 2**31 - 1, 4096, panel="viewport"),
+    Setting("viewport_time", float, 0.0, "Viewport Time Limit",
+            "Seconds the rendered viewport renders before it stops (0 = no limit, stop after "
+            "the viewport passes)", 0.0, 1e7, 600.0, panel="viewport"),
     Setting("light_samples", int, 4, "Light Samples",
             "Shadow rays per shading point in each pass where photon mapping reads its maps "
             "(stratified over the light); path tracing takes one per bounce", 1, 1024, 64,

@@ -291,7 +291,8 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     """Export the evaluated ``depsgraph`` into a :class:`Scene`.
 
     ``camera`` overrides the scene camera (default: ``engine.camera_override`` or
-    ``scene.camera``); ``info`` (if given) receives counts and the export time.
+    ``scene.camera``): a camera object, or a core :class:`Camera` already built (the
+    viewport's, from the 3D view); ``info`` (if given) receives counts and the export time.
     """
     t0 = time.perf_counter()
     scene = depsgraph.scene
@@ -302,12 +303,15 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         if engine is not None and engine.test_break():
             raise ExportCancelled("export cancelled")
 
-    cam_ob = camera
-    if cam_ob is None and engine is not None:
-        cam_ob = getattr(engine, "camera_override", None)
-    if cam_ob is None:
-        cam_ob = scene.camera
-    cam = convert_camera(depsgraph, scene, cam_ob, warnings)
+    if isinstance(camera, Camera):
+        cam = camera
+    else:
+        cam_ob = camera
+        if cam_ob is None and engine is not None:
+            cam_ob = getattr(engine, "camera_override", None)
+        if cam_ob is None:
+            cam_ob = scene.camera
+        cam = convert_camera(depsgraph, scene, cam_ob, warnings)
 
     meshes: dict = {}          # key -> {"local": arrays, "global_mat": int32 array}
     instances: dict = {}       # key -> list of 4x4 matrices

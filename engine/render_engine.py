@@ -4,6 +4,12 @@ render(depsgraph): export the evaluated scene, run ``core.render.render`` pass b
 write the whole current estimate into ONE RenderResult after every pass (one flat float32
 ``foreach_set``, rows flipped: Blender's row 0 is the bottom, the core's the top).
 Nothing escapes ``render``: every failure becomes ``report({'ERROR'})`` + ``error_set``.
+Material / world preview thumbnails (``is_preview``) render with PREVIEW_SETTINGS.
+
+view_update / view_draw (Viewport Shading: Rendered) hand the depsgraph and the 3D view to
+an ``engine.viewport.ViewportSession``, which renders in a background thread; view_draw
+only draws the latest frame (``engine/viewport_draw.py``).  A main-thread timer asks for a
+redraw when a new frame is ready (tag_redraw is not safe from another thread).
 A part render (settings part_count / part_index, core.parts) also writes its film's sums to
 a part file next to the frame's output path, for ``kaustika merge``.
 """
@@ -17,6 +23,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
+from .status import TimeLeft, remember_auto_choice
 
 ENGINE_ID = "KAUSTIKA"
 
@@ -56,6 +63,14 @@ def phase_summary(phases: dict) -> str:
     return ", ".join(parts)
 
 
+# Preview thumbnails (materials, worlds, lights) are small and must appear within about a
+# second: path tracing (no photon set-up), few passes and bounces, one process.
+PREVIEW_SETTINGS = {"algorithm": "pt", "passes": 16, "time_limit": 0.0, "samples_per_pass": 1,
+                    "max_depth": 4, "processes": 1}
+# How often the viewport's timer looks for a new frame (seconds).
+VIEWPORT_POLL = 0.1
+
+
 # The stats of the last render in this process (dict; see RenderStats.as_dict plus
 # "export", "error", "width", "height"), read by the command line's --stats.
 last_stats: dict | None = None
@@ -64,7 +79,7 @@ last_stats: dict | None = None
 class KaustikaRenderEngine(bpy.types.RenderEngine):
     bl_idname = ENGINE_ID
     bl_label = "Kaustika"
-    bl_use_preview = False
+    bl_use_preview = True
     bl_use_shading_nodes_custom = False
     bl_use_postprocess = True
     bl_use_eevee_viewport = True
@@ -101,12 +116,19 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
         from . import farm
         farm.merge()
 
+    def _rendering_preview(self) -> bool:
+        """A material / world / light thumbnail (a seam for tests: background Blender
+        renders no thumbnails, and RNA's is_preview cannot be overridden)."""
+        return bool(self.is_preview)
+
     # ----------------------------------------------------------------- render
     def render(self, depsgraph):
         global last_stats
         t_start = time.perf_counter()
         stats_out = {"error": None, "export": {}, "warnings": []}
-        last_stats = stats_out
+        preview = self._rendering_preview()
+        if not preview:   # a thumbnail must not replace the stats of the user's last render
+            last_stats = stats_out
         scene = depsgraph.scene
         layer_name = depsgraph.view_layer.name
         render = scene.render
@@ -122,7 +144,9 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 self._fail(str(ex), result)
                 stats_out["error"] = str(ex)
                 return
-            if settings.processes == 0:
+            if preview:
+                settings = settings.replace(**PREVIEW_SETTINGS)
+            elif settings.processes == 0:
                 # Automatic: as many as Blender's own Threads setting (Performance panel,
                 # or ``blender -t N`` on a farm), which is the CPU count when automatic.
                 settings = settings.replace(processes=max(1, int(render.threads)))
@@ -144,18 +168,20 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             stats_out["export"] = info
             x0, y0, x1, y1 = core_scene.camera.render_region
             rw, rh = int(result.resolution_x), int(result.resolution_y)
-            for w in core_scene.warnings:
-                self._warn_once(w)
+            if not preview:   # thumbnails stay quiet: the F12 render reports the same
+                for w in core_scene.warnings:
+                    self._warn_once(w)
 
             from ..core import render as core_render  # imported late: needs the integrators
 
             combined = _combined_pass(result)
+            time_left = TimeLeft()
 
             def on_pass(image, progress):
                 _write_image(combined, image, rw, rh)
                 self.update_result(result)
                 self.update_progress(float(progress.fraction))
-                self.update_stats("", f"Kaustika | {progress.message}")
+                self.update_stats("", f"Kaustika | {progress.message}{time_left.text(progress)}")
 
             film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass,
                                                   should_stop=self.test_break)
@@ -169,13 +195,16 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 d["phases"].setdefault(phase, 0.0)
             stats_out.update(d)
             stats_out["export"] = info
-            for w in stats.warnings:
-                self._warn_once(w)
+            if not preview:
+                for w in stats.warnings:
+                    self._warn_once(w)
             self.update_progress(1.0)
             state = "cancelled" if stats.cancelled else "done"
-            status = (f"Kaustika | {state}: {stats.passes} passes | {stats.algorithm} | "
+            algorithm = f"auto: {stats.algorithm}" if d.get("auto") else stats.algorithm
+            status = (f"Kaustika | {state}: {stats.passes} passes | {algorithm} | "
                       f"{effects_summary(d)} | {phase_summary(d['phases'])}")
-            if d.get("auto"):
+            if d.get("auto") and not preview:
+                remember_auto_choice(scene.name, d["auto"])
                 self._warn_once(f"auto chose '{d['auto']['algorithm']}': {d['auto']['reason']}", level="INFO")
             stats_out["status"] = status
             self.update_stats("", status)
@@ -200,6 +229,75 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 list(stats_out.get("warnings", [])) + sorted(getattr(self, "_reported", ()))))
             if result is not None:
                 self.end_result(result)
+
+
+    # ----------------------------------------------------------------- viewport
+    def view_update(self, context, depsgraph):
+        from .viewport import ViewState
+        try:
+            self._viewport_session().update(depsgraph, ViewState.from_context(context))
+        except Exception:   # never into Blender's redraw loop
+            traceback.print_exc()
+
+    def view_draw(self, context, depsgraph):
+        from .viewport import ViewState
+        from .viewport_draw import draw_frame
+        try:
+            session = self._viewport_session()
+            session.update_view(ViewState.from_context(context))
+            frame = session.frame()
+            if frame is None:
+                return
+            self.update_stats("", frame.message)
+            draw_frame(self, context, depsgraph.scene, frame, self._viewport_texture)
+        except Exception:
+            traceback.print_exc()
+
+    def _viewport_session(self):
+        # Created on first use, never in __init__ (which Blender 5.0 may run twice on one
+        # instance: a second run must not orphan a running session).
+        session = getattr(self, "_viewport", None)
+        if session is None:
+            from .viewport import ViewportSession
+            from .viewport_draw import FrameTexture
+            session = self._viewport = ViewportSession()
+            self._viewport_texture = FrameTexture()
+            _watch_viewport(self, session)
+        return session
+
+    def __del__(self):
+        # Blender frees the engine when the view leaves Rendered shading, the file changes
+        # or Blender quits: the render thread goes with it.  No RNA access (it may be gone).
+        try:
+            session = self.__dict__.get("_viewport")
+        except (AttributeError, ReferenceError):
+            return
+        if session is not None:
+            session.free()
+
+
+def _watch_viewport(engine, session) -> None:
+    """A main-thread timer: tag_redraw when the session has a newer frame; stop the session
+    once Blender has freed the engine (its methods then raise ReferenceError), so the thread
+    ends even if __del__ is late.  The timer holds the engine, not the render thread."""
+    drawn = {"version": -1}
+
+    def poll():
+        if session.closed:
+            return None
+        frame = session.frame()
+        try:
+            if frame is not None and frame.version != drawn["version"]:
+                drawn["version"] = frame.version
+                engine.tag_redraw()
+            else:
+                engine.is_preview   # any RNA access shows whether the engine still exists
+        except ReferenceError:
+            session.free()
+            return None
+        return VIEWPORT_POLL
+
+    bpy.app.timers.register(poll, first_interval=VIEWPORT_POLL)
 
 
 def _write_part_file(engine, scene, film, core_scene, settings, stats) -> str:

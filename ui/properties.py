@@ -20,9 +20,17 @@ def _int_limit(value, default):
     return int(max(INT32_MIN, min(INT32_MAX, value)))
 
 
+def _setting_changed(group, context):
+    """Every setting's update callback: a running rendered viewport renders again with it.
+    (Assigning a Python-defined property does not tag the depsgraph, so view_update would
+    not hear of it.)"""
+    from ..engine import viewport
+    viewport.settings_changed(group.id_data)
+
+
 def make_property(setting):
     """The bpy.props definition for one :class:`core.settings.Setting`."""
-    common = {"name": setting.label, "description": setting.description}
+    common = {"name": setting.label, "description": setting.description, "update": _setting_changed}
     if setting.items:
         items = [(ident, label, desc) for ident, label, desc in setting.items]
         return bpy.props.EnumProperty(items=items, default=setting.default, **common)

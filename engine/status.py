@@ -1,0 +1,66 @@
+"""The status line's time-left estimate, shared by F12 renders and the viewport.
+
+No bpy here: it reads only the :class:`core.render.Progress` that every pass reports.
+"""
+from __future__ import annotations
+
+
+def format_seconds(seconds: float) -> str:
+    """'8 s', '2 min 05 s', '1 h 03 min' (what a status line has room for)."""
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.0f} s" if seconds >= 10 else f"{seconds:.1f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes:02d} min"
+
+
+class TimeLeft:
+    """Seconds left of a render, from its pass rate (a pass budget) and its time limit.
+
+    The rate is measured from the end of the first pass on: the first pass also holds the
+    set-up (scene analysis, acceleration structure, photon maps of the first pass), which
+    the remaining passes do not repeat.  With both a pass budget and a time limit the
+    render ends at whichever comes first, so the estimate is the smaller of the two.
+    """
+
+    def __init__(self):
+        self._first_pass_end: float | None = None
+
+    def seconds(self, progress) -> float | None:
+        """None while nothing is known (no pass done, or no budget at all)."""
+        done, total = int(progress.pass_index), int(progress.passes_total)
+        elapsed, limit = float(progress.elapsed), float(progress.time_limit)
+        if done >= 1 and self._first_pass_end is None:
+            self._first_pass_end = elapsed
+        estimates = []
+        if limit > 0:
+            estimates.append(max(0.0, limit - elapsed))
+        if total > 0 and done >= 1:
+            if done > 1:
+                per_pass = (elapsed - self._first_pass_end) / (done - 1)
+            else:
+                per_pass = elapsed
+            estimates.append(max(0, total - done) * per_pass)
+        return min(estimates) if estimates else None
+
+    def text(self, progress) -> str:
+        """' | 12 s left', or '' when nothing is known."""
+        left = self.seconds(progress)
+        return "" if left is None else f" | {format_seconds(left)} left"
+
+
+# What ``auto`` chose in the last render of each scene (by name), F12 or viewport, for the
+# panel: {"algorithm", "reason"}.  Written by render threads, read by panels: one dict
+# assignment, atomic under the GIL.
+_auto_choices: dict[str, dict] = {}
+
+
+def remember_auto_choice(scene_name: str, choice: dict) -> None:
+    _auto_choices[scene_name] = dict(choice)
+
+
+def auto_choice(scene_name: str) -> dict | None:
+    return _auto_choices.get(scene_name)

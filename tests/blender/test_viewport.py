@@ -1,0 +1,228 @@
+"""The rendered viewport beneath Blender's drawing (engine/viewport.py), with the real bpy.
+
+Background mode refuses GPU drawing, so what is tested is everything up to the frame that
+``view_draw`` hands to ``engine/viewport_draw.py``: the camera read from view matrices, the
+session's export / restart decisions on a real depsgraph's updates (delivered by
+``depsgraph_update_post``, as Blender delivers them to view_update), the background
+thread's frames, and that no thread outlives the session.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+W, H = 48, 36
+
+
+@pytest.fixture
+def bpy(bpy_session):
+    """A small lit scene built in code: a floor, a cube, a point lamp and a camera."""
+    bpy = bpy_session
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "KAUSTIKA"
+    scene.render.resolution_x, scene.render.resolution_y = W, H
+    scene.render.resolution_percentage = 100
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.location = (0.0, -6.0, 2.0)
+    cam.rotation_euler = (1.30, 0.0, 0.0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    mat = bpy.data.materials.new("Grey")
+    if bpy.app.version < (5, 0):
+        mat.use_nodes = True
+    mat.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+    for name, verts, faces in (
+            ("Floor", [(-5, -5, 0), (5, -5, 0), (5, 5, 0), (-5, 5, 0)], [(0, 1, 2, 3)]),
+            ("Cube", [(x, y, z) for z in (0, 1.5) for y in (-0.75, 0.75) for x in (-0.75, 0.75)],
+             [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (1, 3, 7, 5), (3, 2, 6, 7), (2, 0, 4, 6)])):
+        me = bpy.data.meshes.new(name)
+        me.from_pydata(verts, [], faces)
+        me.materials.append(mat)
+        scene.collection.objects.link(bpy.data.objects.new(name, me))
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    lamp.data.energy = 500.0
+    lamp.location = (2.0, -2.0, 4.0)
+    scene.collection.objects.link(lamp)
+    scene.world = None
+    k = scene.kaustika
+    k.algorithm, k.viewport_passes, k.viewport_time, k.max_depth, k.seed = "pt", 4, 0.0, 2, 1
+    bpy.context.view_layer.update()
+    return bpy
+
+
+def camera_view(bpy, width=W, height=H):
+    """The ViewState of a 3D view looking through the scene camera (its view and projection
+    matrices as Blender's region_data holds them in camera view with the frame filling it)."""
+    from kaustika.engine.viewport import ViewState
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    cam = bpy.context.scene.camera.evaluated_get(depsgraph)
+    window = cam.calc_matrix_camera(depsgraph, x=width, y=height)
+    return ViewState.from_matrices(cam.matrix_world.inverted(), window, width, height)
+
+
+@pytest.fixture
+def session(bpy):
+    """A ViewportSession fed by depsgraph_update_post, as view_update is fed in Blender."""
+    from kaustika.engine.viewport import ViewportSession
+    session = ViewportSession()
+
+    def on_update(scene, depsgraph):
+        session.update(depsgraph)
+
+    bpy.app.handlers.depsgraph_update_post.append(on_update)
+    session.update(bpy.context.evaluated_depsgraph_get(), camera_view(bpy))
+    yield session
+    bpy.app.handlers.depsgraph_update_post.remove(on_update)
+    assert session.free()
+
+
+def finished(session):
+    frame = session.renderer.wait()
+    assert frame is not None and frame.done and frame.error is None, frame and frame.message
+    assert (frame.width, frame.height) == (W, H)
+    return frame.pixels.reshape(H, W, 4)
+
+
+def viewport_threads():
+    return [t for t in threading.enumerate() if t.name.startswith("kaustika-viewport")]
+
+
+def test_viewport_camera_is_the_exported_render_camera(bpy):
+    """Through the camera the viewport's core camera is the F12 one: same frame, clipping,
+    position and orientation, so the viewport shows what F12 renders."""
+    from kaustika.engine import export
+    from kaustika.engine.viewport import viewport_camera
+    f12 = export.export(bpy.context.evaluated_depsgraph_get()).camera
+    view = viewport_camera(camera_view(bpy))
+    assert view.kind == f12.kind == "PERSP"
+    assert (view.width, view.height) == (f12.width, f12.height)
+    np.testing.assert_allclose(view.frame, f12.frame, rtol=1e-5)
+    np.testing.assert_allclose(view.to_world, f12.to_world, atol=1e-5)
+    assert view.clip_start == pytest.approx(f12.clip_start, rel=1e-4)
+    assert view.clip_end == pytest.approx(f12.clip_end, rel=1e-3)
+    coarse = viewport_camera(camera_view(bpy), divisor=4)
+    assert (coarse.width, coarse.height) == (W // 4, H // 4) and coarse.frame == view.frame
+
+
+def test_orthographic_view_reads_its_frame_and_clipping(bpy):
+    from kaustika.engine.viewport import viewport_camera
+    cam = bpy.context.scene.camera
+    cam.data.type, cam.data.ortho_scale, cam.data.clip_start, cam.data.clip_end = "ORTHO", 6.0, 0.5, 40.0
+    bpy.context.view_layer.update()
+    view = viewport_camera(camera_view(bpy))
+    assert view.kind == "ORTHO"
+    np.testing.assert_allclose(view.frame, (-3.0, -3.0 * H / W, 3.0, 3.0 * H / W), rtol=1e-5)
+    assert (view.clip_start, view.clip_end) == (pytest.approx(0.5), pytest.approx(40.0))
+
+
+def test_first_frame_is_coarse_then_full_and_matches_f12(bpy, session):
+    """The first pass is drawn at a quarter of the resolution, then the viewport's passes at
+    full resolution, with F12's core and algorithm: the same seed gives F12's image."""
+    from kaustika.core.render import render
+    from kaustika.engine import export
+    from kaustika.engine.viewport import viewport_settings
+    from kaustika.ui.properties import read_settings
+    sizes = []
+    original = session.renderer._publish
+
+    def spy(generation, image, *args, **kwargs):
+        if image is not None:
+            sizes.append(image.shape[:2])
+        original(generation, image, *args, **kwargs)
+
+    session.renderer._publish = spy
+    session.update_view(camera_view(bpy, W, H + 1))   # a changed view restarts
+    session.update_view(camera_view(bpy))
+    viewport = finished(session)
+    assert sizes[0] == (H // 4, W // 4) and sizes[-1] == (H, W)
+    assert len(sizes) == 1 + 4 + 1          # coarse pass, 4 viewport passes, the final frame
+    scene = bpy.context.scene
+    f12, _ = render(export.export(bpy.context.evaluated_depsgraph_get()),
+                    viewport_settings(read_settings(scene)))
+    assert viewport.mean() > 0.01
+    np.testing.assert_allclose(viewport, f12[::-1], rtol=1e-4, atol=1e-5)
+
+
+def test_scene_edit_restarts_and_next_frame_shows_it(bpy, session):
+    """A lamp four times as strong: the depsgraph update re-exports, restarts, and the next
+    frame is four times as bright (same seed: the same paths, so exactly 4x)."""
+    before = finished(session)
+    exports, restarts = session.exports, session.renderer.restarts
+    bpy.data.lights["Lamp"].energy *= 4.0
+    bpy.context.view_layer.update()          # -> depsgraph_update_post -> session.update
+    assert session.exports == exports + 1 and session.renderer.restarts == restarts + 1
+    after = finished(session)
+    assert after[..., :3].mean() / before[..., :3].mean() == pytest.approx(4.0, rel=1e-4)
+
+
+def test_material_edit_shows_in_the_next_frame(bpy, session):
+    before = finished(session)
+    nodes = bpy.data.materials["Grey"].node_tree.nodes
+    nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.8, 0.1, 0.1, 1.0)
+    bpy.context.view_layer.update()
+    after = finished(session)
+    red, green = after[..., 0].mean() / before[..., 0].mean(), after[..., 1].mean() / before[..., 1].mean()
+    assert green < 0.5 and red > 0.9
+
+
+def test_view_and_settings_changes_restart_without_export(bpy, session):
+    """Orbiting the view and changing a Kaustika setting render again from the exported
+    scene; moving the scene camera (not the viewport's camera) changes nothing."""
+    import mathutils
+    before = finished(session)
+    exports, restarts = session.exports, session.renderer.restarts
+    view = camera_view(bpy)
+    moved = mathutils.Matrix.Translation((0.5, 0.0, 0.0)) @ mathutils.Matrix(
+        [view.view_matrix[i:i + 4] for i in (0, 4, 8, 12)])
+    session.update_view(type(view).from_matrices(moved, mathutils.Matrix(
+        [view.window_matrix[i:i + 4] for i in (0, 4, 8, 12)]), W, H))
+    assert session.renderer.restarts == restarts + 1
+    assert np.abs(finished(session) - before).mean() > 1e-3
+    bpy.context.scene.kaustika.max_depth = 0
+    bpy.context.view_layer.update()
+    assert session.renderer.restarts == restarts + 2
+    direct_only = finished(session)
+    bpy.context.scene.camera.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert session.exports == exports and session.renderer.restarts == restarts + 2
+    assert direct_only.mean() > 0.0
+
+
+def test_restart_mid_render_and_free_leave_no_thread(bpy, session):
+    """Restarts while a long render runs stop it (should_stop) without waiting; free()
+    joins every thread.  Frames never go back to an older restart's image, and a freed
+    session publishes and starts nothing more."""
+    bpy.context.scene.kaustika.viewport_passes = 100000
+    bpy.context.view_layer.update()
+    generations = []
+    original = session.renderer._publish
+
+    def spy(generation, *args, **kwargs):
+        original(generation, *args, **kwargs)
+        generations.append(session.frame().generation)
+
+    session.renderer._publish = spy
+    for width in (W + 2, W, W + 2, W):
+        session.update_view(camera_view(bpy, width, H))
+        time.sleep(0.05)
+    assert session.free()
+    assert viewport_threads() == []
+    assert generations and generations == sorted(generations)
+    version = session.frame().version
+    session.update_view(camera_view(bpy, W + 4, H))
+    assert viewport_threads() == [] and session.frame().version == version
+
+
+def test_invalid_setting_shows_the_reason_instead(bpy, session):
+    finished(session)
+    bpy.context.scene.kaustika.algorithm = "lt"
+    bpy.context.scene.camera.data.type = "ORTHO"      # lt refuses an orthographic view
+    view = camera_view(bpy)
+    bpy.context.view_layer.update()
+    session.update_view(view)
+    frame = session.renderer.wait()
+    assert frame.done and frame.error and "orthographic" in frame.message
