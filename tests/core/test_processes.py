@@ -31,6 +31,7 @@ def _render(scene, **values):
     ("vcm", "sds", {}),
     ("bpt", "cornell", {}),
     ("pm", "sds", {"global_photons": 4000, "caustic_photons": 4000, "final_gather_rays": 4}),
+    ("pppm", "sds", {"photons_per_pass": 4000}),
 ])
 def test_shared_passes_give_the_single_process_image(start_workers_at_once, algorithm, scene, extra):
     scene = cornell_scene(size=16) if scene == "cornell" else mirror_sds_scene(size=16)
@@ -51,7 +52,7 @@ def test_shared_passes_give_the_single_process_image(start_workers_at_once, algo
         assert st2.counters[name] == st1.counters[name], name
 
 
-def test_progressive_photon_mapping_stays_in_one_process(start_workers_at_once):
+def test_sequential_progressive_photon_mapping_stays_in_one_process(start_workers_at_once):
     _, st = _render(cornell_scene(size=12), algorithm="sppm", passes=3, photons_per_pass=2000, processes=2)
     assert "processes" not in st.counters and st.passes == 3
 
