@@ -130,7 +130,7 @@ def test_first_frame_is_coarse_then_full_and_matches_f12(bpy, session):
     original = session.renderer._publish
 
     def spy(generation, image, *args, **kwargs):
-        if image is not None:
+        if image is not None and generation == session.renderer.generation:
             sizes.append(image.shape[:2])
         original(generation, image, *args, **kwargs)
 
