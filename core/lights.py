@@ -4,7 +4,11 @@ Emitters are picked with probability proportional to their power Phi (the same w
 photon emission uses), then sampled from the receiving point x:
 
   point / spot, radius 0   delta: L_eff = I / d^2 (spot masked by its smoothstep cone)
-  point / spot, radius r   sphere light, radiance I / (pi r^2), uniform in the visible cone
+  point / spot, radius r   Soft Falloff off: sphere light, radiance I / (pi r^2), uniform in
+                           the visible cone
+  point / spot, radius r   Soft Falloff on (Blender's default): Cycles' disk of radius r
+                           through the centre, facing the receiving point, radiance I / (pi r^2),
+                           uniform on the disk (see "Soft Falloff" below)
   sun, angle 0             delta direction, L_eff = E
   sun, angle a             uniform in the cone of half angle a/2, radiance E / (pi sin^2(a/2))
   area                     uniform on the rectangle / ellipse, one-sided, radiance L
@@ -13,6 +17,23 @@ photon emission uses), then sampled from the receiving point x:
 
 Powers: point 4 pi I; spot 2 pi (1 - cos half-angle) I; area pi A L; triangle 2 pi A L;
 sun E pi R^2 and world 4 pi^2 R^2 L over the scene's bounding sphere of radius R.
+
+Soft Falloff (Cycles' point.h / spot.h with ``is_sphere`` false, which intern/cycles/
+blender/light.cpp sets from ``!use_soft_falloff``).  From a point x at distance d from the
+centre c the lamp is the disk of radius r through c perpendicular to x - c, of radiance
+L = I / (pi r^2) (Cycles' eval_fac, the sphere's): a cone of half-angle atan(r / d), where
+the sphere's is asin(r / d), so a surface facing the lamp receives I / (d^2 + r^2) instead
+of I / d^2.  Light sampling picks the disk uniformly, pdf_w = t^2 / (pi r^2 cos) with
+cos = d / t; a ray from o hits the disk facing o.  Such a disk depends on the receiver, so
+the lamp is no surface: along a line at distance b < r from c, travelling along w, the
+point at s past the closest point q sees the lamp iff s >= s0 = b^2 / sqrt(r^2 - b^2)
+(tan of the angle to the centre, b / s, within r / d), through the segment from its own
+disk point q - w b^2 / s.  Emission (core.photons) draws w as a delta lamp does and q
+uniformly on the disk of radius r through c perpendicular to w (lines of density
+1 / (pi r^2) per projected area, so the flux is the delta lamp's), and keeps the photon
+only if its first hit from q lies past s0 and nothing lies between q and that hit's disk
+point (``soft_falloff_lines_visible``): then every receiver sees what light sampling
+there sees.
 """
 from __future__ import annotations
 
@@ -72,14 +93,17 @@ class LightSet:
             [lt.kind == LIGHT_POINT, lt.kind == LIGHT_SPOT, lt.kind == LIGHT_SUN, lt.kind == LIGHT_AREA],
             [4.0 * np.pi * lum, 2.0 * np.pi * (1.0 - cos_spot) * lum, np.pi * radius ** 2 * lum, np.pi * self.area * lum],
             0.0) if L else np.zeros(0)
-        # Sphere and area lamps: radiance of their surface.
-        sphere = (lt.kind != LIGHT_SUN) & (lt.kind != LIGHT_AREA) & (lt.radius > 0.0)
+        # Sphere, Soft Falloff disk and area lamps: radiance of their surface.
+        sized = ((lt.kind == LIGHT_POINT) | (lt.kind == LIGHT_SPOT)) & (lt.radius > 0.0)
+        soft = lt.soft_falloff_flags()
+        sphere = sized & ~soft
         self.lamp_radiance = np.where(
-            sphere[:, None], lt.intensity / np.where(sphere, np.pi * lt.radius ** 2, 1.0)[:, None],
+            sized[:, None], lt.intensity / np.where(sized, np.pi * lt.radius ** 2, 1.0)[:, None],
             np.where((lt.kind == LIGHT_SUN)[:, None] & (half > 0)[:, None],
                      lt.intensity / np.where(half > 0, np.pi * np.sin(half) ** 2, 1.0)[:, None], lt.intensity))
         self.lamp_is_sphere = sphere
-        self.lamp_delta = ((lt.kind == LIGHT_POINT) | (lt.kind == LIGHT_SPOT)) & ~sphere | ((lt.kind == LIGHT_SUN) & (half <= 0))
+        self.lamp_is_disk = sized & soft
+        self.lamp_delta = ((lt.kind == LIGHT_POINT) | (lt.kind == LIGHT_SPOT)) & ~sized | ((lt.kind == LIGHT_SUN) & (half <= 0))
         self.lamp_area_ok = (lt.kind != LIGHT_AREA) | (self.area > 0.0)
         # Ray visibility toggles as core.bsdf HIDE_* bits per lamp; ``hides_any`` keeps the
         # common case (every lamp seen by every ray type) free of the per-category work.
@@ -201,6 +225,7 @@ class LightSet:
             axis = to_c / np.where(dc > 0, dc, 1.0)[:, None]
             r = lt.radius[li]
             sphere = self.lamp_is_sphere[li]
+            disk = self.lamp_is_disk[li]
             # Sphere lights: uniform over the cone the sphere subtends from x.
             inside = dc <= r
             sin2 = np.where(sphere & ~inside, (r / np.where(dc > 0, dc, 1.0)) ** 2, 0.0)
@@ -212,18 +237,21 @@ class LightSet:
             b = dot(w, to_c)
             disc = np.maximum(b * b - (dc * dc - r * r), 0.0)
             tn = np.where(inside, b + np.sqrt(disc), b - np.sqrt(disc))
-            w = np.where(sphere[:, None], w, axis)
-            hit_p = xr[i] + w * tn[:, None]
+            # Soft Falloff disks: uniform on the disk through c facing x (Cycles' point.h).
+            on_disk = concentric_disk(uu[i]) * r[:, None]
+            to_y = to_c + on_disk[:, 0:1] * t + on_disk[:, 1:2] * s
+            ty = np.linalg.norm(to_y, axis=1)
+            w_disk = to_y / np.where(ty > 0, ty, 1.0)[:, None]
+            w = np.where(sphere[:, None], w, np.where(disk[:, None], w_disk, axis))
             # As Cycles: the cone is tested along the sampled ray (for a sphere spot too).
             mask = spot_mask(lt, li, -w)
             pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
             L_delta = lt.intensity[li] / np.maximum(dc * dc, 1e-300)[:, None]
             out_w[i] = w
-            out_d[i] = np.where(sphere, np.maximum(tn, 0.0), dc)
-            out_l[i] = np.where(sphere[:, None], self.lamp_radiance[li], L_delta) * mask[:, None]
+            out_d[i] = np.select([sphere, disk], [np.maximum(tn, 0.0), ty], dc)
+            out_l[i] = np.where((sphere | disk)[:, None], self.lamp_radiance[li], L_delta) * mask[:, None]
             out_l[i] = np.where((dc > 0)[:, None], out_l[i], 0.0)
-            out_p[i] = np.where(sphere, pdf_cone, 1.0)
-            del hit_p
+            out_p[i] = np.select([sphere, disk], [pdf_cone, self.disk_pdf(li, xr[i], w)], 1.0)
         sun = k == LIGHT_SUN
         if np.any(sun):
             i = np.nonzero(sun)[0]
@@ -278,10 +306,41 @@ class LightSet:
             return np.full(len(d), 1.0 / (4.0 * np.pi))
         return self.env.pdf(d)
 
+    def disk_pdf(self, lamp: np.ndarray, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Solid-angle pdf (without selection) with which light sampling from x picks the
+        unit direction w on the Soft Falloff disk of ``lamp``: t^2 / (pi r^2 cos) with
+        cos = d / t the cosine at the disk, t the distance to it along w, d to the centre,
+        i.e. d^2 / (pi r^2 cos^3); 0 edge-on or away from the lamp."""
+        to_c = self.lights.position[lamp] - x
+        d2 = dot(to_c, to_c)
+        d = np.sqrt(d2)
+        cos = dot(w, to_c) / np.where(d > 0, d, 1.0)
+        r2 = self.lights.radius[lamp] ** 2
+        ok = (cos > 0) & (r2 > 0) & (d > 0)
+        return np.where(ok, d2 / np.maximum(np.pi * r2 * np.where(ok, cos, 1.0) ** 3, 1e-300), 0.0)
+
+    def soft_falloff_lines_visible(self, q: np.ndarray, w: np.ndarray, b2: np.ndarray, r2: np.ndarray) -> np.ndarray:
+        """For emission lines of Soft Falloff disks (see the module docstring): True where the
+        first surface along w from q, the line's closest point to the lamp's centre (b^2 the
+        squared distance between them, r^2 the lamp's squared radius), lies at s >= s0 =
+        b^2 / sqrt(r^2 - b^2), so that it sees the lamp along this line, and nothing lies
+        between q and that surface's disk point q - w b^2 / s, which light sampling there
+        would find.  Lines that hit nothing are kept (they light nothing)."""
+        gap = r2 - b2
+        s0 = np.where(gap > 0, b2 / np.sqrt(np.where(gap > 0, gap, 1.0)), np.inf)
+        s = self.accel.intersect(q, w).t
+        ok = s >= s0
+        hit = ok & np.isfinite(s) & (s > 0)
+        back = np.where(hit, b2 / np.where(hit, s, 1.0), 0.0)
+        rows = np.nonzero(back > 0)[0]
+        if len(rows):
+            ok[rows] &= ~self.accel.occluded(q[rows], -w[rows], back[rows])
+        return ok
+
     def intersect_lamps(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):
-        """Nearest sphere or area lamp along each ray closer than tmax, and the sun / world
-        seen by rays that escape.  Returns (lamp index or -1, distance, radiance, pdf of NEE
-        sampling that direction incl. selection)."""
+        """Nearest sphere, Soft Falloff disk or area lamp along each ray closer than tmax, and
+        the sun / world seen by rays that escape.  Returns (lamp index or -1, distance,
+        radiance, pdf of NEE sampling that direction incl. selection)."""
         n = len(o)
         best = np.full(n, -1, np.int64)
         best_t = np.asarray(tmax, np.float64).copy()
@@ -308,6 +367,15 @@ class LightSet:
                 t0 = -b - sq
                 t = np.where(t0 > 0, t0, -b + sq)
                 ok = (disc > 0) & (t > 0) & (t < best_t)
+            elif self.lamp_is_disk[li]:
+                # The disk through the centre facing the ray's origin (Cycles' point.h,
+                # ray_disk_intersect with diskN = normalize(ray_P - co)): at t = d^2 / (d cos)
+                # along the ray, |hit - centre|^2 = t^2 - d^2.
+                to_c = lt.position[li] - o
+                d2 = dot(to_c, to_c)
+                along = dot(d, to_c)
+                t = d2 / np.where(along > 0, along, 1.0)
+                ok = (along > 0) & (t * t - d2 <= lt.radius[li] ** 2) & (t < best_t)
             else:
                 continue
             best = np.where(ok, li, best)
@@ -331,7 +399,8 @@ class LightSet:
             inside = dc <= r
             cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - (r / np.maximum(dc, 1e-300)) ** 2)))
             pdf_sphere = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
-            pdf[i] = self.lamp_prob[li] * np.where(is_area, pdf_area, pdf_sphere)
+            pdf_disk = self.disk_pdf(li, o[i], d[i])
+            pdf[i] = self.lamp_prob[li] * np.select([is_area, self.lamp_is_disk[li]], [pdf_area, pdf_disk], pdf_sphere)
             del p
         return best, best_t, rad, pdf
 

@@ -105,8 +105,10 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             i = np.nonzero(point)[0]
             lj = li[i]
             sphere = lights.lamp_is_sphere[lj]
+            disk = lights.lamp_is_disk[lj]
             cos_spot = np.where(lt.kind[lj] == 1, np.cos(np.minimum(lt.spot_half_angle[lj], np.pi)), -1.0)
-            # Delta point/spot: directions uniform in the cone (sphere for a point light).
+            # Delta point/spot and Soft Falloff disks: directions uniform in the cone (sphere
+            # for a point light).
             axis = normalize(lt.direction[lj])
             t, s = orthonormal_basis(axis)
             local = uniform_cone(uu[i, 1:3], cos_spot)
@@ -123,11 +125,25 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w_cone))
             power = np.where(sphere, 4.0 * np.pi, solid)[:, None] * lt.intensity[lj]
             ff[i] = power * mask[:, None]
-            r2 = np.where(sphere, lt.radius[lj], 1.0) ** 2
-            pp[i] = np.where(sphere, local_sph[:, 2] / (np.pi * 4.0 * np.pi * r2), 1.0 / np.maximum(solid, 1e-300))
+            r2 = np.where(sphere | disk, lt.radius[lj], 1.0) ** 2
+            # Disks: lines per projected area and solid angle, cosine 1 (core.integrators.vcm's
+            # emitter_pdfs counts their vertices so).
+            pp[i] = np.select([sphere, disk], [local_sph[:, 2] / (np.pi * 4.0 * np.pi * r2),
+                                               1.0 / np.maximum(solid * np.pi * r2, 1e-300)],
+                              1.0 / np.maximum(solid, 1e-300))
             cc[i] = np.where(sphere, local_sph[:, 2], 1.0)
             if aim is not None:
                 w, p_aim = aim.sample_direction(oo[i], u_aim[rows][i])
+                # A disk's line passes within r of the centre: aim from the centre at the
+                # targets widened by r, so every line that can reach one is drawn; where
+                # those cover more than the lamp emits into, its own directions do better.
+                for lamp in np.unique(lj[disk]):
+                    same = np.nonzero(lj == lamp)[0]
+                    widened = aim.widened(lt.radius[lamp])
+                    if widened.solid_angle(lt.position[lamp][None])[0] < solid[same[0]]:
+                        w[same], p_aim[same] = widened.sample_direction(oo[i][same], u_aim[rows][i][same])
+                    else:
+                        w[same], p_aim[same] = w_cone[same], 1.0 / solid[same]
                 # The lamp's own direction density at w: uniform in the spot cone, or the
                 # sphere's cosine lobe about the surface normal.
                 p_own = np.where(sphere, np.maximum(dot(w, nrm), 0.0) / np.pi,
@@ -135,6 +151,18 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
                 dd[i] = w
                 mask = spot_mask(lt, lj, np.where(sphere[:, None], nrm, w))
                 ff[i] = power * (mask * _ratio(p_own, p_aim))[:, None]
+            if np.any(disk):
+                # The line's closest point to the centre, uniform on the disk across it
+                # (core.lights, "Soft Falloff"); kept where the receivers along it see the lamp.
+                j = i[disk]
+                w = dd[j]
+                t3, s3 = orthonormal_basis(w)
+                r = lt.radius[li[j]]
+                b = concentric_disk(uu[j, 3:5]) * r[:, None]
+                q = lt.position[li[j]] + b[:, 0:1] * t3 + b[:, 1:2] * s3
+                seen = lights.soft_falloff_lines_visible(q, w, dot(b, b), r * r)
+                oo[j] = q
+                ff[j] *= seen[:, None]
         sun = k == LIGHT_SUN
         if np.any(sun):
             i = np.nonzero(sun)[0]

@@ -113,6 +113,12 @@ class SpecularTargets:
         radius = radius * (1.0 + 1e-4) + 1e-6 * (np.abs(centre).max(axis=1) + radius)
         return cls(centre, radius)
 
+    def widened(self, margin: float) -> "SpecularTargets":
+        """The same spheres, each radius grown by ``margin``: every line passing within
+        ``margin`` of a point x that reaches a sphere has its direction inside the cone of
+        the widened sphere seen from x (aiming the lines of Soft Falloff lamps, core.photons)."""
+        return SpecularTargets(self.centre, self.radius + float(margin))
+
     # -- directions from points at finite distance --------------------------------------------
     def _cones(self, x):
         axis = self.centre[None, :, :] - x[:, None, :]
@@ -122,6 +128,11 @@ class SpecularTargets:
         sin2 = np.minimum(1.0, (self.radius[None, :] / np.where(dist > 0, dist, 1.0)) ** 2)
         cos_max = np.where(inside, -1.0, np.sqrt(1.0 - sin2))
         return axis, cos_max, 2.0 * np.pi * (1.0 - cos_max)
+
+    def solid_angle(self, x: np.ndarray) -> np.ndarray:
+        """The sum over the spheres of the solid angle each subtends from points x (N,3):
+        the measure aimed directions are spread over (an upper bound of their union's)."""
+        return self._cones(x)[2].sum(axis=1)
 
     def sample_direction(self, x: np.ndarray, u: np.ndarray):
         """Directions from points x (N,3) towards the spheres with u (N,3): (w, pdf)."""

@@ -236,6 +236,11 @@ class Lights:
     axis_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
     shape: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     radius: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))       # point/spot sphere radius
+    # Point / spot lamps with a radius: Blender's Soft Falloff (Light.use_soft_falloff, on by
+    # default for every new lamp).  On, Cycles draws the lamp as a disk of that radius through
+    # its centre facing the shading point (irradiance I / (d^2 + r^2) head-on); off, as a
+    # true sphere (I / d^2).  core.lights has both.  A zero-length column means on.
+    soft_falloff: np.ndarray = field(default_factory=lambda: np.ones(0, bool))
     # point/spot: intensity I [W/sr]; sun: irradiance E [W/m^2]; area: radiance L.
     intensity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
     spot_half_angle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
@@ -263,6 +268,10 @@ class Lights:
         return (hidden(self.visible_diffuse) * 1 + hidden(self.visible_glossy) * 2
                 + hidden(self.visible_transmission) * 4).astype(np.int64)
 
+    def soft_falloff_flags(self) -> np.ndarray:
+        """Per lamp, Soft Falloff on (Blender's default where the column was left empty)."""
+        return self.soft_falloff.astype(bool) if len(self.soft_falloff) == self.count else np.ones(self.count, bool)
+
     @classmethod
     def from_rows(cls, rows: list[dict]) -> "Lights":
         def col(key, default, width=None, dtype=np.float64):
@@ -277,6 +286,7 @@ class Lights:
             axis_v=col("axis_v", (0, 0.5, 0), 3),
             shape=col("shape", AREA_RECTANGLE, dtype=np.int32),
             radius=col("radius", 0.0),
+            soft_falloff=col("soft_falloff", True, dtype=bool),
             intensity=col("intensity", (0, 0, 0), 3),
             spot_half_angle=col("spot_half_angle", np.pi / 4),
             spot_blend=col("spot_blend", 0.0),

@@ -205,6 +205,7 @@ class VertexMerging(Integrator):
             sun = k == LIGHT_SUN
             area = k == LIGHT_AREA
             sphere = L.lamp_is_sphere[li]
+            disk = L.lamp_is_disk[li]
             dl = L.lamp_delta[li]
             finite[i] = ~sun
             delta[i] = dl
@@ -224,11 +225,18 @@ class VertexMerging(Integrator):
             cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - ratio * ratio)))
             pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
             d2 = np.maximum(np.sum((y[i] - x_from[i]) ** 2, axis=1), 1e-300)
-            direct[i] = np.select([sun, area, sphere, dl], [np.where(dl, 1.0, cone_sun), 1.0 / a,
-                                                           pdf_cone * c_sph / d2, 1.0], 1.0)
-            epdf[i] = np.select([sun, area, sphere, dl],
+            # Soft Falloff disks face x_from, so their vertex y is counted as a point of
+            # cosine 1 (core.photons' emission pdf is per projected area): NEE's solid-angle
+            # pdf over |y - x_from|^2, whichever point of the emitted line y is.
+            r_disk = np.where(disk, lt.radius[li], 1.0)
+            pdf_disk = L.disk_pdf(li, x_from[i], -w_out[i]) / d2
+            direct[i] = np.select([sun, area, sphere, disk, dl], [np.where(dl, 1.0, cone_sun), 1.0 / a,
+                                                                 pdf_cone * c_sph / d2, pdf_disk, 1.0], 1.0)
+            epdf[i] = np.select([sun, area, sphere, disk, dl],
                                 [np.where(dl, 1.0, cone_sun) / (np.pi * R * R), c_area / (np.pi * a),
-                                 c_sph / (4.0 * np.pi * np.pi * r * r), 1.0 / np.maximum(solid, 1e-300)], 0.0)
+                                 c_sph / (4.0 * np.pi * np.pi * r * r),
+                                 1.0 / np.maximum(solid * np.pi * r_disk ** 2, 1e-300), 1.0 / np.maximum(solid, 1e-300)],
+                                0.0)
             cos_l[i] = np.select([area, sphere], [c_area, c_sph], 1.0)
         return direct * sel, epdf * sel, cos_l, delta, finite
 

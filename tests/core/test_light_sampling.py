@@ -19,7 +19,11 @@ LAMPS = {
                         axis_v=(0, 0.4, 0), intensity=(1.0,) * 3),
     "area_disk_tilted": dict(kind=3, position=(-0.5, 0.0, 0.8), direction=(0.6, 0, -0.8), axis_u=(0, 0.5, 0),
                              axis_v=(0.4, 0, 0.3), shape=1, intensity=(1.0,) * 3),
-    "sphere": dict(kind=0, position=(0.2, 0.4, 0.9), radius=0.3, intensity=(1.0,) * 3),
+    "sphere": dict(kind=0, position=(0.2, 0.4, 0.9), radius=0.3, intensity=(1.0,) * 3, soft_falloff=False),
+    # Blender's Soft Falloff (its default): a disk facing the receiving point.
+    "soft_point": dict(kind=0, position=(0.2, 0.4, 0.9), radius=0.3, intensity=(1.0,) * 3),
+    "soft_spot_close": dict(kind=1, position=(0.3, -0.1, 0.15), direction=(0, 0.2, -1), spot_half_angle=0.9,
+                            spot_blend=0.2, radius=0.25, intensity=(1.0,) * 3),
     "sun_disk": dict(kind=2, direction=(0.3, 0.2, -0.93), sun_angle=0.6, intensity=(1.0,) * 3),
 }
 

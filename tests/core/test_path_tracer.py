@@ -54,8 +54,12 @@ def plane_points(size=24):
 LIGHTS = {
     "point": (dict(kind=0, position=(0, 0, 1), intensity=(8.0,) * 3),
               lambda x, y: 0.8 / np.pi * 8.0 / (x * x + y * y + 1) ** 1.5),
-    "sphere": (dict(kind=0, position=(0, 0, 1), radius=0.1, intensity=(8.0,) * 3),
+    "sphere": (dict(kind=0, position=(0, 0, 1), radius=0.1, intensity=(8.0,) * 3, soft_falloff=False),
                lambda x, y: 0.8 / np.pi * 8.0 / (x * x + y * y + 1) ** 1.5),
+    # Soft Falloff (Blender's default): I cos(theta) / (d^2 + r^2) wherever the disk's cone
+    # is above the horizon, here everywhere (tests/core/test_soft_falloff.py).
+    "soft_sphere": (dict(kind=0, position=(0, 0, 1), radius=0.1, intensity=(8.0,) * 3),
+                    lambda x, y: 0.8 / np.pi * 8.0 / (np.sqrt(x * x + y * y + 1) * (x * x + y * y + 1 + 0.01))),
     "spot": (dict(kind=1, position=(0, 0, 1), direction=(0, 0, -1), spot_half_angle=np.radians(30),
                   intensity=(8.0,) * 3),
              lambda x, y: 0.8 / np.pi * 8.0 / (x * x + y * y + 1) ** 1.5 * (np.hypot(x, y) < np.tan(np.radians(30)))),

@@ -47,7 +47,12 @@ def _env():
 
 CASES = {
     "point": dict(rows=[dict(kind=0, position=(0.1, 0.2, 1.8), intensity=(5.0,) * 3)]),
-    "sphere_point": dict(rows=[dict(kind=0, position=(0.1, 0.2, 1.8), radius=0.2, intensity=(5.0,) * 3)]),
+    "sphere_point": dict(rows=[dict(kind=0, position=(0.1, 0.2, 1.8), radius=0.2, intensity=(5.0,) * 3,
+                                    soft_falloff=False)]),
+    # Blender's Soft Falloff (its default): lines passing within the radius of the centre.
+    "soft_point": dict(rows=[dict(kind=0, position=(0.1, 0.2, 1.8), radius=0.2, intensity=(5.0,) * 3)]),
+    "soft_spot": dict(rows=[dict(kind=1, position=(0.0, 0.0, 1.8), direction=(0, 0, -1), spot_half_angle=0.9,
+                                 spot_blend=0.3, radius=0.15, intensity=(8.0,) * 3)]),
     "spot": dict(rows=[dict(kind=1, position=(0.0, 0.0, 1.8), direction=(0, 0, -1), spot_half_angle=0.5,
                             spot_blend=0.3, intensity=(8.0,) * 3)]),
     "area_disk": dict(rows=[dict(kind=3, position=(0.0, 0.3, 1.6), direction=(0, 0, -1), shape=AREA_ELLIPSE,
