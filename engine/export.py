@@ -169,7 +169,11 @@ def convert_light(ob, light, M: np.ndarray, warnings: list) -> dict | None:
         if not normalize and radius > 0:
             # Without normalisation the sphere's radiance stays P/(4 pi): I = L * pi r^2.
             intensity = intensity * math.pi * radius * radius
-        row.update(kind=LIGHT_POINT, radius=radius, intensity=intensity)
+        # Soft Falloff (Blender 4.0+, on for every new lamp): Cycles then draws the lamp as a
+        # disk facing the shading point (core.lights).  Blender before 4.0 had no option and
+        # drew such disks, so a missing attribute means on.
+        row.update(kind=LIGHT_POINT, radius=radius, intensity=intensity,
+                   soft_falloff=bool(getattr(light, "use_soft_falloff", True)))
         if kind == "SPOT":
             row.update(kind=LIGHT_SPOT, spot_half_angle=0.5 * float(light.spot_size),
                        spot_blend=float(light.spot_blend))

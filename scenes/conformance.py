@@ -560,6 +560,38 @@ def light_point_sphere(name):
     ob.data.use_soft_falloff = False
 
 
+def soft_falloff_stage(name):
+    """The grey ball, the floor and a grey back wall 0.8 m behind the ball's centre (the
+    upper half of the frame), no world: Soft Falloff lamps close to the wall and the floor,
+    where it matters (irradiance I / (d^2 + r^2) instead of the sphere's I / d^2)."""
+    stage(name, grey_ball(name), lamp=None, world=0.0)
+    s = 3.0
+    B.quad("Wall", [(-s, 0.8, 0.0), (s, 0.8, 0.0), (s, 0.8, s), (-s, 0.8, s)],
+           B.material("Wall", "DIFFUSE", (0.5, 0.5, 0.5)))
+
+
+@case
+def light_point_soft_10cm(name):
+    """Soft Falloff on (Blender's default), radius 0.1 m, 25 cm from the wall, 35 cm above the floor."""
+    soft_falloff_stage(name)
+    B.lamp("Point", "POINT", (0.55, 0.55, 0.35), energy=20.0, shadow_soft_size=0.1, color=(1.0, 0.9, 0.8))
+
+
+@case
+def light_point_soft_30cm(name):
+    """Soft Falloff on, radius 0.3 m, 40 cm from the wall, 26 cm from the ball."""
+    soft_falloff_stage(name)
+    B.lamp("Point", "POINT", (-0.6, 0.4, 0.75), energy=40.0, shadow_soft_size=0.3, color=(0.8, 0.9, 1.0))
+
+
+@case
+def light_spot_soft(name):
+    """Soft Falloff on, a spot of radius 0.15 m 35 cm from the wall, aimed at it and a little down."""
+    soft_falloff_stage(name)
+    B.lamp("Spot", "SPOT", (0.3, 0.45, 0.9), (math.radians(80), 0.0, 0.0), energy=60.0, shadow_soft_size=0.15,
+           spot_size=math.radians(100), spot_blend=0.3)
+
+
 @case
 def light_spot_blend(name):
     stage(name, grey_ball(name), lamp=None, world=0.0)

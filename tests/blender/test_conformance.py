@@ -63,10 +63,12 @@ XFAIL = {
 # reflection before: +31.7 %, relMSE 57x noise; now -0.26 %, 1.0x).
 # glossy_multiscatter passes since the metal lobe's multiscatter energy compensation
 # (single-scatter GGX alone: -7.0 %, relMSE 2.2x noise; compensated: +0.1 %).
-# Passing, with a known systematic part (measured): light_point_radius +1.6 % (z = 17) --
-# Cycles' default Soft Falloff makes a point lamp with radius a disk facing the shading
-# point (irradiance x d^2/(d^2+r^2)); Kaustika's is the true sphere, which
-# light_point_sphere (Soft Falloff off) matches: +0.01 %.
+# light_point_radius is exact since Soft Falloff (Cycles' default: a point lamp with radius is
+# a disk facing the shading point, irradiance x d^2/(d^2+r^2)) is read (drawn as the true
+# sphere before: +1.5 %, z = 16; now -0.01 %, relMSE 0.72x noise); light_point_sphere (Soft
+# Falloff off) stays the sphere, -0.01 %.  Near a wall the gap was large: as a sphere
+# light_point_soft_10cm read +6.2 % (z = 10), light_point_soft_30cm +32 % (relMSE 4.8x noise),
+# light_spot_soft +13 %; now +0.27 % (1.12x), -0.20 % (1.01x), -0.07 % (1.05x).
 
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
@@ -76,7 +78,7 @@ CASES = [
     "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",
     "mix_diffuse_transparent", "mix_diffuse_translucent", "mix_texture_factor",
     "add_diffuse_emission", "rgb_value_inputs", "image_srgb", "image_noncolor", "image_roughness", "mix_textured_glossy", "mix_textured_emission",
-    "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_spot_blend", "light_sun_angle", "light_area_disk",
+    "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_point_soft_10cm", "light_point_soft_30cm", "light_spot_soft", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
     "user_scene",
 ]

@@ -292,14 +292,14 @@ def light_row(scene, name):
     L = scene.lights
     return {k: getattr(L, k)[i] for k in ("kind", "position", "direction", "axis_u", "axis_v",
                                           "shape", "radius", "intensity", "spot_half_angle",
-                                          "spot_blend", "sun_angle")}
+                                          "spot_blend", "sun_angle", "soft_falloff")}
 
 
 def test_light_conversions(bpy):
     from kaustika.core import scene as cs
     add_light(bpy, "Point", "POINT", 100.0, (1, 0.5, 0.25), location=(1, 2, 3), shadow_soft_size=0.1)
     add_light(bpy, "Spot", "SPOT", 50.0, rotation=(math.pi, 0, 0), spot_size=1.0, spot_blend=0.3,
-              shadow_soft_size=0.0)
+              shadow_soft_size=0.0, use_soft_falloff=False)
     add_light(bpy, "Sun", "SUN", 3.0, rotation=(0, math.pi / 2, 0), angle=0.1)
     add_light(bpy, "Square", "AREA", 40.0, scale=(1, 2, 1), shape="SQUARE", size=2.0)
     add_light(bpy, "Rect", "AREA", 40.0, shape="RECTANGLE", size=2.0, size_y=0.5)
@@ -310,11 +310,12 @@ def test_light_conversions(bpy):
 
     p = light_row(s, "Point")
     assert p["kind"] == cs.LIGHT_POINT and p["radius"] == pytest.approx(0.1)
+    assert p["soft_falloff"]                                      # Blender's default
     assert np.allclose(p["intensity"], np.array([1, 0.5, 0.25]) * 100 / (4 * math.pi))
     assert np.allclose(p["position"], (1, 2, 3))
 
     sp = light_row(s, "Spot")
-    assert sp["kind"] == cs.LIGHT_SPOT
+    assert sp["kind"] == cs.LIGHT_SPOT and not sp["soft_falloff"]
     assert sp["spot_half_angle"] == pytest.approx(0.5) and sp["spot_blend"] == pytest.approx(0.3)
     assert np.allclose(sp["intensity"], 50 / (4 * math.pi))
     assert np.allclose(sp["direction"], (0, 0, 1), atol=1e-6)   # rotated 180° about x: -Z -> +Z
