@@ -59,7 +59,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
             terminal = np.zeros(len(surf), bool)
         else:
             # Diffuse-like share: the diffuse and the translucent lobe.
-            diffuse_like = bsdf.p[:, 0] + BSDF._p_column(bsdf.p, LOBE_TRANSLUCENT)
+            diffuse_like = bsdf.p[:, 0] + bsdf.p[:, LOBE_TRANSLUCENT]
             glossy = ~delta & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (diffuse_like < 0.5))
                                | bsdf.rough_glass_only)
             terminal = ~delta & ~glossy

@@ -302,13 +302,7 @@ class PhotonMapper(Integrator):
         has_diffuse = nd.p[:, 0] > 0.0
         d = np.nonzero(has_diffuse)[0]
         if len(d):
-            white = nd._sub(d)
-            white.diffuse_color = np.ones((len(d), 3))
-            white.w_spec = np.zeros(len(d))
-            white.w_metal = np.zeros(len(d))
-            white.w_translucent = np.zeros(len(d))     # the gather rays' other lobes (below)
-            white.w_coat = np.zeros(len(d))
-            white.p = np.tile([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], (len(d), 1))
+            white = nd.view(d).diffuse_only()     # the other lobes are the gather rays' (below)
 
             def gather(rows):
                 return self.final_gather(white._sub(rows), p[d][rows], ng[d][rows], rng, gmap, pre,
@@ -319,11 +313,7 @@ class PhotonMapper(Integrator):
         others = 1.0 - nd.p[:, 0]
         g = np.nonzero(others > 0.0)[0]
         if len(g):
-            rest = nd._sub(g)
-            rest.diffuse_color = np.zeros((len(g), 3))
-            rest.p = rest.p.copy()
-            rest.p[:, 0] = 0.0
-            rest.p /= rest.p.sum(axis=1, keepdims=True)
+            rest = nd.view(g).without_diffuse()
             rays = np.maximum(1, np.ceil(self.gather_rays * others[g])).astype(np.int64)
             out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays)[0]
         return out

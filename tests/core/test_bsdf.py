@@ -2,11 +2,36 @@
 import numpy as np
 import pytest
 
-from kaustika.core.bsdf import BSDF, fresnel_dielectric
+from kaustika.core import bsdf_kernels as K
+from kaustika.core.bsdf import BSDF
 from kaustika.core.sampling import normalize
 from kaustika.core.scene import Materials
 
 from chi2 import chi2_directions
+
+# The kernels' scalar functions over arrays (the tests' own vectorisation).
+fresnel_dielectric = np.vectorize(K.fresnel_dielectric)
+
+
+def beckmann_d(h, a2):
+    return np.vectorize(K.beckmann_d)(h[:, 2], a2)
+
+
+def beckmann_lambda(w, a2):
+    return np.vectorize(K.beckmann_lambda)(w[:, 2], a2)
+
+
+def beckmann_sample(alpha, u):
+    return np.array([K.beckmann_sample(a, u1, u2) for a, (u1, u2) in zip(alpha, u)])
+
+
+def ggx_d(h, a2):
+    return np.vectorize(K.ggx_d)(h[:, 2], a2)
+
+
+def ggx_lambda(w, a2):
+    return np.vectorize(K.ggx_lambda)(w[:, 2], a2)
+
 
 CASES = {
     "diffuse": dict(base_color=(0.8, 0.8, 0.8), specular=0.0),
@@ -66,7 +91,7 @@ def test_chi2_detects_a_wrong_pdf(monkeypatch):
 
     def skewed(self, wi, adjoint=False):
         f, p = orig(self, wi, adjoint)
-        return f, p * (1.0 / 3.0 + np.abs(self._local(wi)[:, 2]))   # still integrates to 1
+        return f, p * (1.0 / 3.0 + self.cos_shading(wi))   # still integrates to 1
     monkeypatch.setattr(mod.BSDF, "eval", skewed)
     assert chi2_test(CASES["diffuse"], WO["normal"]) < 1e-6
 
@@ -338,7 +363,6 @@ def test_beckmann_distribution_and_smith_lambda(alpha):
     (Walter et al. 2007, eq. 27 as 1 / G1 - 1) is within 0.5 % of the exact erf form in G1;
     and with it the visible normals of a direction integrate to ~1 (int G1 (wo.h)+ D / wo.z)."""
     from scipy.special import erf
-    from kaustika.core.bsdf import beckmann_d, beckmann_lambda
     a2 = np.full(1, alpha * alpha)
     theta = (np.arange(20000) + 0.5) / 20000 * (np.pi / 2)
     h = np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], axis=1)
@@ -352,7 +376,6 @@ def test_beckmann_distribution_and_smith_lambda(alpha):
     g1_exact, g1 = 1 / (1 + exact), 1 / (1 + beckmann_lambda(w, np.full(len(w), alpha * alpha)))
     assert np.all(np.abs(g1 / g1_exact - 1) < 5e-3), np.max(np.abs(g1 / g1_exact - 1))
     # Visible-normal normalisation for one grazing and one steep direction (MC over h ~ D cos).
-    from kaustika.core.bsdf import beckmann_sample
     u = np.random.default_rng(15).random((400_000, 2))
     m = beckmann_sample(np.full(len(u), alpha), u)       # density D(h) h.z
     for wo in ((0.9, 0.0, np.sqrt(1 - 0.81)), (0.3, 0.0, np.sqrt(1 - 0.09))):
@@ -478,7 +501,7 @@ def test_default_coat_is_a_sharp_ggx_lobe():
     in Cycles (only alpha^2 <= 1e-7 is singular there): light sampling sees its highlight of a
     point lamp, c F D G2 / (4 cos_o cos_i) at the mirror direction, where a mirror had nothing;
     and it reflects what the mirror did (c F(cos), within 0.5 %) for the light it samples."""
-    from kaustika.core.bsdf import COAT_DELTA_ALPHA, DELTA_ALPHA, ggx_d, ggx_lambda
+    from kaustika.core.bsdf import COAT_DELTA_ALPHA, DELTA_ALPHA
     alpha = 0.03 ** 2
     assert COAT_DELTA_ALPHA < alpha < DELTA_ALPHA
     coated = dict(base_color=(0.0, 0.0, 0.0), specular=0.0, coat=1.0, coat_roughness=0.03, coat_ior=1.5)
@@ -488,7 +511,7 @@ def test_default_coat_is_a_sharp_ggx_lobe():
         b = make_bsdf(coated, wo[0], n)
         assert not np.any(b.coat_delta) and not np.any(b.delta_only)
         mirror = wo * [-1.0, -1.0, 1.0]
-        f, pdf = b._sub(np.arange(1)).eval(mirror)
+        f, pdf = b.view(np.arange(1)).eval(mirror)
         c = wo[0, 2]
         h = np.array([[0.0, 0.0, 1.0]])
         lam = ggx_lambda(wo, np.array([alpha * alpha]))

@@ -1,0 +1,43 @@
+"""Compiled kernels: how the core compiles its per-element work (numba).
+
+Every kernel is compiled once per machine and cached on disk (numba's ``cache=True``):
+next to its source file where the add-on's folder is writable, otherwise in the user's
+cache folder (numba's user-wide cache locator, e.g. ~/.cache/numba, %LOCALAPPDATA%\\numba,
+~/Library/Caches/numba).  Kernels release the GIL (``nogil``), so threads of one process
+can run them side by side, and use numpy's error model: a division by zero gives inf or
+NaN as numpy does, which the kernels guard against as the numpy code did, instead of
+raising.
+"""
+from __future__ import annotations
+
+import time
+
+import numba
+
+_COMPILED = []      # every kernel made here, for warm_up
+
+
+def kernel(fn):
+    """A compiled, cached, GIL-free kernel (or device function called from kernels)."""
+    compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    _COMPILED.append(compiled)
+    return compiled
+
+
+def compile_state() -> dict:
+    """Cache hits and misses of the kernels compiled so far (numba's dispatcher stats)."""
+    hits = misses = 0
+    for k in _COMPILED:
+        s = k.stats
+        hits += sum(s.cache_hits.values())
+        misses += sum(s.cache_misses.values())
+    return {"cache_hits": hits, "cache_misses": misses}
+
+
+def timed_warm_up(warm) -> tuple[float, bool]:
+    """Run ``warm`` (a call that uses every kernel once on tiny inputs); returns its
+    seconds and whether anything had to be compiled (not found in the disk cache)."""
+    before = compile_state()["cache_misses"]
+    t0 = time.perf_counter()
+    warm()
+    return time.perf_counter() - t0, compile_state()["cache_misses"] > before
