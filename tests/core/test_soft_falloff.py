@@ -169,6 +169,8 @@ ROOM_SETTINGS = {
     "bpm": dict(passes=16, light_paths=4096),
     "vcm": dict(passes=8, light_paths=4096),
 }
+# (vcm connects only here: without SDS paths the scene analysis turns merging off; bpm
+# merges, and the weights test below covers vcm's merging with a Soft Falloff lamp.)
 # Density estimation's bias allowance (as tests/core/test_light_visibility_photons.py).
 UNBIASED = {"lt", "bpt"}
 BIAS = 0.02

@@ -21,7 +21,7 @@ from kaustika.core.scene import Camera, Geometry, Lights, Materials, Scene
 
 from builders import box, cornell_scene, furnace_scene, geometry, look_at, quad
 
-SUN, AREA, POINT = 2, 3, 0
+SUN, AREA, POINT, SPOT = 2, 3, 0, 1
 
 
 @dataclass
@@ -300,6 +300,23 @@ def point_light_on_surface(size: int = 8) -> Case:
     return Case("point_light_on_surface", s)
 
 
+def soft_falloff_lamps_at_every_distance(size: int = 8) -> Case:
+    """Soft Falloff lamps (core.lights: a disk facing the receiver) at every distance from the
+    surfaces: centred on the back wall (receivers at distance 0 and inside the radius), a
+    radius larger than the box (every surface inside it), a 1e-6 m radius on the floor's
+    corner, a spot straddling the left wall, one 10 km above the closed box (its photons all
+    end on the ceiling's outside): finite, non-negative."""
+    s = cornell_scene(size=size)
+    s.lights = Lights.from_rows([
+        dict(kind=POINT, position=(0.5, 1.0, 0.5), radius=0.2, intensity=(1.0,) * 3),
+        dict(kind=POINT, position=(0.4, 0.5, 0.6), radius=3.0, intensity=(1.0,) * 3),
+        dict(kind=POINT, position=(0.0, 0.0, 0.0), radius=1e-6, intensity=(1.0,) * 3),
+        dict(kind=SPOT, position=(0.02, 0.5, 0.5), direction=(1.0, 0.0, 0.0), radius=0.3, spot_half_angle=1.0,
+             spot_blend=0.5, intensity=(1.0,) * 3),
+        dict(kind=POINT, position=(0.5, 0.5, 1e4), radius=0.5, intensity=(1.0,) * 3)])
+    return Case("soft_falloff_lamps_at_every_distance", s)
+
+
 def no_geometry(size: int = 6) -> list[Case]:
     """No triangles: a world of radiance 0.25 is seen as 0.25 by every pixel; with a point
     light only, black."""
@@ -431,7 +448,7 @@ def all_cases() -> list[Case]:
     cases += [degenerate_triangles(), duplicated_and_coplanar(), inverted_normals(), open_mesh()]
     cases += [smooth_sphere_in_furnace(1.0), smooth_sphere_in_furnace(glass=True)]
     cases += [bright_and_dim()]
-    cases += zero_emitters() + no_geometry() + [point_light_on_surface()]
+    cases += zero_emitters() + no_geometry() + [point_light_on_surface(), soft_falloff_lamps_at_every_distance()]
     cases += glass_furnace_cases() + [camera_inside_glass()]
     cases += long_paths()
     cases += photon_extremes()

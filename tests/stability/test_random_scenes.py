@@ -34,6 +34,7 @@ def light(draw):
         d = np.array([0.0, 0.0, -1.0])
     return dict(kind=kind, position=draw(vec3), direction=tuple(d), axis_u=(draw(unit), 0.0, 0.0),
                 axis_v=(0.0, draw(unit), 0.0), radius=draw(st.sampled_from([0.0, 1e-6, 0.3])),
+                soft_falloff=draw(st.booleans()),
                 intensity=(draw(st.floats(0.0, 100.0, **finite)),) * 3,
                 spot_half_angle=draw(st.floats(1e-4, np.pi / 2, **finite)), spot_blend=draw(unit),
                 sun_angle=draw(st.sampled_from([0.0, 0.1])), shape=draw(st.sampled_from([0, 1])))
