@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .jit import kernel
+from .jit import device, kernel
 
 COS_EPS = 1.0e-7
 INV_PI = 1.0 / math.pi
@@ -45,27 +45,27 @@ WIDTH = _at
 
 
 # -- vectors ------------------------------------------------------------------------------------
-@kernel
+@device
 def vec(r, c):
     return (r[c], r[c + 1], r[c + 2])
 
 
-@kernel
+@device
 def vdot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-@kernel
+@device
 def vscale(a, s):
     return (a[0] * s, a[1] * s, a[2] * s)
 
 
-@kernel
+@device
 def vadd(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
 
-@kernel
+@device
 def vnormalize(a):
     n = math.sqrt(vdot(a, a))
     if n > 0.0:
@@ -73,36 +73,36 @@ def vnormalize(a):
     return a
 
 
-@kernel
+@device
 def vcross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-@kernel
+@device
 def reflect(w, n):
     c = 2.0 * vdot(w, n)
     return (-w[0] + c * n[0], -w[1] + c * n[1], -w[2] + c * n[2])
 
 
-@kernel
+@device
 def to_local(r, w):
     return (vdot(w, vec(r, T)), vdot(w, vec(r, S)), vdot(w, vec(r, NS)))
 
 
-@kernel
+@device
 def to_world(r, v):
     t, s, n = vec(r, T), vec(r, S), vec(r, NS)
     return (v[0] * t[0] + v[1] * s[0] + v[2] * n[0], v[0] * t[1] + v[1] * s[1] + v[2] * n[1],
             v[0] * t[2] + v[1] * s[2] + v[2] * n[2])
 
 
-@kernel
+@device
 def clip01(x):
     return min(max(x, 0.0), 1.0)
 
 
 # -- microfacets and Fresnel ---------------------------------------------------------------------
-@kernel
+@device
 def fresnel_dielectric(cos_i, eta):
     """Unpolarised Fresnel reflectance; cos_i >= 0 on the incident side, eta = n_t / n_i."""
     c = clip01(cos_i)
@@ -115,7 +115,7 @@ def fresnel_dielectric(cos_i, eta):
     return 0.5 * (rs * rs + rp * rp)
 
 
-@kernel
+@device
 def ggx_d(hz, a2):
     if hz <= 0.0:
         return 0.0
@@ -123,14 +123,14 @@ def ggx_d(hz, a2):
     return a2 / (math.pi * den * den)
 
 
-@kernel
+@device
 def ggx_lambda(wz, a2):
     c2 = max(wz * wz, COS_EPS)
     t2 = max(1.0 - c2, 0.0) / c2
     return 0.5 * (math.sqrt(1.0 + a2 * t2) - 1.0)
 
 
-@kernel
+@device
 def beckmann_d(hz, a2):
     if hz <= 0.0:
         return 0.0
@@ -139,7 +139,7 @@ def beckmann_d(hz, a2):
     return math.exp(-t2 / a2) / (math.pi * a2 * c2 * c2)
 
 
-@kernel
+@device
 def beckmann_lambda(wz, a2):
     c2 = max(wz * wz, COS_EPS)
     s2 = a2 * max(1.0 - c2, 0.0) / c2
@@ -149,7 +149,7 @@ def beckmann_lambda(wz, a2):
     return ((0.396 * a - 1.259) * a + 1.0) / ((2.181 * a + 3.535) * a)
 
 
-@kernel
+@device
 def distribution(r, hz, wo_z, wi_z, a2):
     """D(h), Lambda(wo), Lambda(wi) and the Beckmann D for the sampling density (GGX rows:
     the same D)."""
@@ -159,7 +159,7 @@ def distribution(r, hz, wo_z, wi_z, a2):
     return ggx_d(hz, a2), ggx_lambda(wo_z, a2), ggx_lambda(wi_z, a2), 0.0
 
 
-@kernel
+@device
 def ggx_sample_visible(wo, alpha, u1, u2):
     """A microfacet normal from the visible-normal distribution D_wo (Heitz 2018)."""
     vh = vnormalize((alpha * wo[0], alpha * wo[1], wo[2]))
@@ -182,7 +182,7 @@ def ggx_sample_visible(wo, alpha, u1, u2):
     return vnormalize((alpha * nh[0], alpha * nh[1], max(nh[2], 1e-9)))
 
 
-@kernel
+@device
 def beckmann_sample(alpha, u1, u2):
     """A microfacet normal with density D(h) h.z (Walter et al. 2007, eqs. 28-29)."""
     t2 = -(alpha * alpha) * math.log1p(-min(max(u1, 0.0), 1.0 - 1e-16))
@@ -192,7 +192,7 @@ def beckmann_sample(alpha, u1, u2):
     return (sin_t * math.cos(phi), sin_t * math.sin(phi), cos_t)
 
 
-@kernel
+@device
 def cosine_hemisphere(u1, u2):
     """pdf cos / pi (Malley: the Shirley-Chiu concentric disk lifted to the hemisphere)."""
     a = 2.0 * u1 - 1.0
@@ -209,7 +209,7 @@ def cosine_hemisphere(u1, u2):
     return (x, y, math.sqrt(max(0.0, 1.0 - x * x - y * y)))
 
 
-@kernel
+@device
 def trilinear(table, x, y, z):
     nx, ny, nz = table.shape
     x = min(max(x, 0.0), nx - 1.0)
@@ -229,7 +229,7 @@ def trilinear(table, x, y, z):
 
 
 # -- the layers ----------------------------------------------------------------------------------
-@kernel
+@device
 def layer_albedo(r, cos, table_ggx, table_beckmann):
     """E(v) = s R(v), the specular layer's directional albedo (core.bsdf._layer_albedo)."""
     if r[SPEC] == 0.0:
@@ -243,7 +243,7 @@ def layer_albedo(r, cos, table_ggx, table_beckmann):
     return clip01(e)
 
 
-@kernel
+@device
 def coat_attenuation(r, cos_view):
     """A(v): what the coat passes to the layers under it (core.bsdf._coat_attenuation)."""
     w = r[W_COAT]
@@ -258,7 +258,7 @@ def coat_attenuation(r, cos_view):
             keep * (1.0 - w + w * r[COAT_TINT + 2] ** e))
 
 
-@kernel
+@device
 def lobe_probabilities(r, cos_out, e_out, out):
     """Lobe choice (diffuse, specular, metal, glass, translucent, coat) for an outgoing
     direction at ``cos_out``, into ``out`` (core.bsdf._lobe_probabilities)."""
@@ -284,7 +284,7 @@ def lobe_probabilities(r, cos_out, e_out, out):
             out[k] /= total
 
 
-@kernel
+@device
 def bump_shadowing(alpha2, cos_i):
     """G1 of GGX at the light's cosine to the unperturbed normal (core.bsdf.bump_shadowing)."""
     if alpha2 < 0.0:
@@ -298,7 +298,7 @@ def bump_shadowing(alpha2, cos_i):
     return 2.0 / (1.0 + math.sqrt(1.0 + max(alpha2, 0.0) * t2))
 
 
-@kernel
+@device
 def adjoint_factor(r, wi):
     """Shading-normal correction for importance transport (Veach 1997, sec. 5.3)."""
     wo, ns, ng = vec(r, WO), vec(r, NS), vec(r, NG)
@@ -309,7 +309,7 @@ def adjoint_factor(r, wi):
     return 0.0
 
 
-@kernel
+@device
 def glossy(r, wo, wi, reverse):
     """GGX (or Beckmann) reflection of the specular and metal lobes: the value without
     Fresnel and cosine, wo.h for the Fresnel term, and the pdfs of wi (and of wo from wi)."""
@@ -330,7 +330,7 @@ def glossy(r, wo, wi, reverse):
     return value, c, pdf, pdf_rev
 
 
-@kernel
+@device
 def rough_glass(r, wo, wi, refl, trans, adjoint, eta):
     """GGX / Beckmann dielectric (Walter et al. 2007): value (no cosine, untinted, per unit
     lobe weight) and pdf of local directions (core.bsdf._rough_glass for the math)."""
@@ -373,7 +373,7 @@ def rough_glass(r, wo, wi, refl, trans, adjoint, eta):
     return ft, (1.0 - fr) * facet * jac
 
 
-@kernel
+@device
 def coat_lobe(r, wo, wi):
     """The coat: GGX reflection with dielectric Fresnel at the coat IOR, times its weight;
     its value and the visible-normal pdfs of wi and of wo."""
@@ -391,7 +391,7 @@ def coat_lobe(r, wo, wi):
 
 
 # -- evaluation ----------------------------------------------------------------------------------
-@kernel
+@device
 def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckmann, p_rev):
     """f (no cosine), pdf of wi and (with ``reverse``) pdf of wo from wi, for one row: the
     non-delta lobes (core.bsdf.BSDF.eval).  ``p_rev``: scratch for the reverse lobe choice."""
@@ -659,25 +659,23 @@ def bsdf_sample(params, rows, u, adjoint, table_ggx, table_beckmann, wi_out, wei
 
 
 # -- the direction-dependent parts of a new row, and the lobes' tables -----------------------------
-@kernel
-def bsdf_finish(params, table_ggx, table_beckmann):
-    """Completes rows whose material columns are set: E(wo), the diffuse colour under the
+@device
+def finish_row(r, table_ggx, table_beckmann):
+    """Completes a row whose material columns are set: E(wo), the diffuse colour under the
     layer, the coat's attenuation of the view, the lobe choice and the delta-only flag."""
-    for i in range(params.shape[0]):
-        r = params[i]
-        cos_o = r[WOL + 2]
-        e_wo = layer_albedo(r, cos_o, table_ggx, table_beckmann)
-        r[E_WO] = e_wo
-        for k in range(3):
-            r[DIFFUSE_COLOR + k] = r[DIFFUSE_BASE + k] * (1.0 - e_wo)
-        a = coat_attenuation(r, cos_o)
-        r[COAT_WO], r[COAT_WO + 1], r[COAT_WO + 2] = a[0], a[1], a[2]
-        lobe_probabilities(r, cos_o, e_wo, r[P:P + 6])
-        glossy_delta = r[GLOSSY_DELTA] > 0.0
-        # Every lobe with weight is a delta lobe: next-event estimation is pointless.
-        r[DELTA_ONLY] = 1.0 if (r[P] == 0.0 and (r[P + 1] + r[P + 2] == 0.0 or glossy_delta)
-                                and (r[P + 3] == 0.0 or r[GLASS_DELTA] > 0.0) and r[P + 4] == 0.0
-                                and (r[P + 5] == 0.0 or r[COAT_DELTA] > 0.0)) else 0.0
+    cos_o = r[WOL + 2]
+    e_wo = layer_albedo(r, cos_o, table_ggx, table_beckmann)
+    r[E_WO] = e_wo
+    for k in range(3):
+        r[DIFFUSE_COLOR + k] = r[DIFFUSE_BASE + k] * (1.0 - e_wo)
+    a = coat_attenuation(r, cos_o)
+    r[COAT_WO], r[COAT_WO + 1], r[COAT_WO + 2] = a[0], a[1], a[2]
+    lobe_probabilities(r, cos_o, e_wo, r[P:P + 6])
+    glossy_delta = r[GLOSSY_DELTA] > 0.0
+    # Every lobe with weight is a delta lobe: next-event estimation is pointless.
+    r[DELTA_ONLY] = 1.0 if (r[P] == 0.0 and (r[P + 1] + r[P + 2] == 0.0 or glossy_delta)
+                            and (r[P + 3] == 0.0 or r[GLASS_DELTA] > 0.0) and r[P + 4] == 0.0
+                            and (r[P + 5] == 0.0 or r[COAT_DELTA] > 0.0)) else 0.0
 
 
 @kernel
@@ -771,7 +769,7 @@ MATERIAL_WIDTH = _at
  M_BUMP_CORRECTION) = (MATERIAL_COLUMNS[n][0] for n, _ in _MATERIAL_NAMES)
 
 
-@kernel
+@device
 def sign(x):
     if x > 0.0:
         return 1.0
@@ -780,7 +778,7 @@ def sign(x):
     return 0.0
 
 
-@kernel
+@device
 def orthonormal_basis(n):
     """Tangent frame around a unit normal (Duff et al. 2017)."""
     s = 1.0 if n[2] >= 0.0 else -1.0
@@ -789,7 +787,7 @@ def orthonormal_basis(n):
     return (1.0 + s * n[0] * n[0] * a, s * b, -s * n[0]), (b, s + n[1] * n[1] * a, -n[1])
 
 
-@kernel
+@device
 def multiscatter_factor(table, mu_o, alpha):
     """(1 - E) / E of single-scatter GGX at (mu_o, alpha) (Turquin et al. 2019: the metal
     lobe's energy compensation f_ms = f_ss (1 + F0 (1 - E) / E)), bilinear in the table."""
@@ -804,7 +802,7 @@ def multiscatter_factor(table, mu_o, alpha):
     return (1.0 - e) / e
 
 
-@kernel
+@device
 def lobe_color(m, col, base, k):
     c = m[col + k]
     return base[k] if math.isnan(c) else c
@@ -920,4 +918,4 @@ def bsdf_build(params, mat, wo_in, ng_in, ns_in, ns_base_in, mapped, ns_fixed, h
         r[P_METAL_RAW] = metal * max(mmax, 0.05)
         r[P_GLASS_RAW] = w_glass
         r[P_TRANSLUCENT_RAW] = w_translucent * tmax
-    bsdf_finish(params, table_ggx, table_beckmann)
+        finish_row(r, table_ggx, table_beckmann)

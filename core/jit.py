@@ -18,10 +18,17 @@ _COMPILED = []      # every kernel made here, for warm_up
 
 
 def kernel(fn):
-    """A compiled, cached, GIL-free kernel (or device function called from kernels)."""
+    """A compiled, cached, GIL-free kernel: a loop over the elements of a batch."""
     compiled = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
     _COMPILED.append(compiled)
     return compiled
+
+
+def device(fn):
+    """A function of one element, called from kernels and inlined into them: a call
+    between compiled functions that passes arrays costs reference counting (measured
+    ~65 ns a call, more than the work of most of them)."""
+    return numba.njit(inline="always", nogil=True, error_model="numpy")(fn)
 
 
 def compile_state() -> dict:
