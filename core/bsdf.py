@@ -330,8 +330,6 @@ class BSDF:
         out.n = len(idx)
         return out
 
-    _sub = view
-
     def _with(self, **columns) -> "BSDF":
         """A copy of these rows with some columns replaced (the lobe choice, weights)."""
         P = self._params.copy() if self._rows is None else self._params[self._rows]
@@ -448,6 +446,16 @@ class BSDF:
         return wi, weight, pdf, delta
 
 
+def warm_up() -> None:
+    """Build, evaluate and sample a tiny BSDF: compiles the kernels, or loads them from the
+    disk cache (core.jit), before a render's first pass."""
+    from .scene import Materials
+    z = np.tile([0.0, 0.0, 1.0], (2, 1))
+    b = BSDF(Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5))]), np.zeros(2, np.int64), z, z, z)
+    b.eval(z, reverse=True, hidden=np.ones(2, np.int64), by_bounce=True)
+    b.sample(np.full((2, 3), 0.5))
+
+
 def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarray,
                   adjoint: bool = False) -> np.ndarray:
     """(N,3): what of a scattering into ``w`` (sampled by ``bsdf``; ``delta`` its flag)
@@ -464,7 +472,7 @@ def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarr
     share = np.ones((len(w), 3))
     nd = np.nonzero(~delta)[0]
     if len(nd):
-        sub = bsdf._sub(nd)
+        sub = bsdf.view(nd)
         f_all, _ = sub.eval(w[nd], adjoint=adjoint)
         f_seen, _ = sub.eval(w[nd], adjoint=adjoint, hidden=hidden[nd], by_bounce=True)
         share[nd] = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)

@@ -41,6 +41,15 @@ def compile_state() -> dict:
     return {"cache_hits": hits, "cache_misses": misses}
 
 
+def cache_is_warm() -> bool:
+    """Whether every kernel made so far has compiled code in the disk cache for its current
+    source (numba's cache index, read without loading the code); False when unsure."""
+    try:
+        return all(bool(k._cache._cache_file._load_index()) for k in _COMPILED)
+    except Exception:     # numba's cache layout is not public API
+        return False
+
+
 def timed_warm_up(warm) -> tuple[float, bool]:
     """Run ``warm`` (a call that uses every kernel once on tiny inputs); returns its
     seconds and whether anything had to be compiled (not found in the disk cache)."""

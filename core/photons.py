@@ -402,7 +402,7 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         if first_hidden is not None:
             # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
             r = np.nonzero(first_hidden)[0]
-            weight[r] = weight[r] * visible_share(bsdf._sub(r), wi[r], delta[r], first_hidden[r], adjoint=True)
+            weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], adjoint=True)
         new = flux * weight
         old_max = np.max(flux, axis=1)
         # Survival from the weight as if refraction conserved flux (BSDF.refraction_flux_ratio:
@@ -506,7 +506,7 @@ class PhotonMap:
             safe_idx = np.where(found, idx, 0)
             kk = dist.shape[1]
             w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
-            sub = bsdf._sub(np.repeat(np.arange(lo, hi), kk))
+            sub = bsdf.view(np.repeat(np.arange(lo, hi), kk))
             if self.hidden is None:
                 f, _ = sub.eval(w_in)
             else:

@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import bsdf, jit
 from .film import Film
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .scene import Scene
@@ -76,16 +77,19 @@ class Cancelled(Exception):
 def render(scene: Scene, settings: RenderSettings,
            on_pass: Callable[[np.ndarray, Progress], None] | None = None,
            should_stop: Callable[[], bool] = lambda: False,
-           stats: RenderStats | None = None) -> tuple[np.ndarray, RenderStats]:
-    """Render ``scene``; returns the final RGBA image (row 0 on top) and the stats."""
-    film, stats = render_film(scene, settings, on_pass, should_stop, stats)
+           stats: RenderStats | None = None,
+           on_status: Callable[[str], None] | None = None) -> tuple[np.ndarray, RenderStats]:
+    """Render ``scene``; returns the final RGBA image (row 0 on top) and the stats.
+    ``on_status`` hears of work before the first pass (compiling the kernels)."""
+    film, stats = render_film(scene, settings, on_pass, should_stop, stats, on_status)
     return film.image(), stats
 
 
 def render_film(scene: Scene, settings: RenderSettings,
                 on_pass: Callable[[np.ndarray, Progress], None] | None = None,
                 should_stop: Callable[[], bool] = lambda: False,
-                stats: RenderStats | None = None) -> tuple[Film, RenderStats]:
+                stats: RenderStats | None = None,
+                on_status: Callable[[str], None] | None = None) -> tuple[Film, RenderStats]:
     """:func:`render`, returning the film itself (its sums make a part file, core.parts).
 
     With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
@@ -97,6 +101,12 @@ def render_film(scene: Scene, settings: RenderSettings,
 
     stats = stats or RenderStats()
     stats.warnings.extend(w for w in scene.warnings if w not in stats.warnings)
+    # The compiled kernels: loaded from the disk cache, or compiled once per machine.
+    if on_status is not None and not jit.cache_is_warm():
+        on_status("Compiling kernels (first render only)")
+    seconds, compiled = jit.timed_warm_up(bsdf.warm_up)
+    stats.add_time("kernels", seconds)
+    stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region
     film = Film(x1 - x0, y1 - y0)
     start = time.perf_counter()

@@ -184,7 +184,8 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 self.update_stats("", f"Kaustika | {progress.message}{time_left.text(progress)}")
 
             film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass,
-                                                  should_stop=self.test_break)
+                                                  should_stop=self.test_break,
+                                                  on_status=lambda msg: self.update_stats("", f"Kaustika | {msg}"))
             image = film.image()
             _write_image(combined, image, rw, rh)
             if settings.part_count:

@@ -65,10 +65,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
             terminal = ~delta & ~glossy
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]
-                next_event(ctx, bsdf._sub(g), p[g], ng[g], b[g], pid[g], radiance, rng, visibility_corrected=True)
+                next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], pid[g], radiance, rng, visibility_corrected=True)
             if np.any(terminal):
                 t = np.nonzero(terminal)[0]
-                nd, p_nd = bsdf._sub(t).nondelta()
+                nd, p_nd = bsdf.view(t).nondelta()
                 scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
                 on_terminal(nd, p[t], ng[t], scale, pid[t], k)
         cont = np.nonzero(~terminal)[0]
@@ -86,5 +86,5 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         prev_pdf = pdf[idx]
         prev_delta = delta[idx]
         prev_p = p[idx]
-        prev_bsdf = bsdf._sub(idx) if ctx.lights.hides_any else None
+        prev_bsdf = bsdf.view(idx) if ctx.lights.hides_any else None
     return radiance

@@ -125,7 +125,7 @@ def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
         return factor
     r = rows[h]
     if prev_bsdf is not None:
-        factor[h] = visible_share(prev_bsdf._sub(r), d[r], prev_delta[r], hidden[h])
+        factor[h] = visible_share(prev_bsdf.view(r), d[r], prev_delta[r], hidden[h])
     else:
         factor[h] = np.where(prev_delta[r], 1.0, 0.0)[:, None]
     return factor
@@ -216,7 +216,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     else:
         u_light = rng.random((len(rows), 3))
     ls = lights.sample(p[rows], u_light)
-    sub = bsdf._sub(rows)
+    sub = bsdf.view(rows)
     hidden = lights.emitter_hidden(ls.emitter) if lights.hides_any else None
     # With BSDF-sampled hits corrected, Cycles' two rules apply (closures for light sampling,
     # bounces for BSDF-sampled hits; core.bsdf HIDE_*).  Without, light sampling alone

@@ -242,7 +242,7 @@ class PhotonMapper(Integrator):
         ctx = self.ctx
         mats = self.scene.materials
         rows = np.repeat(np.arange(len(p)), rays)
-        sub = bsdf._sub(rows)
+        sub = bsdf.view(rows)
         wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
         ok = np.any(weight > 0, axis=1)
         owner, beta, d = rows[ok], weight[ok], wi[ok]
@@ -261,7 +261,7 @@ class PhotonMapper(Integrator):
             # delta lobe, or rough glass, they continue (a specular chain inside the gather).
             stop = ~delta & ~by.rough_glass_only
             s = np.nonzero(stop)[0]
-            yield hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by._sub(s)
+            yield hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s)
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             o = ctx.accel.spawn(y[c], ny[c], d)
@@ -284,7 +284,7 @@ class PhotonMapper(Integrator):
                 L, ok = pre.lookup(y, by.ng, self.r_global)
                 miss = np.nonzero(~ok | (by.w_translucent > 0.0))[0]
                 if len(miss):
-                    L[miss] = gmap.radiance(by._sub(miss), y[miss], self.k, self.r_global, min_photons=4)
+                    L[miss] = gmap.radiance(by.view(miss), y[miss], self.k, self.r_global, min_photons=4)
             else:
                 L = gmap.radiance(by, y, self.k, self.r_global, min_photons=4)
             # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
@@ -305,7 +305,7 @@ class PhotonMapper(Integrator):
             white = nd.view(d).diffuse_only()     # the other lobes are the gather rays' (below)
 
             def gather(rows):
-                return self.final_gather(white._sub(rows), p[d][rows], ng[d][rows], rng, gmap, pre,
+                return self.final_gather(white.view(rows), p[d][rows], ng[d][rows], rng, gmap, pre,
                                          rays=self.record_rays)
 
             e = place_records(cache, p[d], white.ns, white.mat, gather, rng)

@@ -93,7 +93,7 @@ class LightVertices:
                 lo, hi = b * self.BSDF_ROWS, min((b + 1) * self.BSDF_ROWS, len(self))
                 self._bsdf[b] = BSDF(materials, self.mat[lo:hi], self.wo[lo:hi], self.ng[lo:hi], self.ns[lo:hi],
                                      self.uv[lo:hi])
-            yield sel, self._bsdf[b]._sub(rows[sel] - b * self.BSDF_ROWS)
+            yield sel, self._bsdf[b].view(rows[sel] - b * self.BSDF_ROWS)
 
 
 def geometry_radius(scene, fallback: float) -> float:
@@ -417,7 +417,7 @@ class VertexMerging(Integrator):
                     if self.use_vc or self.use_vm or keep_all:
                         parts.append(rec_v)
                     if (self.use_vc or self.lt_only) and self.pinhole and splat is not None:
-                        self.connect_to_camera(rec_v, bsdf._sub(s), splat)
+                        self.connect_to_camera(rec_v, bsdf.view(s), splat)
                 if length + 2 > self.max_len:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
@@ -428,7 +428,7 @@ class VertexMerging(Integrator):
                     # The lamp-to-here segment is of the type of the bounce taken here
                     # (Cycles' rule), as for a photon's first scattering.
                     hv = np.nonzero(hidden)[0]
-                    beta[hv] *= visible_share(bsdf._sub(hv), wi[hv], delta[hv], hidden[hv], adjoint=True)
+                    beta[hv] *= visible_share(bsdf.view(hv), wi[hv], delta[hv], hidden[hv], adjoint=True)
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
                     # The photon rule (SPEC): a light path's throughput is a flux.  Survival
@@ -448,7 +448,7 @@ class VertexMerging(Integrator):
         pdf_rev = np.zeros(len(wi))
         nd = np.nonzero(~delta)[0]
         if len(nd):
-            pdf_rev[nd] = bsdf._sub(nd).eval(wi[nd], reverse=True)[2]
+            pdf_rev[nd] = bsdf.view(nd).eval(wi[nd], reverse=True)[2]
         safe = np.where(pdf_dir > 0, pdf_dir, 1.0)
         g = self.mis(cos_out / safe)
         new_dvc = np.where(delta, dvc * self.mis(cos_out), g * (dvc * self.mis(pdf_rev) + dvcm + self.mis_vm))
@@ -464,7 +464,7 @@ class VertexMerging(Integrator):
         if not np.any(ok):
             return
         i = np.nonzero(ok)[0]
-        sub = bsdf._sub(i)
+        sub = bsdf.view(i)
         f, _, pdf_rev = sub.eval(w[i], adjoint=True, reverse=True, **self._hiding(v["hidden"][i]))
         cos_to_cam = sub.cos_shading(w[i])
         image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
@@ -592,7 +592,7 @@ class VertexMerging(Integrator):
             o = ctx.accel.spawn(p[a], ng[a], wi[a])
             d, beta, path, light_path = wi[a], beta[a], path[a], light_path[a]
             dvcm, dvc, dvm, prev, spec = dvcm[a], dvc[a], dvm[a], p[a], spec[a] & delta[a]
-            prev_bsdf, prev_delta = (bsdf._sub(a) if hides else None), delta[a]
+            prev_bsdf, prev_delta = (bsdf.view(a) if hides else None), delta[a]
             tmax = np.full(len(a), np.inf)
             length += 1
         return radiance
@@ -604,7 +604,7 @@ class VertexMerging(Integrator):
         if L.empty or self.max_len < 2:
             return
         ls = L.sample(p[rows], rng.random((len(rows), 3)))
-        sub = bsdf._sub(rows)
+        sub = bsdf.view(rows)
         hidden = L.emitter_hidden(ls.emitter) if L.hides_any else None
         f, pdf_dir, pdf_rev = sub.eval(ls.wi, reverse=True, **self._hiding(hidden))
         cos_x = sub.cos_shading(ls.wi)
@@ -644,7 +644,7 @@ class VertexMerging(Integrator):
             dist2 = np.sum(to_light * to_light, axis=1)
             dist = np.sqrt(dist2)
             w = to_light / np.maximum(dist, 1e-300)[:, None]
-            cam = bsdf._sub(r)
+            cam = bsdf.view(r)
             f_c, pdf_c, pdf_c_rev = cam.eval(w, reverse=True)
             cos_c = cam.cos_shading(w)
             f_l = np.zeros((len(lj), 3))
@@ -677,7 +677,7 @@ class VertexMerging(Integrator):
         if len(qi) == 0:
             return
         r = rows[qi]
-        cam = bsdf._sub(r)
+        cam = bsdf.view(r)
         w_in = lv.wo[lj]
         f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True, **self._hiding(lv.hidden[lj]))
         cos_ratio = cam.density_cos_ratio(w_in)
