@@ -41,14 +41,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sampling import (concentric_disk, dot, luminance, normalize, orthonormal_basis, sample_discrete,
-                       uniform_cone, uniform_sphere, uniform_triangle)
+from . import light_kernels as LK
+from .sampling import dot, luminance, normalize
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN, Scene
 
 # Emitter kinds in the combined table.
-KIND_LAMP = 0
-KIND_TRIANGLE = 1
-KIND_WORLD = 2
+KIND_LAMP, KIND_TRIANGLE, KIND_WORLD = LK.KIND_LAMP, LK.KIND_TRIANGLE, LK.KIND_WORLD
 
 
 @dataclass
@@ -61,15 +59,26 @@ class LightSample:
     emitter: np.ndarray   # (N,) index into the combined table
 
 
+def lamp_table(lights, **derived) -> np.ndarray:
+    """One row of core.light_kernels' columns per lamp of ``lights`` (core.scene.Lights);
+    ``derived`` adds LightSet's per-lamp quantities (radiance, sphere / disk / delta flags,
+    sun cone, area and normal) by column name."""
+    table = np.zeros((lights.count, LK.WIDTH))
+    for name, value in dict(KIND=lights.kind, POSITION=lights.position, DIRECTION=lights.direction,
+                            RADIUS=lights.radius, SPOT_HALF_ANGLE=lights.spot_half_angle,
+                            SPOT_BLEND=lights.spot_blend, INTENSITY=lights.intensity, SHAPE=lights.shape,
+                            AXIS_U=lights.axis_u, AXIS_V=lights.axis_v, **derived).items():
+        col, width = LK.COLUMNS[name]
+        table[:, col:col + width] = np.reshape(np.asarray(value, np.float64), (lights.count, width))
+    return table
+
+
 def spot_mask(lights, lamp: np.ndarray, to_x: np.ndarray) -> np.ndarray:
-    """Blender's spot cone with smoothstep blend, for unit directions light -> x."""
-    cos_a = dot(to_x, lights.direction[lamp])
-    cos_half = np.cos(lights.spot_half_angle[lamp])
-    width = (1.0 - cos_half) * lights.spot_blend[lamp]
-    t = np.where(width > 0.0, (cos_a - cos_half) / np.where(width > 0.0, width, 1.0), np.where(cos_a > cos_half, 1.0, 0.0))
-    t = np.clip(t, 0.0, 1.0)
-    mask = t * t * (3.0 - 2.0 * t)
-    return np.where(lights.kind[lamp] == LIGHT_SPOT, mask, 1.0)
+    """Blender's spot cone with smoothstep blend, for unit directions light -> x (1 for
+    lamps other than spots)."""
+    out = np.empty(len(lamp))
+    LK.spot_masks(lamp_table(lights), np.asarray(lamp, np.int64), np.ascontiguousarray(to_x, np.float64), out)
+    return out
 
 
 class LightSet:
@@ -143,6 +152,9 @@ class LightSet:
         self.lamp_prob = self.prob[:L]
         self.world_prob = float(self.prob[-1]) if len(self.prob) else 0.0
         self.has_world = world_power > 0.0
+        self.lamp_rows = lamp_table(lt, RADIANCE=self.lamp_radiance, SPHERE=self.lamp_is_sphere,
+                                    DISK=self.lamp_is_disk, DELTA=self.lamp_delta, SUN_COS=self.sun_cos,
+                                    AREA=self.area, AREA_NORMAL=self.area_normal)
 
     @property
     def empty(self) -> bool:
@@ -157,7 +169,8 @@ class LightSet:
 
     # -- next-event estimation -------------------------------------------------------------------
     def sample(self, x: np.ndarray, u: np.ndarray) -> LightSample:
-        """One emitter sample per point x, using u (N,3) uniform numbers."""
+        """One emitter sample per point x, using u (N,3) uniform numbers
+        (core.light_kernels.sample_lights; an environment map is sampled from its table)."""
         n = len(x)
         wi = np.zeros((n, 3))
         wi[:, 2] = 1.0
@@ -165,130 +178,20 @@ class LightSet:
         rad = np.zeros((n, 3))
         pdf = np.zeros(n)
         delta = np.zeros(n, bool)
+        emitter = np.zeros(n, np.int64)
         if self.empty or n == 0:
-            return LightSample(wi, dist, rad, pdf, delta, np.zeros(n, np.int64))
-        emitter = sample_discrete(self.cdf, u[:, 0])
-        sel = self.prob[emitter]
-        kind = self.kind[emitter]
-        u2 = u[:, 1:]
-
-        lamp_rows = np.nonzero(kind == KIND_LAMP)[0]
-        if len(lamp_rows):
-            self._sample_lamps(lamp_rows, self.index[emitter[lamp_rows]], x, u2, wi, dist, rad, pdf, delta)
-        tri_rows = np.nonzero(kind == KIND_TRIANGLE)[0]
-        if len(tri_rows):
-            tri = self.index[emitter[tri_rows]]
-            b1, b2 = uniform_triangle(u2[tri_rows])
-            v = self.accel._v64[tri]
-            p = (1.0 - b1 - b2)[:, None] * v[:, 0] + b1[:, None] * v[:, 1] + b2[:, None] * v[:, 2]
-            d = p - x[tri_rows]
-            d2 = dot(d, d)
-            r = np.sqrt(d2)
-            w = d / np.where(r > 0, r, 1.0)[:, None]
-            cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
-            area = self.accel.tri_area[tri]
-            ok = (cos_l > 1e-8) & (r > 0)
-            wi[tri_rows] = w
-            dist[tri_rows] = r
-            rad[tri_rows] = np.where(ok[:, None], self.tri_emission[tri], 0.0)
-            pdf[tri_rows] = np.where(ok, d2 / np.maximum(area * cos_l, 1e-300), 0.0)
-        world_rows = np.nonzero(kind == KIND_WORLD)[0]
-        if len(world_rows):
-            if self.env is None:
-                wi[world_rows] = uniform_sphere(u2[world_rows])
-                rad[world_rows] = self.world
-                pdf[world_rows] = 1.0 / (4.0 * np.pi)
-            else:
-                wi[world_rows], pdf[world_rows] = self.env.sample(u2[world_rows])
-                rad[world_rows] = self.env.eval(wi[world_rows])
-        pdf = pdf * sel
+            return LightSample(wi, dist, rad, pdf, delta, emitter)
+        env_rows = np.zeros(n, bool)
+        LK.sample_lights(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(u, np.float64), self.cdf,
+                         self.prob, self.kind, self.index, self.lamp_rows, self.accel._v64, self.accel.tri_normal,
+                         self.accel.tri_area, self.tri_emission, self.world, self.env is not None, env_rows, wi, dist,
+                         rad, pdf, delta, emitter)
+        if self.env is not None and np.any(env_rows):
+            r = np.nonzero(env_rows)[0]
+            wi[r], pdf_env = self.env.sample(u[r, 1:])
+            rad[r] = self.env.eval(wi[r])
+            pdf[r] = pdf_env * self.prob[emitter[r]]
         return LightSample(wi, dist, rad, pdf, delta, emitter)
-
-    def _sample_lamps(self, rows, lamp, x, u2, wi, dist, rad, pdf, delta):
-        lt = self.lights
-        xr = x[rows]
-        uu = u2[rows]
-        k = lt.kind[lamp]
-        out_w = np.zeros((len(rows), 3))
-        out_d = np.full(len(rows), np.inf)
-        out_l = np.zeros((len(rows), 3))
-        out_p = np.zeros(len(rows))
-        out_delta = self.lamp_delta[lamp].copy()
-
-        point = (k == LIGHT_POINT) | (k == LIGHT_SPOT)
-        if np.any(point):
-            i = np.nonzero(point)[0]
-            li = lamp[i]
-            c = lt.position[li]
-            to_c = c - xr[i]
-            dc = np.linalg.norm(to_c, axis=1)
-            axis = to_c / np.where(dc > 0, dc, 1.0)[:, None]
-            r = lt.radius[li]
-            sphere = self.lamp_is_sphere[li]
-            disk = self.lamp_is_disk[li]
-            # Sphere lights: uniform over the cone the sphere subtends from x.
-            inside = dc <= r
-            sin2 = np.where(sphere & ~inside, (r / np.where(dc > 0, dc, 1.0)) ** 2, 0.0)
-            cos_max = np.where(sphere, np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - sin2))), 1.0)
-            t, s = orthonormal_basis(axis)
-            local = uniform_cone(uu[i], cos_max)
-            w = local[:, 0:1] * t + local[:, 1:2] * s + local[:, 2:3] * axis
-            # Distance along w to the sphere's near surface.
-            b = dot(w, to_c)
-            disc = np.maximum(b * b - (dc * dc - r * r), 0.0)
-            tn = np.where(inside, b + np.sqrt(disc), b - np.sqrt(disc))
-            # Soft Falloff disks: uniform on the disk through c facing x (Cycles' point.h).
-            on_disk = concentric_disk(uu[i]) * r[:, None]
-            to_y = to_c + on_disk[:, 0:1] * t + on_disk[:, 1:2] * s
-            ty = np.linalg.norm(to_y, axis=1)
-            w_disk = to_y / np.where(ty > 0, ty, 1.0)[:, None]
-            w = np.where(sphere[:, None], w, np.where(disk[:, None], w_disk, axis))
-            # As Cycles: the cone is tested along the sampled ray (for a sphere spot too).
-            mask = spot_mask(lt, li, -w)
-            pdf_cone = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
-            L_delta = lt.intensity[li] / np.maximum(dc * dc, 1e-300)[:, None]
-            out_w[i] = w
-            out_d[i] = np.select([sphere, disk], [np.maximum(tn, 0.0), ty], dc)
-            out_l[i] = np.where((sphere | disk)[:, None], self.lamp_radiance[li], L_delta) * mask[:, None]
-            out_l[i] = np.where((dc > 0)[:, None], out_l[i], 0.0)
-            out_p[i] = np.select([sphere, disk], [pdf_cone, self.disk_pdf(li, xr[i], w)], 1.0)
-        sun = k == LIGHT_SUN
-        if np.any(sun):
-            i = np.nonzero(sun)[0]
-            li = lamp[i]
-            to_sun = -normalize(lt.direction[li])
-            cos_max = self.sun_cos[li]
-            t, s = orthonormal_basis(to_sun)
-            local = uniform_cone(uu[i], cos_max)
-            w = local[:, 0:1] * t + local[:, 1:2] * s + local[:, 2:3] * to_sun
-            disc = ~out_delta[i]
-            out_w[i] = np.where(disc[:, None], w, to_sun)
-            out_l[i] = self.lamp_radiance[li]
-            out_p[i] = np.where(disc, 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12)), 1.0)
-        area = k == LIGHT_AREA
-        if np.any(area):
-            i = np.nonzero(area)[0]
-            li = lamp[i]
-            ell = lt.shape[li] == AREA_ELLIPSE
-            sq = 2.0 * uu[i] - 1.0
-            dsk = concentric_disk(uu[i])
-            a = np.where(ell[:, None], dsk, sq)
-            p = lt.position[li] + a[:, 0:1] * lt.axis_u[li] + a[:, 1:2] * lt.axis_v[li]
-            d = p - xr[i]
-            d2 = dot(d, d)
-            r = np.sqrt(d2)
-            w = d / np.where(r > 0, r, 1.0)[:, None]
-            cos_l = -dot(w, self.area_normal[li])
-            ok = (cos_l > 1e-8) & (self.area[li] > 0)
-            out_w[i] = w
-            out_d[i] = r
-            out_l[i] = np.where(ok[:, None], self.lamp_radiance[li], 0.0)
-            out_p[i] = np.where(ok, d2 / np.maximum(self.area[li] * cos_l, 1e-300), 0.0)
-        wi[rows] = out_w
-        dist[rows] = out_d
-        rad[rows] = out_l
-        pdf[rows] = out_p
-        delta[rows] = out_delta
 
     # -- emitters found by BSDF-sampled rays --------------------------------------------------------
     def triangle_pdf(self, tri: np.ndarray, x_prev: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -311,13 +214,10 @@ class LightSet:
         unit direction w on the Soft Falloff disk of ``lamp``: t^2 / (pi r^2 cos) with
         cos = d / t the cosine at the disk, t the distance to it along w, d to the centre,
         i.e. d^2 / (pi r^2 cos^3); 0 edge-on or away from the lamp."""
-        to_c = self.lights.position[lamp] - x
-        d2 = dot(to_c, to_c)
-        d = np.sqrt(d2)
-        cos = dot(w, to_c) / np.where(d > 0, d, 1.0)
-        r2 = self.lights.radius[lamp] ** 2
-        ok = (cos > 0) & (r2 > 0) & (d > 0)
-        return np.where(ok, d2 / np.maximum(np.pi * r2 * np.where(ok, cos, 1.0) ** 3, 1e-300), 0.0)
+        out = np.empty(len(lamp))
+        LK.disk_pdfs(self.lamp_rows, np.asarray(lamp, np.int64), np.ascontiguousarray(x, np.float64),
+                     np.ascontiguousarray(w, np.float64), out)
+        return out
 
     def soft_falloff_lines_visible(self, q: np.ndarray, w: np.ndarray, b2: np.ndarray, r2: np.ndarray) -> np.ndarray:
         """For emission lines of Soft Falloff disks (see the module docstring): True where the
@@ -386,7 +286,6 @@ class LightSet:
         if np.any(hit):
             i = np.nonzero(hit)[0]
             li = best[i]
-            p = o[i] + d[i] * best_t[i][:, None]
             is_area = lt.kind[li] == LIGHT_AREA
             c = lt.position[li]
             mask = spot_mask(lt, li, -d[i])   # along the ray, as in light sampling
@@ -401,7 +300,6 @@ class LightSet:
             pdf_sphere = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
             pdf_disk = self.disk_pdf(li, o[i], d[i])
             pdf[i] = self.lamp_prob[li] * np.select([is_area, self.lamp_is_disk[li]], [pdf_area, pdf_disk], pdf_sphere)
-            del p
         return best, best_t, rad, pdf
 
     def escaped(self, d: np.ndarray):
