@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import geometry_kernels as GK
 from .scene import Geometry
 
 # Offset = REL_OFFSET * (|p|_inf + scene_radius * SCENE_FLOOR): ~170 float32 ulps of |p|.
@@ -108,15 +109,29 @@ class Accelerator:
         return self._run(origins, dirs, np.asarray(tmax, np.float64), "OCCLUDED") == 0
 
     # -- geometry at hits -----------------------------------------------------------------
-    def hit_point(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        tri = self._v64[prim]
-        return (1.0 - u - v)[:, None] * tri[:, 0] + u[:, None] * tri[:, 1] + v[:, None] * tri[:, 2]
+    def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, corner_normals: np.ndarray,
+                material: np.ndarray, corner_attrs: np.ndarray | None):
+        """Hit point, geometric normal, interpolated shading normal, material and the
+        interpolated corner attributes (None: none) of hits (core.geometry_kernels.surface)."""
+        n = len(prim)
+        width = 0 if corner_attrs is None else corner_attrs.shape[2]
+        p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        mat = np.empty(n, np.int64)
+        attrs = np.empty((n, width))
+        GK.surface(np.asarray(prim, np.int64), np.asarray(u, np.float64), np.asarray(v, np.float64), self._v64,
+                   self.tri_normal, corner_normals, material,
+                   corner_attrs if width else np.zeros((1, 3, 0), np.float32), p, ng, ns, mat, attrs)
+        return p, ng, ns, mat, (attrs if width else None)
 
     def offset_scale(self, p: np.ndarray) -> np.ndarray:
         """Distance to push a spawned ray off a surface at p (float32-safe, scale-relative)."""
-        return REL_OFFSET * (np.max(np.abs(p), axis=1) + self.scene_radius * SCENE_FLOOR)
+        out = np.empty(len(p))
+        GK.offset_scale(np.ascontiguousarray(p, np.float64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, out)
+        return out
 
     def spawn(self, p: np.ndarray, ng: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Origin for a ray leaving p in direction d: offset to the side of ng that d goes."""
-        side = np.where(np.einsum("ij,ij->i", d, ng) >= 0.0, 1.0, -1.0)
-        return p + (side * self.offset_scale(p))[:, None] * ng
+        out = np.empty((len(p), 3))
+        GK.spawn(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(ng, np.float64),
+                 np.ascontiguousarray(d, np.float64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, out)
+        return out

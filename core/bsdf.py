@@ -404,7 +404,7 @@ class BSDF:
 
     # -- evaluation and sampling (core.bsdf_kernels) --------------------------------------------
     def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False, hidden=None,
-             by_bounce: bool = False):
+             by_bounce: bool = False, with_cos: bool = False):
         """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi.
 
         ``hidden`` (an int per row of HIDE_* bits, or None) leaves the lobes of those
@@ -421,17 +421,19 @@ class BSDF:
         shares), every lobe's pdf with the two directions swapped, and across a refraction
         both flipped to wi's side with the relative IOR 1 / eta.  It is what a BSDF built at
         this hit with wo = wi gives wherever the shading normal is valid for both directions
-        (always, without normal maps or smooth shading)."""
+        (always, without normal maps or smooth shading).
+
+        ``with_cos`` appends |wi . ns| (cos_shading) to what is returned."""
         n = self.n
         f = np.empty((n, 3))
         pdf = np.empty(n)
         pdf_rev = np.empty(n)
+        cos = np.empty(n)
         hidden = np.zeros(n, np.int64) if hidden is None else np.ascontiguousarray(hidden, np.int64)
         K.bsdf_eval(self._params, self._row_index(), np.ascontiguousarray(wi, np.float64), hidden, bool(adjoint),
-                    bool(reverse), bool(by_bounce), *_tables(), f, pdf, pdf_rev)
-        if reverse:
-            return f, pdf, pdf_rev
-        return f, pdf
+                    bool(reverse), bool(by_bounce), *_tables(), f, pdf, pdf_rev, cos)
+        out = (f, pdf, pdf_rev) if reverse else (f, pdf)
+        return out + (cos,) if with_cos else out
 
     def sample(self, u: np.ndarray, adjoint: bool = False):
         """Sample wi with u (N,3).  Returns wi, weight = f |cos| / pdf, pdf (0 for delta

@@ -21,15 +21,16 @@ HIDE_TRANSMISSION = 4
 
 # -- the parameter row ----------------------------------------------------------------------
 _NAMES = [
-    ("WO", 3), ("WOL", 3), ("T", 3), ("S", 3), ("NS", 3), ("NG", 3), ("NS_SMOOTH", 3), ("BUMP_ALPHA2", 1),
-    ("DIFFUSE_BASE", 3), ("DIFFUSE_COLOR", 3), ("DIFFUSE_BASE_MAX", 1),
-    ("W_SPEC", 1), ("SPEC", 1), ("IOR", 1), ("A2", 1), ("GLOSSY_DELTA", 1),
-    ("W_METAL", 1), ("METAL_COLOR", 3), ("MS_METAL", 3),
-    ("W_GLASS", 1), ("GLASS_COLOR", 3), ("ETA", 1), ("GLASS_DELTA", 1), ("REFRACTION_ONLY", 1), ("BECKMANN", 1),
-    ("W_TRANSLUCENT", 1), ("TRANSLUCENT_COLOR", 3),
-    ("W_COAT", 1), ("COAT_IOR", 1), ("COAT_A2", 1), ("COAT_DELTA", 1), ("COAT_TINT", 3), ("COAT_WO", 3),
-    ("LAYER_ROUGH", 1), ("LAYER_X", 1), ("LAYER_Z", 1),
-    ("P", 6), ("P_METAL_RAW", 1), ("P_GLASS_RAW", 1), ("P_TRANSLUCENT_RAW", 1), ("BASE", 3), ("DELTA_ONLY", 1), ("E_WO", 1),
+    # What every evaluation reads first (one row is read at random by VCM's connections and
+    # merges: the hot columns share the first cache lines).
+    ("WO", 3), ("WOL", 3), ("T", 3), ("S", 3), ("NS", 3), ("NG", 3), ("P", 6), ("DIFFUSE_COLOR", 3),
+    ("W_SPEC", 1), ("W_METAL", 1), ("W_GLASS", 1), ("W_TRANSLUCENT", 1), ("W_COAT", 1), ("SPEC", 1),
+    ("GLOSSY_DELTA", 1), ("GLASS_DELTA", 1), ("BUMP_ALPHA2", 1), ("A2", 1), ("IOR", 1), ("ETA", 1),
+    ("LAYER_ROUGH", 1), ("LAYER_X", 1), ("LAYER_Z", 1), ("BECKMANN", 1), ("REFRACTION_ONLY", 1),
+    ("DIFFUSE_BASE", 3), ("DIFFUSE_BASE_MAX", 1), ("METAL_COLOR", 3), ("MS_METAL", 3), ("GLASS_COLOR", 3),
+    ("TRANSLUCENT_COLOR", 3), ("COAT_IOR", 1), ("COAT_A2", 1), ("COAT_DELTA", 1), ("COAT_TINT", 3), ("COAT_WO", 3),
+    ("NS_SMOOTH", 3), ("P_METAL_RAW", 1), ("P_GLASS_RAW", 1), ("P_TRANSLUCENT_RAW", 1), ("BASE", 3),
+    ("DELTA_ONLY", 1), ("E_WO", 1),
 ]
 COLUMNS = {}
 _at = 0
@@ -38,10 +39,11 @@ for _name, _width in _NAMES:
     _at += _width
 WIDTH = _at
 
-(WO, WOL, T, S, NS, NG, NS_SMOOTH, BUMP_ALPHA2, DIFFUSE_BASE, DIFFUSE_COLOR, DIFFUSE_BASE_MAX, W_SPEC, SPEC, IOR, A2,
- GLOSSY_DELTA, W_METAL, METAL_COLOR, MS_METAL, W_GLASS, GLASS_COLOR, ETA, GLASS_DELTA, REFRACTION_ONLY, BECKMANN,
- W_TRANSLUCENT, TRANSLUCENT_COLOR, W_COAT, COAT_IOR, COAT_A2, COAT_DELTA, COAT_TINT, COAT_WO, LAYER_ROUGH, LAYER_X,
- LAYER_Z, P, P_METAL_RAW, P_GLASS_RAW, P_TRANSLUCENT_RAW, BASE, DELTA_ONLY, E_WO) = (COLUMNS[n][0] for n, _ in _NAMES)
+(WO, WOL, T, S, NS, NG, P, DIFFUSE_COLOR, W_SPEC, W_METAL, W_GLASS, W_TRANSLUCENT, W_COAT, SPEC, GLOSSY_DELTA,
+ GLASS_DELTA, BUMP_ALPHA2, A2, IOR, ETA, LAYER_ROUGH, LAYER_X, LAYER_Z, BECKMANN, REFRACTION_ONLY, DIFFUSE_BASE,
+ DIFFUSE_BASE_MAX, METAL_COLOR, MS_METAL, GLASS_COLOR, TRANSLUCENT_COLOR, COAT_IOR, COAT_A2, COAT_DELTA, COAT_TINT,
+ COAT_WO, NS_SMOOTH, P_METAL_RAW, P_GLASS_RAW, P_TRANSLUCENT_RAW, BASE, DELTA_ONLY, E_WO) = \
+    (COLUMNS[n][0] for n, _ in _NAMES)
 
 
 # -- vectors ------------------------------------------------------------------------------------
@@ -499,16 +501,19 @@ def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckma
 
 
 @kernel
-def bsdf_eval(params, rows, wi, hidden, adjoint, reverse, by_bounce, table_ggx, table_beckmann, f, pdf, pdf_rev):
-    """Rows ``rows`` of params and directions wi -> f (N,3), pdf (N), pdf_rev (N) (filled)."""
+def bsdf_eval(params, rows, wi, hidden, adjoint, reverse, by_bounce, table_ggx, table_beckmann, f, pdf, pdf_rev,
+              cos):
+    """Rows ``rows`` of params and directions wi -> f (N,3), pdf (N), pdf_rev (N) and the
+    cosine |wi.ns| (N) (filled)."""
     p_rev = np.empty(6)
     for i in range(len(rows)):
         r = params[rows[i]]
-        f0, f1, f2, p, pr = eval_row(r, (wi[i, 0], wi[i, 1], wi[i, 2]), adjoint, reverse, hidden[i], by_bounce,
-                                     table_ggx, table_beckmann, p_rev)
+        w = (wi[i, 0], wi[i, 1], wi[i, 2])
+        f0, f1, f2, p, pr = eval_row(r, w, adjoint, reverse, hidden[i], by_bounce, table_ggx, table_beckmann, p_rev)
         f[i, 0], f[i, 1], f[i, 2] = f0, f1, f2
         pdf[i] = p
         pdf_rev[i] = pr
+        cos[i] = abs(vdot(w, vec(r, NS)))
 
 
 # -- sampling ------------------------------------------------------------------------------------

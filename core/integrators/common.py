@@ -76,26 +76,14 @@ class RenderContext:
 
     def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, with_uv: bool = False):
         """Hit point, geometric normal, interpolated shading normal and material (and, with
-        ``with_uv``, the interpolated texture coordinates (N,2) as a fifth value)."""
+        ``with_uv``, the interpolated texture coordinates or surface attributes as a fifth
+        value: zeros (N,2) for geometry without UVs)."""
         geo = self.scene.geometry
-        p = self.accel.hit_point(prim, u, v)
-        ng = self.accel.tri_normal[prim]
-        nc = geo.normals[prim].astype(np.float64)
-        ns = (1.0 - u - v)[:, None] * nc[:, 0] + u[:, None] * nc[:, 1] + v[:, None] * nc[:, 2]
-        length = np.linalg.norm(ns, axis=1)
-        ns = np.where((length > 1e-12)[:, None] & np.all(np.isfinite(ns), axis=1)[:, None],
-                      ns / np.maximum(length, 1e-12)[:, None], ng)
+        corners = geo.uvs if with_uv and len(geo.uvs) == geo.count else None
+        p, ng, ns, mat, attrs = self.accel.surface(prim, u, v, geo.normals, geo.material, corners)
         if with_uv:
-            return p, ng, ns, geo.material[prim], self.uv(prim, u, v)
-        return p, ng, ns, geo.material[prim]
-
-    def uv(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Interpolated UVs (N,2) of hits (zeros for geometry without UVs)."""
-        uvs = self.scene.geometry.uvs
-        if len(uvs) != self.scene.geometry.count:
-            return np.zeros((len(prim), 2))
-        c = uvs[prim].astype(np.float64)
-        return (1.0 - u - v)[:, None] * c[:, 0] + u[:, None] * c[:, 1] + v[:, None] * c[:, 2]
+            return p, ng, ns, mat, attrs if attrs is not None else np.zeros((len(prim), 2))
+        return p, ng, ns, mat
 
     def shadow_rays_visible(self, p, ng, wi, dist):
         """True where the segment from p along wi over dist is unblocked."""
@@ -175,7 +163,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     emits = np.any(emission > 0.0, axis=1)
     if np.any(emits):
         i = s[emits]
-        p = ctx.accel.hit_point(hits.prim[i], hits.u[i], hits.v[i])
+        p = ctx.surface(hits.prim[i], hits.u[i], hits.v[i])[0]
         pdf_light = lights.triangle_pdf(hits.prim[i], prev_p[i], p)
         w = np.where(prev_delta[i], 1.0, power_heuristic(prev_pdf[i], pdf_light))
         np.add.at(radiance, path[i], beta[i] * emission[emits] * w[:, None])
@@ -223,8 +211,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     # carries the lamp, by the bounce rule: the closure rule keeps a Glass closure whole for
     # light sampling, which only Cycles' dropped refracted hits make up for (measured on
     # light_hidden_transmission: by closure alone +10.9 %, by bounce -2.4 %).
-    f, pdf_b = sub.eval(ls.wi, hidden=hidden, by_bounce=not visibility_corrected)
-    cos = sub.cos_shading(ls.wi)
+    f, pdf_b, cos = sub.eval(ls.wi, hidden=hidden, by_bounce=not visibility_corrected, with_cos=True)
     useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
     u = np.nonzero(useful)[0]
     if len(u) == 0:

@@ -71,11 +71,19 @@ class LightVertices:
             setattr(self, f, getattr(self, f)[order])
         self.count = np.bincount(self.path, minlength=n_paths) if len(self.path) else np.zeros(n_paths, np.int64)
         self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.int64)
-        self.tree = cKDTree(self.p) if len(self.p) else None
+        self._tree = None
         self._bsdf = {}
 
     def __len__(self):
         return len(self.path)
+
+    @property
+    def tree(self):
+        """The kd-tree of the vertex positions (merging and the radius probe), built when
+        first asked for: connections alone never need it."""
+        if self._tree is None and len(self.p):
+            self._tree = cKDTree(self.p)
+        return self._tree
 
     BSDF_ROWS = 1 << 16
 
@@ -465,8 +473,8 @@ class VertexMerging(Integrator):
             return
         i = np.nonzero(ok)[0]
         sub = bsdf.view(i)
-        f, _, pdf_rev = sub.eval(w[i], adjoint=True, reverse=True, **self._hiding(v["hidden"][i]))
-        cos_to_cam = sub.cos_shading(w[i])
+        f, _, pdf_rev, cos_to_cam = sub.eval(w[i], adjoint=True, reverse=True, with_cos=True,
+                                             **self._hiding(v["hidden"][i]))
         image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
         weight = self.camera_connection_weight(image_to_surface, v["dvcm"][i], v["dvc"][i], pdf_rev)
         contrib = v["beta"][i] * f * (weight * image_to_surface / self.n_light)[:, None]
@@ -580,7 +588,7 @@ class VertexMerging(Integrator):
                     self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, rng)
                     self.connect(bsdf, nd, p, ng, beta, path, light_path, dvcm, dvc, length, lv,
                                  radiance)
-                if self.use_vm and lv.tree is not None:
+                if self.use_vm and len(lv):
                     self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance)
             wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
             dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
@@ -606,8 +614,7 @@ class VertexMerging(Integrator):
         ls = L.sample(p[rows], rng.random((len(rows), 3)))
         sub = bsdf.view(rows)
         hidden = L.emitter_hidden(ls.emitter) if L.hides_any else None
-        f, pdf_dir, pdf_rev = sub.eval(ls.wi, reverse=True, **self._hiding(hidden))
-        cos_x = sub.cos_shading(ls.wi)
+        f, pdf_dir, pdf_rev, cos_x = sub.eval(ls.wi, reverse=True, with_cos=True, **self._hiding(hidden))
         ok = (ls.pdf > 0) & np.any(f > 0, axis=1) & np.any(ls.radiance > 0, axis=1)
         i = np.nonzero(ok)[0]
         if len(i) == 0:
@@ -645,14 +652,12 @@ class VertexMerging(Integrator):
             dist = np.sqrt(dist2)
             w = to_light / np.maximum(dist, 1e-300)[:, None]
             cam = bsdf.view(r)
-            f_c, pdf_c, pdf_c_rev = cam.eval(w, reverse=True)
-            cos_c = cam.cos_shading(w)
+            f_c, pdf_c, pdf_c_rev, cos_c = cam.eval(w, reverse=True, with_cos=True)
             f_l = np.zeros((len(lj), 3))
             pdf_l, pdf_l_rev, cos_l = np.zeros(len(lj)), np.zeros(len(lj)), np.zeros(len(lj))
             for sel, lb in lv.bsdf_views(mats, lj, self.poll):
-                f_l[sel], pdf_l[sel], pdf_l_rev[sel] = lb.eval(-w[sel], adjoint=True, reverse=True,
-                                                               **self._hiding(lv.hidden[lj[sel]]))
-                cos_l[sel] = lb.cos_shading(-w[sel])
+                f_l[sel], pdf_l[sel], pdf_l_rev[sel], cos_l[sel] = lb.eval(
+                    -w[sel], adjoint=True, reverse=True, with_cos=True, **self._hiding(lv.hidden[lj[sel]]))
             ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
             if not np.any(ok):
                 continue

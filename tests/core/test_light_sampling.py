@@ -71,7 +71,7 @@ def test_emissive_triangle_sampling_matches_its_pdf():
         hits = ctx.accel.intersect(np.repeat(X, len(d), axis=0), d)
         out = np.zeros(len(d))
         h = hits.hit
-        pts = ctx.accel.hit_point(hits.prim[h], hits.u[h], hits.v[h])
+        pts = ctx.surface(hits.prim[h], hits.u[h], hits.v[h])[0]
         out[h] = ctx.lights.triangle_pdf(hits.prim[h], np.repeat(X, h.sum(), axis=0), pts)
         return out
     ok = ls.pdf > 0
