@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .jit import device, kernel
+from .jit import device, kernel, row_layout
 
 COS_EPS = 1.0e-7
 INV_PI = 1.0 / math.pi
@@ -32,12 +32,7 @@ _NAMES = [
     ("NS_SMOOTH", 3), ("P_METAL_RAW", 1), ("P_GLASS_RAW", 1), ("P_TRANSLUCENT_RAW", 1), ("BASE", 3),
     ("DELTA_ONLY", 1), ("E_WO", 1),
 ]
-COLUMNS = {}
-_at = 0
-for _name, _width in _NAMES:
-    COLUMNS[_name] = (_at, _width)
-    _at += _width
-WIDTH = _at
+COLUMNS, WIDTH = row_layout(_NAMES)
 
 (WO, WOL, T, S, NS, NG, P, DIFFUSE_COLOR, W_SPEC, W_METAL, W_GLASS, W_TRANSLUCENT, W_COAT, SPEC, GLOSSY_DELTA,
  GLASS_DELTA, BUMP_ALPHA2, A2, IOR, ETA, LAYER_ROUGH, LAYER_X, LAYER_Z, BECKMANN, REFRACTION_ONLY, DIFFUSE_BASE,
@@ -763,12 +758,7 @@ _MATERIAL_NAMES = [
     ("M_COAT", 1), ("M_COAT_ROUGH", 1), ("M_COAT_IOR", 1), ("M_COAT_TINT", 3), ("M_REFRACTION_ONLY", 1),
     ("M_BECKMANN", 1), ("M_MULTISCATTER", 1), ("M_BUMP_CORRECTION", 1),
 ]
-MATERIAL_COLUMNS = {}
-_at = 0
-for _name, _width in _MATERIAL_NAMES:
-    MATERIAL_COLUMNS[_name] = (_at, _width)
-    _at += _width
-MATERIAL_WIDTH = _at
+MATERIAL_COLUMNS, MATERIAL_WIDTH = row_layout(_MATERIAL_NAMES)
 (M_BASE, M_METAL, M_ROUGH, M_TRANS, M_IOR, M_SPEC, M_METAL_COLOR, M_GLASS_COLOR, M_TRANSLUCENT,
  M_TRANSLUCENT_COLOR, M_COAT, M_COAT_ROUGH, M_COAT_IOR, M_COAT_TINT, M_REFRACTION_ONLY, M_BECKMANN, M_MULTISCATTER,
  M_BUMP_CORRECTION) = (MATERIAL_COLUMNS[n][0] for n, _ in _MATERIAL_NAMES)

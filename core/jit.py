@@ -31,6 +31,16 @@ def device(fn):
     return numba.njit(inline="always", nogil=True, error_model="numpy")(fn)
 
 
+def row_layout(names) -> tuple[dict, int]:
+    """Column offsets of a parameter row that kernels read: [(name, width), ...] ->
+    ({name: (first column, width)}, row width)."""
+    columns, at = {}, 0
+    for name, width in names:
+        columns[name] = (at, width)
+        at += width
+    return columns, at
+
+
 def compile_state() -> dict:
     """Cache hits and misses of the kernels compiled so far (numba's dispatcher stats)."""
     hits = misses = 0

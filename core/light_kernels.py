@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from .bsdf_kernels import orthonormal_basis, vdot
-from .jit import device, kernel
+from .bsdf_kernels import orthonormal_basis, vdot, vec
+from .jit import device, kernel, row_layout
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN
 
 KIND_LAMP, KIND_TRIANGLE, KIND_WORLD = 0, 1, 2          # the emitter kinds of core.lights' table
@@ -20,19 +20,9 @@ KIND_LAMP, KIND_TRIANGLE, KIND_WORLD = 0, 1, 2          # the emitter kinds of c
 _NAMES = [("KIND", 1), ("POSITION", 3), ("DIRECTION", 3), ("RADIUS", 1), ("SPOT_HALF_ANGLE", 1), ("SPOT_BLEND", 1),
           ("INTENSITY", 3), ("RADIANCE", 3), ("SPHERE", 1), ("DISK", 1), ("DELTA", 1), ("SUN_COS", 1), ("SHAPE", 1),
           ("AXIS_U", 3), ("AXIS_V", 3), ("AREA", 1), ("AREA_NORMAL", 3)]
-COLUMNS = {}
-_at = 0
-for _name, _width in _NAMES:
-    COLUMNS[_name] = (_at, _width)
-    _at += _width
-WIDTH = _at
+COLUMNS, WIDTH = row_layout(_NAMES)
 (KIND, POSITION, DIRECTION, RADIUS, SPOT_HALF_ANGLE, SPOT_BLEND, INTENSITY, RADIANCE, SPHERE, DISK, DELTA, SUN_COS,
  SHAPE, AXIS_U, AXIS_V, AREA, AREA_NORMAL) = (COLUMNS[n][0] for n, _ in _NAMES)
-
-
-@device
-def vec(r, c):
-    return (r[c], r[c + 1], r[c + 2])
 
 
 @device
