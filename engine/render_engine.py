@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
-from .status import TimeLeft, remember_auto_choice
+from .status import TimeLeft, forget_auto_choices, remember_auto_choice
 
 ENGINE_ID = "KAUSTIKA"
 
@@ -403,8 +403,15 @@ def compat_panels():
     return out
 
 
+@bpy.app.handlers.persistent          # Blender drops handlers without it at every file load
+def _file_loaded(*_args):
+    forget_auto_choices()
+
+
 def register():
     bpy.utils.register_class(KaustikaRenderEngine)
+    if _file_loaded not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_file_loaded)
     _panels_added.clear()
     for p in compat_panels():
         if ENGINE_ID not in p.COMPAT_ENGINES:
@@ -413,6 +420,8 @@ def register():
 
 
 def unregister():
+    if _file_loaded in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_file_loaded)
     for p in _panels_added:
         p.COMPAT_ENGINES.discard(ENGINE_ID)
     _panels_added.clear()

@@ -64,3 +64,9 @@ def remember_auto_choice(scene_name: str, choice: dict) -> None:
 
 def auto_choice(scene_name: str) -> dict | None:
     return _auto_choices.get(scene_name)
+
+
+def forget_auto_choices(*_args) -> None:
+    """A file was loaded (bpy.app.handlers.load_post): its scenes have rendered nothing yet,
+    though they may share a name ("Scene") with those of the file before."""
+    _auto_choices.clear()

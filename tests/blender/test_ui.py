@@ -155,6 +155,15 @@ def test_subpanels_hide_without_settings_and_auto_shows_its_choice(bpy):
     assert not photons.poll(types.SimpleNamespace(engine="CYCLES", scene=scene))
 
 
+def test_a_loaded_file_forgets_what_auto_chose_before(bpy):
+    """Scenes of different files share names ("Scene"): what auto chose for the last file's
+    does not show for a new one."""
+    from kaustika.engine.status import auto_choice, remember_auto_choice
+    remember_auto_choice(bpy.context.scene.name, {"algorithm": "pm", "reason": "caustics exist"})
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert auto_choice(bpy.context.scene.name) is None
+
+
 def test_f12_render_remembers_what_auto_chose(bpy, scenes, tmp_path):
     from kaustika.engine import batch
     from kaustika.engine.status import auto_choice
