@@ -33,6 +33,19 @@ class Hits:
         return self.prim >= 0
 
 
+def warm_up() -> None:
+    """Compile (or load) the surface and spawn kernels on a one-hit call (float32 corner
+    data, as core.scene.Geometry holds it)."""
+    one = np.zeros((1, 3))
+    corners = np.zeros((1, 3, 3), np.float32)
+    for width in (0, 2):
+        GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros((1, 3, 3)), one, corners,
+                   np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
+                   np.zeros(1, np.int64), np.zeros((1, width)))
+    GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
+    GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
+
+
 class Accelerator:
     CHUNK = 1 << 15
 

@@ -81,6 +81,19 @@ def spot_mask(lights, lamp: np.ndarray, to_x: np.ndarray) -> np.ndarray:
     return out
 
 
+def warm_up() -> None:
+    """Compile (or load) the light-sampling kernels on a one-point call of each kind of
+    emitter row: a lamp, a triangle, the uniform world."""
+    one = np.zeros((1, 3))
+    out = (np.zeros(1, bool), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 3)), np.zeros(1), np.zeros(1, bool),
+           np.zeros(1, np.int64))
+    lamps = np.zeros((1, LK.WIDTH))
+    LK.sample_lights(one, np.full((1, 3), 0.5), np.ones(1), np.ones(1), np.full(1, KIND_WORLD, np.int64),
+                     np.zeros(1, np.int64), lamps, np.zeros((1, 3, 3)), one, np.ones(1), one, np.zeros(3), False, *out)
+    LK.spot_masks(lamps, np.zeros(1, np.int64), one, np.zeros(1))
+    LK.disk_pdfs(lamps, np.zeros(1, np.int64), one, one, np.zeros(1))
+
+
 class LightSet:
     def __init__(self, scene: Scene, accel):
         self.scene = scene
