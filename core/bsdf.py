@@ -456,6 +456,7 @@ def warm_up() -> None:
     b = BSDF(Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5))]), np.zeros(2, np.int64), z, z, z)
     b.eval(z, reverse=True, hidden=np.ones(2, np.int64), by_bounce=True)
     b.sample(np.full((2, 3), 0.5))
+    fresnel_average(np.ones(1))
 
 
 def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarray,
