@@ -1130,6 +1130,50 @@ def section_cancel_latency(quick: bool) -> list[str]:
     return lines
 
 
+KERNEL_TIMING = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from kaustika.core.render import render
+from kaustika.core.scene import Camera, Materials, Scene
+from kaustika.core.settings import RenderSettings
+messages = []
+scene = Scene(materials=Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5))]), camera=Camera(width=4, height=4))
+_, stats = render(scene, RenderSettings().replace(algorithm="pt", passes=1, processes=1), on_status=messages.append)
+print("RESULT " + json.dumps({"kernels": stats.phases["kernels"], "compiled": stats.counters["kernels_compiled"],
+                              "status": messages, "process": time.perf_counter() - t0}))
+"""
+
+
+def section_kernels() -> list[str]:
+    """The compiled kernels' cost at render start: a fresh process with an empty numba cache
+    (NUMBA_CACHE_DIR pointed at a new folder: the first render after installing), then two
+    fresh processes with that cache filled."""
+    import json
+    import subprocess
+    import tempfile
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="kaustika-numba-") as cache_dir:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+        for label in ("first render (empty cache: compiles)", "second render (from the cache)",
+                      "third render (from the cache)"):
+            out = subprocess.run([sys.executable, "-c", KERNEL_TIMING], capture_output=True, text=True, env=env,
+                                 cwd=ROOT, timeout=900)
+            line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+            if not line:
+                raise NotAvailable(out.stderr[-300:])
+            r = json.loads(line[-1][len("RESULT "):])
+            rows.append(f"| {label} | {r['kernels']:.2f} | {'yes' if r['compiled'] else 'no'} | "
+                        f"{'; '.join(r['status']) or '-'} | {r['process']:.2f} |")
+    return ["Every kernel (BSDF, light sampling, surface interaction, spawning) is compiled or loaded by "
+            "`core.render`'s warm-up before the first pass (phase `kernels`); each row is a fresh Python "
+            "process rendering a 4x4 image, the process time including its imports.", "",
+            "| render | kernels phase [s] | compiled | status line | process [s] |",
+            "| --- | --- | --- | --- | --- |", *rows, "",
+            "- **Kernel load from the cache at render start: "
+            f"{rows[1].split('|')[2].strip()} s and {rows[2].split('|')[2].strip()} s** (goal: at most 1 s; "
+            "the first compile is reported in the status line)"]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -1153,6 +1197,7 @@ def main(argv=None) -> int:
          lambda: section_cancel_latency(args.quick)),
         (f"9. `auto` vs. the best fixed algorithm on diffuse scenes ({args.budget / 2:g} s)",
          lambda: section_auto(args.budget / 2, args.quick)),
+        ("10. Compiled kernels: first compile and load from the cache", lambda: section_kernels()),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     kept = _existing_sections(args.out) if only else {}
