@@ -37,7 +37,7 @@ cosines, and in the adjoint (photon) direction the shading-normal correction |wo
 smooth or rough, carries no 1/eta^2 in radiance (as Cycles: camera paths through closed
 dielectrics see the factors cancel, and one crossing an open surface gets Cycles' answer),
 and its adjoint is the exact transpose, the radiance value over eta^2 (eta = n on wi's side
-/ n on wo's side; see BSDF._rough_glass).  Photons and light subpaths then carry what the
+/ n on wo's side; see core.bsdf_kernels.rough_glass).  Photons and light subpaths then carry what the
 radiance convention implies, so photon mapping, bidirectional connections and the path
 tracer agree at an open interface too (a floor lit and seen through a water surface:
 tests/core/test_open_interface.py); through closed objects the factors cancel between

@@ -228,7 +228,9 @@ def trilinear(table, x, y, z):
 # -- the layers ----------------------------------------------------------------------------------
 @device
 def layer_albedo(r, cos, table_ggx, table_beckmann):
-    """E(v) = s R(v), the specular layer's directional albedo (core.bsdf._layer_albedo)."""
+    """E(v) = s R(v): the specular layer's directional albedo at cosine ``cos`` (s F(mu) for
+    a mirror, the rough lobe's from core.bsdf.layer_albedo_table otherwise, as Cycles
+    estimates it for closure_layering_weight)."""
     if r[SPEC] == 0.0:
         return 0.0
     c = abs(cos)
@@ -242,7 +244,9 @@ def layer_albedo(r, cos, table_ggx, table_beckmann):
 
 @device
 def coat_attenuation(r, cos_view):
-    """A(v): what the coat passes to the layers under it (core.bsdf._coat_attenuation)."""
+    """A(v): what the coat passes to the layers under it for a view at cosine ``cos_view``
+    (core.bsdf's docstring; Cycles: closure_layering_weight of the coat's albedo c F(v.n),
+    and Beer's law through the coat, tint^(optical depth 1 / cos_t))."""
     w = r[W_COAT]
     if w <= 0.0:
         return (1.0, 1.0, 1.0)
@@ -257,8 +261,9 @@ def coat_attenuation(r, cos_view):
 
 @device
 def lobe_probabilities(r, cos_out, e_out, out):
-    """Lobe choice (diffuse, specular, metal, glass, translucent, coat) for an outgoing
-    direction at ``cos_out``, into ``out`` (core.bsdf._lobe_probabilities)."""
+    """Lobe selection probabilities (diffuse, specular, metal, glass, translucent, coat) for
+    an outgoing direction at cosine ``cos_out`` to the shading normal, into ``out``: roughly
+    proportional to each lobe's albedo (the base lobes' times the coat's attenuation)."""
     out[0] = r[DIFFUSE_BASE_MAX] * (1.0 - e_out)
     out[1] = r[W_SPEC] * e_out
     out[2] = r[P_METAL_RAW]
@@ -309,7 +314,10 @@ def adjoint_factor(r, wi):
 @device
 def glossy(r, wo, wi, reverse):
     """GGX (or Beckmann) reflection of the specular and metal lobes: the value without
-    Fresnel and cosine, wo.h for the Fresnel term, and the pdfs of wi (and of wo from wi)."""
+    Fresnel and cosine, wo.h for the Fresnel term, and the visible-normal sampling pdf of wi
+    (both lobes share it) and of wo from wi: G1(wo) D / (4 wo.z) (Heitz 2018, eq. 17 with
+    the reflection Jacobian).  Beckmann rows use the Beckmann D and Lambda, and the pdf of
+    beckmann_sample, D h.z / (4 wo.h), which is its own reverse (wo.h = wi.h)."""
     a2 = r[A2]
     h = vnormalize(vadd(wo, wi))
     d, lo, li, db = distribution(r, h[2], wo[2], wi[2], a2)
@@ -330,7 +338,23 @@ def glossy(r, wo, wi, reverse):
 @device
 def rough_glass(r, wo, wi, refl, trans, adjoint, eta):
     """GGX / Beckmann dielectric (Walter et al. 2007): value (no cosine, untinted, per unit
-    lobe weight) and pdf of local directions (core.bsdf._rough_glass for the math)."""
+    lobe weight) and pdf of local directions, reflection where ``refl``, refraction where
+    ``trans``.
+
+    Reflection: F D G2 / (4 |wo.z| |wi.z|).  Refraction, with h = normalize(wo + eta wi) on
+    wo's side: (1 - F) D G2 eta^2 |wo.h| |wi.h| / (|wo.z| |wi.z| (wo.h + eta wi.h)^2), i.e.
+    without the radiance's 1/eta^2 (as Cycles and the smooth lobe).  The adjoint is the
+    exact transpose, f*(wo, wi) = f(wi, wo) = that / eta^2: a path then has one value
+    whichever subpath holds a rough-glass vertex (BPT / VCM connections).  Sampling draws h
+    from the visible normals D_wo and reflects with probability F: pdf = F G1 D / (4 wo.z)
+    or (1 - F) G1 (wo.h) D / wo.z * eta^2 |wi.h| / (wo.h + eta wi.h)^2.  G2 is
+    height-correlated Smith for both (as Cycles).  ``eta`` is the relative IOR (the reverse
+    pdf across the interface sees 1 / eta).  Beckmann rows draw h with density D h.z.
+
+    Rows with REFRACTION_ONLY (Blender's Refraction BSDF) have no reflection and no (1 - F)
+    in the value or the pdf: Cycles' refraction closure has Fresnel NONE, every visible
+    facet refracts, and a facet at total internal reflection gives nothing
+    (bsdf_microfacet.h, the refractive closure's ``valid = ... fresnel != 1``)."""
     if not (refl or trans):
         return 0.0, 0.0
     a2 = r[A2]
@@ -810,7 +834,7 @@ def bsdf_build(params, mat, wo_in, ng_in, ns_in, ns_base_in, mapped, ns_fixed, h
     """The parameter rows of hits (core.bsdf.BSDF.__init__ has the model): the shading
     frame turned towards wo, the lobes' weights, colours and roughness from the material
     table (or, with ``textured``, base colour, roughness and metallic per hit), then the
-    direction-dependent parts (bsdf_finish's).  ``ns_fixed`` replaces the shading normal of
+    direction-dependent parts (finish_row).  ``ns_fixed`` replaces the shading normal of
     rows ``has_fixed`` (mapped normals made valid for specular reflection)."""
     nr = layer_shape[0]
     nz = layer_shape[2]
