@@ -7,7 +7,7 @@ import numpy as np
 
 from ..accel import Accelerator
 from ..camera import CameraRays
-from ..lights import LightSet
+from ..lights import KIND_TRIANGLE, LightSet
 from ..render import Cancelled
 from ..bsdf import visible_share
 from ..sampling import power_heuristic
@@ -94,6 +94,37 @@ class RenderContext:
         ok = ~finite | (tmax > 0)
         blocked = self.accel.occluded(o, wi, np.where(ok, tmax, 0.0))
         return ok & ~blocked
+
+    def segments_visible(self, p, ng, q, q_ng):
+        """True where the segment between surface points p (geometric normal ng) and q
+        (normal q_ng) is unblocked: both ends pushed off their surfaces towards each other,
+        as a spawned ray's origin is.  (A shadow ray that ends on q's surface itself, as
+        shadow_rays_visible's do, can hit that surface short of its end where it arrives at
+        a grazing angle: measured as bpt and vcm 0.2-0.5 % dark in boxes with an occluder.)"""
+        to_q = q - p
+        dist = np.sqrt(np.einsum("ij,ij->i", to_q, to_q))
+        w = to_q / np.maximum(dist, 1e-300)[:, None]
+        o = self.accel.spawn(p, ng, w)
+        e = self.accel.spawn(q, q_ng, -w)
+        seg = e - o
+        length = np.sqrt(np.einsum("ij,ij->i", seg, seg))
+        ok = length > 0.0
+        blocked = self.accel.occluded(o, seg / np.where(ok, length, 1.0)[:, None], np.where(ok, length, 0.0))
+        return ~blocked
+
+    def light_samples_visible(self, p, ng, wi, dist, emitter):
+        """shadow_rays_visible for light samples from p, except that samples on emissive
+        triangles (surfaces) are tested as segments_visible between the two surfaces."""
+        vis = np.zeros(len(p), bool)
+        tri = self.lights.kind[emitter] == KIND_TRIANGLE
+        if np.any(tri):
+            t = np.nonzero(tri)[0]
+            q = p[t] + wi[t] * dist[t][:, None]
+            vis[t] = self.segments_visible(p[t], ng[t], q, self.accel.tri_normal[self.lights.index[emitter[t]]])
+        o = np.nonzero(~tri)[0]
+        if len(o):
+            vis[o] = self.shadow_rays_visible(p[o], ng[o], wi[o], dist[o])
+        return vis
 
     def close(self):
         self.accel.close()
@@ -217,7 +248,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     if len(u) == 0:
         return
     r = rows[u]
-    visible = ctx.shadow_rays_visible(p[r], ng[r], ls.wi[u], ls.dist[u])
+    visible = ctx.light_samples_visible(p[r], ng[r], ls.wi[u], ls.dist[u], ls.emitter[u])
     no_partner = ls.delta[u] | (not mis)
     if hidden is not None and not visibility_corrected:
         no_partner = no_partner | (hidden[u] != 0)

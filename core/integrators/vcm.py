@@ -628,7 +628,7 @@ class VertexMerging(Integrator):
         d_pdf = np.where(delta & finite, ls.pdf[i] * ls.dist[i] ** 2, ls.pdf[i])
         w = self.nee_weight(pdf_dir[i], pdf_rev, ls.pdf[i], d_pdf, epdf, cos_x[i], cos_l, delta, dvcm[r], dvc[r])
         contrib = beta[r] * f[i] * ls.radiance[i] * (w * cos_x[i] / ls.pdf[i])[:, None]
-        vis = self.ctx.shadow_rays_visible(p[r], ng[r], wi, ls.dist[i])
+        vis = self.ctx.light_samples_visible(p[r], ng[r], wi, ls.dist[i], ls.emitter[i])
         np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
 
     def connect(self, bsdf, rows, p, ng, beta, path, light_path, dvcm, dvc, length, lv, radiance):
@@ -671,7 +671,7 @@ class VertexMerging(Integrator):
             weight = self.connection_weight(pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, lv.dvcm[lj], lv.dvc[lj],
                                             dvcm[r], dvc[r])
             contrib = beta[r] * lv.beta[lj] * f_c * f_l * (weight * g)[:, None]
-            vis = self.ctx.shadow_rays_visible(p[r], ng[r], w, dist)
+            vis = self.ctx.segments_visible(p[r], ng[r], lv.p[lj], lv.ng[lj])
             np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
 
     def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance):

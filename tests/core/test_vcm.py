@@ -395,3 +395,40 @@ def test_modes_honour_lamp_ray_visibility_as_the_path_tracer(algorithm, toggle, 
     assert abs(ratio - 1) < tol, ratio
     assert abs(pt_lamp_toggle_mean(None, 16, 3) / ref - 1) > 2 * tol
     assert not any("ray visibility" in w for w in st.warnings), st.warnings
+
+
+def facing_planes_context(with_occluder=False):
+    """Two parallel planes 0.2 apart facing each other (as a block's side faces a wall),
+    optionally a third between them."""
+    from kaustika.core.integrators.common import RenderContext
+    a = quad((0, -2, 0), (0, 4, 0), (0, 0, 1))          # x = 0, normal +x
+    b = quad((0.2, -2, 0), (0, 0, 1), (0, 4, 0))        # x = 0.2, normal -x
+    parts = [(a, 0), (b, 0)]
+    if with_occluder:
+        parts.append((quad((0.1, -0.5, -1), (0, 0, 3), (0, 1, 0)), 0))
+    scene = Scene(geometry=geometry(parts), materials=Materials.from_rows([dict(base_color=(0.5,) * 3)]),
+                  lights=Lights.from_rows([dict(kind=0, position=(0.1, 0, 2), intensity=(1.0,) * 3)]),
+                  camera=Camera(width=4, height=4))
+    return RenderContext(scene, RenderStats())
+
+
+def test_connections_between_surfaces_at_grazing_angles_are_visible():
+    """Connections end on the light vertex's surface: tested as a segment between the two
+    surfaces, both ends pushed off them, they are not blocked by that surface at grazing
+    angles.  The shadow test of light samples, which starts off the first surface but ends
+    on the second, blocks every one of these (the fault behind bpt and vcm reading 0.2-0.5 %
+    dark in boxes with a block: -0.22 %, z = -4.8, before)."""
+    rng = np.random.default_rng(1)
+    n = 4000
+    p = np.stack([np.zeros(n), rng.uniform(-1.9, -0.6, n), rng.uniform(0.1, 0.9, n)], 1)
+    q = np.stack([np.full(n, 0.2), rng.uniform(0.6, 1.9, n), rng.uniform(0.1, 0.9, n)], 1)
+    ng_p, ng_q = np.tile([1.0, 0, 0], (n, 1)), np.tile([-1.0, 0, 0], (n, 1))
+    ctx = facing_planes_context()
+    assert np.all(ctx.segments_visible(p, ng_p, q, ng_q))
+    d = q - p
+    dist = np.linalg.norm(d, axis=1)
+    assert not np.any(ctx.shadow_rays_visible(p, ng_p, d / dist[:, None], dist))
+    # A plane between them still blocks every segment that crosses it.
+    visible = facing_planes_context(with_occluder=True).segments_visible(p, ng_p, q, ng_q)
+    crosses = np.abs(0.5 * (p[:, 1] + q[:, 1])) < 0.5     # the segment's midpoint lies at x = 0.1
+    assert np.any(crosses) and not np.any(visible[crosses]) and np.all(visible[~crosses])
