@@ -190,19 +190,23 @@ def beckmann_sample(alpha, u1, u2):
 
 
 @device
-def cosine_hemisphere(u1, u2):
-    """pdf cos / pi (Malley: the Shirley-Chiu concentric disk lifted to the hemisphere)."""
+def concentric_disk(u1, u2):
+    """Shirley-Chiu concentric map of [0,1)^2 onto the unit disk (area preserving)."""
     a = 2.0 * u1 - 1.0
     b = 2.0 * u2 - 1.0
     if a == 0.0 and b == 0.0:
-        return (0.0, 0.0, 1.0)
+        return 0.0, 0.0
     if abs(a) > abs(b):
-        rr = a
-        phi = (math.pi / 4.0) * (b / a)
+        r, phi = a, (math.pi / 4.0) * (b / a)
     else:
-        rr = b
-        phi = (math.pi / 2.0) - (math.pi / 4.0) * (a / b)
-    x, y = rr * math.cos(phi), rr * math.sin(phi)
+        r, phi = b, (math.pi / 2.0) - (math.pi / 4.0) * (a / b)
+    return r * math.cos(phi), r * math.sin(phi)
+
+
+@device
+def cosine_hemisphere(u1, u2):
+    """pdf cos / pi (Malley: the concentric disk lifted to the hemisphere)."""
+    x, y = concentric_disk(u1, u2)
     return (x, y, math.sqrt(max(0.0, 1.0 - x * x - y * y)))
 
 

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .bsdf_kernels import orthonormal_basis, vdot, vec
+from .bsdf_kernels import concentric_disk, orthonormal_basis, vdot, vec
 from .jit import device, kernel, row_layout
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN
 
@@ -23,20 +23,6 @@ _NAMES = [("KIND", 1), ("POSITION", 3), ("DIRECTION", 3), ("RADIUS", 1), ("SPOT_
 COLUMNS, WIDTH = row_layout(_NAMES)
 (KIND, POSITION, DIRECTION, RADIUS, SPOT_HALF_ANGLE, SPOT_BLEND, INTENSITY, RADIANCE, SPHERE, DISK, DELTA, SUN_COS,
  SHAPE, AXIS_U, AXIS_V, AREA, AREA_NORMAL) = (COLUMNS[n][0] for n, _ in _NAMES)
-
-
-@device
-def concentric_disk(u1, u2):
-    """Shirley-Chiu concentric map of [0,1)^2 onto the unit disk (area preserving)."""
-    a = 2.0 * u1 - 1.0
-    b = 2.0 * u2 - 1.0
-    if a == 0.0 and b == 0.0:
-        return 0.0, 0.0
-    if abs(a) > abs(b):
-        r, phi = a, (math.pi / 4.0) * (b / a)
-    else:
-        r, phi = b, (math.pi / 2.0) - (math.pi / 4.0) * (a / b)
-    return r * math.cos(phi), r * math.sin(phi)
 
 
 @device
