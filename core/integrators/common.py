@@ -98,9 +98,10 @@ class RenderContext:
     def segments_visible(self, p, ng, q, q_ng):
         """True where the segment between surface points p (geometric normal ng) and q
         (normal q_ng) is unblocked: both ends pushed off their surfaces towards each other,
-        as a spawned ray's origin is.  (A shadow ray that ends on q's surface itself, as
-        shadow_rays_visible's do, can hit that surface short of its end where it arrives at
-        a grazing angle: measured as bpt and vcm 0.2-0.5 % dark in boxes with an occluder.)"""
+        as a spawned ray's origin is.  A ray from p's offset origin aimed at q itself ends
+        beyond q's plane wherever p's offset points against q's normal (two surfaces facing
+        each other), and at a grazing angle it crosses that plane short of its shortened
+        end: it would be blocked by q's own surface."""
         to_q = q - p
         dist = np.sqrt(np.einsum("ij,ij->i", to_q, to_q))
         w = to_q / np.maximum(dist, 1e-300)[:, None]

@@ -311,8 +311,7 @@ class VertexMerging(Integrator):
         near clip plane) along d and hit after t: eq. 31's dVCM = Mis(N_L / p_cam_W) carried
         over the whole segment from the aperture, where the camera's solid-angle pdf (and
         light tracing's image_to_surface) is defined, not over the part after the clip
-        plane.  (Measuring from the clip plane made bpt and vcm 3.5 % too bright with
-        Blender's 0.1 m clip start and the camera 0.8 m from a Cornell box.)"""
+        plane (Blender's default clip start is 0.1 m)."""
         n = len(d)
         zero = np.zeros(n)
         if not self.pinhole:
