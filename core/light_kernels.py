@@ -222,3 +222,98 @@ def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, tri_normal, tri_ar
         radiance[i, 0], radiance[i, 1], radiance[i, 2] = l0, l1, l2
         pdf[i] = p * prob[e]
         delta[i] = is_delta
+
+
+@device
+def lamp_hit_distance(r, o, d, t_best):
+    """Distance along the unit ray (o, d) to lamp row r's emitting surface when it is nearer
+    than t_best, else -1: an area lamp's rectangle or ellipse from its emitting side, a
+    sized lamp's sphere (the far side when o is inside), or its Soft Falloff disk through
+    the centre facing o (Cycles' point.h: ray_disk_intersect with the disk normal towards
+    the ray's origin, so |hit - centre|^2 = t^2 - d^2 at t = d^2 / (d cos)).  Point lamps
+    without a radius and suns have no surface here."""
+    kind = r[KIND]
+    if kind == LIGHT_AREA and r[AREA] > 0.0:
+        nrm = vec(r, AREA_NORMAL)
+        den = vdot(d, nrm)
+        if not den < -1e-12:
+            return -1.0
+        to_c = (r[POSITION] - o[0], r[POSITION + 1] - o[1], r[POSITION + 2] - o[2])
+        t = vdot(to_c, nrm) / den
+        if not (t > 0.0 and t < t_best):
+            return -1.0
+        q = (o[0] + d[0] * t - r[POSITION], o[1] + d[1] * t - r[POSITION + 1], o[2] + d[2] * t - r[POSITION + 2])
+        au, av = vec(r, AXIS_U), vec(r, AXIS_V)
+        a = vdot(q, au) / vdot(au, au)
+        b = vdot(q, av) / vdot(av, av)
+        if r[SHAPE] == AREA_ELLIPSE:
+            inside = a * a + b * b <= 1.0
+        else:
+            inside = abs(a) <= 1.0 and abs(b) <= 1.0
+        return t if inside else -1.0
+    if r[SPHERE] > 0.0:
+        oc = (o[0] - r[POSITION], o[1] - r[POSITION + 1], o[2] - r[POSITION + 2])
+        b = vdot(d, oc)
+        disc = b * b - (vdot(oc, oc) - r[RADIUS] * r[RADIUS])
+        if not disc > 0.0:
+            return -1.0
+        sq = math.sqrt(disc)
+        t = -b - sq
+        if not t > 0.0:
+            t = -b + sq
+        return t if (t > 0.0 and t < t_best) else -1.0
+    if r[DISK] > 0.0:
+        to_c = (r[POSITION] - o[0], r[POSITION + 1] - o[1], r[POSITION + 2] - o[2])
+        d2 = vdot(to_c, to_c)
+        along = vdot(d, to_c)
+        if not along > 0.0:
+            return -1.0
+        t = d2 / along
+        return t if (t * t - d2 <= r[RADIUS] * r[RADIUS] and t < t_best) else -1.0
+    return -1.0
+
+
+@kernel
+def intersect_lamps(lamps, lamp_prob, o, d, tmax, best, best_t, radiance, pdf):
+    """Nearest lamp surface along each ray closer than tmax (lamp_hit_distance), its
+    radiance towards the ray (a spot's cone tested along the ray, as light sampling does)
+    and the solid-angle pdf, with the lamp's selection probability, with which light
+    sampling from o picks that direction: t^2 / (A cos) on an area lamp, the cone's
+    1 / (2 pi (1 - cos_max)) on a sphere, disk_pdf on a Soft Falloff disk.  Rays without a
+    lamp get best -1, best_t tmax, radiance and pdf 0."""
+    for i in range(len(o)):
+        oi = (o[i, 0], o[i, 1], o[i, 2])
+        di = (d[i, 0], d[i, 1], d[i, 2])
+        b = -1
+        t_best = tmax[i]
+        for li in range(len(lamps)):
+            t = lamp_hit_distance(lamps[li], oi, di, t_best)
+            if t >= 0.0:
+                b, t_best = li, t
+        best[i] = b
+        best_t[i] = t_best
+        radiance[i, 0] = radiance[i, 1] = radiance[i, 2] = 0.0
+        pdf[i] = 0.0
+        if b < 0:
+            continue
+        r = lamps[b]
+        if r[KIND] == LIGHT_AREA:
+            mask = 1.0
+            cos_l = abs(vdot(di, vec(r, AREA_NORMAL)))
+            p = t_best * t_best / max(r[AREA] * cos_l, 1e-300)
+        else:
+            mask = spot_mask(r, (-di[0], -di[1], -di[2]))
+            if r[DISK] > 0.0:
+                p = disk_pdf(r, oi, di)
+            else:
+                to_c = (r[POSITION] - oi[0], r[POSITION + 1] - oi[1], r[POSITION + 2] - oi[2])
+                dc = math.sqrt(vdot(to_c, to_c))
+                rad = r[RADIUS]
+                if dc <= rad:
+                    cos_max = -1.0
+                else:
+                    cos_max = math.sqrt(max(0.0, 1.0 - (rad / max(dc, 1e-300)) ** 2))
+                p = 1.0 / (2.0 * math.pi * max(1.0 - cos_max, 1e-12))
+        for k in range(3):
+            radiance[i, k] = r[RADIANCE + k] * mask
+        pdf[i] = lamp_prob[b] * p

@@ -92,6 +92,8 @@ def warm_up() -> None:
                      np.zeros(1, np.int64), lamps, np.zeros((1, 3, 3)), one, np.ones(1), one, np.zeros(3), False, *out)
     LK.spot_masks(lamps, np.zeros(1, np.int64), one, np.zeros(1))
     LK.disk_pdfs(lamps, np.zeros(1, np.int64), one, one, np.zeros(1))
+    LK.intersect_lamps(lamps, np.ones(1), one, one, np.ones(1), np.zeros(1, np.int64), np.ones(1), np.zeros((1, 3)),
+                       np.zeros(1))
 
 
 class LightSet:
@@ -251,68 +253,17 @@ class LightSet:
         return ok
 
     def intersect_lamps(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):
-        """Nearest sphere, Soft Falloff disk or area lamp along each ray closer than tmax, and
-        the sun / world seen by rays that escape.  Returns (lamp index or -1, distance,
-        radiance, pdf of NEE sampling that direction incl. selection)."""
+        """Nearest sphere, Soft Falloff disk or area lamp along each ray closer than tmax
+        (core.light_kernels.intersect_lamps).  Returns (lamp index or -1, distance, radiance,
+        pdf of NEE sampling that direction incl. selection)."""
         n = len(o)
         best = np.full(n, -1, np.int64)
-        best_t = np.asarray(tmax, np.float64).copy()
-        lt = self.lights
-        for li in range(lt.count):
-            if lt.kind[li] == LIGHT_AREA and self.area[li] > 0:
-                nrm = self.area_normal[li]
-                # einsum, not @ (see core.camera: OpenBLAS's spinning threads).
-                den = np.einsum("ij,j->i", d, nrm)
-                safe = np.where(np.abs(den) > 1e-12, den, 1.0)
-                t = np.einsum("ij,j->i", lt.position[li] - o, nrm) / safe
-                q = o + d * t[:, None] - lt.position[li]
-                au, av = lt.axis_u[li], lt.axis_v[li]
-                a = np.einsum("ij,j->i", q, au) / float(np.dot(au, au))
-                b = np.einsum("ij,j->i", q, av) / float(np.dot(av, av))
-                inside = (a * a + b * b <= 1.0) if lt.shape[li] == AREA_ELLIPSE else ((np.abs(a) <= 1.0) & (np.abs(b) <= 1.0))
-                ok = (den < -1e-12) & (t > 0) & inside & (t < best_t)   # hit from the emitting side only
-            elif self.lamp_is_sphere[li]:
-                oc = o - lt.position[li]
-                b = dot(d, oc)
-                c = dot(oc, oc) - lt.radius[li] ** 2
-                disc = b * b - c
-                sq = np.sqrt(np.maximum(disc, 0.0))
-                t0 = -b - sq
-                t = np.where(t0 > 0, t0, -b + sq)
-                ok = (disc > 0) & (t > 0) & (t < best_t)
-            elif self.lamp_is_disk[li]:
-                # The disk through the centre facing the ray's origin (Cycles' point.h,
-                # ray_disk_intersect with diskN = normalize(ray_P - co)): at t = d^2 / (d cos)
-                # along the ray, |hit - centre|^2 = t^2 - d^2.
-                to_c = lt.position[li] - o
-                d2 = dot(to_c, to_c)
-                along = dot(d, to_c)
-                t = d2 / np.where(along > 0, along, 1.0)
-                ok = (along > 0) & (t * t - d2 <= lt.radius[li] ** 2) & (t < best_t)
-            else:
-                continue
-            best = np.where(ok, li, best)
-            best_t = np.where(ok, t, best_t)
+        best_t = np.broadcast_to(np.asarray(tmax, np.float64), (n,)).copy()
         rad = np.zeros((n, 3))
         pdf = np.zeros(n)
-        hit = best >= 0
-        if np.any(hit):
-            i = np.nonzero(hit)[0]
-            li = best[i]
-            is_area = lt.kind[li] == LIGHT_AREA
-            c = lt.position[li]
-            mask = spot_mask(lt, li, -d[i])   # along the ray, as in light sampling
-            rad[i] = self.lamp_radiance[li] * np.where(is_area, 1.0, mask)[:, None]
-            # pdf of the matching NEE strategy
-            cos_l = np.abs(dot(d[i], self.area_normal[li]))
-            pdf_area = best_t[i] ** 2 / np.maximum(self.area[li] * cos_l, 1e-300)
-            dc = np.linalg.norm(c - o[i], axis=1)
-            r = lt.radius[li]
-            inside = dc <= r
-            cos_max = np.where(inside, -1.0, np.sqrt(np.maximum(0.0, 1.0 - (r / np.maximum(dc, 1e-300)) ** 2)))
-            pdf_sphere = 1.0 / (2.0 * np.pi * np.maximum(1.0 - cos_max, 1e-12))
-            pdf_disk = self.disk_pdf(li, o[i], d[i])
-            pdf[i] = self.lamp_prob[li] * np.select([is_area, self.lamp_is_disk[li]], [pdf_area, pdf_disk], pdf_sphere)
+        if self.lights.count and n:
+            LK.intersect_lamps(self.lamp_rows, self.lamp_prob, np.ascontiguousarray(o, np.float64),
+                               np.ascontiguousarray(d, np.float64), best_t.copy(), best, best_t, rad, pdf)
         return best, best_t, rad, pdf
 
     def escaped(self, d: np.ndarray):
