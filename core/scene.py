@@ -191,6 +191,9 @@ class Geometry:
     normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))   # (T,3,3) per-corner shading normals
     uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))       # (T,3,2)
     material: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (T,)
+    # Blender's Object pass_index of each triangle's object (the Object Index pass, core.aovs);
+    # empty = 0 everywhere.
+    object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))        # (T,)
 
     @property
     def count(self) -> int:

@@ -370,24 +370,26 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
             instances[key] = []
         if meshes[key] is None:
             continue
-        instances[key].append(M)
+        instances[key].append((M, ob.pass_index))
         n_instances += 1
     check_break()
 
-    verts, norms, uvs, mats = [], [], [], []
+    verts, norms, uvs, mats, pass_indices = [], [], [], [], []
     for key, mats_list in instances.items():
         entry = meshes[key]
         if entry is None or not mats_list:
             continue
-        vw, nw, uv = transform_instances(entry["local"], np.stack(mats_list))
+        vw, nw, uv = transform_instances(entry["local"], np.stack([m for m, _ in mats_list]))
         verts.append(vw.astype(np.float32))
         norms.append(nw.astype(np.float32))
         uvs.append(uv.astype(np.float32))
         mats.append(np.tile(entry["material"], len(mats_list)))
+        pass_indices.append(np.repeat(np.array([i for _, i in mats_list], np.int32), len(entry["material"])))
         check_break()
     if verts:
         geometry = Geometry(vertices=np.concatenate(verts), normals=np.concatenate(norms),
-                            uvs=np.concatenate(uvs), material=np.concatenate(mats).astype(np.int32))
+                            uvs=np.concatenate(uvs), material=np.concatenate(mats).astype(np.int32),
+                            object_index=np.concatenate(pass_indices))
     else:
         geometry = Geometry()
     if table.rows == []:
