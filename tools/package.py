@@ -3,16 +3,19 @@
 
     python tools/package.py [--output-dir dist] [--offline] [--skip-validate]
 
-1. Downloads the pinned wheels of tools/wheels.txt (for every Python version and the
+1. Downloads the pinned wheels of tools/wheels.txt (for every Python version and every
    platform named there) into ./wheels/ with ``pip download`` (files already present are
    reused; ./wheels/ is gitignored and never committed).
 2. Checks that the downloaded files are exactly the ``wheels = [...]`` of
-   blender_manifest.toml.
-3. Builds ``dist/kaustika-<version>.zip`` with Blender's own extension tool
-   (``bl_pkg/cli/blender_ext.py``, shipped inside the ``bpy`` module) and validates it.
+   blender_manifest.toml, and its ``platforms`` those of tools/wheels.txt.
+3. Builds one zip per platform, ``dist/kaustika-<version>-<platform>.zip`` (e.g.
+   ``linux_x64``), with Blender's own extension tool (``bl_pkg/cli/blender_ext.py``,
+   shipped inside the ``bpy`` module; ``build --split-platforms`` puts into each zip only
+   the wheels of its platform and writes the platform into its manifest), and validates
+   every zip with the same tool.
 
-Prints the path of the zip on the last line of stdout; exits nonzero with a one-line
-reason on failure.
+Prints the path of each zip, one a line, on stdout; exits nonzero with a one-line reason
+on failure.
 """
 from __future__ import annotations
 
@@ -41,9 +44,10 @@ def log(msg: str) -> None:
     print(f"package: {msg}", file=sys.stderr, flush=True)
 
 
-def read_pins(path: str = WHEELS_TXT) -> tuple[list[str], list[str], str]:
-    """(requirements, python versions, platform) from tools/wheels.txt."""
-    reqs, pythons, platform = [], [], "manylinux_2_28_x86_64"
+def read_pins(path: str = WHEELS_TXT) -> tuple[list[str], list[str], list[tuple[str, str]]]:
+    """(requirements, python versions, [(Blender platform, pip platform tag), ...]) from
+    tools/wheels.txt."""
+    reqs, pythons, platforms = [], [], []
     with open(path, encoding="utf-8") as f:
         for raw in f:
             line = raw.strip()
@@ -52,7 +56,10 @@ def read_pins(path: str = WHEELS_TXT) -> tuple[list[str], list[str], str]:
                 if body.startswith("python:"):
                     pythons = body.split(":", 1)[1].split()
                 elif body.startswith("platform:"):
-                    platform = body.split(":", 1)[1].strip()
+                    fields = body.split(":", 1)[1].split()
+                    if len(fields) != 2:
+                        raise PackageError(f"{path}: '{line}' is not '# platform: <Blender platform> <pip tag>'")
+                    platforms.append((fields[0], fields[1]))
                 continue
             if line:
                 if "==" not in line:
@@ -60,7 +67,9 @@ def read_pins(path: str = WHEELS_TXT) -> tuple[list[str], list[str], str]:
                 reqs.append(line)
     if not pythons:
         raise PackageError(f"{path}: no '# python: ...' line")
-    return reqs, pythons, platform
+    if not platforms:
+        raise PackageError(f"{path}: no '# platform: ...' line")
+    return reqs, pythons, platforms
 
 
 def manifest() -> dict:
@@ -74,23 +83,39 @@ def manifest_wheels() -> list[str]:
     return [os.path.basename(w) for w in manifest().get("wheels", [])]
 
 
+def zip_name(platform: str) -> str:
+    """File name Blender's ``build --split-platforms`` gives the zip of ``platform``."""
+    m = manifest()
+    return f"{m['id']}-{m['version']}-{platform.replace('-', '_')}.zip"
+
+
+def check_platforms() -> list[str]:
+    """The Blender platforms of tools/wheels.txt, which the manifest must declare too."""
+    pinned = [p for p, _ in read_pins()[2]]
+    declared = list(manifest().get("platforms", []))
+    if sorted(pinned) != sorted(declared):
+        raise PackageError(f"blender_manifest.toml platforms {declared} differ from tools/wheels.txt's {pinned}")
+    return pinned
+
+
 def fetch_wheels(wheels_dir: str, offline: bool = False) -> list[str]:
-    reqs, pythons, platform = read_pins()
+    reqs, pythons, platforms = read_pins()
     want = manifest_wheels()
     os.makedirs(wheels_dir, exist_ok=True)
     missing = [w for w in want if not os.path.exists(os.path.join(wheels_dir, w))]
     if missing and offline:
         raise PackageError(f"--offline and missing wheels in {wheels_dir}: {', '.join(missing)}")
     if missing:
-        for py in pythons:
-            log(f"pip download {' '.join(reqs)} for CPython {py} / {platform}")
-            cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-                   "--python-version", py, "--platform", platform, "-d", wheels_dir,
-                   "--disable-pip-version-check", "--quiet", *reqs]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
-                raise PackageError(f"pip download failed for CPython {py}: {tail[0]}")
+        for _, platform in platforms:
+            for py in pythons:
+                log(f"pip download {' '.join(reqs)} for CPython {py} / {platform}")
+                cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
+                       "--python-version", py, "--platform", platform, "-d", wheels_dir,
+                       "--disable-pip-version-check", "--quiet", *reqs]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+                    raise PackageError(f"pip download failed for CPython {py} / {platform}: {tail[0]}")
     # Blender's build zips every file under ./wheels/, so stale downloads (an older pin)
     # would ship too: remove what the manifest does not list.
     for path in glob.glob(os.path.join(wheels_dir, "*")):
@@ -129,24 +154,33 @@ def run_tool(tool: str, *args: str) -> str:
     return out
 
 
-def build(output_dir: str, offline: bool = False, validate: bool = True) -> str:
+def build(output_dir: str, offline: bool = False, validate: bool = True) -> list[str]:
+    """Build (and validate) one zip per platform; returns their paths."""
+    platforms = check_platforms()
     fetch_wheels(os.path.join(ROOT, "wheels"), offline=offline)
     tool = blender_ext_tool()
     m = manifest()
     output_dir = os.path.abspath(output_dir)
     os.makedirs(output_dir, exist_ok=True)
-    zip_path = os.path.join(output_dir, f"{m['id']}-{m['version']}.zip")
+    zips = [os.path.join(output_dir, zip_name(p)) for p in platforms]
     if validate:
         log("validating the source tree")
         run_tool(tool, "validate", ROOT, "--valid-tags=")
-    if os.path.exists(zip_path):
-        os.remove(zip_path)
-    log(f"building {zip_path}")
-    run_tool(tool, "build", "--source-dir", ROOT, "--output-filepath", zip_path, "--valid-tags=")
-    if validate:
-        log("validating the zip")
-        run_tool(tool, "validate", zip_path, "--valid-tags=")
-    return zip_path
+    for path in zips:
+        if os.path.exists(path):
+            os.remove(path)
+    log(f"building {', '.join(os.path.basename(z) for z in zips)} in {output_dir}")
+    # --output-filepath names the zips: Blender inserts "-<platform>" before ".zip".
+    run_tool(tool, "build", "--source-dir", ROOT, "--split-platforms", "--valid-tags=",
+             "--output-filepath", os.path.join(output_dir, f"{m['id']}-{m['version']}.zip"))
+    for path in zips:
+        if not os.path.exists(path):
+            raise PackageError(f"blender_ext build did not write {path}")
+        if validate:
+            log(f"validating {os.path.basename(path)}")
+            run_tool(tool, "validate", path, "--valid-tags=")
+        log(f"{os.path.basename(path)}: {os.path.getsize(path) / 2**20:.1f} MiB")
+    return zips
 
 
 def main(argv=None) -> int:
@@ -156,11 +190,11 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-validate", action="store_true")
     args = ap.parse_args(argv)
     try:
-        path = build(args.output_dir, offline=args.offline, validate=not args.skip_validate)
+        paths = build(args.output_dir, offline=args.offline, validate=not args.skip_validate)
     except PackageError as ex:
         print(f"package: error: {ex}", file=sys.stderr)
         return 1
-    print(path)
+    print("\n".join(paths))
     return 0
 
 

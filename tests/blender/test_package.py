@@ -1,9 +1,11 @@
-"""The zip built by ``tools/package.py`` installs into a fresh Blender profile and renders.
+"""The zips built by ``tools/package.py``: one per platform, each holding exactly its
+platform's wheels for both Pythons; the Linux one installs into a fresh Blender profile and
+renders.
 
-The zip is rebuilt unless ``dist/`` holds one newer than every packaged source file (the
-pinned wheels are downloaded once into ./wheels/).  Installation runs in a subprocess:
-bpy initialises once per process, and ``BLENDER_USER_RESOURCES`` must point at the fresh
-profile before it starts.
+The zips are rebuilt unless ``dist/`` holds them newer than every packaged source file
+(the pinned wheels are downloaded once into ./wheels/).  Installation runs in a
+subprocess: bpy initialises once per process, and ``BLENDER_USER_RESOURCES`` must point at
+the fresh profile before it starts.
 """
 from __future__ import annotations
 
@@ -17,7 +19,12 @@ import textwrap
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-PACKAGED = ("__init__.py", "blender_manifest.toml", "core", "engine", "ui")
+PACKAGED = ("__init__.py", "blender_manifest.toml", "core", "engine", "ui",
+            os.path.join("tools", "package.py"), os.path.join("tools", "wheels.txt"))
+PYTHONS = ("cp311", "cp313")          # Blender 4.2 - 5.0 and 5.1+
+BUNDLED = ("embreex", "scipy", "openimageio", "numba", "llvmlite")
+sys.path.insert(0, os.path.join(REPO, "tools"))
+import package as packaging           # noqa: E402  (tools/package.py)
 
 INSTALL_AND_RENDER = textwrap.dedent(r"""
     import json, os, sys
@@ -81,23 +88,100 @@ def _newest_source_mtime() -> float:
     return newest
 
 
-def _zip_path() -> str:
+def wheel_fits(platform: str, wheel: str) -> bool:
+    """Whether the platform tag of a wheel's file name (PEP 427: the last field) runs on a
+    Blender platform; written from the tags' meaning, not from Blender's tool."""
+    tags = os.path.basename(wheel)[:-len(".whl")].split("-")[-1].split(".")
+    system, machine = platform.split("-")
+    for tag in tags:
+        if system == "linux" and tag.startswith("manylinux") and tag.endswith("_x86_64") and machine == "x64":
+            return True
+        if system == "windows" and tag == {"x64": "win_amd64", "arm64": "win_arm64"}[machine]:
+            return True
+        if system == "macos" and tag.startswith("macosx_") and (
+                tag.endswith({"x64": "_x86_64", "arm64": "_arm64"}[machine]) or tag.endswith("_universal2")):
+            return True
+    return False
+
+
+def _manifest_of(zip_path: str) -> dict:
     import tomllib
-    with open(os.path.join(REPO, "blender_manifest.toml"), "rb") as f:
-        m = tomllib.load(f)
-    return os.path.join(REPO, "dist", f"{m['id']}-{m['version']}.zip")
+    import zipfile
+    return tomllib.loads(zipfile.ZipFile(zip_path).read("blender_manifest.toml").decode("utf-8"))
 
 
 @pytest.fixture(scope="module")
-def package_zip():
-    path = _zip_path()
-    if not os.path.exists(path) or os.path.getmtime(path) < _newest_source_mtime():
+def package_zips() -> dict:
+    """{Blender platform: zip path} for every platform of blender_manifest.toml."""
+    zips = {p: os.path.join(REPO, "dist", packaging.zip_name(p)) for p in packaging.manifest()["platforms"]}
+    newest = _newest_source_mtime()
+    if any(not os.path.exists(z) or os.path.getmtime(z) < newest for z in zips.values()):
         proc = subprocess.run([sys.executable, os.path.join(REPO, "tools", "package.py")],
                               capture_output=True, text=True, cwd=REPO)
         if proc.returncode != 0:
             pytest.fail(f"tools/package.py failed: {proc.stderr.strip().splitlines()[-1:]}")
-        path = proc.stdout.strip().splitlines()[-1]
-    return path
+        assert sorted(proc.stdout.split()) == sorted(zips.values())
+    return zips
+
+
+@pytest.fixture(scope="module")
+def package_zip(package_zips):
+    """The zip of this machine's platform (Linux x64 here)."""
+    return package_zips["linux-x64"]
+
+
+def test_every_platform_has_a_zip_and_macos_x64_is_left_out_for_want_of_wheels(package_zips):
+    assert sorted(package_zips) == ["linux-x64", "macos-arm64", "windows-x64"]
+    assert sorted(p for p, _ in packaging.read_pins()[2]) == sorted(package_zips)
+    # The reason macos-x64 is absent: numba / llvmlite publish no x86_64 macOS wheel, so no
+    # downloaded wheel of theirs fits it.
+    wheels = packaging.manifest_wheels()
+    for name in ("numba", "llvmlite"):
+        assert not [w for w in wheels if w.startswith(name + "-") and wheel_fits("macos-x64", w)]
+
+
+@pytest.mark.parametrize("platform", ["linux-x64", "windows-x64", "macos-arm64"])
+def test_zip_holds_exactly_its_platforms_wheels_for_both_pythons(package_zips, platform):
+    import zipfile
+    path = package_zips[platform]
+    names = zipfile.ZipFile(path).namelist()
+    wheels = sorted(os.path.basename(n) for n in names if n.startswith("wheels/"))
+    assert all(w.endswith(".whl") for w in wheels), wheels
+    assert wheels and all(wheel_fits(platform, w) for w in wheels), wheels
+    assert wheels == sorted(w for w in packaging.manifest_wheels() if wheel_fits(platform, w))
+    # One wheel per bundled package and Python, nothing else (numpy comes with Blender).
+    found = sorted((w.split("-")[0].lower(), w.split("-")[2]) for w in wheels)
+    assert found == sorted((p, py) for p in BUNDLED for py in PYTHONS), found
+    # The manifest inside says which platform the zip is for and lists its wheels.
+    generated = _manifest_of(path)["build"]["generated"]
+    assert generated["platforms"] == [platform]
+    assert sorted(os.path.basename(w) for w in generated["wheels"]) == wheels
+    # Same add-on in every zip: only the wheels differ.
+    linux = zipfile.ZipFile(package_zips["linux-x64"]).namelist()
+    assert sorted(n for n in names if not n.startswith("wheels/")) == \
+        sorted(n for n in linux if not n.startswith("wheels/"))
+    assert os.path.getsize(path) < 260 * 2**20        # README gives each zip's size
+
+
+@pytest.mark.parametrize("platform", ["linux-x64", "windows-x64", "macos-arm64"])
+def test_blenders_validator_accepts_each_zip(package_zips, platform):
+    try:
+        tool = packaging.blender_ext_tool()
+    except packaging.PackageError as ex:
+        pytest.skip(str(ex))
+    proc = subprocess.run([sys.executable, tool, "validate", package_zips[platform], "--valid-tags="],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and "FATAL_ERROR" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
+
+
+def test_wheel_fits_reads_platform_tags():
+    """The checker above must be able to fail: foreign tags are refused."""
+    linux = "scipy-1.17.1-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl"
+    assert wheel_fits("linux-x64", linux) and not wheel_fits("windows-x64", linux)
+    assert not wheel_fits("macos-arm64", "numba-0.68.1-cp311-cp311-win_amd64.whl")
+    assert wheel_fits("macos-arm64", "x-1-cp311-cp311-macosx_10_9_universal2.whl")
+    assert not wheel_fits("macos-x64", "llvmlite-0.50.0-cp311-cp311-macosx_12_0_arm64.whl")
+    assert not wheel_fits("linux-x64", "x-1-cp311-cp311-manylinux_2_28_aarch64.whl")
 
 
 def test_zip_excludes_development_files(package_zip):
