@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, bsdf, jit, lights
+from . import accel, bsdf, jit, lights, path_kernels
 from .film import Film
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .scene import Scene
@@ -104,7 +104,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
     if on_status is not None and not jit.cache_is_warm():
         on_status("Compiling kernels (first render only)")
-    seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up()))
+    seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
+                                                   path_kernels.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import path_kernels
+
 INV_PI = 1.0 / np.pi
 INV_4PI = 1.0 / (4.0 * np.pi)
 
@@ -92,15 +94,13 @@ def uniform_triangle(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def power_heuristic(pdf_a: np.ndarray, pdf_b: np.ndarray) -> np.ndarray:
-    """Veach's power heuristic (beta = 2), written as a ratio so huge pdfs cannot overflow."""
-    pdf_a = np.asarray(pdf_a, np.float64)
-    pdf_b = np.asarray(pdf_b, np.float64)
-    big = np.maximum(pdf_a, pdf_b)
-    safe = np.where(big > 0.0, big, 1.0)
-    a = pdf_a / safe
-    b = pdf_b / safe
-    den = a * a + b * b
-    return np.where(den > 0.0, a * a / np.where(den > 0.0, den, 1.0), 0.0)
+    """Veach's power heuristic (beta = 2) of strategy a against b, per element
+    (core.path_kernels.power_heuristic)."""
+    pdf_a, pdf_b = np.broadcast_arrays(np.asarray(pdf_a, np.float64), np.asarray(pdf_b, np.float64))
+    out = np.empty(pdf_a.shape)
+    path_kernels.power_heuristics(np.ascontiguousarray(pdf_a).reshape(-1), np.ascontiguousarray(pdf_b).reshape(-1),
+                                  out.reshape(-1))
+    return out
 
 
 def sample_discrete(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:

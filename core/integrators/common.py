@@ -10,6 +10,7 @@ from ..camera import CameraRays
 from ..lights import KIND_TRIANGLE, LightSet
 from ..render import Cancelled
 from ..bsdf import visible_share
+from .. import path_kernels as PK
 from ..sampling import power_heuristic
 
 
@@ -169,12 +170,11 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     on_lamp = lamp >= 0
     correct = k > 0 and lights.hides_any
     if np.any(on_lamp):
-        w = np.where(prev_delta[on_lamp], 1.0, power_heuristic(prev_pdf[on_lamp], lamp_pdf[on_lamp]))
-        contrib = beta[on_lamp] * lamp_rad[on_lamp] * w[:, None]
+        rows = np.nonzero(on_lamp)[0]
+        emitted = lamp_rad[rows]
         if correct:
-            rows = np.nonzero(on_lamp)[0]
-            contrib = contrib * lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
-        np.add.at(radiance, path[on_lamp], contrib)
+            emitted = emitted * lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
+        PK.add_emission(radiance, path[rows], beta[rows], emitted, prev_pdf[rows], lamp_pdf[rows], prev_delta[rows])
     escaped = ~hits.hit
     if np.any(escaped):
         e = np.nonzero(escaped)[0]
@@ -188,7 +188,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
                 sun_contrib = sun_contrib * lamp_visibility(lights, np.full(len(e), sun), e, d, prev_bsdf,
                                                              prev_delta)
             contrib = contrib + sun_contrib
-        np.add.at(radiance, path[e], beta[e] * contrib)
+        PK.add_rows(radiance, path[e], beta[e] * contrib)
     surf = hits.hit
     s = np.nonzero(surf)[0]
     emission = lights.tri_emission[hits.prim[s]] if len(s) else np.zeros((0, 3))
@@ -197,8 +197,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
         i = s[emits]
         p = ctx.surface(hits.prim[i], hits.u[i], hits.v[i])[0]
         pdf_light = lights.triangle_pdf(hits.prim[i], prev_p[i], p)
-        w = np.where(prev_delta[i], 1.0, power_heuristic(prev_pdf[i], pdf_light))
-        np.add.at(radiance, path[i], beta[i] * emission[emits] * w[:, None])
+        PK.add_emission(radiance, path[i], beta[i], emission[emits], prev_pdf[i], pdf_light, prev_delta[i])
     return surf
 
 
@@ -253,20 +252,18 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     no_partner = ls.delta[u] | (not mis)
     if hidden is not None and not visibility_corrected:
         no_partner = no_partner | (hidden[u] != 0)
-    w = np.where(no_partner, 1.0, power_heuristic(ls.pdf[u], pdf_b[u]))
-    contrib = beta[r] * f[u] * ls.radiance[u] * (cos[u] * w / (ls.pdf[u] * samples))[:, None]
-    np.add.at(radiance, path[r], np.where(visible[:, None], contrib, 0.0))
+    PK.add_light_samples(radiance, path[r], beta[r], f[u], ls.radiance[u], cos[u], ls.pdf[u], pdf_b[u],
+                         np.broadcast_to(no_partner, (len(u),)).copy(), visible, float(samples))
 
 
 def russian_roulette(beta, rng, active, previous=None):
     """Survival q = min(1, max_rgb(beta)), or with ``previous`` (the throughput before this
     bounce) the photon rule q = min(1, max_rgb(beta) / max_rgb(previous)), whose survival
-    does not depend on the units of a light path's flux.  Survivors are divided by q."""
-    q = np.max(beta, axis=1)
-    if previous is not None:
-        old = np.max(previous, axis=1)
-        q = q / np.where(old > 0, old, 1.0)
-    q = np.minimum(1.0, q)
-    survive = rng.random(len(beta)) < q
-    beta = beta / np.where(survive, np.maximum(q, 1e-300), 1.0)[:, None]
-    return beta, active & survive
+    does not depend on the units of a light path's flux.  Survivors are divided by q
+    (core.path_kernels.russian_roulette)."""
+    beta = np.array(beta, np.float64, order="C")
+    alive = np.array(active, np.bool_)
+    u = rng.random(len(beta))
+    prev = beta if previous is None else np.ascontiguousarray(previous, np.float64)
+    PK.russian_roulette(beta, u, prev, previous is not None, alive)
+    return beta, alive

@@ -1,0 +1,97 @@
+"""Compiled kernels of the integrators' bookkeeping between Embree calls: MIS weights,
+Russian roulette and adding path contributions into per-path or per-pixel sums.
+
+numpy's ``np.add.at`` (an unbuffered scatter-add) costs about ten times a plain loop, and
+the MIS and roulette expressions each made a handful of temporaries per element; here each
+is one pass over the batch.  Sums are added in the order of the rows, as ``np.add.at``
+does, so results do not depend on how a batch was split.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import device, kernel
+
+
+@device
+def power_heuristic(pdf_a, pdf_b):
+    """Veach's power heuristic (beta = 2) for the strategy of pdf_a against pdf_b, written
+    as a ratio so huge pdfs cannot overflow; 0 where both are 0."""
+    big = max(pdf_a, pdf_b)
+    safe = big if big > 0.0 else 1.0
+    a = pdf_a / safe
+    b = pdf_b / safe
+    den = a * a + b * b
+    return a * a / den if den > 0.0 else 0.0
+
+
+@kernel
+def power_heuristics(pdf_a, pdf_b, out):
+    for i in range(len(out)):
+        out[i] = power_heuristic(pdf_a[i], pdf_b[i])
+
+
+@kernel
+def add_rows(out, rows, values):
+    """out[rows[j]] += values[j] for (N,3) values, in row order (np.add.at)."""
+    for j in range(len(rows)):
+        r = rows[j]
+        for c in range(3):
+            out[r, c] += values[j, c]
+
+
+@kernel
+def add_emission(out, rows, beta, emitted, prev_pdf, light_pdf, prev_delta):
+    """Emission found by BSDF-sampled rays: out[rows[j]] += beta[j] emitted[j] w with the
+    power heuristic w of the BSDF pdf prev_pdf against the light-sampling pdf of the same
+    point (w = 1 after a delta or camera bounce)."""
+    for j in range(len(rows)):
+        w = 1.0 if prev_delta[j] else power_heuristic(prev_pdf[j], light_pdf[j])
+        r = rows[j]
+        for c in range(3):
+            out[r, c] += beta[j, c] * emitted[j, c] * w
+
+
+@kernel
+def add_light_samples(out, rows, beta, f, light_radiance, cos, light_pdf, bsdf_pdf, no_partner, visible, samples):
+    """Next-event estimation: out[rows[j]] += beta f L cos w / (pdf_light samples) for the
+    visible samples, w the power heuristic of the light pdf against the BSDF pdf (1 for
+    samples with no BSDF-sampling partner: delta lights, or callers without MIS)."""
+    for j in range(len(rows)):
+        if not visible[j]:
+            continue
+        w = 1.0 if no_partner[j] else power_heuristic(light_pdf[j], bsdf_pdf[j])
+        s = cos[j] * w / (light_pdf[j] * samples)
+        r = rows[j]
+        for c in range(3):
+            out[r, c] += beta[j, c] * f[j, c] * light_radiance[j, c] * s
+
+
+@kernel
+def russian_roulette(beta, u, previous, use_previous, alive):
+    """Survival q = min(1, max_rgb(beta)), or with ``use_previous`` the photon rule
+    q = min(1, max_rgb(beta) / max_rgb(previous)); rows with u >= q die (alive False), the
+    survivors' beta is divided by q, in place."""
+    for i in range(len(beta)):
+        q = max(beta[i, 0], beta[i, 1], beta[i, 2])
+        if use_previous:
+            old = max(previous[i, 0], previous[i, 1], previous[i, 2])
+            q = q / (old if old > 0.0 else 1.0)
+        q = min(1.0, q)
+        if u[i] < q:
+            s = max(q, 1e-300)
+            for c in range(3):
+                beta[i, c] = beta[i, c] / s
+        else:
+            alive[i] = False
+
+
+def warm_up() -> None:
+    """Compile (or load) these kernels on one-element calls."""
+    one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
+    yes = np.ones(1, np.bool_)
+    power_heuristics(one, one, np.zeros(1))
+    add_rows(np.zeros((1, 3)), rows, three)
+    add_emission(np.zeros((1, 3)), rows, three, three, one, one, yes)
+    add_light_samples(np.zeros((1, 3)), rows, three, three, three, one, one, one, yes, yes, 1.0)
+    russian_roulette(np.ones((1, 3)), np.zeros(1), three, False, yes.copy())
