@@ -5,12 +5,25 @@ so each sample has weight 1 and a pass is a plain average.  The filter is Cycles
 a separable Blackman-Harris window; like Cycles (film.cpp doubles the width for this
 filter) the window spans 2 x ``filter_width`` pixels (Blender's render.filter_size,
 1.5 px by default, so 3 px).  Width <= 0.01 means a box over the pixel.
+
+A thin lens (depth of field, Camera.lens_radius > 0) as Cycles' camera_sample_perspective /
+camera_sample_orthographic: the ray through a film point starts at a point sampled on the
+aperture (a disk, or a regular polygon of ``aperture_blades`` corners inscribed in the
+radius, its x divided by the anamorphic ratio) and passes through the film point's image on
+the plane in focus, the plane ``focus_distance`` along the view axis.  For light tracing the
+lens is an area: a light vertex connects to a sampled lens point and is projected through it
+onto the plane in focus and from there through the lens centre onto the film (pbrt-v4's
+PerspectiveCamera::SampleWi).  The directional density of a camera ray is the pinhole's,
+1 / (A_pixel cos^3) (the film maps onto the plane in focus by a uniform scale, whichever
+lens point the ray starts from), and the lens point's density 1 / A_lens is the same for
+the camera subpath and for the connection, so it cancels from the importance and from every
+MIS ratio (pbrt-v4's PDF_We: pdfPos = 1 / A_lens for both).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .sampling import normalize
+from .sampling import concentric_disk, normalize
 from .scene import Camera
 
 
@@ -40,6 +53,28 @@ class PixelFilter:
         return np.interp(u, self.cdf, self.x)
 
 
+def aperture_points(u: np.ndarray, blades: int, rotation: float, ratio: float) -> np.ndarray:
+    """Points on the unit aperture for (N,2) uniform numbers, uniform in area: the disk, or
+    with 3 or more blades the regular polygon inscribed in it, one corner at ``rotation``
+    (Cycles' regular_polygon_sample: a corner's triangle picked by u, then a uniform point in
+    it); x divided by the anamorphic ``ratio`` (Cycles' inv_aperture_ratio)."""
+    if blades < 3:
+        xy = concentric_disk(u)
+    else:
+        scaled = u[:, 0] * blades
+        corner = np.minimum(np.floor(scaled), blades - 1)
+        root = np.sqrt(scaled - corner)
+        a = 1.0 - root                 # barycentrics of the triangle (centre, two corners)
+        b = u[:, 1] * root
+        half = np.pi / blades
+        px, py = (a + b) * np.cos(half), (a - b) * np.sin(half)
+        angle = rotation + corner * 2.0 * half
+        c, s = np.cos(angle), np.sin(angle)
+        xy = np.stack([c * px - s * py, s * px + c * py], axis=1)
+    ratio = ratio if ratio > 0 else 1.0
+    return xy * np.array([1.0 / ratio, 1.0])
+
+
 class CameraRays:
     def __init__(self, camera: Camera, filter_width: float = 1.5):
         self.camera = camera
@@ -52,10 +87,26 @@ class CameraRays:
         self.region_width = x1 - x0
         self.region_height = y1 - y0
         self.forward = -self.rotation[:, 2]
+        self.has_lens = float(camera.lens_radius) > 0.0
+        self.focus_distance = max(float(camera.focus_distance), 1e-5)   # as Cycles clamps it
+
+    @property
+    def sample_dimensions(self) -> int:
+        """Uniform numbers a camera ray takes: the pixel filter's two, and two for the lens."""
+        return 4 if self.has_lens else 2
+
+    def lens_points(self, u: np.ndarray) -> np.ndarray:
+        """Camera-space points (N,3) on the lens (the plane z = 0) for (N,2) uniform numbers."""
+        cam = self.camera
+        xy = aperture_points(u, int(cam.aperture_blades), float(cam.aperture_rotation),
+                             float(cam.aperture_ratio)) * float(cam.lens_radius)
+        return np.concatenate([xy, np.zeros((len(u), 1))], axis=1)
 
     def generate(self, pixel: np.ndarray, u: np.ndarray):
         """Rays for film pixels (flat indices into the region, row 0 on top) and (N,2)
-        uniform numbers.  Returns origins, unit directions, tmin, tmax (distances)."""
+        uniform numbers for the pixel filter, or (N,4) with the lens's two after them (see
+        sample_dimensions; with a lens and two columns the rays start at the lens centre).
+        Returns origins, unit directions, tmin, tmax (distances)."""
         cam = self.camera
         x0, y0, _, _ = self.region
         px = pixel % self.region_width + x0 + 0.5 + self.filter.sample(u[:, 0])
@@ -64,14 +115,26 @@ class CameraRays:
         sx = fx0 + (px / cam.width) * (fx1 - fx0)
         sy = fy1 - (py / cam.height) * (fy1 - fy0)
         n = len(pixel)
+        lens = self.has_lens and u.shape[1] >= 4
         if cam.kind == "ORTHO":
             local_o = np.stack([sx, sy, np.zeros(n)], axis=1)
             local_d = np.tile([0.0, 0.0, -1.0], (n, 1))
-            cos_axis = np.ones(n)
+            if lens:
+                # Cycles: from the film point moved by the lens offset towards the film
+                # point's image on the plane in focus, straight ahead of it.
+                offset = self.lens_points(u[:, 2:4])
+                local_o = local_o + offset
+                local_d = normalize(local_d * self.focus_distance - offset)
         else:
             local_o = np.zeros((n, 3))
-            local_d = normalize(np.stack([sx, sy, -np.ones(n)], axis=1))
-            cos_axis = -local_d[:, 2]
+            local_d = np.stack([sx, sy, -np.ones(n)], axis=1)
+            if lens:
+                # The film point's image on the plane in focus (z = -focus_distance), seen
+                # from the lens point.
+                local_o = self.lens_points(u[:, 2:4])
+                local_d = local_d * self.focus_distance - local_o
+            local_d = normalize(local_d)
+        cos_axis = -local_d[:, 2]
         # einsum, not @: numpy's matmul hands (N,3) products to multithreaded OpenBLAS,
         # whose idle threads then spin (measured: +50 % process CPU time on a VCM pass).
         origins = np.einsum("ij,kj->ik", local_o, self.rotation) + self.position
@@ -104,26 +167,45 @@ class CameraRays:
         c = np.maximum(cos_axis, 1e-12)
         return 1.0 / (self.pixel_area * c * c * c)
 
-    def project(self, p: np.ndarray):
+    def project(self, p: np.ndarray, u: np.ndarray | None = None):
         """Film pixel (flat index into the region, -1 outside) of world points p for a
-        pinhole camera, the unit direction from p to the camera, the distance and the
-        cosine at the camera (between the view axis and the ray)."""
+        perspective camera, the unit direction from p to the camera, the distance and the
+        cosine at the camera (between the view axis and the ray).  With a lens, (N,2)
+        uniform numbers ``u`` pick the lens point each p connects to; p is seen through it
+        where the line from the lens point meets the plane in focus, and that point through
+        the lens centre gives the film position (direction and distance are to the lens
+        point)."""
         cam = self.camera
-        to_cam = self.position - p
-        dist = np.linalg.norm(to_cam, axis=1)
-        w = to_cam / np.maximum(dist, 1e-300)[:, None]
         local = (p - self.position) @ self.rotation          # camera-space coordinates
         depth = -local[:, 2]
         front = depth > 0.0
         safe = np.where(front, depth, 1.0)
-        sx, sy = local[:, 0] / safe, local[:, 1] / safe
+        if self.has_lens and u is not None:
+            lens = self.lens_points(u)
+            # The point in focus F = L + (q - L) fd / depth, on the film at F / fd.
+            sx = lens[:, 0] / self.focus_distance + (local[:, 0] - lens[:, 0]) / safe
+            sy = lens[:, 1] / self.focus_distance + (local[:, 1] - lens[:, 1]) / safe
+            to_cam = self.position + np.einsum("ij,kj->ik", lens, self.rotation) - p
+        else:
+            sx, sy = local[:, 0] / safe, local[:, 1] / safe
+            to_cam = self.position - p
+        dist = np.linalg.norm(to_cam, axis=1)
+        w = to_cam / np.maximum(dist, 1e-300)[:, None]
         fx0, fy0, fx1, fy1 = cam.frame
         px = (sx - fx0) / (fx1 - fx0) * cam.width
         py = (fy1 - sy) / (fy1 - fy0) * cam.height
         x0, y0, x1, y1 = self.region
+        # The lens lies in the plane z = 0, so the near clip plane is at depth clip_start
+        # from every lens point as from the pinhole.
         inside = front & (px >= x0) & (px < x1) & (py >= y0) & (py < y1) & (depth >= cam.clip_start)
-        ix = np.clip(np.floor(px).astype(np.int64), x0, x1 - 1) - x0
-        iy = np.clip(np.floor(py).astype(np.int64), y0, y1 - 1) - y0
+        ix = np.clip(np.floor(np.where(inside, px, x0)).astype(np.int64), x0, x1 - 1) - x0
+        iy = np.clip(np.floor(np.where(inside, py, y0)).astype(np.int64), y0, y1 - 1) - y0
         pixel = np.where(inside, iy * self.region_width + ix, -1)
         cos_axis = np.where(front, depth / np.maximum(dist, 1e-300), 0.0)
         return pixel, w, dist, cos_axis
+
+    def lens_plane_distance(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Distance back along the unit directions d from points o to the lens plane (z = 0
+        in camera space): how far a camera ray's origin on the near clip plane is from the
+        lens point it left (for a pinhole, from the camera's position)."""
+        return ((o - self.position) @ self.forward) / np.maximum(d @ self.forward, 1e-300)

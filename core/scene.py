@@ -303,7 +303,8 @@ class Lights:
 
 @dataclass
 class Camera:
-    """A pinhole or orthographic camera.  Camera space looks down -Z with +Y up (Blender).
+    """A pinhole or orthographic camera, optionally with a thin lens.  Camera space looks
+    down -Z with +Y up (Blender).
 
     ``frame`` is the image rectangle in camera space: for a perspective camera on the plane
     z = -1 (so shift and sensor fit are already applied), for an orthographic camera the
@@ -321,6 +322,15 @@ class Camera:
     region: tuple | None = None
     # Pixel filter width in pixels (Blender's render.filter_size; Cycles' Blackman-Harris).
     filter_width: float = 1.5
+    # Thin lens (depth of field), as Cycles' camera: the aperture's radius in scene units
+    # (0 = pinhole), the distance of the plane in focus along the view axis, the blade
+    # count (< 3 = a disk, otherwise a regular polygon inscribed in the radius), its
+    # rotation (radians) and the anamorphic ratio (the aperture's x is divided by it).
+    lens_radius: float = 0.0
+    focus_distance: float = 10.0
+    aperture_blades: int = 0
+    aperture_rotation: float = 0.0
+    aperture_ratio: float = 1.0
 
     @property
     def render_region(self) -> tuple:

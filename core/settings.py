@@ -88,6 +88,10 @@ SETTINGS: tuple[Setting, ...] = (
             "(no caustic map without specular surfaces, no gathering without indirect light, ...)"),
     Setting("rr_depth", int, 3, "Russian Roulette Depth",
             "Bounces before Russian roulette may end a path", 0, 1024, 16),
+    Setting("denoise", bool, False, "Denoise",
+            "Denoise the final image with Open Image Denoise (Blender's own), guided by the first "
+            "diffuse surface's albedo and normal; the noisy image is kept as the 'Noisy Image' pass. "
+            "Never applied by 'kaustika report', whose measurements must stay unbiased"),
     Setting("viewport_passes", int, 32, "Viewport Passes",
             "Passes the rendered viewport renders before it stops (after a first pass at a "
             "quarter of the resolution)", 1, 2**31 - 1, 4096, panel="viewport"),

@@ -311,14 +311,16 @@ class VertexMerging(Integrator):
         near clip plane) along d and hit after t: eq. 31's dVCM = Mis(N_L / p_cam_W) carried
         over the whole segment from the aperture, where the camera's solid-angle pdf (and
         light tracing's image_to_surface) is defined, not over the part after the clip
-        plane (Blender's default clip start is 0.1 m)."""
+        plane (Blender's default clip start is 0.1 m).  With a thin lens the segment starts
+        at the ray's lens point, and p_cam_W is the pinhole's (core.camera: the lens point's
+        density cancels against light tracing's)."""
         n = len(d)
         zero = np.zeros(n)
         if not self.pinhole:
             return zero, zero, zero.copy()
         cam = self.ctx.camera
         dvcm = self.mis(self.n_light / cam.pdf_solid_angle(dot(d, np.tile(cam.forward, (n, 1)))))
-        aperture = np.linalg.norm(o - cam.position, axis=1)
+        aperture = cam.lens_plane_distance(o, d)
         return self.arrive(dvcm, zero, zero.copy(), t + aperture, cos_in)
 
     def arrive(self, dvcm, dvc, dvm, t, cos_in):
@@ -424,7 +426,7 @@ class VertexMerging(Integrator):
                     if self.use_vc or self.use_vm or keep_all:
                         parts.append(rec_v)
                     if (self.use_vc or self.lt_only) and self.pinhole and splat is not None:
-                        self.connect_to_camera(rec_v, bsdf.view(s), splat)
+                        self.connect_to_camera(rec_v, bsdf.view(s), splat, rng)
                 if length + 2 > self.max_len:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
@@ -463,10 +465,12 @@ class VertexMerging(Integrator):
         new_dvcm = np.where(delta, 0.0, self.mis(1.0 / safe))
         return new_dvcm, new_dvc, new_dvm
 
-    def connect_to_camera(self, v, bsdf, splat):
-        """Light tracing (t = 1): the light vertex seen by the pinhole camera."""
+    def connect_to_camera(self, v, bsdf, splat, rng):
+        """Light tracing (t = 1): the light vertex seen by the pinhole camera, or connected
+        to a point sampled on its thin lens (core.camera.CameraRays.project)."""
         cam = self.ctx.camera
-        pixel, w, dist, cos_cam = cam.project(v["p"])
+        lens_u = rng.random((len(v["p"]), 2)) if cam.has_lens else None
+        pixel, w, dist, cos_cam = cam.project(v["p"], lens_u)
         ok = pixel >= 0
         if not np.any(ok):
             return
@@ -507,7 +511,7 @@ class VertexMerging(Integrator):
         lt = L.lights
         mats = self.scene.materials
         n = len(pixels)
-        o, d, tmax = ctx.camera.primary(pixels, rng.random((n, 2)))
+        o, d, tmax = ctx.camera.primary(pixels, rng.random((n, ctx.camera.sample_dimensions)))
         radiance = np.zeros((n, 3))
         beta = np.ones((n, 3))
         path = np.arange(n)
