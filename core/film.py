@@ -4,10 +4,54 @@ Pixel (row 0 = top) sums and sample counts are accumulated in float64 so thousan
 passes average without drift.  Non-finite or negative samples never reach the sums: they
 are counted and dropped (and the count is reported in the render stats), so a render that
 discarded samples says so instead of hiding it.
+
+**The film's own noise estimate** (the noise target, core.render).  Whole passes are dealt
+alternately to two halves, A and B (each pass to the half with fewer passes); the film keeps
+B's sums beside the totals, so A = total - B.  Passes are independent estimates of the same
+image, so the halves are too, and for a pixel (one channel) with per-pass variance s^2 and
+k_A, k_B passes in the halves (k = k_A + k_B):
+
+    E[(A - B)^2] = s^2 / k_A + s^2 / k_B = s^2 k / (k_A k_B),   Var(I) = s^2 / k,
+    so  Var(I) = E[(A - B)^2] k_A k_B / k^2      (= E[(A - B)^2] / 4 for equal halves).
+
+The weights come from the per-pixel sample counts (camera samples) and from the splat pass
+counts (light-tracing splats); the two are combined as one difference, which is exact when
+every pass adds the same share to both (all integrators here).
+
+The estimated relMSE is mean(Var(I) / (q + RELMSE_EPS)) over pixels and channels: SPEC.md's
+relMSE (what ``kaustika report`` measures against a reference r), with q standing in for r^2.
+q = I^2 would grow with the pixel's own noise: a firefly in one half inflates (A - B)^2 and
+I^2 alike, which caps its term near 1 and hides most of its error (measured: 3x low on a
+point-lit box at 8 passes).  The mean of the 3 x 3 neighbourhood dilutes a pixel's own
+noise 9-fold; q is the smaller of its square and I^2, so a dark pixel beside a bright one
+(an edge, a lamp) keeps its own value.  Measured against a 256-pass reference's r^2 in the
+same formula (10 seeds, 16 x 16 boxes): pt 8 passes 0.0446 vs 0.0440, point-lit 32 passes
+0.066 vs 0.070 (I^2: 0.045), bpt 16 passes 0.0118 vs 0.0110, lt 8 passes 0.49 vs 0.45.
+The estimate sees noise only, never bias (a photon map's blur): for pm and pppm it is the
+noise of their estimate, not its distance from the converged image.
+
+The progressive estimate of sppm and ppm (``progressive``) is one running estimate refined
+by every pass (radius, photon count and flux carry over), so it cannot be dealt to halves;
+:meth:`relmse_estimate` returns None for such a film rather than an estimate of the noise
+of its camera samples alone, which would miss the photon noise it shows.
 """
 from __future__ import annotations
 
 import numpy as np
+
+# relMSE's epsilon, as engine/metrics.py (what ``kaustika report`` measures) and tests/stats.py:
+# mean((x - r)^2 / (r^2 + RELMSE_EPS)).  tests/core/test_noise_target.py checks they agree.
+RELMSE_EPS = 0.01
+
+
+class _Half:
+    """The sums of the passes dealt to half B."""
+
+    def __init__(self, n: int):
+        self.sum = np.zeros((n, 3), np.float64)
+        self.splat = np.zeros((n, 3), np.float64)
+        self.samples = np.zeros(n, np.float64)
+        self.splat_passes = 0
 
 
 class Film:
@@ -25,6 +69,13 @@ class Film:
         # it is added on top of the averaged samples (emission and direct light).
         self.progressive = None
         self.dropped = 0
+        # The two halves of the noise estimate: passes dealt to each, B's sums (made when a
+        # first pass goes to B), the half the pass being rendered adds to (None: no pass is
+        # open, as in a worker's one-pass film) and the splat passes counted when it opened.
+        self.half_passes = [0, 0]
+        self._half_b = None
+        self._open_half = None
+        self._splat_mark = 0
 
     def _finite(self, values: np.ndarray) -> np.ndarray:
         ok = np.all(np.isfinite(values), axis=1) & np.all(values >= 0.0, axis=1)
@@ -33,36 +84,95 @@ class Film:
             self.dropped += bad
         return ok
 
+    def _b(self) -> _Half:
+        if self._half_b is None:
+            self._half_b = _Half(self.samples.size)
+        return self._half_b
+
+    def _settle_splat_passes(self) -> None:
+        """Count the splat passes added since the open pass began (integrators add them to
+        ``splat_passes`` directly) towards its half."""
+        if self._open_half == 1:
+            self._b().splat_passes += self.splat_passes - self._splat_mark
+        self._splat_mark = self.splat_passes
+
+    def begin_pass(self) -> None:
+        """What is added from now on is one pass: it goes to the half with fewer passes."""
+        self.end_pass()
+        half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+        self.half_passes[half] += 1
+        self._open_half = half
+        self._splat_mark = self.splat_passes
+
+    def end_pass(self) -> None:
+        self._settle_splat_passes()
+        self._open_half = None
+
     def add_samples(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
         """Add one sample per entry: ``pixel`` flat indices (row-major, top row first)."""
         ok = self._finite(radiance)
-        self.samples += np.bincount(pixel, minlength=self.samples.size)  # dropped still count as a sample
+        counts = np.bincount(pixel, minlength=self.samples.size)  # dropped still count as a sample
+        self.samples += counts
         pixel, radiance = pixel[ok], radiance[ok]
+        sums = [np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size) for c in range(3)]
         for c in range(3):
-            self.sum[:, c] += np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size)
+            self.sum[:, c] += sums[c]
+        if self._open_half == 1:
+            b = self._b()
+            b.samples += counts
+            for c in range(3):
+                b.sum[:, c] += sums[c]
 
     def add_splats(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
         ok = self._finite(radiance)
         pixel, radiance = pixel[ok], radiance[ok]
         for c in range(3):
-            self.splat[:, c] += np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size)
+            splat = np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size)
+            self.splat[:, c] += splat
+            if self._open_half == 1:
+                self._b().splat[:, c] += splat
 
     def sums(self) -> dict:
         """What another film of the same size adds up with (a worker process's passes,
-        core.processes): the sums, sample counts, splat passes and dropped samples."""
-        return {"sum": self.sum, "splat": self.splat, "samples": self.samples,
-                "splat_passes": self.splat_passes, "dropped": self.dropped}
+        core.processes, or a part, core.parts): the sums, sample counts, splat passes and
+        dropped samples, and when passes were dealt to halves, the halves too."""
+        out = {"sum": self.sum, "splat": self.splat, "samples": self.samples,
+               "splat_passes": self.splat_passes, "dropped": self.dropped}
+        if any(self.half_passes):
+            self._settle_splat_passes()
+            b = self._b()
+            out.update(half_passes=list(self.half_passes), b_sum=b.sum, b_splat=b.splat,
+                       b_samples=b.samples, b_splat_passes=b.splat_passes)
+        return out
 
     def add_sums(self, sums: dict) -> None:
-        """Add another film's ``sums()`` to this one."""
+        """Add another film's ``sums()`` to this one.  A film without halves (a worker's
+        one-pass film) is one pass, dealt to the half with fewer passes; halves add up."""
+        self._settle_splat_passes()
         self.sum += sums["sum"]
         self.splat += sums["splat"]
         self.samples += sums["samples"]
         self.splat_passes += int(sums["splat_passes"])
         self.dropped += int(sums["dropped"])
+        if "half_passes" in sums:
+            b = self._b()
+            self.half_passes = [h + int(k) for h, k in zip(self.half_passes, sums["half_passes"])]
+            b.sum += sums["b_sum"]
+            b.splat += sums["b_splat"]
+            b.samples += sums["b_samples"]
+            b.splat_passes += int(sums["b_splat_passes"])
+        else:
+            half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+            self.half_passes[half] += 1
+            if half == 1:
+                b = self._b()
+                b.sum += sums["sum"]
+                b.splat += sums["splat"]
+                b.samples += sums["samples"]
+                b.splat_passes += int(sums["splat_passes"])
+        self._splat_mark = self.splat_passes
 
-    def image(self) -> np.ndarray:
-        """Current estimate as float32 RGBA, shape (height, width, 4), row 0 at the top."""
+    def _rgb(self) -> np.ndarray:
         rgb = self.sum / np.maximum(self.samples, 1.0)[:, None]
         if self.splat_passes:
             rgb = rgb + self.splat / self.splat_passes
@@ -71,6 +181,49 @@ class Film:
             ok = np.all(np.isfinite(self.progressive), axis=1) & np.all(self.progressive >= 0.0, axis=1)
             rgb = rgb + np.where(ok[:, None], self.progressive, 0.0)
             self.progressive_dropped = int(ok.size - np.count_nonzero(ok))
+        return rgb
+
+    def image(self) -> np.ndarray:
+        """Current estimate as float32 RGBA, shape (height, width, 4), row 0 at the top."""
         out = np.ones((self.height, self.width, 4), np.float32)
-        out[..., :3] = rgb.reshape(self.height, self.width, 3)
+        out[..., :3] = self._rgb().reshape(self.height, self.width, 3)
         return out
+
+    def variance_estimate(self) -> np.ndarray | None:
+        """Per-pixel, per-channel variance of the current image (n, 3) from the two halves
+        (module docstring), or None: fewer than one pass in a half, or a progressive film."""
+        if self.progressive is not None or min(self.half_passes) == 0:
+            return None
+        self._settle_splat_passes()
+        b = self._b()
+        difference = np.zeros_like(self.sum)
+        n_b = b.samples
+        n_a = self.samples - n_b
+        both = (n_a > 0) & (n_b > 0)
+        # sqrt(k_A k_B) / k per pixel, from the sample counts; 0 where a half has no sample.
+        weight = np.where(both, np.sqrt(np.maximum(n_a * n_b, 0.0)) / np.maximum(self.samples, 1.0), 0.0)
+        mean_a = (self.sum - b.sum) / np.maximum(n_a, 1.0)[:, None]
+        mean_b = b.sum / np.maximum(n_b, 1.0)[:, None]
+        difference += weight[:, None] * (mean_a - mean_b)
+        s_b = b.splat_passes
+        s_a = self.splat_passes - s_b
+        if s_a > 0 and s_b > 0:
+            difference += np.sqrt(s_a * s_b) / self.splat_passes * ((self.splat - b.splat) / s_a - b.splat / s_b)
+        return difference * difference
+
+    def relmse_estimate(self, eps: float = RELMSE_EPS) -> float | None:
+        """The estimated relMSE of the current image (module docstring), or None where the
+        film cannot tell (see :meth:`variance_estimate`)."""
+        variance = self.variance_estimate()
+        if variance is None:
+            return None
+        rgb = self._rgb()
+        square = np.minimum(rgb * rgb, _box3(rgb, self.width, self.height) ** 2)
+        return float(np.mean(variance / (square + eps)))
+
+
+def _box3(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Mean of each pixel's 3 x 3 neighbourhood (edge pixels repeated), (n, 3) as ``rgb``."""
+    image = np.pad(rgb.reshape(height, width, 3), ((1, 1), (1, 1), (0, 0)), mode="edge")
+    total = sum(image[dy:dy + height, dx:dx + width] for dy in range(3) for dx in range(3))
+    return (total / 9.0).reshape(-1, 3)

@@ -28,6 +28,8 @@ class Progress:
     time_limit: float
     fraction: float          # 0..1, by passes or by time, whichever is nearer its end
     message: str
+    noise_estimate: float | None = None   # the film's estimated relMSE (core.film), None: unknown
+    noise_target: float = 0.0             # the relMSE to stop at (0 = none)
 
 
 @dataclass
@@ -45,6 +47,8 @@ class RenderStats:
     summed: set = field(default_factory=set)          # counters that add up over passes
     pass_indices: list = field(default_factory=list)  # global indices of the passes completed
     partial_passes: list = field(default_factory=list)  # passes cut short (their chunks are kept)
+    noise_estimate: float | None = None  # the film's estimated relMSE at the end (core.film)
+    stopped_by: str = ""     # the rule that ended the render: passes, time, noise_target, cancelled
 
     def add_time(self, phase: str, seconds: float) -> None:
         self.phases[phase] = self.phases.get(phase, 0.0) + seconds
@@ -65,7 +69,16 @@ class RenderStats:
             "dropped_samples": self.dropped_samples,
             "effects": {k: (list(v) if isinstance(v, list) else dict(v)) for k, v in self.effects.items()},
             "auto": dict(self.auto_choice),
+            "noise_estimate": self.noise_estimate, "stopped_by": self.stopped_by,
         }
+
+
+# Passes before the noise target may stop a render: the estimate is unbiased for any pass
+# count, but with one pass per half it rests on one difference per pixel, where a rare bright
+# path (a firefly, a caustic) is most likely in neither half, so the estimate is low more
+# often than high; and stopping at the first low value favours such luck.  Two passes per half
+# halve the spread of each pixel's term.
+MIN_NOISE_PASSES = 4
 
 
 class Cancelled(Exception):
@@ -113,6 +126,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     start = time.perf_counter()
     passes_total = int(settings.passes)
     time_limit = float(settings.time_limit)
+    noise_target = float(settings.noise_target)
     budget = {"first_pass_done": False, "hit": False}
 
     def stop_inside_pass() -> bool:
@@ -127,6 +141,11 @@ def render_film(scene: Scene, settings: RenderSettings,
 
     integrator = make_integrator(scene, settings, stats, stop_inside_pass)
     stats.algorithm = integrator.name
+    if noise_target and not integrator.independent_passes:
+        stats.warnings.append(
+            f"noise target not applied: {integrator.name} refines one photon estimate from all its passes, "
+            "which the film cannot split into independent halves to measure its noise; pppm is the same "
+            "estimator with independent passes")
     part = PartSpec.from_settings(settings)
     if part is not None and not integrator.independent_passes:
         raise SettingsError(
@@ -190,9 +209,13 @@ def render_film(scene: Scene, settings: RenderSettings,
             msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
         if time_limit:
             msg += f" of {time_limit:.0f} s"
+        noise = film.relmse_estimate() if noise_target else None
+        if noise is not None:
+            msg += f" | relMSE {noise:.3g} (target {noise_target:.3g})"
         if workers is not None and workers.workers:
             msg += f" | {1 + sum(w.alive for w in workers.workers)} processes"
-        on_pass(film.image(), Progress(done_passes, passes_wanted, elapsed, time_limit, min(fraction, 1.0), msg))
+        on_pass(film.image(), Progress(done_passes, passes_wanted, elapsed, time_limit, min(fraction, 1.0), msg,
+                                       noise, noise_target))
 
     try:
         while True:
@@ -210,12 +233,15 @@ def render_film(scene: Scene, settings: RenderSettings,
                     break
                 continue
             t0 = time.perf_counter()
+            film.begin_pass()     # the pass goes to one of the film's halves (its noise estimate)
             try:
                 integrator.render_pass(pass_index, film)
             except Cancelled:
                 stats.cancelled = not budget["hit"]
                 stats.partial_passes.append(pass_index)
                 break
+            finally:
+                film.end_pass()
             stats.pass_indices.append(pass_index)
             budget["first_pass_done"] = True
             seconds = time.perf_counter() - t0
@@ -242,6 +268,11 @@ def render_film(scene: Scene, settings: RenderSettings,
                 feed()
             stats.passes = done_passes
             report(elapsed)
+            if noise_target and done_passes >= MIN_NOISE_PASSES:
+                noise = film.relmse_estimate()
+                if noise is not None and noise <= noise_target:
+                    stats.stopped_by = "noise_target"
+                    break
             if (passes_total and done_passes >= passes_wanted) or (time_limit and elapsed >= time_limit):
                 break
     finally:
@@ -256,6 +287,10 @@ def render_film(scene: Scene, settings: RenderSettings,
                 stats.warnings.append("no Python interpreter to start render processes in "
                                       f"(sys.executable is {sys.executable!r}): rendered in one process")
         stats.passes = done_passes
+        stats.noise_estimate = film.relmse_estimate()
+        if not stats.stopped_by:
+            stats.stopped_by = ("cancelled" if stats.cancelled else "time" if budget["hit"] or (
+                time_limit and time.perf_counter() - start >= time_limit) else "passes")
         stats.dropped_samples = film.dropped + getattr(film, "progressive_dropped", 0)
         if stats.dropped_samples:
             msg = f"{stats.dropped_samples} non-finite or negative samples were discarded"

@@ -73,6 +73,10 @@ SETTINGS: tuple[Setting, ...] = (
             "Number of passes to render (0 = no limit, stop on the time budget)", 0, 2**31 - 1, 4096),
     Setting("time_limit", float, 0.0, "Time Limit",
             "Wall-clock budget in seconds (0 = no limit, stop after the passes)", 0.0, 1e7, 3600.0),
+    Setting("noise_target", float, 0.0, "Noise Target",
+            "Stop once the image's estimated relMSE (its noise, from two halves of the passes; the "
+            "metric of 'kaustika report') is at most this (0 = off; checked after 4 passes). Not "
+            "applied by sppm and ppm, whose photon estimate cannot be split", 0.0, 1e6, 0.1),
     Setting("seed", int, 0, "Seed", "Random seed; the same seed gives the same image", 0, 2**31 - 1),
     Setting("samples_per_pass", int, 1, "Samples per Pass",
             "Camera samples per pixel in each pass", 1, 4096, 64),
@@ -196,7 +200,8 @@ def validate(settings: RenderSettings) -> None:
     for s in SETTINGS:
         s.check(settings.values[s.name])
     if settings.values["passes"] == 0 and settings.values["time_limit"] == 0:
-        raise SettingsError("passes and time_limit are both 0: the render would never stop; set one of them")
+        raise SettingsError("passes and time_limit are both 0: the render would never stop; set one of them"
+                            + (" (a noise target alone may never be reached)" if settings.values["noise_target"] else ""))
     count, index, passes = (settings.values[n] for n in ("part_count", "part_index", "passes"))
     if count and index > count:
         raise SettingsError(f"setting 'part_index': {index} is above part_count {count}")
