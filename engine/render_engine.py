@@ -186,8 +186,13 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass,
                                                   should_stop=self.test_break,
                                                   on_status=lambda msg: self.update_stats("", f"Kaustika | {msg}"))
-            image = film.image()
-            _write_image(combined, image, rw, rh)
+            from . import passes        # the data passes and denoising (never for a thumbnail)
+            images = {"Combined": film.image()} if preview else \
+                passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once)
+            for name, layer_image in images.items():
+                rpass = _result_pass(result, name)
+                if rpass is not None:
+                    _write_image(rpass, layer_image, rw, rh)
             if settings.part_count:
                 stats_out["part_file"] = _write_part_file(self, scene, film, core_scene, settings, stats)
             d = stats.as_dict()
@@ -231,6 +236,13 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             if result is not None:
                 self.end_result(result)
 
+
+    def update_render_passes(self, scene=None, renderlayer=None):
+        from .passes import register_passes
+        try:
+            register_passes(self, scene, renderlayer)
+        except Exception:   # never into Blender's pass listing
+            traceback.print_exc()
 
     # ----------------------------------------------------------------- viewport
     def view_update(self, context, depsgraph):
@@ -318,10 +330,15 @@ def _write_part_file(engine, scene, film, core_scene, settings, stats) -> str:
 
 
 def _combined_pass(result):
+    return _result_pass(result, "Combined")
+
+
+def _result_pass(result, name: str):
+    """The pass ``name`` of the result's layer (None if the result has no such pass)."""
     layer = result.layers[0]
-    rp = layer.passes.find_by_name("Combined", "") if hasattr(layer.passes, "find_by_name") else None
+    rp = layer.passes.find_by_name(name, "") if hasattr(layer.passes, "find_by_name") else None
     if rp is None:
-        rp = layer.passes["Combined"]
+        rp = layer.passes.get(name)
     return rp
 
 

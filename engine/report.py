@@ -304,7 +304,9 @@ def render_kaustika(config: ReportConfig, algorithm: str, seconds: float, seed: 
     """One Kaustika render (time_limit = ``seconds``, passes = 0); (image, stats, wall)."""
     from . import batch
     scene = _open(config)
-    batch.apply_overrides(scene, seed=seed, algorithm=algorithm, passes=0, time_limit=seconds)
+    # Never denoised: the report measures the estimators' own error.
+    batch.apply_overrides(scene, seed=seed, algorithm=algorithm, passes=0, time_limit=seconds,
+                          sets=[("denoise", False)])
     batch.set_output(scene, path)
     t0 = time.perf_counter()
     batch.render(scene)

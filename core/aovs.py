@@ -1,0 +1,275 @@
+"""Data passes (AOVs) of the first visible surface, as Cycles defines them.
+
+Cycles writes its data passes where a camera ray first hits a surface
+(kernel/film/data_passes.h) and its denoising features where a path first meets a surface
+that is not mostly specular (kernel/film/denoising_passes.h).  Kaustika computes them once
+per render from their own camera rays (PASS_SAMPLES per pixel, a stratified grid through
+the pixel filter, so filtered as the Combined pass), independent of the algorithm:
+
+  Depth             camera-space distance along the view axis (Cycles' camera_z_depth) of
+                    the pixel centre's hit; background 1e10 (Cycles' pass accessor turns its
+                    0 there into 1e10)
+  Position          world-space hit point of the pixel centre's ray; background 0
+  Object Index      Blender's Object pass_index of that ray's object; background 0
+  Material Index    Blender's Material pass_index; background 0
+  Normal            world-space shading normal (facing the camera ray), averaged over the
+                    samples; background 0
+  UV                (u, v, 1) of the active UV map, averaged (the third channel is coverage)
+  Mist              1 - mean((1 - m)) over the samples, m = clamp((d - start) / depth)^falloff
+                    with d the distance to the camera (along the axis for an orthographic
+                    one); background 1
+  Denoising Albedo  through perfect-specular hits (lobes with alpha <= 0.075 holding >= 75 %
+                    of the sample weight) the product of their albedos, times the diffuse-like
+                    albedo of the first other hit; emission and the world seen on the way add
+                    their radiance times that product, as Cycles' film_write_emission_or_
+                    background_pass does
+  Denoising Normal  that hit's shading normal in Cycles' camera space (x right, y up, z into
+                    the view); background 0
+  Depth, Position and the indices are not averaged: Cycles writes them at its sample 0 only
+  (an average of two objects' indices or depths is neither); Kaustika takes them from an
+  extra ray through the pixel's centre rather than a random filter sample, so they stay
+  aligned with the pixel grid (they differ from Cycles' where the pixel's filter support
+  spans an edge).  The rest are averages over the PASS_SAMPLES rays.
+
+Lobe albedos and sample weights come from the BSDF parameter rows (core.bsdf): diffuse
+colour (base x opaque share x (1 - specular layer albedo)), specular layer albedo, metal /
+glass / translucent colours times their weights, all under the coat's attenuation, and the
+coat's Fresnel reflectance (Schlick's approximation); a lobe's sample weight is its albedo's
+mean, as Cycles' closure sample_weight.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .accel import Accelerator
+from .bsdf import BSDF
+from .camera import CameraRays
+
+# Camera rays per pixel: a 4 x 4 stratified grid through the pixel filter.  The passes are
+# geometry, nearly noise-free; 16 samples resolve a pixel's edge coverage to 1/16.
+PASS_SAMPLES = 16
+# Cycles' threshold between specular-like and diffuse-like closures: roughness^2 (alpha)
+# above 0.075, i.e. alpha^2 above 0.075^2 (core.bsdf's ``a2`` is alpha^2).
+SPECULAR_ALPHA2 = 0.075 ** 2
+# Bounces through specular surfaces before the albedo gives up (Cycles stops at max bounces).
+MAX_SPECULAR_BOUNCES = 8
+BACKGROUND_DEPTH = 1.0e10
+# Rays traced together (memory: a few kB per ray of BSDF rows).
+CHUNK_RAYS = 1 << 16
+
+CHANNELS = {"Depth": 1, "Position": 3, "Normal": 3, "UV": 3, "Object Index": 1, "Material Index": 1,
+            "Mist": 1, "Denoising Normal": 3, "Denoising Albedo": 3, "Denoising Depth": 1}
+FIRST_SAMPLE = ("Depth", "Position", "Object Index", "Material Index")
+_FEATURES = ("Denoising Normal", "Denoising Albedo", "Denoising Depth")
+
+
+@dataclass(frozen=True)
+class Mist:
+    """Blender's World > Mist Pass settings; falloff 1 linear, 2 quadratic, 0.5 inverse quadratic."""
+    start: float = 5.0
+    depth: float = 25.0
+    falloff: float = 2.0
+
+
+def stratified_offsets(samples: int, rng) -> np.ndarray:
+    """(samples, 2) uniform numbers on a jittered k x k grid (k = ceil(sqrt(samples)))."""
+    k = int(np.ceil(np.sqrt(samples)))
+    cells = np.arange(samples)
+    return (np.stack([cells % k, cells // k], axis=1) + rng.random((samples, 2))) / k
+
+
+def _lobes(bsdf: BSDF):
+    """Per hit and lobe (diffuse, specular, metal, glass, translucent, coat): the albedo
+    (N,6,3), the sample weight (N,6) and whether the lobe is diffuse-like (N,6)."""
+    n = bsdf.n
+    under = bsdf.coat_wo
+    albedo = np.zeros((n, 6, 3))
+    albedo[:, 0] = bsdf.diffuse_color * under
+    albedo[:, 1] = (bsdf.w_spec * bsdf.e_wo)[:, None] * under
+    albedo[:, 2] = bsdf.w_metal[:, None] * bsdf.metal_color * under
+    albedo[:, 3] = bsdf.w_glass[:, None] * bsdf.glass_color * under
+    albedo[:, 4] = bsdf.w_translucent[:, None] * bsdf.translucent_color * under
+    f0 = ((bsdf.coat_ior - 1.0) / (bsdf.coat_ior + 1.0)) ** 2
+    cos = np.clip(bsdf.wo_local[:, 2], 0.0, 1.0)
+    albedo[:, 5] = (bsdf.w_coat * (f0 + (1.0 - f0) * (1.0 - cos) ** 5))[:, None]
+    rough = np.empty((n, 6), bool)
+    rough[:, 0] = rough[:, 4] = True
+    glossy_rough = ~bsdf.glossy_delta & (bsdf.a2 > SPECULAR_ALPHA2)
+    rough[:, 1] = rough[:, 2] = glossy_rough
+    rough[:, 3] = ~bsdf.glass_delta & (bsdf.a2 > SPECULAR_ALPHA2)
+    rough[:, 5] = ~bsdf.coat_delta & (bsdf.coat_a2 > SPECULAR_ALPHA2)
+    albedo = np.where(np.isfinite(albedo), np.maximum(albedo, 0.0), 0.0)
+    return albedo, albedo.mean(axis=2), rough
+
+
+def _world(scene, d: np.ndarray) -> np.ndarray:
+    if scene.world_texture is not None:
+        from .lights import EnvironmentMap
+        env = scene.__dict__.get("_aov_environment")
+        if env is None:
+            env = scene.__dict__["_aov_environment"] = EnvironmentMap(scene.world_texture)
+        return env.eval(d)
+    return np.broadcast_to(np.asarray(scene.world_radiance, np.float64), (len(d), 3))
+
+
+class DataPassRenderer:
+    """Computes the requested data passes (names from CHANNELS) of a scene's camera."""
+
+    def __init__(self, scene, names, object_index=None, material_index=None, mist: Mist | None = None,
+                 samples: int = PASS_SAMPLES, seed: int = 0, accel: Accelerator | None = None):
+        """``object_index``: per triangle, ``material_index``: per material row (Blender's
+        pass_index values; None = 0).  ``accel``: the render's Embree scene, else one is built."""
+        unknown = sorted(set(names) - set(CHANNELS))
+        if unknown:
+            raise ValueError(f"unknown data pass(es): {', '.join(unknown)}")
+        self.scene = scene
+        self.names = [n for n in CHANNELS if n in set(names)]
+        geo = scene.geometry
+        self.object_index = (np.zeros(geo.count) if object_index is None
+                             else np.asarray(object_index, np.float64))
+        self.material_index = (np.zeros(max(scene.materials.count, 1)) if material_index is None
+                               else np.asarray(material_index, np.float64))
+        self.mist = mist or Mist()
+        self.samples = max(1, int(samples))
+        self.rng = np.random.default_rng([int(seed), 0xA0F5])
+        self._own_accel = accel is None
+        self.accel = accel if accel is not None else Accelerator(geo, scene.bounding_sphere()[1])
+        self.rays = CameraRays(scene.camera, scene.camera.filter_width)
+        c = np.asarray(scene.camera.to_world, np.float64)
+        # Cycles' camera space: Blender's with z negated (looking down +z).
+        self.world_to_camera = (c[:3, :3] * np.array([1.0, 1.0, -1.0])).T
+
+    def render(self) -> dict:
+        """{name: (h, w, channels) float32 array}, rows top-down as the film's image."""
+        rw, rh = self.rays.region_width, self.rays.region_height
+        out = {name: np.zeros((rh * rw, CHANNELS[name])) for name in self.names}
+        if not self.names or rw * rh == 0:
+            return {k: v.reshape(rh, rw, -1).astype(np.float32) for k, v in out.items()}
+        per_chunk = max(1, CHUNK_RAYS // self.samples)
+        try:
+            for lo in range(0, rw * rh, per_chunk):
+                pixels = np.arange(lo, min(lo + per_chunk, rw * rh))
+                for name, values in self._chunk(pixels).items():
+                    out[name][pixels] = values
+        finally:
+            if self._own_accel:
+                self.accel.close()
+        return {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).reshape(rh, rw, -1).astype(np.float32)
+                for k, v in out.items()}
+
+    # -- one block of pixels -------------------------------------------------------------
+    def _chunk(self, pixels: np.ndarray) -> dict:
+        # Per pixel: one ray through its centre (the first-sample passes), then the
+        # stratified samples that the averaged passes average.
+        s = self.samples + 1
+        pix = np.repeat(pixels, s)
+        u = np.concatenate([np.vstack([[0.5, 0.5], stratified_offsets(s - 1, self.rng)]) for _ in range(len(pixels))])
+        o, d, tmax = self.rays.primary(pix, u)
+        hits = self.accel.intersect(o, d, tmax)
+        hit = hits.hit
+        n = len(pix)
+        geo, scene = self.scene.geometry, self.scene
+        prim = np.where(hit, hits.prim, 0)
+        corners = geo.uvs if len(geo.uvs) == geo.count else None
+        p, ng, ns, mat, attrs = self.accel.surface(prim, hits.u, hits.v, geo.normals, geo.material, corners)
+        values = {}
+        want = set(self.names)
+        first = np.arange(0, n, s)          # each pixel's centre ray
+        cam = self.rays.position
+        if "Depth" in want:
+            z = (p - cam) @ self.rays.forward
+            values["Depth"] = np.where(hit, z, BACKGROUND_DEPTH)[first, None]
+        if "Position" in want:
+            values["Position"] = np.where(hit[:, None], p, 0.0)[first]
+        if "Object Index" in want:
+            values["Object Index"] = np.where(hit, self.object_index[prim], 0.0)[first, None]
+        if "Material Index" in want:
+            values["Material Index"] = np.where(hit, self.material_index[np.clip(mat, 0, len(self.material_index) - 1)],
+                                                0.0)[first, None]
+        bsdf = None
+        if want & {"Normal", "Denoising Normal", "Denoising Albedo", "Denoising Depth"}:
+            bsdf = BSDF(scene.materials, mat, -d, ng, ns, attrs)
+        if "Normal" in want:
+            values["Normal"] = self._mean(np.where(hit[:, None], bsdf.ns, 0.0), s)
+        if "UV" in want:
+            uv = np.zeros((n, 3))
+            if attrs is not None:
+                uv[:, :2] = attrs[:, :2]
+            uv[:, 2] = 1.0
+            values["UV"] = self._mean(np.where(hit[:, None], uv, 0.0), s)
+        if "Mist" in want:
+            dist = np.linalg.norm(p - cam, axis=1) if self.rays.is_pinhole else (p - cam) @ self.rays.forward
+            m = np.clip((dist - self.mist.start) / max(self.mist.depth, 1e-30), 0.0, 1.0) ** self.mist.falloff
+            values["Mist"] = 1.0 - self._mean(np.where(hit, 1.0 - m, 0.0)[:, None], s)
+        if want & set(_FEATURES):
+            albedo, normal, depth = self._features(d, hits, p, ng, ns, mat, attrs, bsdf)
+            for name, v in (("Denoising Albedo", albedo), ("Denoising Normal", normal), ("Denoising Depth", depth)):
+                if name in want:
+                    values[name] = self._mean(v, s)
+        return values
+
+    @staticmethod
+    def _mean(v: np.ndarray, s: int) -> np.ndarray:
+        """Per pixel, the mean over its stratified samples (its centre ray left out)."""
+        return v.reshape(-1, s, v.shape[1])[:, 1:].mean(axis=1)
+
+    def _features(self, d, hits, p, ng, ns, mat, attrs, bsdf):
+        """Cycles' denoising albedo, normal (camera space) and depth of camera rays in
+        directions d whose first hits are (hits; p, ng, ns, mat, attrs; bsdf)."""
+        scene, geo = self.scene, self.scene.geometry
+        n = len(d)
+        albedo, normal, depth = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 1))
+        idx = np.arange(n)
+        throughput = np.ones((n, 3))
+        emission = scene.materials.emission
+        corners = geo.uvs if len(geo.uvs) == geo.count else None
+        for bounce in range(MAX_SPECULAR_BOUNCES + 1):
+            if bounce:
+                hits = self.accel.intersect(o, d)
+                p, ng, ns, mat, attrs = self.accel.surface(np.where(hits.hit, hits.prim, 0), hits.u, hits.v,
+                                                           geo.normals, geo.material, corners)
+                bsdf = None
+            hit = hits.hit
+            miss = ~hit
+            if np.any(miss):
+                albedo[idx[miss]] += throughput[miss] * _world(scene, d[miss])
+            if not np.any(hit):
+                break
+            sel = np.nonzero(hit)[0]
+            idx, throughput, d, p, ng, ns, mat = idx[sel], throughput[sel], d[sel], p[sel], ng[sel], ns[sel], mat[sel]
+            attrs = attrs[sel] if attrs is not None else None
+            bsdf = bsdf.view(sel) if bsdf is not None else BSDF(scene.materials, mat, -d, ng, ns, attrs)
+            depth[idx, 0] += throughput.mean(axis=1) * hits.t[sel]
+            if len(emission) == scene.materials.count:
+                albedo[idx] += throughput * emission[mat]
+            lobe_albedo, weight, rough = _lobes(bsdf)
+            total = weight.sum(axis=1)
+            diffuse_like = np.where(rough, weight, 0.0).sum(axis=1)
+            done = (total <= 0.0) | (diffuse_like * 4.0 > total)
+            if np.any(done):
+                k = np.nonzero(done)[0]
+                albedo[idx[k]] += throughput[k] * np.where(rough[k, :, None], lobe_albedo[k], 0.0).sum(axis=1)
+                has = total[k] > 0.0
+                normal[idx[k[has]]] = bsdf.ns[k[has]] @ self.world_to_camera.T
+            go = np.nonzero(~done)[0]
+            if len(go) == 0 or bounce == MAX_SPECULAR_BOUNCES:
+                break
+            throughput = throughput[go] * np.where(rough[go, :, None], 0.0, lobe_albedo[go]).sum(axis=1)
+            sub = bsdf.view(go)
+            wi, weight_s, _, _ = sub.sample(self.rng.random((len(go), 3)))
+            alive = np.any(weight_s > 0.0, axis=1)
+            go, wi = go[alive], wi[alive]
+            throughput = throughput[alive]
+            o = self.accel.spawn(p[go], ng[go], wi)
+            d = wi
+            idx = idx[go]
+            if len(idx) == 0:
+                break
+        return albedo, normal, depth
+
+
+def data_passes(scene, names, **kwargs) -> dict:
+    """The data passes ``names`` of ``scene`` (see DataPassRenderer)."""
+    return DataPassRenderer(scene, names, **kwargs).render()

@@ -1,0 +1,144 @@
+"""Denoising with the Intel Open Image Denoise library that Blender itself ships.
+
+Route chosen by measurement (issue 18 item 4; figures in the commit that added this file):
+  * pyoidn 2.5.1.0 wheels: 87.6 MB (linux x86_64), 53.2 MB (win_amd64), macOS x86_64 only,
+    none for macOS arm64: not every platform the extension supports, and a tenth of the
+    download for one feature;
+  * Blender's compositor Denoise node: runs the same OIDN, but only inside a compositing
+    render of a scene whose node tree we would have to build and tear down around the
+    user's own, from images we would first copy into Blender image datablocks;
+  * Blender's own OIDN library, through ctypes (this module): nothing to bundle, the same
+    library Cycles denoises with (OIDN 2.x, CPU device), on every platform Blender builds it
+    for, called in-process on numpy buffers.
+OIDN's ``RT`` filter is its path-tracing denoiser; it takes the noisy HDR colour and, as
+guides, the first diffuse-like surface's albedo and normal (core.aovs' Denoising Albedo /
+Normal, Cycles' definitions), ``cleanAux`` because they come noise-free enough from their
+own rays.  Where the library is missing the image is left as it is and the reason is given.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+
+import numpy as np
+
+_NAME = re.compile(r"^(lib)?OpenImageDenoise(\.\d+)*\.(so|dll|dylib)(\.\d+)*$")
+# Where Blender keeps its shared libraries, relative to its version folder's parent:
+# Linux (and the bpy module) lib/, Windows blender.shared/, macOS Contents/Resources/lib.
+_LIB_DIRS = ("lib", "blender.shared", ".")
+
+OIDN_DEVICE_TYPE_CPU = 1
+OIDN_FORMAT_FLOAT3 = 3
+OIDN_ERROR_NONE = 0
+
+
+class DenoiserUnavailable(RuntimeError):
+    """OIDN could not be loaded or refused the image; the message says why."""
+
+
+def _candidates(start: str):
+    """OIDN library files in Blender's library folders above ``start`` (a path inside the
+    Blender installation, e.g. bpy's own file)."""
+    here = os.path.dirname(os.path.abspath(start))
+    seen = set()
+    for _ in range(6):
+        for sub in _LIB_DIRS:
+            folder = os.path.normpath(os.path.join(here, sub))
+            if folder in seen or not os.path.isdir(folder):
+                continue
+            seen.add(folder)
+            names = sorted((n for n in os.listdir(folder) if _NAME.match(n)), key=len)
+            for name in names:
+                yield os.path.join(folder, name)
+        parent = os.path.dirname(here)
+        if parent == here:
+            break
+        here = parent
+
+
+_library = None
+
+
+def library():
+    """Blender's OIDN as a ctypes library (loaded once); raises DenoiserUnavailable."""
+    global _library
+    if _library is not None:
+        return _library
+    import bpy
+    tried = []
+    for path in _candidates(bpy.__file__):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError as ex:
+            tried.append(f"{path}: {ex}")
+            continue
+        _declare(lib)
+        _library = lib
+        return lib
+    raise DenoiserUnavailable("Open Image Denoise was not found in this Blender"
+                              + (f" ({'; '.join(tried)})" if tried else ""))
+
+
+def _declare(lib) -> None:
+    p, c, z = ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t
+    lib.oidnNewDevice.restype = p
+    lib.oidnNewDevice.argtypes = [ctypes.c_int]
+    lib.oidnCommitDevice.argtypes = [p]
+    lib.oidnReleaseDevice.argtypes = [p]
+    lib.oidnGetDeviceError.restype = ctypes.c_int
+    lib.oidnGetDeviceError.argtypes = [p, ctypes.POINTER(c)]
+    lib.oidnNewFilter.restype = p
+    lib.oidnNewFilter.argtypes = [p, c]
+    lib.oidnSetSharedFilterImage.argtypes = [p, c, p, ctypes.c_int, z, z, z, z, z]
+    lib.oidnSetFilterBool.argtypes = [p, c, ctypes.c_bool]
+    lib.oidnCommitFilter.argtypes = [p]
+    lib.oidnExecuteFilter.argtypes = [p]
+    lib.oidnReleaseFilter.argtypes = [p]
+
+
+def _check(lib, device) -> None:
+    message = ctypes.c_char_p()
+    code = lib.oidnGetDeviceError(device, ctypes.byref(message))
+    if code != OIDN_ERROR_NONE:
+        text = message.value.decode("utf-8", "replace") if message.value else f"error {code}"
+        raise DenoiserUnavailable(f"Open Image Denoise: {text}")
+
+
+def denoise(color: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarray | None = None) -> np.ndarray:
+    """The denoised (h, w, 3+) HDR image (extra channels, e.g. alpha, are kept), guided by
+    (h, w, 3) albedo and normal if given (both or albedo alone, as OIDN accepts)."""
+    lib = library()
+    img = np.asarray(color, np.float32)
+    h, w = img.shape[:2]
+    buffers = {"color": np.ascontiguousarray(np.nan_to_num(img[..., :3], nan=0.0, posinf=0.0, neginf=0.0))}
+    if albedo is not None:
+        buffers["albedo"] = np.ascontiguousarray(np.clip(np.nan_to_num(albedo[..., :3]), 0.0, 1.0), np.float32)
+        if normal is not None:
+            buffers["normal"] = np.ascontiguousarray(np.clip(np.nan_to_num(normal[..., :3]), -1.0, 1.0), np.float32)
+    out = np.empty((h, w, 3), np.float32)
+    device = lib.oidnNewDevice(OIDN_DEVICE_TYPE_CPU)
+    if not device:
+        raise DenoiserUnavailable("Open Image Denoise could not create a CPU device")
+    try:
+        lib.oidnCommitDevice(device)
+        _check(lib, device)
+        flt = lib.oidnNewFilter(device, b"RT")
+        _check(lib, device)
+        try:
+            for name, buf in list(buffers.items()) + [("output", out)]:
+                lib.oidnSetSharedFilterImage(flt, name.encode(), buf.ctypes.data, OIDN_FORMAT_FLOAT3,
+                                             w, h, 0, 12, 12 * w)
+            lib.oidnSetFilterBool(flt, b"hdr", True)
+            if "albedo" in buffers:
+                lib.oidnSetFilterBool(flt, b"cleanAux", True)
+            lib.oidnCommitFilter(flt)
+            lib.oidnExecuteFilter(flt)
+            _check(lib, device)
+        finally:
+            lib.oidnReleaseFilter(flt)
+    finally:
+        lib.oidnReleaseDevice(device)
+    result = img.copy()
+    result[..., :3] = np.maximum(np.nan_to_num(out), 0.0)
+    return result

@@ -1,0 +1,164 @@
+"""Render passes beside Combined: which ones a view layer enables, and their images.
+
+``update_render_passes`` (the RenderEngine method) registers the data passes Kaustika
+produces (core.aovs) that the view layer enables, with Cycles' names and channels, so the
+RenderResult, the compositor's Render Layers node and a multilayer EXR carry them.  After
+the render, :func:`layer_images` gives the images of those passes (and, with the
+``denoise`` setting, the denoised Combined plus the noisy one as "Noisy Image", as Cycles
+names it).  A pass the user enables that Kaustika cannot produce is named in one warning.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core import aovs
+
+# (view layer property, pass name, channels, type), as Cycles' list_render_passes.
+DATA_PASSES = (
+    ("use_pass_z", "Depth", "Z", "VALUE"),
+    ("use_pass_mist", "Mist", "Z", "VALUE"),
+    ("use_pass_position", "Position", "XYZ", "VECTOR"),
+    ("use_pass_normal", "Normal", "XYZ", "VECTOR"),
+    ("use_pass_uv", "UV", "UVA", "VECTOR"),
+    ("use_pass_object_index", "Object Index", "X", "VALUE"),
+    ("use_pass_material_index", "Material Index", "X", "VALUE"),
+)
+# view_layer.cycles.denoising_store_passes (only where the Cycles add-on is registered).
+DENOISING_PASSES = (
+    ("Denoising Normal", "XYZ", "VECTOR"),
+    ("Denoising Albedo", "RGB", "COLOR"),
+    ("Denoising Depth", "Z", "VALUE"),
+)
+NOISY_IMAGE = ("Noisy Image", "RGBA", "COLOR")
+# Passes of Blender's view layer (and of its Cycles / EEVEE settings) Kaustika cannot
+# produce yet: (settings group or None for the view layer, property, the pass's name).
+UNSUPPORTED = (
+    (None, "use_pass_vector", "Vector"),
+    (None, "use_pass_diffuse_direct", "Diffuse Direct"),
+    (None, "use_pass_diffuse_indirect", "Diffuse Indirect"),
+    (None, "use_pass_diffuse_color", "Diffuse Color"),
+    (None, "use_pass_glossy_direct", "Glossy Direct"),
+    (None, "use_pass_glossy_indirect", "Glossy Indirect"),
+    (None, "use_pass_glossy_color", "Glossy Color"),
+    (None, "use_pass_transmission_direct", "Transmission Direct"),
+    (None, "use_pass_transmission_indirect", "Transmission Indirect"),
+    (None, "use_pass_transmission_color", "Transmission Color"),
+    (None, "use_pass_subsurface_direct", "Subsurface Direct"),
+    (None, "use_pass_subsurface_indirect", "Subsurface Indirect"),
+    (None, "use_pass_subsurface_color", "Subsurface Color"),
+    (None, "use_pass_emit", "Emission"),
+    (None, "use_pass_environment", "Environment"),
+    (None, "use_pass_ambient_occlusion", "Ambient Occlusion"),
+    (None, "use_pass_shadow", "Shadow"),
+    (None, "use_pass_cryptomatte_object", "Cryptomatte Object"),
+    (None, "use_pass_cryptomatte_material", "Cryptomatte Material"),
+    (None, "use_pass_cryptomatte_asset", "Cryptomatte Asset"),
+    ("cycles", "use_pass_volume_direct", "Volume Direct"),
+    ("cycles", "use_pass_volume_indirect", "Volume Indirect"),
+    ("cycles", "use_pass_volume_scatter", "Volume Scatter"),
+    ("cycles", "use_pass_volume_transmit", "Volume Transmit"),
+    ("cycles", "use_pass_volume_majorant", "Volume Majorant"),
+    ("cycles", "use_pass_shadow_catcher", "Shadow Catcher"),
+    ("cycles", "pass_debug_sample_count", "Debug Sample Count"),
+    ("eevee", "use_pass_volume_direct", "Volume Light"),
+    ("eevee", "use_pass_transparent", "Transparent"),
+)
+_MIST_FALLOFF = {"LINEAR": 1.0, "QUADRATIC": 2.0, "INVERSE_QUADRATIC": 0.5}
+
+
+def _flag(group, prop) -> bool:
+    return bool(getattr(group, prop, False)) if group is not None else False
+
+
+def stores_denoising_data(view_layer) -> bool:
+    return _flag(getattr(view_layer, "cycles", None), "denoising_store_passes")
+
+
+def enabled_passes(view_layer, denoise: bool = False) -> list[tuple[str, str, str]]:
+    """(name, channels, type) of the passes besides Combined that Kaustika writes for
+    this view layer."""
+    out = [(name, chans, kind) for prop, name, chans, kind in DATA_PASSES if _flag(view_layer, prop)]
+    if stores_denoising_data(view_layer):
+        out.extend(DENOISING_PASSES)
+    if denoise:
+        out.append(NOISY_IMAGE)
+    return out
+
+
+def unsupported_passes(view_layer) -> list[str]:
+    """Names of the passes the view layer enables that Kaustika cannot produce."""
+    names = []
+    for group, prop, name in UNSUPPORTED:
+        owner = view_layer if group is None else getattr(view_layer, group, None)
+        if _flag(owner, prop):
+            names.append(name)
+    for aov in getattr(view_layer, "aovs", ()):
+        names.append(f"AOV '{aov.name}'")
+    for group in getattr(view_layer, "lightgroups", ()):
+        names.append(f"Light Group '{group.name}'")
+    return names
+
+
+def unsupported_warning(name: str) -> str:
+    return f"render pass '{name}' is not supported by Kaustika; it is left out of the result"
+
+
+def register_passes(engine, scene, view_layer) -> None:
+    """RenderEngine.update_render_passes: Combined, then the enabled passes."""
+    engine.register_pass(scene, view_layer, "Combined", 4, "RGBA", "COLOR")
+    for name, chans, kind in enabled_passes(view_layer, _denoise_setting(scene)):
+        engine.register_pass(scene, view_layer, name, len(chans), chans, kind)
+
+
+def _denoise_setting(scene) -> bool:
+    return bool(getattr(getattr(scene, "kaustika", None), "denoise", False))
+
+
+def mist_settings(world) -> aovs.Mist:
+    mist = getattr(world, "mist_settings", None)
+    if mist is None:
+        return aovs.Mist()
+    return aovs.Mist(float(mist.start), float(mist.depth), _MIST_FALLOFF.get(mist.falloff, 2.0))
+
+
+def material_pass_indices(core_scene) -> np.ndarray:
+    """Blender's Material pass_index per material row (0 for the default material)."""
+    import bpy
+    out = np.zeros(max(core_scene.materials.count, 1))
+    for i, name in enumerate(core_scene.materials.names):
+        mat = bpy.data.materials.get(name)
+        if mat is not None:
+            out[i] = float(mat.pass_index)
+    return out
+
+
+def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn) -> dict:
+    """{pass name: (h, w, c) image, rows top-down} for the render result: the enabled data
+    passes and Combined (denoised with ``settings.denoise``, the noisy one then as
+    "Noisy Image").  ``warn(message)`` is told once per pass that cannot be produced, and
+    why denoising could not run."""
+    view_layer = depsgraph.view_layer
+    for name in unsupported_passes(view_layer):
+        warn(unsupported_warning(name))
+    denoise = bool(getattr(settings, "denoise", False))
+    wanted = [name for name, _, _ in enabled_passes(view_layer) if name in aovs.CHANNELS]
+    needed = list(wanted)
+    if denoise:
+        needed += [n for n in ("Denoising Albedo", "Denoising Normal") if n not in needed]
+    out = {"Combined": image}
+    if needed:
+        geo = core_scene.geometry
+        object_index = geo.object_index if len(geo.object_index) == geo.count else None
+        images = aovs.data_passes(core_scene, needed, object_index=object_index,
+                                  material_index=material_pass_indices(core_scene),
+                                  mist=mist_settings(depsgraph.scene.world), seed=int(settings.seed))
+        out.update({name: images[name] for name in wanted})
+    if denoise:
+        from .denoise import DenoiserUnavailable, denoise as oidn
+        try:
+            out["Combined"] = oidn(image, images["Denoising Albedo"], images["Denoising Normal"])
+            out[NOISY_IMAGE[0]] = image
+        except DenoiserUnavailable as ex:
+            warn(f"denoising skipped: {ex}")
+            out[NOISY_IMAGE[0]] = image
+    return out
