@@ -44,6 +44,10 @@ def warm_up() -> None:
                    np.zeros(1, np.int64), np.zeros((1, width)))
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
+    rows = np.zeros(1, np.int64)
+    GK.shadow_rays(one, one, rows, one, np.ones(1), one, one, np.zeros(1, np.bool_), rows, REL_OFFSET, 1.0,
+                   np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros(1, np.float32),
+                   np.zeros(1, np.bool_))
 
 
 class Accelerator:
@@ -119,7 +123,22 @@ class Accelerator:
         n = len(origins)
         if self._embree is None or n == 0:
             return np.zeros(n, bool)
-        return self._run(origins, dirs, np.asarray(tmax, np.float64), "OCCLUDED") == 0
+        return self._run(origins, dirs, np.asarray(tmax), "OCCLUDED") == 0
+
+    def segments_visible(self, p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows) -> np.ndarray:
+        """True where the shadow segment from point point_rows[i] of p (normal ng) to sample
+        sample_rows[i] is unblocked: towards ``end`` on a surface of normal end_ng where
+        ``to_surface``, else along w short of ``dist`` (core.geometry_kernels.shadow_rays)."""
+        n = len(point_rows)
+        origin, direction = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+        tmax, ok = np.empty(n, np.float32), np.empty(n, np.bool_)
+        GK.shadow_rays(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(ng, np.float64),
+                       np.asarray(point_rows, np.int64), np.ascontiguousarray(w, np.float64),
+                       np.ascontiguousarray(dist, np.float64), np.ascontiguousarray(end, np.float64),
+                       np.ascontiguousarray(end_ng, np.float64), np.asarray(to_surface, np.bool_),
+                       np.asarray(sample_rows, np.int64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, origin,
+                       direction, tmax, ok)
+        return ok & ~self.occluded(origin, direction, tmax)
 
     # -- geometry at hits -----------------------------------------------------------------
     def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, corner_normals: np.ndarray,

@@ -49,3 +49,57 @@ def spawn(p, ng, d, rel_offset, floor, out):
         s = side * rel_offset * (max(abs(p[i, 0]), max(abs(p[i, 1]), abs(p[i, 2]))) + floor)
         for k in range(3):
             out[i, k] = p[i, k] + s * ng[i, k]
+
+
+@kernel
+def shadow_rays(p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows, rel_offset, floor, origin,
+                direction, tmax, ok):
+    """The shadow rays of segments from surface points p (geometric normal ng), written as
+    Embree's float32 batches.  Rows with ``to_surface`` end on another surface, at ``end``
+    (normal end_ng): both ends are pushed off their surfaces towards each other, as spawned
+    origins are, so a ray aimed at a surface point is not blocked by that surface where the
+    two face each other at a grazing angle (its end would otherwise lie beyond the plane).
+    The other rows leave along the unit w and stop short of distance ``dist`` (a lamp's
+    surface, inf for the sun and the world) by the origin's own offset; ``ok`` is False
+    where that leaves no segment (the light sample lies within the offset).  Ray i joins
+    point point_rows[i] (of p, ng) to sample sample_rows[i] (of w, dist, end, end_ng,
+    to_surface)."""
+    for i in range(len(point_rows)):
+        a = point_rows[i]
+        j = sample_rows[i]
+        pi = (p[a, 0], p[a, 1], p[a, 2])
+        ni = (ng[a, 0], ng[a, 1], ng[a, 2])
+        scale = rel_offset * (max(abs(pi[0]), max(abs(pi[1]), abs(pi[2]))) + floor)
+        if to_surface[j]:
+            to_q = (end[j, 0] - pi[0], end[j, 1] - pi[1], end[j, 2] - pi[2])
+            length = math.sqrt(to_q[0] * to_q[0] + to_q[1] * to_q[1] + to_q[2] * to_q[2])
+            div = max(length, 1e-300)
+            wq = (to_q[0] / div, to_q[1] / div, to_q[2] / div)
+            side = 1.0 if wq[0] * ni[0] + wq[1] * ni[1] + wq[2] * ni[2] >= 0.0 else -1.0
+            o = (pi[0] + side * scale * ni[0], pi[1] + side * scale * ni[1], pi[2] + side * scale * ni[2])
+            qi = (end[j, 0], end[j, 1], end[j, 2])
+            q_scale = rel_offset * (max(abs(qi[0]), max(abs(qi[1]), abs(qi[2]))) + floor)
+            q_side = 1.0 if -(wq[0] * end_ng[j, 0] + wq[1] * end_ng[j, 1] + wq[2] * end_ng[j, 2]) >= 0.0 else -1.0
+            e = (qi[0] + q_side * q_scale * end_ng[j, 0], qi[1] + q_side * q_scale * end_ng[j, 1],
+                 qi[2] + q_side * q_scale * end_ng[j, 2])
+            seg = (e[0] - o[0], e[1] - o[1], e[2] - o[2])
+            seg_len = math.sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2])
+            seg_div = seg_len if seg_len > 0.0 else 1.0
+            for k in range(3):
+                origin[i, k] = o[k]
+                direction[i, k] = seg[k] / seg_div
+            tmax[i] = seg_len if seg_len > 0.0 else 0.0
+            ok[i] = True
+        else:
+            side = 1.0 if w[j, 0] * ni[0] + w[j, 1] * ni[1] + w[j, 2] * ni[2] >= 0.0 else -1.0
+            for k in range(3):
+                origin[i, k] = pi[k] + side * scale * ni[k]
+                direction[i, k] = w[j, k]
+            d = dist[j]
+            if math.isfinite(d):
+                t = d * (1.0 - 1e-5) - scale
+                ok[i] = t > 0.0
+                tmax[i] = min(t, 3.0e38) if t > 0.0 else 0.0
+            else:
+                ok[i] = True
+                tmax[i] = 3.0e38

@@ -182,6 +182,16 @@ class LightSet:
         return np.where(lamp, self.lamp_hidden[np.where(lamp, self.index[emitter], 0)] if len(self.lamp_hidden)
                         else 0, 0)
 
+    def surface_normals(self, emitter: np.ndarray):
+        """Which emitters (LightSample.emitter) are surfaces of the scene (emissive
+        triangles), and their geometric normals ((N,3), zero for the others): a shadow ray
+        to such a sample ends on that surface (RenderContext.light_samples_visible)."""
+        on_surface = self.kind[emitter] == KIND_TRIANGLE
+        normals = np.zeros((len(emitter), 3))
+        if np.any(on_surface):
+            normals[on_surface] = self.accel.tri_normal[self.index[emitter[on_surface]]]
+        return on_surface, normals
+
     # -- next-event estimation -------------------------------------------------------------------
     def sample(self, x: np.ndarray, u: np.ndarray) -> LightSample:
         """One emitter sample per point x, using u (N,3) uniform numbers

@@ -53,18 +53,32 @@ def add_emission(out, rows, beta, emitted, prev_pdf, light_pdf, prev_delta):
 
 
 @kernel
-def add_light_samples(out, rows, beta, f, light_radiance, cos, light_pdf, bsdf_pdf, no_partner, visible, samples):
-    """Next-event estimation: out[rows[j]] += beta f L cos w / (pdf_light samples) for the
-    visible samples, w the power heuristic of the light pdf against the BSDF pdf (1 for
-    samples with no BSDF-sampling partner: delta lights, or callers without MIS)."""
-    for j in range(len(rows)):
-        if not visible[j]:
+def useful_light_samples(light_pdf, f, light_radiance):
+    """The light samples worth a shadow ray: pdf > 0, some f > 0 and some radiance > 0."""
+    out = np.zeros(len(light_pdf), np.bool_)
+    for j in range(len(light_pdf)):
+        out[j] = (light_pdf[j] > 0.0 and (f[j, 0] > 0.0 or f[j, 1] > 0.0 or f[j, 2] > 0.0)
+                  and (light_radiance[j, 0] > 0.0 or light_radiance[j, 1] > 0.0 or light_radiance[j, 2] > 0.0))
+    return out
+
+
+@kernel
+def add_light_samples(out, path, beta, sample_point, use, f, light_radiance, cos, light_pdf, bsdf_pdf, no_partner,
+                      visible, samples):
+    """Next-event estimation: for the light samples j = use[i] that are visible[i], from
+    shading point a = sample_point[j], out[path[a]] += beta[a] f L cos w / (pdf_light
+    samples), w the power heuristic of the light pdf against the BSDF pdf (1 for samples
+    with no BSDF-sampling partner: delta lights, or callers without MIS)."""
+    for i in range(len(use)):
+        if not visible[i]:
             continue
+        j = use[i]
+        a = sample_point[j]
         w = 1.0 if no_partner[j] else power_heuristic(light_pdf[j], bsdf_pdf[j])
         s = cos[j] * w / (light_pdf[j] * samples)
-        r = rows[j]
+        r = path[a]
         for c in range(3):
-            out[r, c] += beta[j, c] * f[j, c] * light_radiance[j, c] * s
+            out[r, c] += beta[a, c] * f[j, c] * light_radiance[j, c] * s
 
 
 @kernel
@@ -93,5 +107,6 @@ def warm_up() -> None:
     power_heuristics(one, one, np.zeros(1))
     add_rows(np.zeros((1, 3)), rows, three)
     add_emission(np.zeros((1, 3)), rows, three, three, one, one, yes)
-    add_light_samples(np.zeros((1, 3)), rows, three, three, three, one, one, one, yes, yes, 1.0)
+    useful_light_samples(one, three, three)
+    add_light_samples(np.zeros((1, 3)), rows, three, rows, rows, three, three, one, one, one, yes, yes, 1.0)
     russian_roulette(np.ones((1, 3)), np.zeros(1), three, False, yes.copy())

@@ -7,7 +7,7 @@ import numpy as np
 
 from ..accel import Accelerator
 from ..camera import CameraRays
-from ..lights import KIND_TRIANGLE, LightSet
+from ..lights import LightSet
 from ..render import Cancelled
 from ..bsdf import visible_share
 from .. import path_kernels as PK
@@ -87,14 +87,11 @@ class RenderContext:
         return p, ng, ns, mat
 
     def shadow_rays_visible(self, p, ng, wi, dist):
-        """True where the segment from p along wi over dist is unblocked."""
-        o = self.accel.spawn(p, ng, wi)
-        finite = np.isfinite(dist)
-        # Stop short of the light's own surface by the same relative offset.
-        tmax = np.where(finite, dist * (1.0 - 1e-5) - self.accel.offset_scale(p), np.inf)
-        ok = ~finite | (tmax > 0)
-        blocked = self.accel.occluded(o, wi, np.where(ok, tmax, 0.0))
-        return ok & ~blocked
+        """True where the segment from p along wi over dist is unblocked (stopping short of
+        a light's surface by the origin's offset; dist inf: to the sky)."""
+        n = len(p)
+        rows = np.arange(n)
+        return self.accel.segments_visible(p, ng, rows, wi, dist, p, ng, np.zeros(n, bool), rows)
 
     def segments_visible(self, p, ng, q, q_ng):
         """True where the segment between surface points p (geometric normal ng) and q
@@ -103,30 +100,26 @@ class RenderContext:
         beyond q's plane wherever p's offset points against q's normal (two surfaces facing
         each other), and at a grazing angle it crosses that plane short of its shortened
         end: it would be blocked by q's own surface."""
-        to_q = q - p
-        dist = np.sqrt(np.einsum("ij,ij->i", to_q, to_q))
-        w = to_q / np.maximum(dist, 1e-300)[:, None]
-        o = self.accel.spawn(p, ng, w)
-        e = self.accel.spawn(q, q_ng, -w)
-        seg = e - o
-        length = np.sqrt(np.einsum("ij,ij->i", seg, seg))
-        ok = length > 0.0
-        blocked = self.accel.occluded(o, seg / np.where(ok, length, 1.0)[:, None], np.where(ok, length, 0.0))
-        return ~blocked
+        n = len(p)
+        rows = np.arange(n)
+        return self.accel.segments_visible(p, ng, rows, q, np.zeros(n), q, q_ng, np.ones(n, bool), rows)
 
-    def light_samples_visible(self, p, ng, wi, dist, emitter):
-        """shadow_rays_visible for light samples from p, except that samples on emissive
-        triangles (surfaces) are tested as segments_visible between the two surfaces."""
-        vis = np.zeros(len(p), bool)
-        tri = self.lights.kind[emitter] == KIND_TRIANGLE
-        if np.any(tri):
-            t = np.nonzero(tri)[0]
-            q = p[t] + wi[t] * dist[t][:, None]
-            vis[t] = self.segments_visible(p[t], ng[t], q, self.accel.tri_normal[self.lights.index[emitter[t]]])
-        o = np.nonzero(~tri)[0]
-        if len(o):
-            vis[o] = self.shadow_rays_visible(p[o], ng[o], wi[o], dist[o])
-        return vis
+    def light_samples_visible(self, p, ng, wi, dist, emitter, sample_point=None, use=None):
+        """shadow_rays_visible for light samples (wi, dist, emitter) from points p, except
+        that samples on emissive triangles (surfaces) are tested as segments_visible between
+        the two surfaces.  Sample j leaves from p[sample_point[j]] (default: row j); ``use``
+        picks the samples to test (default: all), and the result has one entry per use."""
+        n = len(wi)
+        if sample_point is None:
+            sample_point = np.arange(n)
+        if use is None:
+            use = np.arange(n)
+        to_surface, end_ng = self.lights.surface_normals(emitter)
+        if np.any(to_surface):
+            end = p[sample_point] + wi * np.where(to_surface, dist, 0.0)[:, None]
+        else:
+            end = wi
+        return self.accel.segments_visible(p, ng, sample_point[use], wi, dist, end, end_ng, to_surface, use)
 
     def close(self):
         self.accel.close()
@@ -243,17 +236,15 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     # light sampling, which only Cycles' dropped refracted hits make up for (measured on
     # light_hidden_transmission: by closure alone +10.9 %, by bounce -2.4 %).
     f, pdf_b, cos = sub.eval(ls.wi, hidden=hidden, by_bounce=not visibility_corrected, with_cos=True)
-    useful = (ls.pdf > 0.0) & np.any(f > 0.0, axis=1) & np.any(ls.radiance > 0.0, axis=1)
-    u = np.nonzero(useful)[0]
-    if len(u) == 0:
+    useful = np.nonzero(PK.useful_light_samples(ls.pdf, f, ls.radiance))[0]
+    if len(useful) == 0:
         return
-    r = rows[u]
-    visible = ctx.light_samples_visible(p[r], ng[r], ls.wi[u], ls.dist[u], ls.emitter[u])
-    no_partner = ls.delta[u] | (not mis)
+    visible = ctx.light_samples_visible(p, ng, ls.wi, ls.dist, ls.emitter, rows, useful)
+    no_partner = ls.delta | (not mis)
     if hidden is not None and not visibility_corrected:
-        no_partner = no_partner | (hidden[u] != 0)
-    PK.add_light_samples(radiance, path[r], beta[r], f[u], ls.radiance[u], cos[u], ls.pdf[u], pdf_b[u],
-                         np.broadcast_to(no_partner, (len(u),)).copy(), visible, float(samples))
+        no_partner = no_partner | (hidden != 0)
+    PK.add_light_samples(radiance, path, beta, rows, useful, f, ls.radiance, cos, ls.pdf, pdf_b,
+                         np.broadcast_to(no_partner, (len(rows),)).copy(), visible, float(samples))
 
 
 def russian_roulette(beta, rng, active, previous=None):
