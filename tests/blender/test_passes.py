@@ -1,0 +1,221 @@
+"""Render passes through Blender's pipeline: the view layer's enabled data passes land in
+the RenderResult (read back from a multilayer EXR), agree with Cycles' passes on the same
+.blend, and every enabled pass Kaustika cannot produce is named in one warning.
+
+Tolerances.  The data passes are geometry, not light transport: away from edges both
+renderers see one surface under the whole pixel filter, so Depth / Position (one ray
+through the pixel's centre in Kaustika, Cycles' sample 0) and the averaged Normal /
+Denoising Albedo / Denoising Normal agree to float32 ray-hit precision (measured: Depth
+within 2.5e-4 at 3-5 m, albedo to 1e-7).  Where the filter support (3 x 3 pixels for
+Blender's 1.5 px Blackman-Harris) spans an edge, each renderer's average is a different
+16-sample estimate of a mix of the surfaces there, so it must only lie within the range of
+the values in that support.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+RES = 48
+PASS_FLAGS = ("use_pass_z", "use_pass_mist", "use_pass_position", "use_pass_normal", "use_pass_uv",
+              "use_pass_object_index", "use_pass_material_index")
+DATA_PASSES = {"Depth", "Mist", "Position", "Normal", "UV", "Object Index", "Material Index",
+               "Denoising Normal", "Denoising Albedo", "Denoising Depth"}
+
+
+def read_layers(path: str) -> dict:
+    """{pass: (h, w, c) array} of a multilayer EXR's first view layer, channels in
+    the file's order (X Y Z, R G B, ...)."""
+    import OpenImageIO as oiio
+    inp = oiio.ImageInput.open(path)
+    assert inp is not None, oiio.geterror()
+    out: dict = {}
+    try:
+        sub = 0
+        while inp.seek_subimage(sub, 0):
+            spec = inp.spec()
+            pixels = inp.read_image(format="float")
+            for c, full in enumerate(spec.channelnames):
+                _, name, chan = full.split(".")
+                out.setdefault(name, {})[chan] = pixels[..., c]
+            sub += 1
+    finally:
+        inp.close()
+    order = "RGBAXYZUV"
+    return {name: np.stack([chans[k] for k in sorted(chans, key=lambda k: order.find(k) if k in order else 99)],
+                           axis=-1) for name, chans in out.items()}
+
+
+def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising_data=True, prepare=None,
+                  **kaustika_settings) -> dict:
+    """Render ``blend`` with ``engine`` at RES^2 into a multilayer EXR; its passes, and
+    Kaustika's stats (None for Cycles)."""
+    import bpy
+    from kaustika.engine import batch
+    scene = batch.open_blend(blend)
+    if engine == "KAUSTIKA":
+        batch.apply_overrides(scene, passes=kaustika_settings.pop("passes", 4), time_limit=0.0, algorithm="pt",
+                              seed=3, resolution=(RES, RES), sets=[("processes", 1)] + list(kaustika_settings.items()))
+    else:
+        scene.render.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        scene.cycles.samples = 16
+        scene.cycles.seed = 3
+        scene.cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+        scene.cycles.filter_width = float(scene.render.filter_size)
+        scene.render.resolution_x = scene.render.resolution_y = RES
+        scene.render.resolution_percentage = 100
+    layer = scene.view_layers[0]
+    for flag in flags:
+        setattr(layer, flag, True)
+    layer.cycles.denoising_store_passes = denoising_data
+    if prepare is not None:
+        prepare(scene)
+    im = scene.render.image_settings
+    if hasattr(im, "media_type"):   # Blender 5.0+
+        im.media_type = "MULTI_LAYER_IMAGE"
+    im.file_format = "OPEN_EXR_MULTILAYER"
+    im.color_depth = "32"
+    scene.render.filepath = out
+    scene.render.use_file_extension = False
+    if os.path.exists(out):
+        os.remove(out)
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    stats = dict(batch.last_stats() or {}) if engine == "KAUSTIKA" else None
+    return read_layers(out), stats
+
+
+def number_objects(scene) -> dict:
+    """Object pass_index 1, 2, ... and material pass_index 10, 11, ... (name order)."""
+    numbers = {}
+    for i, ob in enumerate(sorted((o for o in scene.objects if o.type == "MESH"), key=lambda o: o.name)):
+        ob.pass_index = i + 1
+        numbers[ob.name] = i + 1
+    materials = {m for o in scene.objects if o.type == "MESH" for m in o.data.materials if m is not None}
+    for i, mat in enumerate(sorted(materials, key=lambda m: m.name)):
+        mat.pass_index = 10 + i
+    return numbers
+
+
+@pytest.fixture(scope="module")
+def cornell_layers(scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("passes")
+    blend = os.path.join(scenes, "cornell.blend")
+    k, stats = render_layers(blend, str(out / "k.exr"), "KAUSTIKA", prepare=number_objects)
+    c, _ = render_layers(blend, str(out / "c.exr"), "CYCLES", prepare=number_objects)
+    return k, c, stats
+
+
+def support_range(img: np.ndarray, radius: int = 1):
+    """Per pixel and channel, the min and max over its (2 radius + 1)^2 neighbourhood
+    (radius 1: the pixel filter's support), edges clamped."""
+    r = radius
+    p = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+    h, w = img.shape[:2]
+    stack = np.stack([p[dy:dy + h, dx:dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)])
+    return stack.min(axis=0), stack.max(axis=0)
+
+
+def interior(*images, tol: float) -> np.ndarray:
+    """Pixels whose 3 x 3 support holds one value (within tol) in every given image."""
+    mask = np.ones(images[0].shape[:2], bool)
+    for img in images:
+        lo, hi = support_range(img)
+        mask &= np.all(hi - lo <= tol, axis=2)
+    return mask
+
+
+def beyond_sampling_bound(k: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Pixels where two 16-sample means differ by more than sampling allows.  Each is a
+    mean of values spread over a range R (taken over the 5 x 5 pixels whose values come
+    from the surfaces under this pixel's support): its standard deviation is at most
+    R / (2 sqrt(16)), the difference's sqrt(2) times that; 4 of those are allowed, plus
+    float32 noise.  The frame's outer ring is left out: its filter reaches beyond the
+    frame, where no pixel shows the range."""
+    lo, hi = support_range(c, radius=2)
+    bound = 4.0 * np.sqrt(2.0) * (hi - lo) / (2.0 * np.sqrt(16)) + 1e-3
+    return np.any(np.abs(k - c) > bound, axis=2)[1:-1, 1:-1]
+
+
+def test_result_holds_the_enabled_passes(cornell_layers):
+    k, c, stats = cornell_layers
+    assert set(k) == {"Combined"} | DATA_PASSES
+    assert set(k) <= set(c)            # the same names and channels as Cycles writes
+    for name in DATA_PASSES:
+        assert k[name].shape == c[name].shape, name
+        assert np.all(np.isfinite(k[name])), name
+    assert not [w for w in stats["warnings"] if "render pass" in w]
+
+
+def test_no_pass_enabled_gives_combined_alone(scenes, tmp_path):
+    k, stats = render_layers(os.path.join(scenes, "cornell.blend"), str(tmp_path / "k.exr"), "KAUSTIKA",
+                             flags=(), denoising_data=False, passes=1)
+    assert set(k) == {"Combined"}
+
+
+def test_depth_and_position_match_cycles(cornell_layers):
+    k, c, _ = cornell_layers
+    depth_k, depth_c = k["Depth"][..., 0], c["Depth"][..., 0]
+    assert depth_c.max() < 100            # the box fills the frame: no background here
+    assert np.max(np.abs(depth_k - depth_c) / depth_c) < 1e-3
+    assert np.max(np.abs(k["Position"] - c["Position"])) < 5e-3
+
+
+def test_normal_and_denoising_features_match_cycles(cornell_layers):
+    k, c, _ = cornell_layers
+    inside = interior(c["Normal"], c["Denoising Albedo"], tol=1e-4)
+    assert inside.mean() > 0.3            # much of the image is away from edges (45 % at 48^2)
+    for name in ("Normal", "Denoising Normal", "Denoising Albedo", "Denoising Depth"):
+        d = np.abs(k[name] - c[name])
+        # Denoising Depth is the mean ray length, which varies over the pixel even on one
+        # surface: only the bound below applies to it.
+        if name != "Denoising Depth":
+            assert d[inside].max() < 1e-3, f"{name}: {d[inside].max():.3g} away from edges"
+        outside = beyond_sampling_bound(k[name], c[name])
+        assert outside.mean() < 0.01, f"{name}: {outside.sum()} pixels beyond their bound"
+
+
+def test_mist_matches_cycles(scenes, tmp_path):
+    def near_mist(scene):
+        mist = scene.world.mist_settings
+        mist.start, mist.depth, mist.falloff = 3.0, 2.0, "LINEAR"
+    blend = os.path.join(scenes, "cornell.blend")
+    k, _ = render_layers(blend, str(tmp_path / "k.exr"), "KAUSTIKA", flags=("use_pass_mist", "use_pass_normal"),
+                         denoising_data=False, prepare=near_mist, passes=1)
+    c, _ = render_layers(blend, str(tmp_path / "c.exr"), "CYCLES", flags=("use_pass_mist", "use_pass_normal"),
+                         denoising_data=False, prepare=near_mist)
+    assert 0.1 < c["Mist"].mean() < 0.9          # the settings put the box inside the mist ramp
+    # The distance varies over a pixel even on one surface: the sampling bound applies.
+    assert beyond_sampling_bound(k["Mist"], c["Mist"]).mean() < 0.01
+    assert abs(float(k["Mist"].mean() - c["Mist"].mean())) < 2e-3
+
+
+def test_object_and_material_index(cornell_layers):
+    k, c, _ = cornell_layers
+    ob, mat = k["Object Index"][..., 0], k["Material Index"][..., 0]
+    # Whole numbers (never an average across an edge), those assigned, and Cycles' wherever
+    # the pixel's support sees one object.
+    assert set(np.unique(ob)) <= set(range(1, 8)) and len(np.unique(ob)) >= 5
+    assert set(np.unique(mat)) <= set(range(10, 20)) and len(np.unique(mat)) >= 2
+    one = interior(c["Object Index"], c["Material Index"], tol=0.0)
+    assert np.array_equal(ob[one], c["Object Index"][..., 0][one])
+    assert np.array_equal(mat[one], c["Material Index"][..., 0][one])
+
+
+def test_one_warning_per_pass_kaustika_cannot_produce(scenes, tmp_path):
+    def extra(scene):
+        layer = scene.view_layers[0]
+        layer.use_pass_ambient_occlusion = True
+        layer.use_pass_diffuse_direct = True
+        layer.use_pass_cryptomatte_object = True
+        layer.aovs.add().name = "dirt"
+    k, stats = render_layers(os.path.join(scenes, "cornell.blend"), str(tmp_path / "k.exr"), "KAUSTIKA",
+                             flags=("use_pass_z",), denoising_data=False, prepare=extra, passes=1)
+    warned = [w for w in stats["warnings"] if "render pass" in w]
+    expected = ["Ambient Occlusion", "Diffuse Direct", "Cryptomatte Object", "AOV 'dirt'"]
+    assert len(warned) == len(expected), warned
+    for name in expected:
+        assert sum(f"'{name}'" in w or name in w for w in warned) == 1, (name, warned)
+    assert "Depth" in k and "Ambient Occlusion" not in k
