@@ -1,7 +1,33 @@
-"""Memory budget of a photon pass, checked before any photon is traced.
+"""Memory budgets, checked before the memory is allocated: the film, the scene's geometry,
+the acceleration structure and a photon pass.
 
-A photon budget larger than memory must be refused with the numbers, not end in an
-out-of-memory kill half-way through tracing.  The estimate is deliberately simple:
+A render larger than memory must be refused with the numbers (what it needs, what the
+machine has), not end in a MemoryError after the export or an out-of-memory kill half-way
+through tracing.  Where each check runs: the engine checks the film before the export
+(engine.render_engine), the export checks geometry + acceleration structure + film once
+it has counted the instances' triangles and before it flattens them (engine.export), and
+core.render checks film + acceleration structure for core users before the film and the
+Embree scene are made; a photon pass is checked when the photon mapper is set up.
+
+**Film** (core.film.Film), bytes per pixel of the render region: sums 3 x 8 + splats
+  3 x 8 + sample counts 8 = 56, held twice (the half B of the film's noise estimate) = 112
+  kept; the float32 RGBA image handed to the caller after a pass, 16, alive while the
+  noise estimate runs; and that estimate's transients (the halves' means, their
+  difference and weights), 144.  Measured with tracemalloc on a 400 x 300 film, three
+  passes of samples and splats: peak 185 B/px while adding a pass, 176 while making the
+  image, 256 in the noise estimate, 272 with the image kept (tests/core/test_memory.py
+  checks the figure bounds it).  272 B in all: a 60000 x 60000 film is 912 GiB (one of its
+  float64 RGB buffers alone is the 80.5 GiB numpy names).  Blender's own render result is
+  not counted (Blender allocates it).
+**Geometry** (core.scene.Geometry, float32 world-space triangles): vertices 36 + shading
+  normals 36 + UVs 24 + material 4 + object index 4 = 104 B, held twice at the export's
+  end (the per-mesh parts and their concatenation), plus the float64 transforms of the
+  largest mesh's instances (vertices 72 + normals 72 + their normalisation 72).
+**Acceleration structure** (core.accel.Accelerator): float64 vertices 72 + face normal 24
+  + area 8 = 104 B kept, plus Embree's copy of the mesh and its BVH, at the build's peak:
+  ACCEL_BYTES_PER_TRIANGLE, measured (below).
+
+The photon pass's estimate:
 
   bytes = emitted photons x expected stored per emitted photon x bytes per stored photon
 
@@ -14,10 +40,25 @@ out-of-memory kill half-way through tracing.  The estimate is deliberately simpl
   (position 12 + incoming 12 + flux 12 + normal 12 + material 4 = 52 B, held twice while
   the per-batch parts are concatenated), the compact record (18 B), its decoded incoming
   direction and flux (24 B) and the kd-tree's index (8 B).
-* Available memory: ``MemAvailable`` of /proc/meminfo; on systems without it the check is
-  skipped.  A pass may use at most ``MEMORY_FRACTION`` of it.
+
+**Available memory** (:func:`available_memory`), per system; a render may use at most
+``MEMORY_FRACTION`` of it, and where the system will not say, nothing is refused:
+* Windows: ``GlobalMemoryStatusEx``'s ullAvailPhys (ctypes): physical memory free or
+  on the standby list, i.e. allocatable without paging.
+* macOS: the physical memory, ``sysctl hw.memsize`` (ctypes ``sysctlbyname``).  macOS
+  reclaims inactive pages and compresses memory on demand and reports no "available"
+  figure of its own, so physical memory is the ceiling a render cannot pass.
+* Linux: ``MemAvailable`` of /proc/meminfo, the kernel's own estimate of what can be
+  allocated without swapping (it counts the reclaimable page cache); the file is read only
+  on Linux and only when present.
+* Other POSIX systems (and Linux without /proc): ``os.sysconf`` free pages x page size
+  (SC_AVPHYS_PAGES), which leaves the page cache out and so errs on the low side.
 """
 from __future__ import annotations
+
+import ctypes
+import os
+import sys
 
 import numpy as np
 
@@ -27,9 +68,67 @@ FLOAT_COPY_BYTES = 52
 BYTES_PER_STORED_PHOTON = 2 * FLOAT_COPY_BYTES + 18 + 24 + 8   # 154 B at the peak
 MEMORY_FRACTION = 0.8
 
+FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272
+GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4                              # 104
+GEOMETRY_TRANSFORM_BYTES_PER_TRIANGLE = 3 * 72                                  # 216, transient
+# The acceleration structure at its peak, measured: the rise of the peak resident set
+# (VmHWM, reset just before) of a fresh process building core.accel.Accelerator (its
+# float64 copies, then embreex 4.4.0.post1's TriangleMesh copy, 60 B, and the BVH built at
+# the first query) over a scattered soup of small triangles: 284.6 B/triangle at 400k,
+# 278.7 at 2M; over a height-field grid: 276.9 at 400k, 265.1 at 2M.  embreex alone over
+# the same 2M float32 triangles: 160-164 B at the peak, 128-141 B kept after the build.
+# tests/core/test_memory.py repeats the 400k soup and checks the figure bounds it.
+ACCEL_BYTES_PER_TRIANGLE = 300
+
+
+class MemoryBudgetError(SettingsError):
+    """A render refused before allocating: it needs more memory than the machine has."""
+
 
 def available_memory(meminfo: str = "/proc/meminfo") -> int | None:
-    """Bytes the kernel says can be allocated without swapping, or None if unknown."""
+    """Bytes this process can allocate without paging, or None if the system will not say
+    (see the module docstring for the source on each system)."""
+    try:
+        if sys.platform == "win32":
+            return _windows_available()
+        if sys.platform == "darwin":
+            return _macos_physical()
+        if sys.platform.startswith("linux"):
+            linux = _linux_mem_available(meminfo)
+            if linux is not None:
+                return linux
+        return _sysconf_available()
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+class MEMORYSTATUSEX(ctypes.Structure):
+    """Win32 MEMORYSTATUSEX (sysinfoapi.h); 64 bytes, dwLength set by the caller."""
+    _fields_ = [("dwLength", ctypes.c_uint32), ("dwMemoryLoad", ctypes.c_uint32),
+                ("ullTotalPhys", ctypes.c_uint64), ("ullAvailPhys", ctypes.c_uint64),
+                ("ullTotalPageFile", ctypes.c_uint64), ("ullAvailPageFile", ctypes.c_uint64),
+                ("ullTotalVirtual", ctypes.c_uint64), ("ullAvailVirtual", ctypes.c_uint64),
+                ("ullAvailExtendedVirtual", ctypes.c_uint64)]
+
+
+def _windows_available() -> int | None:
+    status = MEMORYSTATUSEX()
+    status.dwLength = ctypes.sizeof(MEMORYSTATUSEX)
+    if not ctypes.windll.kernel32.GlobalMemoryStatusEx(ctypes.byref(status)):
+        return None
+    return int(status.ullAvailPhys)
+
+
+def _macos_physical() -> int | None:
+    libc = ctypes.CDLL(None)
+    size = ctypes.c_uint64(0)
+    length = ctypes.c_size_t(ctypes.sizeof(size))
+    if libc.sysctlbyname(b"hw.memsize", ctypes.byref(size), ctypes.byref(length), None, ctypes.c_size_t(0)) != 0:
+        return None
+    return int(size.value) or None
+
+
+def _linux_mem_available(meminfo: str) -> int | None:
     try:
         with open(meminfo) as f:
             for line in f:
@@ -38,6 +137,79 @@ def available_memory(meminfo: str = "/proc/meminfo") -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def _sysconf_available() -> int | None:
+    names = getattr(os, "sysconf_names", {})
+    if "SC_AVPHYS_PAGES" not in names or "SC_PAGE_SIZE" not in names:
+        return None
+    pages, size = os.sysconf("SC_AVPHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
+    return int(pages) * int(size) if pages > 0 and size > 0 else None
+
+
+def film_bytes(width: int, height: int) -> int:
+    return int(width) * int(height) * FILM_BYTES_PER_PIXEL
+
+
+def geometry_bytes(triangles: int, largest_mesh_triangles: int | None = None) -> int:
+    """Peak of the export's flattening of ``triangles`` world-space triangles, the largest
+    mesh's instances holding ``largest_mesh_triangles`` of them (default: all)."""
+    largest = int(triangles if largest_mesh_triangles is None else largest_mesh_triangles)
+    return int(triangles) * 2 * GEOMETRY_BYTES_PER_TRIANGLE + largest * GEOMETRY_TRANSFORM_BYTES_PER_TRIANGLE
+
+
+def accel_bytes(triangles: int) -> int:
+    return int(triangles) * ACCEL_BYTES_PER_TRIANGLE
+
+
+def _gib(b: float) -> str:
+    """Binary units, as numpy's MemoryError names them (GiB, or MiB / KiB when small)."""
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20)):
+        if b >= size:
+            return f"{b / size:.1f} {unit}"
+    return f"{b / 2**10:.1f} KiB"
+
+
+def check_memory(needs: list[tuple[int, str]], available: int | None = None) -> int:
+    """Refuse (MemoryBudgetError) when the sum of ``needs``, [(bytes, "what it is for"), ...],
+    exceeds MEMORY_FRACTION of the available memory; returns the sum."""
+    total = int(sum(b for b, _ in needs))
+    avail = available_memory() if available is None else available
+    if avail is not None and total > MEMORY_FRACTION * avail:
+        parts = " + ".join(f"{_gib(b)} for {what}" for b, what in needs if b > 0)
+        in_all = f" = {_gib(total)}" if sum(1 for b, _ in needs if b > 0) > 1 else ""
+        raise MemoryBudgetError(
+            f"not enough memory: the render needs {parts}{in_all}, this machine has {_gib(avail)} available "
+            f"(a render may use {MEMORY_FRACTION:.0%}: {_gib(MEMORY_FRACTION * avail)}); "
+            "lower the resolution or the geometry")
+    return total
+
+
+def film_need(width: int, height: int) -> tuple[int, str]:
+    return film_bytes(width, height), f"the film ({int(width)} x {int(height)} px)"
+
+
+def check_film_memory(width: int, height: int, available: int | None = None) -> int:
+    """Before the export: a film that alone cannot fit."""
+    return check_memory([film_need(width, height)], available)
+
+
+def check_export_memory(triangles: int, largest_mesh_triangles: int, width: int, height: int,
+                        available: int | None = None) -> int:
+    """Before the export flattens the instances: their triangles, the acceleration
+    structure over them and the film."""
+    return check_memory([
+        (geometry_bytes(triangles, largest_mesh_triangles), f"the geometry ({int(triangles):,} triangles)"),
+        (accel_bytes(triangles), "the acceleration structure"),
+        film_need(width, height)], available)
+
+
+def check_render_memory(scene, available: int | None = None) -> int:
+    """Before core.render makes its film and Embree scene (the geometry exists already)."""
+    x0, y0, x1, y1 = scene.camera.render_region
+    triangles = scene.geometry.count
+    return check_memory([(accel_bytes(triangles), f"the acceleration structure ({triangles:,} triangles)"),
+                         film_need(x1 - x0, y1 - y0)], available)
 
 
 def max_reflectance(materials) -> float:

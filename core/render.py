@@ -108,12 +108,14 @@ def render_film(scene: Scene, settings: RenderSettings,
     With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
     passes part_index-1, part_index-1+part_count, ... of ``passes``, by global index), and
     only algorithms with independent passes accept it."""
+    from .budget import check_render_memory
     from .integrators import make_integrator
     from .parts import PartSpec
     from .settings import SettingsError
 
     stats = stats or RenderStats()
     stats.warnings.extend(w for w in scene.warnings if w not in stats.warnings)
+    check_render_memory(scene)     # film + Embree scene: refused before either is made
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
     if on_status is not None and not jit.cache_is_warm():
         on_status("Compiling kernels (first render only)")

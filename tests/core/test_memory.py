@@ -1,0 +1,179 @@
+"""Memory checked before work (core.budget): a render that cannot fit is refused before
+its film or acceleration structure is allocated, with what it needs and what the machine
+has; the per-pixel and per-triangle figures behind the refusal are upper bounds of what
+the film and the accelerator really take (measured here, tracemalloc for numpy and the
+process's peak resident memory for Embree)."""
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from kaustika.core import budget
+from kaustika.core.render import render
+from kaustika.core.settings import RenderSettings, SettingsError
+
+from builders import cornell_scene
+
+GiB = 2**30
+# The brief's machine: "this machine has 7.6 GiB available".
+SMALL_MACHINE = int(7.6 * GiB)
+
+
+def _huge_film_scene(width=60000, height=60000):
+    scene = cornell_scene(size=8)
+    return dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, width=width, height=height))
+
+
+def test_a_film_larger_than_memory_is_refused_before_it_is_allocated(monkeypatch):
+    monkeypatch.setattr(budget, "available_memory", lambda: SMALL_MACHINE)
+    scene = _huge_film_scene()
+    tracemalloc.start()
+    try:
+        with pytest.raises(budget.MemoryBudgetError) as refused:
+            render(scene, RenderSettings.from_mapping({"algorithm": "pt", "passes": 1}))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    message = str(refused.value)
+    # Needs 60000^2 x 272 B = 912.0 GiB for the film; names the size and what the machine has.
+    assert "912.0 GiB for the film (60000 x 60000 px)" in message, message
+    assert "this machine has 7.6 GiB available" in message, message
+    assert isinstance(refused.value, SettingsError)      # the engine reports it as a refusal
+    # Nothing was allocated: one film buffer alone would be 80.5 GiB.
+    assert peak < 64 * 2**20, peak
+
+
+def test_a_render_that_fits_is_not_refused(monkeypatch):
+    scene = cornell_scene(size=8)
+    need = budget.check_render_memory(scene, available=10**12)
+    monkeypatch.setattr(budget, "available_memory", lambda: int(need / budget.MEMORY_FRACTION) + 1)
+    image, stats = render(scene, RenderSettings.from_mapping({"algorithm": "pt", "passes": 1, "seed": 1}))
+    assert image.shape == (8, 8, 4) and np.all(np.isfinite(image)) and image[..., :3].mean() > 0
+    # One byte less than the fraction allows is refused.
+    monkeypatch.setattr(budget, "available_memory", lambda: int(need / budget.MEMORY_FRACTION) - 1)
+    with pytest.raises(budget.MemoryBudgetError):
+        render(scene, RenderSettings.from_mapping({"algorithm": "pt", "passes": 1, "seed": 1}))
+
+
+def test_the_acceleration_structure_is_counted_and_named(monkeypatch):
+    scene = cornell_scene(size=8)
+    triangles = scene.geometry.count
+    film = budget.film_bytes(8, 8)
+    accel = budget.accel_bytes(triangles)
+    # Room for the film but not for the Embree scene over the triangles.
+    available = int((film + accel // 2) / budget.MEMORY_FRACTION)
+    with pytest.raises(budget.MemoryBudgetError, match=rf"for the acceleration structure \({triangles:,} triangles\)"):
+        budget.check_render_memory(scene, available=available)
+    assert budget.check_render_memory(scene, available=int((film + accel) / budget.MEMORY_FRACTION) + 1) == film + accel
+
+
+def test_export_check_names_geometry_acceleration_structure_and_film():
+    with pytest.raises(budget.MemoryBudgetError) as refused:
+        budget.check_export_memory(50_000_000, 1000, 1920, 1080, available=8 * GiB)
+    message = str(refused.value)
+    # 50M triangles x 2 x 104 B + 1000 x 216 B = 9.7 GiB; 50M x 300 B = 14.0 GiB.
+    assert "9.7 GiB for the geometry (50,000,000 triangles)" in message, message
+    assert "14.0 GiB for the acceleration structure" in message
+    assert "for the film (1920 x 1080 px)" in message and "this machine has 8.0 GiB available" in message
+    assert budget.check_export_memory(1000, 1000, 64, 64, available=8 * GiB) > 0
+
+
+def test_unknown_available_memory_refuses_nothing(monkeypatch):
+    monkeypatch.setattr(budget, "available_memory", lambda: None)
+    assert budget.check_film_memory(60000, 60000) == budget.film_bytes(60000, 60000)
+
+
+def test_film_figure_bounds_what_the_film_allocates():
+    """Peak numpy memory of a film through passes of samples and splats, its image and its
+    noise estimate (tracemalloc sees numpy's allocations), per pixel, is within the figure."""
+    from kaustika.core.film import Film
+    width, height = 400, 300
+    n = width * height
+    pixel = np.arange(n)
+    radiance = np.random.default_rng(0).random((n, 3))
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        film = Film(width, height)
+        for _ in range(3):
+            film.begin_pass()
+            film.add_samples(pixel, radiance)
+            film.add_splats(pixel, radiance)
+            film.splat_passes += 1
+            film.end_pass()
+        image = film.image()
+        estimate = film.relmse_estimate()
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    assert image.shape == (height, width, 4) and estimate is not None
+    # The film's Python objects and small arrays add a fixed few kilobytes.
+    assert peak <= budget.film_bytes(width, height) + 64 * 1024, (peak / n, budget.FILM_BYTES_PER_PIXEL)
+    assert peak >= 0.5 * budget.film_bytes(width, height)     # and not a wild overestimate
+
+
+ACCEL_PEAK = textwrap.dedent(r"""
+    import json, sys
+    import numpy as np
+    from kaustika.core.accel import Accelerator
+    from kaustika.core.scene import Geometry
+    n = int(sys.argv[1])
+    rng = np.random.default_rng(1)
+    vertices = np.empty((n, 3, 3), np.float32)      # a soup of small triangles in a box
+    for lo in range(0, n, 50000):
+        m = min(50000, n - lo)
+        vertices[lo:lo + m] = rng.random((m, 1, 3)) * 10 + 0.01 * rng.standard_normal((m, 3, 3))
+    geometry = Geometry(vertices=vertices, normals=vertices, uvs=np.zeros((n, 3, 2), np.float32),
+                        material=np.zeros(n, np.int32))
+    def peak():           # VmHWM, the peak resident set, in kB
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    # Reset the peak to the current resident set: a child inherits its parent's peak
+    # (getrusage's ru_maxrss survives fork and exec), and the set-up above had its own.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = peak()
+    accel = Accelerator(geometry, 10.0, threads=1)
+    accel.intersect(np.array([[5.0, 5.0, 20.0]]), np.array([[0.0, 0.0, -1.0]]))   # commits: builds the BVH
+    print(json.dumps({"peak_rise": peak() - before, "triangles": n}))
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="measured with Linux's peak resident set (VmHWM)")
+def test_acceleration_structure_figure_bounds_embree_and_the_accelerator():
+    """A fresh process: building the Accelerator (its float64 copies, Embree's mesh and BVH)
+    over 400k triangles raises the peak resident memory by no more than the per-triangle
+    figure (measured: 284.6 B of the 300)."""
+    n = 400_000
+    proc = subprocess.run([sys.executable, "-c", ACCEL_PEAK, str(n)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rise = json.loads(proc.stdout.strip().splitlines()[-1])["peak_rise"]
+    assert rise <= budget.accel_bytes(n), (rise / n, budget.ACCEL_BYTES_PER_TRIANGLE)
+    assert rise >= 0.4 * budget.accel_bytes(n), (rise / n, budget.ACCEL_BYTES_PER_TRIANGLE)
+
+
+def test_available_memory_on_this_machine_and_its_portable_fallback():
+    avail = budget.available_memory()
+    assert avail is None or avail > 0
+    if sys.platform.startswith("linux"):
+        assert avail is not None and avail > 16 * 2**20
+        # Without /proc/meminfo (other POSIX systems): sysconf's free pages, never more than
+        # MemAvailable (the page cache is left out).
+        fallback = budget.available_memory(meminfo=os.path.join(os.sep, "nonexistent", "meminfo"))
+        assert fallback is not None and 0 < fallback <= avail * 1.05
+
+
+def test_windows_memory_status_matches_its_c_layout():
+    # MEMORYSTATUSEX is 64 bytes (sysinfoapi.h: two DWORDs, seven DWORDLONGs); a wrong
+    # layout would read ullAvailPhys from the wrong offset.
+    assert ctypes.sizeof(budget.MEMORYSTATUSEX) == 64
+    assert budget.MEMORYSTATUSEX.ullAvailPhys.offset == 16
