@@ -18,34 +18,13 @@ import os
 import numpy as np
 import pytest
 
+from layers import multilayer_output, read_layers
+
 RES = 48
 PASS_FLAGS = ("use_pass_z", "use_pass_mist", "use_pass_position", "use_pass_normal", "use_pass_uv",
               "use_pass_object_index", "use_pass_material_index")
 DATA_PASSES = {"Depth", "Mist", "Position", "Normal", "UV", "Object Index", "Material Index",
                "Denoising Normal", "Denoising Albedo", "Denoising Depth"}
-
-
-def read_layers(path: str) -> dict:
-    """{pass: (h, w, c) array} of a multilayer EXR's first view layer, channels in
-    the file's order (X Y Z, R G B, ...)."""
-    import OpenImageIO as oiio
-    inp = oiio.ImageInput.open(path)
-    assert inp is not None, oiio.geterror()
-    out: dict = {}
-    try:
-        sub = 0
-        while inp.seek_subimage(sub, 0):
-            spec = inp.spec()
-            pixels = inp.read_image(format="float")
-            for c, full in enumerate(spec.channelnames):
-                _, name, chan = full.split(".")
-                out.setdefault(name, {})[chan] = pixels[..., c]
-            sub += 1
-    finally:
-        inp.close()
-    order = "RGBAXYZUV"
-    return {name: np.stack([chans[k] for k in sorted(chans, key=lambda k: order.find(k) if k in order else 99)],
-                           axis=-1) for name, chans in out.items()}
 
 
 def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising_data=True, prepare=None,
@@ -73,15 +52,7 @@ def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising
     layer.cycles.denoising_store_passes = denoising_data
     if prepare is not None:
         prepare(scene)
-    im = scene.render.image_settings
-    if hasattr(im, "media_type"):   # Blender 5.0+
-        im.media_type = "MULTI_LAYER_IMAGE"
-    im.file_format = "OPEN_EXR_MULTILAYER"
-    im.color_depth = "32"
-    scene.render.filepath = out
-    scene.render.use_file_extension = False
-    if os.path.exists(out):
-        os.remove(out)
+    multilayer_output(scene, out)
     bpy.ops.render.render(write_still=True, scene=scene.name)
     stats = dict(batch.last_stats() or {}) if engine == "KAUSTIKA" else None
     return read_layers(out), stats

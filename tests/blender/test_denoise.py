@@ -1,0 +1,109 @@
+"""Denoising (the ``denoise`` setting: Blender's own Open Image Denoise, guided by the
+Denoising Albedo / Normal passes) through Blender's pipeline.
+
+* Cornell box: at the same passes and seed, the denoised image is closer to the long Cycles
+  reference (test_cornell's cached 2 x 1024 spp) than the noisy one, by relMSE, and the
+  noisy one is kept as the "Noisy Image" pass, equal to the image rendered without
+  denoising (denoising changes nothing upstream).
+* Glass sphere: its silhouette is not smeared: on the pixels along the sphere's outline
+  (from the Object Index pass), the denoised image's error against a long render is below
+  the noisy one's (a blur that crossed the edge would mix sphere and floor there and lose
+  to the noise; a 2-pixel box blur does, tested below).
+* ``kaustika report`` renders with denoising off whatever the scene says.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import stats as S
+from layers import multilayer_output, read_layers
+
+CORNELL_REF_SPP = 1024
+CORNELL_REF_SEEDS = (1, 2)
+
+
+def render(blend: str, out: str, passes: int, seed: int, denoise: bool, resolution=None, prepare=None):
+    import bpy
+    from kaustika.engine import batch
+    scene = batch.open_blend(blend)
+    batch.apply_overrides(scene, passes=passes, time_limit=0.0, algorithm="pt", seed=seed, resolution=resolution,
+                          sets=[("denoise", denoise), ("processes", 1)])
+    if prepare is not None:
+        prepare(scene)
+    multilayer_output(scene, out)
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    return read_layers(out), dict(batch.last_stats() or {})
+
+
+def relmse(x, r):
+    return S.relmse(x[..., :3], r[..., :3])
+
+
+def test_denoised_cornell_is_closer_to_the_reference(scenes, tmp_path, cycles_reference):
+    ref = np.mean([cycles_reference("cornell", CORNELL_REF_SPP, s) for s in CORNELL_REF_SEEDS], axis=0)
+    blend = os.path.join(scenes, "cornell.blend")
+    den, stats = render(blend, str(tmp_path / "d.exr"), 8, 5, True)
+    noisy, _ = render(blend, str(tmp_path / "n.exr"), 8, 5, False)
+    assert set(den) >= {"Combined", "Noisy Image"} and "Noisy Image" not in noisy
+    assert not [w for w in stats["warnings"] if "denois" in w], stats["warnings"]
+    np.testing.assert_array_equal(den["Noisy Image"], noisy["Combined"])
+    e_noisy, e_den = relmse(noisy["Combined"], ref), relmse(den["Combined"], ref)
+    assert np.all(np.isfinite(den["Combined"]))
+    assert e_den < 0.5 * e_noisy, (e_den, e_noisy)
+
+
+def silhouette(index: np.ndarray) -> np.ndarray:
+    """Pixels whose 4-neighbourhood holds another object index (both sides of an outline)."""
+    i = index[..., 0]
+    edge = np.zeros(i.shape, bool)
+    edge[:, 1:] |= i[:, 1:] != i[:, :-1]
+    edge[:, :-1] |= i[:, 1:] != i[:, :-1]
+    edge[1:] |= i[1:] != i[:-1]
+    edge[:-1] |= i[1:] != i[:-1]
+    return edge
+
+
+def box_blur(img, r=2):
+    p = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+    h, w = img.shape[:2]
+    return np.mean([p[dy:dy + h, dx:dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)], axis=0)
+
+
+@pytest.fixture(scope="module")
+def glass(scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("denoise")
+    blend = os.path.join(scenes, "glass_caustic.blend")
+
+    def number(scene):
+        scene.objects["GlassBall"].pass_index = 1
+        scene.view_layers[0].use_pass_object_index = True
+    res = (64, 64)
+    den, _ = render(blend, str(out / "d.exr"), 16, 5, True, res, number)
+    ref, _ = render(blend, str(out / "r.exr"), 512, 9, False, res, number)
+    return den, ref
+
+
+def test_glass_silhouette_is_not_smeared(glass):
+    den, ref = glass
+    edge = silhouette(ref["Object Index"])
+    assert 40 < edge.sum() < 0.2 * edge.size        # an outline, not the whole image
+    noisy = den["Noisy Image"]
+
+    def err(x):
+        d = (x[..., :3] - ref["Combined"][..., :3]) ** 2 / (ref["Combined"][..., :3] ** 2 + 0.01)
+        return float(d[edge].mean())
+    assert err(den["Combined"]) < err(noisy), (err(den["Combined"]), err(noisy))
+    # The check can fail: a blur of the noisy image across the outline loses to the noise.
+    assert err(box_blur(noisy)) > err(noisy)
+
+
+def test_report_never_denoises(scenes, tmp_path):
+    """kaustika report's Kaustika renders run with denoise off, even when its --set asks."""
+    from kaustika.engine import report
+    config = report.ReportConfig(scene=os.path.join(scenes, "cornell.blend"), out_dir=str(tmp_path),
+                                 resolution=(16, 16), sets=[("denoise", True), ("processes", 1)])
+    image, stats, _ = report.render_kaustika(config, "pt", 0.5, 0, str(tmp_path / "r.exr"))
+    assert stats["settings"]["denoise"] is False and np.all(np.isfinite(image))
