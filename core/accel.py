@@ -56,6 +56,9 @@ class Accelerator:
     def __init__(self, geometry: Geometry, scene_radius: float, threads: int | None = None):
         self.geometry = geometry
         self.scene_radius = float(scene_radius)
+        # A spawned ray's origin moves rel_offset (|p|_inf + offset_floor) off the surface.
+        self.rel_offset = REL_OFFSET
+        self.offset_floor = self.scene_radius * SCENE_FLOOR
         self.rays_traced = 0
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -136,7 +139,7 @@ class Accelerator:
                        np.asarray(point_rows, np.int64), np.ascontiguousarray(w, np.float64),
                        np.ascontiguousarray(dist, np.float64), np.ascontiguousarray(end, np.float64),
                        np.ascontiguousarray(end_ng, np.float64), np.asarray(to_surface, np.bool_),
-                       np.asarray(sample_rows, np.int64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, origin,
+                       np.asarray(sample_rows, np.int64), self.rel_offset, self.offset_floor, origin,
                        direction, tmax, ok)
         return ok & ~self.occluded(origin, direction, tmax)
 
@@ -158,12 +161,12 @@ class Accelerator:
     def offset_scale(self, p: np.ndarray) -> np.ndarray:
         """Distance to push a spawned ray off a surface at p (float32-safe, scale-relative)."""
         out = np.empty(len(p))
-        GK.offset_scale(np.ascontiguousarray(p, np.float64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, out)
+        GK.offset_scale(np.ascontiguousarray(p, np.float64), self.rel_offset, self.offset_floor, out)
         return out
 
     def spawn(self, p: np.ndarray, ng: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Origin for a ray leaving p in direction d: offset to the side of ng that d goes."""
         out = np.empty((len(p), 3))
         GK.spawn(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(ng, np.float64),
-                 np.ascontiguousarray(d, np.float64), REL_OFFSET, self.scene_radius * SCENE_FLOOR, out)
+                 np.ascontiguousarray(d, np.float64), self.rel_offset, self.offset_floor, out)
         return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from .jit import kernel
+from .jit import device, kernel
 
 
 @kernel
@@ -41,12 +41,20 @@ def offset_scale(p, rel_offset, floor, out):
         out[i] = rel_offset * (max(abs(p[i, 0]), max(abs(p[i, 1]), abs(p[i, 2]))) + floor)
 
 
+@device
+def spawn_offset(p, ng, d, rel_offset, floor):
+    """The signed distance along ng that moves a ray's origin off the surface at p, to the
+    side d goes: rel_offset (|p|_inf + floor), float32-safe relative to the scene's scale."""
+    side = 1.0 if d[0] * ng[0] + d[1] * ng[1] + d[2] * ng[2] >= 0.0 else -1.0
+    return side * rel_offset * (max(abs(p[0]), max(abs(p[1]), abs(p[2]))) + floor)
+
+
 @kernel
 def spawn(p, ng, d, rel_offset, floor, out):
     """Origins for rays leaving p along d, offset to the side of ng that d goes."""
     for i in range(len(p)):
-        side = 1.0 if d[i, 0] * ng[i, 0] + d[i, 1] * ng[i, 1] + d[i, 2] * ng[i, 2] >= 0.0 else -1.0
-        s = side * rel_offset * (max(abs(p[i, 0]), max(abs(p[i, 1]), abs(p[i, 2]))) + floor)
+        s = spawn_offset((p[i, 0], p[i, 1], p[i, 2]), (ng[i, 0], ng[i, 1], ng[i, 2]), (d[i, 0], d[i, 1], d[i, 2]),
+                         rel_offset, floor)
         for k in range(3):
             out[i, k] = p[i, k] + s * ng[i, k]
 
@@ -69,19 +77,17 @@ def shadow_rays(p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows
         j = sample_rows[i]
         pi = (p[a, 0], p[a, 1], p[a, 2])
         ni = (ng[a, 0], ng[a, 1], ng[a, 2])
-        scale = rel_offset * (max(abs(pi[0]), max(abs(pi[1]), abs(pi[2]))) + floor)
         if to_surface[j]:
             to_q = (end[j, 0] - pi[0], end[j, 1] - pi[1], end[j, 2] - pi[2])
             length = math.sqrt(to_q[0] * to_q[0] + to_q[1] * to_q[1] + to_q[2] * to_q[2])
             div = max(length, 1e-300)
             wq = (to_q[0] / div, to_q[1] / div, to_q[2] / div)
-            side = 1.0 if wq[0] * ni[0] + wq[1] * ni[1] + wq[2] * ni[2] >= 0.0 else -1.0
-            o = (pi[0] + side * scale * ni[0], pi[1] + side * scale * ni[1], pi[2] + side * scale * ni[2])
+            s = spawn_offset(pi, ni, wq, rel_offset, floor)
+            o = (pi[0] + s * ni[0], pi[1] + s * ni[1], pi[2] + s * ni[2])
             qi = (end[j, 0], end[j, 1], end[j, 2])
-            q_scale = rel_offset * (max(abs(qi[0]), max(abs(qi[1]), abs(qi[2]))) + floor)
-            q_side = 1.0 if -(wq[0] * end_ng[j, 0] + wq[1] * end_ng[j, 1] + wq[2] * end_ng[j, 2]) >= 0.0 else -1.0
-            e = (qi[0] + q_side * q_scale * end_ng[j, 0], qi[1] + q_side * q_scale * end_ng[j, 1],
-                 qi[2] + q_side * q_scale * end_ng[j, 2])
+            qn = (end_ng[j, 0], end_ng[j, 1], end_ng[j, 2])
+            sq = spawn_offset(qi, qn, (-wq[0], -wq[1], -wq[2]), rel_offset, floor)
+            e = (qi[0] + sq * qn[0], qi[1] + sq * qn[1], qi[2] + sq * qn[2])
             seg = (e[0] - o[0], e[1] - o[1], e[2] - o[2])
             seg_len = math.sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2])
             seg_div = seg_len if seg_len > 0.0 else 1.0
@@ -91,13 +97,14 @@ def shadow_rays(p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows
             tmax[i] = seg_len if seg_len > 0.0 else 0.0
             ok[i] = True
         else:
-            side = 1.0 if w[j, 0] * ni[0] + w[j, 1] * ni[1] + w[j, 2] * ni[2] >= 0.0 else -1.0
+            wj = (w[j, 0], w[j, 1], w[j, 2])
+            s = spawn_offset(pi, ni, wj, rel_offset, floor)
             for k in range(3):
-                origin[i, k] = pi[k] + side * scale * ni[k]
-                direction[i, k] = w[j, k]
+                origin[i, k] = pi[k] + s * ni[k]
+                direction[i, k] = wj[k]
             d = dist[j]
             if math.isfinite(d):
-                t = d * (1.0 - 1e-5) - scale
+                t = d * (1.0 - 1e-5) - abs(s)
                 ok[i] = t > 0.0
                 tmax[i] = min(t, 3.0e38) if t > 0.0 else 0.0
             else:

@@ -8,8 +8,11 @@ does, so results do not depend on how a batch was split.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from .geometry_kernels import spawn_offset
 from .jit import device, kernel
 
 
@@ -100,6 +103,40 @@ def russian_roulette(beta, u, previous, use_previous, alive):
             alive[i] = False
 
 
+@kernel
+def continue_paths(cont, beta, weight, wi, p, ng, use_roulette, u, rel_offset, floor, keep, next_beta, origin):
+    """The bounce from the scattering vertices cont (indices of this bounce's hits) to the
+    next rays: throughput beta weight (f cos / pdf), paths with a zero or non-finite one
+    end, then, with ``use_roulette``, Russian roulette with survival
+    q = min(1, max_rgb(throughput)) against u[j] (survivors divided by q).  The survivors
+    are packed: keep[n] is the hit the n-th one continues from, next_beta its throughput,
+    origin its spawned origin along wi.  Returns their number."""
+    n = 0
+    for j in range(len(cont)):
+        i = cont[j]
+        b0 = beta[i, 0] * weight[i, 0]
+        b1 = beta[i, 1] * weight[i, 1]
+        b2 = beta[i, 2] * weight[i, 2]
+        if not ((b0 > 0.0 or b1 > 0.0 or b2 > 0.0)
+                and math.isfinite(b0) and math.isfinite(b1) and math.isfinite(b2)):
+            continue
+        if use_roulette:
+            q = min(1.0, max(b0, b1, b2))
+            if not u[j] < q:
+                continue
+            s = max(q, 1e-300)
+            b0, b1, b2 = b0 / s, b1 / s, b2 / s
+        keep[n] = i
+        next_beta[n, 0], next_beta[n, 1], next_beta[n, 2] = b0, b1, b2
+        pi = (p[i, 0], p[i, 1], p[i, 2])
+        ni = (ng[i, 0], ng[i, 1], ng[i, 2])
+        off = spawn_offset(pi, ni, (wi[i, 0], wi[i, 1], wi[i, 2]), rel_offset, floor)
+        for k in range(3):
+            origin[n, k] = pi[k] + off * ni[k]
+        n += 1
+    return n
+
+
 def warm_up() -> None:
     """Compile (or load) these kernels on one-element calls."""
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
@@ -110,3 +147,5 @@ def warm_up() -> None:
     useful_light_samples(one, three, three)
     add_light_samples(np.zeros((1, 3)), rows, three, rows, rows, three, three, one, one, one, yes, yes, 1.0)
     russian_roulette(np.ones((1, 3)), np.zeros(1), three, False, yes.copy())
+    continue_paths(rows, three, three, three, three, three, True, np.zeros(1), 1e-5, 1.0, rows.copy(),
+                   np.zeros((1, 3)), np.zeros((1, 3)))

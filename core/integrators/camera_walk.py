@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..bsdf import BSDF, LOBE_TRANSLUCENT
-from .common import collect_emission, next_event, russian_roulette
+from .. import path_kernels as PK
+from .common import collect_emission, next_event
 
 GLOSSY_ROUGHNESS = 0.3
 
@@ -72,16 +73,16 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
                 scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
                 on_terminal(nd, p[t], ng[t], scale, pid[t], k)
         cont = np.nonzero(~terminal)[0]
-        b = b[cont] * weight[cont]
-        alive = np.any(b > 0.0, axis=1) & np.all(np.isfinite(b), axis=1)
-        if k + 1 >= rr_depth:
-            b, alive = russian_roulette(b, rng, alive)
-        a = np.nonzero(alive)[0]
-        idx = cont[a]
+        roulette = k + 1 >= rr_depth
+        u_rr = rng.random(len(cont)) if roulette else np.zeros(0)
+        idx = np.empty(len(cont), np.int64)
+        beta = np.empty((len(cont), 3))
+        o = np.empty((len(cont), 3))
+        alive = PK.continue_paths(cont, b, weight, wi, p, ng, roulette, u_rr, ctx.accel.rel_offset,
+                                  ctx.accel.offset_floor, idx, beta, o)
+        idx, beta, o = idx[:alive], beta[:alive], o[:alive]
         path = pid[idx]
-        beta = b[a]
         d = wi[idx]
-        o = ctx.accel.spawn(p[idx], ng[idx], d)
         tmax = np.full(len(idx), np.inf)
         prev_pdf = pdf[idx]
         prev_delta = delta[idx]
