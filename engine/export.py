@@ -280,13 +280,144 @@ def convert_camera(depsgraph, scene, cam_ob, warnings: list) -> Camera:
     M = np.array(cam_eval.matrix_world, np.float64)
     scale = np.linalg.norm(M[:3, :3], axis=0)
     M[:3, :3] = M[:3, :3] / np.where(scale > 0, scale, 1.0)
-    if getattr(getattr(data, "dof", None), "use_dof", False):
-        warnings.append(f"Camera '{cam_ob.name}': depth of field is not supported yet; rendering in focus")
     width, height = render_size(scene.render)
     return Camera(kind=data.type, to_world=M, frame=frame, clip_start=float(data.clip_start),
                   clip_end=float(data.clip_end), width=width, height=height,
                   region=border_region(scene.render, width, height),
-                  filter_width=float(scene.render.filter_size))
+                  filter_width=float(scene.render.filter_size), **thin_lens(data, M))
+
+
+def thin_lens(data, M: np.ndarray) -> dict:
+    """Camera.lens_* fields from Blender's depth of field, as Cycles' blender/camera.cpp:
+    aperture radius = focal length / (2 f-stop) with the focal length in mm taken as 1e-3
+    scene units (orthographic: 1 / (2 f-stop)); no scene unit scale.  Without DOF: none."""
+    dof = getattr(data, "dof", None)
+    if dof is None or not dof.use_dof:
+        return {}
+    fstop = max(float(dof.aperture_fstop), 1e-5)
+    radius = 1.0 / (2.0 * fstop) if data.type == "ORTHO" else float(data.lens) * 1e-3 / (2.0 * fstop)
+    return dict(lens_radius=radius, focus_distance=focus_distance(dof, M),
+                aperture_blades=int(dof.aperture_blades), aperture_rotation=float(dof.aperture_rotation),
+                aperture_ratio=float(dof.aperture_ratio))
+
+
+def focus_distance(dof, M: np.ndarray) -> float:
+    """The focus distance, or the focus object's (or its bone's) distance along the camera's
+    view axis (Cycles' blender_camera_focal_distance: |view axis . (camera - target)|)."""
+    target = dof.focus_object
+    if target is None:
+        return float(dof.focus_distance)
+    T = np.array(target.matrix_world, np.float64)
+    bone_name = getattr(dof, "focus_subtarget", "")
+    if target.pose is not None and bone_name and bone_name in target.pose.bones:
+        T = T @ np.array(target.pose.bones[bone_name].matrix, np.float64)
+    axis = M[:3, 2] / max(np.linalg.norm(M[:3, 2]), 1e-300)
+    return float(abs(axis @ (M[:3, 3] - T[:3, 3])))
+
+
+# --------------------------------------------------------------------------- dropped features
+# What Cycles would render and Kaustika cannot yet: one warning per object, naming it (the
+# export's list is de-duplicated, and each object is checked once however often instanced).
+
+def _output_socket_source(tree, name: str):
+    """The node feeding the Cycles output's ``name`` input (Displacement, Volume), or None."""
+    if tree is None:
+        return None
+    out = tree.get_output_node("CYCLES") or tree.get_output_node("ALL")
+    sock = out.inputs.get(name) if out is not None else None
+    return _follow_link(sock) if sock is not None else None
+
+
+def material_dropped_features(mat) -> list[str]:
+    """What the material asks for beyond its surface: displacement (any method: true
+    displacement moves the surface, Bump Only perturbs its normal) and a volume."""
+    if mat is None or (_blender_before(5, 0) and not mat.use_nodes):
+        return []
+    tree = mat.node_tree
+    found = []
+    if _output_socket_source(tree, "Displacement") is not None:
+        method = getattr(mat, "displacement_method", None) or getattr(getattr(mat, "cycles", None),
+                                                                       "displacement_method", "BUMP")
+        found.append(f"displacement of material '{mat.name}' (method {method}) is not supported; "
+                     "rendering the undisplaced surface")
+    if _output_socket_source(tree, "Volume") is not None:
+        found.append(f"the volume of material '{mat.name}' is not supported; rendering its surface only")
+    return found
+
+
+def hair_systems(ob) -> list[str]:
+    """Names of the object's particle systems rendered as hair strands (Cycles' curves)."""
+    return [ps.name for ps in getattr(ob, "particle_systems", ())
+            if ps.settings.type == "HAIR" and ps.settings.render_type == "PATH"]
+
+
+def is_animated(ob) -> bool:
+    """The object or one of its parents has an action or drivers (it may move in the frame)."""
+    seen = 0
+    while ob is not None and seen < 64:
+        ad = getattr(ob, "animation_data", None)
+        if ad is not None and (ad.action is not None or len(ad.drivers)):
+            return True
+        ob, seen = ob.parent, seen + 1
+    return False
+
+
+class DroppedFeatures:
+    """Warns, once per object and naming it, of hair, displacement, volumes and motion blur
+    (material checks cached per material)."""
+
+    def __init__(self, scene, warnings: list):
+        self.warnings = warnings
+        self.motion_blur = bool(getattr(scene.render, "use_motion_blur", False))
+        self.scene_name = scene.name
+        self.seen: set = set()
+        self.materials: dict = {}
+        self.moving = 0
+
+    def _warn(self, ob, what: str):
+        self.warnings.append(f"Object '{ob.name}': {what}")
+
+    def check(self, ob, slots=(), geometry=False):
+        """For every instance's object, exported (``geometry``: a mesh, with its material
+        ``slots``) or not; each object is looked at once as either."""
+        original = ob.original or ob
+        key = (original.as_pointer(), geometry)
+        if key in self.seen:
+            return
+        self.seen.add(key)
+        if isinstance(ob.data, bpy.types.Curves):
+            self._warn(ob, "hair curves are not supported; skipped")
+        elif isinstance(ob.data, bpy.types.Volume):
+            self._warn(ob, "volume objects are not supported; skipped")
+        for name in hair_systems(ob):
+            self._warn(ob, f"hair particle system '{name}' is not supported; rendering the emitter only")
+        for mat in slots:
+            if mat is None:
+                continue
+            if mat.as_pointer() not in self.materials:
+                self.materials[mat.as_pointer()] = material_dropped_features(mat)
+            for what in self.materials[mat.as_pointer()]:
+                self._warn(ob, what)
+        if geometry and self.motion_blur and is_animated(original):
+            self.moving += 1
+            self._warn(ob, "motion blur is not supported; rendering it at the frame's time")
+
+    def finish(self, camera_ob=None):
+        """Motion blur on: the animated camera, or with nothing found to move (deformation,
+        simulations, ...) one warning for the scene."""
+        if not self.motion_blur:
+            return
+        if camera_ob is not None and is_animated(camera_ob.original or camera_ob):
+            self.warnings.append(f"Camera '{camera_ob.name}': motion blur is not supported; "
+                                 "rendering from the frame's camera position")
+        elif self.moving == 0:
+            self.warnings.append(f"Scene '{self.scene_name}': motion blur is not supported; "
+                                 "rendering the frame's time")
+
+
+def world_dropped_features(world, warnings: list):
+    if world is not None and _output_socket_source(world.node_tree, "Volume") is not None:
+        warnings.append(f"World '{world.name}': the world volume is not supported; ignored")
 
 
 # --------------------------------------------------------------------------- scene
@@ -307,6 +438,8 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         if engine is not None and engine.test_break():
             raise ExportCancelled("export cancelled")
 
+    dropped = DroppedFeatures(scene, warnings)
+    cam_ob = None
     if isinstance(camera, Camera):
         cam = camera
     else:
@@ -338,9 +471,11 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         # appear once as their own type and once more as an instance holding the
         # evaluated Mesh (geometry sets); only the latter is exported.
         if not isinstance(ob.data, bpy.types.Mesh):
+            dropped.check(ob)
             continue
         M = np.array(inst.matrix_world, np.float64)
         slots = [slot.material for slot in ob.material_slots]
+        dropped.check(ob, slots, geometry=True)
         data = ob.data
         data_key = data.as_pointer() if data is not None else ob.as_pointer()
         key = (data_key, tuple(None if m is None else m.as_pointer() for m in slots))
@@ -373,6 +508,8 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         instances[key].append((M, ob.pass_index))
         n_instances += 1
     check_break()
+    dropped.finish(cam_ob)
+    world_dropped_features(scene.world, warnings)
 
     verts, norms, uvs, mats, pass_indices = [], [], [], [], []
     for key, mats_list in instances.items():
