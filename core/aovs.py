@@ -73,11 +73,13 @@ class Mist:
     falloff: float = 2.0
 
 
-def stratified_offsets(samples: int, rng) -> np.ndarray:
-    """(samples, 2) uniform numbers on a jittered k x k grid (k = ceil(sqrt(samples)))."""
+def stratified_offsets(pixels: int, samples: int, rng) -> np.ndarray:
+    """(pixels, samples, 2) uniform numbers, per pixel on a jittered k x k grid
+    (k = ceil(sqrt(samples)))."""
     k = int(np.ceil(np.sqrt(samples)))
     cells = np.arange(samples)
-    return (np.stack([cells % k, cells // k], axis=1) + rng.random((samples, 2))) / k
+    grid = np.stack([cells % k, cells // k], axis=1)
+    return (grid[None] + rng.random((pixels, samples, 2))) / k
 
 
 def _lobes(bsdf: BSDF):
@@ -165,7 +167,9 @@ class DataPassRenderer:
         # stratified samples that the averaged passes average.
         s = self.samples + 1
         pix = np.repeat(pixels, s)
-        u = np.concatenate([np.vstack([[0.5, 0.5], stratified_offsets(s - 1, self.rng)]) for _ in range(len(pixels))])
+        u = np.full((len(pixels), s, 2), 0.5)
+        u[:, 1:] = stratified_offsets(len(pixels), s - 1, self.rng)
+        u = u.reshape(-1, 2)
         o, d, tmax = self.rays.primary(pix, u)
         hits = self.accel.intersect(o, d, tmax)
         hit = hits.hit

@@ -21,7 +21,7 @@ def multilayer_output(scene, path: str) -> None:
 
 def read_layers(path: str) -> dict:
     """{pass: (h, w, c) array} of a multilayer EXR's first view layer, channels in
-    the file's order (X Y Z, R G B, ...)."""
+    Blender's order (R G B A, X Y Z, U V A)."""
     import OpenImageIO as oiio
     inp = oiio.ImageInput.open(path)
     assert inp is not None, oiio.geterror()
@@ -37,6 +37,8 @@ def read_layers(path: str) -> dict:
             sub += 1
     finally:
         inp.close()
-    order = "RGBAXYZUV"
-    return {name: np.stack([chans[k] for k in sorted(chans, key=lambda k: order.find(k) if k in order else 99)],
+
+    def order(chans):
+        return "UVA" if set(chans) == set("UVA") else "RGBAXYZ"
+    return {name: np.stack([chans[k] for k in sorted(chans, key=lambda k, o=order(chans): o.find(k))],
                            axis=-1) for name, chans in out.items()}
