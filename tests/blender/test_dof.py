@@ -79,32 +79,49 @@ def test_focus_object_distance_along_the_view_axis(bpy):
 
 REF_SPP = 1024
 REF_SEEDS = (1, 2)
-PASSES = 64
+PASSES = {"pt": 64, "bpt": 16}
 SEEDS = (11, 12)
-DOF_VERSION = 2     # bump when the defocused scene below changes
+# Defocused variants of scenes/cornell.blend; the tag names the file (bump it when the
+# variant changes, so the cached Cycles references are rendered anew).
+#   persp: f/0.1 (aperture radius 0.25 m) through a 6-blade anamorphic aperture, focused on
+#          an empty 2 m ahead and off the view axis: the box's front edges (2.8 m) blur over
+#          ~3 pixels, the back wall (4.8 m) over ~6.
+#   ortho: orthographic, f/2 (radius 1 / (2 f-stop) = 0.25, as Cycles), a round aperture,
+#          focus distance 2 m.
+VARIANTS = {
+    "persp": dict(tag="cornell_dof2", fstop=0.1, blades=6, rotation=0.3, ratio=1.3, focus_object=(0.4, 2.0, 0.3)),
+    "ortho": dict(tag="cornell_dof_ortho1", fstop=2.0, blades=0, rotation=0.0, ratio=1.0, focus_distance=2.0,
+                  ortho_scale=2.4),
+}
 
 
-def defocused_cornell(bpy_session) -> str:
-    """scenes/cornell.blend at f/0.1 (aperture radius 0.25 m) through a 6-blade anamorphic
-    aperture, focused on an empty 2 m ahead and off the view axis: the box's front edges
-    (2.8 m) blur over ~3 pixels, the back wall (4.8 m) over ~6.
-    Written once per source file (its digest in the name) so the cached Cycles references
-    stay valid; returns the path without .blend (an absolute scene name)."""
+def defocused_cornell(bpy_session, kind: str) -> str:
+    """The variant's .blend, written once per source file (its digest in the name) so the
+    cached Cycles references stay valid; returns its path without .blend (an absolute
+    scene name, as references.cycles_reference takes)."""
     bpy = bpy_session
     from kaustika.engine import batch
+    v = VARIANTS[kind]
     source = references.blend_path("cornell")
     digest = hashlib.sha256(open(source, "rb").read()).hexdigest()[:12]
     folder = os.path.join(references.REPO, ".cache", "scenes")
-    name = os.path.join(folder, f"cornell_dof{DOF_VERSION}-{digest}")
+    name = os.path.join(folder, f"{v['tag']}-{digest}")
     if not os.path.exists(name + ".blend"):
         os.makedirs(folder, exist_ok=True)
         scene = batch.open_blend(source)
-        focus = bpy.data.objects.new("Focus", None)
-        scene.collection.objects.link(focus)
-        focus.location = scene.camera.location + type(scene.camera.location)((0.4, 2.0, 0.3))
-        dof = scene.camera.data.dof
-        dof.use_dof, dof.focus_object, dof.aperture_fstop = True, focus, 0.1
-        dof.aperture_blades, dof.aperture_rotation, dof.aperture_ratio = 6, 0.3, 1.3
+        cam = scene.camera
+        dof = cam.data.dof
+        dof.use_dof, dof.aperture_fstop = True, v["fstop"]
+        dof.aperture_blades, dof.aperture_rotation, dof.aperture_ratio = v["blades"], v["rotation"], v["ratio"]
+        if "focus_object" in v:
+            focus = bpy.data.objects.new("Focus", None)
+            scene.collection.objects.link(focus)
+            focus.location = cam.location + type(cam.location)(v["focus_object"])
+            dof.focus_object = focus
+        else:
+            dof.focus_distance = v["focus_distance"]
+        if "ortho_scale" in v:
+            cam.data.type, cam.data.ortho_scale = "ORTHO", v["ortho_scale"]
         tmp = name + ".tmp.blend"
         bpy.ops.wm.save_as_mainfile(filepath=tmp, copy=True)
         os.replace(tmp, name + ".blend")
@@ -112,34 +129,43 @@ def defocused_cornell(bpy_session) -> str:
 
 
 @pytest.fixture(scope="module")
-def dof_renders(scenes, bpy_session, tmp_path_factory, cycles_reference):
+def dof_renders(request, scenes, bpy_session, tmp_path_factory, cycles_reference):
     from kaustika.engine import batch
-    name = defocused_cornell(bpy_session)
+    kind, algorithm = request.param
+    name = defocused_cornell(bpy_session, kind)
     refs = [cycles_reference(name, REF_SPP, s) for s in REF_SEEDS]
-    out = tmp_path_factory.mktemp("dof")
+    out = tmp_path_factory.mktemp(f"dof-{kind}-{algorithm}")
     xs, all_stats = [], []
     for seed in SEEDS:
-        path = str(out / f"pt-{seed}.exr")
-        all_stats.append(batch.render_file(name + ".blend", path, seed=seed, passes=PASSES, time_limit=0.0,
-                                           algorithm="pt", sets=[], resolution=None))
+        path = str(out / f"{seed}.exr")
+        all_stats.append(batch.render_file(name + ".blend", path, seed=seed, passes=PASSES[algorithm],
+                                           time_limit=0.0, algorithm=algorithm, sets=[], resolution=None))
         xs.append(batch.read_image(path))
-    return xs, refs, all_stats
+    return kind, algorithm, xs, refs, all_stats
 
 
+# bpt also connects light vertices to the lens; lt refuses orthographic cameras and bpt skips
+# the connection there, so the orthographic lens is pt's.
+CASES = [("persp", "pt"), ("persp", "bpt"), ("ortho", "pt")]
+
+
+@pytest.mark.parametrize("dof_renders", CASES, indirect=True, ids=[f"{k}-{a}" for k, a in CASES])
 def test_defocused_cornell_box_matches_cycles(dof_renders):
     """Mean within 2 % (and 4 standard errors) and per-pixel relMSE at the noise level."""
-    xs, refs, all_stats = dof_renders
+    kind, algorithm, xs, refs, all_stats = dof_renders
     assert all(not [w for w in st.get("warnings", []) if "Camera" in w] for st in all_stats)
     t = S.mean_test(np.mean(xs, axis=0), np.mean(refs, axis=0))
-    assert t.ok(rel_tol=0.02, z_max=4.0), str(t)
     r = S.relmse_noise_ratio(xs, refs)
+    print(f"{kind} {algorithm}: {t}; {r}")
+    assert t.ok(rel_tol=0.02, z_max=4.0), str(t)
     assert r.ratio < 1.3, str(r)
 
 
+@pytest.mark.parametrize("dof_renders", [("persp", "pt")], indirect=True, ids=["persp-pt"])
 def test_the_cycles_reference_is_defocused(dof_renders, cycles_reference):
     """The check can fail: the pinhole Cornell box (same camera, no DOF) differs from the
     defocused Cycles reference by far more than the noise."""
-    xs, refs, _ = dof_renders
+    _, _, _, refs, _ = dof_renders
     sharp = [cycles_reference("cornell", REF_SPP, s) for s in REF_SEEDS]
     assert S.relmse_noise_ratio(sharp, refs).ratio > 3
 
