@@ -16,6 +16,7 @@ import time
 import bpy
 import numpy as np
 
+from ..core.budget import check_export_memory
 from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT,
                           LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
 
@@ -510,6 +511,11 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     check_break()
     dropped.finish(cam_ob)
     world_dropped_features(scene.world, warnings)
+    # Refuse before the instances are flattened into world-space triangles (core.budget):
+    # their geometry, the acceleration structure over it and the film must fit together.
+    per_mesh = [len(meshes[key]["material"]) * len(placed) for key, placed in instances.items() if placed]
+    x0, y0, x1, y1 = cam.render_region
+    check_export_memory(sum(per_mesh), max(per_mesh, default=0), x1 - x0, y1 - y0)
 
     verts, norms, uvs, mats, pass_indices = [], [], [], [], []
     for key, mats_list in instances.items():

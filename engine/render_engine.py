@@ -151,6 +151,13 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 # or ``blender -t N`` on a farm), which is the CPU count when automatic.
                 settings = settings.replace(processes=max(1, int(render.threads)))
             stats_out["settings"] = dict(settings.values)
+            from ..core.budget import MemoryBudgetError, check_film_memory
+            try:      # a film that cannot fit is refused before the export (core.budget)
+                check_film_memory(int(result.resolution_x), int(result.resolution_y))
+            except MemoryBudgetError as ex:
+                self._fail(str(ex))          # no black image: it would not fit either
+                stats_out.update(error=str(ex), error_kind="settings")
+                return
 
             self.update_stats("", "Kaustika | exporting scene")
             info: dict = {}

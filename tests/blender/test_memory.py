@@ -1,0 +1,84 @@
+"""Memory checked before work, through Blender's pipeline (core.budget): a film that cannot
+fit is refused before the export, and instanced geometry that cannot fit is refused
+before the export flattens its instances, each naming what it needs and what the machine
+has.  The machine's available memory is set small (core.budget.available_memory) so the
+refusals happen at sizes this shared machine could still allocate if a check were missing.
+"""
+from __future__ import annotations
+
+import tracemalloc
+
+import pytest
+
+GiB, MiB = 2**30, 2**20
+
+
+@pytest.fixture
+def bpy(bpy_session):
+    """A fresh file with a camera, a lamp and Kaustika as the engine."""
+    bpy = bpy_session
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    cam.location = (0.0, -30.0, 10.0)
+    cam.rotation_euler = (1.25, 0.0, 0.0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    lamp.location = (0.0, 0.0, 10.0)
+    scene.collection.objects.link(lamp)
+    scene.render.engine = "KAUSTIKA"
+    scene.kaustika.algorithm = "pt"
+    scene.kaustika.passes = 1
+    return bpy
+
+
+def _render(bpy, tmp_path, width, height):
+    from kaustika.engine import batch
+    scene = bpy.context.scene
+    batch.apply_overrides(scene, resolution=(width, height))
+    tracemalloc.start()
+    try:
+        with pytest.raises(batch.BatchError) as refused:
+            batch.render(scene, str(tmp_path / "out.exr"))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return str(refused.value), batch.last_stats(), peak
+
+
+def test_a_film_that_cannot_fit_is_refused_before_the_export(bpy, tmp_path, monkeypatch):
+    from kaustika.core import budget
+    monkeypatch.setattr(budget, "available_memory", lambda: 1 * GiB)
+    bpy.ops.mesh.primitive_cube_add()
+    message, stats, peak = _render(bpy, tmp_path, 4000, 3000)
+    # 4000 x 3000 px x 272 B = 3.0 GiB > 80 % of 1 GiB.
+    assert "3.0 GiB for the film (4000 x 3000 px)" in message, message
+    assert "this machine has 1.0 GiB available" in message
+    assert stats["error"] == message and stats["error_kind"] == "settings"
+    assert stats["export"] == {}                       # the scene was never exported
+    assert peak < 64 * MiB, peak                       # nor the film (or a black image) made
+
+
+def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
+    from kaustika.core import budget
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=100, y_subdivisions=100, size=2.0)
+    grid = bpy.context.active_object
+    grid.data.calc_loop_triangles()
+    triangles = len(grid.data.loop_triangles)                           # ~20,000
+    instances = 100
+    for i in range(1, instances):      # linked duplicates: one mesh, exported once, placed 100 times
+        ob = bpy.data.objects.new(f"Grid.{i:03d}", grid.data)
+        ob.location = ((i % 10) * 2.5 - 12.0, (i // 10) * 2.5, 0.0)
+        bpy.context.scene.collection.objects.link(ob)
+    total = triangles * instances                                       # ~2,000,000
+    need = budget.geometry_bytes(total) + budget.accel_bytes(total)     # 1.4 GiB
+    monkeypatch.setattr(budget, "available_memory", lambda: 1 * GiB)
+    message, stats, peak = _render(bpy, tmp_path, 64, 48)
+    assert f"for the geometry ({total:,} triangles)" in message, message
+    assert "for the acceleration structure" in message and "for the film (64 x 48 px)" in message
+    assert f"= {need / GiB + budget.film_bytes(64, 48) / GiB:.1f} GiB" in message
+    assert "this machine has 1.0 GiB available" in message
+    # The one grid was read (its ~20,000 local triangles), its ~2,000,000 world-space
+    # copies were not made: they alone would be 2,000,000 x 104 B = 198 MiB.
+    assert peak < 64 * MiB, peak
