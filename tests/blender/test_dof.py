@@ -255,3 +255,22 @@ def test_motion_blur_warns_once_naming_the_moving_object(bpy):
     s = export(bpy)                                              # nothing moves: one for the scene
     assert [w for w in s.warnings if "motion blur" in w] == [
         f"Scene '{scene.name}': motion blur is not supported; rendering the frame's time"], s.warnings
+
+
+def test_dropped_features_reach_the_render_report(bpy, tmp_path):
+    """Through Blender's pipeline: the render's stats (the engine's report) carry the
+    export's warning, once."""
+    from kaustika.engine import batch
+    scene = bpy.context.scene
+    scene.render.engine = batch.ENGINE_ID
+    ob = add_cube(bpy, "Furry")
+    ob.modifiers.new("Fur", "PARTICLE_SYSTEM")
+    ob.particle_systems[0].settings.type = "HAIR"
+    scene.camera.location = (0.0, -6.0, 0.0)
+    scene.camera.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    path = str(tmp_path / "furry.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path, copy=True)
+    stats = batch.render_file(path, str(tmp_path / "furry.exr"), seed=1, passes=1, time_limit=0.0,
+                              algorithm="pt", sets=[], resolution="16x12")
+    ws = [w for w in stats.get("warnings", []) if "'Furry'" in w]
+    assert len(ws) == 1 and "hair particle system 'Fur'" in ws[0], stats.get("warnings")
