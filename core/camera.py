@@ -55,9 +55,10 @@ class PixelFilter:
 
 def aperture_points(u: np.ndarray, blades: int, rotation: float, ratio: float) -> np.ndarray:
     """Points on the unit aperture for (N,2) uniform numbers, uniform in area: the disk, or
-    with 3 or more blades the regular polygon inscribed in it, one corner at ``rotation``
-    (Cycles' regular_polygon_sample: a corner's triangle picked by u, then a uniform point in
-    it); x divided by the anamorphic ``ratio`` (Cycles' inv_aperture_ratio)."""
+    with 3 or more blades the regular polygon inscribed in it, the middle of one side in the
+    direction ``rotation`` (Cycles' regular_polygon_sample: a side's triangle with the centre
+    picked by u, then a uniform point in it); x divided by the anamorphic ``ratio`` (Cycles'
+    inv_aperture_ratio)."""
     if blades < 3:
         xy = concentric_disk(u)
     else:

@@ -70,6 +70,16 @@ def test_anamorphic_ratio_narrows_the_aperture_along_x():
     assert abs(np.abs(pts[:, 0]).max() - 0.5) < 0.01 and abs(np.abs(pts[:, 1]).max() - 1.0) < 0.01
 
 
+def test_polygon_aperture_is_oriented_as_cycles():
+    """Cycles' regular_polygon_sample: a side's middle lies in the direction of the rotation
+    (reach cos(pi / n) there), a corner half a side further (reach 1)."""
+    n, rotation = 5, 0.4
+    pts = aperture_points(np.random.default_rng(2).random((200000, 2)), n, rotation, 1.0)
+    reach = lambda angle: (pts @ np.array([np.cos(angle), np.sin(angle)])).max()
+    assert abs(reach(rotation) - np.cos(np.pi / n)) < 2e-3
+    assert abs(reach(rotation + np.pi / n) - 1.0) < 2e-3
+
+
 def test_orthographic_lens_as_cycles():
     """Cycles' camera_sample_orthographic: from the film point moved by the lens offset
     towards the film point's image at the focus distance straight ahead."""
