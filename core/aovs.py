@@ -31,11 +31,11 @@ the pixel filter, so filtered as the Combined pass), independent of the algorith
   aligned with the pixel grid (they differ from Cycles' where the pixel's filter support
   spans an edge).  The rest are averages over the PASS_SAMPLES rays.
 
-Lobe albedos and sample weights come from the BSDF parameter rows (core.bsdf): diffuse
-colour (base x opaque share x (1 - specular layer albedo)), specular layer albedo, metal /
-glass / translucent colours times their weights, all under the coat's attenuation, and the
-coat's Fresnel reflectance (Schlick's approximation); a lobe's sample weight is its albedo's
-mean, as Cycles' closure sample_weight.
+Lobe albedos and sample weights come from the BSDF parameter rows (core.bsdf, read by the
+kernel feature_albedos): diffuse colour (base x opaque share x (1 - specular layer
+albedo)), specular layer albedo, metal / glass / translucent colours times their weights,
+all under the coat's attenuation, and the coat's Fresnel reflectance; a lobe's sample weight
+is its albedo's mean, as Cycles' closure sample_weight.
 """
 from __future__ import annotations
 
@@ -43,9 +43,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import bsdf_kernels as K
 from .accel import Accelerator
 from .bsdf import BSDF
 from .camera import CameraRays
+from .jit import kernel
 
 # Camera rays per pixel: a 4 x 4 stratified grid through the pixel filter.  The passes are
 # geometry, nearly noise-free; 16 samples resolve a pixel's edge coverage to 1/16.
@@ -82,28 +84,43 @@ def stratified_offsets(pixels: int, samples: int, rng) -> np.ndarray:
     return (grid[None] + rng.random((pixels, samples, 2))) / k
 
 
-def _lobes(bsdf: BSDF):
-    """Per hit and lobe (diffuse, specular, metal, glass, translucent, coat): the albedo
-    (N,6,3), the sample weight (N,6) and whether the lobe is diffuse-like (N,6)."""
-    n = bsdf.n
-    under = bsdf.coat_wo
-    albedo = np.zeros((n, 6, 3))
-    albedo[:, 0] = bsdf.diffuse_color * under
-    albedo[:, 1] = (bsdf.w_spec * bsdf.e_wo)[:, None] * under
-    albedo[:, 2] = bsdf.w_metal[:, None] * bsdf.metal_color * under
-    albedo[:, 3] = bsdf.w_glass[:, None] * bsdf.glass_color * under
-    albedo[:, 4] = bsdf.w_translucent[:, None] * bsdf.translucent_color * under
-    f0 = ((bsdf.coat_ior - 1.0) / (bsdf.coat_ior + 1.0)) ** 2
-    cos = np.clip(bsdf.wo_local[:, 2], 0.0, 1.0)
-    albedo[:, 5] = (bsdf.w_coat * (f0 + (1.0 - f0) * (1.0 - cos) ** 5))[:, None]
-    rough = np.empty((n, 6), bool)
-    rough[:, 0] = rough[:, 4] = True
-    glossy_rough = ~bsdf.glossy_delta & (bsdf.a2 > SPECULAR_ALPHA2)
-    rough[:, 1] = rough[:, 2] = glossy_rough
-    rough[:, 3] = ~bsdf.glass_delta & (bsdf.a2 > SPECULAR_ALPHA2)
-    rough[:, 5] = ~bsdf.coat_delta & (bsdf.coat_a2 > SPECULAR_ALPHA2)
-    albedo = np.where(np.isfinite(albedo), np.maximum(albedo, 0.0), 0.0)
-    return albedo, albedo.mean(axis=2), rough
+@kernel
+def feature_albedos(params, rows, diffuse_out, specular_out, done_out):
+    """Per hit: the summed albedo of its diffuse-like lobes, of its specular-like lobes,
+    and whether the diffuse-like ones hold more than a quarter of the sample weight
+    (Cycles' test for writing the features here rather than at the next hit).  Lobes:
+    diffuse, specular layer, metal, glass, translucent (all under the coat's attenuation)
+    and the coat; a lobe's sample weight is its albedo's mean."""
+    for j in range(len(rows)):
+        r = params[rows[j]]
+        cos = min(max(r[K.WOL + 2], 0.0), 1.0)
+        glossy_rough = r[K.GLOSSY_DELTA] == 0.0 and r[K.A2] > SPECULAR_ALPHA2
+        glass_rough = r[K.GLASS_DELTA] == 0.0 and r[K.A2] > SPECULAR_ALPHA2
+        coat_rough = r[K.COAT_DELTA] == 0.0 and r[K.COAT_A2] > SPECULAR_ALPHA2
+        coat = r[K.W_COAT] * K.fresnel_dielectric(cos, r[K.COAT_IOR]) if r[K.W_COAT] > 0.0 else 0.0
+        total = 0.0
+        diffuse_weight = 0.0
+        for c in range(3):
+            under = r[K.COAT_WO + c]
+            lobes = (r[K.DIFFUSE_COLOR + c] * under, r[K.W_SPEC] * r[K.E_WO] * under,
+                     r[K.W_METAL] * r[K.METAL_COLOR + c] * under, r[K.W_GLASS] * r[K.GLASS_COLOR + c] * under,
+                     r[K.W_TRANSLUCENT] * r[K.TRANSLUCENT_COLOR + c] * under, coat)
+            rough = (True, glossy_rough, glossy_rough, glass_rough, True, coat_rough)
+            d = 0.0
+            s = 0.0
+            for k in range(6):
+                a = lobes[k]
+                if not (a > 0.0):        # NaN or none
+                    continue
+                if rough[k]:
+                    d += a
+                else:
+                    s += a
+            diffuse_out[j, c] = d
+            specular_out[j, c] = s
+            total += (d + s) / 3.0
+            diffuse_weight += d / 3.0
+        done_out[j] = total <= 0.0 or diffuse_weight * 4.0 > total
 
 
 def _world(scene, d: np.ndarray) -> np.ndarray:
@@ -248,19 +265,18 @@ class DataPassRenderer:
             depth[idx, 0] += throughput.mean(axis=1) * hits.t[sel]
             if len(emission) == scene.materials.count:
                 albedo[idx] += throughput * emission[mat]
-            lobe_albedo, weight, rough = _lobes(bsdf)
-            total = weight.sum(axis=1)
-            diffuse_like = np.where(rough, weight, 0.0).sum(axis=1)
-            done = (total <= 0.0) | (diffuse_like * 4.0 > total)
+            m = bsdf.n
+            diffuse_albedo, specular_albedo, done = np.empty((m, 3)), np.empty((m, 3)), np.empty(m, np.bool_)
+            feature_albedos(*bsdf.parameter_rows(), diffuse_albedo, specular_albedo, done)
             if np.any(done):
                 k = np.nonzero(done)[0]
-                albedo[idx[k]] += throughput[k] * np.where(rough[k, :, None], lobe_albedo[k], 0.0).sum(axis=1)
-                has = total[k] > 0.0
-                normal[idx[k[has]]] = bsdf.ns[k[has]] @ self.world_to_camera.T
+                albedo[idx[k]] += throughput[k] * diffuse_albedo[k]
+                has = (diffuse_albedo[k] + specular_albedo[k]).sum(axis=1) > 0.0
+                normal[idx[k[has]]] = bsdf.view(k[has]).ns @ self.world_to_camera.T
             go = np.nonzero(~done)[0]
             if len(go) == 0 or bounce == MAX_SPECULAR_BOUNCES:
                 break
-            throughput = throughput[go] * np.where(rough[go, :, None], 0.0, lobe_albedo[go]).sum(axis=1)
+            throughput = throughput[go] * specular_albedo[go]
             sub = bsdf.view(go)
             wi, weight_s, _, _ = sub.sample(self.rng.random((len(go), 3)))
             alive = np.any(weight_s > 0.0, axis=1)

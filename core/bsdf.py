@@ -318,6 +318,11 @@ class BSDF:
     def _row_index(self):
         return np.arange(self.n, dtype=np.int64) if self._rows is None else self._rows
 
+    def parameter_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the parameter matrix, this BSDF's row indices into it), for kernels outside this
+        module that read the rows (core.bsdf_kernels' columns), e.g. core.aovs."""
+        return self._params, self._row_index()
+
     def view(self, idx) -> "BSDF":
         """The BSDF of rows ``idx`` (indices or a mask) of this one, sharing its parameters."""
         idx = np.asarray(idx)

@@ -190,3 +190,24 @@ def test_one_warning_per_pass_kaustika_cannot_produce(scenes, tmp_path):
     for name in expected:
         assert sum(f"'{name}'" in w or name in w for w in warned) == 1, (name, warned)
     assert "Depth" in k and "Ambient Occlusion" not in k
+
+
+def test_denoising_features_through_glass_match_cycles(scenes, tmp_path):
+    """Seen through the smooth glass ball, the albedo and normal are those of the surface
+    behind it (reflected or refracted: each sample picks one), as Cycles'.  Per pixel both
+    are 16-sample estimates; their means over the ball agree within 4 standard errors of
+    the per-pixel differences."""
+    def number(scene):
+        scene.objects["GlassBall"].pass_index = 1
+    blend = os.path.join(scenes, "glass_caustic.blend")
+    flags = ("use_pass_object_index",)
+    k, _ = render_layers(blend, str(tmp_path / "k.exr"), "KAUSTIKA", flags=flags, prepare=number, passes=1)
+    c, _ = render_layers(blend, str(tmp_path / "c.exr"), "CYCLES", flags=flags, prepare=number)
+    ball = (k["Object Index"][..., 0] == 1) & (c["Object Index"][..., 0] == 1)
+    assert ball.sum() > 50
+    for name in ("Denoising Albedo", "Denoising Normal"):
+        d = (k[name] - c[name])[ball]
+        bound = 4.0 * np.sqrt(np.mean(d ** 2, axis=0) / len(d)) + 1e-4
+        assert np.all(np.abs(d.mean(axis=0)) <= bound), (name, d.mean(axis=0), bound)
+    # Not the glass's own colour: the floor seen through it is darker than white glass.
+    assert k["Denoising Albedo"][ball].mean() < 0.8
