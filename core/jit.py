@@ -51,6 +51,17 @@ def compile_state() -> dict:
     return {"cache_hits": hits, "cache_misses": misses}
 
 
+def cache_folders() -> set[str]:
+    """Folders the kernels made so far are cached in (numba's cache locator chose them):
+    the add-on's own ``__pycache__`` folders where it can write there, otherwise numba's
+    user-wide cache folder (appdirs' user cache: ~/.cache/numba, %LOCALAPPDATA%\\numba\\Cache,
+    ~/Library/Caches/numba).  Empty when numba's layout is not as expected."""
+    try:
+        return {str(k._cache._cache_path) for k in _COMPILED}
+    except AttributeError:     # numba's cache layout is not public API
+        return set()
+
+
 def cache_is_warm() -> bool:
     """Whether every kernel made so far has compiled code in the disk cache for its current
     source (numba's cache index, read without loading the code); False when unsure."""

@@ -19,6 +19,13 @@ radius VCM probes in pass 0) travels with the job (Integrator.shared_state), so 
 reproduce the main process's passes exactly (pm's visibility cells, which grow with the
 lookups that miss them, grow in each process from its own).
 
+**Start method.**  A worker is started the way multiprocessing's ``spawn`` start method
+(the only one on Windows, the default on macOS) starts a child, on every system: a new
+interpreter that inherits nothing of this process but its environment, its arguments and
+what is sent over the pipe; nothing is forked (a fork would copy Blender and its threads,
+and does not exist on Windows).  So Linux runs the same start-up path as Windows and macOS
+(tests/core/test_spawn.py).
+
 Messages are pickled tuples over the worker's stdin and a copy of its stdout (its own
 prints and C libraries' output go to stderr):
     main -> worker:  ("path", sys.path), ("job", payload), then ("pass", index) ...,
@@ -55,7 +62,7 @@ STOP_TIMEOUT = 10.0
 # Run by ``python -c``: recreate the package under its own name from its directory (its
 # parents, e.g. Blender's ``bl_ext.user_default``, as empty namespaces), then serve.
 BOOTSTRAP = r"""
-import importlib, importlib.util, sys, types
+import importlib, importlib.util, os, sys, types
 package, root = sys.argv[1], sys.argv[2]
 parts = package.split(".")
 for i in range(1, len(parts)):
@@ -68,7 +75,8 @@ for i in range(1, len(parts)):
             module.__path__ = []
             sys.modules[name] = module
 if package not in sys.modules:
-    spec = importlib.util.spec_from_file_location(package, root + "/__init__.py", submodule_search_locations=[root])
+    spec = importlib.util.spec_from_file_location(package, os.path.join(root, "__init__.py"),
+                                                  submodule_search_locations=[root])
     module = importlib.util.module_from_spec(spec)
     sys.modules[package] = module
     spec.loader.exec_module(module)
