@@ -209,4 +209,5 @@ class CameraRays:
         """Distance back along the unit directions d from points o to the lens plane (z = 0
         in camera space): how far a camera ray's origin on the near clip plane is from the
         lens point it left (for a pinhole, from the camera's position)."""
-        return ((o - self.position) @ self.forward) / np.maximum(d @ self.forward, 1e-300)
+        return np.einsum("ij,j->i", o - self.position, self.forward) / np.maximum(
+            np.einsum("ij,j->i", d, self.forward), 1e-300)
