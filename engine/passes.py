@@ -132,6 +132,23 @@ def material_pass_indices(core_scene) -> np.ndarray:
     return out
 
 
+# The viewport's guides: one filter sample per pixel (with the centre ray), a sixteenth of
+# F12's cost; the denoiser tolerates their aliasing at a preview's resolution.
+PREVIEW_GUIDE_SAMPLES = 1
+
+
+def denoised_preview(core_scene, image: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
+    """The rendered viewport's finished image denoised (guides of PREVIEW_GUIDE_SAMPLES),
+    and a note for the status line; the image as it is where OIDN is missing."""
+    from .denoise import DenoiserUnavailable, denoise
+    guides = aovs.data_passes(core_scene, ["Denoising Albedo", "Denoising Normal"], seed=seed,
+                              samples=PREVIEW_GUIDE_SAMPLES)
+    try:
+        return denoise(image, guides["Denoising Albedo"], guides["Denoising Normal"]), "denoised"
+    except DenoiserUnavailable as ex:
+        return image, f"denoising skipped: {ex}"
+
+
 def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn) -> dict:
     """{pass name: (h, w, c) image, rows top-down} for the render result: the enabled data
     passes and Combined (denoised with ``settings.denoise``, the noisy one then as

@@ -258,8 +258,14 @@ class BackgroundRender:
             seconds = final_stats.phases.get("camera_passes", 0.0)
             algorithm = (f"auto: {final_stats.algorithm}" if final_stats.auto_choice
                          else final_stats.algorithm)
-            self._publish(generation, image, f"Kaustika | done: {final_stats.passes} passes | "
-                          f"{algorithm} | {format_seconds(seconds)}", done=True)
+            message = f"Kaustika | done: {final_stats.passes} passes | {algorithm} | {format_seconds(seconds)}"
+            if getattr(settings, "denoise", False):   # the finished image only (guides cost passes)
+                from .passes import denoised_preview
+                self._publish(generation, image, f"{message} | denoising")
+                image, note = denoised_preview(stage_scene, image, int(settings.seed))
+                message = f"{message} | {note}"
+            if not stop.is_set():
+                self._publish(generation, image, message, done=True)
 
 
 def data_changed(depsgraph) -> bool:

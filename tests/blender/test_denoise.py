@@ -9,6 +9,8 @@ Denoising Albedo / Normal passes) through Blender's pipeline.
   (from the Object Index pass), the denoised image's error against a long render is below
   the noisy one's (a blur that crossed the edge would mix sphere and floor there and lose
   to the noise; a 2-pixel box blur does, tested below).
+* The rendered viewport denoises its finished image (guides of one sample per pixel), closer
+  to the reference than the same viewport render without it.
 * ``kaustika report`` renders with denoising off whatever the scene says.
 """
 from __future__ import annotations
@@ -98,6 +100,38 @@ def test_glass_silhouette_is_not_smeared(glass):
     assert err(den["Combined"]) < err(noisy), (err(den["Combined"]), err(noisy))
     # The check can fail: a blur of the noisy image across the outline loses to the noise.
     assert err(box_blur(noisy)) > err(noisy)
+
+
+def viewport_image(bpy, denoise: bool, passes: int = 8):
+    """The finished rendered-viewport frame (top-down RGBA) looking through the camera of
+    the open scene, and its status message."""
+    from kaustika.engine.viewport import ViewportSession, ViewState
+    scene = bpy.context.scene
+    scene.kaustika.denoise, scene.kaustika.viewport_passes, scene.kaustika.seed = denoise, passes, 5
+    scene.kaustika.algorithm, scene.kaustika.viewport_time = "pt", 0.0
+    w, h = scene.render.resolution_x, scene.render.resolution_y
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    cam = scene.camera.evaluated_get(depsgraph)
+    view = ViewState.from_matrices(cam.matrix_world.inverted(), cam.calc_matrix_camera(depsgraph, x=w, y=h), w, h)
+    session = ViewportSession()
+    try:
+        session.update(depsgraph, view)
+        frame = session.renderer.wait(timeout=300)
+        assert frame is not None and frame.done and frame.error is None, frame and frame.message
+        return frame.pixels.reshape(h, w, 4)[::-1], frame.message
+    finally:
+        assert session.free()
+
+
+def test_rendered_viewport_denoises_its_finished_image(scenes, bpy_session, cycles_reference):
+    from kaustika.engine import batch
+    ref = np.mean([cycles_reference("cornell", CORNELL_REF_SPP, s) for s in CORNELL_REF_SEEDS], axis=0)
+    batch.open_blend(os.path.join(scenes, "cornell.blend"))
+    noisy, message_noisy = viewport_image(bpy_session, False)
+    den, message = viewport_image(bpy_session, True)
+    assert message.endswith("| denoised") and "denois" not in message_noisy
+    assert np.all(np.isfinite(den))
+    assert relmse(den, ref) < 0.5 * relmse(noisy, ref), (relmse(den, ref), relmse(noisy, ref))
 
 
 def test_report_never_denoises(scenes, tmp_path):
