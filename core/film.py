@@ -28,7 +28,11 @@ noise 9-fold; q is the smaller of its square and I^2, so a dark pixel beside a b
 same formula (10 seeds, 16 x 16 boxes): pt 8 passes 0.0446 vs 0.0440, point-lit 32 passes
 0.066 vs 0.070 (I^2: 0.045), bpt 16 passes 0.0118 vs 0.0110, lt 8 passes 0.49 vs 0.45.
 The estimate sees noise only, never bias (a photon map's blur): for pm and pppm it is the
-noise of their estimate, not its distance from the converged image.
+noise of their estimate, not its distance from the converged image.  Nor does it see paths
+that no pass has found yet: pt's caustic through a glass block (found only by BSDF samples
+that hit the lamp through the glass) is absent from both halves of the first passes, and
+the estimate is then far too low (16 x 16, 4 seeds: passes x estimate 0.3-1.0 at 4 passes,
+5-6 at 128); use an algorithm that finds those paths (pppm, vcm) or a tighter target.
 
 The progressive estimate of sppm and ppm (``progressive``) is one running estimate refined
 by every pass (radius, photon count and flux carry over), so it cannot be dealt to halves;
@@ -42,6 +46,14 @@ import numpy as np
 # relMSE's epsilon, as engine/metrics.py (what ``kaustika report`` measures) and tests/stats.py:
 # mean((x - r)^2 / (r^2 + RELMSE_EPS)).  tests/core/test_noise_target.py checks they agree.
 RELMSE_EPS = 0.01
+
+# Passes before the noise target may stop a render (core.render).  The estimate is unbiased
+# for any pass count, but a rare bright path (a firefly, a caustic found by chance) is missing
+# from both halves of a few passes, so early estimates are low more often than high, and
+# stopping at the first low one favours that luck.  Measured on a point-lit box (pt, 16 x 16,
+# 4 seeds): passes x estimate, which independent passes keep constant, is 0.5-0.7 of its
+# 128-pass value after 4 passes and 0.75-0.9 after 8.
+MIN_NOISE_PASSES = 8
 
 
 class _Half:

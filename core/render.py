@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import accel, bsdf, jit, lights, path_kernels
-from .film import Film
+from .film import MIN_NOISE_PASSES, Film
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .scene import Scene
 from .settings import RenderSettings
@@ -71,14 +71,6 @@ class RenderStats:
             "auto": dict(self.auto_choice),
             "noise_estimate": self.noise_estimate, "stopped_by": self.stopped_by,
         }
-
-
-# Passes before the noise target may stop a render: the estimate is unbiased for any pass
-# count, but with one pass per half it rests on one difference per pixel, where a rare bright
-# path (a firefly, a caustic) is most likely in neither half, so the estimate is low more
-# often than high; and stopping at the first low value favours such luck.  Two passes per half
-# halve the spread of each pixel's term.
-MIN_NOISE_PASSES = 4
 
 
 class Cancelled(Exception):

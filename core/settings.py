@@ -75,7 +75,7 @@ SETTINGS: tuple[Setting, ...] = (
             "Wall-clock budget in seconds (0 = no limit, stop after the passes)", 0.0, 1e7, 3600.0),
     Setting("noise_target", float, 0.0, "Noise Target",
             "Stop once the image's estimated relMSE (its noise, from two halves of the passes; the "
-            "metric of 'kaustika report') is at most this (0 = off; checked after 4 passes). Not "
+            "metric of 'kaustika report') is at most this (0 = off; checked from the 8th pass on). Not "
             "applied by sppm and ppm, whose photon estimate cannot be split", 0.0, 1e6, 0.1),
     Setting("seed", int, 0, "Seed", "Random seed; the same seed gives the same image", 0, 2**31 - 1),
     Setting("samples_per_pass", int, 1, "Samples per Pass",

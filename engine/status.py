@@ -4,6 +4,8 @@ No bpy here: it reads only the :class:`core.render.Progress` that every pass rep
 """
 from __future__ import annotations
 
+from ..core.film import MIN_NOISE_PASSES
+
 
 def format_seconds(seconds: float) -> str:
     """'8 s', '2 min 05 s', '1 h 03 min' (what a status line has room for)."""
@@ -18,12 +20,16 @@ def format_seconds(seconds: float) -> str:
 
 
 class TimeLeft:
-    """Seconds left of a render, from its pass rate (a pass budget) and its time limit.
+    """Seconds left of a render, from its pass rate (a pass budget), its time limit and its
+    noise target.
 
     The rate is measured from the end of the first pass on: the first pass also holds the
     set-up (scene analysis, acceleration structure, photon maps of the first pass), which
-    the remaining passes do not repeat.  With both a pass budget and a time limit the
-    render ends at whichever comes first, so the estimate is the smaller of the two.
+    the remaining passes do not repeat.  The render ends at whichever rule comes first, so
+    the estimate is the smallest.  Toward a noise target: the relMSE of independent passes
+    falls as 1/passes (the variance of a mean), so done * estimate / target passes reach it
+    (no sooner than MIN_NOISE_PASSES); pppm's falls more slowly (its radius
+    shrinks), so there the time is a lower bound.
     """
 
     def __init__(self):
@@ -38,12 +44,17 @@ class TimeLeft:
         estimates = []
         if limit > 0:
             estimates.append(max(0.0, limit - elapsed))
-        if total > 0 and done >= 1:
-            if done > 1:
-                per_pass = (elapsed - self._first_pass_end) / (done - 1)
-            else:
-                per_pass = elapsed
+        per_pass = None
+        if done > 1:
+            per_pass = (elapsed - self._first_pass_end) / (done - 1)
+        elif done == 1:
+            per_pass = elapsed
+        if total > 0 and per_pass is not None:
             estimates.append(max(0, total - done) * per_pass)
+        noise, target = progress.noise_estimate, float(progress.noise_target)
+        if target > 0 and noise is not None and per_pass is not None:
+            needed = max(done * noise / target, MIN_NOISE_PASSES)
+            estimates.append(max(0.0, needed - done) * per_pass)
         return min(estimates) if estimates else None
 
     def text(self, progress) -> str:
