@@ -174,6 +174,54 @@ def test_blenders_validator_accepts_each_zip(package_zips, platform):
     assert proc.returncode == 0 and "FATAL_ERROR" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
 
 
+def _oldest_system(wheel: str) -> tuple[int, int]:
+    """(major, minor) of the newest system version a wheel's platform tags require at least:
+    manylinux_2_28 -> glibc (2, 28), macosx_13_0 -> macOS (13, 0); win: (0, 0)."""
+    oldest = None
+    for tag in os.path.basename(wheel)[:-len(".whl")].split("-")[-1].split("."):
+        parts = tag.split("_")
+        if parts[0] in ("manylinux", "macosx") and parts[1].isdigit() and parts[2].isdigit():
+            version = (int(parts[1]), int(parts[2]))
+            oldest = version if oldest is None else min(oldest, version)
+    return oldest or (0, 0)
+
+
+def test_wheels_run_on_the_oldest_system_the_pins_promise(package_zips):
+    """tools/wheels.txt's pip tag per platform (manylinux_2_28, macosx_13_0) is the oldest
+    system its zip runs on (README says macOS 13): no bundled wheel needs a newer one."""
+    import zipfile
+    for platform, pip_tag in packaging.read_pins()[2]:
+        promised = _oldest_system("x-1-cp311-cp311-" + pip_tag + ".whl")
+        names = zipfile.ZipFile(package_zips[platform]).namelist()
+        wheels = [n for n in names if n.startswith("wheels/")]
+        assert wheels and all(_oldest_system(w) <= promised for w in wheels), (platform, wheels)
+    assert _oldest_system("scipy-1.17.1-cp311-cp311-macosx_14_0_arm64.whl") > (13, 0)   # would be caught
+
+
+REFUSE_FOREIGN = textwrap.dedent(r"""
+    import os, sys
+    import bpy
+    for zip_path in sys.argv[1:]:
+        bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+    root = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions", "user_default")
+    print("INSTALLED", sorted(n for n in os.listdir(root) if not n.startswith(".")) if os.path.isdir(root) else [])
+""")
+
+
+def test_blender_refuses_the_zips_of_other_platforms(package_zips, tmp_path):
+    """The platform written into each zip's manifest is the one Blender checks: on this
+    Linux machine the Windows and macOS zips do not install."""
+    profile = tmp_path / "profile"
+    profile.mkdir()
+    foreign = [package_zips["windows-x64"], package_zips["macos-arm64"]]
+    proc = subprocess.run([sys.executable, "-c", REFUSE_FOREIGN, *foreign], capture_output=True, text=True,
+                          env=dict(os.environ, BLENDER_USER_RESOURCES=str(profile)), cwd=str(tmp_path), timeout=600)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-2000:]
+    assert "INSTALLED []" in out, out[-2000:]
+    assert "isn't one of (windows-x64)" in out and "isn't one of (macos-arm64)" in out, out[-2000:]
+
+
 def test_wheel_fits_reads_platform_tags():
     """The checker above must be able to fail: foreign tags are refused."""
     linux = "scipy-1.17.1-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl"
