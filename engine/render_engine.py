@@ -32,7 +32,8 @@ ENGINE_ID = "KAUSTIKA"
 # (photon_tracing, tree_build, gathering) of algorithms that run them inside a pass.
 PHASES = ("export", "accel_build", "photon_tracing", "tree_build", "gathering", "camera_passes")
 _PHASE_LABELS = {"export": "export", "accel_build": "accel", "photon_tracing": "photons",
-                 "tree_build": "trees", "gathering": "gather", "camera_passes": "passes"}
+                 "tree_build": "trees", "gathering": "gather", "camera_passes": "passes",
+                 "data_passes": "data passes"}
 
 
 def effects_summary(stats: dict) -> str:
@@ -194,8 +195,10 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                                                   should_stop=self.test_break,
                                                   on_status=lambda msg: self.update_stats("", f"Kaustika | {msg}"))
             from . import passes        # the data passes and denoising (never for a thumbnail)
+            t_passes = time.perf_counter()
             images = {"Combined": film.image()} if preview else \
                 passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once)
+            passes_seconds = time.perf_counter() - t_passes
             for name, layer_image in images.items():
                 rpass = _result_pass(result, name)
                 if rpass is not None:
@@ -204,6 +207,8 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 stats_out["part_file"] = _write_part_file(self, scene, film, core_scene, settings, stats)
             d = stats.as_dict()
             d["phases"]["export"] = round(float(info.get("seconds", 0.0)), 6)
+            if len(images) > 1:       # data passes or denoising were computed
+                d["phases"]["data_passes"] = round(passes_seconds, 6)
             for phase in PHASES:
                 d["phases"].setdefault(phase, 0.0)
             stats_out.update(d)

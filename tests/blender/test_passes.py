@@ -211,3 +211,11 @@ def test_denoising_features_through_glass_match_cycles(scenes, tmp_path):
         assert np.all(np.abs(d.mean(axis=0)) <= bound), (name, d.mean(axis=0), bound)
     # Not the glass's own colour: the floor seen through it is darker than white glass.
     assert k["Denoising Albedo"][ball].mean() < 0.8
+
+
+def test_data_passes_are_timed(cornell_layers, scenes, tmp_path):
+    _, _, stats = cornell_layers
+    assert stats["phases"]["data_passes"] > 0 and "data passes" in stats["status"]
+    _, plain = render_layers(os.path.join(scenes, "cornell.blend"), str(tmp_path / "k.exr"), "KAUSTIKA",
+                             flags=(), denoising_data=False, passes=1)
+    assert "data_passes" not in plain["phases"] and "data passes" not in plain["status"]
