@@ -1,7 +1,7 @@
 """The ``kaustika`` command line.
 
     kaustika render SCENE.blend -o OUT.exr|OUT.png [--algorithm A] [--time SECONDS]
-        [--passes N] [--resolution WxH] [--seed N] [--frame N] [--stats FILE.json]
+        [--passes N] [--noise-target RELMSE] [--resolution WxH] [--seed N] [--frame N] [--stats FILE.json]
         [--set NAME=VALUE ...] [--part K/N]
     kaustika merge PART.kpart.npz ... -o OUT.exr [--stats FILE.json]
     kaustika report SCENE.blend -o REPORT_DIR [--budgets 2,4,8,16,32] [--resolution WxH]
@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--algorithm", help=f"one of: {algos}")
     r.add_argument("--time", type=float, metavar="SECONDS", help="wall-clock budget (0 = none)")
     r.add_argument("--passes", type=int, metavar="N", help="number of passes (0 = until --time)")
+    r.add_argument("--noise-target", type=float, metavar="RELMSE",
+                   help="also stop once the image's estimated relMSE is at most this (0 = off; "
+                        "from the 8th pass on; the estimate and the rule that stopped are in --stats)")
     r.add_argument("--resolution", metavar="WxH", help="override the resolution (percentage becomes 100)")
     r.add_argument("--seed", type=int, metavar="N")
     r.add_argument("--frame", type=int, metavar="N", help="frame to render (default: the file's current frame)")
@@ -175,7 +178,7 @@ def _precheck(args) -> None:
     if args.part is None:
         check_output(args.output)
     for name, value in (("algorithm", args.algorithm), ("passes", args.passes),
-                        ("time_limit", args.time), ("seed", args.seed)):
+                        ("time_limit", args.time), ("seed", args.seed), ("noise_target", args.noise_target)):
         if value is not None:
             SETTINGS_BY_NAME[name].check(value)
     from .inputs import parse_resolution, parse_set
@@ -206,6 +209,8 @@ def cmd_render(args) -> int:
     import shutil
     import tempfile
     sets = list(args.sets)
+    if args.noise_target is not None:
+        sets.append(("noise_target", float(args.noise_target)))
     if args.part is not None:
         from ..core.parts import PartSpec
         part = PartSpec.parse(args.part)

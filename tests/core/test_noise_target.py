@@ -212,3 +212,19 @@ def test_invalid_targets_are_refused(value, reason):
 def test_a_target_alone_does_not_bound_a_render():
     with pytest.raises(SettingsError, match="noise target alone may never be reached"):
         RenderSettings.from_mapping({"noise_target": 0.01, "passes": 0, "time_limit": 0.0})
+
+
+def test_time_left_toward_the_target():
+    """The status line's time left: relMSE of independent passes falls as 1/passes, so 10
+    passes at 0.04 reach 0.01 after 40; the smallest rule wins."""
+    from kaustika.core.render import Progress
+    from kaustika.engine.status import TimeLeft
+    left = TimeLeft()
+    left.seconds(Progress(1, 1000, 2.0, 0.0, 0.0, ""))                       # first pass ends at 2 s
+    assert left.seconds(Progress(10, 1000, 11.0, 0.0, 0.01, "", 0.04, 0.01)) == pytest.approx(30.0)
+    assert left.seconds(Progress(10, 12, 11.0, 0.0, 0.8, "", 0.04, 0.01)) == pytest.approx(2.0)   # passes first
+    assert left.seconds(Progress(10, 1000, 11.0, 0.0, 0.01, "", None, 0.01)) == pytest.approx(990.0)
+    early = TimeLeft()
+    early.seconds(Progress(1, 1000, 1.0, 0.0, 0.0, ""))
+    # Below the target after 2 passes: still MIN_NOISE_PASSES to go.
+    assert early.seconds(Progress(2, 1000, 2.0, 0.0, 0.0, "", 0.001, 0.01)) == pytest.approx(MIN_NOISE_PASSES - 2)
