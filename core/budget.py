@@ -81,6 +81,15 @@ GEOMETRY_TRANSFORM_BYTES_PER_TRIANGLE = 3 * 72                                  
 ACCEL_BYTES_PER_TRIANGLE = 300
 
 
+# A worker process (core.processes) before its scene: the interpreter, numpy, scipy, numba
+# with the kernels loaded from the disk cache, Embree: 167 MiB resident measured after one
+# pt pass over a 24-triangle scene (Linux, CPython 3.11), rounded up.
+WORKER_BASE_BYTES = 192 * 2**20
+# A worker's one-pass film (sums, splats, counts: 56 B/px), its pickled copy on the way
+# out and the copy this process unpickles.
+WORKER_FILM_BYTES_PER_PIXEL = 3 * 56
+
+
 class MemoryBudgetError(SettingsError):
     """A render refused before allocating: it needs more memory than the machine has."""
 
@@ -202,6 +211,16 @@ def check_export_memory(triangles: int, largest_mesh_triangles: int, width: int,
         (geometry_bytes(triangles, largest_mesh_triangles), f"the geometry ({int(triangles):,} triangles)"),
         (accel_bytes(triangles), "the acceleration structure"),
         film_need(width, height)], available)
+
+
+def worker_bytes(scene) -> int:
+    """Memory one worker process takes beside its passes' own (core.processes): its
+    interpreter and libraries, its copy of the geometry, its own acceleration structure and
+    its one-pass films (none of which this process's budget counted: it holds its own)."""
+    x0, y0, x1, y1 = scene.camera.render_region
+    triangles = scene.geometry.count
+    return (WORKER_BASE_BYTES + triangles * (GEOMETRY_BYTES_PER_TRIANGLE + ACCEL_BYTES_PER_TRIANGLE)
+            + (x1 - x0) * (y1 - y0) * WORKER_FILM_BYTES_PER_PIXEL)
 
 
 def check_render_memory(scene, available: int | None = None) -> int:

@@ -97,17 +97,21 @@ def process_count(requested: int) -> int:
     return cpu_count() if int(requested) <= 0 else int(requested)
 
 
-def affordable_workers(wanted: int, pass_bytes: int, available: int | None = None) -> int:
+def affordable_workers(wanted: int, pass_bytes: int, available: int | None = None,
+                       process_bytes: int = 0) -> int:
     """How many of ``wanted`` workers fit in memory beside this process when a pass takes
-    ``pass_bytes`` at its peak (core.budget's estimate and limit, MEMORY_FRACTION of what
-    the kernel says is available, with one pass left for this process)."""
+    ``pass_bytes`` at its peak and a worker ``process_bytes`` more of its own (its scene,
+    Embree scene and films: core.budget.worker_bytes), within core.budget's limit
+    (MEMORY_FRACTION of what the system says is available), with one pass left for this
+    process."""
     from .budget import MEMORY_FRACTION, available_memory
-    if pass_bytes <= 0:
+    per_worker = int(pass_bytes) + int(process_bytes)
+    if per_worker <= 0:
         return wanted
     avail = available_memory() if available is None else available
     if avail is None:
         return wanted
-    return max(0, min(wanted, int(MEMORY_FRACTION * avail // pass_bytes) - 1))
+    return max(0, min(wanted, int((MEMORY_FRACTION * avail - max(int(pass_bytes), 0)) // per_worker)))
 
 
 def python_executable() -> str | None:

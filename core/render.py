@@ -100,7 +100,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
     passes part_index-1, part_index-1+part_count, ... of ``passes``, by global index), and
     only algorithms with independent passes accept it."""
-    from .budget import check_render_memory
+    from .budget import check_render_memory, worker_bytes
     from .integrators import make_integrator
     from .parts import PartSpec
     from .settings import SettingsError
@@ -249,11 +249,13 @@ def render_film(scene: Scene, settings: RenderSettings,
                 if remaining >= MIN_REMAINING_SECONDS:
                     wanted = min(spare, passes_wanted - queue["next"]) if passes_total else spare
                     need = integrator.pass_bytes()
-                    count = affordable_workers(wanted, need)
+                    own = worker_bytes(scene)      # a worker's scene, Embree scene and films
+                    count = affordable_workers(wanted, need, process_bytes=own)
                     if count < wanted:
                         stats.warnings.append(
                             f"{1 + count} of {1 + wanted} processes: a {integrator.name} pass needs about "
-                            f"{need / 1e9:.2f} GB, and each process renders passes of its own")
+                            f"{need / 1e9:.2f} GB, and each process renders passes of its own "
+                            f"beside {own / 1e9:.2f} GB for its copy of the scene, its Embree scene and films")
                     spare = 0
                     if count > 0:
                         workers = PassWorkers(count, worker_payload(scene, settings, integrator))

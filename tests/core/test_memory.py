@@ -177,3 +177,22 @@ def test_windows_memory_status_matches_its_c_layout():
     # layout would read ullAvailPhys from the wrong offset.
     assert ctypes.sizeof(budget.MEMORYSTATUSEX) == 64
     assert budget.MEMORYSTATUSEX.ullAvailPhys.offset == 16
+
+
+def test_workers_are_limited_by_their_own_copy_of_the_scene(monkeypatch):
+    """Each worker process holds its interpreter, its copy of the geometry, its Embree scene
+    and its films: where memory holds one such copy beside this process, one worker starts
+    (pt, whose passes need no memory of their own to speak of)."""
+    import kaustika.core.render as core_render
+    from kaustika.core import processes
+    monkeypatch.setattr(core_render, "MIN_REMAINING_SECONDS", 0.0)
+    scene = cornell_scene(size=12)
+    own = budget.worker_bytes(scene)
+    assert own > budget.WORKER_BASE_BYTES
+    monkeypatch.setattr(budget, "available_memory", lambda: int(1.5 * own / budget.MEMORY_FRACTION))
+    _, stats = render(scene, RenderSettings.from_mapping({"algorithm": "pt", "passes": 6, "seed": 4, "processes": 3}))
+    assert stats.passes == 6 and stats.counters.get("processes") == 2, (stats.counters, stats.warnings)
+    assert any(w.startswith("2 of 3 processes") and "its copy of the scene" in w for w in stats.warnings), stats.warnings
+    # The photon pass and the copy add up; without a copy, the old rule (one pass for this process).
+    assert processes.affordable_workers(3, 10, 100, process_bytes=25) == 2      # (80 - 10) // 35
+    assert processes.affordable_workers(3, 10, 100) == 3 and processes.affordable_workers(9, 10, 100) == 7
