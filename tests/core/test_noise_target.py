@@ -131,6 +131,21 @@ def test_halves_of_worker_passes_and_parts_add_up():
     assert one.relmse_estimate() == pytest.approx(merged.relmse_estimate(), rel=1e-12)
 
 
+def test_worker_processes_fill_both_halves(monkeypatch):
+    """Passes rendered by worker processes (core.processes) are dealt to the halves as they
+    arrive: the halves stay within one pass of each other and the estimate is that of one
+    process up to which passes went where (4 standard deviations of a 256-pixel estimate)."""
+    import kaustika.core.render as core_render
+    monkeypatch.setattr(core_render, "MIN_REMAINING_SECONDS", 0.0)
+    scene = cornell_scene(size=16)
+    one, one_stats = render_film(scene, _settings("pt", passes=12, seed=3))
+    two, two_stats = render_film(scene, _settings("pt", passes=12, seed=3, processes=2))
+    assert two_stats.counters.get("worker_passes", 0) >= 1
+    assert sum(two.half_passes) == 12 and abs(two.half_passes[0] - two.half_passes[1]) <= 1
+    print(f"one process {one_stats.noise_estimate:.4f}, two {two_stats.noise_estimate:.4f}")
+    assert two_stats.noise_estimate == pytest.approx(one_stats.noise_estimate, rel=4 * math.sqrt(2 / 256))
+
+
 def test_splat_passes_count_in_their_half():
     """Light tracing adds splat passes to the film directly (film.splat_passes += 1): they
     count in the half of the pass that added them, so the halves normalise correctly."""
