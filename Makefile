@@ -28,6 +28,8 @@ test-core: venv
 test-blender: scenes
 	$(VPY) -m pytest tests/blender $(PYTEST_ARGS)
 
+# One extension zip per platform of blender_manifest.toml in dist/ (Blender's build
+# --split-platforms; each validated by Blender's validator), wheels from tools/wheels.txt.
 package: venv
 	$(VPY) tools/package.py
 
