@@ -160,8 +160,9 @@ class DataPassRenderer:
         # Cycles' camera space: Blender's with z negated (looking down +z).
         self.world_to_camera = (c[:3, :3] * np.array([1.0, 1.0, -1.0])).T
 
-    def render(self) -> dict:
-        """{name: (h, w, channels) float32 array}, rows top-down as the film's image."""
+    def render(self, should_stop=None) -> dict | None:
+        """{name: (h, w, channels) float32 array}, rows top-down as the film's image; None
+        when ``should_stop()`` turned true (polled between blocks of pixels)."""
         rw, rh = self.rays.region_width, self.rays.region_height
         out = {name: np.zeros((rh * rw, CHANNELS[name])) for name in self.names}
         if not self.names or rw * rh == 0:
@@ -169,6 +170,8 @@ class DataPassRenderer:
         per_chunk = max(1, CHUNK_RAYS // self.samples)
         try:
             for lo in range(0, rw * rh, per_chunk):
+                if should_stop is not None and should_stop():
+                    return None
                 pixels = np.arange(lo, min(lo + per_chunk, rw * rh))
                 for name, values in self._chunk(pixels).items():
                     out[name][pixels] = values
@@ -194,7 +197,10 @@ class DataPassRenderer:
         geo, scene = self.scene.geometry, self.scene
         prim = np.where(hit, hits.prim, 0)
         corners = geo.uvs if len(geo.uvs) == geo.count else None
-        p, ng, ns, mat, attrs = self.accel.surface(prim, hits.u, hits.v, geo.normals, geo.material, corners)
+        if geo.count:
+            p, ng, ns, mat, attrs = self.accel.surface(prim, hits.u, hits.v, geo.normals, geo.material, corners)
+        else:                      # nothing to hit: every pass is the background's
+            p, ng, ns, mat, attrs = o, -d, -d, np.zeros(n, np.int64), None
         values = {}
         want = set(self.names)
         first = np.arange(0, n, s)          # each pixel's centre ray
@@ -205,7 +211,8 @@ class DataPassRenderer:
         if "Position" in want:
             values["Position"] = np.where(hit[:, None], p, 0.0)[first]
         if "Object Index" in want:
-            values["Object Index"] = np.where(hit, self.object_index[prim], 0.0)[first, None]
+            ids = self.object_index[prim] if len(self.object_index) else np.zeros(n)
+            values["Object Index"] = np.where(hit, ids, 0.0)[first, None]
         if "Material Index" in want:
             values["Material Index"] = np.where(hit, self.material_index[np.clip(mat, 0, len(self.material_index) - 1)],
                                                 0.0)[first, None]
@@ -290,6 +297,6 @@ class DataPassRenderer:
         return albedo, normal, depth
 
 
-def data_passes(scene, names, **kwargs) -> dict:
-    """The data passes ``names`` of ``scene`` (see DataPassRenderer)."""
-    return DataPassRenderer(scene, names, **kwargs).render()
+def data_passes(scene, names, should_stop=None, **kwargs) -> dict | None:
+    """The data passes ``names`` of ``scene`` (see DataPassRenderer; None if stopped)."""
+    return DataPassRenderer(scene, names, **kwargs).render(should_stop)

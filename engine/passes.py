@@ -137,23 +137,27 @@ def material_pass_indices(core_scene) -> np.ndarray:
 PREVIEW_GUIDE_SAMPLES = 1
 
 
-def denoised_preview(core_scene, image: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
+def denoised_preview(core_scene, image: np.ndarray, seed: int = 0, should_stop=None) -> tuple[np.ndarray, str]:
     """The rendered viewport's finished image denoised (guides of PREVIEW_GUIDE_SAMPLES),
-    and a note for the status line; the image as it is where OIDN is missing."""
+    and a note for the status line; the image as it is where OIDN is missing or the
+    viewport restarted meanwhile (``should_stop()``)."""
     from .denoise import DenoiserUnavailable, denoise
     guides = aovs.data_passes(core_scene, ["Denoising Albedo", "Denoising Normal"], seed=seed,
-                              samples=PREVIEW_GUIDE_SAMPLES)
+                              samples=PREVIEW_GUIDE_SAMPLES, should_stop=should_stop)
+    if guides is None:
+        return image, "denoising stopped"
     try:
         return denoise(image, guides["Denoising Albedo"], guides["Denoising Normal"]), "denoised"
     except DenoiserUnavailable as ex:
         return image, f"denoising skipped: {ex}"
 
 
-def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn) -> dict:
+def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, should_stop=None) -> dict:
     """{pass name: (h, w, c) image, rows top-down} for the render result: the enabled data
     passes and Combined (denoised with ``settings.denoise``, the noisy one then as
     "Noisy Image").  ``warn(message)`` is told once per pass that cannot be produced, and
-    why denoising could not run."""
+    why denoising could not run.  A render stopped (``should_stop()``, Esc) before or while
+    they are computed keeps its Combined alone."""
     view_layer = depsgraph.view_layer
     for name in unsupported_passes(view_layer):
         warn(unsupported_warning(name))
@@ -168,7 +172,10 @@ def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn) -> di
         object_index = geo.object_index if len(geo.object_index) == geo.count else None
         images = aovs.data_passes(core_scene, needed, object_index=object_index,
                                   material_index=material_pass_indices(core_scene),
-                                  mist=mist_settings(depsgraph.scene.world), seed=int(settings.seed))
+                                  mist=mist_settings(depsgraph.scene.world), seed=int(settings.seed),
+                                  should_stop=should_stop)
+        if images is None:
+            return out
         out.update({name: images[name] for name in wanted})
     if denoise:
         from .denoise import DenoiserUnavailable, denoise as oidn

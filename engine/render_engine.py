@@ -197,7 +197,7 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             from . import passes        # the data passes and denoising (never for a thumbnail)
             t_passes = time.perf_counter()
             images = {"Combined": film.image()} if preview else \
-                passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once)
+                passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once, self.test_break)
             passes_seconds = time.perf_counter() - t_passes
             for name, layer_image in images.items():
                 rpass = _result_pass(result, name)

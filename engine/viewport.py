@@ -262,7 +262,7 @@ class BackgroundRender:
             if getattr(settings, "denoise", False):   # the finished image only (guides cost passes)
                 from .passes import denoised_preview
                 self._publish(generation, image, f"{message} | denoising")
-                image, note = denoised_preview(stage_scene, image, int(settings.seed))
+                image, note = denoised_preview(stage_scene, image, int(settings.seed), stop.is_set)
                 message = f"{message} | {note}"
             if not stop.is_set():
                 self._publish(generation, image, message, done=True)
