@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from .jit import device, kernel, row_layout
+from .warp_kernels import cosine_hemisphere, orthonormal_basis
 
 COS_EPS = 1.0e-7
 INV_PI = 1.0 / math.pi
@@ -187,27 +188,6 @@ def beckmann_sample(alpha, u1, u2):
     sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
     phi = 2.0 * math.pi * u2
     return (sin_t * math.cos(phi), sin_t * math.sin(phi), cos_t)
-
-
-@device
-def concentric_disk(u1, u2):
-    """Shirley-Chiu concentric map of [0,1)^2 onto the unit disk (area preserving)."""
-    a = 2.0 * u1 - 1.0
-    b = 2.0 * u2 - 1.0
-    if a == 0.0 and b == 0.0:
-        return 0.0, 0.0
-    if abs(a) > abs(b):
-        r, phi = a, (math.pi / 4.0) * (b / a)
-    else:
-        r, phi = b, (math.pi / 2.0) - (math.pi / 4.0) * (a / b)
-    return r * math.cos(phi), r * math.sin(phi)
-
-
-@device
-def cosine_hemisphere(u1, u2):
-    """pdf cos / pi (Malley: the concentric disk lifted to the hemisphere)."""
-    x, y = concentric_disk(u1, u2)
-    return (x, y, math.sqrt(max(0.0, 1.0 - x * x - y * y)))
 
 
 @device
@@ -799,15 +779,6 @@ def sign(x):
     if x < 0.0:
         return -1.0
     return 0.0
-
-
-@device
-def orthonormal_basis(n):
-    """Tangent frame around a unit normal (Duff et al. 2017)."""
-    s = 1.0 if n[2] >= 0.0 else -1.0
-    a = -1.0 / (s + n[2])
-    b = n[0] * n[1] * a
-    return (1.0 + s * n[0] * n[0] * a, s * b, -s * n[0]), (b, s + n[1] * n[1] * a, -n[1])
 
 
 @device

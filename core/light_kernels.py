@@ -11,8 +11,10 @@ import math
 
 import numpy as np
 
-from .bsdf_kernels import concentric_disk, orthonormal_basis, vdot, vec
+from .bsdf_kernels import vdot, vec
 from .jit import device, kernel, row_layout
+from .warp_kernels import (concentric_disk, frame, orthonormal_basis, uniform_cone, uniform_sphere,
+                           uniform_triangle)
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN
 
 KIND_LAMP, KIND_TRIANGLE, KIND_WORLD = 0, 1, 2          # the emitter kinds of core.lights' table
@@ -23,21 +25,6 @@ _NAMES = [("KIND", 1), ("POSITION", 3), ("DIRECTION", 3), ("RADIUS", 1), ("SPOT_
 COLUMNS, WIDTH = row_layout(_NAMES)
 (KIND, POSITION, DIRECTION, RADIUS, SPOT_HALF_ANGLE, SPOT_BLEND, INTENSITY, RADIANCE, SPHERE, DISK, DELTA, SUN_COS,
  SHAPE, AXIS_U, AXIS_V, AREA, AREA_NORMAL) = (COLUMNS[n][0] for n, _ in _NAMES)
-
-
-@device
-def uniform_cone(u1, u2, cos_max):
-    """Local direction uniform in the cone around +z of cos(half angle) cos_max."""
-    cos_t = 1.0 - u1 * (1.0 - cos_max)
-    sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-    phi = 2.0 * math.pi * u2
-    return (sin_t * math.cos(phi), sin_t * math.sin(phi), cos_t)
-
-
-@device
-def frame(local, t, s, n):
-    return (local[0] * t[0] + local[1] * s[0] + local[2] * n[0], local[0] * t[1] + local[1] * s[1] + local[2] * n[1],
-            local[0] * t[2] + local[1] * s[2] + local[2] * n[2])
 
 
 @device
@@ -194,8 +181,7 @@ def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, tri_normal, tri_ar
             is_delta = lamp[DELTA] > 0.0
         elif k == KIND_TRIANGLE:
             tri = index[e]
-            su = math.sqrt(u1)
-            b1, b2 = 1.0 - su, u2 * su
+            b1, b2 = uniform_triangle(u1, u2)
             b0 = 1.0 - b1 - b2
             dv = (b0 * tri_v[tri, 0, 0] + b1 * tri_v[tri, 1, 0] + b2 * tri_v[tri, 2, 0] - xi[0],
                   b0 * tri_v[tri, 0, 1] + b1 * tri_v[tri, 1, 1] + b2 * tri_v[tri, 2, 1] - xi[1],
@@ -209,10 +195,7 @@ def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, tri_normal, tri_ar
                 l0, l1, l2 = tri_emission[tri, 0], tri_emission[tri, 1], tri_emission[tri, 2]
                 p = d2 / max(tri_area[tri] * cos_l, 1e-300)
         elif not has_env:
-            z = 1.0 - 2.0 * u1
-            rr = math.sqrt(max(0.0, 1.0 - z * z))
-            phi = 2.0 * math.pi * u2
-            w = (rr * math.cos(phi), rr * math.sin(phi), z)
+            w = uniform_sphere(u1, u2)
             l0, l1, l2 = world[0], world[1], world[2]
             p = world_uniform
         else:

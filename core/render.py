@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, bsdf, jit, lights, path_kernels
+from . import accel, bsdf, jit, lights, path_kernels, warp_kernels
 from .film import MIN_NOISE_PASSES, Film
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .scene import Scene
@@ -112,7 +112,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     if on_status is not None and not jit.cache_is_warm():
         on_status("Compiling kernels (first render only)")
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                   path_kernels.warm_up()))
+                                                   path_kernels.warm_up(), warp_kernels.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

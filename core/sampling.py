@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import path_kernels
+from . import warp_kernels as warps
 
 INV_PI = 1.0 / np.pi
 INV_4PI = 1.0 / (4.0 * np.pi)
@@ -32,13 +33,10 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 
 
 def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tangent frame around unit normals (Duff et al. 2017, "Building an orthonormal basis,
-    revisited"): branch-free and continuous except on one meridian."""
-    sign = np.where(n[:, 2] >= 0.0, 1.0, -1.0)
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
-    s = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
+    """Tangent frames (t, s) around unit normals (core.warp_kernels.orthonormal_basis)."""
+    n = _rows(n)
+    t, s = np.empty(n.shape), np.empty(n.shape)
+    warps.orthonormal_bases(n, t, s)
     return t, s
 
 
@@ -47,50 +45,50 @@ def to_local(v, t, s, n):
 
 
 def to_world(v, t, s, n):
-    return v[:, 0:1] * t + v[:, 1:2] * s + v[:, 2:3] * n
+    """Local directions in the frames (t, s, n) (core.warp_kernels.frame)."""
+    out = np.empty((len(v), 3))
+    warps.frames(_rows(v), _rows(t), _rows(s), _rows(n), out)
+    return out
 
 
 def concentric_disk(u: np.ndarray) -> np.ndarray:
     """Shirley-Chiu concentric map of [0,1)^2 onto the unit disk (area preserving)."""
-    a = 2.0 * u[:, 0] - 1.0
-    b = 2.0 * u[:, 1] - 1.0
-    first = np.abs(a) > np.abs(b)
-    safe_a = np.where(a == 0.0, 1.0, a)
-    safe_b = np.where(b == 0.0, 1.0, b)
-    r = np.where(first, a, b)
-    phi = np.where(first, (np.pi / 4.0) * (b / safe_a), (np.pi / 2.0) - (np.pi / 4.0) * (a / safe_b))
-    zero = (a == 0.0) & (b == 0.0)
-    r = np.where(zero, 0.0, r)
-    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
+    out = np.empty((len(u), 2))
+    warps.concentric_disks(_rows(u), out)
+    return out
 
 
 def cosine_hemisphere(u: np.ndarray) -> np.ndarray:
     """Local direction with pdf cos(theta)/pi (Malley's method)."""
-    d = concentric_disk(u)
-    z = np.sqrt(np.maximum(0.0, 1.0 - d[:, 0] ** 2 - d[:, 1] ** 2))
-    return np.stack([d[:, 0], d[:, 1], z], axis=1)
+    out = np.empty((len(u), 3))
+    warps.cosine_hemispheres(_rows(u), out)
+    return out
 
 
 def uniform_sphere(u: np.ndarray) -> np.ndarray:
-    z = 1.0 - 2.0 * u[:, 0]
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * np.pi * u[:, 1]
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    out = np.empty((len(u), 3))
+    warps.uniform_spheres(_rows(u), out)
+    return out
 
 
 def uniform_cone(u: np.ndarray, cos_max: np.ndarray) -> np.ndarray:
     """Local direction uniformly inside the cone around +z with cos(half angle) = cos_max;
     pdf = 1 / (2 pi (1 - cos_max))."""
-    cos_t = 1.0 - u[:, 0] * (1.0 - cos_max)
-    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
-    phi = 2.0 * np.pi * u[:, 1]
-    return np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=1)
+    out = np.empty((len(u), 3))
+    warps.uniform_cones(_rows(u), np.ascontiguousarray(np.broadcast_to(cos_max, (len(u),)), np.float64), out)
+    return out
 
 
 def uniform_triangle(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Barycentrics (b1, b2) uniform over a triangle (square-root parametrisation)."""
-    su = np.sqrt(u[:, 0])
-    return 1.0 - su, u[:, 1] * su
+    b1, b2 = np.empty(len(u)), np.empty(len(u))
+    warps.uniform_triangles(_rows(u), b1, b2)
+    return b1, b2
+
+
+def _rows(a) -> np.ndarray:
+    """A batch as the kernels take it: C-contiguous float64 rows."""
+    return np.ascontiguousarray(a, np.float64)
 
 
 def power_heuristic(pdf_a: np.ndarray, pdf_b: np.ndarray) -> np.ndarray:
