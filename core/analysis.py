@@ -133,7 +133,7 @@ def _camera_probe(ctx) -> bool:
     py = np.minimum((xs * cam.region_height).astype(np.int64), cam.region_height - 1)
     pixels = (py[:, None] * cam.region_width + px[None, :]).ravel()
     rng = np.random.default_rng(0)
-    o, d, _ = cam.primary(pixels, rng.random((len(pixels), 2)))
+    o, d, _ = cam.primary(pixels, rng.random((len(pixels), cam.sample_dimensions)))
     mats = ctx.scene.materials
     through = np.zeros(len(o), bool)
     for _ in range(8):
