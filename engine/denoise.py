@@ -76,8 +76,24 @@ def library():
         _declare(lib)
         _library = lib
         return lib
+    own = _in_executable()
+    if own is not None:
+        _declare(own)
+        _library = own
+        return own
     raise DenoiserUnavailable("Open Image Denoise was not found in this Blender"
                               + (f" ({'; '.join(tried)})" if tried else ""))
+
+
+def _in_executable():
+    """The running program, when it links OIDN in and exports its symbols (POSIX), else None."""
+    if os.name != "posix":
+        return None
+    try:
+        own = ctypes.CDLL(None)
+    except OSError:
+        return None
+    return own if hasattr(own, "oidnNewDevice") and hasattr(own, "oidnSetSharedFilterImage") else None
 
 
 def _declare(lib) -> None:

@@ -102,6 +102,18 @@ def test_glass_silhouette_is_not_smeared(glass):
     assert err(box_blur(noisy)) > err(noisy)
 
 
+def test_without_the_library_the_render_warns_and_stays_noisy(scenes, tmp_path, monkeypatch):
+    """A Blender without OIDN: one warning saying so, Combined is the noisy image."""
+    from kaustika.engine import denoise as D
+    monkeypatch.setattr(D, "_library", None)
+    monkeypatch.setattr(D, "_candidates", lambda start: iter(()))
+    monkeypatch.setattr(D, "_in_executable", lambda: None)
+    layers, stats = render(os.path.join(scenes, "cornell.blend"), str(tmp_path / "d.exr"), 1, 5, True)
+    warned = [w for w in stats["warnings"] if "denoising skipped" in w]
+    assert len(warned) == 1 and "Open Image Denoise was not found" in warned[0], stats["warnings"]
+    np.testing.assert_array_equal(layers["Combined"], layers["Noisy Image"])
+
+
 def viewport_image(bpy, denoise: bool, passes: int = 8):
     """The finished rendered-viewport frame (top-down RGBA) looking through the camera of
     the open scene, and its status message."""
