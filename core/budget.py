@@ -22,7 +22,9 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
 **Geometry** (core.scene.Geometry, float32 world-space triangles): vertices 36 + shading
   normals 36 + UVs 24 + material 4 + object index 4 = 104 B, held twice at the export's
   end (the per-mesh parts and their concatenation), plus the float64 transforms of the
-  largest mesh's instances (vertices 72 + normals 72 + their normalisation 72).
+  largest mesh's instances (vertices 72 + normals 72 + their normalisation 72).  Measured
+  with tracemalloc on the export of 100 linked duplicates of one 20,000-triangle grid:
+  peak 378 B per world-space triangle of the 2 x 104 + 216 = 424 (tests/blender/test_memory.py).
 **Acceleration structure** (core.accel.Accelerator): float64 vertices 72 + face normal 24
   + area 8 = 104 B kept, plus Embree's copy of the mesh and its BVH, at the build's peak:
   ACCEL_BYTES_PER_TRIANGLE, measured (below).

@@ -60,18 +60,22 @@ def test_a_film_that_cannot_fit_is_refused_before_the_export(bpy, tmp_path, monk
     assert peak < 64 * MiB, peak                       # nor the film (or a black image) made
 
 
-def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
-    from kaustika.core import budget
+def _instanced_grids(bpy, instances: int) -> int:
+    """``instances`` linked duplicates of one ~20,000-triangle grid (one mesh, exported once
+    and placed ``instances`` times); returns the triangles of all of them."""
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=100, y_subdivisions=100, size=2.0)
     grid = bpy.context.active_object
     grid.data.calc_loop_triangles()
-    triangles = len(grid.data.loop_triangles)                           # ~20,000
-    instances = 100
-    for i in range(1, instances):      # linked duplicates: one mesh, exported once, placed 100 times
+    for i in range(1, instances):
         ob = bpy.data.objects.new(f"Grid.{i:03d}", grid.data)
         ob.location = ((i % 10) * 2.5 - 12.0, (i // 10) * 2.5, 0.0)
         bpy.context.scene.collection.objects.link(ob)
-    total = triangles * instances                                       # ~2,000,000
+    return len(grid.data.loop_triangles) * instances
+
+
+def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
+    from kaustika.core import budget
+    total = _instanced_grids(bpy, 100)                                  # ~2,000,000
     need = budget.geometry_bytes(total) + budget.accel_bytes(total)     # 1.4 GiB
     monkeypatch.setattr(budget, "available_memory", lambda: 1 * GiB)
     message, stats, peak = _render(bpy, tmp_path, 64, 48)
@@ -82,3 +86,22 @@ def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tm
     # The one grid was read (its ~20,000 local triangles), its ~2,000,000 world-space
     # copies were not made: they alone would be 2,000,000 x 104 B = 198 MiB.
     assert peak < 64 * MiB, peak
+
+
+def test_geometry_figure_bounds_what_the_export_allocates(bpy):
+    """Peak numpy memory of the export (tracemalloc) of 50 instances of one grid, per
+    world-space triangle, is within core.budget's figure (one mesh: all its instances are
+    transformed in one batch).  Measured at 100 instances: 378 B of 424."""
+    from kaustika.core import budget
+    from kaustika.engine import export
+    total = _instanced_grids(bpy, 50)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    tracemalloc.start()
+    try:
+        scene = export.export(depsgraph)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert scene.geometry.count == total
+    assert peak <= budget.geometry_bytes(total), (peak / total, budget.geometry_bytes(total) / total)
+    assert peak >= 0.5 * budget.geometry_bytes(total)
