@@ -14,7 +14,7 @@ the pixel filter, so filtered as the Combined pass), independent of the algorith
   Material Index    Blender's Material pass_index; background 0
   Normal            world-space shading normal (facing the camera ray), averaged over the
                     samples; background 0
-  UV                (u, v, 1) of the active UV map, averaged (the third channel is coverage)
+  UV                (u, v, 1) of the active UV map, averaged; (0, 0, 0) on meshes without one
   Mist              1 - mean((1 - m)) over the samples, m = clamp((d - start) / depth)^falloff
                     with d the distance to the camera (along the axis for an orthographic
                     one); background 1
@@ -225,7 +225,7 @@ class DataPassRenderer:
             uv = np.zeros((n, 3))
             if attrs is not None:
                 uv[:, :2] = attrs[:, :2]
-            uv[:, 2] = 1.0
+            uv[:, 2] = geo.uv_mapped[prim] if len(geo.uv_mapped) == geo.count else 1.0
             values["UV"] = self._mean(np.where(hit[:, None], uv, 0.0), s)
         if "Mist" in want:
             dist = np.linalg.norm(p - cam, axis=1) if self.rays.is_pinhole else (p - cam) @ self.rays.forward

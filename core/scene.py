@@ -194,6 +194,9 @@ class Geometry:
     # Blender's Object pass_index of each triangle's object (the Object Index pass, core.aovs);
     # empty = 0 everywhere.
     object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))        # (T,)
+    # Whether each triangle's mesh has a UV map (the UV pass's third channel: Cycles writes
+    # 1 on meshes with one, 0 elsewhere); empty = every mesh has one.
+    uv_mapped: np.ndarray = field(default_factory=lambda: np.ones(0, bool))                # (T,)
 
     @property
     def count(self) -> int:

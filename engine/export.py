@@ -100,6 +100,7 @@ def mesh_arrays(me) -> dict:
         "normals": normals.reshape(nl, 3)[tri_l].reshape(nt, 3, 3).astype(np.float64),
         "uvs": uvs,
         "material_index": mat_idx,
+        "uv_mapped": uv_layer is not None,
     }
 
 
@@ -517,7 +518,7 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     x0, y0, x1, y1 = cam.render_region
     check_export_memory(sum(per_mesh), max(per_mesh, default=0), x1 - x0, y1 - y0)
 
-    verts, norms, uvs, mats, pass_indices = [], [], [], [], []
+    verts, norms, uvs, mats, pass_indices, uv_mapped = [], [], [], [], [], []
     for key, mats_list in instances.items():
         entry = meshes[key]
         if entry is None or not mats_list:
@@ -528,11 +529,12 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         uvs.append(uv.astype(np.float32))
         mats.append(np.tile(entry["material"], len(mats_list)))
         pass_indices.append(np.repeat(np.array([i for _, i in mats_list], np.int32), len(entry["material"])))
+        uv_mapped.append(np.full(len(entry["material"]) * len(mats_list), bool(entry["local"].get("uv_mapped", True))))
         check_break()
     if verts:
         geometry = Geometry(vertices=np.concatenate(verts), normals=np.concatenate(norms),
                             uvs=np.concatenate(uvs), material=np.concatenate(mats).astype(np.int32),
-                            object_index=np.concatenate(pass_indices))
+                            object_index=np.concatenate(pass_indices), uv_mapped=np.concatenate(uv_mapped))
     else:
         geometry = Geometry()
     if table.rows == []:

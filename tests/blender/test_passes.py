@@ -219,3 +219,15 @@ def test_data_passes_are_timed(cornell_layers, scenes, tmp_path):
     _, plain = render_layers(os.path.join(scenes, "cornell.blend"), str(tmp_path / "k.exr"), "KAUSTIKA",
                              flags=(), denoising_data=False, passes=1)
     assert "data_passes" not in plain["phases"] and "data passes" not in plain["status"]
+
+
+def test_uv_matches_cycles(scenes, tmp_path):
+    """A UV-mapped ball on a floor without a UV map: (u, v, 1) on the ball, 0 on the floor."""
+    blend = os.path.join(scenes, "conformance", "image_srgb.blend")
+    flags = ("use_pass_uv", "use_pass_normal")
+    k, _ = render_layers(blend, str(tmp_path / "k.exr"), "KAUSTIKA", flags=flags, denoising_data=False, passes=1)
+    c, _ = render_layers(blend, str(tmp_path / "c.exr"), "CYCLES", flags=flags, denoising_data=False)
+    assert 0.05 < c["UV"][..., 2].mean() < 0.95           # both kinds of mesh in view
+    inside = interior(c["Normal"], c["UV"], tol=1e-2)
+    assert np.abs(k["UV"] - c["UV"])[inside].max() < 2e-3
+    assert beyond_sampling_bound(k["UV"], c["UV"]).mean() < 0.01
