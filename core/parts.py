@@ -167,8 +167,9 @@ def write_part(path: str, film: Film, scene, settings, stats, extra: dict | None
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"
     with open(tmp, "wb") as f:     # a file object: np.savez must not append its own .npz
-        np.savez(f, header=np.array(json.dumps(header, sort_keys=True)),
-                 sum=film.sum, splat=film.splat, samples=film.samples)
+        # The film's sums, and its noise estimate's halves when it has them (core.film).
+        arrays = {k: np.asarray(v) for k, v in film.sums().items() if k not in ("splat_passes", "dropped")}
+        np.savez(f, header=np.array(json.dumps(header, sort_keys=True)), **arrays)
     os.replace(tmp, path)          # a merge never sees half a part
     return path
 
@@ -192,6 +193,7 @@ def read_part(path: str) -> Part:
         with np.load(path, allow_pickle=False) as data:
             header = json.loads(str(data["header"]))
             arrays = {k: np.asarray(data[k], np.float64) for k in ("sum", "splat", "samples")}
+            arrays.update((k, np.asarray(data[k])) for k in data.files if k not in arrays and k != "header")
     except (OSError, ValueError, KeyError) as ex:
         raise PartError(f"{name}: not a Kaustika part file ({type(ex).__name__})") from None
     if header.get("format") != PART_FORMAT:
@@ -258,7 +260,8 @@ class Merged:
                 "parts": [str(p) for p in self.parts], "missing_parts": [str(p) for p in self.missing],
                 "missing_passes": self.missing_passes, "counters": dict(self.counters),
                 "absent_files": list(self.absent_files),
-                "dropped_samples": int(self.film.dropped), "width": self.film.width,
+                "dropped_samples": int(self.film.dropped), "noise_estimate": self.film.relmse_estimate(),
+                "width": self.film.width,
                 "height": self.film.height, "warnings": self.report()[1:]}
 
 

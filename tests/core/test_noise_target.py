@@ -146,6 +146,25 @@ def test_worker_processes_fill_both_halves(monkeypatch):
     assert two_stats.noise_estimate == pytest.approx(one_stats.noise_estimate, rel=4 * math.sqrt(2 / 256))
 
 
+def test_merged_parts_keep_their_halves(tmp_path):
+    """A part file carries its film's halves (core.parts), so the merge of parts 1/3..3/3
+    has both halves full and estimates as one machine rendering every pass does (up to
+    which passes went where: 4 standard deviations of a 256-pixel estimate)."""
+    from kaustika.core.parts import merge_parts, write_part
+    scene = cornell_scene(size=16)
+    _, one = render_film(scene, _settings("pt", passes=12, seed=3))
+    paths = []
+    for k in (1, 2, 3):
+        settings = _settings("pt", passes=12, seed=3, part_count=3, part_index=k)
+        film, st = render_film(scene, settings)
+        paths.append(write_part(str(tmp_path / f"p{k}.kpart.npz"), film, scene, settings, st))
+    merged = merge_parts(paths)
+    assert merged.film.half_passes == [6, 6]
+    estimate = merged.stats()["noise_estimate"]
+    print(f"merged {estimate:.4f}, one machine {one.noise_estimate:.4f}")
+    assert estimate == pytest.approx(one.noise_estimate, rel=4 * math.sqrt(2 / 256))
+
+
 def test_splat_passes_count_in_their_half():
     """Light tracing adds splat passes to the film directly (film.splat_passes += 1): they
     count in the half of the pass that added them, so the halves normalise correctly."""
