@@ -63,7 +63,6 @@ CHUNK_RAYS = 1 << 16
 
 CHANNELS = {"Depth": 1, "Position": 3, "Normal": 3, "UV": 3, "Object Index": 1, "Material Index": 1,
             "Mist": 1, "Denoising Normal": 3, "Denoising Albedo": 3, "Denoising Depth": 1}
-FIRST_SAMPLE = ("Depth", "Position", "Object Index", "Material Index")
 _FEATURES = ("Denoising Normal", "Denoising Albedo", "Denoising Depth")
 
 
@@ -123,16 +122,6 @@ def feature_albedos(params, rows, diffuse_out, specular_out, done_out):
         done_out[j] = total <= 0.0 or diffuse_weight * 4.0 > total
 
 
-def _world(scene, d: np.ndarray) -> np.ndarray:
-    if scene.world_texture is not None:
-        from .lights import EnvironmentMap
-        env = scene.__dict__.get("_aov_environment")
-        if env is None:
-            env = scene.__dict__["_aov_environment"] = EnvironmentMap(scene.world_texture)
-        return env.eval(d)
-    return np.broadcast_to(np.asarray(scene.world_radiance, np.float64), (len(d), 3))
-
-
 class DataPassRenderer:
     """Computes the requested data passes (names from CHANNELS) of a scene's camera."""
 
@@ -156,6 +145,7 @@ class DataPassRenderer:
         self._own_accel = accel is None
         self.accel = accel if accel is not None else Accelerator(geo, scene.bounding_sphere()[1])
         self.rays = CameraRays(scene.camera, scene.camera.filter_width)
+        self._environment = None
         c = np.asarray(scene.camera.to_world, np.float64)
         # Cycles' camera space: Blender's with z negated (looking down +z).
         self.world_to_camera = (c[:3, :3] * np.array([1.0, 1.0, -1.0])).T
@@ -181,16 +171,34 @@ class DataPassRenderer:
         return {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).reshape(rh, rw, -1).astype(np.float32)
                 for k, v in out.items()}
 
+    def _world(self, d: np.ndarray) -> np.ndarray:
+        """The world's radiance towards directions d."""
+        scene = self.scene
+        if scene.world_texture is None:
+            return np.broadcast_to(np.asarray(scene.world_radiance, np.float64), (len(d), 3))
+        if self._environment is None:
+            from .lights import EnvironmentMap
+            self._environment = EnvironmentMap(scene.world_texture)
+        return self._environment.eval(d)
+
     # -- one block of pixels -------------------------------------------------------------
     def _chunk(self, pixels: np.ndarray) -> dict:
-        # Per pixel: one ray through its centre (the first-sample passes), then the
-        # stratified samples that the averaged passes average.
+        # Per pixel: one ray through its centre (the first-sample passes; through the lens
+        # centre too), then the stratified samples that the averaged passes average, through
+        # random points of the lens (a thin-lens camera's passes are as blurred as its image,
+        # so the denoiser's guides match what they guide).
         s = self.samples + 1
+        m = len(pixels)
         pix = np.repeat(pixels, s)
-        u = np.full((len(pixels), s, 2), 0.5)
-        u[:, 1:] = stratified_offsets(len(pixels), s - 1, self.rng)
-        u = u.reshape(-1, 2)
-        o, d, tmax = self.rays.primary(pix, u)
+        dims = self.rays.sample_dimensions
+        u = np.empty((m, s - 1, dims))
+        u[..., :2] = stratified_offsets(m, s - 1, self.rng)
+        u[..., 2:] = self.rng.random((m, s - 1, dims - 2))
+        centre = self.rays.primary(pixels, np.full((m, 2), 0.5))      # two numbers: the lens centre
+        spread = self.rays.primary(pix.reshape(m, s)[:, 1:].reshape(-1), u.reshape(-1, dims))
+        o, d, tmax = (np.concatenate([a.reshape(m, 1, -1), b.reshape(m, s - 1, -1)], axis=1).reshape(m * s, -1)
+                      for a, b in zip(centre, spread))
+        tmax = tmax[:, 0]
         hits = self.accel.intersect(o, d, tmax)
         hit = hits.hit
         n = len(pix)
@@ -262,7 +270,7 @@ class DataPassRenderer:
             hit = hits.hit
             miss = ~hit
             if np.any(miss):
-                albedo[idx[miss]] += throughput[miss] * _world(scene, d[miss])
+                albedo[idx[miss]] += throughput[miss] * self._world(d[miss])
             if not np.any(hit):
                 break
             sel = np.nonzero(hit)[0]

@@ -1,5 +1,7 @@
 """core.aovs against exact values: an orthographic camera looking straight down at flat
 surfaces, where every ray of a pixel sees the same thing, so each pass is exact."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -79,3 +81,22 @@ def test_stops_when_asked_and_refuses_unknown_passes():
     assert data_passes(scene, ["Depth"], should_stop=lambda: True) is None
     with pytest.raises(ValueError, match="Glossy Direct"):
         data_passes(scene, ["Glossy Direct"])
+
+
+def test_thin_lens_blurs_the_averaged_passes_not_the_centre_ones():
+    """Out of focus, the albedo of a floor split into two colours is as blurred as the
+    image (its samples go through the lens); Depth, from the centre ray, stays exact."""
+    left = quad((-5.0, -5.0, 0.0), (5.0, 0.0, 0.0), (0.0, 10.0, 0.0))
+    right = quad((0.0, -5.0, 0.0), (5.0, 0.0, 0.0), (0.0, 10.0, 0.0))
+    rows = [dict(name="dark", base_color=(0.2,) * 3, specular=0.0), dict(name="light", base_color=(0.8,) * 3,
+                                                                        specular=0.0)]
+
+    def blurred_columns(lens_radius):
+        scene = top_down([(left, 0), (right, 1)], rows)
+        scene.camera = replace(scene.camera, width=16, height=16, lens_radius=lens_radius, focus_distance=10.0)
+        out = data_passes(scene, ["Denoising Albedo", "Depth"])
+        np.testing.assert_allclose(out["Depth"], 1.0, atol=1e-5)
+        a = out["Denoising Albedo"][..., 0].mean(axis=0)
+        return int(np.sum((a > 0.25) & (a < 0.75)))
+    # Blur radius on the floor 0.3 |1 - 1/10| = 0.27 = 2.2 pixels of 0.125.
+    assert blurred_columns(0.0) <= 2 < 4 <= blurred_columns(0.3)
