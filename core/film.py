@@ -208,20 +208,23 @@ class Film:
             return None
         self._settle_splat_passes()
         b = self._b()
-        difference = np.zeros_like(self.sum)
         n_b = b.samples
         n_a = self.samples - n_b
-        both = (n_a > 0) & (n_b > 0)
-        # sqrt(k_A k_B) / k per pixel, from the sample counts; 0 where a half has no sample.
-        weight = np.where(both, np.sqrt(np.maximum(n_a * n_b, 0.0)) / np.maximum(self.samples, 1.0), 0.0)
-        mean_a = (self.sum - b.sum) / np.maximum(n_a, 1.0)[:, None]
-        mean_b = b.sum / np.maximum(n_b, 1.0)[:, None]
-        difference += weight[:, None] * (mean_a - mean_b)
+        # (A - B) sqrt(k_A k_B) / k per pixel: 0 where a half has no sample (n_a n_b = 0).
+        # A - B = sum / n_a - sum_b (1 / n_a + 1 / n_b), in place: 1080p takes ~0.1 s.
+        inv_a, inv_b = 1.0 / np.maximum(n_a, 1.0), 1.0 / np.maximum(n_b, 1.0)
+        difference = self.sum * inv_a[:, None]
+        difference -= b.sum * (inv_a + inv_b)[:, None]
+        difference *= (np.sqrt(n_a * n_b) / np.maximum(self.samples, 1.0))[:, None]
         s_b = b.splat_passes
         s_a = self.splat_passes - s_b
         if s_a > 0 and s_b > 0:
-            difference += np.sqrt(s_a * s_b) / self.splat_passes * ((self.splat - b.splat) / s_a - b.splat / s_b)
-        return difference * difference
+            splat = self.splat * (1.0 / s_a)
+            splat -= b.splat * (1.0 / s_a + 1.0 / s_b)
+            splat *= np.sqrt(s_a * s_b) / self.splat_passes
+            difference += splat
+        difference *= difference
+        return difference
 
     def relmse_estimate(self, eps: float = RELMSE_EPS) -> float | None:
         """The estimated relMSE of the current image (module docstring), or None where the
@@ -230,12 +233,22 @@ class Film:
         if variance is None:
             return None
         rgb = self._rgb()
-        square = np.minimum(rgb * rgb, _box3(rgb, self.width, self.height) ** 2)
-        return float(np.mean(variance / (square + eps)))
+        square = _box3(rgb, self.width, self.height)
+        square *= square
+        np.minimum(square, rgb * rgb, out=square)
+        square += eps
+        variance /= square
+        return float(np.mean(variance))
 
 
 def _box3(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Mean of each pixel's 3 x 3 neighbourhood (edge pixels repeated), (n, 3) as ``rgb``."""
-    image = np.pad(rgb.reshape(height, width, 3), ((1, 1), (1, 1), (0, 0)), mode="edge")
-    total = sum(image[dy:dy + height, dx:dx + width] for dy in range(3) for dx in range(3))
-    return (total / 9.0).reshape(-1, 3)
+    """Mean of each pixel's 3 x 3 neighbourhood (edge pixels repeated), (n, 3) as ``rgb``:
+    three columns summed, then three rows of those sums."""
+    image = np.pad(rgb.reshape(height, width, 3), ((0, 0), (1, 1), (0, 0)), mode="edge")
+    rows = image[:, :-2] + image[:, 1:-1]
+    rows += image[:, 2:]
+    rows = np.pad(rows, ((1, 1), (0, 0), (0, 0)), mode="edge")
+    total = rows[:-2] + rows[1:-1]
+    total += rows[2:]
+    total *= 1.0 / 9.0
+    return total.reshape(-1, 3)

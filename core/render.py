@@ -187,7 +187,11 @@ def render_film(scene: Scene, settings: RenderSettings,
         queue["retry"] += workers.lost_passes()
         return bool(added)
 
-    def report(elapsed):
+    def noise_now():
+        """The film's estimated relMSE when a noise target asks for it (~0.2 s at 1080p)."""
+        return film.relmse_estimate() if noise_target else None
+
+    def report(elapsed, noise):
         if on_pass is None:
             return
         fraction = 0.0
@@ -203,7 +207,6 @@ def render_film(scene: Scene, settings: RenderSettings,
             msg = msg.replace(f"| {integrator.name} |", f"| auto: {integrator.name} |")
         if time_limit:
             msg += f" of {time_limit:.0f} s"
-        noise = film.relmse_estimate() if noise_target else None
         if noise is not None:
             msg += f" | relMSE {noise:.3g} (target {noise_target:.3g})"
         if workers is not None and workers.workers:
@@ -222,7 +225,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                 if workers is None or workers.outstanding == 0:
                     break
                 if merge(workers.collect(film, timeout=0.05)):
-                    report(time.perf_counter() - start)
+                    report(time.perf_counter() - start, noise_now())
                 if time_limit and time.perf_counter() - start >= time_limit:
                     break
                 continue
@@ -263,12 +266,11 @@ def render_film(scene: Scene, settings: RenderSettings,
                 merge(workers.collect(film))
                 feed()
             stats.passes = done_passes
-            report(elapsed)
-            if noise_target and done_passes >= MIN_NOISE_PASSES:
-                noise = film.relmse_estimate()
-                if noise is not None and noise <= noise_target:
-                    stats.stopped_by = "noise_target"
-                    break
+            noise = noise_now()
+            report(elapsed, noise)
+            if done_passes >= MIN_NOISE_PASSES and noise is not None and noise <= noise_target:
+                stats.stopped_by = "noise_target"
+                break
             if (passes_total and done_passes >= passes_wanted) or (time_limit and elapsed >= time_limit):
                 break
     finally:
