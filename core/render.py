@@ -1,4 +1,5 @@
-"""The render loop: passes of an integrator until the pass count or time budget is met.
+"""The render loop: passes of an integrator until the pass count, the time budget or the
+noise target (the film's estimated relMSE, core.film) is met, whichever comes first.
 
 The engine (or a test) calls :func:`render` with two plain callbacks, so the core never
 calls back into Blender: ``on_pass(image, progress)`` receives the whole current estimate
