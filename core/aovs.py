@@ -128,7 +128,10 @@ class DataPassRenderer:
     def __init__(self, scene, names, object_index=None, material_index=None, mist: Mist | None = None,
                  samples: int = PASS_SAMPLES, seed: int = 0, accel: Accelerator | None = None):
         """``object_index``: per triangle, ``material_index``: per material row (Blender's
-        pass_index values; None = 0).  ``accel``: the render's Embree scene, else one is built."""
+        pass_index values; None = 0).  ``accel``: the render's Embree scene, else one is built.
+        Each block of pixels draws numbers seeded by its first pixel: the passes do not depend
+        on the order blocks run in (two threads over the blocks measured no faster on this
+        2-core machine, contended: 320^2 cornell 2.23-3.79 s wall one thread, 2.18-2.61 two)."""
         unknown = sorted(set(names) - set(CHANNELS))
         if unknown:
             raise ValueError(f"unknown data pass(es): {', '.join(unknown)}")
@@ -141,7 +144,7 @@ class DataPassRenderer:
                                else np.asarray(material_index, np.float64))
         self.mist = mist or Mist()
         self.samples = max(1, int(samples))
-        self.rng = np.random.default_rng([int(seed), 0xA0F5])
+        self.seed = int(seed)
         self._own_accel = accel is None
         self.accel = accel if accel is not None else Accelerator(geo, scene.bounding_sphere()[1])
         self.rays = CameraRays(scene.camera, scene.camera.filter_width)
@@ -162,9 +165,9 @@ class DataPassRenderer:
             for lo in range(0, rw * rh, per_chunk):
                 if should_stop is not None and should_stop():
                     return None
-                pixels = np.arange(lo, min(lo + per_chunk, rw * rh))
-                for name, values in self._chunk(pixels).items():
-                    out[name][pixels] = values
+                rng = np.random.default_rng([self.seed, 0xA0F5, lo])
+                for name, v in self._chunk(np.arange(lo, min(lo + per_chunk, rw * rh)), rng).items():
+                    out[name][lo:lo + len(v)] = v
         finally:
             if self._own_accel:
                 self.accel.close()
@@ -182,7 +185,7 @@ class DataPassRenderer:
         return self._environment.eval(d)
 
     # -- one block of pixels -------------------------------------------------------------
-    def _chunk(self, pixels: np.ndarray) -> dict:
+    def _chunk(self, pixels: np.ndarray, rng) -> dict:
         # Per pixel: one ray through its centre (the first-sample passes; through the lens
         # centre too), then the stratified samples that the averaged passes average, through
         # random points of the lens (a thin-lens camera's passes are as blurred as its image,
@@ -192,8 +195,8 @@ class DataPassRenderer:
         pix = np.repeat(pixels, s)
         dims = self.rays.sample_dimensions
         u = np.empty((m, s - 1, dims))
-        u[..., :2] = stratified_offsets(m, s - 1, self.rng)
-        u[..., 2:] = self.rng.random((m, s - 1, dims - 2))
+        u[..., :2] = stratified_offsets(m, s - 1, rng)
+        u[..., 2:] = rng.random((m, s - 1, dims - 2))
         centre = self.rays.primary(pixels, np.full((m, 2), 0.5))      # two numbers: the lens centre
         spread = self.rays.primary(pix.reshape(m, s)[:, 1:].reshape(-1), u.reshape(-1, dims))
         o, d, tmax = (np.concatenate([a.reshape(m, 1, -1), b.reshape(m, s - 1, -1)], axis=1).reshape(m * s, -1)
@@ -240,7 +243,7 @@ class DataPassRenderer:
             m = np.clip((dist - self.mist.start) / max(self.mist.depth, 1e-30), 0.0, 1.0) ** self.mist.falloff
             values["Mist"] = 1.0 - self._mean(np.where(hit, 1.0 - m, 0.0)[:, None], s)
         if want & set(_FEATURES):
-            albedo, normal, depth = self._features(d, hits, p, ng, ns, mat, attrs, bsdf)
+            albedo, normal, depth = self._features(d, hits, p, ng, ns, mat, attrs, bsdf, rng)
             for name, v in (("Denoising Albedo", albedo), ("Denoising Normal", normal), ("Denoising Depth", depth)):
                 if name in want:
                     values[name] = self._mean(v, s)
@@ -251,7 +254,7 @@ class DataPassRenderer:
         """Per pixel, the mean over its stratified samples (its centre ray left out)."""
         return v.reshape(-1, s, v.shape[1])[:, 1:].mean(axis=1)
 
-    def _features(self, d, hits, p, ng, ns, mat, attrs, bsdf):
+    def _features(self, d, hits, p, ng, ns, mat, attrs, bsdf, rng):
         """Cycles' denoising albedo, normal (camera space) and depth of camera rays in
         directions d whose first hits are (hits; p, ng, ns, mat, attrs; bsdf)."""
         scene, geo = self.scene, self.scene.geometry
@@ -293,7 +296,7 @@ class DataPassRenderer:
                 break
             throughput = throughput[go] * specular_albedo[go]
             sub = bsdf.view(go)
-            wi, weight_s, _, _ = sub.sample(self.rng.random((len(go), 3)))
+            wi, weight_s, _, _ = sub.sample(rng.random((len(go), 3)))
             alive = np.any(weight_s > 0.0, axis=1)
             go, wi = go[alive], wi[alive]
             throughput = throughput[alive]
