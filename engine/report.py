@@ -304,9 +304,10 @@ def render_kaustika(config: ReportConfig, algorithm: str, seconds: float, seed: 
     """One Kaustika render (time_limit = ``seconds``, passes = 0); (image, stats, wall)."""
     from . import batch
     scene = _open(config)
-    # Never denoised: the report measures the estimators' own error.
+    # Never denoised, nor stopped short by a noise target: the report measures the
+    # estimators' own error at its budgets.
     batch.apply_overrides(scene, seed=seed, algorithm=algorithm, passes=0, time_limit=seconds,
-                          sets=[("denoise", False)])
+                          sets=[("denoise", False), ("noise_target", 0.0)])
     batch.set_output(scene, path)
     t0 = time.perf_counter()
     batch.render(scene)

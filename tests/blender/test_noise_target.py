@@ -69,3 +69,14 @@ def test_the_flag_overrides_the_file_and_a_negative_target_is_refused(scenes, tm
     capsys.readouterr()
     assert _render(["render", os.path.join(scenes, "cornell.blend"), "-o", out, "--noise-target", "-0.1"]) == 2
     assert "noise_target" in capsys.readouterr().err
+
+
+def test_kaustika_report_renders_its_budgets_whatever_target_the_file_sets(scenes, tmp_path):
+    """The report measures error at equal time: a noise target saved in the file must not
+    cut its renders short (engine/report.py sets it to 0, as it turns denoising off)."""
+    from kaustika.engine import report
+    blend = _blend_with_target(scenes, tmp_path, 1000.0)     # met at the first check
+    config = report.ReportConfig(scene=blend, out_dir=str(tmp_path), resolution=(16, 16))
+    _, st, _ = report.render_kaustika(config, "pt", 0.5, 1, str(tmp_path / "budget.exr"))
+    assert st["settings"]["noise_target"] == 0.0
+    assert st["stopped_by"] == "time" and st["passes"] > 8, (st["stopped_by"], st["passes"])
