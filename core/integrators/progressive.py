@@ -159,15 +159,23 @@ class ProgressivePhotonMapper(Integrator):
         # Photons from behind count only where the surface lets light through diffusely.
         front = (dot(w_in, vps.ng[qi]) > 0.0) | translucent_rows(self.scene.materials, vps.mat[qi])
         qi, pj, w_in = qi[front], pj[front], w_in[front]
-        for lo in range(0, len(qi), 1 << 19):
-            self.poll()          # also between chunks of pairs (bench section 8: up to 1.3 s without)
-            s = slice(lo, lo + (1 << 19))
-            at = vps.bsdf(self.scene.materials, qi[s])
-            f, _ = at.eval(w_in[s])
-            contrib = f * (at.density_cos_ratio(w_in[s])[:, None] * photons.flux[pj[s]].astype(np.float64))
+        # The pairs come grouped by visible point (pairs_within answers queries in order):
+        # each chunk of visible points builds its BSDF once for all of its pairs.
+        bounds = np.searchsorted(qi, np.arange(0, len(vps) + self.CHUNK, self.CHUNK))
+        for c_lo, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+            if hi == lo:
+                continue
+            self.poll()          # between chunks of pairs too (bench section 8: up to 1.3 s without)
+            first = c_lo * self.CHUNK
+            rows = np.arange(first, min(first + self.CHUNK, len(vps)))
+            local = qi[lo:hi] - first
+            at = vps.bsdf(self.scene.materials, rows).view(local)
+            w = w_in[lo:hi]
+            f, _ = at.eval(w)
+            contrib = f * (at.density_cos_ratio(w)[:, None] * photons.flux[pj[lo:hi]].astype(np.float64))
             for c in range(3):
-                flux[:, c] += np.bincount(qi[s], weights=contrib[:, c], minlength=len(vps))
-            count += np.bincount(qi[s], minlength=len(vps))
+                flux[rows, c] += np.bincount(local, weights=contrib[:, c], minlength=len(rows))
+            count[rows] += np.bincount(local, minlength=len(rows))
         return flux, count
 
     def _initial_radius(self):
