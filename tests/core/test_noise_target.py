@@ -267,3 +267,12 @@ def test_time_left_toward_the_target():
     early.seconds(Progress(1, 1000, 1.0, 0.0, 0.0, ""))
     # Below the target after 2 passes: still MIN_NOISE_PASSES to go.
     assert early.seconds(Progress(2, 1000, 2.0, 0.0, 0.0, "", 0.001, 0.01)) == pytest.approx(MIN_NOISE_PASSES - 2)
+
+
+def test_the_stats_name_the_rule_that_stopped():
+    scene = cornell_scene(size=12)
+    _, by_time = render(scene, _settings("pt", passes=0, time_limit=0.2, noise_target=1e-9, seed=1))
+    _, by_user = render(scene, _settings("pt", passes=50, seed=1), should_stop=lambda: True)
+    _, by_passes = render(scene, _settings("pt", passes=3, seed=1))
+    assert (by_time.stopped_by, by_user.stopped_by, by_passes.stopped_by) == ("time", "cancelled", "passes")
+    assert by_time.noise_estimate is not None and by_time.noise_estimate > 1e-9
