@@ -137,19 +137,57 @@ def material_pass_indices(core_scene) -> np.ndarray:
 PREVIEW_GUIDE_SAMPLES = 1
 
 
-def denoised_preview(core_scene, image: np.ndarray, seed: int = 0, should_stop=None) -> tuple[np.ndarray, str]:
-    """The rendered viewport's finished image denoised (guides of PREVIEW_GUIDE_SAMPLES),
-    and a note for the status line; the image as it is where OIDN is missing or the
-    viewport restarted meanwhile (``should_stop()``)."""
-    from .denoise import DenoiserUnavailable, denoise
-    guides = aovs.data_passes(core_scene, ["Denoising Albedo", "Denoising Normal"], seed=seed,
-                              samples=PREVIEW_GUIDE_SAMPLES, should_stop=should_stop)
-    if guides is None:
-        return image, "denoising stopped"
-    try:
-        return denoise(image, guides["Denoising Albedo"], guides["Denoising Normal"]), "denoised"
-    except DenoiserUnavailable as ex:
-        return image, f"denoising skipped: {ex}"
+class PreviewDenoiser:
+    """Denoising for the rendered viewport: the image of passes 1, 2, 4, 8, ... is denoised
+    and shown until the next of them (Cycles denoises its viewport from a start sample on;
+    doubling keeps the denoiser's share of the time small, and the shown image never
+    falls back to noise between two denoised ones), and the finished image is denoised.
+    The guides are computed once, at the first denoise."""
+
+    def __init__(self, core_scene, seed: int = 0, should_stop=None):
+        self.scene, self.seed, self.should_stop = core_scene, int(seed), should_stop
+        self._guides = None
+        self._shown = None          # (passes, denoised image)
+        self._failed = ""
+
+    @staticmethod
+    def due(passes: int) -> bool:
+        return passes >= 1 and passes & (passes - 1) == 0
+
+    def _denoise(self, image):
+        from .denoise import DenoiserUnavailable, denoise
+        if self._guides is None:
+            self._guides = aovs.data_passes(self.scene, ["Denoising Albedo", "Denoising Normal"], seed=self.seed,
+                                            samples=PREVIEW_GUIDE_SAMPLES, should_stop=self.should_stop)
+            if self._guides is None:
+                return None
+        try:
+            return denoise(image, self._guides["Denoising Albedo"], self._guides["Denoising Normal"])
+        except DenoiserUnavailable as ex:
+            self._failed = f" | denoising skipped: {ex}"
+            return None
+
+    def show(self, image: np.ndarray, passes: int) -> tuple[np.ndarray, str]:
+        """What to draw after ``passes`` passes rendered ``image``, and a status note."""
+        if self._failed:
+            return image, self._failed
+        if self.due(passes):
+            out = self._denoise(image)
+            if out is None:
+                return image, self._failed
+            self._shown = (passes, out)
+        if self._shown is None:
+            return image, ""
+        return self._shown[1], f" | denoised at pass {self._shown[0]}"
+
+    def final(self, image: np.ndarray, passes: int) -> tuple[np.ndarray, str]:
+        """The finished image (``passes`` passes) denoised, and a status note."""
+        if self._failed:
+            return image, self._failed
+        if self._shown is not None and self._shown[0] == passes:
+            return self._shown[1], " | denoised"
+        out = self._denoise(image)
+        return (image, self._failed or " | denoising stopped") if out is None else (out, " | denoised")
 
 
 def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, should_stop=None) -> dict:

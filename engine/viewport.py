@@ -230,6 +230,7 @@ class BackgroundRender:
         if previous is not None:
             previous.join()
         final_stats = None
+        denoiser = None
         for divisor, stage_settings in stages(view, settings):
             if stop.is_set():
                 return
@@ -237,9 +238,16 @@ class BackgroundRender:
             stage_scene = dataclasses.replace(scene, camera=camera)
             time_left = TimeLeft()
             label = f"1/{divisor} resolution | " if divisor > view.pixel_size else ""
+            if getattr(settings, "denoise", False) and divisor == view.pixel_size:
+                from .passes import PreviewDenoiser
+                denoiser = PreviewDenoiser(stage_scene, int(settings.seed), stop.is_set)
 
-            def on_pass(image, progress, label=label, time_left=time_left):
-                self._publish(generation, image, f"Kaustika | {label}{progress.message}{time_left.text(progress)}")
+            def on_pass(image, progress, label=label, time_left=time_left, denoiser=denoiser):
+                message = f"Kaustika | {label}{progress.message}{time_left.text(progress)}"
+                if denoiser is not None:
+                    image, note = denoiser.show(image, int(progress.pass_index))
+                    message += note
+                self._publish(generation, image, message)
 
             try:
                 image, final_stats = self._render(stage_scene, stage_settings, on_pass=on_pass,
@@ -259,11 +267,9 @@ class BackgroundRender:
             algorithm = (f"auto: {final_stats.algorithm}" if final_stats.auto_choice
                          else final_stats.algorithm)
             message = f"Kaustika | done: {final_stats.passes} passes | {algorithm} | {format_seconds(seconds)}"
-            if getattr(settings, "denoise", False):   # the finished image only (guides cost passes)
-                from .passes import denoised_preview
-                self._publish(generation, image, f"{message} | denoising")
-                image, note = denoised_preview(stage_scene, image, int(settings.seed), stop.is_set)
-                message = f"{message} | {note}"
+            if denoiser is not None:
+                image, note = denoiser.final(image, int(final_stats.passes))
+                message += note
             if not stop.is_set():
                 self._publish(generation, image, message, done=True)
 

@@ -9,8 +9,8 @@ Denoising Albedo / Normal passes) through Blender's pipeline.
   (from the Object Index pass), the denoised image's error against a long render is below
   the noisy one's (a blur that crossed the edge would mix sphere and floor there and lose
   to the noise; a 2-pixel box blur does, tested below).
-* The rendered viewport denoises its finished image (guides of one sample per pixel), closer
-  to the reference than the same viewport render without it.
+* The rendered viewport denoises the images of passes 1, 2, 4, 8, ... (each shown until the
+  next) and its finished image, closer to the reference than without it.
 * ``kaustika report`` renders with denoising off whatever the scene says.
 """
 from __future__ import annotations
@@ -114,9 +114,10 @@ def test_without_the_library_the_render_warns_and_stays_noisy(scenes, tmp_path, 
     np.testing.assert_array_equal(layers["Combined"], layers["Noisy Image"])
 
 
-def viewport_image(bpy, denoise: bool, passes: int = 8):
+def viewport_image(bpy, denoise: bool, passes: int = 8, published: list | None = None):
     """The finished rendered-viewport frame (top-down RGBA) looking through the camera of
-    the open scene, and its status message."""
+    the open scene, and its status message; ``published`` collects every (image, message)
+    the render thread hands to the drawing."""
     from kaustika.engine.viewport import ViewportSession, ViewState
     scene = bpy.context.scene
     scene.kaustika.denoise, scene.kaustika.viewport_passes, scene.kaustika.seed = denoise, passes, 5
@@ -126,6 +127,13 @@ def viewport_image(bpy, denoise: bool, passes: int = 8):
     cam = scene.camera.evaluated_get(depsgraph)
     view = ViewState.from_matrices(cam.matrix_world.inverted(), cam.calc_matrix_camera(depsgraph, x=w, y=h), w, h)
     session = ViewportSession()
+    if published is not None:
+        original = session.renderer._publish
+
+        def spy(generation, image, message, *args, **kwargs):
+            published.append((None if image is None else np.array(image), message))
+            original(generation, image, message, *args, **kwargs)
+        session.renderer._publish = spy
     try:
         session.update(depsgraph, view)
         frame = session.renderer.wait(timeout=300)
@@ -140,8 +148,15 @@ def test_rendered_viewport_denoises_its_finished_image(scenes, bpy_session, cycl
     ref = np.mean([cycles_reference("cornell", CORNELL_REF_SPP, s) for s in CORNELL_REF_SEEDS], axis=0)
     batch.open_blend(os.path.join(scenes, "cornell.blend"))
     noisy, message_noisy = viewport_image(bpy_session, False)
-    den, message = viewport_image(bpy_session, True)
+    published = []
+    den, message = viewport_image(bpy_session, True, published=published)
     assert message.endswith("| denoised") and "denois" not in message_noisy
+    # While refining: the images of passes 1, 2, 4, 8 denoised, each shown until the next.
+    fine = [(img, msg) for img, msg in published if img is not None and "resolution" not in msg]
+    notes = [msg.split("| denoised at pass ")[-1] for _, msg in fine[:-1]]
+    assert notes == ["1", "2", "2", "4", "4", "4", "4", "8"], [m for _, m in fine]
+    np.testing.assert_array_equal(fine[2][0], fine[1][0])     # pass 3 shows pass 2's
+    assert not np.array_equal(fine[3][0], fine[2][0])
     assert np.all(np.isfinite(den))
     assert relmse(den, ref) < 0.5 * relmse(noisy, ref), (relmse(den, ref), relmse(noisy, ref))
 
