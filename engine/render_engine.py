@@ -392,6 +392,7 @@ EXTRA_PANELS = (
     "EEVEE_MATERIAL_PT_context_material",
     "EEVEE_MATERIAL_PT_surface",
     "EEVEE_WORLD_PT_surface",
+    "EEVEE_WORLD_PT_mist",            # the Mist pass's start / depth / falloff
     "DATA_PT_EEVEE_light",
     "NODE_DATA_PT_EEVEE_light",
 )

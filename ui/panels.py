@@ -119,6 +119,41 @@ class RENDER_PT_kaustika(KaustikaButtonsPanel, bpy.types.Panel):
         operators.draw_report_controls(self.layout)
 
 
+def pass_toggles(view_layer) -> list[tuple[object, str, str]]:
+    """(owner, property, label) of the view layer's pass toggles for the passes Kaustika
+    writes (engine.passes); Denoising Data is Cycles' toggle, where the Cycles add-on is on."""
+    from ..engine.passes import DATA_PASSES
+    out = [(view_layer, "use_pass_combined", "Combined")]
+    out += [(view_layer, prop, name) for prop, name, _, _ in DATA_PASSES]
+    cycles = getattr(view_layer, "cycles", None)
+    if cycles is not None and hasattr(cycles, "denoising_store_passes"):
+        out.append((cycles, "denoising_store_passes", "Denoising Data"))
+    return out
+
+
+class VIEWLAYER_PT_kaustika_passes(bpy.types.Panel):
+    """View Layer Properties > Passes: Blender's own Passes panels list only EEVEE's and
+    Workbench's engines."""
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "view_layer"
+    bl_label = "Passes"
+    COMPAT_ENGINES = {ENGINE_ID}
+
+    @classmethod
+    def poll(cls, context):
+        return _kaustika_active(context)
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        col = layout.column(heading="Include", align=True)
+        for owner, prop, label in pass_toggles(context.view_layer):
+            col.prop(owner, prop, text=label)
+        layout.label(text="Light passes, Cryptomatte and AOVs are not rendered yet", icon="INFO")
+
+
 def _make_subpanel(group: str, names: list[str]):
     def draw(self, context):
         _draw_settings(self.layout, context.scene, group)
@@ -146,7 +181,7 @@ def register():
     operators.register()   # the panel's "Measure accuracy vs. time" button
     presets.register()     # the presets popover in its header
     _registered.clear()
-    classes = [RENDER_PT_kaustika]
+    classes = [RENDER_PT_kaustika, VIEWLAYER_PT_kaustika_passes]
     for group, names in groups().items():
         if group != MAIN_GROUP and names:
             classes.append(_make_subpanel(group, names))

@@ -231,3 +231,23 @@ def test_uv_matches_cycles(scenes, tmp_path):
     inside = interior(c["Normal"], c["UV"], tol=1e-2)
     assert np.abs(k["UV"] - c["UV"])[inside].max() < 2e-3
     assert beyond_sampling_bound(k["UV"], c["UV"]).mean() < 0.01
+
+
+def test_view_layer_panel_offers_the_passes_kaustika_writes(bpy_session):
+    """Blender's Passes panels list EEVEE and Workbench only: Kaustika's own panel shows a
+    toggle for every data pass it writes (and Cycles' Denoising Data), each a real property
+    of the view layer; the world's Mist settings panel is shown too."""
+    import types
+    bpy = bpy_session
+    from kaustika.engine.passes import DATA_PASSES
+    from kaustika.ui.panels import VIEWLAYER_PT_kaustika_passes, pass_toggles
+    scene = bpy.context.scene
+    scene.render.engine = "KAUSTIKA"
+    layer = scene.view_layers[0]
+    toggles = pass_toggles(layer)
+    props = {prop for _, prop, _ in toggles}
+    assert props == {"use_pass_combined", "denoising_store_passes"} | {p for p, _, _, _ in DATA_PASSES}
+    assert all(hasattr(owner, prop) for owner, prop, _ in toggles)
+    assert VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="KAUSTIKA", scene=scene))
+    assert not VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="CYCLES", scene=scene))
+    assert "KAUSTIKA" in bpy.types.EEVEE_WORLD_PT_mist.COMPAT_ENGINES
