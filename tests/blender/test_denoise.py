@@ -168,3 +168,27 @@ def test_report_never_denoises(scenes, tmp_path):
                                  resolution=(16, 16), sets=[("denoise", True), ("processes", 1)])
     image, stats, _ = report.render_kaustika(config, "pt", 0.5, 0, str(tmp_path / "r.exr"))
     assert stats["settings"]["denoise"] is False and np.all(np.isfinite(image))
+
+
+@pytest.mark.parametrize("layout, library", [
+    ("linux", "lib/libOpenImageDenoise.so.2"),          # also the bpy module's layout
+    ("windows", "blender.shared/OpenImageDenoise.dll"),
+    ("macos", "lib/libOpenImageDenoise.2.dylib"),
+])
+def test_finds_blenders_oidn_in_each_platforms_layout(tmp_path, layout, library):
+    """Where each Blender keeps OIDN beside its own libraries (core and device libraries
+    beside it are not the API library), found from bpy's file in the version folder."""
+    from kaustika.engine.denoise import _candidates
+    root = tmp_path / ("Blender.app/Contents/Resources" if layout == "macos" else "blender")
+    folder = (root / library).parent
+    folder.mkdir(parents=True)
+    stem = library.rsplit("/", 1)[1]
+    for name in (stem, stem.replace("OpenImageDenoise", "OpenImageDenoise_core"),
+                 stem.replace("OpenImageDenoise", "OpenImageDenoise_device_cpu"), "libtbb.so.12"):
+        (folder / name).write_bytes(b"")
+    bpy_file = root / "5.0" / "scripts" / "modules" / "bpy" / "__init__.py"
+    bpy_file.parent.mkdir(parents=True)
+    bpy_file.write_text("")
+    found = list(_candidates(str(bpy_file)))
+    assert found and found[0] == str(root / library), found
+    assert all("_core" not in f and "_device" not in f and "tbb" not in f for f in found)
