@@ -217,10 +217,9 @@ def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, shoul
         out.update({name: images[name] for name in wanted})
     if denoise:
         from .denoise import DenoiserUnavailable, denoise as oidn
+        out[NOISY_IMAGE[0]] = image
         try:
             out["Combined"] = oidn(image, images["Denoising Albedo"], images["Denoising Normal"])
-            out[NOISY_IMAGE[0]] = image
         except DenoiserUnavailable as ex:
             warn(f"denoising skipped: {ex}")
-            out[NOISY_IMAGE[0]] = image
     return out
