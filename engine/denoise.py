@@ -4,9 +4,14 @@ Route chosen by measurement (issue 18 item 4; figures in the commit that added t
   * pyoidn 2.5.1.0 wheels: 87.6 MB (linux x86_64), 53.2 MB (win_amd64), macOS x86_64 only,
     none for macOS arm64: not every platform the extension supports, and a tenth of the
     download for one feature;
-  * Blender's compositor Denoise node: runs the same OIDN, but only inside a compositing
-    render of a scene whose node tree we would have to build and tear down around the
-    user's own, from images we would first copy into Blender image datablocks;
+  * Blender's compositor Denoise node: runs the same OIDN and works headless, also from
+    inside a RenderEngine.render in background mode (measured: a random 32^2 image, std
+    0.288 -> 0.036); but it needs a scene of its own with a compositor node tree (built
+    differently before and after Blender 5.0's compositor node groups), the image copied
+    into a datablock, a nested bpy.ops.render.render, and the result saved to a file to be
+    read back (a Render Result's pixels are not readable from Python); and in interactive
+    Blender RenderEngine.render runs on the render job's thread, where operators must not
+    be called;
   * Blender's own OIDN library, through ctypes (this module): nothing to bundle, the same
     library Cycles denoises with (OIDN 2.x, CPU device), on every platform Blender builds it
     for, called in-process on numpy buffers.
