@@ -8,8 +8,9 @@ through the pixel's centre in Kaustika, Cycles' sample 0) and the averaged Norma
 Denoising Albedo / Denoising Normal agree to float32 ray-hit precision (measured: Depth
 within 2.5e-4 at 3-5 m, albedo to 1e-7).  Where the filter support (3 x 3 pixels for
 Blender's 1.5 px Blackman-Harris) spans an edge, each renderer's average is a different
-16-sample estimate of a mix of the surfaces there, so it must only lie within the range of
-the values in that support.
+16-sample estimate of a mix of the surfaces there: the two may differ by what sampling
+allows (beyond_sampling_bound), in at most 1 % of the pixels.  Passes that vary within a
+pixel even on one surface (Mist, Denoising Depth) get the sampling bound alone.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ DATA_PASSES = {"Depth", "Mist", "Position", "Normal", "UV", "Object Index", "Mat
 
 
 def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising_data=True, prepare=None,
-                  **kaustika_settings) -> dict:
+                  **kaustika_settings) -> tuple[dict, dict | None]:
     """Render ``blend`` with ``engine`` at RES^2 into a multilayer EXR; its passes, and
     Kaustika's stats (None for Cycles)."""
     import bpy
