@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from .bsdf_kernels import ETA, NG, W_GLASS, WIDTH
 from .geometry_kernels import spawn_offset
 from .jit import device, kernel
 
@@ -137,6 +138,43 @@ def continue_paths(cont, beta, weight, wi, p, ng, use_roulette, u, rel_offset, f
     return n
 
 
+@kernel
+def continue_photons(flux, weight, wi, delta, through, params, rows, p, ng, specular_so_far, first_bounce,
+                     caustic_only, u, rel_offset, floor, keep, next_flux, origin, next_specular):
+    """A photon bounce (core.photons.trace_photons): flux <- flux weight, Russian roulette
+    with survival q = min(1, max_rgb(new eta^2) / max_rgb(old)), eta^2 where wi leaves
+    through a dielectric (the other side of a material with a glass lobe: the adjoint's
+    1 / eta^2 is a change of convention, not absorption; BSDF.refraction_flux_ratio), the
+    survivors divided by q.  A caustic_only photon also ends at its first non-specular
+    (neither delta nor rough-glass-only) scattering.  The survivors are packed as in
+    continue_paths, with next_specular = every bounce so far specular.  Returns their number."""
+    n = 0
+    for i in range(len(flux)):
+        r = params[rows[i]]
+        new0 = flux[i, 0] * weight[i, 0]
+        new1 = flux[i, 1] * weight[i, 1]
+        new2 = flux[i, 2] * weight[i, 2]
+        old_max = max(flux[i, 0], flux[i, 1], flux[i, 2])
+        leaves = wi[i, 0] * r[NG] + wi[i, 1] * r[NG + 1] + wi[i, 2] * r[NG + 2] < 0.0
+        ratio = r[ETA] * r[ETA] if (leaves and r[W_GLASS] > 0.0) else 1.0
+        q = min(1.0, max(new0 * ratio, new1 * ratio, new2 * ratio) / (old_max if old_max > 0.0 else 1.0))
+        specular = delta[i] or through[i]
+        if not (u[i] < q and q > 0.0 and math.isfinite(new0) and math.isfinite(new1) and math.isfinite(new2)):
+            continue
+        if caustic_only and not specular:
+            continue
+        keep[n] = i
+        next_flux[n, 0], next_flux[n, 1], next_flux[n, 2] = new0 / q, new1 / q, new2 / q
+        next_specular[n] = specular if first_bounce else (specular_so_far[i] and specular)
+        pi = (p[i, 0], p[i, 1], p[i, 2])
+        ni = (ng[i, 0], ng[i, 1], ng[i, 2])
+        off = spawn_offset(pi, ni, (wi[i, 0], wi[i, 1], wi[i, 2]), rel_offset, floor)
+        for k in range(3):
+            origin[n, k] = pi[k] + off * ni[k]
+        n += 1
+    return n
+
+
 def warm_up() -> None:
     """Compile (or load) these kernels on one-element calls."""
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
@@ -149,3 +187,6 @@ def warm_up() -> None:
     russian_roulette(np.ones((1, 3)), np.zeros(1), three, False, yes.copy())
     continue_paths(rows, three, three, three, three, three, True, np.zeros(1), 1e-5, 1.0, rows.copy(),
                    np.zeros((1, 3)), np.zeros((1, 3)))
+    no = np.zeros(1, np.bool_)
+    continue_photons(three, three, three, no, no, np.ones((1, WIDTH)), rows, three, three, no, True, False, np.zeros(1),
+                     1e-5, 1.0, rows.copy(), np.zeros((1, 3)), np.zeros((1, 3)), no.copy())

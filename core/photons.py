@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import path_kernels as PK
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, visible_share
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
@@ -403,22 +404,17 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
             r = np.nonzero(first_hidden)[0]
             weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], adjoint=True)
-        new = flux * weight
-        old_max = np.max(flux, axis=1)
-        # Survival from the weight as if refraction conserved flux (BSDF.refraction_flux_ratio:
-        # the adjoint's 1/eta^2 into glass is a convention, not absorption).
-        conserved = new * bsdf.refraction_flux_ratio(wi)[:, None]
-        q = np.minimum(1.0, np.max(conserved, axis=1) / np.where(old_max > 0, old_max, 1.0))
-        survive = (rng.random(len(h)) < q) & (q > 0) & np.all(np.isfinite(new), axis=1)
-        specular = delta | through
-        if caustic_only:
-            survive &= specular   # caustic photons end at their first non-specular scattering
-        keep = np.nonzero(survive)[0]
-        flux = new[keep] / q[keep, None]
-        specular_so_far = np.where(depth == 0, specular[keep], specular_so_far[keep] & specular[keep])
-        d = wi[keep]
-        o = accel.spawn(p[keep], ng[keep], d)
-        tmax = np.full(len(keep), np.inf)
+        u_rr = rng.random(len(h))
+        flux_in, flux = flux, np.empty((len(h), 3))
+        keep = np.empty(len(h), np.int64)
+        o = np.empty((len(h), 3))
+        next_specular = np.empty(len(h), bool)
+        alive = PK.continue_photons(flux_in, weight, wi, delta, through, *bsdf.parameter_rows(), p, ng,
+                                    specular_so_far, depth == 0, caustic_only, u_rr, accel.rel_offset,
+                                    accel.offset_floor, keep, flux, o, next_specular)
+        flux, o, specular_so_far = flux[:alive], o[:alive], next_specular[:alive]
+        d = wi[keep[:alive]]
+        tmax = np.full(alive, np.inf)
     return PhotonBatch.concat(global_parts), PhotonBatch.concat(caustic_parts)
 
 
