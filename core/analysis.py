@@ -25,6 +25,7 @@ import numpy as np
 
 from .bsdf import BSDF, DELTA_ALPHA
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
+from .photons import emit, trace_photons
 from .sampling import rng_for
 from .scene import LIGHT_KIND_NAMES
 
@@ -115,7 +116,6 @@ def analyse(ctx, settings) -> SceneEffects:
 
 
 def _photon_probe(ctx, settings) -> int:
-    from .photons import emit, trace_photons
     rng = rng_for(settings.seed, 2**21, 11)
     # With the lamps' ray visibility bits: a caustic only lamps hidden from its bounces make
     # does not turn the caustic work on.

@@ -48,6 +48,7 @@ from .accel import Accelerator
 from .bsdf import BSDF
 from .camera import CameraRays
 from .jit import kernel
+from .lights import EnvironmentMap
 
 # Camera rays per pixel: a 4 x 4 stratified grid through the pixel filter.  The passes are
 # geometry, nearly noise-free; 16 samples resolve a pixel's edge coverage to 1/16.
@@ -180,7 +181,6 @@ class DataPassRenderer:
         if scene.world_texture is None:
             return np.broadcast_to(np.asarray(scene.world_radiance, np.float64), (len(d), 3))
         if self._environment is None:
-            from .lights import EnvironmentMap
             self._environment = EnvironmentMap(scene.world_texture)
         return self._environment.eval(d)
 

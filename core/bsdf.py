@@ -96,7 +96,7 @@ def material_fresnel_average(materials: Materials) -> np.ndarray:
     return cached
 
 
-def _lobe_color(materials, name, mat, base):
+def lobe_color(materials, name, mat, base):
     """Per-lobe colour column (NaN or missing -> the base colour)."""
     col = getattr(materials, name, None)
     if col is None or len(col) != materials.count:
@@ -456,7 +456,6 @@ class BSDF:
 def warm_up() -> None:
     """Build, evaluate and sample a tiny BSDF: compiles the kernels, or loads them from the
     disk cache (core.jit), before a render's first pass."""
-    from .scene import Materials
     z = np.tile([0.0, 0.0, 1.0], (2, 1))
     b = BSDF(Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5))]), np.zeros(2, np.int64), z, z, z)
     b.eval(z, reverse=True, hidden=np.ones(2, np.int64), by_bounce=True)

@@ -37,11 +37,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import path_kernels as PK
-from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, visible_share
+from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, lobe_color, visible_share
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
                        to_world, uniform_cone, uniform_sphere, uniform_triangle)
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_SUN
+from .textures import apply_textures
 
 # -- emission ----------------------------------------------------------------------------------
 
@@ -591,14 +592,12 @@ class PrecomputedRadiance:
     def _albedo_parts(materials, mat, uv=None):
         """The albedo the precomputed value uses, as its diffuse part and its glossy (metal)
         part."""
-        from .bsdf import _lobe_color
-        from .textures import apply_textures
         base = materials.base_color[mat].astype(np.float64)
         metallic = materials.metallic[mat].astype(np.float64)
         base, _, metallic = apply_textures(materials, mat, uv, base, np.zeros(len(mat)), metallic)
         opaque = (1.0 - metallic) * (1.0 - materials.transmission[mat])
         # Glossy lobes are folded in as their reflectance (the estimate is diffuse-only).
-        metal = metallic[:, None] * _lobe_color(materials, "metal_color", mat, base)
+        metal = metallic[:, None] * lobe_color(materials, "metal_color", mat, base)
         return base * opaque[:, None], metal
 
     def lookup(self, x: np.ndarray, n: np.ndarray, r_max: float, k: int = 4):

@@ -26,6 +26,11 @@ what is sent over the pipe; nothing is forked (a fork would copy Blender and its
 and does not exist on Windows).  So Linux runs the same start-up path as Windows and macOS
 (tests/core/test_spawn.py).
 
+This module imports only the standard library at its top: a worker imports it before it
+knows the parent's sys.path (its first message), so what needs numpy or the add-on's
+wheels (core.budget, the film, the integrators) is imported inside the functions that use
+it, after that.
+
 Messages are pickled tuples over the worker's stdin and a copy of its stdout (its own
 prints and C libraries' output go to stderr):
     main -> worker:  ("path", sys.path), ("job", payload), then ("pass", index) ...,
@@ -301,9 +306,10 @@ def serve() -> None:
     except Exception:
         _send(out, ("error", traceback.format_exc(limit=3)))
         return
+    # Only now: these need numpy and the add-on's wheels (module docstring).
     from .film import Film
     from .integrators import make_integrator
-    from .render import Cancelled, RenderStats
+    from .progress import Cancelled, RenderStats
 
     stop = threading.Event()
     passes: queue.Queue = queue.Queue()

@@ -17,6 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .scene import (ATTR_DPDU, ATTR_DPDV, ATTR_NORMAL, ATTR_UV, NORMAL_BLENDER_WORLD, NORMAL_TANGENT, NORMAL_WORLD,
+                    SURFACE_ATTRS)
+
 WRAP_MODES = ("REPEAT", "EXTEND", "CLIP", "MIRROR")
 MAGENTA = (1.0, 0.0, 1.0)   # a missing image, as in Cycles
 
@@ -200,8 +203,6 @@ def perturb_normals(materials, mat: np.ndarray, attrs, ns: np.ndarray):
     mapped one, if any): grad h = (h_u (dPdv x N_in) + h_v (N_in x dPdu)) / det with
     det = dPdu . (dPdv x N_in); n = normalize(N_in - distance grad h), then
     normalize(s n + (1 - s) N_in)."""
-    from .scene import ATTR_DPDU, ATTR_DPDV, ATTR_NORMAL, ATTR_UV, NORMAL_BLENDER_WORLD, NORMAL_TANGENT, \
-        NORMAL_WORLD, SURFACE_ATTRS
     n = len(mat)
     none = np.zeros(n, bool)
     textures = getattr(materials, "textures", None)

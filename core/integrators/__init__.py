@@ -2,7 +2,13 @@
 ``render_pass(pass_index, film)``; :func:`make_integrator` resolves the user's choice."""
 from __future__ import annotations
 
+from ..analysis import analyse, choose_algorithm
 from ..settings import RenderSettings, SettingsError
+from .common import RenderContext
+from .path_tracer import PathTracer
+from .photon_mapping import PhotonMapper
+from .progressive import ProgressivePhotonMapper
+from .vcm import VertexMerging
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None):
@@ -11,8 +17,6 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects
     occur.  The analysis and the choice are recorded in ``stats.effects`` and warnings.
     ``effects``: an analysis already made (a worker process gets the main process's,
     core.processes); the integrator keeps it as ``scene_effects``."""
-    from ..analysis import analyse, choose_algorithm
-    from .common import RenderContext
     ctx = RenderContext(scene, stats)
     if effects is None:
         effects = analyse(ctx, settings)
@@ -30,15 +34,11 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects
 
 def _construct(algorithm, scene, settings, stats, should_stop, kwargs):
     if algorithm == "pt":
-        from .path_tracer import PathTracer
         return PathTracer(scene, settings, stats, should_stop, **kwargs)
     if algorithm == "pm":
-        from .photon_mapping import PhotonMapper
         return PhotonMapper(scene, settings, stats, should_stop, **kwargs)
     if algorithm in ("ppm", "sppm", "pppm"):
-        from .progressive import ProgressivePhotonMapper
         return ProgressivePhotonMapper(scene, settings, stats, should_stop, mode=algorithm, **kwargs)
     if algorithm in ("lt", "bpt", "bpm", "vcm"):
-        from .vcm import VertexMerging
         return VertexMerging(scene, settings, stats, should_stop, mode=algorithm, **kwargs)
     raise SettingsError(f"setting 'algorithm': {algorithm!r} is not implemented")

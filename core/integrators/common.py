@@ -8,7 +8,7 @@ import numpy as np
 from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
-from ..render import Cancelled
+from ..progress import Cancelled
 from ..bsdf import visible_share
 from .. import path_kernels as PK
 from ..sampling import power_heuristic

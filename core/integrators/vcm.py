@@ -44,6 +44,7 @@ from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
 from ..settings import SettingsError
+from .camera_walk import walk
 from .common import Integrator, lamp_visibility, russian_roulette
 
 MODES = {  # use_vc, use_vm, light_trace_only
@@ -257,7 +258,6 @@ class VertexMerging(Integrator):
         too small at preview resolutions (fewer light paths per pass) and too large for a
         scene with a huge ground plane; this follows the light vertices' actual density.
         Capped at 5 % of the geometry's radius, as sppm's."""
-        from .camera_walk import walk
         cap = 0.05 * self.geometry_radius
         self.r0 = 0.003 * self.geometry_radius      # provisional, for the probe's MIS quantities
         self.begin_pass(0)
