@@ -8,6 +8,7 @@ magnitude and the scene size, which keeps self-intersection away at scene scales
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -60,6 +61,7 @@ class Accelerator:
         self.rel_offset = REL_OFFSET
         self.offset_floor = self.scene_radius * SCENE_FLOOR
         self.rays_traced = 0
+        self._count_lock = threading.Lock()
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         v = geometry.vertices.astype(np.float64)
@@ -88,7 +90,8 @@ class Accelerator:
         o32 = np.ascontiguousarray(origins, np.float32)
         d32 = np.ascontiguousarray(dirs, np.float32)
         far = np.ascontiguousarray(np.minimum(tmax, 3.0e38), np.float32)
-        self.rays_traced += n
+        with self._count_lock:     # callers may trace from several threads
+            self.rays_traced += n
         if query == "OCCLUDED":
             out = np.empty(n, np.int32)
         else:

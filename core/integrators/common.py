@@ -1,7 +1,9 @@
 """Shared per-render state of the integrators: acceleration, lights, camera, shading."""
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
 import numpy as np
 
@@ -12,6 +14,10 @@ from ..progress import Cancelled
 from ..bsdf import visible_share
 from .. import path_kernels as PK
 from ..sampling import power_heuristic
+
+
+# Seconds between should_stop checks while parallel_map's threads work.
+POLL_INTERVAL = 0.05
 
 
 class Integrator:
@@ -25,6 +31,9 @@ class Integrator:
     # visibility cells grow with the lookups that missed them): passes rendered elsewhere
     # then differ slightly from this process's, and a merge of parts is not exact.
     exact_across_processes = True
+    # Threads for the work inside one pass (parallel_map); integrators whose passes go to
+    # worker processes keep one.
+    threads = 1
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None):
         self.scene = scene
@@ -32,15 +41,51 @@ class Integrator:
         self.stats = stats
         self.should_stop = should_stop
         self.ctx = ctx or RenderContext(scene, stats)
+        self._owner = threading.get_ident()         # the thread that may ask should_stop
+        self._stop_seen = threading.Event()
         cam = self.ctx.camera
         self.npix = cam.region_width * cam.region_height
 
     def poll(self) -> None:
         """The stop check between chunks of work (also handed to kd-tree builds, range
         searches and the precomputed radiance): raises Cancelled when ``should_stop`` says
-        so; core.render keeps what the pass finished."""
+        so; core.render keeps what the pass finished.  On parallel_map's threads it reads
+        the answer the integrator's own thread got."""
+        if threading.get_ident() != self._owner:
+            if self._stop_seen.is_set():
+                raise Cancelled()
+            return
         if self.should_stop():
             raise Cancelled()
+
+    def parallel_map(self, fn, items) -> list:
+        """[fn(item) for item in items], on ``threads`` threads of this process where the
+        integrator has more than one (the kernels, Embree and scipy's trees release the
+        GIL).  Each item must draw its random numbers from a stream of its own, so the result
+        does not depend on the thread count.  Only this thread asks ``should_stop`` (it may
+        be Blender's test_break); the items' polls see its answer, and a Cancelled raised in
+        one of them is raised here once the others have stopped at their next poll."""
+        items = list(items)
+        if self.threads <= 1 or len(items) <= 1:
+            return [fn(item) for item in items]
+        self._stop_seen.clear()
+        pool = ThreadPoolExecutor(min(self.threads, len(items)))
+        try:
+            futures = [pool.submit(fn, item) for item in items]
+            pending = set(futures)
+            while pending:
+                _, pending = wait(pending, timeout=POLL_INTERVAL, return_when=FIRST_EXCEPTION)
+                if pending and not self._stop_seen.is_set() and self.should_stop():
+                    self._stop_seen.set()
+                if any(f.done() and f.exception() is not None for f in futures):
+                    self._stop_seen.set()      # the others stop at their next poll
+            errors = [f.exception() for f in futures if f.exception() is not None]
+            # A real error first: the other items' Cancelled may only be its echo.
+            for error in sorted(errors, key=lambda e: isinstance(e, Cancelled)):
+                raise error
+            return [f.result() for f in futures]
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def shared_state(self) -> dict:
         """What an earlier pass fixed for all later ones (a probed radius, ...): a worker

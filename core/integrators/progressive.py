@@ -40,6 +40,8 @@ from ..photons import PhotonBatch, emit, trace_photons
 from ..rangesearch import pairs_within
 from ..sampling import dot, rng_for
 from .camera_walk import walk
+from .. import path_kernels as PK
+from ..processes import process_count
 from .common import Integrator, next_event
 
 PHOTON_BATCH = 1 << 16
@@ -86,6 +88,10 @@ class ProgressivePhotonMapper(Integrator):
         # probe seeded by the seed alone): other processes and machines may render some.
         # ppm and sppm carry per-pixel statistics from pass to pass.
         self.independent_passes = mode == "pppm"
+        # ppm and sppm passes depend on the ones before, so their cores work inside a pass:
+        # camera chunks and photon batches on threads (pppm's passes go to worker processes).
+        if not self.independent_passes:
+            self.threads = process_count(settings.processes)
         self.alpha = float(settings.alpha)
         self.photons_per_pass = int(settings.photons_per_pass)
         self.N = np.zeros(self.npix)
@@ -103,44 +109,69 @@ class ProgressivePhotonMapper(Integrator):
         return {"r1": self.r1} if self.mode == "pppm" and self.r1 is not None else {}
 
     # -- pieces ---------------------------------------------------------------------------------
-    def _camera_pass(self, rng_path, rng_light):
+    def _camera_pass(self, *stream):
         """Visible points for every pixel (one camera sample each) and the radiance the
-        walk gathered on the way (emission, glossy vertices)."""
-        parts = []
+        walk gathered on the way (emission, glossy vertices).  Chunks of pixels run on the
+        integrator's threads, each with its own random stream rng_for(seed, *stream, chunk)."""
         radiance = np.zeros((self.npix, 3))
-        pixels_all = np.arange(self.npix, dtype=np.int64)
-        for lo in range(0, self.npix, self.CHUNK):
-            self.poll()
-            pixels = pixels_all[lo:lo + self.CHUNK]
+        starts = range(0, self.npix, self.CHUNK)
 
-            def terminal(nd, p, ng, beta, rows, depth, pixels=pixels):
+        def camera_chunk(index):
+            self.poll()
+            lo = starts[index]
+            pixels = np.arange(lo, min(lo + self.CHUNK, self.npix), dtype=np.int64)
+            parts = []
+
+            def terminal(nd, p, ng, beta, rows, depth):
                 parts.append(dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta, uv=nd.uv))
 
-            radiance[lo:lo + len(pixels)] = walk(self.ctx, self.settings, pixels, rng_path, terminal)
+            rng = rng_for(self.settings.seed, *stream, index)
+            return parts, walk(self.ctx, self.settings, pixels, rng, terminal)
+
+        parts = []
+        for index, (chunk_parts, walked) in enumerate(self.parallel_map(camera_chunk, range(len(starts)))):
+            parts.extend(chunk_parts)
+            radiance[starts[index]:starts[index] + len(walked)] = walked
         return VisiblePoints(parts), radiance
 
-    def _direct(self, vps, rng):
-        """Direct light at the visible points (light sampling, weight 1: photons skip it)."""
+    def _direct(self, vps, *stream):
+        """Direct light at the visible points (light sampling, weight 1: photons skip it),
+        chunks of them on the integrator's threads, each with rng_for(seed, *stream, chunk)."""
         out = np.zeros((self.npix, 3))
         if len(vps) == 0:
             return out
-        for lo in range(0, len(vps), self.CHUNK):
+        starts = range(0, len(vps), self.CHUNK)
+
+        def direct_chunk(index):
             self.poll()
-            rows = np.arange(lo, min(lo + self.CHUNK, len(vps)))
+            rows = np.arange(starts[index], min(starts[index] + self.CHUNK, len(vps)))
             nd = vps.bsdf(self.scene.materials, rows)
-            next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], vps.beta[rows], vps.pixel[rows], out, rng, mis=False)
+            local = np.zeros((len(rows), 3))
+            next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], vps.beta[rows], np.arange(len(rows)), local,
+                       rng_for(self.settings.seed, *stream, index), mis=False)
+            return rows, local
+
+        for rows, local in self.parallel_map(direct_chunk, range(len(starts))):
+            PK.add_rows(out, vps.pixel[rows], local)
         return out
 
-    def _photons(self, rng):
-        """Photon batches of this pass (first hits not stored), flux Phi_e / p_e."""
+    def _photon_batches(self, *stream):
+        """The sizes of this pass's photon batches (as equal as may be, at most
+        PHOTON_BATCH) and a function tracing batch b with rng_for(seed, *stream, b): its
+        stored photons (first hits not stored), flux Phi_e / p_e."""
         n = self.photons_per_pass
-        for lo in range(0, n, PHOTON_BATCH):
+        count = max(1, -(-n // PHOTON_BATCH))
+        sizes = [n // count + (1 if b < n % count else 0) for b in range(count)]
+
+        def photon_batch(b):
             self.poll()
-            m = min(PHOTON_BATCH, n - lo)
-            o, d, flux, hidden = emit(self.ctx.lights, m, rng, n_total=1, with_hidden=True)
+            rng = rng_for(self.settings.seed, *stream, b)
+            o, d, flux, hidden = emit(self.ctx.lights, sizes[b], rng, n_total=1, with_hidden=True)
             g, _ = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True,
                                  hidden=hidden)
-            yield g
+            return g
+
+        return sizes, photon_batch
 
     def _gather(self, vps, radius_per_vp, photons: PhotonBatch):
         """Per visible point: sum over photons inside its radius of f(wo, w_p) Phi_p, and
@@ -183,10 +214,9 @@ class ProgressivePhotonMapper(Integrator):
         if float(self.settings.initial_radius) > 0:
             return float(self.settings.initial_radius)
         cap = 0.05 * self.ctx.radius
-        rng = rng_for(self.settings.seed, 2**20, 7)
-        vps, _ = self._camera_pass(rng, rng)
-        batches = [b for b in self._photons(rng)]
-        photons = PhotonBatch.concat(batches)
+        vps, _ = self._camera_pass(2**20, 7)
+        sizes, batch = self._photon_batches(2**20, 8)
+        photons = PhotonBatch.concat(self.parallel_map(batch, range(len(sizes))))
         if len(vps) == 0 or len(photons) < PROBE_NEIGHBOURS:
             return cap
         tree = cKDTree(photons.position)
@@ -205,16 +235,14 @@ class ProgressivePhotonMapper(Integrator):
             st.counters["initial_radius"] = self.r1
             st.add_time("radius_probe", time.perf_counter() - t0)
         seed = self.settings.seed
-        rng = rng_for(seed, pass_index, 0)
         t0 = time.perf_counter()
         if self.mode == "ppm":
             if self.fixed is None:
-                fixed_rng = rng_for(seed, 0, 3)
-                self.fixed = self._camera_pass(fixed_rng, fixed_rng)
+                self.fixed = self._camera_pass(0, 3)
             vps, walk_radiance = self.fixed
         else:
-            vps, walk_radiance = self._camera_pass(rng, rng)
-        direct = self._direct(vps, rng)
+            vps, walk_radiance = self._camera_pass(pass_index, 0)
+        direct = self._direct(vps, pass_index, 2)
         st.add_time("visible_points", time.perf_counter() - t0)
 
         if self.mode == "pppm":
@@ -225,14 +253,20 @@ class ProgressivePhotonMapper(Integrator):
             radius = self.R[vps.pixel] if len(vps) else np.zeros(0)
         flux = np.zeros((len(vps), 3))
         count = np.zeros(len(vps))
-        t_trace = t_gather = 0.0
-        for photons in self._photons(rng_for(seed, pass_index, 1)):
+        sizes, batch = self._photon_batches(pass_index, 1)
+
+        def traced_and_gathered(b):
+            photons = batch(b)
             t1 = time.perf_counter()
             f, c = self._gather(vps, radius, photons)
-            t_gather += time.perf_counter() - t1
+            return f, c, len(photons), time.perf_counter() - t1
+
+        t_gather = 0.0
+        for f, c, stored, seconds in self.parallel_map(traced_and_gathered, range(len(sizes))):
             flux += f
             count += c
-            st.count("photons_stored", len(photons))
+            t_gather += seconds
+            st.count("photons_stored", stored)
         st.count("photons_emitted", self.photons_per_pass)
         st.add_time("gathering", t_gather)
         self.emitted += self.photons_per_pass

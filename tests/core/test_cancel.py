@@ -101,9 +101,9 @@ POLL_SITES = {
     ("photon_mapping.py", "build_maps"): "tree_build",        # after the kd-trees are built
     ("photon_mapping.py", "probe_visibility"): "visibility_probe",
     ("photon_mapping.py", "render_pass"): "gathering",
-    ("progressive.py", "_camera_pass"): "visible_points",     # "radius_probe" inside _initial_radius
-    ("progressive.py", "_direct"): "visible_points",          # light samples at the visible points
-    ("progressive.py", "_photons"): "photon_passes",          # tracing + gathering of one batch
+    ("progressive.py", "camera_chunk"): "visible_points",     # "radius_probe" inside _initial_radius
+    ("progressive.py", "direct_chunk"): "visible_points",     # light samples at the visible points
+    ("progressive.py", "photon_batch"): "photon_passes",      # tracing + gathering of one batch
     ("progressive.py", "_gather"): "photon_passes",           # between chunks of visible-point queries
     ("vcm.py", "trace_light_paths"): "light_paths",
     ("vcm.py", "render_pass"): "camera_paths",

@@ -101,3 +101,40 @@ def test_sppm_cornell_matches_path_tracer():
     img, st = run(scene, algorithm="sppm", passes=16, seed=2)
     assert abs(img[..., :3].mean() / ref[..., :3].mean() - 1) < 0.03
     assert np.all(np.isfinite(img)) and st.dropped_samples == 0
+
+
+@pytest.mark.parametrize("algorithm", ["ppm", "sppm"])
+def test_threads_share_a_pass_and_leave_the_image_as_one_thread_makes_it(algorithm):
+    """ppm and sppm work on two threads inside a pass (camera chunks, light samples and
+    photon batches, each with its own random stream): the image is the one-thread image,
+    exactly; the counters add up the same."""
+    scene = cornell_scene(24)
+    one, s1 = run(scene, algorithm=algorithm, passes=3, seed=5, processes=1, photons_per_pass=3 * 2048)
+    two, s2 = run(scene, algorithm=algorithm, passes=3, seed=5, processes=2, photons_per_pass=3 * 2048)
+    np.testing.assert_array_equal(one, two)
+    assert s1.counters["photons_stored"] == s2.counters["photons_stored"] > 0
+    assert s1.counters["rays"] == s2.counters["rays"] > 0
+
+
+def test_a_stop_reaches_every_thread_and_no_thread_outlives_the_render():
+    """A stop requested while sppm's threads trace photons ends the render at their next
+    poll, with the passes finished before it; should_stop is asked on the render's own
+    thread only (it may be Blender's test_break); no thread of the pass is left running."""
+    import threading
+    scene = cornell_scene(24)
+    asked_from = set()
+    calls = {"n": 0}
+
+    def should_stop():
+        asked_from.add(threading.get_ident())
+        calls["n"] += 1
+        return calls["n"] > 40
+
+    before = threading.active_count()
+    image, stats = render(scene, RenderSettings().replace(algorithm="sppm", passes=200, seed=5, processes=2,
+                                                          photons_per_pass=64 * 2048),
+                          should_stop=should_stop)
+    assert stats.cancelled and 0 < stats.passes < 200
+    assert asked_from == {threading.get_ident()}
+    assert np.all(np.isfinite(image))
+    assert threading.active_count() <= before + 2     # the Embree pool's threads at most
