@@ -64,7 +64,6 @@ import sys
 
 import numpy as np
 
-from .bsdf import material_fresnel_average
 from .settings import SettingsError
 
 FLOAT_COPY_BYTES = 52
@@ -238,6 +237,10 @@ def max_reflectance(materials) -> float:
     """Largest fraction of a photon's power any material returns (1 for glass / mirrors)."""
     if materials is None or materials.count == 0:
         return 0.0
+    # Imported here: the add-on imports this module when Blender registers it (engine.export),
+    # and core.bsdf brings the compiled kernels (numba, which imports scipy) into Blender's
+    # start-up.
+    from .bsdf import material_fresnel_average
     base = np.max(np.asarray(materials.base_color, np.float64), axis=1)
     metal = np.asarray(materials.metallic, np.float64)
     trans = np.asarray(materials.transmission, np.float64)

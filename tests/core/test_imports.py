@@ -1,14 +1,20 @@
 """The core's imports run one way: module-level imports between core modules form no cycle
 (the render loop on top, core.progress a leaf), core never imports bpy, and no core
-module hides an import of another inside a function, except core.processes, whose worker
-imports it before it knows the parent's sys.path (its module docstring)."""
+module hides an import of another inside a function, except where it must be late (below),
+never to dodge a cycle.  Registering the add-on imports no compiled kernels (numba, which
+imports scipy): Blender's start-up stays light."""
 import ast
 from pathlib import Path
 
 import pytest
 
 CORE = Path(__file__).resolve().parents[2] / "core"
-DEFERRED_BY_DESIGN = {"processes"}
+DEFERRED_BY_DESIGN = {
+    # A worker imports it before it knows the parent's sys.path (its module docstring).
+    "processes",
+    # engine.export imports it at registration; core.bsdf would bring numba along.
+    "budget",
+}
 
 
 def _module_name(path: Path) -> str:
@@ -94,3 +100,19 @@ def test_core_never_imports_bpy():
                 assert not any(a.name.split(".")[0] == "bpy" for a in node.names), path
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 assert node.module.split(".")[0] != "bpy", path
+
+
+def test_registering_the_add_on_imports_no_kernels():
+    """What Blender imports when it registers Kaustika (engine.render_engine, ui) pulls in
+    neither numba nor scipy nor Embree: those load with the first render."""
+    import os
+    import subprocess
+    import sys
+    code = ("import sys, importlib; importlib.import_module('kaustika.engine.render_engine'); "
+            "print(sorted(m for m in ('numba', 'scipy', 'embreex', 'llvmlite') if m in sys.modules))")
+    # The same kaustika this process imports (the development link, or PYTHONPATH).
+    path = os.pathsep.join(p for p in sys.path if p)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, PYTHONPATH=path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
