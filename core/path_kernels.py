@@ -29,6 +29,17 @@ def power_heuristic(pdf_a, pdf_b):
     return a * a / den if den > 0.0 else 0.0
 
 
+@device
+def spawn_row(p, ng, d, i, rel_offset, floor, origin, n):
+    """origin[n] = the spawned origin of a ray leaving p[i] along d[i] (geometric normal
+    ng[i]; geometry_kernels.spawn_offset)."""
+    pi = (p[i, 0], p[i, 1], p[i, 2])
+    ni = (ng[i, 0], ng[i, 1], ng[i, 2])
+    off = spawn_offset(pi, ni, (d[i, 0], d[i, 1], d[i, 2]), rel_offset, floor)
+    for k in range(3):
+        origin[n, k] = pi[k] + off * ni[k]
+
+
 @kernel
 def power_heuristics(pdf_a, pdf_b, out):
     for i in range(len(out)):
@@ -129,11 +140,7 @@ def continue_paths(cont, beta, weight, wi, p, ng, use_roulette, u, rel_offset, f
             b0, b1, b2 = b0 / s, b1 / s, b2 / s
         keep[n] = i
         next_beta[n, 0], next_beta[n, 1], next_beta[n, 2] = b0, b1, b2
-        pi = (p[i, 0], p[i, 1], p[i, 2])
-        ni = (ng[i, 0], ng[i, 1], ng[i, 2])
-        off = spawn_offset(pi, ni, (wi[i, 0], wi[i, 1], wi[i, 2]), rel_offset, floor)
-        for k in range(3):
-            origin[n, k] = pi[k] + off * ni[k]
+        spawn_row(p, ng, wi, i, rel_offset, floor, origin, n)
         n += 1
     return n
 
@@ -166,11 +173,7 @@ def continue_photons(flux, weight, wi, delta, through, params, rows, p, ng, spec
         keep[n] = i
         next_flux[n, 0], next_flux[n, 1], next_flux[n, 2] = new0 / q, new1 / q, new2 / q
         next_specular[n] = specular if first_bounce else (specular_so_far[i] and specular)
-        pi = (p[i, 0], p[i, 1], p[i, 2])
-        ni = (ng[i, 0], ng[i, 1], ng[i, 2])
-        off = spawn_offset(pi, ni, (wi[i, 0], wi[i, 1], wi[i, 2]), rel_offset, floor)
-        for k in range(3):
-            origin[n, k] = pi[k] + off * ni[k]
+        spawn_row(p, ng, wi, i, rel_offset, floor, origin, n)
         n += 1
     return n
 

@@ -11,17 +11,14 @@ import pytest
 
 import references
 import stats as S
+from scene_building import empty_file_with_camera
 
 
 @pytest.fixture
 def bpy(bpy_session):
     """A fresh, empty file with a camera (the add-on stays registered)."""
     bpy = bpy_session
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
-    scene.collection.objects.link(cam)
-    scene.camera = cam
+    scene = empty_file_with_camera(bpy)
     scene.render.resolution_x, scene.render.resolution_y = 64, 48
     scene.render.resolution_percentage = 100
     return bpy

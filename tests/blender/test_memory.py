@@ -10,6 +10,8 @@ import tracemalloc
 
 import pytest
 
+from scene_building import empty_file_with_camera
+
 GiB, MiB = 2**30, 2**20
 
 
@@ -17,13 +19,7 @@ GiB, MiB = 2**30, 2**20
 def bpy(bpy_session):
     """A fresh file with a camera, a lamp and Kaustika as the engine."""
     bpy = bpy_session
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
-    cam.location = (0.0, -30.0, 10.0)
-    cam.rotation_euler = (1.25, 0.0, 0.0)
-    scene.collection.objects.link(cam)
-    scene.camera = cam
+    scene = empty_file_with_camera(bpy, (0.0, -30.0, 10.0), (1.25, 0.0, 0.0))
     lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
     lamp.location = (0.0, 0.0, 10.0)
     scene.collection.objects.link(lamp)
