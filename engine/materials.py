@@ -33,6 +33,8 @@ import os
 
 import numpy as np
 
+from .colour import to_scene_linear
+
 GREY = (0.8, 0.8, 0.8)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   # Cycles' colour-to-float (Rec. 709)
 DEFAULT_MATERIAL_NAME = "Kaustika Default"
@@ -122,7 +124,7 @@ class TextureTable:
         return idx
 
     def _load(self, node):
-        from ..core.textures import MAGENTA, Texture, srgb_to_linear
+        from ..core.textures import MAGENTA, Texture
         image = node.image
         wrap = node.extension if node.extension in ("REPEAT", "EXTEND", "CLIP", "MIRROR") else "REPEAT"
         interp = "Closest" if node.interpolation == "Closest" else "Linear"
@@ -137,11 +139,9 @@ class TextureTable:
             self.warnings.append(f"image '{image.name}' ({image.filepath}) cannot be loaded; "
                                  "rendering magenta")
             return Texture.constant(MAGENTA, image.name)
-        space = image.colorspace_settings.name
-        if encoded and space in ("sRGB",) or (encoded and "sRGB" in space and "Linear" not in space):
-            pixels = srgb_to_linear(pixels[..., :3] if pixels.shape[-1] >= 3 else pixels)
-        elif space not in ("Non-Color", "Raw", "Linear", "Linear Rec.709", "Linear CIE-XYZ E", "sRGB"):
-            self.warnings.append(f"image '{image.name}' colour space '{space}' is read as linear")
+        pixels, warning = to_scene_linear(pixels, image.colorspace_settings.name, encoded, image.name)
+        if warning is not None:
+            self.warnings.append(warning)
         return Texture.from_top_down(pixels, wrap, interp, image.name)
 
 
@@ -745,7 +745,7 @@ def world_environment(world, warnings: list):
     src, sock = source(bg.inputs["Color"])
     if src is None or src.type != "TEX_ENVIRONMENT":
         return None
-    from ..core.textures import MAGENTA, Texture, srgb_to_linear
+    from ..core.textures import MAGENTA, Texture
     who = f"World '{world.name}'"
     strength_sock = bg.inputs.get("Strength")
     strength = float(strength_sock.default_value) if strength_sock is not None else 1.0
@@ -764,9 +764,9 @@ def world_environment(world, warnings: list):
                         "rendering magenta")
         tex = Texture.constant(MAGENTA, "missing")
     else:
-        space = image.colorspace_settings.name
-        if encoded and "sRGB" in space and "Linear" not in space:
-            pixels = srgb_to_linear(pixels[..., :3])
+        pixels, warning = to_scene_linear(pixels, image.colorspace_settings.name, encoded, image.name)
+        if warning is not None:
+            warnings.append(f"{who}: {warning}")
         tex = Texture.from_top_down(pixels, "REPEAT", "Closest" if src.interpolation == "Closest" else "Linear",
                                     image.name)
     tex.pixels = (tex.pixels * np.float32(strength)).astype(np.float32)
