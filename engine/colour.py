@@ -64,7 +64,8 @@ def to_scene_linear(pixels: np.ndarray, space: str, encoded: bool, image_name: s
     ``encoded``: the values are an 8-bit file's own.  Alpha and other channels past the
     third are dropped where the colour is converted (the core keeps RGB only); grey images
     are converted as RGB greys.  A conversion that cannot be made leaves the pixels as they
-    are, with a warning naming the image and the colour space."""
+    are, with a warning naming the image and the colour space; so does a colour space whose
+    conversion gives non-finite values (those become 0)."""
     from ..core.textures import srgb_to_linear
     if space in AS_IS:
         return pixels, None
@@ -75,7 +76,12 @@ def to_scene_linear(pixels: np.ndarray, space: str, encoded: bool, image_name: s
         linear = convert(rgb, space)
     except Exception as exc:
         return pixels, f"image '{image_name}' colour space '{space}' cannot be converted ({exc}); read as linear"
-    if not np.all(np.isfinite(linear)):
-        linear = np.nan_to_num(linear, nan=0.0, posinf=0.0, neginf=0.0)
+    # A colour outside Rec.709's gamut has negative components here.  Cycles shades them as
+    # 0 (measured in tests/blender/test_colour.py: an ACEScg texel that converts to
+    # (-0.041, 0.492, 0.169) renders (0, 0.492, 0.169) on a Diffuse BSDF), while a negative
+    # albedo would make the core discard the whole sample; so they are clamped at 0.
+    finite = np.isfinite(linear)
+    linear = np.maximum(np.where(finite, linear, 0.0), 0.0).astype(np.float32)
+    if not np.all(finite):
         return linear, f"image '{image_name}' colour space '{space}': non-finite values after conversion set to 0"
     return linear, None
