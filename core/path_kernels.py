@@ -97,6 +97,100 @@ def add_light_samples(out, path, beta, sample_point, use, f, light_radiance, cos
 
 
 @kernel
+def unit_directions(p, rows, q, targets, w, dist2):
+    """w[k] = the unit vector from p[rows[k]] towards q[targets[k]], dist2[k] their squared
+    distance (w arbitrary where the points coincide)."""
+    for k in range(len(rows)):
+        a, b = rows[k], targets[k]
+        d0, d1, d2 = q[b, 0] - p[a, 0], q[b, 1] - p[a, 1], q[b, 2] - p[a, 2]
+        s = d0 * d0 + d1 * d1 + d2 * d2
+        dist2[k] = s
+        d = max(math.sqrt(s), 1e-300)
+        w[k, 0], w[k, 1], w[k, 2] = d0 / d, d1 / d, d2 / d
+
+
+@device
+def mis_power(x, power):
+    """The MIS heuristic's weight of a pdf ratio: x^2 (power heuristic) or x (balance)."""
+    return x * x if power else x
+
+
+@device
+def connection_weight(pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, l_dvcm, l_dvc, c_dvcm, c_dvc, power, mis_vm):
+    """VCM eq. 40: 1 / (w_light + 1 + w_camera) of connecting a camera and a light vertex,
+    from the area-measure pdfs of each side sampling the other, the reverse pdfs and the
+    subpaths' dVCM, dVC."""
+    w_light = mis_power(pdf_c_a, power) * (mis_vm + l_dvcm + l_dvc * mis_power(pdf_l_rev, power))
+    w_cam = mis_power(pdf_l_a, power) * (mis_vm + c_dvcm + c_dvc * mis_power(pdf_c_rev, power))
+    return 1.0 / (w_light + 1.0 + w_cam)
+
+
+@device
+def merge_weight(l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm, pdf_c_rev, power, mis_vc):
+    """VCM eqs. 37-39: 1 / (w_light + 1 + w_camera) of merging a camera vertex with a light
+    vertex, from the camera BSDF's pdf towards and from the light vertex's incoming
+    direction and the subpaths' dVCM, dVM."""
+    w_light = l_dvcm * mis_vc + l_dvm * mis_power(pdf_c, power)
+    w_cam = c_dvcm * mis_vc + c_dvm * mis_power(pdf_c_rev, power)
+    return 1.0 / (w_light + 1.0 + w_cam)
+
+
+@kernel
+def connection_weights(pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, l_dvcm, l_dvc, c_dvcm, c_dvc, power, mis_vm, out):
+    for k in range(len(out)):
+        out[k] = connection_weight(pdf_c_a[k], pdf_l_a[k], pdf_c_rev[k], pdf_l_rev[k], l_dvcm[k], l_dvc[k],
+                                   c_dvcm[k], c_dvc[k], power, mis_vm)
+
+
+@kernel
+def merge_weights(l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm, pdf_c_rev, power, mis_vc, out):
+    for k in range(len(out)):
+        out[k] = merge_weight(l_dvcm[k], l_dvm[k], pdf_c[k], c_dvcm[k], c_dvm[k], pdf_c_rev[k], power, mis_vc)
+
+
+@kernel
+def connection_terms(rows, lights, beta, light_beta, f_c, f_l, pdf_c, pdf_l, pdf_c_rev, pdf_l_rev, cos_c, cos_l,
+                     dist2, l_dvcm, l_dvc, c_dvcm, c_dvc, power, mis_vm, contrib, ok):
+    """Vertex connection of camera vertex rows[k] to light vertex lights[k] (VCM, Georgiev
+    et al. 2012, eq. 40; SmallVCM's ConnectVertices): both BSDFs non-zero at the distance
+    d^2 > 0, the geometry term G = cos_l cos_c / d^2, the area-measure pdfs of each side
+    sampling the other, the weight 1 / (w_light + 1 + w_camera) from the subpaths' dVCM,
+    dVC (connection_weight), and the contribution beta_c beta_l f_c f_l G w."""
+    for k in range(len(rows)):
+        r, j = rows[k], lights[k]
+        d2 = dist2[k]
+        ok[k] = ((f_c[k, 0] > 0.0 or f_c[k, 1] > 0.0 or f_c[k, 2] > 0.0)
+                 and (f_l[k, 0] > 0.0 or f_l[k, 1] > 0.0 or f_l[k, 2] > 0.0) and d2 > 0.0)
+        if not ok[k]:
+            continue
+        g = cos_l[k] * cos_c[k] / d2
+        pdf_c_a = pdf_c[k] * cos_l[k] / d2
+        pdf_l_a = pdf_l[k] * cos_c[k] / d2
+        s = connection_weight(pdf_c_a, pdf_l_a, pdf_c_rev[k], pdf_l_rev[k], l_dvcm[j], l_dvc[j], c_dvcm[r], c_dvc[r],
+                              power, mis_vm) * g
+        for c in range(3):
+            contrib[k, c] = beta[r, c] * light_beta[j, c] * f_c[k, c] * f_l[k, c] * s
+
+
+@kernel
+def add_merges(out, path, rows, lights, beta, light_beta, f_c, pdf_c, pdf_c_rev, cos_ratio, l_dvcm, l_dvm, c_dvcm,
+               c_dvm, power, mis_vc, vm_norm):
+    """Vertex merging of camera vertex rows[k] with light vertex lights[k] (Georgiev et al.
+    2012, eqs. 37-39; SmallVCM's MergeAtVertex): where f_c > 0, the weight merge_weight
+    and out[path[rows[k]]] +=
+    beta_c beta_l f_c w vm_norm cos_ratio (vm_norm = 1 / (pi r^2 n_light paths))."""
+    for k in range(len(rows)):
+        if not (f_c[k, 0] > 0.0 or f_c[k, 1] > 0.0 or f_c[k, 2] > 0.0):
+            continue
+        r, j = rows[k], lights[k]
+        s = merge_weight(l_dvcm[j], l_dvm[j], pdf_c[k], c_dvcm[r], c_dvm[r], pdf_c_rev[k], power, mis_vc) * vm_norm \
+            * cos_ratio[k]
+        a = path[r]
+        for c in range(3):
+            out[a, c] += beta[r, c] * light_beta[j, c] * f_c[k, c] * s
+
+
+@kernel
 def russian_roulette(beta, u, previous, use_previous, alive):
     """Survival q = min(1, max_rgb(beta)), or with ``use_previous`` the photon rule
     q = min(1, max_rgb(beta) / max_rgb(previous)); rows with u >= q die (alive False), the
@@ -180,6 +274,14 @@ def continue_photons(flux, weight, wi, delta, through, params, rows, p, ng, spec
 
 def warm_up() -> None:
     """Compile (or load) these kernels on one-element calls."""
+    unit_directions(np.ones((1, 3)), np.zeros(1, np.int64), np.zeros((1, 3)), np.zeros(1, np.int64),
+                    np.zeros((1, 3)), np.zeros(1))
+    z1, z3, i1 = np.zeros(1), np.zeros((1, 3)), np.zeros(1, np.int64)
+    connection_terms(i1, i1, z3, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, z3.copy(),
+                     np.zeros(1, np.bool_))
+    add_merges(z3.copy(), i1, i1, i1, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, True, 0.0, 1.0)
+    connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
+    merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
     yes = np.ones(1, np.bool_)
     power_heuristics(one, one, np.zeros(1))

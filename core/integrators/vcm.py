@@ -37,6 +37,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .. import path_kernels as PK
 from ..bsdf import BSDF, visible_share
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..photons import emit
@@ -343,16 +344,23 @@ class VertexMerging(Integrator):
         return 1.0 / (w_light + 1.0)
 
     def connection_weight(self, pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, l_dvcm, l_dvc, c_dvcm, c_dvc):
-        """eq. 40: vertex connection of a camera and a light vertex (area-measure pdfs)."""
-        w_light = self.mis(pdf_c_a) * (self.mis_vm + l_dvcm + l_dvc * self.mis(pdf_l_rev))
-        w_cam = self.mis(pdf_l_a) * (self.mis_vm + c_dvcm + c_dvc * self.mis(pdf_c_rev))
-        return 1.0 / (w_light + 1.0 + w_cam)
+        """eq. 40: vertex connection of a camera and a light vertex (area-measure pdfs;
+        core.path_kernels.connection_weight, which connect uses)."""
+        args = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in (pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev,
+                                                                           l_dvcm, l_dvc, c_dvcm, c_dvc)))
+        out = np.empty(args[0].shape)
+        PK.connection_weights(*(np.ascontiguousarray(a).reshape(-1) for a in args), self.power, self.mis_vm,
+                              out.reshape(-1))
+        return out
 
     def merge_weight(self, l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm, pdf_c_rev):
-        """eqs. 37-39: vertex merging."""
-        w_light = l_dvcm * self.mis_vc + l_dvm * self.mis(pdf_c)
-        w_cam = c_dvcm * self.mis_vc + c_dvm * self.mis(pdf_c_rev)
-        return 1.0 / (w_light + 1.0 + w_cam)
+        """eqs. 37-39: vertex merging (core.path_kernels.merge_weight, which merge uses)."""
+        args = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in (l_dvcm, l_dvm, pdf_c, c_dvcm, c_dvm,
+                                                                           pdf_c_rev)))
+        out = np.empty(args[0].shape)
+        PK.merge_weights(*(np.ascontiguousarray(a).reshape(-1) for a in args), self.power, self.mis_vc,
+                         out.reshape(-1))
+        return out
 
     # -- a pass -------------------------------------------------------------------------------
     def render_pass(self, pass_index, film):
@@ -486,7 +494,7 @@ class VertexMerging(Integrator):
         if len(j) == 0:
             return
         vis = self.ctx.shadow_rays_visible(v["p"][i[j]], sub.ng[j], w[i[j]], dist[i[j]])
-        np.add.at(splat, pixel[i[j]], np.where(vis[:, None], contrib[j], 0.0))
+        PK.add_rows(splat, pixel[i[j]][vis], contrib[j][vis])
 
     # -- camera subpaths ---------------------------------------------------------------------------
     def emission_weight(self, emitter, y, w_out, x_prev, t, dvcm, dvc, length, specular):
@@ -542,7 +550,7 @@ class VertexMerging(Integrator):
                 contrib = beta[on] * lamp_rad[on] * w[:, None]
                 if hides and length > 1:
                     contrib *= lamp_visibility(L, lamp[on], on, d, prev_bsdf, prev_delta)
-                np.add.at(radiance, path[on], contrib)
+                PK.add_rows(radiance, path[on], contrib)
             esc = np.nonzero(~hits.hit)[0]
             if len(esc):
                 rad, _, suns = L.escaped(d[esc])
@@ -560,7 +568,7 @@ class VertexMerging(Integrator):
                     if hides and length > 1 and L.lamp_hidden[li]:
                         sun *= lamp_visibility(L, em, esc, d, prev_bsdf, prev_delta)
                     contrib += sun
-                np.add.at(radiance, path[esc], beta[esc] * contrib)
+                PK.add_rows(radiance, path[esc], beta[esc] * contrib)
             s = np.nonzero(hits.hit)[0]
             if len(s) == 0:
                 break
@@ -578,7 +586,7 @@ class VertexMerging(Integrator):
             if len(e):
                 em = len(lt.names) + np.searchsorted(L.tri_ids, prim[e])
                 w = self.emission_weight(em, p[e], wo[e], prev[e], t[e], dvcm[e], dvc[e], lens[e], spec[e])
-                np.add.at(radiance, path[e], beta[e] * emission[e] * w[:, None])
+                PK.add_rows(radiance, path[e], beta[e] * emission[e] * w[:, None])
             if self.lt_only or length >= self.max_len:
                 break
             if length == 1:
@@ -632,7 +640,7 @@ class VertexMerging(Integrator):
         w = self.nee_weight(pdf_dir[i], pdf_rev, ls.pdf[i], d_pdf, epdf, cos_x[i], cos_l, delta, dvcm[r], dvc[r])
         contrib = beta[r] * f[i] * ls.radiance[i] * (w * cos_x[i] / ls.pdf[i])[:, None]
         vis = self.ctx.light_samples_visible(p[r], ng[r], wi, ls.dist[i], ls.emitter[i])
-        np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
+        PK.add_rows(radiance, path[r][vis], contrib[vis])
 
     def connect(self, bsdf, rows, p, ng, beta, path, light_path, dvcm, dvc, length, lv, radiance):
         """eq. 40: connect camera vertices to every vertex of their light subpath."""
@@ -645,15 +653,12 @@ class VertexMerging(Integrator):
         if len(j) == 0:
             return
         mats = self.scene.materials
+        to_surface, no_dist = np.ones(len(lv), bool), np.zeros(len(lv))
         for lo in range(0, len(j), 1 << 18):
             oi, lj = owner[lo:lo + (1 << 18)], j[lo:lo + (1 << 18)]
             r = rows[oi]
-            x = p[r]
-            yv = lv.p[lj]
-            to_light = yv - x
-            dist2 = np.sum(to_light * to_light, axis=1)
-            dist = np.sqrt(dist2)
-            w = to_light / np.maximum(dist, 1e-300)[:, None]
+            w, dist2 = np.empty((len(lj), 3)), np.empty(len(lj))
+            PK.unit_directions(p, r, lv.p, lj, w, dist2)
             cam = bsdf.view(r)
             f_c, pdf_c, pdf_c_rev, cos_c = cam.eval(w, reverse=True, with_cos=True)
             f_l = np.zeros((len(lj), 3))
@@ -661,21 +666,14 @@ class VertexMerging(Integrator):
             for sel, lb in lv.bsdf_views(mats, lj, self.poll):
                 f_l[sel], pdf_l[sel], pdf_l_rev[sel], cos_l[sel] = lb.eval(
                     -w[sel], adjoint=True, reverse=True, with_cos=True, **self._hiding(lv.hidden[lj[sel]]))
-            ok = np.any(f_c > 0, axis=1) & np.any(f_l > 0, axis=1) & (dist2 > 0)
-            if not np.any(ok):
-                continue
+            contrib, ok = np.empty((len(lj), 3)), np.empty(len(lj), bool)
+            PK.connection_terms(r, lj, beta, lv.beta, f_c, f_l, pdf_c, pdf_l, pdf_c_rev, pdf_l_rev, cos_c, cos_l,
+                                dist2, lv.dvcm, lv.dvc, dvcm, dvc, self.power, self.mis_vm, contrib, ok)
             k = np.nonzero(ok)[0]
-            r, lj, w, dist, dist2 = r[k], lj[k], w[k], dist[k], dist2[k]
-            f_c, pdf_c, cos_c, f_l, pdf_l, cos_l = f_c[k], pdf_c[k], cos_c[k], f_l[k], pdf_l[k], cos_l[k]
-            pdf_c_rev, pdf_l_rev = pdf_c_rev[k], pdf_l_rev[k]
-            g = cos_l * cos_c / dist2
-            pdf_c_a = pdf_c * cos_l / dist2
-            pdf_l_a = pdf_l * cos_c / dist2
-            weight = self.connection_weight(pdf_c_a, pdf_l_a, pdf_c_rev, pdf_l_rev, lv.dvcm[lj], lv.dvc[lj],
-                                            dvcm[r], dvc[r])
-            contrib = beta[r] * lv.beta[lj] * f_c * f_l * (weight * g)[:, None]
-            vis = self.ctx.segments_visible(p[r], ng[r], lv.p[lj], lv.ng[lj])
-            np.add.at(radiance, path[r], np.where(vis[:, None], contrib, 0.0))
+            if len(k) == 0:
+                continue
+            vis = self.ctx.accel.segments_visible(p, ng, r[k], lv.p, no_dist, lv.p, lv.ng, to_surface, lj[k])
+            PK.add_rows(radiance, path[r[k]][vis], contrib[k][vis])
 
     def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance):
         """eq. 47: merge camera vertices with the light vertices within the pass radius."""
@@ -689,11 +687,5 @@ class VertexMerging(Integrator):
         w_in = lv.wo[lj]
         f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True, **self._hiding(lv.hidden[lj]))
         cos_ratio = cam.density_cos_ratio(w_in)
-        ok = np.any(f_c > 0, axis=1)
-        k = np.nonzero(ok)[0]
-        if len(k) == 0:
-            return
-        r, lj, f_c, pdf_c, pdf_c_rev, cos_ratio = r[k], lj[k], f_c[k], pdf_c[k], pdf_c_rev[k], cos_ratio[k]
-        weight = self.merge_weight(lv.dvcm[lj], lv.dvm[lj], pdf_c, dvcm[r], dvm[r], pdf_c_rev)
-        contrib = beta[r] * lv.beta[lj] * f_c * (weight * self.vm_norm * cos_ratio)[:, None]
-        np.add.at(radiance, path[r], contrib)
+        PK.add_merges(radiance, path, r, lj, beta, lv.beta, f_c, pdf_c, pdf_c_rev, cos_ratio, lv.dvcm, lv.dvm, dvcm,
+                      dvm, self.power, self.mis_vc, self.vm_norm)
