@@ -110,9 +110,10 @@ def test_registering_the_add_on_imports_no_kernels():
     import sys
     code = ("import sys, importlib; importlib.import_module('kaustika.engine.render_engine'); "
             "print(sorted(m for m in ('numba', 'scipy', 'embreex', 'llvmlite') if m in sys.modules))")
-    # The same kaustika this process imports (the development link, or PYTHONPATH).
-    path = os.pathsep.join(p for p in sys.path if p)
+    # A fresh interpreter finds kaustika as this one did (the development link or the
+    # environment's PYTHONPATH); this process's sys.path is not handed on, since the bpy
+    # module, once imported, puts its own script folders on it.
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ, PYTHONPATH=path))
+                         env=dict(os.environ))
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
