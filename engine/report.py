@@ -522,7 +522,7 @@ def write_convergence_plot(path: str, measurements, title: str = "") -> None:
             series.setdefault(m.algorithm, []).append((m.seconds, m.relmse))
     mpl = _mpl()
     if mpl is None:
-        _plot_fallback(path, series)
+        _plot_fallback(path, series, fit, title)
         return
     Figure, Canvas = mpl
     fig = Figure(figsize=(7, 4.8), dpi=110)
@@ -561,33 +561,55 @@ _PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 
             (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207)]
 
 
-def _plot_fallback(path: str, series: dict) -> None:
-    """Without matplotlib (e.g. inside Blender): lines on log-log axes, no text."""
-    W, H, pad = 640, 440, 40
-    img = np.full((H, W, 3), 255, np.uint8)
-    img[H - pad, pad:W - pad] = 0
-    img[pad:H - pad, pad] = 0
-    pts = [p for s in series.values() for p in s]
-    if pts:
-        lt = np.log([p[0] for p in pts])
-        le = np.log([p[1] for p in pts])
-        t0, t1 = lt.min(), max(lt.max(), lt.min() + 1e-9)
-        e0, e1 = le.min(), max(le.max(), le.min() + 1e-9)
+def _plot_fallback(path: str, series: dict, fit: dict, title: str) -> None:
+    """Without matplotlib (e.g. inside Blender): the same log-log plot drawn with
+    OpenImageIO -- lines, markers, and the title, axis labels, axis ranges and legend in the
+    font OpenImageIO ships (ImageBufAlgo.render_text)."""
+    import OpenImageIO as oiio
+    draw = oiio.ImageBufAlgo
+    W, H = 640, 440
+    left, right, top, bottom = 70, W - 24, 36, H - 48
+    black, grey = (0.0, 0.0, 0.0), (0.45, 0.45, 0.45)
+    buf = oiio.ImageBuf(oiio.ImageSpec(W, H, 3, oiio.FLOAT))
+    draw.fill(buf, (1.0, 1.0, 1.0))
 
-        def xy(t, e):
-            return (pad + (math.log(t) - t0) / (t1 - t0) * (W - 2 * pad),
-                    H - pad - (math.log(e) - e0) / (e1 - e0) * (H - 2 * pad))
-        for i, (a, s) in enumerate(series.items()):
-            col = (0, 0, 0) if a == CYCLES else _PALETTE[i % len(_PALETTE)]
-            q = [xy(*p) for p in sorted(s)]
-            for (xa, ya), (xb, yb) in zip(q, q[1:]):
-                n = int(max(abs(xb - xa), abs(yb - ya))) + 1
-                for k in np.linspace(0, 1, n):
-                    x, y = int(xa + k * (xb - xa)), int(ya + k * (yb - ya))
-                    img[max(0, y - 1):y + 2, max(0, x - 1):x + 2] = col
-            for x, y in q:
-                img[max(0, int(y) - 3):int(y) + 4, max(0, int(x) - 3):int(x) + 4] = col
-    _write_png(path, img.astype(np.float32) / 255.0)
+    def text(x, y, words, size=13, color=black, alignx="left", aligny="baseline"):
+        draw.render_text(buf, int(x), int(y), words, size, "", color, alignx, aligny)
+    text(W / 2, 22, title or "relMSE vs. time", 15, alignx="center")
+    text((left + right) / 2, H - 12, "wall-clock seconds (measured, log)", alignx="center")
+    text(8, top - 8, "relMSE (log)")
+    draw.render_line(buf, left, bottom, right, bottom, black)
+    draw.render_line(buf, left, top, left, bottom, black)
+    pts = [p for s in series.values() for p in s]
+    if not pts:
+        text((left + right) / 2, (top + bottom) / 2, "no successful render", 15, alignx="center")
+        _write_png(path, buf.get_pixels(oiio.FLOAT))
+        return
+    lt, le = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    t0, t1 = lt.min(), max(lt.max(), lt.min() + 1e-9)
+    e0, e1 = le.min(), max(le.max(), le.min() + 1e-9)
+
+    def xy(t, e):
+        return (int(round(left + (math.log(t) - t0) / (t1 - t0) * (right - left))),
+                int(round(bottom - (math.log(e) - e0) / (e1 - e0) * (bottom - top))))
+    text(left, bottom + 16, f"{math.exp(t0):.3g} s", 11, grey, alignx="center")
+    text(right, bottom + 16, f"{math.exp(t1):.3g} s", 11, grey, alignx="right")
+    text(left - 4, bottom, f"{math.exp(e0):.2g}", 11, grey, alignx="right")
+    text(left - 4, top + 10, f"{math.exp(e1):.2g}", 11, grey, alignx="right")
+    for i, (a, s) in enumerate(series.items()):
+        col = black if a == CYCLES else tuple(c / 255.0 for c in _PALETTE[i % len(_PALETTE)])
+        q = [xy(*p) for p in sorted(s)]
+        for (xa, ya), (xb, yb) in zip(q, q[1:]):
+            for d in (-1, 0, 1):   # 3 px wide
+                draw.render_line(buf, xa, ya + d, xb, yb + d, col)
+        for x, y in q:
+            draw.render_box(buf, x - 3, y - 3, x + 3, y + 3, col, True)
+        slope = fit.get(a)
+        label = f"{a} (slope {slope:+.2f})" if slope is not None else a
+        ly = top + 14 + 18 * i
+        draw.render_box(buf, right - 190, ly - 8, right - 178, ly + 2, col, True)
+        text(right - 172, ly + 2, label, 12)
+    _write_png(path, buf.get_pixels(oiio.FLOAT))
 
 
 def crop_box(shape, crop=None) -> tuple:
@@ -607,13 +629,14 @@ def _cut(img, box):
 
 
 def _magma(v: np.ndarray) -> np.ndarray:
-    """A small perceptual colour map for error images (values in [0, 1])."""
-    stops = np.array([[0, 0, 4], [59, 15, 112], [140, 41, 129], [222, 73, 104],
-                      [254, 159, 109], [252, 253, 191]], np.float64) / 255.0
-    x = np.clip(v, 0, 1) * (len(stops) - 1)
-    i = np.minimum(x.astype(int), len(stops) - 2)
-    f = (x - i)[..., None]
-    return stops[i] * (1 - f) + stops[i + 1] * f
+    """Values in [0, 1] -> display RGB in [0, 1] by the magma colour map (OpenImageIO's
+    ``color_map``, whose colours are linear: encoded as sRGB, as every sheet tile is)."""
+    import OpenImageIO as oiio
+    a = np.ascontiguousarray(np.clip(np.nan_to_num(np.asarray(v, np.float32)), 0, 1)[..., None])
+    mapped = oiio.ImageBufAlgo.color_map(oiio.ImageBuf(a.reshape(a.shape[0], -1, 1)), 0, "magma")
+    if mapped.has_error:
+        raise ReportError(f"OpenImageIO color_map: {mapped.geterror()}", code=1)
+    return metrics.to_display(np.asarray(mapped.get_pixels(oiio.FLOAT)).reshape(a.shape[:-1] + (3,)))
 
 
 ERR_LOG_RANGE = (-4.0, 0.0)   # error maps show log10(relative squared error) in [-4, 0]

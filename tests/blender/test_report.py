@@ -316,6 +316,10 @@ def test_plots_without_matplotlib(tmp_path, monkeypatch, bpy_session):
     report.write_convergence_plot(str(tmp_path / "c.png"), ms)
     plot = read_image(str(tmp_path / "c.png"))
     assert plot.shape[:2] == (440, 640) and (plot[..., :3] < 0.5).any()
+    # The fallback writes text (OpenImageIO's render_text): the title band over the axes.
+    assert (plot[:30, 100:540, :3] < 0.5).any()
+    # The error maps are magma (matplotlib's magma(0.2) = #3b0f70, magma(1) = #fcfdbf).
+    assert np.allclose(report._magma(np.array([[0.2, 1.0]])) * 255, [[(59, 15, 112), (252, 253, 191)]], atol=3)
     rng = np.random.default_rng(0)
     ref = rng.random((20, 30, 4)).astype(np.float32)
     images = {("pt", 1.0): ref * 1.1, ("pt", 2.0): ref * 0.9}
