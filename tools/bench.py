@@ -1174,6 +1174,38 @@ def section_kernels() -> list[str]:
             "the first compile is reported in the status line)"]
 
 
+def section_cores(budget: float, quick: bool) -> list[str]:
+    """issue 16: every algorithm on two cores beside one.  Each algorithm renders the core
+    Cornell box for the same wall-time budget with processes = 1 and then 2 (pt, pm and the
+    bidirectional family: a worker process joins after the first pass; ppm and sppm: threads
+    inside each pass; pppm: worker processes, its passes being independent); the speed-up is
+    the ratio of passes finished (of photons emitted for the progressive ones)."""
+    sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
+    from builders import cornell_scene
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    size = 64 if quick else 128
+    scene = cornell_scene(size=size)
+    render(scene, RenderSettings().replace(algorithm="pt", passes=1, processes=1))    # warm-up
+    rows, worst = [], None
+    for algorithm in ("pt", "pm", "ppm", "sppm", "pppm", "lt", "bpt", "bpm", "vcm"):
+        done = {}
+        for processes in (1, 2):
+            settings = RenderSettings().replace(algorithm=algorithm, passes=0, time_limit=budget, seed=1,
+                                                processes=processes)
+            t0 = time.perf_counter()
+            _, stats = render(scene, settings)
+            done[processes] = (stats.passes, time.perf_counter() - t0)
+        (p1, w1), (p2, w2) = done[1], done[2]
+        speedup = (p2 / w2) / max(p1 / w1, 1e-300)
+        worst = speedup if worst is None else min(worst, speedup)
+        rows.append(f"| `{algorithm}` | {p1} in {w1:.1f} s | {p2} in {w2:.1f} s | **{speedup:.2f}x** |")
+    return [f"Core scene `cornell_scene(size={size})`, {budget:g} s of wall time per render, passes per second "
+            "with 2 processes (or threads) over 1, measured one after the other in this run.", "",
+            "| algorithm | 1 core: passes | 2 cores: passes | speed-up |", "| --- | --- | --- | --- |", *rows, "",
+            f"- **Smallest speed-up: {worst:.2f}x** (goal: at least 1.7x for every algorithm)"]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -1198,9 +1230,11 @@ def main(argv=None) -> int:
         (f"9. `auto` vs. the best fixed algorithm on diffuse scenes ({args.budget / 2:g} s)",
          lambda: section_auto(args.budget / 2, args.quick)),
         ("10. Compiled kernels: first compile and load from the cache", lambda: section_kernels()),
+        ("12. Two cores beside one, every algorithm", lambda: section_cores(10.0 if args.quick else 20.0, args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
-    kept = _existing_sections(args.out) if only else {}
+    previous = _existing_sections(args.out)
+    kept = previous if only else {}
     t_start, c_start, m_start = time.perf_counter(), _proc_cpu(), _machine_busy()
     doc = ["# Kaustika benchmarks", "",
            f"Written by `make bench` (`tools/bench.py{' --quick' if args.quick else ''} --budget "
@@ -1230,6 +1264,10 @@ def main(argv=None) -> int:
         print("\n".join(doc[-6:]), flush=True)
         with open(args.out, "w") as f:   # partial results survive an interrupted run
             f.write("\n".join(doc))
+    listed = {title.split(".")[0] for title, _ in sections}
+    for number, lines in sorted(previous.items(), key=lambda kv: int(kv[0])):
+        if number not in listed:        # a hand-run section (its own script): kept as it is
+            doc += lines
     wall = time.perf_counter() - t_start
     cpu = _proc_cpu() - c_start
     others = max(0.0, _machine_busy() - m_start - cpu)
