@@ -515,13 +515,17 @@ def section_rays(quick: bool) -> list[str]:
         import embreex  # noqa: F401
     except Exception as ex:
         raise NotAvailable(f"embreex ({ex})")
-    scene = _core_scene("cornell", RES)
+    size = RES if quick else (512, 512)
+    scene = _core_scene("cornell", size)
     lo, hi = scene.bounds()
     org, d = _random_rays(lo, hi, 250_000 if quick else 1_000_000)
     bare = bare_embree(scene.geometry.vertices, org, d)
     from kaustika.core.render import render
     from kaustika.core.settings import RenderSettings
-    settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 4 if quick else 16, "seed": 1})
+    # One process (a worker's Embree time would not be seen here), after a one-pass render
+    # that loads the kernels, so the share is that of the passes.
+    settings = RenderSettings.from_mapping({"algorithm": "pt", "passes": 4, "seed": 1, "processes": 1})
+    render(scene, settings.replace(passes=1))
     with AccelTimer() as at:
         t0 = time.perf_counter()
         c0 = _proc_cpu()
@@ -531,10 +535,11 @@ def section_rays(quick: bool) -> list[str]:
     rays = stats.counters.get("rays") or at.rays
     eff = rays / wall
     inside = at.rays / max(at.seconds, 1e-12)
-    lines = [f"Scene: scenes/cornell.blend exported at {RES[0]}x{RES[1]} ({scene.geometry.count} triangles). "
+    lines = [f"Scene: scenes/cornell.blend exported at {size[0]}x{size[1]} ({scene.geometry.count} triangles). "
              f"Bare Embree: embreex `scene.run(..., output=1)` on {bare['n']:,} random rays (uniform origins "
              f"in the scene bounds, uniform directions). The path tracer runs through `core.render.render` "
-             f"({stats.passes} passes, 1 sample/pixel each, max 12 bounces); its time inside Embree is "
+             f"({stats.passes} passes, 1 sample/pixel each, max 12 bounces, one process, kernels loaded "
+             f"by a render before); its time inside Embree is "
              f"measured by wrapping `Accelerator._run` (which also converts the arrays to float32 and "
              f"splits them over {bare['threads']} threads).", "",
              "| measurement | rays/s | ratio to bare Embree (same threads) |", "| --- | --- | --- |",
