@@ -298,8 +298,8 @@ def equal_time(scene_name: str, algorithms, budget: float, ref_spp: int) -> tupl
              f"time for each renderer, run one after the other in this process. Reference: Cycles "
              f"{ref_spp} spp as two halves (seeds 1000, 1001; {made}); its own noise, estimated "
              f"from the halves, is subtracted in the *corrected* column. Kaustika renders with its "
-             f"automatic process count (Blender's Threads, as Cycles' threads); the progressive photon "
-             f"mappers use one process (core.processes).", "",
+             f"automatic process count (Blender's Threads, as Cycles' threads): worker processes for "
+             f"independent passes, threads inside each pass for ppm and sppm.", "",
              "| renderer | wall [s] | passes | processes | relMSE raw | relMSE corrected | image mean (ref) |"
              " efficiency 1/(relMSE·wall) | share of raw error in the worst 1 % of pixels |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
