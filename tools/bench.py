@@ -1206,8 +1206,11 @@ def section_cores(budget: float, quick: bool) -> list[str]:
         worst = speedup if worst is None else min(worst, speedup)
         rows.append(f"| `{algorithm}` | {p1} in {w1:.1f} s | {p2} in {w2:.1f} s | **{speedup:.2f}x** |")
     return [f"Core scene `cornell_scene(size={size})`, {budget:g} s of wall time per render, passes per second "
-            "with 2 processes (or threads) over 1, measured one after the other in this run.", "",
-            "| algorithm | 1 core: passes | 2 cores: passes | speed-up |", "| --- | --- | --- | --- |", *rows, "",
+            "with the `processes` setting 2 over 1, measured one after the other in this run (with 1, Embree "
+            "still traces each batch on 2 threads; with 2, a worker process joins after the first pass, or "
+            "ppm / sppm split each pass over 2 threads).", "",
+            "| algorithm | processes 1: passes | processes 2: passes | speed-up |", "| --- | --- | --- | --- |",
+            *rows, "",
             f"- **Smallest speed-up: {worst:.2f}x** (goal: at least 1.7x for every algorithm)"]
 
 
