@@ -161,12 +161,8 @@ def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
         return "sppm", "caustics are seen through specular surfaces (SDS paths): stochastic PPM resolves them"
     if fx.on("caustics"):
         return "pm", "caustics exist: photon mapping with a caustic map"
-    if fx.on("indirect") and not fx.on("emissive_meshes") and not fx.on("environment"):
-        # Measured (BENCHMARKS.md section 9, 15 s): on the lamp-lit Cornell box pm's
-        # efficiency is 2.3x pt's (irradiance cache + stratified light samples); on the
-        # one lit by an emissive quad under the ceiling pt's is 1.5x pm's (photons leak
-        # from the gap behind the emitter into the ceiling's estimate).
-        return "pm", "indirect light from lamps: photon mapping with final gathering and an irradiance cache"
-    return "pt", ("no caustics and the light comes from emissive surfaces or the world: path tracing "
-                  "converges without bias and fastest" if fx.on("indirect") else
+    # Without caustics pt is the one to beat: measured (BENCHMARKS.md sections 7 and 9) on
+    # the lamp-lit Cornell box, pt's efficiency is 1.4x pm's at 15 s and 1.8x at 30 s, and
+    # 1.05x on the one lit by an emissive quad.
+    return "pt", ("no caustics: path tracing converges without bias and fastest" if fx.on("indirect") else
                   "direct light only: path tracing")

@@ -11,14 +11,15 @@ def run(scene, **kw):
     return render(scene, RenderSettings().replace(**kw))
 
 
-def test_diffuse_scene_skips_caustics_and_auto_picks_photon_mapping_for_lamps():
+def test_diffuse_scene_skips_caustics_and_auto_picks_path_tracing():
     _, st = run(cornell_scene(size=8), passes=1)
     fx = st.effects
     assert "caustics" in fx["skipped"] and "sds" in fx["skipped"]
     assert "indirect" in fx["enabled"] and "direct_area" in fx["enabled"]
     assert all(name in fx["reasons"] for name in fx["enabled"] + fx["skipped"])
-    assert st.algorithm == "pm" and "lamps" in st.auto_choice["reason"]
-    assert st.counters["photons_stored_caustic"] == 0 and "caustics" in fx["skipped"]
+    assert st.algorithm == "pt" and "no caustics" in st.auto_choice["reason"]
+    _, st = run(cornell_scene(size=8), passes=1, algorithm="pm")     # pm there skips its caustic map
+    assert st.counters["photons_stored_caustic"] == 0 and "caustics" in st.effects["skipped"]
 
 
 def test_auto_picks_path_tracing_for_emissive_surfaces_and_direct_light():
@@ -35,7 +36,7 @@ def test_auto_picks_path_tracing_for_emissive_surfaces_and_direct_light():
     scene.materials = Materials.from_rows(rows + [dict(name="glow", base_color=(0, 0, 0), emission=(5, 5, 5))])
     _, st = run(scene, passes=1)
     assert "emissive_meshes" in st.effects["enabled"]
-    assert st.algorithm == "pt" and "emissive" in st.auto_choice["reason"]
+    assert st.algorithm == "pt" and "no caustics" in st.auto_choice["reason"]
     _, st = run(cornell_scene(size=8), passes=1, max_depth=0)     # direct light only
     assert st.algorithm == "pt" and "direct light only" in st.auto_choice["reason"]
 
