@@ -30,6 +30,7 @@ import numpy as np
 
 from ..core.scene import Camera
 from ..core.settings import SettingsError
+from .export import thin_lens
 from .status import TimeLeft, format_seconds, remember_auto_choice
 
 # The first image comes from a pass at this fraction of the resolution (per axis).
@@ -42,27 +43,48 @@ JOIN_TIMEOUT = 30.0
 @dataclasses.dataclass(frozen=True)
 class ViewState:
     """What the 3D view contributes to the render: Blender's view matrix (world -> view,
-    looking down -Z), its window (projection) matrix, the region's size in pixels and the
-    viewport's pixel size (Render Properties > Performance > Viewport > Pixel Size)."""
+    looking down -Z), its window (projection) matrix, the region's size in pixels, the
+    viewport's pixel size (Render Properties > Performance > Viewport > Pixel Size) and,
+    looking through the scene camera, its depth of field (core Camera lens fields, as
+    (name, value) pairs; a free view has none, as in Cycles)."""
     view_matrix: tuple
     window_matrix: tuple
     width: int
     height: int
     pixel_size: int = 1
+    lens: tuple = ()
 
     @classmethod
-    def from_matrices(cls, view_matrix, window_matrix, width: int, height: int, pixel_size: int = 1):
+    def from_matrices(cls, view_matrix, window_matrix, width: int, height: int, pixel_size: int = 1,
+                      lens: tuple = ()):
         def flat(m):
             return tuple(float(x) for row in m for x in row)
-        return cls(flat(view_matrix), flat(window_matrix), int(width), int(height), max(1, int(pixel_size)))
+        return cls(flat(view_matrix), flat(window_matrix), int(width), int(height), max(1, int(pixel_size)),
+                   tuple(lens))
 
     @classmethod
     def from_context(cls, context) -> "ViewState | None":
         region, rv3d = context.region, context.region_data
         if region is None or rv3d is None:
             return None
+        through_camera = getattr(rv3d, "view_perspective", "") == "CAMERA"
         return cls.from_matrices(rv3d.view_matrix, rv3d.window_matrix, region.width, region.height,
-                                 viewport_pixel_size(context))
+                                 viewport_pixel_size(context),
+                                 camera_lens(context.scene, context.evaluated_depsgraph_get()) if through_camera
+                                 else ())
+
+
+def camera_lens(scene, depsgraph) -> tuple:
+    """The scene camera's depth of field as the F12 render exports it (engine.export
+    thin_lens), as (name, value) pairs; () without a camera or DOF."""
+    cam = scene.camera
+    if cam is None or cam.type != "CAMERA":
+        return ()
+    cam = cam.evaluated_get(depsgraph)
+    M = np.array(cam.matrix_world, np.float64)
+    scale = np.linalg.norm(M[:3, :3], axis=0)
+    M[:3, :3] = M[:3, :3] / np.where(scale > 0, scale, 1.0)
+    return tuple(sorted(thin_lens(cam.data, M).items()))
 
 
 def viewport_pixel_size(context) -> int:
@@ -101,7 +123,7 @@ def viewport_camera(view: ViewState, divisor: int = 1, filter_width: float = 1.5
     return Camera(kind="ORTHO" if ortho else "PERSP", to_world=to_world,
                   frame=(min(xs), min(ys), max(xs), max(ys)), clip_start=float(near), clip_end=float(far),
                   width=max(1, view.width // divisor), height=max(1, view.height // divisor),
-                  filter_width=float(filter_width))
+                  filter_width=float(filter_width), **dict(view.lens))
 
 
 def viewport_settings(settings):

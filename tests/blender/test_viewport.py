@@ -56,12 +56,14 @@ def bpy(bpy_session):
 
 def camera_view(bpy, width=W, height=H):
     """The ViewState of a 3D view looking through the scene camera (its view and projection
-    matrices as Blender's region_data holds them in camera view with the frame filling it)."""
-    from kaustika.engine.viewport import ViewState
+    matrices as Blender's region_data holds them in camera view with the frame filling it,
+    and the camera's depth of field, as ViewState.from_context reads it there)."""
+    from kaustika.engine.viewport import ViewState, camera_lens
     depsgraph = bpy.context.evaluated_depsgraph_get()
     cam = bpy.context.scene.camera.evaluated_get(depsgraph)
     window = cam.calc_matrix_camera(depsgraph, x=width, y=height)
-    return ViewState.from_matrices(cam.matrix_world.inverted(), window, width, height)
+    return ViewState.from_matrices(cam.matrix_world.inverted(), window, width, height,
+                                   lens=camera_lens(bpy.context.scene, depsgraph))
 
 
 @pytest.fixture
@@ -106,6 +108,26 @@ def test_viewport_camera_is_the_exported_render_camera(bpy):
     assert view.clip_end == pytest.approx(f12.clip_end, rel=1e-3)
     coarse = viewport_camera(camera_view(bpy), divisor=4)
     assert (coarse.width, coarse.height) == (W // 4, H // 4) and coarse.frame == view.frame
+
+
+def test_viewport_through_the_camera_has_its_depth_of_field(bpy):
+    """Looking through a camera with depth of field, the viewport's lens is F12's (radius,
+    focus, blades, rotation, ratio); a free view (no lens pairs) stays a pinhole, as in
+    Cycles."""
+    from kaustika.engine import export
+    from kaustika.engine.viewport import viewport_camera
+    dof = bpy.context.scene.camera.data.dof
+    dof.use_dof, dof.aperture_fstop, dof.focus_distance = True, 0.4, 3.5
+    dof.aperture_blades, dof.aperture_rotation, dof.aperture_ratio = 6, 0.3, 1.5
+    bpy.context.view_layer.update()
+    f12 = export.export(bpy.context.evaluated_depsgraph_get()).camera
+    view = viewport_camera(camera_view(bpy))
+    assert f12.lens_radius > 0
+    for name in ("lens_radius", "focus_distance", "aperture_blades", "aperture_rotation", "aperture_ratio"):
+        assert getattr(view, name) == pytest.approx(getattr(f12, name)), name
+    free = camera_view(bpy)
+    free = type(free)(free.view_matrix, free.window_matrix, free.width, free.height)
+    assert viewport_camera(free).lens_radius == 0
 
 
 def test_orthographic_view_reads_its_frame_and_clipping(bpy):
