@@ -43,17 +43,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import path_kernels as PK
+
 # relMSE's epsilon, as engine/metrics.py (what ``kaustika report`` measures) and tests/stats.py:
 # mean((x - r)^2 / (r^2 + RELMSE_EPS)).  tests/core/test_noise_target.py checks they agree.
 RELMSE_EPS = 0.01
 
-# Passes before the noise target may stop a render (core.render).  The estimate is unbiased
-# for any pass count, but a rare bright path (a firefly, a caustic found by chance) is missing
-# from both halves of a few passes, so early estimates are low more often than high, and
-# stopping at the first low one favours that luck.  Measured on a point-lit box (pt, 16 x 16,
-# 4 seeds): passes x estimate, which independent passes keep constant, is 0.5-0.7 of its
-# 128-pass value after 4 passes and 0.75-0.9 after 8.
-MIN_NOISE_PASSES = 8
 
 
 class _Half:
@@ -89,13 +84,6 @@ class Film:
         self._open_half = None
         self._splat_mark = 0
 
-    def _finite(self, values: np.ndarray) -> np.ndarray:
-        ok = np.all(np.isfinite(values), axis=1) & np.all(values >= 0.0, axis=1)
-        bad = int(ok.size - np.count_nonzero(ok))
-        if bad:
-            self.dropped += bad
-        return ok
-
     def _b(self) -> _Half:
         if self._half_b is None:
             self._half_b = _Half(self.samples.size)
@@ -121,28 +109,23 @@ class Film:
         self._open_half = None
 
     def add_samples(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
-        """Add one sample per entry: ``pixel`` flat indices (row-major, top row first)."""
-        ok = self._finite(radiance)
-        counts = np.bincount(pixel, minlength=self.samples.size)  # dropped still count as a sample
-        self.samples += counts
-        pixel, radiance = pixel[ok], radiance[ok]
-        sums = [np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size) for c in range(3)]
-        for c in range(3):
-            self.sum[:, c] += sums[c]
-        if self._open_half == 1:
-            b = self._b()
-            b.samples += counts
-            for c in range(3):
-                b.sum[:, c] += sums[c]
+        """Add one sample per entry: ``pixel`` flat indices (row-major, top row first)
+        (core.path_kernels.add_film_samples)."""
+        b = self._b() if self._open_half == 1 else None
+        self.dropped += PK.add_film_samples(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
+                                            self.sum, self.samples, *self._half_arrays(b, "sum", "samples"), b is not None)
 
     def add_splats(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
-        ok = self._finite(radiance)
-        pixel, radiance = pixel[ok], radiance[ok]
-        for c in range(3):
-            splat = np.bincount(pixel, weights=radiance[:, c], minlength=self.samples.size)
-            self.splat[:, c] += splat
-            if self._open_half == 1:
-                self._b().splat[:, c] += splat
+        b = self._b() if self._open_half == 1 else None
+        self.dropped += PK.add_film_splats(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
+                                           self.splat, *self._half_arrays(b, "splat"), b is not None)
+
+    @staticmethod
+    def _half_arrays(half, *names):
+        """Half B's arrays ``names``, or stand-ins the kernels leave untouched."""
+        if half is not None:
+            return tuple(getattr(half, n) for n in names)
+        return tuple(np.zeros((1, 3)) if n != "samples" else np.zeros(1) for n in names)
 
     def sums(self) -> dict:
         """What another film of the same size adds up with (a worker process's passes,

@@ -190,6 +190,54 @@ def add_merges(out, path, rows, lights, beta, light_beta, f_c, pdf_c, pdf_c_rev,
             out[a, c] += beta[r, c] * light_beta[j, c] * f_c[k, c] * s
 
 
+@device
+def usable_sample(radiance, i):
+    """A sample the film takes: every channel finite and not negative."""
+    for c in range(3):
+        v = radiance[i, c]
+        if not (math.isfinite(v) and v >= 0.0):
+            return False
+    return True
+
+
+@kernel
+def add_film_samples(pixel, radiance, total, samples, half_total, half_samples, to_half):
+    """One camera sample per entry into the film's sums (core.film): the pixel's sample
+    count always grows (a dropped sample still counts, so the pixel stays an unbiased
+    average), its sum only by usable samples; with ``to_half`` half B's sums too.  Returns
+    the number dropped."""
+    dropped = 0
+    for i in range(len(pixel)):
+        px = pixel[i]
+        samples[px] += 1.0
+        if to_half:
+            half_samples[px] += 1.0
+        if not usable_sample(radiance, i):
+            dropped += 1
+            continue
+        for c in range(3):
+            total[px, c] += radiance[i, c]
+            if to_half:
+                half_total[px, c] += radiance[i, c]
+    return dropped
+
+
+@kernel
+def add_film_splats(pixel, radiance, splat, half_splat, to_half):
+    """Light-tracing splats into the film (core.film); returns the number dropped."""
+    dropped = 0
+    for i in range(len(pixel)):
+        if not usable_sample(radiance, i):
+            dropped += 1
+            continue
+        px = pixel[i]
+        for c in range(3):
+            splat[px, c] += radiance[i, c]
+            if to_half:
+                half_splat[px, c] += radiance[i, c]
+    return dropped
+
+
 @kernel
 def russian_roulette(beta, u, previous, use_previous, alive):
     """Survival q = min(1, max_rgb(beta)), or with ``use_previous`` the photon rule
@@ -282,6 +330,8 @@ def warm_up() -> None:
     add_merges(z3.copy(), i1, i1, i1, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, True, 0.0, 1.0)
     connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
     merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
+    add_film_samples(i1, z3, z3.copy(), z1.copy(), z3.copy(), z1.copy(), True)
+    add_film_splats(i1, z3, z3.copy(), z3.copy(), True)
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
     yes = np.ones(1, np.bool_)
     power_heuristics(one, one, np.zeros(1))

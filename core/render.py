@@ -15,13 +15,13 @@ import numpy as np
 
 from . import accel, bsdf, jit, lights, path_kernels, warp_kernels
 from .budget import check_render_memory, worker_bytes
-from .film import MIN_NOISE_PASSES, Film
+from .film import Film
 from .integrators import make_integrator
 from .parts import PartSpec
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .progress import Cancelled, Progress, RenderStats
 from .scene import Scene
-from .settings import RenderSettings, SettingsError
+from .settings import MIN_NOISE_PASSES, RenderSettings, SettingsError
 
 __all__ = ["Cancelled", "Progress", "RenderStats", "render", "render_film"]
 

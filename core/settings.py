@@ -67,6 +67,15 @@ class Setting:
                 raise SettingsError(f"setting '{self.name}': {value} is above the maximum {self.maximum}")
 
 
+# Passes before the noise target may stop a render (core.render; the estimate is core.film's).
+# The estimate is unbiased for any pass count, but a rare bright path (a firefly, a caustic found by chance) is missing
+# from both halves of a few passes, so early estimates are low more often than high, and
+# stopping at the first low one favours that luck.  Measured on a point-lit box (pt, 16 x 16,
+# 4 seeds): passes x estimate, which independent passes keep constant, is 0.5-0.7 of its
+# 128-pass value after 4 passes and 0.75-0.9 after 8.
+MIN_NOISE_PASSES = 8
+
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("algorithm", str, "auto", "Algorithm", "Light transport algorithm", items=ALGORITHMS),
     Setting("passes", int, 64, "Passes",

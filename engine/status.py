@@ -4,7 +4,7 @@ No bpy here: it reads only the :class:`core.render.Progress` that every pass rep
 """
 from __future__ import annotations
 
-from ..core.film import MIN_NOISE_PASSES
+from ..core.settings import MIN_NOISE_PASSES
 
 
 def format_seconds(seconds: float) -> str:

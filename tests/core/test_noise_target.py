@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from kaustika.core import film as core_film
-from kaustika.core.film import MIN_NOISE_PASSES, Film
+from kaustika.core.film import Film
+from kaustika.core.settings import MIN_NOISE_PASSES
 from kaustika.core.render import render, render_film
 from kaustika.core.scene import Materials, Scene
 from kaustika.core.settings import RenderSettings, SettingsError
