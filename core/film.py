@@ -110,22 +110,19 @@ class Film:
 
     def add_samples(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
         """Add one sample per entry: ``pixel`` flat indices (row-major, top row first)
-        (core.path_kernels.add_film_samples)."""
-        b = self._b() if self._open_half == 1 else None
-        self.dropped += PK.add_film_samples(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
-                                            self.sum, self.samples, *self._half_arrays(b, "sum", "samples"), b is not None)
+        (core.path_kernels.add_to_film)."""
+        self._add(pixel, radiance, "sum", count_samples=True)
 
     def add_splats(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
-        b = self._b() if self._open_half == 1 else None
-        self.dropped += PK.add_film_splats(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
-                                           self.splat, *self._half_arrays(b, "splat"), b is not None)
+        self._add(pixel, radiance, "splat", count_samples=False)
 
-    @staticmethod
-    def _half_arrays(half, *names):
-        """Half B's arrays ``names``, or stand-ins the kernels leave untouched."""
-        if half is not None:
-            return tuple(getattr(half, n) for n in names)
-        return tuple(np.zeros((1, 3)) if n != "samples" else np.zeros(1) for n in names)
+    def _add(self, pixel, radiance, name: str, count_samples: bool) -> None:
+        half = self._b() if self._open_half == 1 else None
+        spare = np.zeros((1, 3)), np.zeros(1)       # stand-ins for half B's arrays
+        self.dropped += PK.add_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
+                                       getattr(self, name), getattr(half, name) if half else spare[0],
+                                       half is not None, self.samples, half.samples if half else spare[1],
+                                       count_samples)
 
     def sums(self) -> dict:
         """What another film of the same size adds up with (a worker process's passes,

@@ -201,17 +201,19 @@ def usable_sample(radiance, i):
 
 
 @kernel
-def add_film_samples(pixel, radiance, total, samples, half_total, half_samples, to_half):
-    """One camera sample per entry into the film's sums (core.film): the pixel's sample
-    count always grows (a dropped sample still counts, so the pixel stays an unbiased
-    average), its sum only by usable samples; with ``to_half`` half B's sums too.  Returns
-    the number dropped."""
+def add_to_film(pixel, radiance, total, half_total, to_half, samples, half_samples, count_samples):
+    """Samples into the film's sums (core.film): each usable one into its pixel's total
+    (and half B's with ``to_half``); non-usable ones are dropped and counted (the return
+    value).  With ``count_samples`` (camera samples, averaged per pixel) every entry also
+    counts in its pixel's sample count, a dropped one too, so the pixel stays an unbiased
+    average; light-tracing splats are normalised by the passes instead."""
     dropped = 0
     for i in range(len(pixel)):
         px = pixel[i]
-        samples[px] += 1.0
-        if to_half:
-            half_samples[px] += 1.0
+        if count_samples:
+            samples[px] += 1.0
+            if to_half:
+                half_samples[px] += 1.0
         if not usable_sample(radiance, i):
             dropped += 1
             continue
@@ -219,22 +221,6 @@ def add_film_samples(pixel, radiance, total, samples, half_total, half_samples, 
             total[px, c] += radiance[i, c]
             if to_half:
                 half_total[px, c] += radiance[i, c]
-    return dropped
-
-
-@kernel
-def add_film_splats(pixel, radiance, splat, half_splat, to_half):
-    """Light-tracing splats into the film (core.film); returns the number dropped."""
-    dropped = 0
-    for i in range(len(pixel)):
-        if not usable_sample(radiance, i):
-            dropped += 1
-            continue
-        px = pixel[i]
-        for c in range(3):
-            splat[px, c] += radiance[i, c]
-            if to_half:
-                half_splat[px, c] += radiance[i, c]
     return dropped
 
 
@@ -330,8 +316,7 @@ def warm_up() -> None:
     add_merges(z3.copy(), i1, i1, i1, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, True, 0.0, 1.0)
     connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
     merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
-    add_film_samples(i1, z3, z3.copy(), z1.copy(), z3.copy(), z1.copy(), True)
-    add_film_splats(i1, z3, z3.copy(), z3.copy(), True)
+    add_to_film(i1, z3, z3.copy(), z3.copy(), True, z1.copy(), z1.copy(), True)
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
     yes = np.ones(1, np.bool_)
     power_heuristics(one, one, np.zeros(1))
