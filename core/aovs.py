@@ -172,8 +172,10 @@ class DataPassRenderer:
         finally:
             if self._own_accel:
                 self.accel.close()
-        return {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0).reshape(rh, rw, -1).astype(np.float32)
-                for k, v in out.items()}
+        # A non-finite value (a degenerate surface, a bad index) is written as 0 and counted,
+        # so the caller can say so (data_passes' ``warn``).
+        self.non_finite = {k: int(np.count_nonzero(~np.isfinite(v))) for k, v in out.items()}
+        return {k: np.where(np.isfinite(v), v, 0.0).reshape(rh, rw, -1).astype(np.float32) for k, v in out.items()}
 
     def _world(self, d: np.ndarray) -> np.ndarray:
         """The world's radiance towards directions d."""
@@ -308,6 +310,13 @@ class DataPassRenderer:
         return albedo, normal, depth
 
 
-def data_passes(scene, names, should_stop=None, **kwargs) -> dict | None:
-    """The data passes ``names`` of ``scene`` (see DataPassRenderer; None if stopped)."""
-    return DataPassRenderer(scene, names, **kwargs).render(should_stop)
+def data_passes(scene, names, should_stop=None, warn=None, **kwargs) -> dict | None:
+    """The data passes ``names`` of ``scene`` (see DataPassRenderer; None if stopped).
+    ``warn(message)`` hears of every pass in which non-finite values were written as 0."""
+    renderer = DataPassRenderer(scene, names, **kwargs)
+    images = renderer.render(should_stop)
+    if images is not None and warn is not None:
+        for name, count in renderer.non_finite.items():
+            if count:
+                warn(f"the {name} pass had {count} non-finite values; they were written as 0")
+    return images

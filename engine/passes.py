@@ -211,7 +211,7 @@ def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, shoul
         images = aovs.data_passes(core_scene, needed, object_index=object_index,
                                   material_index=material_pass_indices(core_scene),
                                   mist=mist_settings(depsgraph.scene.world), seed=int(settings.seed),
-                                  should_stop=should_stop)
+                                  should_stop=should_stop, warn=warn)
         if images is None:
             return out
         out.update({name: images[name] for name in wanted})

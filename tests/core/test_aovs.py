@@ -100,3 +100,13 @@ def test_thin_lens_blurs_the_averaged_passes_not_the_centre_ones():
         return int(np.sum((a > 0.25) & (a < 0.75)))
     # Blur radius on the floor 0.3 |1 - 1/10| = 0.27 = 2.2 pixels of 0.125.
     assert blurred_columns(0.0) <= 2 < 4 <= blurred_columns(0.3)
+
+
+def test_non_finite_values_are_written_as_zero_and_reported():
+    """A bad input (here a NaN material pass index) gives 0 in the pass and one warning that
+    names the pass and counts the values, instead of a silent NaN or a silent 0."""
+    scene = top_down([(FLOOR, 0)], [dict(name="floor", base_color=(0.6, 0.3, 0.2), specular=0.0)])
+    said = []
+    out = data_passes(scene, ["Material Index", "Depth"], material_index=np.array([np.nan]), warn=said.append)
+    assert np.all(out["Material Index"] == 0) and np.all(np.isfinite(out["Depth"]))
+    assert said == [f"the Material Index pass had {SIZE * SIZE} non-finite values; they were written as 0"]
