@@ -132,11 +132,17 @@ def denoise(color: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndar
     lib = library()
     img = np.asarray(color, np.float32)
     h, w = img.shape[:2]
-    buffers = {"color": np.ascontiguousarray(np.nan_to_num(img[..., :3], nan=0.0, posinf=0.0, neginf=0.0))}
-    if albedo is not None:
-        buffers["albedo"] = np.ascontiguousarray(np.clip(np.nan_to_num(albedo[..., :3]), 0.0, 1.0), np.float32)
-        if normal is not None:
-            buffers["normal"] = np.ascontiguousarray(np.clip(np.nan_to_num(normal[..., :3]), -1.0, 1.0), np.float32)
+    inputs = {"color": img[..., :3], "albedo": None if albedo is None else albedo[..., :3],
+              "normal": None if albedo is None or normal is None else normal[..., :3]}
+    for name, values in inputs.items():
+        bad = 0 if values is None else int(np.count_nonzero(~np.isfinite(values)))
+        if bad:   # the film and the data passes never hold any: refuse rather than hide them
+            raise DenoiserUnavailable(f"the {name} image to denoise holds {bad} non-finite values")
+    buffers = {"color": np.ascontiguousarray(inputs["color"])}
+    if inputs["albedo"] is not None:
+        buffers["albedo"] = np.ascontiguousarray(np.clip(inputs["albedo"], 0.0, 1.0), np.float32)
+    if inputs["normal"] is not None:
+        buffers["normal"] = np.ascontiguousarray(np.clip(inputs["normal"], -1.0, 1.0), np.float32)
     out = np.empty((h, w, 3), np.float32)
     device = lib.oidnNewDevice(OIDN_DEVICE_TYPE_CPU)
     if not device:

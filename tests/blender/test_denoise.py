@@ -192,3 +192,13 @@ def test_finds_blenders_oidn_in_each_platforms_layout(tmp_path, layout, library)
     found = list(_candidates(str(bpy_file)))
     assert found and found[0] == str(root / library), found
     assert all("_core" not in f and "_device" not in f and "tbb" not in f for f in found)
+
+
+def test_non_finite_input_is_refused_not_hidden(bpy_session):
+    """An image with a NaN (which the film never holds) is refused with the count, so the
+    caller keeps the noisy image and warns, instead of denoising a silently zeroed pixel."""
+    from kaustika.engine.denoise import DenoiserUnavailable, denoise
+    img = np.full((8, 8, 4), 0.5, np.float32)
+    img[3, 4, 1] = np.nan
+    with pytest.raises(DenoiserUnavailable, match="color image to denoise holds 1 non-finite"):
+        denoise(img, np.full((8, 8, 3), 0.5, np.float32), np.zeros((8, 8, 3), np.float32))
