@@ -35,14 +35,18 @@ class Hits:
 
 
 def warm_up() -> None:
-    """Compile (or load) the surface and spawn kernels on a one-hit call (float32 corner
-    data, as core.scene.Geometry holds it)."""
+    """Compile (or load) the surface, spawn and instance-placing kernels on a one-hit call
+    (float32 corner data, as core.scene.Geometry holds it)."""
     one = np.zeros((1, 3))
     corners = np.zeros((1, 3, 3), np.float32)
     for width in (0, 2):
         GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros((1, 3, 3)), one, corners,
                    np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
                    np.zeros(1, np.int64), np.zeros((1, width)))
+    # engine.export's instance placement (float64 local corners, float32 UVs and output).
+    GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
+                       np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
+                       np.zeros((1, 3, 2), np.float32))
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
     rows = np.zeros(1, np.int64)

@@ -20,11 +20,16 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   float64 RGB buffers alone is the 80.5 GiB numpy names).  Blender's own render result is
   not counted (Blender allocates it).
 **Geometry** (core.scene.Geometry, float32 world-space triangles): vertices 36 + shading
-  normals 36 + UVs 24 + material 4 + object index 4 = 104 B, held twice at the export's
-  end (the per-mesh parts and their concatenation), plus the float64 transforms of the
-  largest mesh's instances (vertices 72 + normals 72 + their normalisation 72).  Measured
-  with tracemalloc on the export of 100 linked duplicates of one 20,000-triangle grid:
-  peak 378 B per world-space triangle of the 2 x 104 + 216 = 424 (tests/blender/test_memory.py).
+  normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped flag 1 = 105 B, allocated once at their final
+  size (engine.export.place_instances writes every instance straight into them), plus each
+  distinct mesh read once in local space (engine.export.mesh_arrays: float64 vertices 72 +
+  normals 72, float32 UVs 24, material index 4 + global material 4 = 176 B per local
+  triangle, however many instances it has), plus INSTANCE_BYTES per instance (its matrix,
+  the batch of matrices, their inverses and the instance's records: 927 B measured per
+  instance of a one-triangle mesh, 20,000 instances, arrays included).  Measured with
+  tracemalloc on the export of 50 linked duplicates of one 20,000-triangle grid
+  (tests/blender/test_memory.py, the place_instances kernel loaded before: numba's first
+  load is not the scene's): peak 108.6 B per world-space triangle, the figure 108.6.
 **Acceleration structure** (core.accel.Accelerator): float64 vertices 72 + face normal 24
   + area 8 = 104 B kept, plus Embree's copy of the mesh and its BVH, at the build's peak:
   ACCEL_BYTES_PER_TRIANGLE, measured (below).
@@ -71,8 +76,9 @@ BYTES_PER_STORED_PHOTON = 2 * FLOAT_COPY_BYTES + 18 + 24 + 8   # 154 B at the pe
 MEMORY_FRACTION = 0.8
 
 FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272
-GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4                              # 104
-GEOMETRY_TRANSFORM_BYTES_PER_TRIANGLE = 3 * 72                                  # 216, transient
+GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4 + 1                          # 105
+LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4                            # 176, per mesh read
+INSTANCE_BYTES = 1024
 # The acceleration structure at its peak, measured: the rise of the peak resident set
 # (VmHWM, reset just before) of a fresh process building core.accel.Accelerator (its
 # float64 copies, then embreex 4.4.0.post1's TriangleMesh copy, 60 B, and the BVH built at
@@ -162,11 +168,12 @@ def film_bytes(width: int, height: int) -> int:
     return int(width) * int(height) * FILM_BYTES_PER_PIXEL
 
 
-def geometry_bytes(triangles: int, largest_mesh_triangles: int | None = None) -> int:
-    """Peak of the export's flattening of ``triangles`` world-space triangles, the largest
-    mesh's instances holding ``largest_mesh_triangles`` of them (default: all)."""
-    largest = int(triangles if largest_mesh_triangles is None else largest_mesh_triangles)
-    return int(triangles) * 2 * GEOMETRY_BYTES_PER_TRIANGLE + largest * GEOMETRY_TRANSFORM_BYTES_PER_TRIANGLE
+def geometry_bytes(triangles: int, local_triangles: int = 0, instances: int = 0) -> int:
+    """The export's geometry: ``triangles`` world-space triangles (every instance's), the
+    ``local_triangles`` of the distinct meshes they are instances of (each read once) and
+    the ``instances``' records."""
+    return (int(triangles) * GEOMETRY_BYTES_PER_TRIANGLE + int(local_triangles) * LOCAL_MESH_BYTES_PER_TRIANGLE
+            + int(instances) * INSTANCE_BYTES)
 
 
 def accel_bytes(triangles: int) -> int:
@@ -205,12 +212,13 @@ def check_film_memory(width: int, height: int, available: int | None = None) -> 
     return check_memory([film_need(width, height)], available)
 
 
-def check_export_memory(triangles: int, largest_mesh_triangles: int, width: int, height: int,
+def check_export_memory(triangles: int, local_triangles: int, instances: int, width: int, height: int,
                         available: int | None = None) -> int:
-    """Before the export flattens the instances: their triangles, the acceleration
-    structure over them and the film."""
+    """Before the export flattens the instances: their triangles (``instances`` of meshes of
+    ``local_triangles`` in all, each read once), the acceleration structure over them and
+    the film."""
     return check_memory([
-        (geometry_bytes(triangles, largest_mesh_triangles), f"the geometry ({int(triangles):,} triangles)"),
+        (geometry_bytes(triangles, local_triangles, instances), f"the geometry ({int(triangles):,} triangles)"),
         (accel_bytes(triangles), "the acceleration structure"),
         film_need(width, height)], available)
 

@@ -110,3 +110,36 @@ def shadow_rays(p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows
             else:
                 ok[i] = True
                 tmax[i] = 3.0e38
+
+
+@kernel
+def place_instances(vertices, normals, uvs, to_world, normal_matrix, mirrored, out_vertices, out_normals, out_uvs):
+    """World-space copies of one mesh's triangles (local per-corner ``vertices``, shading
+    ``normals``, ``uvs``) for every instance k, written into out_*[k * T + t]: points by
+    the affine 4x4 ``to_world[k]``, normals by its inverse transpose (``normal_matrix[k]`` =
+    inv(A), applied in row form n inv(A), then normalised; a zero normal stays zero).  A
+    ``mirrored`` instance (negative determinant) has its winding flipped: corners 1 and 2
+    swap, so the geometric normal (from the winding) keeps agreeing with the shading
+    normals.  Arithmetic in float64 as the corners are read, rounded to out_*'s float32."""
+    triangles = vertices.shape[0]
+    for k in range(to_world.shape[0]):
+        M, N = to_world[k], normal_matrix[k]
+        for t in range(triangles):
+            row = k * triangles + t
+            for c in range(3):
+                src = c if not mirrored[k] or c == 0 else 3 - c
+                x, y, z = vertices[t, src, 0], vertices[t, src, 1], vertices[t, src, 2]
+                for i in range(3):
+                    out_vertices[row, c, i] = M[i, 0] * x + M[i, 1] * y + M[i, 2] * z + M[i, 3]
+                nx, ny, nz = normals[t, src, 0], normals[t, src, 1], normals[t, src, 2]
+                wx = nx * N[0, 0] + ny * N[1, 0] + nz * N[2, 0]
+                wy = nx * N[0, 1] + ny * N[1, 1] + nz * N[2, 1]
+                wz = nx * N[0, 2] + ny * N[1, 2] + nz * N[2, 2]
+                length = math.sqrt(wx * wx + wy * wy + wz * wz)
+                if length > 0.0:
+                    length = max(length, 1e-30)
+                    out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = \
+                        wx / length, wy / length, wz / length
+                else:
+                    out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = 0.0, 0.0, 0.0
+                out_uvs[row, c, 0], out_uvs[row, c, 1] = uvs[t, src, 0], uvs[t, src, 1]

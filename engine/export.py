@@ -1,8 +1,10 @@
 """Evaluated depsgraph -> :class:`core.scene.Scene` (numpy arrays, world space).
 
 Meshes go through ``loop_triangles`` and ``foreach_get`` straight into numpy; each distinct
-evaluated mesh (per material-slot list) is read once and then transformed for all of its
-instances in one batched numpy operation.  Light, world and material conversions follow
+evaluated mesh (per material-slot list) is read once, whichever way it is instanced (linked
+duplicates, collection instances, geometry nodes, particles: depsgraph.object_instances),
+and all of its instances are written into the world-space arrays by one compiled loop
+(place_instances).  Light, world and material conversions follow
 Blender's units as measured against Cycles (see the docstring of ``core/scene.py``).
 
 Everything Kaustika cannot represent yet is reported in ``Scene.warnings`` (one warning
@@ -104,28 +106,37 @@ def mesh_arrays(me) -> dict:
     }
 
 
-def transform_instances(local: dict, matrices: np.ndarray) -> tuple:
-    """World-space (vertices, normals, uvs) for K instance matrices (K,4,4)."""
-    v, n = local["vertices"], local["normals"]
-    A = matrices[:, :3, :3]                       # (K,3,3)
-    t = matrices[:, :3, 3]                        # (K,3)
-    vw = np.einsum("tcj,kij->ktci", v, A) + t[:, None, None, :]
-    # Normals with the inverse transpose: n' = inv(A)^T n  (row form: n @ inv(A)).
-    inv = np.linalg.inv(A)
-    nw = np.einsum("tcj,kji->ktci", n, inv)
-    length = np.linalg.norm(nw, axis=-1, keepdims=True)
-    nw = np.where(length > 0, nw / np.maximum(length, 1e-30), 0.0)
-    uv = np.broadcast_to(local["uvs"], (len(matrices),) + local["uvs"].shape)
-    # A mirroring transform flips the winding; swap two corners so the geometric normal
-    # (from the winding) keeps agreeing with the shading normals.
-    flip = np.linalg.det(A) < 0
-    if np.any(flip):
-        vw, nw, uv = vw.copy(), nw.copy(), uv.copy()
-        for arr in (vw, nw, uv):
-            arr[flip, :, 1], arr[flip, :, 2] = arr[flip, :, 2].copy(), arr[flip, :, 1].copy()
-    T = v.shape[0]
-    K = len(matrices)
-    return (vw.reshape(K * T, 3, 3), nw.reshape(K * T, 3, 3), np.ascontiguousarray(uv).reshape(K * T, 3, 2))
+def place_instances(entries: list, check_break=lambda: None) -> Geometry:
+    """World-space Geometry of every instance of every mesh: ``entries`` holds per mesh its
+    local arrays (mesh_arrays), its triangles' global material ids and its instances as
+    [(4x4 matrix, pass_index), ...].  Each mesh was read once; the world-space arrays are
+    allocated once at their final size and its instances are written straight into them by
+    one compiled loop (core.geometry_kernels.place_instances: points by the matrix, normals
+    by its inverse transpose, mirrored instances' winding flipped), without float64 or
+    per-mesh intermediates to concatenate."""
+    from ..core import geometry_kernels      # numba: loaded with the first render, not at registration
+    counts = [len(e["material"]) * len(e["instances"]) for e in entries]
+    total = int(sum(counts))
+    geometry = Geometry(vertices=np.empty((total, 3, 3), np.float32), normals=np.empty((total, 3, 3), np.float32),
+                        uvs=np.empty((total, 3, 2), np.float32), material=np.empty(total, np.int32),
+                        object_index=np.empty(total, np.int32), uv_mapped=np.empty(total, bool))
+    at = 0
+    for entry, count in zip(entries, counts):
+        local, placed = entry["local"], entry["instances"]
+        matrices = np.stack([m for m, _ in placed])
+        linear = matrices[:, :3, :3]
+        rows = slice(at, at + count)
+        geometry_kernels.place_instances(local["vertices"], local["normals"], local["uvs"], matrices,
+                                         np.linalg.inv(linear), np.linalg.det(linear) < 0,
+                                         geometry.vertices[rows], geometry.normals[rows], geometry.uvs[rows])
+        triangles = len(entry["material"])
+        geometry.material[rows].reshape(len(placed), triangles)[:] = entry["material"]
+        geometry.object_index[rows].reshape(len(placed), triangles)[:] = \
+            np.array([index for _, index in placed], np.int32)[:, None]
+        geometry.uv_mapped[rows] = bool(local.get("uv_mapped", True))
+        at += count
+        check_break()
+    return geometry
 
 
 # --------------------------------------------------------------------------- lights
@@ -514,29 +525,13 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     world_dropped_features(scene.world, warnings)
     # Refuse before the instances are flattened into world-space triangles (core.budget):
     # their geometry, the acceleration structure over it and the film must fit together.
-    per_mesh = [len(meshes[key]["material"]) * len(placed) for key, placed in instances.items() if placed]
+    placed_meshes = [(len(meshes[key]["material"]), len(placed)) for key, placed in instances.items() if placed]
     x0, y0, x1, y1 = cam.render_region
-    check_export_memory(sum(per_mesh), max(per_mesh, default=0), x1 - x0, y1 - y0)
+    check_export_memory(sum(t * k for t, k in placed_meshes), sum(t for t, _ in placed_meshes), n_instances,
+                        x1 - x0, y1 - y0)
 
-    verts, norms, uvs, mats, pass_indices, uv_mapped = [], [], [], [], [], []
-    for key, mats_list in instances.items():
-        entry = meshes[key]
-        if entry is None or not mats_list:
-            continue
-        vw, nw, uv = transform_instances(entry["local"], np.stack([m for m, _ in mats_list]))
-        verts.append(vw.astype(np.float32))
-        norms.append(nw.astype(np.float32))
-        uvs.append(uv.astype(np.float32))
-        mats.append(np.tile(entry["material"], len(mats_list)))
-        pass_indices.append(np.repeat(np.array([i for _, i in mats_list], np.int32), len(entry["material"])))
-        uv_mapped.append(np.full(len(entry["material"]) * len(mats_list), bool(entry["local"].get("uv_mapped", True))))
-        check_break()
-    if verts:
-        geometry = Geometry(vertices=np.concatenate(verts), normals=np.concatenate(norms),
-                            uvs=np.concatenate(uvs), material=np.concatenate(mats).astype(np.int32),
-                            object_index=np.concatenate(pass_indices), uv_mapped=np.concatenate(uv_mapped))
-    else:
-        geometry = Geometry()
+    geometry = place_instances([dict(meshes[key], instances=placed) for key, placed in instances.items() if placed],
+                               check_break)
     if table.rows == []:
         table.get(None)  # keep at least one material row
 

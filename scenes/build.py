@@ -355,6 +355,52 @@ def glass_caustic(name, use_kaustika):
     camera(G["camera"])
 
 
+def instance_on_grid(target, points: tuple, spacing: float):
+    """A geometry-nodes object placing ``points`` = (nx, ny) instances of ``target`` on a
+    grid (Mesh Grid -> Instance on Points <- Object Info as instance): one object holding
+    nx * ny instances of one mesh, as Blender's scatter set-ups do."""
+    bpy = _bpy()
+    tree = bpy.data.node_groups.new("Scatter", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    nodes, links = tree.nodes, tree.links
+    out = nodes.new("NodeGroupOutput")
+    grid = nodes.new("GeometryNodeMeshGrid")
+    nx, ny = points
+    grid.inputs["Size X"].default_value = spacing * (nx - 1)
+    grid.inputs["Size Y"].default_value = spacing * (ny - 1)
+    grid.inputs["Vertices X"].default_value = nx
+    grid.inputs["Vertices Y"].default_value = ny
+    info = nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = target
+    info.inputs["As Instance"].default_value = True
+    place = nodes.new("GeometryNodeInstanceOnPoints")
+    links.new(grid.outputs["Mesh"], place.inputs["Points"])
+    links.new(info.outputs["Geometry"], place.inputs["Instance"])
+    links.new(place.outputs["Instances"], out.inputs["Geometry"])
+    holder = bpy.data.objects.new("Scatter", bpy.data.meshes.new("Scatter"))
+    holder.modifiers.new("Scatter", "NODES").node_group = tree
+    bpy.context.scene.collection.objects.link(holder)
+    return holder
+
+
+def instances_10k(name, use_kaustika):
+    I = P.INSTANCES
+    new_scene(name, use_kaustika)
+    nx, ny = I["grid"]
+    half_x, half_y = I["spacing"] * nx / 2 + 1.0, I["spacing"] * ny / 2 + 1.0
+    floor = material("Floor", "DIFFUSE", I["floor"])
+    quad("Floor", [(-half_x, -half_y, -I["radius"]), (half_x, -half_y, -I["radius"]),
+                   (half_x, half_y, -I["radius"]), (-half_x, half_y, -I["radius"])], floor)
+    ball = sphere_object("Ball", (0.0, 0.0, 0.0), I["radius"], material("Ball", "DIFFUSE", I["sphere"]),
+                         segments=I["segments"], rings=I["rings"])
+    # The source sphere renders only through its instances (as a scatter's source object).
+    ball.hide_render = True
+    instance_on_grid(ball, I["grid"], I["spacing"])
+    sun = I["sun"]
+    lamp("Sun", "SUN", (0.0, 0.0, 5.0), (math.radians(sun["tilt_deg"]), 0.0, 0.0), energy=sun["strength"])
+    camera(I["camera"])
+
+
 BUILDERS = {
     "demo": lambda n, k: cornell_box(n, k, light="lamp", glass=True),
     "cornell": lambda n, k: cornell_box(n, k, light="lamp"),
@@ -367,6 +413,7 @@ BUILDERS = {
     "light_area": lit_plane,
     "mirror_caustic": mirror_caustic,
     "glass_caustic": glass_caustic,
+    "instances_10k": instances_10k,
 }
 assert set(BUILDERS) == set(P.SCENE_NAMES)
 

@@ -36,6 +36,18 @@ BOX = {
                 "segments": 64, "rings": 32},
 }
 
+# --- instances_10k (issue 20 item 2): 10,209 instances of one 960-triangle UV sphere -----
+# (32 segments x 16 rings: 2 x 32 cap triangles + 14 x 32 quads = 960), placed by geometry
+# nodes on a 123 x 83 grid of points (9.8 M triangles flattened), over a floor, lit by a
+# sun, seen from above at an angle.
+INSTANCES = {
+    "grid": (123, 83), "spacing": 0.25, "radius": 0.1, "segments": 32, "rings": 16,
+    "sphere": (0.8, 0.3, 0.2), "floor": (0.6, 0.6, 0.6),
+    "sun": {"tilt_deg": 35.0, "strength": 3.0},
+    "camera": {"location": (0.0, -22.0, 14.0), "rotation": (math.radians(58.0), 0.0, 0.0),
+               "type": "PERSP", "angle_deg": 50.0},
+}
+
 # --- the lit-plane scenes --------------------------------------------------------------
 PLANE = {
     # Square plane centred on the origin, z = 0, larger than the camera's view (4 x 4), so
@@ -105,6 +117,7 @@ RESOLUTION = {
     "mirror_caustic": (64, 64),
     "glass_caustic": (128, 128),
     "cornell_spheres": (128, 128),
+    "instances_10k": (160, 120),
 }
 
 # Human-readable statement of the exact answer per scene (tests/analytic.py implements it).

@@ -72,26 +72,27 @@ def _instanced_grids(bpy, instances: int) -> int:
 def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
     from kaustika.core import budget
     total = _instanced_grids(bpy, 100)                                  # ~2,000,000
-    need = budget.geometry_bytes(total) + budget.accel_bytes(total)     # 1.4 GiB
-    monkeypatch.setattr(budget, "available_memory", lambda: 1 * GiB)
+    need = budget.geometry_bytes(total, total // 100, 100) + budget.accel_bytes(total)     # 774 MiB
+    monkeypatch.setattr(budget, "available_memory", lambda: GiB // 2)
     message, stats, peak = _render(bpy, tmp_path, 64, 48)
     assert f"for the geometry ({total:,} triangles)" in message, message
     assert "for the acceleration structure" in message and "for the film (64 x 48 px)" in message
-    assert f"= {need / GiB + budget.film_bytes(64, 48) / GiB:.1f} GiB" in message
-    assert "this machine has 1.0 GiB available" in message
+    assert f"= {(need + budget.film_bytes(64, 48)) / MiB:.1f} MiB" in message
+    assert "this machine has 512.0 MiB available" in message
     # The one grid was read (its ~20,000 local triangles), its ~2,000,000 world-space
     # copies were not made: they alone would be 2,000,000 x 104 B = 198 MiB.
     assert peak < 64 * MiB, peak
 
 
 def test_geometry_figure_bounds_what_the_export_allocates(bpy):
-    """Peak numpy memory of the export (tracemalloc) of 50 instances of one grid, per
-    world-space triangle, is within core.budget's figure (one mesh: all its instances are
-    transformed in one batch).  Measured at 100 instances: 378 B of 424."""
+    """Peak numpy memory of the export (tracemalloc) of 50 instances of one grid is within
+    core.budget's figure for their world-space triangles and the one grid read (all its
+    instances are written straight into the final arrays)."""
     from kaustika.core import budget
     from kaustika.engine import export
     total = _instanced_grids(bpy, 50)
     depsgraph = bpy.context.evaluated_depsgraph_get()
+    export.export(depsgraph)     # loads the placing kernel: numba's first load is not the scene's
     tracemalloc.start()
     try:
         scene = export.export(depsgraph)
@@ -99,5 +100,6 @@ def test_geometry_figure_bounds_what_the_export_allocates(bpy):
     finally:
         tracemalloc.stop()
     assert scene.geometry.count == total
-    assert peak <= budget.geometry_bytes(total), (peak / total, budget.geometry_bytes(total) / total)
-    assert peak >= 0.5 * budget.geometry_bytes(total)
+    figure = budget.geometry_bytes(total, total // 50, 50)
+    assert peak <= figure, (peak / total, figure / total)
+    assert peak >= 0.5 * figure

@@ -78,13 +78,13 @@ def test_the_acceleration_structure_is_counted_and_named(monkeypatch):
 
 def test_export_check_names_geometry_acceleration_structure_and_film():
     with pytest.raises(budget.MemoryBudgetError) as refused:
-        budget.check_export_memory(50_000_000, 1000, 1920, 1080, available=8 * GiB)
+        budget.check_export_memory(50_000_000, 1000, 50_000, 1920, 1080, available=8 * GiB)
     message = str(refused.value)
-    # 50M triangles x 2 x 104 B + 1000 x 216 B = 9.7 GiB; 50M x 300 B = 14.0 GiB.
-    assert "9.7 GiB for the geometry (50,000,000 triangles)" in message, message
+    # 50M world-space triangles x 105 B + 1000 local ones x 176 B + 50,000 instances x 1 KiB = 4.9 GiB; 50M x 300 B = 14.0 GiB.
+    assert "4.9 GiB for the geometry (50,000,000 triangles)" in message, message
     assert "14.0 GiB for the acceleration structure" in message
     assert "for the film (1920 x 1080 px)" in message and "this machine has 8.0 GiB available" in message
-    assert budget.check_export_memory(1000, 1000, 64, 64, available=8 * GiB) > 0
+    assert budget.check_export_memory(1000, 1000, 1, 64, 64, available=8 * GiB) > 0
 
 
 def test_unknown_available_memory_refuses_nothing(monkeypatch):
