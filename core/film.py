@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import path_kernels as PK
+from . import light_passes, path_kernels as PK
 
 # relMSE's epsilon, as engine/metrics.py (what ``kaustika report`` measures) and tests/stats.py:
 # mean((x - r)^2 / (r^2 + RELMSE_EPS)).  tests/core/test_noise_target.py checks they agree.
@@ -62,11 +62,15 @@ class _Half:
 
 
 class Film:
-    def __init__(self, width: int, height: int):
+    def __init__(self, width: int, height: int, lighting=()):
+        """``lighting``: names of core.light_passes' passes to keep beside Combined (their
+        per-sample values in ``light_sum``, averaged by the camera sample counts)."""
         self.width = int(width)
         self.height = int(height)
         n = self.width * self.height
         self.sum = np.zeros((n, 3), np.float64)
+        self.light_passes = tuple(lighting)
+        self.light_sum = np.zeros((n, len(self.light_passes), 3), np.float64) if self.light_passes else None
         # Light-tracing splats are normalised by the number of light paths, not by
         # the pixel's own sample count, so they have their own buffer.
         self.splat = np.zeros((n, 3), np.float64)
@@ -108,10 +112,15 @@ class Film:
         self._settle_splat_passes()
         self._open_half = None
 
-    def add_samples(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
+    def add_samples(self, pixel: np.ndarray, radiance: np.ndarray, passes: np.ndarray | None = None) -> None:
         """Add one sample per entry: ``pixel`` flat indices (row-major, top row first)
-        (core.path_kernels.add_to_film)."""
+        (core.path_kernels.add_to_film); ``passes`` (N, len(light_passes), 3) their lighting
+        passes, kept for the samples Combined keeps (a dropped sample drops its passes too,
+        so they still add up to Combined)."""
         self._add(pixel, radiance, "sum", count_samples=True)
+        if passes is not None and self.light_sum is not None:
+            PK.add_passes_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
+                                  np.ascontiguousarray(passes, np.float64), self.light_sum)
 
     def add_splats(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
         self._add(pixel, radiance, "splat", count_samples=False)
@@ -130,6 +139,8 @@ class Film:
         dropped samples, and when passes were dealt to halves, the halves too."""
         out = {"sum": self.sum, "splat": self.splat, "samples": self.samples,
                "splat_passes": self.splat_passes, "dropped": self.dropped}
+        if self.light_sum is not None:
+            out["light_sum"] = self.light_sum
         if any(self.half_passes):
             self._settle_splat_passes()
             b = self._b()
@@ -146,6 +157,8 @@ class Film:
         self.samples += sums["samples"]
         self.splat_passes += int(sums["splat_passes"])
         self.dropped += int(sums["dropped"])
+        if self.light_sum is not None and "light_sum" in sums:
+            self.light_sum += sums["light_sum"]
         if "half_passes" in sums:
             b = self._b()
             self.half_passes = [h + int(k) for h, k in zip(self.half_passes, sums["half_passes"])]
@@ -180,6 +193,15 @@ class Film:
         out = np.ones((self.height, self.width, 4), np.float32)
         out[..., :3] = self._rgb().reshape(self.height, self.width, 3)
         return out
+
+    def light_pass_images(self) -> dict:
+        """{name: (height, width, 3) float32} the lighting passes as Cycles writes them
+        (core.light_passes.images: Direct and Indirect divided by their Color)."""
+        if self.light_sum is None:
+            return {}
+        averages = self.light_sum / np.maximum(self.samples, 1.0)[:, None, None]
+        return {name: value.reshape(self.height, self.width, 3).astype(np.float32)
+                for name, value in light_passes.images(self.light_passes, averages).items()}
 
     def variance_estimate(self) -> np.ndarray | None:
         """Per-pixel, per-channel variance of the current image (n, 3) from the two halves

@@ -162,6 +162,7 @@ def write_part(path: str, film: Film, scene, settings, stats, extra: dict | None
         "passes": sorted(int(i) for i in stats.pass_indices),
         "partial_passes": sorted(int(i) for i in stats.partial_passes),
         "splat_passes": int(film.splat_passes), "dropped": int(film.dropped),
+        "light_passes": list(film.light_passes),
         "counters": {k: int(v) for k, v in counters.items()}, **(extra or {}),
     }
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -204,7 +205,8 @@ def read_part(path: str) -> Part:
 # Header fields every part of one render shares, with how a mismatch is named.
 SHARED_FIELDS = (("kaustika_version", "Kaustika version"), ("resolution", "resolution"),
                  ("region", "render region"), ("algorithm", "algorithm"), ("frame", "frame"),
-                 ("passes_total", "total pass count"), ("scene_digest", "scene"))
+                 ("passes_total", "total pass count"), ("light_passes", "lighting passes"),
+                 ("scene_digest", "scene"))
 
 
 def _mismatch(first: Part, other: Part) -> str | None:
@@ -288,7 +290,7 @@ def merge_parts(paths) -> Merged:
                             f"(also {os.path.basename(seen[k].path)})")
         seen[k] = part
     x0, y0, x1, y1 = first.header["region"]
-    film = Film(x1 - x0, y1 - y0)
+    film = Film(x1 - x0, y1 - y0, first.header.get("light_passes", ()))
     counters: dict = {}
     for part in parts:
         film.add_sums({**part.arrays, "splat_passes": part.header["splat_passes"],

@@ -225,6 +225,20 @@ def add_to_film(pixel, radiance, total, half_total, to_half, samples, half_sampl
 
 
 @kernel
+def add_passes_to_film(pixel, radiance, passes, total):
+    """The lighting passes of camera samples into the film's sums (core.film): passes[i]
+    (passes x RGB) into total[pixel[i]] where the sample's Combined radiance[i] is usable
+    (add_to_film keeps it)."""
+    for i in range(len(pixel)):
+        if not usable_sample(radiance, i):
+            continue
+        px = pixel[i]
+        for k in range(passes.shape[1]):
+            for c in range(3):
+                total[px, k, c] += passes[i, k, c]
+
+
+@kernel
 def russian_roulette(beta, u, previous, use_previous, alive):
     """Survival q = min(1, max_rgb(beta)), or with ``use_previous`` the photon rule
     q = min(1, max_rgb(beta) / max_rgb(previous)); rows with u >= q die (alive False), the
@@ -317,6 +331,7 @@ def warm_up() -> None:
     connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
     merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
     add_to_film(i1, z3, z3.copy(), z3.copy(), True, z1.copy(), z1.copy(), True)
+    add_passes_to_film(i1, z3, np.zeros((1, 1, 3)), np.zeros((1, 1, 3)))
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
     yes = np.ones(1, np.bool_)
     power_heuristics(one, one, np.zeros(1))

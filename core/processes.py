@@ -133,12 +133,13 @@ def _send(stream, message) -> None:
     stream.flush()
 
 
-def worker_payload(scene, settings, integrator) -> dict:
+def worker_payload(scene, settings, integrator, light_passes=()) -> dict:
     """The job of a worker: the scene, the settings with the algorithm resolved (``auto``
     was decided by this process's analysis, which travels along), the integrator's shared
-    state."""
+    state and the lighting passes its films keep (core.light_passes)."""
     return {"scene": scene, "settings": settings.replace(algorithm=integrator.name, processes=1),
-            "effects": integrator.scene_effects, "state": integrator.shared_state()}
+            "effects": integrator.scene_effects, "state": integrator.shared_state(),
+            "light_passes": tuple(light_passes)}
 
 
 class Worker:
@@ -339,7 +340,7 @@ def serve() -> None:
             index = passes.get()
             if index is None:
                 break
-            film = Film(x1 - x0, y1 - y0)
+            film = Film(x1 - x0, y1 - y0, payload.get("light_passes", ()))
             try:
                 integrator.render_pass(index, film)
                 complete = True

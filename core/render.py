@@ -17,6 +17,8 @@ from . import accel, bsdf, jit, lights, path_kernels, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
+from .light_passes import wanted as wanted_light_passes
+from .path_categories import warm_up as light_warm_up
 from .parts import PartSpec
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .progress import Cancelled, Progress, RenderStats
@@ -30,10 +32,10 @@ def render(scene: Scene, settings: RenderSettings,
            on_pass: Callable[[np.ndarray, Progress], None] | None = None,
            should_stop: Callable[[], bool] = lambda: False,
            stats: RenderStats | None = None,
-           on_status: Callable[[str], None] | None = None) -> tuple[np.ndarray, RenderStats]:
+           on_status: Callable[[str], None] | None = None, light_passes=()) -> tuple[np.ndarray, RenderStats]:
     """Render ``scene``; returns the final RGBA image (row 0 on top) and the stats.
     ``on_status`` hears of work before the first pass (compiling the kernels)."""
-    film, stats = render_film(scene, settings, on_pass, should_stop, stats, on_status)
+    film, stats = render_film(scene, settings, on_pass, should_stop, stats, on_status, light_passes)
     return film.image(), stats
 
 
@@ -41,8 +43,11 @@ def render_film(scene: Scene, settings: RenderSettings,
                 on_pass: Callable[[np.ndarray, Progress], None] | None = None,
                 should_stop: Callable[[], bool] = lambda: False,
                 stats: RenderStats | None = None,
-                on_status: Callable[[str], None] | None = None) -> tuple[Film, RenderStats]:
+                on_status: Callable[[str], None] | None = None, light_passes=()) -> tuple[Film, RenderStats]:
     """:func:`render`, returning the film itself (its sums make a part file, core.parts).
+
+    ``light_passes``: names of lighting passes (core.light_passes) to keep in the film, where
+    the integrator can split its light (else one warning names them and the algorithm).
 
     With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
     passes part_index-1, part_index-1+part_count, ... of ``passes``, by global index), and
@@ -58,7 +63,6 @@ def render_film(scene: Scene, settings: RenderSettings,
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region
-    film = Film(x1 - x0, y1 - y0)
     start = time.perf_counter()
     passes_total = int(settings.passes)
     time_limit = float(settings.time_limit)
@@ -77,6 +81,15 @@ def render_film(scene: Scene, settings: RenderSettings,
 
     integrator = make_integrator(scene, settings, stats, stop_inside_pass)
     stats.algorithm = integrator.name
+    light_passes = wanted_light_passes(light_passes)
+    if light_passes and not integrator.splits_light:
+        names = ", ".join(f"'{name}'" for name in light_passes)
+        stats.warnings.append(f"render passes {names} are not produced by {integrator.name}, which does not split "
+                              "its light by path type yet: they are left out (pt and pm produce them)")
+        light_passes = ()
+    if light_passes:
+        light_warm_up()
+    film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(
             f"noise target not applied: {integrator.name} refines one photon estimate from all its passes, "
@@ -203,7 +216,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                             f"beside {own / 1e9:.2f} GB for its copy of the scene, its Embree scene and films")
                     spare = 0
                     if count > 0:
-                        workers = PassWorkers(count, worker_payload(scene, settings, integrator))
+                        workers = PassWorkers(count, worker_payload(scene, settings, integrator, light_passes))
             if workers is not None:
                 merge(workers.collect(film))
                 feed()

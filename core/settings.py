@@ -105,6 +105,10 @@ SETTINGS: tuple[Setting, ...] = (
             "Denoise the final image with Open Image Denoise (Blender's own), guided by the first "
             "diffuse surface's albedo and normal; the noisy image is kept as the 'Noisy Image' pass. "
             "Never applied by 'kaustika report', whose measurements must stay unbiased"),
+    Setting("caustics_pass", bool, False, "Caustics",
+            "Write a 'Caustics' pass: the light that reached diffuse surfaces through specular ones "
+            "(what a caustic photon map holds), part of the Diffuse / Glossy / Transmission Indirect "
+            "passes. Path tracing and photon mapping produce it", panel="passes"),
     Setting("viewport_passes", int, 32, "Viewport Passes",
             "Passes the rendered viewport renders before it stops (after a first pass at a "
             "quarter of the resolution)", 1, 2**31 - 1, 4096, panel="viewport"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import aovs
+from ..core import aovs, light_passes
 
 # (view layer property, pass name, channels, type), as Cycles' list_render_passes.
 DATA_PASSES = (
@@ -30,24 +30,16 @@ DENOISING_PASSES = (
     ("Denoising Depth", "Z", "VALUE"),
 )
 NOISY_IMAGE = ("Noisy Image", "RGBA", "COLOR")
+# The lighting passes (core.light_passes), RGB colours as in Cycles, and Kaustika's Caustics
+# pass (the setting caustics_pass: a view layer has no property for it).
+LIGHT_PASS_CHANNELS = ("RGB", "COLOR")
 # Passes of Blender's view layer (and of its Cycles / EEVEE settings) Kaustika cannot
 # produce yet: (settings group or None for the view layer, property, the pass's name).
 UNSUPPORTED = (
     (None, "use_pass_vector", "Vector"),
-    (None, "use_pass_diffuse_direct", "Diffuse Direct"),
-    (None, "use_pass_diffuse_indirect", "Diffuse Indirect"),
-    (None, "use_pass_diffuse_color", "Diffuse Color"),
-    (None, "use_pass_glossy_direct", "Glossy Direct"),
-    (None, "use_pass_glossy_indirect", "Glossy Indirect"),
-    (None, "use_pass_glossy_color", "Glossy Color"),
-    (None, "use_pass_transmission_direct", "Transmission Direct"),
-    (None, "use_pass_transmission_indirect", "Transmission Indirect"),
-    (None, "use_pass_transmission_color", "Transmission Color"),
     (None, "use_pass_subsurface_direct", "Subsurface Direct"),
     (None, "use_pass_subsurface_indirect", "Subsurface Indirect"),
     (None, "use_pass_subsurface_color", "Subsurface Color"),
-    (None, "use_pass_emit", "Emission"),
-    (None, "use_pass_environment", "Environment"),
     (None, "use_pass_ambient_occlusion", "Ambient Occlusion"),
     (None, "use_pass_shadow", "Shadow"),
     (None, "use_pass_cryptomatte_object", "Cryptomatte Object"),
@@ -74,10 +66,18 @@ def stores_denoising_data(view_layer) -> bool:
     return _flag(getattr(view_layer, "cycles", None), "denoising_store_passes")
 
 
-def enabled_passes(view_layer, denoise: bool = False) -> list[tuple[str, str, str]]:
+def light_passes_wanted(view_layer, caustics: bool = False) -> list[str]:
+    """Names of the lighting passes the view layer enables (and Caustics, with the scene's
+    caustics_pass setting), in core.light_passes' order."""
+    names = [name for name, prop in light_passes.LIGHT_PASSES if _flag(view_layer, prop)]
+    return names + ([light_passes.CAUSTICS] if caustics else [])
+
+
+def enabled_passes(view_layer, denoise: bool = False, caustics: bool = False) -> list[tuple[str, str, str]]:
     """(name, channels, type) of the passes besides Combined that Kaustika writes for
     this view layer."""
     out = [(name, chans, kind) for prop, name, chans, kind in DATA_PASSES if _flag(view_layer, prop)]
+    out += [(name,) + LIGHT_PASS_CHANNELS for name in light_passes_wanted(view_layer, caustics)]
     if stores_denoising_data(view_layer):
         out.extend(DENOISING_PASSES)
     if denoise:
@@ -106,12 +106,16 @@ def unsupported_warning(name: str) -> str:
 def register_passes(engine, scene, view_layer) -> None:
     """RenderEngine.update_render_passes: Combined, then the enabled passes."""
     engine.register_pass(scene, view_layer, "Combined", 4, "RGBA", "COLOR")
-    for name, chans, kind in enabled_passes(view_layer, _denoise_setting(scene)):
+    for name, chans, kind in enabled_passes(view_layer, _denoise_setting(scene), caustics_setting(scene)):
         engine.register_pass(scene, view_layer, name, len(chans), chans, kind)
 
 
 def _denoise_setting(scene) -> bool:
     return bool(getattr(getattr(scene, "kaustika", None), "denoise", False))
+
+
+def caustics_setting(scene) -> bool:
+    return bool(getattr(getattr(scene, "kaustika", None), "caustics_pass", False))
 
 
 def mist_settings(world) -> aovs.Mist:
@@ -190,10 +194,11 @@ class PreviewDenoiser:
         return (image, self._failed or " | denoising stopped") if out is None else (out, " | denoised")
 
 
-def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, should_stop=None) -> dict:
+def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, should_stop=None,
+                 lighting=None) -> dict:
     """{pass name: (h, w, c) image, rows top-down} for the render result: the enabled data
-    passes and Combined (denoised with ``settings.denoise``, the noisy one then as
-    "Noisy Image").  ``warn(message)`` is told once per pass that cannot be produced, and
+    passes, the lighting passes the render kept (``lighting``, core.film.Film.light_pass_images)
+    and Combined (denoised with ``settings.denoise``, the noisy one then as "Noisy Image").  ``warn(message)`` is told once per pass that cannot be produced, and
     why denoising could not run.  A render stopped (``should_stop()``, Esc) before or while
     they are computed keeps its Combined alone."""
     view_layer = depsgraph.view_layer
@@ -204,7 +209,7 @@ def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, shoul
     needed = list(wanted)
     if denoise:
         needed += [n for n in ("Denoising Albedo", "Denoising Normal") if n not in needed]
-    out = {"Combined": image}
+    out = {"Combined": image, **(lighting or {})}
     if needed:
         geo = core_scene.geometry
         object_index = geo.object_index if len(geo.object_index) == geo.count else None

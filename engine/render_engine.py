@@ -191,13 +191,16 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
                 self.update_progress(float(progress.fraction))
                 self.update_stats("", f"Kaustika | {progress.message}{time_left.text(progress)}")
 
+            from . import passes        # the data, lighting passes and denoising (never for a thumbnail)
+            lighting = () if preview else passes.light_passes_wanted(depsgraph.view_layer, settings.caustics_pass)
             film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass,
                                                   should_stop=self.test_break,
-                                                  on_status=lambda msg: self.update_stats("", f"Kaustika | {msg}"))
-            from . import passes        # the data passes and denoising (never for a thumbnail)
+                                                  on_status=lambda msg: self.update_stats("", f"Kaustika | {msg}"),
+                                                  light_passes=lighting)
             t_passes = time.perf_counter()
             images = {"Combined": film.image()} if preview else \
-                passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once, self.test_break)
+                passes.layer_images(depsgraph, core_scene, settings, film.image(), self._warn_once, self.test_break,
+                                    lighting=film.light_pass_images())
             passes_seconds = time.perf_counter() - t_passes
             for name, layer_image in images.items():
                 rpass = _result_pass(result, name)

@@ -42,3 +42,42 @@ def read_layers(path: str) -> dict:
         return "UVA" if set(chans) == set("UVA") else "RGBAXYZ"
     return {name: np.stack([chans[k] for k in sorted(chans, key=lambda k, o=order(chans): o.find(k))],
                            axis=-1) for name, chans in out.items()}
+
+
+# The render-pass tests' resolution, and the view layer's data-pass toggles (engine.passes).
+RES = 48
+PASS_FLAGS = ("use_pass_z", "use_pass_mist", "use_pass_position", "use_pass_normal", "use_pass_uv",
+              "use_pass_object_index", "use_pass_material_index")
+
+
+def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising_data=True, prepare=None,
+                  algorithm="pt", **kaustika_settings) -> tuple[dict, dict | None]:
+    """Render ``blend`` with ``engine`` at RES^2 (Kaustika: 4 passes of ``algorithm``, seed 3,
+    one process, unless the settings say otherwise) into a multilayer EXR, the view layer's
+    ``flags`` on; its passes, and Kaustika's stats (None for Cycles)."""
+    import bpy
+    from kaustika.engine import batch
+    scene = batch.open_blend(blend)
+    if engine == "KAUSTIKA":
+        batch.apply_overrides(scene, passes=kaustika_settings.pop("passes", 4), time_limit=0.0,
+                              algorithm=algorithm, seed=3, resolution=(RES, RES),
+                              sets=[("processes", 1)] + list(kaustika_settings.items()))
+    else:
+        scene.render.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        scene.cycles.samples = 16
+        scene.cycles.seed = 3
+        scene.cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+        scene.cycles.filter_width = float(scene.render.filter_size)
+        scene.render.resolution_x = scene.render.resolution_y = RES
+        scene.render.resolution_percentage = 100
+    layer = scene.view_layers[0]
+    for flag in flags:
+        setattr(layer, flag, True)
+    layer.cycles.denoising_store_passes = denoising_data
+    if prepare is not None:
+        prepare(scene)
+    multilayer_output(scene, out)
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    stats = dict(batch.last_stats() or {}) if engine == "KAUSTIKA" else None
+    return read_layers(out), stats

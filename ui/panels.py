@@ -19,6 +19,9 @@ from ..core.settings import SETTINGS
 
 ENGINE_ID = "KAUSTIKA"
 MAIN_GROUP = "sampling"
+# Settings drawn in the view layer's Passes panel (VIEWLAYER_PT_kaustika_passes), not in a
+# Render Properties sub-panel.
+PASSES_GROUP = "passes"
 
 # The settings that only some algorithms read, per algorithm.  Measured, not assumed:
 # tests/blender/test_ui.py renders with every algorithm, records which settings it reads,
@@ -119,15 +122,20 @@ class RENDER_PT_kaustika(KaustikaButtonsPanel, bpy.types.Panel):
         operators.draw_report_controls(self.layout)
 
 
-def pass_toggles(view_layer) -> list[tuple[object, str, str]]:
+def pass_toggles(view_layer, scene=None) -> list[tuple[object, str, str]]:
     """(owner, property, label) of the view layer's pass toggles for the passes Kaustika
-    writes (engine.passes); Denoising Data is Cycles' toggle, where the Cycles add-on is on."""
+    writes (engine.passes); Denoising Data is Cycles' toggle, where the Cycles add-on is on;
+    the lighting passes, and with ``scene`` its Caustics setting (Kaustika's own pass)."""
+    from ..core.light_passes import LIGHT_PASSES
     from ..engine.passes import DATA_PASSES
     out = [(view_layer, "use_pass_combined", "Combined")]
     out += [(view_layer, prop, name) for prop, name, _, _ in DATA_PASSES]
     cycles = getattr(view_layer, "cycles", None)
     if cycles is not None and hasattr(cycles, "denoising_store_passes"):
         out.append((cycles, "denoising_store_passes", "Denoising Data"))
+    out += [(view_layer, prop, name) for name, prop in LIGHT_PASSES]
+    if scene is not None and getattr(scene, "kaustika", None) is not None:
+        out.append((scene.kaustika, "caustics_pass", "Caustics"))
     return out
 
 
@@ -149,9 +157,10 @@ class VIEWLAYER_PT_kaustika_passes(bpy.types.Panel):
         layout.use_property_split = True
         layout.use_property_decorate = False
         col = layout.column(heading="Include", align=True)
-        for owner, prop, label in pass_toggles(context.view_layer):
+        for owner, prop, label in pass_toggles(context.view_layer, context.scene):
             col.prop(owner, prop, text=label)
-        layout.label(text="Light passes, Cryptomatte and AOVs are not rendered yet", icon="INFO")
+        layout.label(text="Lighting passes: pt and pm; AO, Shadow, Cryptomatte and AOVs are not rendered yet",
+                     icon="INFO")
 
 
 def _make_subpanel(group: str, names: list[str]):
@@ -183,7 +192,7 @@ def register():
     _registered.clear()
     classes = [RENDER_PT_kaustika, VIEWLAYER_PT_kaustika_passes]
     for group, names in groups().items():
-        if group != MAIN_GROUP and names:
+        if group not in (MAIN_GROUP, PASSES_GROUP) and names:
             classes.append(_make_subpanel(group, names))
     for cls in classes:
         bpy.utils.register_class(cls)

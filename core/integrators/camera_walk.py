@@ -15,24 +15,26 @@ import numpy as np
 
 from ..bsdf import BSDF, LOBE_TRANSLUCENT
 from .. import path_kernels as PK
+from ..path_categories import SLOTS
 from .common import collect_emission, next_event
 
 GLOSSY_ROUGHNESS = 0.3
 
 
-def walk(ctx, settings, pixels, rng, on_terminal=None):
+def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
     """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
     depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
     ``beta`` already includes 1 / P_nd).  Without ``on_terminal`` no vertex is terminal:
     every non-delta vertex samples a light and the path goes on, which is the path tracer.
     Russian roulette from rr_depth on (survival min(1, max_rgb(throughput))).  Returns the
-    radiance the walk itself gathered."""
+    radiance the walk itself gathered; with ``categories`` (core.light_passes.PathCategories,
+    the lighting passes) its rows are those of the categories' slots, SLOTS per path."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
     n = len(pixels)
     o, d, tmax = ctx.camera.primary(pixels, rng.random((n, ctx.camera.sample_dimensions)))
-    radiance = np.zeros((n, 3))
+    radiance = np.zeros((n if categories is None else n * SLOTS, 3))
     beta = np.ones((n, 3))
     path = np.arange(n)
     prev_pdf = np.zeros(n)
@@ -45,16 +47,22 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
         if len(path) == 0:
             break
         hits = ctx.accel.intersect(o, d, tmax)
-        surf = np.nonzero(collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p,
-                                           radiance, prev_bsdf))[0]
+        rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
+        surf = np.nonzero(collect_emission(ctx, k, o, d, hits, rows, beta, prev_pdf, prev_delta, prev_p,
+                                           radiance, prev_bsdf, world_rows))[0]
+        if categories is not None:
+            categories.keep(surf)
         if k > max_depth or len(surf) == 0:
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
         b = beta[surf]
         pid = path[surf]
         bsdf = BSDF(mats, mat, -d[surf], ng, ns, uv)
+        rows, lobes = (pid, None) if categories is None else categories.light_rows(k, pid, bsdf)
+        if categories is not None and k == 0:
+            categories.first_hit(pid, bsdf)
         if on_terminal is None:
-            next_event(ctx, bsdf, p, ng, b, pid, radiance, rng, visibility_corrected=True)
+            next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=True, lobes=lobes)
         wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
@@ -66,12 +74,15 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
             terminal = ~delta & ~glossy
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]
-                next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], pid[g], radiance, rng, visibility_corrected=True)
+                next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], rows[g], radiance, rng, visibility_corrected=True,
+                           lobes=lobes)
             if np.any(terminal):
                 t = np.nonzero(terminal)[0]
                 nd, p_nd = bsdf.view(t).nondelta()
                 scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
                 on_terminal(nd, p[t], ng[t], scale, pid[t], k)
+        if categories is not None:
+            categories.bounce(k, pid, bsdf, wi, delta)
         cont = np.nonzero(~terminal)[0]
         roulette = k + 1 >= rr_depth
         u_rr = rng.random(len(cont)) if roulette else np.zeros(0)
@@ -82,6 +93,8 @@ def walk(ctx, settings, pixels, rng, on_terminal=None):
                                   ctx.accel.offset_floor, idx, beta, o)
         idx, beta, o = idx[:alive], beta[:alive], o[:alive]
         path = pid[idx]
+        if categories is not None:
+            categories.keep(idx)
         d = wi[idx]
         tmax = np.full(len(idx), np.inf)
         prev_pdf = pdf[idx]

@@ -12,6 +12,7 @@ from ..camera import CameraRays
 from ..lights import LightSet
 from ..progress import Cancelled
 from ..bsdf import visible_share
+from ..path_categories import lobe_split
 from .. import path_kernels as PK
 from ..sampling import power_heuristic
 
@@ -34,6 +35,9 @@ class Integrator:
     # Threads for the work inside one pass (parallel_map); integrators whose passes go to
     # worker processes keep one.
     threads = 1
+    # True where render_pass fills the lighting passes a film asks for (film.light_passes,
+    # core.light_passes); the others' are left out with a warning (core.render).
+    splits_light = False
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None):
         self.scene = scene
@@ -190,7 +194,8 @@ def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
     return factor
 
 
-def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance, prev_bsdf=None):
+def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance, prev_bsdf=None,
+                     world_rows=None):
     """Add what the rays (o, d) see of the emitters before or at their hit: sphere and area
     lamps, the world and sun disks for escaped rays, and emissive triangles.  Each is
     weighted by the power heuristic against the light-sampling pdf of the same point
@@ -200,7 +205,9 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     light only through the previous vertex's other lobes: ``prev_bsdf`` (that vertex's BSDF,
     one row per ray, needed only when ``ctx.lights.hides_any``) gives Cycles' correction;
     without it such lamps are left to light sampling (see next_event's
-    ``visibility_corrected``).  Returns the mask of rays with a surface to shade."""
+    ``visibility_corrected``).  ``path`` are the rows of ``radiance`` the rays add to;
+    ``world_rows`` other rows for what they see of the world (the Environment pass,
+    core.light_passes).  Returns the mask of rays with a surface to shade."""
     lights = ctx.lights
     lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
     if k == 0 and lights.lights.count:   # lamps seen directly count only when visible to the camera
@@ -226,7 +233,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
                 sun_contrib = sun_contrib * lamp_visibility(lights, np.full(len(e), sun), e, d, prev_bsdf,
                                                              prev_delta)
             contrib = contrib + sun_contrib
-        PK.add_rows(radiance, path[e], beta[e] * contrib)
+        PK.add_rows(radiance, (path if world_rows is None else world_rows)[e], beta[e] * contrib)
     surf = hits.hit
     s = np.nonzero(surf)[0]
     emission = lights.tri_emission[hits.prim[s]] if len(s) else np.zeros((0, 3))
@@ -251,7 +258,8 @@ def latin_hypercube(points: int, samples: int, rng) -> np.ndarray:
     return u
 
 
-def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1, visibility_corrected=False):
+def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1, visibility_corrected=False,
+               lobes=None):
     """``samples`` light samples per shading point (rows of ``bsdf``; stratified when more
     than one), shadow-tested, averaged into ``radiance`` with the power heuristic against
     the BSDF pdf (or weight 1 when the caller's BSDF-sampled rays do not collect emission,
@@ -288,8 +296,15 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     no_partner = ls.delta | (not mis)
     if hidden is not None and not visibility_corrected:
         no_partner = no_partner | (hidden != 0)
-    PK.add_light_samples(radiance, path, beta, rows, useful, f, ls.radiance, cos, ls.pdf, pdf_b,
-                         np.broadcast_to(no_partner, (len(rows),)).copy(), visible, float(samples))
+    no_partner = np.broadcast_to(no_partner, (len(rows),)).copy()
+    if lobes is None:
+        PK.add_light_samples(radiance, path, beta, rows, useful, f, ls.radiance, cos, ls.pdf, pdf_b, no_partner,
+                             visible, float(samples))
+        return
+    split = lobe_split(sub, ls.wi, f)
+    for lobe, offset in enumerate(lobes):
+        PK.add_light_samples(radiance, path + offset, beta, rows, useful, f * split[:, lobe], ls.radiance, cos,
+                             ls.pdf, pdf_b, no_partner, visible, float(samples))
 
 
 def russian_roulette(beta, rng, active, previous=None):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..sampling import rng_for
+from ..path_categories import PathCategories
 from .camera_walk import walk
 from .common import Integrator
 
@@ -22,6 +23,7 @@ class PathTracer(Integrator):
     name = "pt"
     CHUNK = 1 << 16
     independent_passes = True
+    splits_light = True
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         super().__init__(scene, settings, stats, should_stop, ctx)
@@ -33,8 +35,17 @@ class PathTracer(Integrator):
         for lo in range(0, len(pixels), self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
-            film.add_samples(chunk, self.trace(chunk, rng))
+            if film.light_passes:
+                film.add_samples(chunk, *self.trace_passes(chunk, rng, film.light_passes))
+            else:
+                film.add_samples(chunk, self.trace(chunk, rng))
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return walk(self.ctx, self.settings, pixels, rng)
+
+    def trace_passes(self, pixels, rng, names) -> tuple[np.ndarray, np.ndarray]:
+        """(Combined, the lighting passes ``names``) of one camera path per pixel entry
+        (core.light_passes); Combined is the estimate :meth:`trace` makes with the same rng."""
+        categories = PathCategories(len(pixels))
+        return categories.finish(walk(self.ctx, self.settings, pixels, rng, categories=categories), names)

@@ -19,44 +19,10 @@ import os
 import numpy as np
 import pytest
 
-from layers import multilayer_output, read_layers
+from layers import render_layers
 
-RES = 48
-PASS_FLAGS = ("use_pass_z", "use_pass_mist", "use_pass_position", "use_pass_normal", "use_pass_uv",
-              "use_pass_object_index", "use_pass_material_index")
 DATA_PASSES = {"Depth", "Mist", "Position", "Normal", "UV", "Object Index", "Material Index",
                "Denoising Normal", "Denoising Albedo", "Denoising Depth"}
-
-
-def render_layers(blend: str, out: str, engine: str, flags=PASS_FLAGS, denoising_data=True, prepare=None,
-                  **kaustika_settings) -> tuple[dict, dict | None]:
-    """Render ``blend`` with ``engine`` at RES^2 into a multilayer EXR; its passes, and
-    Kaustika's stats (None for Cycles)."""
-    import bpy
-    from kaustika.engine import batch
-    scene = batch.open_blend(blend)
-    if engine == "KAUSTIKA":
-        batch.apply_overrides(scene, passes=kaustika_settings.pop("passes", 4), time_limit=0.0, algorithm="pt",
-                              seed=3, resolution=(RES, RES), sets=[("processes", 1)] + list(kaustika_settings.items()))
-    else:
-        scene.render.engine = "CYCLES"
-        scene.cycles.device = "CPU"
-        scene.cycles.samples = 16
-        scene.cycles.seed = 3
-        scene.cycles.pixel_filter_type = "BLACKMAN_HARRIS"
-        scene.cycles.filter_width = float(scene.render.filter_size)
-        scene.render.resolution_x = scene.render.resolution_y = RES
-        scene.render.resolution_percentage = 100
-    layer = scene.view_layers[0]
-    for flag in flags:
-        setattr(layer, flag, True)
-    layer.cycles.denoising_store_passes = denoising_data
-    if prepare is not None:
-        prepare(scene)
-    multilayer_output(scene, out)
-    bpy.ops.render.render(write_still=True, scene=scene.name)
-    stats = dict(batch.last_stats() or {}) if engine == "KAUSTIKA" else None
-    return read_layers(out), stats
 
 
 def number_objects(scene) -> dict:
@@ -180,13 +146,13 @@ def test_one_warning_per_pass_kaustika_cannot_produce(scenes, tmp_path):
     def extra(scene):
         layer = scene.view_layers[0]
         layer.use_pass_ambient_occlusion = True
-        layer.use_pass_diffuse_direct = True
+        layer.use_pass_subsurface_direct = True
         layer.use_pass_cryptomatte_object = True
         layer.aovs.add().name = "dirt"
     k, stats = render_layers(os.path.join(scenes, "cornell.blend"), str(tmp_path / "k.exr"), "KAUSTIKA",
                              flags=("use_pass_z",), denoising_data=False, prepare=extra, passes=1)
     warned = [w for w in stats["warnings"] if "render pass" in w]
-    expected = ["Ambient Occlusion", "Diffuse Direct", "Cryptomatte Object", "AOV 'dirt'"]
+    expected = ["Ambient Occlusion", "Subsurface Direct", "Cryptomatte Object", "AOV 'dirt'"]
     assert len(warned) == len(expected), warned
     for name in expected:
         assert sum(f"'{name}'" in w or name in w for w in warned) == 1, (name, warned)
@@ -236,18 +202,21 @@ def test_uv_matches_cycles(scenes, tmp_path):
 
 def test_view_layer_panel_offers_the_passes_kaustika_writes(bpy_session):
     """Blender's Passes panels list EEVEE and Workbench only: Kaustika's own panel shows a
-    toggle for every data pass it writes (and Cycles' Denoising Data), each a real property
-    of the view layer; the world's Mist settings panel is shown too."""
+    toggle for every data and lighting pass it writes (and Cycles' Denoising Data, and
+    Kaustika's Caustics setting), each a real property; the world's Mist settings panel is
+    shown too."""
     import types
     bpy = bpy_session
+    from kaustika.core.light_passes import LIGHT_PASSES
     from kaustika.engine.passes import DATA_PASSES
     from kaustika.ui.panels import VIEWLAYER_PT_kaustika_passes, pass_toggles
     scene = bpy.context.scene
     scene.render.engine = "KAUSTIKA"
     layer = scene.view_layers[0]
-    toggles = pass_toggles(layer)
+    toggles = pass_toggles(layer, scene)
     props = {prop for _, prop, _ in toggles}
-    assert props == {"use_pass_combined", "denoising_store_passes"} | {p for p, _, _, _ in DATA_PASSES}
+    assert props == {"use_pass_combined", "denoising_store_passes", "caustics_pass"} \
+        | {p for p, _, _, _ in DATA_PASSES} | {p for _, p in LIGHT_PASSES}
     assert all(hasattr(owner, prop) for owner, prop, _ in toggles)
     assert VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="KAUSTIKA", scene=scene))
     assert not VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="CYCLES", scene=scene))
