@@ -39,8 +39,9 @@ def warm_up() -> None:
     (float32 corner data, as core.scene.Geometry holds it)."""
     one = np.zeros((1, 3))
     corners = np.zeros((1, 3, 3), np.float32)
+    GK.triangle_frames(corners, one.copy(), np.zeros(1))
     for width in (0, 2):
-        GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), np.zeros((1, 3, 3)), one, corners,
+        GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), corners, one, corners,
                    np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
                    np.zeros(1, np.int64), np.zeros((1, width)))
     # engine.export's instance placement (float64 local corners, float32 UVs and output).
@@ -68,14 +69,11 @@ class Accelerator:
         self._count_lock = threading.Lock()
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        v = geometry.vertices.astype(np.float64)
-        e1 = v[:, 1] - v[:, 0]
-        e2 = v[:, 2] - v[:, 0]
-        cross = np.cross(e1, e2)
-        length = np.linalg.norm(cross, axis=1)
-        self.tri_area = 0.5 * length
-        self.tri_normal = cross / np.where(length > 0.0, length, 1.0)[:, None]
-        self._v64 = v
+        # The float32 corners themselves (the kernels read them as float64): no float64 copy.
+        self.vertices = np.ascontiguousarray(geometry.vertices, np.float32)
+        self.tri_normal = np.empty((geometry.count, 3))
+        self.tri_area = np.empty(geometry.count)
+        GK.triangle_frames(self.vertices, self.tri_normal, self.tri_area)
         self._embree = None
         if geometry.count:
             from embreex import rtcore_scene
@@ -160,7 +158,7 @@ class Accelerator:
         p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         mat = np.empty(n, np.int64)
         attrs = np.empty((n, width))
-        GK.surface(np.asarray(prim, np.int64), np.asarray(u, np.float64), np.asarray(v, np.float64), self._v64,
+        GK.surface(np.asarray(prim, np.int64), np.asarray(u, np.float64), np.asarray(v, np.float64), self.vertices,
                    self.tri_normal, corner_normals, material,
                    corner_attrs if width else np.zeros((1, 3, 0), np.float32), p, ng, ns, mat, attrs)
         return p, ng, ns, mat, (attrs if width else None)

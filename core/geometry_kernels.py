@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .jit import device, kernel
 
 
@@ -32,6 +34,22 @@ def surface(prim, u, v, verts, tri_normal, corner_normals, material, corner_attr
         mat[i] = material[t]
         for k in range(width):
             attrs[i, k] = b0 * corner_attrs[t, 0, k] + b1 * corner_attrs[t, 1, k] + b2 * corner_attrs[t, 2, k]
+
+
+@kernel
+def triangle_frames(vertices, normal, area):
+    """Per triangle: its unit geometric normal (from the winding: (v1 - v0) x (v2 - v0), zero
+    for a degenerate one) and its area, in float64 from the float32 corners."""
+    for t in range(vertices.shape[0]):
+        # np.float64, not float(): numba's float() of a float32 stays float32.
+        x0, y0, z0 = np.float64(vertices[t, 0, 0]), np.float64(vertices[t, 0, 1]), np.float64(vertices[t, 0, 2])
+        ax, ay, az = vertices[t, 1, 0] - x0, vertices[t, 1, 1] - y0, vertices[t, 1, 2] - z0
+        bx, by, bz = vertices[t, 2, 0] - x0, vertices[t, 2, 1] - y0, vertices[t, 2, 2] - z0
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        length = math.sqrt(cx * cx + cy * cy + cz * cz)
+        area[t] = 0.5 * length
+        scale = length if length > 0.0 else 1.0
+        normal[t, 0], normal[t, 1], normal[t, 2] = cx / scale, cy / scale, cz / scale
 
 
 @kernel

@@ -89,7 +89,8 @@ def warm_up() -> None:
            np.zeros(1, np.int64))
     lamps = np.zeros((1, LK.WIDTH))
     LK.sample_lights(one, np.full((1, 3), 0.5), np.ones(1), np.ones(1), np.full(1, KIND_WORLD, np.int64),
-                     np.zeros(1, np.int64), lamps, np.zeros((1, 3, 3)), one, np.ones(1), one, np.zeros(3), False, *out)
+                     np.zeros(1, np.int64), lamps, np.zeros((1, 3, 3), np.float32), one, np.ones(1), one, np.zeros(3), False,
+                     *out)
     LK.spot_masks(lamps, np.zeros(1, np.int64), one, np.zeros(1))
     LK.disk_pdfs(lamps, np.zeros(1, np.int64), one, one, np.zeros(1))
     LK.intersect_lamps(lamps, np.ones(1), one, one, np.ones(1), np.zeros(1, np.int64), np.ones(1), np.zeros((1, 3)),
@@ -208,7 +209,7 @@ class LightSet:
             return LightSample(wi, dist, rad, pdf, delta, emitter)
         env_rows = np.zeros(n, bool)
         LK.sample_lights(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(u, np.float64), self.cdf,
-                         self.prob, self.kind, self.index, self.lamp_rows, self.accel._v64, self.accel.tri_normal,
+                         self.prob, self.kind, self.index, self.lamp_rows, self.accel.vertices, self.accel.tri_normal,
                          self.accel.tri_area, self.tri_emission, self.world, self.env is not None, env_rows, wi, dist,
                          rad, pdf, delta, emitter)
         if self.env is not None and np.any(env_rows):

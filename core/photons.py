@@ -207,7 +207,7 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     if len(rows):
         tri = index[rows]
         b1, b2 = uniform_triangle(u[rows, 1:3])
-        v = lights.accel._v64[tri]
+        v = lights.accel.vertices[tri].astype(np.float64)
         o[rows] = (1.0 - b1 - b2)[:, None] * v[:, 0] + b1[:, None] * v[:, 1] + b2[:, None] * v[:, 2]
         side = np.where(u[rows, 3] < 0.5, 1.0, -1.0)
         nrm = lights.accel.tri_normal[tri] * side[:, None]

@@ -80,9 +80,9 @@ def test_export_check_names_geometry_acceleration_structure_and_film():
     with pytest.raises(budget.MemoryBudgetError) as refused:
         budget.check_export_memory(50_000_000, 1000, 50_000, 1920, 1080, available=8 * GiB)
     message = str(refused.value)
-    # 50M world-space triangles x 105 B + 1000 local ones x 176 B + 50,000 instances x 1 KiB = 4.9 GiB; 50M x 300 B = 14.0 GiB.
+    # 50M world-space triangles x 105 B + 1000 local ones x 176 B + 50,000 instances x 1 KiB = 4.9 GiB; 50M x 240 B = 11.2 GiB.
     assert "4.9 GiB for the geometry (50,000,000 triangles)" in message, message
-    assert "14.0 GiB for the acceleration structure" in message
+    assert "11.2 GiB for the acceleration structure" in message
     assert "for the film (1920 x 1080 px)" in message and "this machine has 8.0 GiB available" in message
     assert budget.check_export_memory(1000, 1000, 1, 64, 64, available=8 * GiB) > 0
 
@@ -137,6 +137,8 @@ ACCEL_PEAK = textwrap.dedent(r"""
     def peak():           # VmHWM, the peak resident set, in kB
         with open("/proc/self/status") as f:
             return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    from kaustika.core import accel as accel_module
+    accel_module.warm_up()    # the kernels' first load (numba, LLVM) is not the scene's memory
     # Reset the peak to the current resident set: a child inherits its parent's peak
     # (getrusage's ru_maxrss survives fork and exec), and the set-up above had its own.
     with open("/proc/self/clear_refs", "w") as f:
@@ -150,9 +152,9 @@ ACCEL_PEAK = textwrap.dedent(r"""
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="measured with Linux's peak resident set (VmHWM)")
 def test_acceleration_structure_figure_bounds_embree_and_the_accelerator():
-    """A fresh process: building the Accelerator (its float64 copies, Embree's mesh and BVH)
-    over 400k triangles raises the peak resident memory by no more than the per-triangle
-    figure (measured: 284.6 B of the 300)."""
+    """A fresh process: building the Accelerator (its face normals and areas, Embree's mesh
+    and BVH) over 400k triangles raises the peak resident memory by no more than the
+    per-triangle figure (measured: 209.1 B of the 240)."""
     n = 400_000
     proc = subprocess.run([sys.executable, "-c", ACCEL_PEAK, str(n)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
