@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
-from .status import TimeLeft, forget_auto_choices, remember_auto_choice
+from .status import TimeLeft, forget_auto_choices, remember_auto_choice, stop_reason
 
 ENGINE_ID = "KAUSTIKA"
 
@@ -222,7 +222,8 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
             self.update_progress(1.0)
             state = "cancelled" if stats.cancelled else "done"
             algorithm = f"auto: {stats.algorithm}" if d.get("auto") else stats.algorithm
-            status = (f"Kaustika | {state}: {stats.passes} passes | {algorithm} | "
+            stats_out["stop_reason"] = stop_reason({**d, "settings": stats_out.get("settings")})
+            status = (f"Kaustika | {state}: {stats.passes} passes ({stats_out['stop_reason']}) | {algorithm} | "
                       f"{effects_summary(d)} | {phase_summary(d['phases'])}")
             if d.get("auto") and not preview:
                 remember_auto_choice(scene.name, d["auto"])

@@ -63,6 +63,25 @@ class TimeLeft:
         return "" if left is None else f" | {format_seconds(left)} left"
 
 
+def stop_reason(stats: dict) -> str:
+    """Why a render ended, for the final status line: from ``stopped_by`` (core.render:
+    passes, time, noise_target, cancelled) and the settings and estimate in ``stats``
+    (RenderStats.as_dict plus "settings")."""
+    by = stats.get("stopped_by") or ""
+    settings = stats.get("settings") or {}
+    if by == "passes":
+        return f"pass count {int(settings.get('passes', stats.get('passes', 0)))} reached"
+    if by == "time":
+        return f"time limit {format_seconds(float(settings.get('time_limit', 0.0)))} reached"
+    if by == "noise_target":
+        estimate = stats.get("noise_estimate")
+        measured = f", relMSE {estimate:.3g}" if estimate is not None else ""
+        return f"noise target {float(settings.get('noise_target', 0.0)):.3g} reached{measured}"
+    if by == "cancelled":
+        return "cancelled by the user"
+    return by
+
+
 # What ``auto`` chose in the last render of each scene (by name), F12 or viewport, for the
 # panel: {"algorithm", "reason"}.  Written by render threads, read by panels: one dict
 # assignment, atomic under the GIL.

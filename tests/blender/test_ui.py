@@ -241,6 +241,28 @@ def test_time_left_from_the_pass_rate_after_the_first_pass_and_the_time_limit():
     assert format_seconds(125) == "2 min 05 s" and format_seconds(3 * 3600 + 120) == "3 h 02 min"
 
 
+@pytest.mark.parametrize("rules,expected", [
+    (dict(passes=2, time_limit=0.0), "(pass count 2 reached)"),
+    (dict(passes=0, time_limit=0.3), "(time limit 0.3 s reached)"),
+    (dict(passes=64, time_limit=0.0, sets=[("noise_target", 100.0)]), "(noise target 100 reached, relMSE "),
+])
+def test_final_status_line_says_why_the_render_stopped(bpy, scenes, tmp_path, rules, expected):
+    """F12's last status line (and the --stats) name the rule that ended the render."""
+    from kaustika.engine import batch
+    stats = batch.render_file(os.path.join(scenes, "cornell.blend"), str(tmp_path / "s.exr"), seed=0,
+                              algorithm="pt", resolution="8x8", **rules)
+    assert expected in stats["status"], stats["status"]
+    assert stats["stop_reason"] in stats["status"]
+    assert stats["stopped_by"] == {"p": "passes", "t": "time", "n": "noise_target"}[expected[1]]
+    if expected.startswith("(noise"):
+        assert stats["passes"] == 8          # MIN_NOISE_PASSES: the earliest the target may stop it
+
+
+def test_stop_reason_names_a_cancelled_render():
+    from kaustika.engine.status import stop_reason
+    assert stop_reason({"stopped_by": "cancelled", "passes": 3}) == "cancelled by the user"
+
+
 # --------------------------------------------------------------------------- engine lifecycle
 
 class FreedEngine:
