@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import bsdf_kernels as K
+from . import bsdf_kernels as K, path_kernels as PK
 from .jit import kernel
 from .light_passes import CAUSTICS, LOBES
 
@@ -23,7 +23,10 @@ DIRECT_LIGHT = 2                        # 2, 3, 4: the first vertex's light samp
 FIRST_BOUNCE_HIT = 5                    # emitters hit by the first vertex's BSDF-sampled ray
 LATER = 6                               # everything after that
 CAUSTIC = 7                             # ... of it, what came through S+ to the first D vertex
-SLOTS = 8
+# What a photon mapper's terminal vertex at the first hit estimates per lobe (its final
+# gather, its caustic map lookup), with no first bounce to split by: 8-10 and 11-13.
+INDIRECT_BY_LOBE, CAUSTIC_BY_LOBE = 8, 11
+SLOTS = 14
 
 # The caustic state of a camera path (the paths E S* D S+ L): before its first D vertex, at
 # it (the next bounce decides), after it and specular bounces only, or none of these.
@@ -71,15 +74,15 @@ def lobe_split(bsdf, wi, f=None):
 
 class PathCategories:
     """The bookkeeping of one walk's camera samples (module docstring): slot rows for the
-    contributions, the first bounce's lobe split, the first hit's albedos and each live
-    path's caustic state."""
+    contributions, the first bounce's lobe split, the first hit's albedos and each path's
+    caustic state (one path per sample: the walk's ``path`` ids index them all)."""
 
     def __init__(self, n: int):
         self.n = n
         self.split = np.zeros((n, 3, 3))
         self.split[:, 0] = 1.0                  # paths that never scatter: nothing to split
         self.albedo = np.zeros((n, 3, 3))
-        self.state = np.zeros(n, np.int8)       # per live path, aligned with the walk's ``path``
+        self.state = np.zeros(n, np.int8)
 
     @staticmethod
     def rows(path, slot):
@@ -91,7 +94,7 @@ class PathCategories:
             return self.rows(path, EMISSION), self.rows(path, ENVIRONMENT)
         if k == 1:
             return self.rows(path, FIRST_BOUNCE_HIT), None
-        return self.rows(path, np.where(self.state == THROUGH_S, CAUSTIC, LATER)), None
+        return self.rows(path, np.where(self.state[path] == THROUGH_S, CAUSTIC, LATER)), None
 
     def light_rows(self, k: int, path: np.ndarray, bsdf) -> tuple[np.ndarray, tuple | None]:
         """(rows, lobe slot offsets or None) for the light samples at the k-th hits: split by
@@ -99,7 +102,8 @@ class PathCategories:
         vertex (light samples through a delta lobe add nothing)."""
         if k == 0:
             return self.rows(path, 0), (DIRECT_LIGHT, DIRECT_LIGHT + 1, DIRECT_LIGHT + 2)
-        caustic = (self.state != BEFORE_D) & (self.state != NOT_CAUSTIC) & bsdf.rough_glass_only
+        state = self.state[path]
+        caustic = (state != BEFORE_D) & (state != NOT_CAUSTIC) & bsdf.rough_glass_only
         return self.rows(path, np.where(caustic, CAUSTIC, LATER)), None
 
     def first_hit(self, path: np.ndarray, bsdf) -> None:
@@ -109,7 +113,7 @@ class PathCategories:
 
     def bounce(self, k: int, path: np.ndarray, bsdf, wi, delta) -> None:
         """The k-th hits scattered into wi (``delta`` their flags): the first bounce's lobe
-        split, and every path's caustic state."""
+        split, and the paths' caustic state."""
         if k == 0:
             split = np.zeros((len(path), 3, 3))
             nd = np.nonzero(~delta)[0]
@@ -122,18 +126,30 @@ class PathCategories:
                 split[dl, 2] = ~front[:, None]
             self.split[path] = split
         specular = delta | bsdf.rough_glass_only
-        s = self.state
-        self.state = np.where(s == BEFORE_D, np.where(specular, BEFORE_D, AT_D),
-                              np.where((s == NOT_CAUSTIC) | ~specular, NOT_CAUSTIC, THROUGH_S)).astype(np.int8)
+        s = self.state[path]
+        self.state[path] = np.where(s == BEFORE_D, np.where(specular, BEFORE_D, AT_D),
+                                    np.where((s == NOT_CAUSTIC) | ~specular, NOT_CAUSTIC, THROUGH_S))
 
-    def keep(self, idx: np.ndarray) -> None:
-        """The paths ``idx`` (of the current ones) go on."""
-        self.state = self.state[idx]
+    def add_terminal(self, radiance, path, depth: int, scale, direct, gathered, caustic) -> None:
+        """A photon mapper's estimates at terminal vertices (core.integrators.camera_walk)
+        of paths ``path`` at bounce ``depth``, times their throughput ``scale`` (m,3): at the
+        first hit per lobe (m, 3 lobes, 3): light samples, final gather, caustic map; later,
+        (m,3) each, filed as the path's later light (the caustic map's as caustic where the
+        terminal vertex is the path's first D vertex)."""
+        if depth == 0:
+            for lobe in range(3):
+                PK.add_rows(radiance, self.rows(path, DIRECT_LIGHT + lobe), scale * direct[:, lobe])
+                PK.add_rows(radiance, self.rows(path, INDIRECT_BY_LOBE + lobe), scale * gathered[:, lobe])
+                PK.add_rows(radiance, self.rows(path, CAUSTIC_BY_LOBE + lobe), scale * caustic[:, lobe])
+            return
+        PK.add_rows(radiance, self.rows(path, LATER), scale * (direct + gathered))
+        first_d = self.state[path] == BEFORE_D
+        PK.add_rows(radiance, self.rows(path, np.where(first_d, CAUSTIC, LATER)), scale * caustic)
 
     def finish(self, radiance: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
         """(Combined (n,3), the passes ``names`` (n, len(names), 3)) from the slot rows. The
         Direct and Indirect passes are the light itself here: the film averages them, and
-        :func:`images` divides by Color after."""
+        core.light_passes.images divides by Color after."""
         slots = radiance.reshape(self.n, SLOTS, 3)
         combined = slots.sum(axis=1)
         bounced = slots[:, FIRST_BOUNCE_HIT]
@@ -145,7 +161,7 @@ class PathCategories:
             elif name == "Environment":
                 out[:, i] = slots[:, ENVIRONMENT]
             elif name == CAUSTICS:
-                out[:, i] = slots[:, CAUSTIC]
+                out[:, i] = slots[:, CAUSTIC] + slots[:, CAUSTIC_BY_LOBE:CAUSTIC_BY_LOBE + 3].sum(axis=1)
             else:
                 lobe_name, kind = name.split(" ")
                 lobe = LOBES.index(lobe_name)
@@ -154,7 +170,8 @@ class PathCategories:
                 elif kind == "Direct":
                     out[:, i] = slots[:, DIRECT_LIGHT + lobe] + self.split[:, lobe] * bounced
                 else:
-                    out[:, i] = self.split[:, lobe] * later
+                    out[:, i] = (self.split[:, lobe] * later + slots[:, INDIRECT_BY_LOBE + lobe]
+                                 + slots[:, CAUSTIC_BY_LOBE + lobe])
         return combined, out
 
 

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from . import path_kernels as PK
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, lobe_color, visible_share
+from .path_categories import lobe_split
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
                        to_world, uniform_cone, uniform_sphere, uniform_triangle)
@@ -478,13 +479,15 @@ class PhotonMap:
         return dist, idx
 
     def radiance(self, bsdf: BSDF, x: np.ndarray, k: int, r_max: float, min_photons: int,
-                 cone_filter: float = 0.0, chunk: int = 1 << 14) -> np.ndarray:
+                 cone_filter: float = 0.0, chunk: int = 1 << 14, lobes: bool = False) -> np.ndarray:
         """L(x, wo) = sum_p f(x, wo, w_p) Phi_p / (pi r^2) over the k nearest photons within
         r_max that arrive from the front of the surface; r is the k-th distance (r_max when
         fewer were found).  Fewer than ``min_photons`` gives 0.  ``cone_filter`` = kc > 0
-        applies Jensen's cone filter w = 1 - d / (kc r), normalised by 1 - 2 / (3 kc)."""
+        applies Jensen's cone filter w = 1 - d / (kc r), normalised by 1 - 2 / (3 kc).
+        With ``lobes`` (q, 3, 3): L split into what the diffuse, glossy and transmission
+        lobes reflect of each photon (core.path_categories.lobe_split, the lighting passes)."""
         q = len(x)
-        out = np.zeros((q, 3))
+        out = np.zeros((q, 3, 3) if lobes else (q, 3))
         if self.count == 0 or q == 0:
             return out
         for lo in range(0, q, chunk):
@@ -510,6 +513,7 @@ class PhotonMap:
                 # A direct photon from a lamp hiding some ray types lights through the other
                 # lobes only, classified by the bounce it makes here towards wo.
                 f, _ = sub.eval(w_in, hidden=self.hidden[safe_idx].reshape(-1), by_bounce=True)
+            split = lobe_split(sub, w_in, f) if lobes else None
             f = f * sub.density_cos_ratio(w_in)[:, None]
             # Photons from behind the surface count only where light passes through it
             # diffusely (Translucent); elsewhere the BSDF is 0 there anyway, but they would
@@ -521,10 +525,14 @@ class PhotonMap:
                 wcone = 1.0 - dist / (kc * r[:, None])
                 weight = weight * np.clip(np.where(found, wcone, 0.0), 0.0, 1.0).reshape(-1) / (1.0 - 2.0 / (3.0 * kc))
             contrib = f * self.flux[safe_idx].reshape(-1, 3) * weight[:, None]
-            total = contrib.reshape(hi - lo, kk, 3).sum(axis=1)
+            if lobes:
+                total = (split * contrib[:, None, :]).reshape(hi - lo, kk, 3, 3).sum(axis=1)
+            else:
+                total = contrib.reshape(hi - lo, kk, 3).sum(axis=1)
             area = np.pi * np.maximum(r, np.finfo(np.float32).eps * np.abs(x[lo:hi]).max(axis=1) + 1e-150) ** 2  # float32 positions: no finer radius
             enough = (found & front.reshape(hi - lo, kk)).sum(axis=1) >= min_photons
-            out[lo:hi] = np.where(enough[:, None], total / area[:, None], 0.0)
+            shape = (-1,) + (1,) * (total.ndim - 1)
+            out[lo:hi] = np.where(enough.reshape(shape), total / area.reshape(shape), 0.0)
         return out
 
 

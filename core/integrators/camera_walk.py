@@ -50,8 +50,6 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
         surf = np.nonzero(collect_emission(ctx, k, o, d, hits, rows, beta, prev_pdf, prev_delta, prev_p,
                                            radiance, prev_bsdf, world_rows))[0]
-        if categories is not None:
-            categories.keep(surf)
         if k > max_depth or len(surf) == 0:
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
@@ -93,8 +91,6 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
                                   ctx.accel.offset_floor, idx, beta, o)
         idx, beta, o = idx[:alive], beta[:alive], o[:alive]
         path = pid[idx]
-        if categories is not None:
-            categories.keep(idx)
         d = wi[idx]
         tmax = np.full(len(idx), np.inf)
         prev_pdf = pdf[idx]

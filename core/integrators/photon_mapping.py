@@ -36,6 +36,7 @@ from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..visibility import VisibleCells
 from ..sampling import rng_for
+from ..path_categories import SLOTS, PathCategories, lobe_split
 from .camera_walk import walk
 from ..budget import check_photon_budget, photon_pass_bytes
 from .common import Integrator, next_event
@@ -50,6 +51,7 @@ class PhotonMapper(Integrator):
     CHUNK = 1 << 14
     # Fresh maps and cache every pass; the visibility probe is seeded by the seed alone.
     independent_passes = True
+    splits_light = True
 
     def __init__(self, scene, settings, stats, should_stop, ctx=None, effects=None):
         check_photon_budget(settings, scene)   # refuse before tracing, with the numbers
@@ -201,7 +203,12 @@ class PhotonMapper(Integrator):
         for lo in range(0, len(pixels), self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
-            film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache))
+            if film.light_passes:
+                categories = PathCategories(len(chunk))
+                film.add_samples(chunk, *categories.finish(self.trace(chunk, rng, *maps, cache=cache,
+                                                                      categories=categories), film.light_passes))
+            else:
+                film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache))
         self.stats.add_time("gathering", time.perf_counter() - t0)
         if cache is not None:
             self.stats.count("irradiance_cache_records", cache.count)
@@ -211,34 +218,47 @@ class PhotonMapper(Integrator):
                 self.stats.counters["visibility_non_finite_points"] = self.caustic_cells.non_finite
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
-    def trace(self, pixels, rng, gmap, cmap, pre, cache=None):
+    def trace(self, pixels, rng, gmap, cmap, pre, cache=None, categories=None):
+        """The radiance of one camera path per pixel entry; with ``categories``
+        (core.path_categories, the lighting passes) its rows are the categories' slots,
+        and the terminal vertices at the first hit estimate per lobe."""
         out = [None]
 
         def terminal(nd, p, ng, scale, rows, depth):
-            local = np.zeros((len(p), 3))
-            idx = np.arange(len(p))
-            next_event(self.ctx, nd, p, ng, np.ones((len(p), 3)), idx, local, rng, mis=False,
-                       samples=int(self.settings.light_samples))
+            m = len(p)
+            lobes = categories is not None and depth == 0
+            shape = (m, 3, 3) if lobes else (m, 3)
+            direct = np.zeros((3 * m, 3) if lobes else (m, 3))
+            idx = np.arange(m)
+            next_event(self.ctx, nd, p, ng, np.ones((m, 3)), 3 * idx if lobes else idx, direct, rng, mis=False,
+                       samples=int(self.settings.light_samples), lobes=(0, 1, 2) if lobes else None)
+            direct = direct.reshape(shape)
+            caustic = np.zeros(shape)
             if self.caustics and cmap.count:
                 if self.caustic_cells is not None:
                     self.caustic_cells.note_lookups(p)
-                local += cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0)
+                caustic = cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0, lobes=lobes)
+            gathered = np.zeros(shape)
             if self.gather_rays > 0 and gmap.count:
                 if cache is not None:
-                    local += self.cached_gather(nd, p, ng, rng, gmap, pre, cache)
+                    gathered = self.cached_gather(nd, p, ng, rng, gmap, pre, cache, lobes=lobes)
                 else:
-                    local += self.final_gather(nd, p, ng, rng, gmap, pre)[0]
-            np.add.at(out[0], rows, scale * local)
+                    gathered = self.final_gather(nd, p, ng, rng, gmap, pre, lobes=lobes)[0]
+            if categories is not None:
+                categories.add_terminal(out[0], rows, depth, scale, direct, gathered, caustic)
+            else:
+                np.add.at(out[0], rows, scale * (direct + caustic + gathered))
 
-        out[0] = np.zeros((len(pixels), 3))
-        radiance = walk(self.ctx, self.settings, pixels, rng, terminal)
+        out[0] = np.zeros((len(pixels) * (1 if categories is None else SLOTS), 3))
+        radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories)
         return radiance + out[0]
 
-    def gather_paths(self, bsdf, p, ng, rng, rays):
+    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False):
         """Gather rays (``rays`` per point) sampled from ``bsdf``, followed through delta
         bounces to their first non-delta hit.  Yields per bounce (owner and distance of the
         rays that hit, then for those stopping at a non-delta surface: owner, throughput
-        f cos / pdf, position and BSDF there)."""
+        f cos / pdf, position and BSDF there, and with ``lobes`` the lobe split of each one's
+        first direction, core.path_categories.lobe_split, else None)."""
         ctx = self.ctx
         mats = self.scene.materials
         rows = np.repeat(np.arange(len(p)), rays)
@@ -246,6 +266,7 @@ class PhotonMapper(Integrator):
         wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
         ok = np.any(weight > 0, axis=1)
         owner, beta, d = rows[ok], weight[ok], wi[ok]
+        split = lobe_split(sub.view(ok), d) if lobes else None
         o = ctx.accel.spawn(p[owner], ng[owner], d)
         for _ in range(GATHER_SPECULAR_DEPTH):
             if len(owner) == 0:
@@ -254,6 +275,7 @@ class PhotonMapper(Integrator):
             h = np.nonzero(hits.hit)[0]
             hit_owner, hit_t = owner[h], hits.t[h]
             owner, beta, d = owner[h], beta[h], d[h]
+            split = split[h] if lobes else None
             y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
             wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
@@ -261,19 +283,23 @@ class PhotonMapper(Integrator):
             # delta lobe, or rough glass, they continue (a specular chain inside the gather).
             stop = ~delta & ~by.rough_glass_only
             s = np.nonzero(stop)[0]
-            yield hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s)
+            yield (hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s),
+                   split[s] if lobes else None)
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
+            split = split[c] if lobes else None
             o = ctx.accel.spawn(y[c], ny[c], d)
 
-    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None):
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None, lobes=False):
         """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
-        f cos / pdf * L_global(y), and the harmonic mean distance of the rays' first hits
-        (inf where none hit; the irradiance cache's record radius)."""
+        f cos / pdf * L_global(y) ((m, 3 lobes, 3) with ``lobes``: split by the lobes of each
+        ray's direction), and the harmonic mean distance of the rays' first hits (inf where
+        none hit; the irradiance cache's record radius)."""
         rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
-        out = np.zeros((len(p), 3))
+        out = np.zeros((len(p), 3, 3) if lobes else (len(p), 3))
         inverse_distance = np.zeros(len(p))
-        for bounce, (hit_owner, hit_t, owner, beta, y, by) in enumerate(self.gather_paths(bsdf, p, ng, rng, rays)):
+        for bounce, (hit_owner, hit_t, owner, beta, y, by, split) in enumerate(
+                self.gather_paths(bsdf, p, ng, rng, rays, lobes)):
             if bounce == 0:
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if len(owner) == 0:
@@ -289,16 +315,18 @@ class PhotonMapper(Integrator):
                 L = gmap.radiance(by, y, self.k, self.r_global, min_photons=4)
             # One-sample lobe choice at y: the non-delta part was chosen with P_nd.
             _, p_nd = by.nondelta()
-            np.add.at(out, owner, beta * (L / np.where(p_nd > 0, p_nd, 1.0)[:, None]))
+            value = beta * (L / np.where(p_nd > 0, p_nd, 1.0)[:, None])
+            np.add.at(out, owner, split * value[:, None, :] if lobes else value)
         n_rays = np.maximum(rays, 1)
         harmonic = np.where(inverse_distance > 0, rays / np.where(inverse_distance > 0, inverse_distance, 1.0), np.inf)
-        return out / n_rays[:, None], harmonic
+        return out / n_rays.reshape((-1,) + (1,) * (out.ndim - 1)), harmonic
 
-    def cached_gather(self, nd, p, ng, rng, gmap, pre, cache):
+    def cached_gather(self, nd, p, ng, rng, gmap, pre, cache, lobes=False):
         """Final gathering with the diffuse lobe from the irradiance cache: diffuse_color(x)
         times the interpolated E of core.irradiance_cache, plus the other non-delta lobes
-        (glossy) by gather rays sampled from them alone, in proportion to their share."""
-        out = np.zeros((len(p), 3))
+        (glossy) by gather rays sampled from them alone, in proportion to their share
+        ((m, 3 lobes, 3) with ``lobes``: the cache's share is the diffuse lobe's)."""
+        out = np.zeros((len(p), 3, 3) if lobes else (len(p), 3))
         has_diffuse = nd.p[:, 0] > 0.0
         d = np.nonzero(has_diffuse)[0]
         if len(d):
@@ -309,11 +337,14 @@ class PhotonMapper(Integrator):
                                          rays=self.record_rays)
 
             e = place_records(cache, p[d], white.ns, white.mat, gather, rng)
-            out[d] = nd.diffuse_color[d] * e
+            if lobes:
+                out[d, 0] = nd.diffuse_color[d] * e
+            else:
+                out[d] = nd.diffuse_color[d] * e
         others = 1.0 - nd.p[:, 0]
         g = np.nonzero(others > 0.0)[0]
         if len(g):
             rest = nd.view(g).without_diffuse()
             rays = np.maximum(1, np.ceil(self.gather_rays * others[g])).astype(np.int64)
-            out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays)[0]
+            out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays, lobes=lobes)[0]
         return out

@@ -31,6 +31,8 @@ def composited(layers) -> np.ndarray:
 
 
 def render(scenes, tmp_path, blend, **settings):
+    """F12 of ``blend`` (48^2, pt unless the settings say otherwise) with every lighting pass
+    and Caustics on: its passes and stats."""
     return render_layers(os.path.join(scenes, blend), str(tmp_path / "k.exr"), "KAUSTIKA", flags=LIGHT_FLAGS,
                          denoising_data=False, caustics_pass=True, **settings)
 
@@ -64,13 +66,22 @@ def test_lighting_passes_add_up_to_combined(demo_layers):
     assert np.all(both <= 1.0 + 1e-5) and np.mean(both > 1.0 - 1e-5) > 0.5, both
 
 
-def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path):
+# Small photon maps: the passes must add up and hold the caustic, not converge.
+PM = dict(algorithm="pm", global_photons=20000, caustic_photons=20000, final_gather_rays=4)
+
+
+@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path, algorithm):
     """Where the ball shadows the floor from the lamp (light samples cannot pass the glass),
     the floor's light is what came through the ball: the Caustics pass holds nearly all of it
     (the rest is light from the floor itself via the ball).  It is a part of the Indirect
-    passes, and it is nothing where no specular surface is."""
-    layers, _ = render(scenes, tmp_path, "glass_caustic.blend", passes=16)
+    passes, and it is nothing where no specular surface is.  pm's comes from its caustic map,
+    pt's from the paths through the ball that hit the lamp; both add up to Combined."""
+    layers, stats = render(scenes, tmp_path, "glass_caustic.blend", **(PM if algorithm == "pm" else {}),
+                           passes=16 if algorithm == "pt" else 2)
+    assert stats["algorithm"] == algorithm and not [w for w in stats["warnings"] if "render pass" in w]
     combined = layers["Combined"][..., :3]
+    assert np.max(np.abs(composited(layers) - combined)) <= 1e-5 * combined.max()
     caustics = layers["Caustics"]
     colour = layers["Diffuse Color"]
     floor = colour.mean(axis=2) > 0.0

@@ -42,14 +42,19 @@ def glossy_box(size=16):
     ]))
 
 
+# Small photon counts: the passes must add up, not converge.
+PHOTONS = {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4}
+
+
 def settings(**values):
     return RenderSettings.from_mapping({"seed": 4, "algorithm": "pt", "passes": 4, "processes": 1, **values})
 
 
-def test_passes_leave_combined_unchanged_and_add_up_to_it():
+@pytest.mark.parametrize("algorithm,extra", [("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False})])
+def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):
     scene = glossy_box()
-    plain, _ = render_film(scene, settings())
-    split, stats = render_film(scene, settings(), light_passes=NAMES)
+    plain, _ = render_film(scene, settings(algorithm=algorithm, **extra))
+    split, stats = render_film(scene, settings(algorithm=algorithm, **extra), light_passes=NAMES)
     assert not stats.warnings, stats.warnings
     combined = split.image()[..., :3]
     # The same random numbers and the same contributions, only filed apart.
