@@ -16,8 +16,7 @@ then renders the pass indices the main process hands it, sending back each pass'
 sums.  Indices are handed out one or two at a time, so a process that is slower (the main
 one also serves Blender) simply renders fewer.  State one pass fixes for all (the merging
 radius VCM probes in pass 0) travels with the job (Integrator.shared_state), so workers
-reproduce the main process's passes exactly (pm's visibility cells, which grow with the
-lookups that miss them, grow in each process from its own).
+reproduce the main process's passes exactly (pm's visibility cells too).
 
 **Start method.**  A worker is started the way multiprocessing's ``spawn`` start method
 (the only one on Windows, the default on macOS) starts a child, on every system: a new

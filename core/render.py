@@ -101,11 +101,6 @@ def render_film(scene: Scene, settings: RenderSettings,
             f"{integrator.name} cannot be split into parts: its passes refine per-pixel statistics "
             "(radius, photon count, flux) from the passes before, so a pass needs all earlier ones; "
             "pppm is the same estimator with independent passes")
-    if part is not None and not integrator.exact_across_processes:
-        stats.warnings.append(
-            f"{integrator.name} with visibility culling: each machine grows its visibility cells from its own "
-            "lookups, so merged parts may differ from one machine's render where caustic photons were culled "
-            "differently; set visibility_culling off for an exact merge")
     # A part renders every part_count-th pass from its first; the whole render is part 1/1.
     part = part or PartSpec(1, 1)
     passes_wanted = part.share(passes_total) if passes_total else 0

@@ -28,10 +28,6 @@ class Integrator:
     # True where every pass is an estimate of its own, seeded by its index alone: then
     # passes may be rendered by other processes and their films added (core.processes).
     independent_passes = False
-    # False where a pass also depends on what this process's earlier passes learnt (pm's
-    # visibility cells grow with the lookups that missed them): passes rendered elsewhere
-    # then differ slightly from this process's, and a merge of parts is not exact.
-    exact_across_processes = True
     # Threads for the work inside one pass (parallel_map); integrators whose passes go to
     # worker processes keep one.
     threads = 1

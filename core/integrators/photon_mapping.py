@@ -34,7 +34,7 @@ from ..bsdf import BSDF
 from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
-from ..visibility import VisibleCells
+from ..visibility import CulledPhotonMap, VisibleCells
 from ..sampling import rng_for
 from ..path_categories import SLOTS, PathCategories, lobe_split
 from .camera_walk import walk
@@ -70,12 +70,11 @@ class PhotonMapper(Integrator):
         self.record_rays = max(4 * self.gather_rays, 64)
         self.cache_r_min = 0.005 * R
         self.cache_r_max = 0.2 * R
-        # Visibility cells (core.visibility): photons are stored only where a lookup can
-        # find them; built by a sparse camera probe at the first pass.
+        # Visibility cells (core.visibility): caustic photons are stored only where a lookup
+        # can find them; built by a sparse camera probe at the first pass, fixed after it.
         self.culling = bool(settings.visibility_culling)
         self.caustic_cells = None
         self._probed = False
-        self.exact_across_processes = not (self.culling and self.caustics)
         # Caustic photons aimed at the specular surfaces (core.projection).
         self.aim = None
         if self.caustics and settings.aim_caustic_photons:
@@ -118,9 +117,8 @@ class PhotonMapper(Integrator):
         return photon_pass_bytes(self.settings, self.scene.materials)[0]
 
     def shared_state(self) -> dict:
-        """The visibility cells pass 0 probed (the probe is seeded by the seed alone).  They
-        grow with the lookups that miss them (core.visibility), in each process from its
-        own lookups: a worker may cull a few caustic photons this process would keep."""
+        """The visibility cells pass 0 probed (the probe is seeded by the seed alone, and the
+        cells stay as probed: core.visibility), so a worker skips the probe."""
         return {"caustic_cells": self.caustic_cells, "_probed": self._probed}
 
     def probe_visibility(self):
@@ -147,13 +145,6 @@ class PhotonMapper(Integrator):
             walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal)
         self.stats.add_time("visibility_probe", time.perf_counter() - t0)
 
-    def _cull(self, batch, cells, name):
-        if cells is None or len(batch) == 0:
-            return batch
-        keep = cells.contains(batch.position)
-        self.stats.count(f"photons_culled_{name}", int(len(batch) - np.count_nonzero(keep)))
-        return batch.subset(keep)
-
     def build_maps(self, pass_index):
         st = self.stats
         if self.culling and not self._probed:
@@ -166,11 +157,16 @@ class PhotonMapper(Integrator):
         caustic_batch = PhotonBatch.concat([])
         if self.caustics:
             _, caustic_batch = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
-        caustic_batch = self._cull(caustic_batch, self.caustic_cells, "caustic")
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
         gmap = PhotonMap(global_batch, poll=self.poll)
-        cmap = PhotonMap(caustic_batch, poll=self.poll)
+        if self.caustic_cells is not None and len(caustic_batch):
+            cmap = CulledPhotonMap(caustic_batch, self.caustic_cells, poll=self.poll)
+            st.count("photons_culled_caustic", cmap.culled)
+            stored_caustic = cmap.stored
+        else:
+            cmap = PhotonMap(caustic_batch, poll=self.poll)
+            stored_caustic = cmap.count
         self.poll()
         pre = None
         if self.settings.precompute_radiance:
@@ -180,7 +176,7 @@ class PhotonMapper(Integrator):
         st.count("photons_emitted_global", n_global)
         st.count("photons_stored_global", gmap.count)
         st.count("photons_emitted_caustic", int(self.settings.caustic_photons) if self.caustics else 0)
-        st.count("photons_stored_caustic", cmap.count)
+        st.count("photons_stored_caustic", stored_caustic)
         st.counters["caustic_aim_targets"] = self.aim.count if self.aim is not None else 0
         st.counters["bytes_per_photon"] = gmap.bytes_per_photon
         return gmap, cmap, pre
@@ -212,10 +208,11 @@ class PhotonMapper(Integrator):
         self.stats.add_time("gathering", time.perf_counter() - t0)
         if cache is not None:
             self.stats.count("irradiance_cache_records", cache.count)
-        if self.caustic_cells is not None:
-            self.stats.counters["visibility_misses_caustic"] = self.caustic_cells.misses
-            if self.caustic_cells.non_finite:
-                self.stats.counters["visibility_non_finite_points"] = self.caustic_cells.non_finite
+        cmap = maps[1]
+        if isinstance(cmap, CulledPhotonMap):
+            self.stats.count("visibility_misses_caustic", cmap.misses)
+            if cmap.non_finite:
+                self.stats.count("visibility_non_finite_points", cmap.non_finite)
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
     def trace(self, pixels, rng, gmap, cmap, pre, cache=None, categories=None):
@@ -235,8 +232,6 @@ class PhotonMapper(Integrator):
             direct = direct.reshape(shape)
             caustic = np.zeros(shape)
             if self.caustics and cmap.count:
-                if self.caustic_cells is not None:
-                    self.caustic_cells.note_lookups(p)
                 caustic = cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0, lobes=lobes)
             gathered = np.zeros(shape)
             if self.gather_rays > 0 and gmap.count:

@@ -10,9 +10,8 @@ import pytest
 from kaustika.core.parts import PartError, merge_parts
 
 PASSES = 6
-# pm's visibility cells grow with each machine's own lookups: exact with culling off
-# (test_pm_with_visibility_culling_merges_within_its_culling below).
-EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4, "visibility_culling": False},
+# pm with its visibility culling (the default, core.visibility).
+EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4},
          "pppm": {"photons_per_pass": 3000}}
 
 
@@ -60,17 +59,3 @@ def test_parts_of_another_frame_are_refused(scenes, tmp_path):
     with pytest.raises(PartError, match="frame 2 differs from 1"):
         merge_parts([first["part_file"], stats["part_file"]])
 
-
-def test_pm_with_visibility_culling_merges_within_its_culling(scenes, tmp_path):
-    """With culling on (the default) each part grows its caustic cells from its own lookups
-    (core.visibility): the merge differs where a part culled photons one machine kept.
-    Measured here (cornell_spheres 16x16, 6 passes): max abs 0.0129 of 4.48, mean -0.08 %,
-    35 of 256 pixels; the part render says so."""
-    one, _ = _render(scenes, tmp_path, "one", "pm", visibility_culling=True)
-    files = []
-    for k in (1, 2, 3):
-        _, stats = _render(scenes, tmp_path, f"part{k}", "pm", visibility_culling=True, part_count=3, part_index=k)
-        assert any("set visibility_culling off for an exact merge" in w for w in stats["warnings"])
-        files.append(stats["part_file"])
-    image = merge_parts(files).film.image()
-    assert abs(float(np.mean(image[..., :3])) / float(np.mean(one[..., :3])) - 1.0) < 0.01

@@ -23,9 +23,9 @@ from builders import cornell_scene, mirror_sds_scene
 
 PASSES = 6
 # Small photon counts: the parts must be cheap, not converged.
-# pm's visibility cells grow with each machine's own lookups: exact with culling off
-# (test_pm_with_visibility_culling_merges_within_its_culling below).
-EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4, "visibility_culling": False},
+# pm with its visibility culling (the default): the cells are the probe's, which every part
+# probes alike, and lookups outside them read the pass's own photons (core.visibility).
+EXTRA = {"pm": {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4},
          "pppm": {"photons_per_pass": 3000}}
 INDEPENDENT = ("pt", "pm", "pppm", "lt", "bpt", "bpm", "vcm")
 
@@ -60,10 +60,12 @@ def test_merged_parts_equal_the_one_process_render(tmp_path, algorithm):
     print(f"{algorithm}: max abs difference {difference:.3g} (image max {float(np.max(one)):.3g})")
     assert difference <= 1e-6 * float(np.max(one))
     assert merged.passes == list(range(PASSES)) and not merged.missing
-    # Every ray and photon counted, wherever it was traced (pm's culled caustic photons may
-    # differ: its visibility cells grow with each process's own lookups, core.visibility).
-    for name in set(st.summed_counters()) - {"photons_stored_caustic", "photons_culled_caustic"}:
+    # Every ray and photon counted, wherever it was traced, and pm's culled caustic photons
+    # and lookups outside its cells are the same.
+    for name in st.summed_counters():
         assert merged.counters[name] == st.counters[name], name
+    if algorithm == "pm":
+        assert st.counters["photons_culled_caustic"] > 0 and st.counters["visibility_misses_caustic"] > 0
     # Rays: each part probes what pass 0 fixes for all (pm's visibility cells, vcm's and
     # pppm's radius) once more, and those rays are traced too.
     if algorithm in ("pt", "lt", "bpt"):

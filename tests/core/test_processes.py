@@ -46,9 +46,8 @@ def test_shared_passes_give_the_single_process_image(start_workers_at_once, algo
     np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6 * float(np.max(one)))
     # Every ray and photon is counted, wherever it was traced.
     assert st2.counters["rays"] == st1.counters["rays"]
-    # (pm's visibility cells grow with each process's own lookups, core.visibility: which
-    # caustic photons are culled may differ where a pass looks up outside the probed cells.)
-    for name in st1.summed - {"photons_stored_caustic", "photons_culled_caustic"}:
+    # pm culls the same caustic photons in every process (core.visibility).
+    for name in st1.summed:
         assert st2.counters[name] == st1.counters[name], name
 
 
