@@ -5,7 +5,7 @@ VPY    := $(VENV)/bin/python
 PYTEST_ARGS ?=
 BENCH_ARGS  ?=
 
-.PHONY: venv scenes demo test test-core test-blender package bench test-compat clean
+.PHONY: venv scenes demo test test-core test-blender test-farm package bench test-compat clean
 
 venv:
 	@tools/setup_venv.sh $(VENV) $(PYTHON) requirements.txt
@@ -27,6 +27,16 @@ test-core: venv
 
 test-blender: scenes
 	$(VPY) -m pytest tests/blender $(PYTEST_ARGS)
+
+# The Flamenco job type on a real Manager and two Workers on loopback, submitted through the
+# Manager's REST API (tests/blender/test_farm.py).  Not part of `make test`: give the binaries,
+# built from Flamenco's source (README, "On a Flamenco farm"):
+#   make test-farm FLAMENCO_MANAGER=/path/flamenco-manager FLAMENCO_WORKER=/path/flamenco-worker
+test-farm: scenes
+	@if [ -z "$(FLAMENCO_MANAGER)" ] || [ -z "$(FLAMENCO_WORKER)" ]; then \
+		echo "test-farm: set FLAMENCO_MANAGER and FLAMENCO_WORKER to Flamenco's flamenco-manager and flamenco-worker"; exit 2; fi
+	FLAMENCO_MANAGER="$(FLAMENCO_MANAGER)" FLAMENCO_WORKER="$(FLAMENCO_WORKER)" \
+		$(VPY) -m pytest tests/blender/test_farm.py -k real_flamenco -rs $(PYTEST_ARGS)
 
 # One extension zip per platform of blender_manifest.toml in dist/ (Blender's build
 # --split-platforms; each validated by Blender's validator), wheels from tools/wheels.txt.
