@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import bsdf_kernels as K, path_kernels as PK
+from .bsdf import layer_albedo_table
 from .jit import kernel
 from .light_passes import CAUSTICS, LOBES
 
@@ -52,23 +53,40 @@ def lobe_albedos(params, rows, out):
             out[j, 2, c] = r[K.W_GLASS] * (1.0 - fr) * r[K.GLASS_COLOR + c] * under
 
 
-def lobe_split(bsdf, wi, f=None):
+@kernel
+def lobe_shares(params, rows, wi, table_ggx, table_beckmann, out):
+    """out[j] (3 lobes x RGB): the shares of f(wo, wi[j]) of hit rows[j] (its non-delta
+    lobes) that its diffuse, glossy and transmission lobes give (lobe_split)."""
+    p_rev = np.empty(6)
+    for j in range(len(rows)):
+        r = params[rows[j]]
+        w = (wi[j, 0], wi[j, 1], wi[j, 2])
+        f = K.eval_row(r, w, False, False, 0, False, table_ggx, table_beckmann, p_rev)
+        # By closure, hiding glossy and transmission leaves the diffuse and translucent
+        # lobes; by bounce, hiding diffuse and transmission leaves every reflection but the
+        # diffuse one.
+        fd = K.eval_row(r, w, False, False, K.HIDE_GLOSSY | K.HIDE_TRANSMISSION, False, table_ggx, table_beckmann,
+                        p_rev)
+        fg = K.eval_row(r, w, False, False, K.HIDE_DIFFUSE | K.HIDE_TRANSMISSION, True, table_ggx, table_beckmann,
+                        p_rev)
+        for c in range(3):
+            if f[c] > 0.0:
+                out[j, 0, c] = fd[c] / f[c]
+                out[j, 1, c] = fg[c] / f[c]
+                out[j, 2, c] = 1.0 - out[j, 0, c] - out[j, 1, c]
+            else:
+                out[j, 0, c], out[j, 1, c], out[j, 2, c] = 1.0, 0.0, 0.0
+
+
+def lobe_split(bsdf, wi) -> np.ndarray:
     """(N, 3 lobes, RGB): the shares of f(wo, wi) (the non-delta lobes) that are diffuse,
-    glossy and transmission at wi, Cycles' pass weights (module docstring); transmission is
-    the rest, so the three add up to 1 where f > 0 (all diffuse where f = 0)."""
-    n = bsdf.n
-    if f is None:
-        f, _ = bsdf.eval(wi)
-    # By closure, hiding glossy and transmission leaves the diffuse and translucent lobes;
-    # by bounce, hiding diffuse and transmission leaves every reflection but the diffuse one.
-    f_d, _ = bsdf.eval(wi, hidden=np.full(n, K.HIDE_GLOSSY | K.HIDE_TRANSMISSION, np.int64))
-    f_g, _ = bsdf.eval(wi, hidden=np.full(n, K.HIDE_DIFFUSE | K.HIDE_TRANSMISSION, np.int64), by_bounce=True)
-    out = np.zeros((n, 3, 3))
-    ok = f > 0.0
-    np.divide(f_d, f, out=out[:, 0], where=ok)
-    np.divide(f_g, f, out=out[:, 1], where=ok)
-    out[:, 2] = np.where(ok, 1.0 - out[:, 0] - out[:, 1], 0.0)
-    out[:, 0] = np.where(ok, out[:, 0], 1.0)
+    glossy and transmission at wi, Cycles' pass weights (core.light_passes); transmission is
+    the rest, so the three add up to 1 (all diffuse where f = 0).  A caller whose f leaves
+    out a lamp's hidden lobes splits that f by these shares too: it still adds up."""
+    out = np.empty((bsdf.n, 3, 3))
+    params, rows = bsdf.parameter_rows()
+    lobe_shares(params, rows, np.ascontiguousarray(wi, np.float64), layer_albedo_table(False),
+                layer_albedo_table(True), out)
     return out
 
 
@@ -147,35 +165,71 @@ class PathCategories:
         PK.add_rows(radiance, self.rows(path, np.where(first_d, CAUSTIC, LATER)), scale * caustic)
 
     def finish(self, radiance: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
-        """(Combined (n,3), the passes ``names`` (n, len(names), 3)) from the slot rows. The
-        Direct and Indirect passes are the light itself here: the film averages them, and
-        core.light_passes.images divides by Color after."""
-        slots = radiance.reshape(self.n, SLOTS, 3)
-        combined = slots.sum(axis=1)
-        bounced = slots[:, FIRST_BOUNCE_HIT]
-        later = slots[:, LATER] + slots[:, CAUSTIC]
+        """(Combined (n,3), the passes ``names`` (n, len(names), 3)) from the slot rows
+        (passes_from_slots).  The Direct and Indirect passes are the light itself here: the
+        film averages them, and core.light_passes.images divides by Color after."""
+        combined = np.empty((self.n, 3))
         out = np.empty((self.n, len(names), 3))
-        for i, name in enumerate(names):
-            if name == "Emission":
-                out[:, i] = slots[:, EMISSION]
-            elif name == "Environment":
-                out[:, i] = slots[:, ENVIRONMENT]
-            elif name == CAUSTICS:
-                out[:, i] = slots[:, CAUSTIC] + slots[:, CAUSTIC_BY_LOBE:CAUSTIC_BY_LOBE + 3].sum(axis=1)
-            else:
-                lobe_name, kind = name.split(" ")
-                lobe = LOBES.index(lobe_name)
-                if kind == "Color":
-                    out[:, i] = self.albedo[:, lobe]
-                elif kind == "Direct":
-                    out[:, i] = slots[:, DIRECT_LIGHT + lobe] + self.split[:, lobe] * bounced
-                else:
-                    out[:, i] = (self.split[:, lobe] * later + slots[:, INDIRECT_BY_LOBE + lobe]
-                                 + slots[:, CAUSTIC_BY_LOBE + lobe])
+        passes_from_slots(radiance.reshape(self.n, SLOTS, 3), self.split, self.albedo, pass_codes(names), combined,
+                          out)
         return combined, out
+
+
+# What passes_from_slots computes for a pass: (kind, lobe).
+_EMISSION, _ENVIRONMENT, _CAUSTICS, _COLOR, _DIRECT, _INDIRECT = range(6)
+
+
+def pass_codes(names) -> np.ndarray:
+    codes = np.zeros((len(names), 2), np.int64)
+    for i, name in enumerate(names):
+        simple = {"Emission": _EMISSION, "Environment": _ENVIRONMENT, CAUSTICS: _CAUSTICS}
+        if name in simple:
+            codes[i, 0] = simple[name]
+        else:
+            lobe, kind = name.split(" ")
+            codes[i] = ({"Color": _COLOR, "Direct": _DIRECT, "Indirect": _INDIRECT}[kind], LOBES.index(lobe))
+    return codes
+
+
+@kernel
+def passes_from_slots(slots, split, albedo, codes, combined, out):
+    """Per sample i: Combined = the sum of its slots, and for each pass j (codes[j] = kind,
+    lobe): Emission / Environment their slots; Caustics the caustic slot and the per-lobe
+    caustic slots; Color the first hit's lobe albedo; Direct the lobe's light-sample slot plus
+    its split share of the first BSDF ray's emitter hits; Indirect its split share of the
+    later light plus its per-lobe gather and caustic slots."""
+    for i in range(slots.shape[0]):
+        for c in range(3):
+            total = 0.0
+            for k in range(SLOTS):
+                total += slots[i, k, c]
+            combined[i, c] = total
+            later = slots[i, LATER, c] + slots[i, CAUSTIC, c]
+            for j in range(codes.shape[0]):
+                kind, lobe = codes[j, 0], codes[j, 1]
+                if kind == 0:
+                    v = slots[i, EMISSION, c]
+                elif kind == 1:
+                    v = slots[i, ENVIRONMENT, c]
+                elif kind == 2:
+                    v = slots[i, CAUSTIC, c]
+                    for m in range(3):
+                        v += slots[i, CAUSTIC_BY_LOBE + m, c]
+                elif kind == 3:
+                    v = albedo[i, lobe, c]
+                elif kind == 4:
+                    v = slots[i, DIRECT_LIGHT + lobe, c] + split[i, lobe, c] * slots[i, FIRST_BOUNCE_HIT, c]
+                else:
+                    v = (split[i, lobe, c] * later + slots[i, INDIRECT_BY_LOBE + lobe, c]
+                         + slots[i, CAUSTIC_BY_LOBE + lobe, c])
+                out[i, j, c] = v
 
 
 def warm_up() -> None:
     """Compile (or load) this module's kernel on a one-row call (core.render, when a render
     keeps lighting passes)."""
     lobe_albedos(np.zeros((1, K.WIDTH)), np.zeros(1, np.int64), np.zeros((1, 3, 3)))
+    lobe_shares(np.zeros((1, K.WIDTH)), np.zeros(1, np.int64), np.ones((1, 3)), layer_albedo_table(False),
+                layer_albedo_table(True), np.zeros((1, 3, 3)))
+    passes_from_slots(np.zeros((1, SLOTS, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), pass_codes(("Emission",)),
+                      np.zeros((1, 3)), np.zeros((1, 1, 3)))

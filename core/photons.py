@@ -513,7 +513,7 @@ class PhotonMap:
                 # A direct photon from a lamp hiding some ray types lights through the other
                 # lobes only, classified by the bounce it makes here towards wo.
                 f, _ = sub.eval(w_in, hidden=self.hidden[safe_idx].reshape(-1), by_bounce=True)
-            split = lobe_split(sub, w_in, f) if lobes else None
+            split = lobe_split(sub, w_in) if lobes else None
             f = f * sub.density_cos_ratio(w_in)[:, None]
             # Photons from behind the surface count only where light passes through it
             # diffusely (Translucent); elsewhere the BSDF is 0 there anyway, but they would

@@ -297,7 +297,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
         PK.add_light_samples(radiance, path, beta, rows, useful, f, ls.radiance, cos, ls.pdf, pdf_b, no_partner,
                              visible, float(samples))
         return
-    split = lobe_split(sub, ls.wi, f)
+    split = lobe_split(sub, ls.wi)
     for lobe, offset in enumerate(lobes):
         PK.add_light_samples(radiance, path + offset, beta, rows, useful, f * split[:, lobe], ls.radiance, cos,
                              ls.pdf, pdf_b, no_partner, visible, float(samples))
