@@ -52,7 +52,10 @@ def specular_materials(materials) -> np.ndarray:
     """Materials with a delta lobe (smooth glass, mirrors, smooth coats)."""
     rough = materials.roughness.astype(np.float64)
     mirror = (rough * rough < DELTA_ALPHA) & ((materials.metallic > 0) | (materials.specular > 0))
-    return (materials.transmission > 0) | mirror
+    specular = (materials.transmission > 0) | mirror
+    if len(materials.null_surface) == materials.count:
+        specular &= ~materials.null_surface     # a medium's boundary does not bend light
+    return specular
 
 
 def analyse(ctx, settings) -> SceneEffects:
@@ -87,6 +90,14 @@ def analyse(ctx, settings) -> SceneEffects:
         fx.skipped["indirect"] = "max_depth = 0 (direct light only)"
     else:
         fx.enabled["indirect"] = "diffuse surfaces and bounces > 0"
+
+    if ctx.media is not None:
+        named = sorted({scene.media.names[m] for m in np.unique(ctx.media.tri_medium) if m >= 0})
+        if ctx.media.world_medium >= 0:
+            named.insert(0, f"world: {scene.media.names[ctx.media.world_medium]}")
+        fx.enabled["media"] = "participating media present (" + ", ".join(named) + ")"
+    else:
+        fx.skipped["media"] = "no participating medium"
 
     if np.any(mats.transmission[used] > 0) if len(used) else False:
         fx.enabled["transmission"] = "refractive materials present"
@@ -155,6 +166,8 @@ def _camera_probe(ctx) -> bool:
 
 def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
     """auto: the algorithm for the effects found, and why."""
+    if fx.on("media"):
+        return "pt", "participating media: path tracing with distance sampling (the photon methods do not enter media yet)"
     if fx.on("sds"):
         # Measured (BENCHMARKS.md section 7, glass caustic, equal time): sppm 0.32x Cycles'
         # relMSE, vcm 0.42x, bpt 1.47x; sppm also needs no camera connection.

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, bsdf, jit, lights, path_kernels, warp_kernels
+from . import accel, bsdf, jit, lights, media_kernels, path_kernels, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -59,7 +59,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     if on_status is not None and not jit.cache_is_warm():
         on_status("Compiling kernels (first render only)")
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                   path_kernels.warm_up(), warp_kernels.warm_up()))
+                                                   path_kernels.warm_up(), warp_kernels.warm_up(),
+                                                   media_kernels.warm_up() if scene.has_media else None))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

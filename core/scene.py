@@ -111,6 +111,14 @@ class Materials:
     coat_roughness: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     coat_ior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     coat_tint: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    # Participating media (core.media): the medium inside each material's surface (index
+    # into Scene.media, -1 none), entered where a path passes through the surface against
+    # its geometric normal and left where it passes with it.  ``null_surface`` 1 marks a
+    # surface that only bounds a medium (a Blender material with a Volume and no Surface):
+    # rays cross it straight on without a bounce, as Cycles' volume-only boundaries.
+    # Empty = no media.
+    medium: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    null_surface: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def count(self) -> int:
@@ -158,6 +166,8 @@ class Materials:
             coat_roughness=col("coat_roughness", 0.03),
             coat_ior=col("coat_ior", 1.5),
             coat_tint=col("coat_tint", (1.0, 1.0, 1.0), 3),
+            medium=np.asarray([r.get("medium", -1) for r in rows], np.int32).reshape(len(rows)),
+            null_surface=np.asarray([bool(r.get("null_surface", False)) for r in rows], bool).reshape(len(rows)),
         )
 
     @property
@@ -182,6 +192,32 @@ class Materials:
         corner normal, whose orientation tells a BSDF rebuilt from a stored vertex (whose
         ng was turned towards its wo) which side of the surface it is on (the IOR ratio)."""
         return self.perturbs_normals or self.rough_dielectric
+
+
+@dataclass
+class Media:
+    """Homogeneous participating media, one row each (core.media), in scene units^-1:
+    absorption and scattering coefficients (RGB), the Henyey-Greenstein anisotropy g and the
+    emitted radiance per unit length (RGB), as Blender's volume shaders define them."""
+    names: list = field(default_factory=list)
+    sigma_a: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    sigma_s: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+    g: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    emission: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+
+    @property
+    def count(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def from_rows(cls, rows: list[dict]) -> "Media":
+        """From dicts with keys name, sigma_a, sigma_s (RGB), g and emission (RGB)."""
+        def col(key, default, width=None):
+            arr = np.asarray([r.get(key, default) for r in rows], np.float64)
+            return arr.reshape(len(rows), width) if width else arr.reshape(len(rows))
+        return cls(names=[r.get("name", f"medium{i}") for i, r in enumerate(rows)],
+                   sigma_a=col("sigma_a", (0.0, 0.0, 0.0), 3), sigma_s=col("sigma_s", (0.0, 0.0, 0.0), 3),
+                   g=col("g", 0.0), emission=col("emission", (0.0, 0.0, 0.0), 3))
 
 
 @dataclass
@@ -351,6 +387,10 @@ class Scene:
     # world_radiance then holds its mean radiance (over solid angle).
     world_texture: object = None
     warnings: list = field(default_factory=list)
+    # Participating media (core.media): the table, and the world's medium (Blender's world
+    # Volume: fills all space outside and inside objects, as in Cycles), -1 none.
+    media: Media = field(default_factory=Media)
+    world_medium: int = -1
 
     def __post_init__(self):
         # Normal / bump maps and rough dielectrics need more than the UV at every hit: widen
@@ -360,6 +400,24 @@ class Scene:
         if (self.materials.needs_surface_attributes and geo.count
                 and (geo.uvs.ndim != 3 or geo.uvs.shape[-1] < SURFACE_ATTRS)):
             self.geometry = replace(geo, uvs=geo.surface_attributes())
+
+    @property
+    def has_media(self) -> bool:
+        """True when the world or a material the geometry uses holds a medium that does
+        something (a medium of density 0 is none: the image is the one without it)."""
+        media = self.media
+        if media.count == 0:
+            return False
+        active = np.any((media.sigma_a > 0) | (media.sigma_s > 0) | (media.emission > 0), axis=1)
+        if 0 <= self.world_medium < media.count and active[self.world_medium]:
+            return True
+        mats = self.materials
+        if len(mats.medium) != mats.count or not self.geometry.count:
+            return False
+        used = mats.medium[np.unique(self.geometry.material)]
+        used = used[(used >= 0) & (used < media.count)]
+        return bool(np.any(active[used])) or bool(np.any(mats.null_surface[np.unique(self.geometry.material)])
+                                                  if len(mats.null_surface) == mats.count else False)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds of geometry, lamps and camera (never empty)."""

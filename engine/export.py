@@ -343,7 +343,8 @@ def _output_socket_source(tree, name: str):
 
 def material_dropped_features(mat) -> list[str]:
     """What the material asks for beyond its surface: displacement (any method: true
-    displacement moves the surface, Bump Only perturbs its normal) and a volume."""
+    displacement moves the surface, Bump Only perturbs its normal).  Its volume is read
+    (engine.volumes)."""
     if mat is None or (_blender_before(5, 0) and not mat.use_nodes):
         return []
     tree = mat.node_tree
@@ -353,8 +354,6 @@ def material_dropped_features(mat) -> list[str]:
                                                                        "displacement_method", "BUMP")
         found.append(f"displacement of material '{mat.name}' (method {method}) is not supported; "
                      "rendering the undisplaced surface")
-    if _output_socket_source(tree, "Volume") is not None:
-        found.append(f"the volume of material '{mat.name}' is not supported; rendering its surface only")
     return found
 
 
@@ -426,11 +425,6 @@ class DroppedFeatures:
         elif self.moving == 0:
             self.warnings.append(f"Scene '{self.scene_name}': motion blur is not supported; "
                                  "rendering the frame's time")
-
-
-def world_dropped_features(world, warnings: list):
-    if world is not None and _output_socket_source(world.node_tree, "Volume") is not None:
-        warnings.append(f"World '{world.name}': the world volume is not supported; ignored")
 
 
 # --------------------------------------------------------------------------- scene
@@ -522,7 +516,7 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         n_instances += 1
     check_break()
     dropped.finish(cam_ob)
-    world_dropped_features(scene.world, warnings)
+    world_medium = table.medium(scene.world.node_tree, f"World '{scene.world.name}'") if scene.world else None
     # Refuse before the instances are flattened into world-space triangles (core.budget):
     # their geometry, the acceleration structure over it and the film must fit together.
     placed_meshes = [(len(meshes[key]["material"]), len(placed)) for key, placed in instances.items() if placed]
@@ -543,7 +537,8 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
         from ..core.lights import EnvironmentMap
         world = EnvironmentMap(world_tex).mean_radiance
     out = Scene(geometry=geometry, materials=table.materials(), lights=lights, camera=cam,
-                world_radiance=world, world_texture=world_tex, warnings=list(dict.fromkeys(warnings)))
+                world_radiance=world, world_texture=world_tex, warnings=list(dict.fromkeys(warnings)),
+                media=table.media(), world_medium=-1 if world_medium is None else world_medium)
     if info is not None:
         info.update(triangles=geometry.count, instances=n_instances,
                     meshes=sum(1 for v in meshes.values() if v is not None),

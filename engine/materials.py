@@ -679,6 +679,13 @@ def convert_material(mat, warnings: list, textures: TextureTable) -> dict:
         return diffuse_row(name)
     surface = out.inputs.get("Surface")
     node = follow_link(surface) if surface is not None else None
+    volume = out.inputs.get("Volume")
+    if node is None and volume is not None and follow_link(volume) is not None:
+        # Only a volume: the surface bounds the medium and rays cross it unchanged (Cycles'
+        # volume-only boundary); a Transparent surface, crossed without a bounce.
+        row = diffuse_row(name, (0.0, 0.0, 0.0))
+        row.update(transmission=1.0, ior=1.0, glass_color=(1.0, 1.0, 1.0), null_surface=True)
+        return row
     if node is None:
         warnings.append(f"Material '{name}': nothing is connected to the Material Output's "
                         "Surface; rendering it black")
@@ -711,19 +718,37 @@ class MaterialTable:
         self.index: dict = {}
         self.warnings = warnings
         self.textures = TextureTable()
+        self.media_rows: list[dict] = []     # core.scene.Media rows (engine.volumes)
 
     def get(self, mat) -> int:
         key = None if mat is None else mat.original.as_pointer()
         idx = self.index.get(key)
         if idx is None:
             idx = len(self.rows)
-            self.rows.append(convert_material(mat, self.warnings, self.textures))
+            row = convert_material(mat, self.warnings, self.textures)
+            medium = self.medium(mat.node_tree, f"Material '{mat.name}'") if mat is not None else None
+            if medium is not None:
+                row["medium"] = medium
+            self.rows.append(row)
             self.index[key] = idx
         return idx
+
+    def medium(self, tree, owner: str) -> int | None:
+        """The index of the medium the tree's Volume output holds (a new media row), or None."""
+        from .volumes import volume_row
+        row = volume_row(tree, owner, self.warnings)
+        if row is None:
+            return None
+        self.media_rows.append(row)
+        return len(self.media_rows) - 1
 
     def materials(self):
         from ..core.scene import Materials
         return Materials.from_rows(self.rows, self.textures.textures)
+
+    def media(self):
+        from ..core.scene import Media
+        return Media.from_rows(self.media_rows)
 
 
 # --------------------------------------------------------------------------- world

@@ -712,6 +712,76 @@ def user_scene(name):
            angle=math.radians(5), color=(0.9, 0.95, 1.0))
 
 
+# --------------------------------------------------------------------------- media (issue 19)
+# fog_world: the world's Volume Scatter (global fog); fog_box: a volume-only cube around the
+# ball lit by an area and a spot lamp inside it, the camera outside; murky_glass: a glass ball
+# holding a Principled Volume (the medium bounded by the glass); absorber: a ball of Volume
+# Absorption only.  Cycles renders them with volume bounces (test_conformance CASE_OVERRIDES).
+
+def volume_material(name, idname, surface=None, **inputs):
+    """A material whose output's Volume is node ``idname`` (inputs by socket name, underscores
+    for spaces); its Surface is ``surface`` (a shader idname) or unconnected."""
+    bpy = B._bpy()
+    mat = bpy.data.materials.new(name)
+    B._ensure_nodes(mat)
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    node = nt.nodes.new(idname)
+    for key, value in inputs.items():
+        if isinstance(value, tuple) and len(value) == 3:
+            value = (*value, 1.0)
+        node.inputs[key.replace("_", " ")].default_value = value
+    nt.links.new(node.outputs[0], out.inputs["Volume"])
+    if surface is not None:
+        nt.links.new(nt.nodes.new(surface).outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def cube(name, lo, hi, mat):
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    verts = [(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0),
+             (x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)]
+    faces = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+    return B.mesh_object(name, verts, faces, mat)
+
+
+@case
+def fog_world(name):
+    scene = stage(name, grey_ball(name))
+    tree = scene.world.node_tree
+    fog = tree.nodes.new("ShaderNodeVolumeScatter")
+    fog.inputs["Density"].default_value = 0.15
+    fog.inputs["Anisotropy"].default_value = 0.3
+    out = tree.get_output_node("ALL") or next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
+    tree.links.new(fog.outputs[0], out.inputs["Volume"])
+
+
+@case
+def fog_box(name):
+    stage(name, grey_ball(name), lamp=None)
+    fog = volume_material("Fog", "ShaderNodeVolumePrincipled", Color=(0.9, 0.85, 0.8), Density=0.4,
+                          Anisotropy=0.2, Absorption_Color=(0.6, 0.6, 0.7))
+    cube("FogBox", (-2.0, -1.5, -0.2), (2.0, 2.0, 2.6), fog)    # bottom below the floor: no coplanar faces
+    B.lamp("Area", "AREA", (0.9, -0.6, 2.2), (math.radians(30), math.radians(25), 0.0),
+           shape="SQUARE", size=0.8, energy=120.0)
+    B.lamp("Spot", "SPOT", (-1.2, 0.5, 2.3), (math.radians(-20), math.radians(-25), 0.0),
+           energy=300.0, spot_size=math.radians(40.0), spot_blend=0.2)
+
+
+@case
+def murky_glass(name):
+    water = volume_material("MurkyWater", "ShaderNodeVolumePrincipled", surface="ShaderNodeBsdfGlass",
+                            Color=(0.7, 0.8, 0.9), Density=2.0, Anisotropy=0.5, Absorption_Color=(0.3, 0.6, 0.8))
+    stage(name, water)
+
+
+@case
+def absorber(name):
+    stage(name, volume_material("Ink", "ShaderNodeVolumeAbsorption", Color=(0.2, 0.5, 0.9), Density=1.5))
+
+
 def build(out_dir: str, force=False, only=None) -> list:
     bpy = B._bpy()
     os.makedirs(out_dir, exist_ok=True)

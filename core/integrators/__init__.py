@@ -11,6 +11,10 @@ from .progressive import ProgressivePhotonMapper
 from .vcm import VertexMerging
 
 
+# The algorithms that carry light through participating media (core.media).
+MEDIA_ALGORITHMS = ("pt",)
+
+
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None):
     """Build the integrator the settings name, after the scene analysis (core.analysis):
     ``auto`` picks the algorithm from it, and every algorithm skips the effects that cannot
@@ -25,6 +29,10 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects
     if algorithm == "auto":
         algorithm, why = choose_algorithm(effects, ctx.camera.is_pinhole)
         stats.auto_choice = {"algorithm": algorithm, "reason": why}
+    if ctx.media is not None and algorithm not in MEDIA_ALGORITHMS:
+        stats.warnings.append(f"participating media are rendered by {', '.join(MEDIA_ALGORITHMS)} only so far: "
+                              f"rendering with pt instead of {algorithm}")
+        algorithm = "pt"
     # With the analysis switched off nothing is skipped (the analysis is still reported).
     kwargs = dict(ctx=ctx, effects=effects if settings.scene_analysis else None)
     integrator = _construct(algorithm, scene, settings, stats, should_stop, kwargs)

@@ -14,9 +14,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..bsdf import BSDF, LOBE_TRANSLUCENT
+from .. import media_kernels as MK
 from .. import path_kernels as PK
 from ..path_categories import SLOTS
-from .common import collect_emission, next_event
+from .common import collect_emission, medium_next_event, next_event
 
 GLOSSY_ROUGHNESS = 0.3
 
@@ -43,14 +44,21 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
     # The previous vertex's BSDF, for lamps hidden from some ray types (collect_emission
     # classifies the bounce that reached the lamp); kept only when some lamp is.
     prev_bsdf = None
+    # In scenes with media (core.media) every path carries its medium stack, and vertices in a
+    # medium (scattering events) join the surface vertices after the BSDF sampling below.
+    media = ctx.media
+    stack = media.camera_stacks(n) if media is not None else None
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
         hits = ctx.accel.intersect(o, d, tmax)
+        medium = media.propagate(o, d, tmax, hits, stack, beta, path, radiance, rng) if media is not None else None
+        if medium is not None:
+            hits, beta = medium.hits, medium.beta
         rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
         surf = np.nonzero(collect_emission(ctx, k, o, d, hits, rows, beta, prev_pdf, prev_delta, prev_p,
-                                           radiance, prev_bsdf, world_rows))[0]
-        if k > max_depth or len(surf) == 0:
+                                           radiance, prev_bsdf, world_rows, medium))[0]
+        if k > max_depth or (len(surf) == 0 and (medium is None or not np.any(medium.scattered))):
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
         b = beta[surf]
@@ -60,7 +68,8 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         if categories is not None and k == 0:
             categories.first_hit(pid, bsdf)
         if on_terminal is None:
-            next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=True, lobes=lobes)
+            next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=media is None, lobes=lobes,
+                       stack=stack[surf] if media is not None else None)
         wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
@@ -82,6 +91,28 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         if categories is not None:
             categories.bounce(k, pid, bsdf, wi, delta)
         cont = np.nonzero(~terminal)[0]
+        if medium is not None:
+            # Surface rows first, then the medium vertices (ng 0: no ray offset there).
+            vertex_stack = stack[surf]
+            media.cross_bounces(vertex_stack, np.arange(len(surf)), mat, ng, -d[surf], wi)
+            scat = np.nonzero(medium.scattered)[0]
+            if len(scat):
+                pm_ = o[scat] + d[scat] * hits.t[scat, None]
+                medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat],
+                                  radiance, rng)
+                wi_m, pdf_m = np.empty((len(scat), 3)), np.empty(len(scat))
+                MK.sample_phase(np.ascontiguousarray(d[scat]), np.ascontiguousarray(medium.phase_g[scat]),
+                                rng.random((len(scat), 2)), wi_m, pdf_m)
+                cont = np.concatenate([cont, len(surf) + np.arange(len(scat))])
+                b = np.concatenate([b, beta[scat]])
+                weight = np.concatenate([weight, np.ones((len(scat), 3))])
+                wi = np.concatenate([wi, wi_m])
+                p = np.concatenate([p, pm_])
+                ng = np.concatenate([ng, np.zeros((len(scat), 3))])
+                pid = np.concatenate([pid, path[scat]])
+                pdf = np.concatenate([pdf, pdf_m])
+                delta = np.concatenate([delta, np.zeros(len(scat), bool)])
+                vertex_stack = np.concatenate([vertex_stack, stack[scat]])
         roulette = k + 1 >= rr_depth
         u_rr = rng.random(len(cont)) if roulette else np.zeros(0)
         idx = np.empty(len(cont), np.int64)
@@ -96,5 +127,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         prev_pdf = pdf[idx]
         prev_delta = delta[idx]
         prev_p = p[idx]
-        prev_bsdf = bsdf.view(idx) if ctx.lights.hides_any else None
+        if medium is not None:
+            stack = vertex_stack[idx]
+        # With media, lamps hidden from some ray types are left to light sampling (the medium
+        # vertices have no BSDF to classify their bounce by).
+        prev_bsdf = bsdf.view(idx) if ctx.lights.hides_any and medium is None else None
     return radiance

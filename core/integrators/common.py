@@ -13,7 +13,9 @@ from ..lights import LightSet
 from ..progress import Cancelled
 from ..bsdf import visible_share
 from ..path_categories import lobe_split
+from .. import media_kernels as MK
 from .. import path_kernels as PK
+from ..media import MediumTracer
 from ..sampling import power_heuristic
 
 
@@ -114,6 +116,9 @@ class RenderContext:
         self.accel = Accelerator(scene.geometry, self.radius)
         self.lights = LightSet(scene, self.accel)
         self.camera = CameraRays(scene.camera, scene.camera.filter_width)
+        # Participating media (core.media); None in a scene without any, which then takes
+        # none of the media code's paths.
+        self.media = MediumTracer(scene, self.accel) if scene.has_media else None
         stats.add_time("accel_build", time.perf_counter() - t0)
         if self.lights.empty:
             msg = "the scene has no lights (no lamps, emissive materials or world light): it renders black"
@@ -191,7 +196,7 @@ def lamp_visibility(lights, lamp, rows, d, prev_bsdf, prev_delta):
 
 
 def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_p, radiance, prev_bsdf=None,
-                     world_rows=None):
+                     world_rows=None, medium=None):
     """Add what the rays (o, d) see of the emitters before or at their hit: sphere and area
     lamps, the world and sun disks for escaped rays, and emissive triangles.  Each is
     weighted by the power heuristic against the light-sampling pdf of the same point
@@ -203,9 +208,12 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
     without it such lamps are left to light sampling (see next_event's
     ``visibility_corrected``).  ``path`` are the rows of ``radiance`` the rays add to;
     ``world_rows`` other rows for what they see of the world (the Environment pass,
-    core.light_passes).  Returns the mask of rays with a surface to shade."""
+    core.light_passes).  ``medium`` (a core.media.Propagation, in scenes with media): rays it
+    stopped in a medium see no sky, lamps before that point count at its lamp throughput, and
+    ``beta`` is the throughput at the surface reached.  Returns the mask of rays with a
+    surface to shade."""
     lights = ctx.lights
-    lamp, _, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
+    lamp, lamp_t, lamp_rad, lamp_pdf = lights.intersect_lamps(o, d, hits.t)
     if k == 0 and lights.lights.count:   # lamps seen directly count only when visible to the camera
         lamp = np.where((lamp >= 0) & lights.lights.visible_camera[np.maximum(lamp, 0)], lamp, -1)
     on_lamp = lamp >= 0
@@ -215,8 +223,9 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
         emitted = lamp_rad[rows]
         if correct:
             emitted = emitted * lamp_visibility(lights, lamp[rows], rows, d, prev_bsdf, prev_delta)
-        PK.add_emission(radiance, path[rows], beta[rows], emitted, prev_pdf[rows], lamp_pdf[rows], prev_delta[rows])
-    escaped = ~hits.hit
+        lamp_beta = beta[rows] if medium is None else medium.lamp_beta(rows, lamp_t[rows])
+        PK.add_emission(radiance, path[rows], lamp_beta, emitted, prev_pdf[rows], lamp_pdf[rows], prev_delta[rows])
+    escaped = ~hits.hit if medium is None else ~hits.hit & ~medium.stopped
     if np.any(escaped):
         e = np.nonzero(escaped)[0]
         rad, pdf, suns = lights.escaped(d[e])
@@ -255,7 +264,7 @@ def latin_hypercube(points: int, samples: int, rng) -> np.ndarray:
 
 
 def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1, visibility_corrected=False,
-               lobes=None):
+               lobes=None, stack=None):
     """``samples`` light samples per shading point (rows of ``bsdf``; stratified when more
     than one), shadow-tested, averaged into ``radiance`` with the power heuristic against
     the BSDF pdf (or weight 1 when the caller's BSDF-sampled rays do not collect emission,
@@ -266,7 +275,8 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     the light's shader exclude flags).  Its samples keep MIS when the caller's
     collect_emission corrects BSDF-sampled hits of such lamps (``visibility_corrected``: it
     hands over prev_bsdf); otherwise they get weight 1, as collect_emission then leaves those
-    hits out."""
+    hits out.  In scenes with media, ``stack`` (the paths' medium stacks, rows as p) gives the
+    shadow rays' transmittance (core.media)."""
     lights = ctx.lights
     rows = np.nonzero(~bsdf.delta_only)[0]
     if len(rows) == 0 or lights.empty:
@@ -288,19 +298,52 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     useful = np.nonzero(PK.useful_light_samples(ls.pdf, f, ls.radiance))[0]
     if len(useful) == 0:
         return
-    visible = ctx.light_samples_visible(p, ng, ls.wi, ls.dist, ls.emitter, rows, useful)
+    light_radiance, visible = shadowed_light(ctx, p, ng, rows, useful, ls, stack)
     no_partner = ls.delta | (not mis)
     if hidden is not None and not visibility_corrected:
         no_partner = no_partner | (hidden != 0)
     no_partner = np.broadcast_to(no_partner, (len(rows),)).copy()
     if lobes is None:
-        PK.add_light_samples(radiance, path, beta, rows, useful, f, ls.radiance, cos, ls.pdf, pdf_b, no_partner,
+        PK.add_light_samples(radiance, path, beta, rows, useful, f, light_radiance, cos, ls.pdf, pdf_b, no_partner,
                              visible, float(samples))
         return
     split = lobe_split(sub, ls.wi)
     for lobe, offset in enumerate(lobes):
-        PK.add_light_samples(radiance, path + offset, beta, rows, useful, f * split[:, lobe], ls.radiance, cos,
+        PK.add_light_samples(radiance, path + offset, beta, rows, useful, f * split[:, lobe], light_radiance, cos,
                              ls.pdf, pdf_b, no_partner, visible, float(samples))
+
+
+def shadowed_light(ctx, p, ng, rows, useful, ls, stack):
+    """The light samples' radiance and the mask (one entry per ``useful`` sample) of those
+    that arrive: shadow-tested, or in scenes with media attenuated by the transmittance of
+    the paths' medium stacks."""
+    if ctx.media is None:
+        return ls.radiance, ctx.light_samples_visible(p, ng, ls.wi, ls.dist, ls.emitter, rows, useful)
+    tr = ctx.media.light_sample_transmittance(ctx.lights, p, ng, rows, useful, ls, stack)
+    light_radiance = ls.radiance.copy()
+    light_radiance[useful] *= tr
+    return light_radiance, np.any(tr > 0.0, axis=1)
+
+
+def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng):
+    """One light sample per medium vertex (p, reached along d, phase anisotropy g), weighted
+    by the power heuristic against the phase function's pdf (Henyey-Greenstein, sampled
+    exactly by the path's next direction)."""
+    lights = ctx.lights
+    n = len(p)
+    if n == 0 or lights.empty:
+        return
+    rows = np.arange(n)
+    ls = lights.sample(p, rng.random((n, 3)))
+    phase = np.empty(n)
+    MK.eval_phase(np.ascontiguousarray(d), rows, ls.wi, np.ascontiguousarray(g), phase)
+    f = np.repeat(phase[:, None], 3, axis=1)
+    useful = np.nonzero(PK.useful_light_samples(ls.pdf, f, ls.radiance))[0]
+    if len(useful) == 0:
+        return
+    light_radiance, visible = shadowed_light(ctx, p, np.zeros_like(p), rows, useful, ls, stack)
+    PK.add_light_samples(radiance, path, beta, rows, useful, f, light_radiance, np.ones(n), ls.pdf, phase,
+                         ls.delta.copy(), visible, 1.0)
 
 
 def russian_roulette(beta, rng, active, previous=None):

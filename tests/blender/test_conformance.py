@@ -81,7 +81,12 @@ CASES = [
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_point_soft_10cm", "light_point_soft_30cm", "light_spot_soft", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
     "user_scene",
+    "fog_world", "fog_box", "murky_glass", "absorber",
 ]
+# Cycles' recipe keeps single scattering in volumes (volume_bounces 0, tests/references.py);
+# Kaustika's max_depth counts scattering in media as bounces, as Cycles' max_bounces does.
+MEDIA_CASES = {"fog_world", "fog_box", "murky_glass", "absorber"}
+CASE_OVERRIDES = {c: {"volume_bounces": 12} for c in MEDIA_CASES}
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +142,7 @@ def measure(case, kaustika_render, cycles_reference):
     passes = CASE_PASSES.get(case, PASSES)
     runs = [kaustika_render(scene, seed=s, passes=passes, samples_per_pass=SAMPLES_PER_PASS) for s in SEEDS]
     xs = [r[0] for r in runs]
-    refs = [cycles_reference(scene, REF_SPP, s) for s in REF_SEEDS]
+    refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
     mean = S.mean_test(np.mean(xs, axis=0), np.mean(refs, axis=0))
     noise = S.relmse_noise_ratio(xs, refs)
     return mean, noise, runs[0][1]

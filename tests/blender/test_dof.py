@@ -206,16 +206,28 @@ def test_displacement_warns_once_naming_the_object(bpy):
     assert warnings_naming(export(bpy), "Plain") == []
 
 
-def test_volume_material_and_volume_object_warn_once_naming_them(bpy):
+def test_volume_material_is_read_and_volume_object_warns_once(bpy):
+    """A material's Volume is a medium (issue 19, engine.volumes), with no warning; a linked
+    Density is named; a volume object (OpenVDB grid) is skipped with one warning."""
     ob = add_cube(bpy, "Fog")
-    ob.data.materials.append(material_with_output(bpy, "Haze", "Volume", "ShaderNodeVolumePrincipled"))
+    haze = material_with_output(bpy, "Haze", "Volume", "ShaderNodeVolumePrincipled")
+    ob.data.materials.append(haze)
     vol = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud"))
     bpy.context.scene.collection.objects.link(vol)
     s = export(bpy)
-    ws = warnings_naming(s, "Fog")
-    assert len(ws) == 1 and "volume" in ws[0] and "'Haze'" in ws[0], s.warnings
+    assert warnings_naming(s, "Fog") == [] and not [w for w in s.warnings if "Haze" in w], s.warnings
+    i = s.materials.names.index("Haze")
+    m = s.materials.medium[i]
+    assert m >= 0 and not s.materials.null_surface[i] and s.has_media
+    # Principled Volume defaults: Color 0.5, Density 1, Absorption Color black.
+    assert np.allclose(s.media.sigma_s[m], 0.5) and np.allclose(s.media.sigma_a[m], 0.5)
     ws = warnings_naming(s, "Cloud")
     assert len(ws) == 1 and "volume" in ws[0], s.warnings
+    tree = haze.node_tree
+    noise = tree.nodes.new("ShaderNodeTexNoise")
+    tree.links.new(noise.outputs["Fac"], next(n for n in tree.nodes if n.type == "PRINCIPLED_VOLUME").inputs["Density"])
+    s = export(bpy)
+    assert any("Haze" in w and "Density" in w for w in s.warnings), s.warnings
 
 
 def test_hair_particles_and_curves_warn_once_naming_the_object(bpy):

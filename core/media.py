@@ -1,0 +1,228 @@
+"""Participating media along rays: where paths scatter in a medium, and what light samples
+see through media (Cycles' homogeneous volumes; Pharr, Jakob and Humphreys, pbrt-v4 ch. 14).
+
+A medium is bounded by the closed meshes whose material holds it (core.scene.Materials
+``medium``) or fills space (the world's volume).  Every path carries a medium stack
+(core.media_kernels.STACK_DEPTH entries): a surface crossed against its geometric normal
+pushes its material's medium, one crossed with it takes that medium off, and the path's
+medium is the sum of the stack's (as Cycles' volume stack).  Surfaces that only bound a
+medium (``null_surface``) are crossed straight on inside one propagation, without a bounce.
+The camera's stack comes from one ray traced out of the camera through every surface
+(Cycles' volume_stack_init): a medium left more often than entered holds the camera.
+
+The kernels are in core.media_kernels; here is the loop over the segments between null
+surfaces, in wavefront form.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import media_kernels as MK
+from .accel import Hits
+
+# Null surfaces one propagation may cross before the path is ended (a ray grazing a
+# tessellated boundary can cross it several times).
+MAX_CROSSINGS = 16
+# Lamp attenuation keeps this many segments per ray (the rest use the last one's medium).
+SEGMENTS_KEPT = 8
+# The camera's stack: the probe ray's direction (any works for closed meshes; this one
+# avoids running along the axis-aligned faces of boxes).
+PROBE_DIRECTION = np.array([0.3417, 0.8164, 0.4655]) / np.linalg.norm([0.3417, 0.8164, 0.4655])
+
+
+@dataclass
+class Propagation:
+    """What happened to a batch of rays between their last vertex and the next one."""
+    hits: Hits              # the surface each ray reached (prim -1: none), t from its origin;
+                            # for rays that stopped in a medium, t is where (lamps count before it)
+    beta: np.ndarray        # (N,3) throughput at the next vertex (surface, medium or sky)
+    scattered: np.ndarray   # (N,) bool: the next vertex is in a medium
+    stopped: np.ndarray     # (N,) bool: scattered, or ended (too many crossings); not escaped
+    phase_g: np.ndarray     # (N,) anisotropy at medium vertices
+    lamp_beta: object       # (rows, t) -> (len,3) throughput of lamps hit at t on the way
+
+
+class MediumTracer:
+    """The scene's media for one render: coefficient tables, the surfaces that bound them,
+    and the camera's medium stack."""
+
+    def __init__(self, scene, accel):
+        media = scene.media
+        self.accel = accel
+        self.sigma_a = np.ascontiguousarray(media.sigma_a, np.float64).reshape(-1, 3)
+        self.sigma_s = np.ascontiguousarray(media.sigma_s, np.float64).reshape(-1, 3)
+        self.g = np.ascontiguousarray(np.clip(media.g, -0.999, 0.999), np.float64).reshape(-1)
+        self.emission = np.ascontiguousarray(media.emission, np.float64).reshape(-1, 3)
+        mats, geo = scene.materials, scene.geometry
+        medium = mats.medium if len(mats.medium) == mats.count else np.full(mats.count, -1, np.int32)
+        null = mats.null_surface if len(mats.null_surface) == mats.count else np.zeros(mats.count, bool)
+        self.material_medium = medium.astype(np.int32)
+        self.tri_medium = self.material_medium[geo.material] if geo.count else np.zeros(0, np.int32)
+        self.tri_null = null[geo.material] if geo.count else np.zeros(0, bool)
+        self.any_null = bool(np.any(self.tri_null))
+        self.world_medium = int(scene.world_medium)
+        self.camera_stack = self.stack_at(np.asarray(scene.camera.to_world, np.float64)[:3, 3])
+
+    def _table(self):
+        return self.sigma_a, self.sigma_s, self.g, self.emission
+
+    # -- stacks ---------------------------------------------------------------------------------
+    def stack_at(self, point: np.ndarray) -> np.ndarray:
+        """The medium stack (STACK_DEPTH,) of a path starting at ``point``: the world's
+        medium, then every medium whose boundary a probe ray leaves more often than it enters."""
+        stack = np.full(MK.STACK_DEPTH, -1, np.int32)
+        entries = [self.world_medium] if self.world_medium >= 0 else []
+        balance: dict = {}
+        o = point[None].astype(np.float64)
+        d = PROBE_DIRECTION[None]
+        for _ in range(256):
+            hits = self.accel.intersect(o, d)
+            if not hits.hit[0]:
+                break
+            tri = int(hits.prim[0])
+            m = int(self.tri_medium[tri])
+            if m >= 0:
+                leaving = float(self.accel.tri_normal[tri] @ d[0]) > 0.0
+                balance[m] = balance.get(m, 0) + (1 if leaving else -1)
+            p = self.accel.surface(hits.prim, hits.u, hits.v, self.accel.geometry.normals,
+                                   self.accel.geometry.material, None)[0]
+            o = self.accel.spawn(p, self.accel.tri_normal[hits.prim], d)
+        for m, count in sorted(balance.items()):
+            entries.extend([m] * max(count, 0))
+        entries = entries[:MK.STACK_DEPTH]
+        stack[:len(entries)] = entries
+        return stack
+
+    def camera_stacks(self, n: int) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(self.camera_stack, (n, MK.STACK_DEPTH)))
+
+    def cross(self, stack: np.ndarray, rows: np.ndarray, tri: np.ndarray, direction: np.ndarray) -> None:
+        """Rows ``rows`` of ``stack`` pass through triangles ``tri`` along ``direction``
+        (one row each): enter or leave the triangles' media."""
+        if len(rows) == 0:
+            return
+        entering = np.einsum("ij,ij->i", direction, self.accel.tri_normal[tri]) < 0.0
+        MK.enter_exit(np.asarray(rows, np.int64), stack, self.tri_medium[tri], entering)
+
+    def cross_bounces(self, stack, rows, mat, ng, wo, wi) -> None:
+        """After a surface scattering: rows whose new direction wi is on the other side of the
+        geometric normal ng than wo passed through the surface and its material's medium."""
+        through = (np.einsum("ij,ij->i", wo, ng) > 0.0) != (np.einsum("ij,ij->i", wi, ng) > 0.0)
+        through &= self.material_medium[mat] >= 0
+        if np.any(through):
+            t = np.nonzero(through)[0]
+            entering = np.einsum("ij,ij->i", wi[t], ng[t]) < 0.0
+            MK.enter_exit(np.asarray(rows[t], np.int64), stack, self.material_medium[mat[t]], entering)
+
+    # -- propagation ----------------------------------------------------------------------------
+    def propagate(self, o, d, tmax, hits, stack, beta, path, radiance, rng) -> Propagation:
+        """Follow rays (o, d) whose first surface is ``hits`` through the media of their
+        ``stack`` (updated in place at null surfaces): sample where each scatters, cross null
+        surfaces, add volume emission into ``radiance[path]`` at throughput ``beta``."""
+        n = len(o)
+        tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
+        prim, u, v = hits.prim.copy(), hits.u.copy(), hits.v.copy()
+        t_end = np.minimum(hits.t, tmax).astype(np.float64)
+        t_start = np.zeros(n)
+        cum = np.ones((n, 3))
+        seg_count = np.zeros(n, np.int64)
+        seg_start = np.zeros((n, SEGMENTS_KEPT))
+        seg_sigma_t = np.zeros((n, SEGMENTS_KEPT, 3))
+        seg_sigma_s = np.zeros((n, SEGMENTS_KEPT, 3))
+        seg_cum = np.zeros((n, SEGMENTS_KEPT, 3))
+        t_scatter = np.full(n, np.inf)
+        scatter_weight = np.zeros((n, 3))
+        scatter_g = np.zeros(n)
+        stopped = np.zeros(n, bool)
+        active = np.arange(n, dtype=np.int64)
+        for crossing in range(MAX_CROSSINGS + 1):
+            MK.sample_segments(active, stack, *self._table(), t_start, t_end, rng.random((n, 2)), beta, cum, path,
+                               radiance, seg_count, seg_start, seg_sigma_t, seg_sigma_s, seg_cum, t_scatter,
+                               scatter_weight, scatter_g)
+            if not self.any_null:
+                break
+            reached = active[~np.isfinite(t_scatter[active]) & (prim[active] >= 0)]
+            crossing_rows = reached[self.tri_null[prim[reached]]]
+            if len(crossing_rows) == 0:
+                break
+            if crossing == MAX_CROSSINGS:
+                stopped[crossing_rows] = True
+                cum[crossing_rows] = 0.0
+                break
+            tri = prim[crossing_rows]
+            self.cross(stack, crossing_rows, tri, d[crossing_rows])
+            p = self.accel.surface(tri, u[crossing_rows], v[crossing_rows], self.accel.geometry.normals,
+                                   self.accel.geometry.material, None)[0]
+            origin = self.accel.spawn(p, self.accel.tri_normal[tri], d[crossing_rows])
+            t_start[crossing_rows] = t_end[crossing_rows]
+            nxt = self.accel.intersect(origin, d[crossing_rows], tmax[crossing_rows] - t_start[crossing_rows])
+            prim[crossing_rows], u[crossing_rows], v[crossing_rows] = nxt.prim, nxt.u, nxt.v
+            t_end[crossing_rows] = np.minimum(t_start[crossing_rows] + nxt.t, tmax[crossing_rows])
+            active = crossing_rows
+        scattered = np.isfinite(t_scatter)
+        stopped |= scattered
+        prim[stopped] = -1
+        t_final = np.where(scattered, t_scatter, t_end)
+        beta_next = beta * np.where(scattered[:, None], scatter_weight, cum)
+        beta0 = beta
+
+        def lamp_beta(rows, t):
+            out = np.empty((len(rows), 3))
+            MK.lamp_attenuation(np.asarray(rows, np.int64), np.asarray(t, np.float64), seg_count, seg_start,
+                                seg_sigma_t, seg_sigma_s, seg_cum, out)
+            return beta0[rows] * out
+
+        return Propagation(Hits(prim, t_final, u, v), beta_next, scattered, stopped, scatter_g, lamp_beta)
+
+    def transmittance(self, origin, d, dist, stack) -> np.ndarray:
+        """(N,3) transmittance of shadow segments from ``origin`` (already off its surface)
+        along d over dist (inf: to the sky) for paths with medium stacks ``stack`` (one row
+        each, copied): through media and null surfaces, 0 where any other surface blocks."""
+        n = len(origin)
+        tr = np.ones((n, 3))
+        stack = stack.copy()
+        rows = np.arange(n, dtype=np.int64)
+        remaining = np.asarray(dist, np.float64).copy()
+        o = np.asarray(origin, np.float64)
+        for crossing in range(MAX_CROSSINGS + 1):
+            hits = self.accel.intersect(o, d[rows], remaining[rows])
+            blocked = hits.hit & (hits.t < remaining[rows])
+            null = np.zeros(len(rows), bool)
+            null[blocked] = self.tri_null[hits.prim[blocked]]
+            tr[rows[blocked & ~null]] = 0.0
+            free = ~blocked
+            length = np.where(free, remaining[rows], hits.t)
+            go = free | null
+            MK.attenuate(rows[go], stack, *self._table(), length[go], tr)
+            c = np.nonzero(null)[0]
+            if len(c) == 0 or crossing == MAX_CROSSINGS:
+                tr[rows[c]] = 0.0
+                break
+            r = rows[c]
+            tri = hits.prim[c]
+            self.cross(stack, r, tri, d[r])
+            p = self.accel.surface(tri, hits.u[c], hits.v[c], self.accel.geometry.normals,
+                                   self.accel.geometry.material, None)[0]
+            o = self.accel.spawn(p, self.accel.tri_normal[tri], d[r])
+            remaining[r] = remaining[r] - hits.t[c]
+            rows = r
+        return tr
+
+    def light_sample_transmittance(self, lights, p, ng, sample_point, use, ls, stack) -> np.ndarray:
+        """(len(use),3) transmittance of the light samples ls (j = use[i], leaving point
+        p[sample_point[j]] of normal ng, zero in a medium) for paths with stacks ``stack``
+        (rows as p).  Shadow segments to emissive triangles stop short of them by both ends'
+        ray offsets."""
+        j = np.asarray(use, np.int64)
+        a = np.asarray(sample_point, np.int64)[j]
+        wi = ls.wi[j]
+        origin = self.accel.spawn(p[a], ng[a], wi)
+        dist = np.array(ls.dist[j], np.float64)
+        to_surface, _ = lights.surface_normals(ls.emitter[j])
+        if np.any(to_surface):
+            s = np.nonzero(to_surface)[0]
+            end = p[a[s]] + wi[s] * dist[s, None]
+            dist[s] -= self.accel.offset_scale(end) + self.accel.offset_scale(p[a[s]])
+        return self.transmittance(origin, wi, dist, stack[a])

@@ -1,0 +1,125 @@
+"""Participating media (core.media) in the path tracer, against answers known exactly.
+
+* A furnace of black walls emitting 1, filled with a white (non-absorbing) medium: radiance
+  is 1 everywhere whatever the medium does (grey or chromatic, any anisotropy).
+* Transmittance: a camera looking through a slab of pure absorber at an emitter sees
+  exp(-sigma_a d) of it.
+* Density 0 gives the image without the medium; the medium scaled with the scene (density
+  scaled inversely) gives the same image; thick media and anisotropy +-0.99 stay finite.
+"""
+import numpy as np
+import pytest
+
+from kaustika.core.render import render
+from kaustika.core.scene import Camera, Materials, Media, Scene
+from kaustika.core.settings import RenderSettings
+
+from builders import box, cornell_scene, furnace_scene, geometry, look_at, quad
+
+
+def run(scene, **kw):
+    kw.setdefault("algorithm", "pt")
+    return render(scene, RenderSettings().replace(**kw))
+
+
+def with_medium(scene, material, row, null=False):
+    """The scene with medium ``row`` inside ``material`` (its boundary only, with ``null``)."""
+    mats = scene.materials
+    mats.medium = np.full(mats.count, -1, np.int32)
+    mats.medium[material] = 0
+    mats.null_surface = np.zeros(mats.count, bool)
+    if null:
+        mats.null_surface[material] = True
+        mats.transmission[material], mats.ior[material], mats.roughness[material] = 1.0, 1.0, 0.0
+        mats.base_color[material] = 0.0
+        mats.glass_color[material] = 1.0
+    scene.media = Media.from_rows([row])
+    return scene
+
+
+def black_furnace(row, scale=1.0, size=12):
+    scene = furnace_scene(albedo=0.0, emission=1.0, size=size, scale=scale)
+    return with_medium(scene, 0, row)
+
+
+@pytest.mark.parametrize("sigma_s,g", [((2.0,) * 3, 0.0), ((2.0,) * 3, 0.9), ((2.0,) * 3, -0.99),
+                                       ((1.0, 2.0, 3.0), 0.5)])
+def test_white_medium_in_a_furnace_keeps_its_radiance(sigma_s, g):
+    img, stats = run(black_furnace(dict(sigma_s=sigma_s, g=g), size=24), passes=16, max_depth=512)
+    rgb = img[..., :3].reshape(-1, 3)
+    assert np.all(np.isfinite(rgb))
+    assert stats.effects["enabled"].count("media") == 1
+    # Pixels are independent estimates: the standard error of their mean, per channel.
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 1e-3), (rgb.mean(axis=0), err)
+    # Precise enough for the mean to tell (the chromatic medium's blue, whose one-channel
+    # distance samples are weighted up to 3x per event, is the noisiest: 0.019 measured).
+    assert np.all(err < 0.025), err
+
+
+def slab_scene(sigma_a, thickness=0.5, null=True, size=8):
+    """An emitting wall (radiance 1) at y = 2 seen along +y through an absorbing box slab."""
+    parts = [(quad((-5, 2, -5), (0, 0, 10), (10, 0, 0)), 0),                 # emitter facing -y
+             (box((-5, 1.0, -5), (5, 1.0 + thickness, 5)), 1)]
+    mats = Materials.from_rows([dict(name="emitter", base_color=(0, 0, 0), emission=(1.0, 1.0, 1.0)),
+                                dict(name="slab")])
+    cam = Camera(to_world=look_at((0, 0, 0), (0, 1, 0)), frame=(-0.05, -0.05, 0.05, 0.05), width=size,
+                 height=size, clip_start=1e-3)
+    scene = Scene(geometry=geometry(parts), materials=mats, camera=cam)
+    return with_medium(scene, 1, dict(sigma_a=sigma_a), null=null)
+
+
+def test_absorbing_slab_transmits_beer_lambert():
+    sigma = np.array([0.5, 2.0, 4.0])
+    img, stats = run(slab_scene(tuple(sigma)), passes=1, max_depth=4)
+    expect = np.exp(-sigma * 0.5)
+    got = img[..., :3].reshape(-1, 3).mean(axis=0)
+    # The pinhole's rays cross the slab at up to 3 degrees: path length 0.5 / cos <= 0.5007.
+    assert np.allclose(got, expect, rtol=3e-3), (got, expect)
+    assert not stats.warnings, stats.warnings
+
+
+def test_density_zero_is_the_scene_without_medium():
+    plain, _ = run(cornell_scene(size=12), passes=2)
+    scene = with_medium(cornell_scene(size=12), 0, dict(sigma_s=(0.0,) * 3, sigma_a=(0.0,) * 3))
+    scene.world_medium = 0            # the world's fog, of density 0
+    img, stats = run(scene, passes=2)
+    assert "media" in stats.effects["skipped"]
+    assert np.array_equal(img, plain)
+
+
+def fog_cornell(scale, size=12):
+    scene = cornell_scene(scale=scale, size=size)
+    scene.media = Media.from_rows([dict(sigma_s=(0.6 / scale, 0.8 / scale, 1.0 / scale),
+                                        sigma_a=(0.3 / scale,) * 3, g=0.4)])
+    scene.world_medium = 0
+    return scene
+
+
+def test_medium_scaled_with_the_scene_gives_the_same_image():
+    ref, _ = run(fog_cornell(1.0), passes=4, seed=3)
+    for scale in (1e-3, 1e4):
+        img, _ = run(fog_cornell(scale), passes=4, seed=3)
+        mean_ref, mean = ref[..., :3].mean(), img[..., :3].mean()
+        assert abs(mean - mean_ref) < 0.03 * mean_ref, (scale, mean, mean_ref)
+
+
+@pytest.mark.parametrize("row", [dict(sigma_s=(1e4,) * 3, sigma_a=(1e2,) * 3, g=0.99),
+                                 dict(sigma_s=(1e4, 1.0, 0.0), g=-0.99),
+                                 dict(sigma_a=(1e4,) * 3, emission=(5.0, 0.0, 1.0))])
+def test_extreme_media_stay_finite(row):
+    scene = cornell_scene(size=10)
+    scene.media = Media.from_rows([row])
+    scene.world_medium = 0
+    img, stats = run(scene, passes=1, max_depth=8)
+    assert np.all(np.isfinite(img)) and np.all(img >= 0.0)
+    assert stats.dropped_samples == 0
+
+
+def test_photon_algorithms_fall_back_to_pt_with_a_warning():
+    scene = fog_cornell(1.0, size=8)
+    img, stats = run(scene, passes=1, algorithm="pm")
+    assert stats.algorithm == "pt"
+    assert any("participating media" in w and "pm" in w for w in stats.warnings), stats.warnings
+    _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm="auto")
+    assert stats.algorithm == "pt" and "media" in stats.auto_choice["reason"]
