@@ -88,6 +88,11 @@ def render_film(scene: Scene, settings: RenderSettings,
         stats.warnings.append(f"render passes {names} are not produced by {integrator.name}, which does not split "
                               "its light by path type yet: they are left out (pt and pm produce them)")
         light_passes = ()
+    if light_passes and integrator.ctx.media is not None:
+        names = ", ".join(f"'{name}'" for name in light_passes)
+        stats.warnings.append(f"render passes {names} are not produced in scenes with participating media yet: "
+                              "they are left out")
+        light_passes = ()
     if light_passes:
         light_warm_up()
     film = Film(x1 - x0, y1 - y0, light_passes)

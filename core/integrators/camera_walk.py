@@ -48,6 +48,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
     # medium (scattering events) join the surface vertices after the BSDF sampling below.
     media = ctx.media
     stack = media.camera_stacks(n) if media is not None else None
+    assert media is None or categories is None, "lighting passes are not split in media (core.render)"
     for k in range(max_depth + 2):
         if len(path) == 0:
             break

@@ -123,3 +123,10 @@ def test_photon_algorithms_fall_back_to_pt_with_a_warning():
     assert any("participating media" in w and "pm" in w for w in stats.warnings), stats.warnings
     _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm="auto")
     assert stats.algorithm == "pt" and "media" in stats.auto_choice["reason"]
+
+
+def test_lighting_passes_are_left_out_in_media_with_a_warning():
+    img, stats = render(fog_cornell(1.0, size=8), RenderSettings().replace(algorithm="pt", passes=1),
+                        light_passes=("Diffuse Direct",))
+    assert np.all(np.isfinite(img))
+    assert any("participating media" in w and "Diffuse Direct" in w for w in stats.warnings), stats.warnings
