@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .photons import PhotonMap
+
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)
 
@@ -105,7 +107,6 @@ class CulledPhotonMap:
     k-nearest searches are the culled map's."""
 
     def __init__(self, batch, cells: VisibleCells, poll=None):
-        from .photons import PhotonMap       # core.photons builds on nothing of this module
         keep = cells.contains(batch.position)
         self.map = PhotonMap(batch.subset(keep), poll=poll)
         self.stored = self.map.count
@@ -134,7 +135,6 @@ class CulledPhotonMap:
     def radiance(self, bsdf, x, k: int, r_max: float, min_photons: int, cone_filter: float = 0.0,
                  lobes: bool = False) -> np.ndarray:
         """PhotonMap.radiance of the whole batch (``lobes``: split by lobe, as there)."""
-        from .photons import PhotonMap
         if r_max > self.cells.cell * self.cells.reach:
             raise ValueError(f"search radius {r_max:g} beyond the cells' reach ({self.cells.reach} x {self.cells.cell:g})")
         self.non_finite += int(len(x) - np.count_nonzero(np.all(np.isfinite(x), axis=1)))
