@@ -320,3 +320,9 @@ def data_passes(scene, names, should_stop=None, warn=None, **kwargs) -> dict | N
             if count:
                 warn(f"the {name} pass had {count} non-finite values; they were written as 0")
     return images
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernel on a one-row call (core.render)."""
+    feature_albedos(np.zeros((1, K.WIDTH)), np.zeros(1, np.int64), np.zeros((1, 3)), np.zeros((1, 3)),
+                    np.zeros(1, np.bool_))

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, bsdf, jit, lights, media_kernels, path_kernels, warp_kernels
+from . import accel, aovs, bsdf, jit, lights, media_kernels, path_kernels, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -58,9 +58,11 @@ def render_film(scene: Scene, settings: RenderSettings,
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
     if on_status is not None and not jit.cache_is_warm():
         on_status("Compiling kernels (first render only)")
+    # Every kernel a render may call is loaded here, the lighting passes' and the media's too
+    # (whether the cache is warm is asked of every kernel made so far, core.jit.cache_is_warm).
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                   path_kernels.warm_up(), warp_kernels.warm_up(),
-                                                   media_kernels.warm_up() if scene.has_media else None))
+                                                   path_kernels.warm_up(), warp_kernels.warm_up(), light_warm_up(),
+                                                   media_kernels.warm_up(), aovs.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region
@@ -93,8 +95,6 @@ def render_film(scene: Scene, settings: RenderSettings,
         stats.warnings.append(f"render passes {names} are not produced in scenes with participating media yet: "
                               "they are left out")
         light_passes = ()
-    if light_passes:
-        light_warm_up()
     film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(
