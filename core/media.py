@@ -21,6 +21,8 @@ import numpy as np
 
 from . import media_kernels as MK
 from .accel import Hits
+from .lights import KIND_LAMP
+from .scene import LIGHT_SUN
 
 # Null surfaces one propagation may cross before the path is ended (a ray grazing a
 # tessellated boundary can cross it several times).
@@ -42,13 +44,19 @@ class Propagation:
     stopped: np.ndarray     # (N,) bool: scattered, or ended (too many crossings); not escaped
     phase_g: np.ndarray     # (N,) anisotropy at medium vertices
     lamp_beta: object       # (rows, t) -> (len,3) throughput of lamps hit at t on the way
+    light_weight: object    # (rows, emitter) -> (len,) MIS weight of light samples at medium vertices
+    t_equiangular: np.ndarray  # (N,) the equiangular point's distance (inf: none)
+    equiangular_beta: np.ndarray  # (N,3) throughput of its light sample, MIS weight included
+    equiangular_g: np.ndarray  # (N,) anisotropy there
+    equiangular_stack: np.ndarray  # (N, STACK_DEPTH) the medium stack there
+    equiangular_choice: np.ndarray  # (N,) the uniform number choosing its emitter
 
 
 class MediumTracer:
     """The scene's media for one render: coefficient tables, the surfaces that bound them,
     and the camera's medium stack."""
 
-    def __init__(self, scene, accel):
+    def __init__(self, scene, accel, lights):
         media = scene.media
         self.accel = accel
         self.sigma_a = np.ascontiguousarray(media.sigma_a, np.float64).reshape(-1, 3)
@@ -64,6 +72,18 @@ class MediumTracer:
         self.any_null = bool(np.any(self.tri_null))
         self.world_medium = int(scene.world_medium)
         self.camera_stack = self.stack_at(np.asarray(scene.camera.to_world, np.float64)[:3, 3])
+        # Equiangular sampling's centres (core.media_kernels), per emitter of the light set:
+        # the position of every lamp but the sun; emissive triangles and the world have none.
+        self.lights = lights
+        n_emitters = len(lights.cdf) if not lights.empty else 0
+        self.eq_centre = np.zeros((n_emitters, 3))
+        self.eq_has_centre = np.zeros(n_emitters, np.bool_)
+        if n_emitters:
+            lamp = np.nonzero(lights.kind == KIND_LAMP)[0]
+            placed = lamp[np.asarray(scene.lights.kind)[lights.index[lamp]] != LIGHT_SUN]
+            self.eq_centre[placed] = np.asarray(scene.lights.position, np.float64)[lights.index[placed]]
+            self.eq_has_centre[placed] = True
+        self.equiangular = bool(np.any(self.eq_has_centre))
 
     def _table(self):
         return self.sigma_a, self.sigma_s, self.g, self.emission
@@ -136,11 +156,34 @@ class MediumTracer:
         scatter_weight = np.zeros((n, 3))
         scatter_g = np.zeros(n)
         stopped = np.zeros(n, bool)
+        o = np.ascontiguousarray(o, np.float64)
+        d = np.ascontiguousarray(d, np.float64)
+        # Equiangular sampling: the emitter each ray's light sample there will take (chosen by
+        # the light set's cdf with u_choice, as LightSet.sample chooses) and its centre.
+        u_choice = rng.random(n)
+        if self.equiangular:
+            emitter = np.minimum(np.searchsorted(self.lights.cdf, u_choice, side="right"), len(self.lights.cdf) - 1)
+            eq_draw, centre = self.eq_has_centre[emitter], self.eq_centre[emitter]
+        else:
+            eq_draw, centre = np.zeros(n, np.bool_), np.zeros((n, 3))
+        eq_pending = np.ones(n, np.bool_)
+        eq_segment = np.zeros((n, 2))
+        t_eq = np.full(n, np.inf)
+        eq_weight = np.zeros((n, 3))
+        eq_g = np.zeros(n)
+        eq_stack = stack.copy()
+        scatter_first = np.zeros(n, np.bool_)
+        scatter_density = np.zeros(n)
         active = np.arange(n, dtype=np.int64)
         for crossing in range(MAX_CROSSINGS + 1):
-            MK.sample_segments(active, stack, *self._table(), t_start, t_end, rng.random((n, 2)), beta, cum, path,
+            pending = eq_pending[active]
+            MK.sample_segments(active, stack, *self._table(), t_start, t_end, rng.random((n, 3)), beta, cum, path,
                                radiance, seg_count, seg_start, seg_sigma_t, seg_sigma_s, seg_cum, t_scatter,
-                               scatter_weight, scatter_g)
+                               scatter_weight, scatter_g, o, d, centre, eq_draw, eq_pending, eq_segment, t_eq, eq_weight, eq_g,
+                               scatter_first, scatter_density)
+            drawn = active[pending & ~eq_pending[active]]
+            if len(drawn) and crossing > 0:
+                eq_stack[drawn] = stack[drawn]      # the stack of the segment it was drawn in
             if not self.any_null:
                 break
             reached = active[~np.isfinite(t_scatter[active]) & (prim[active] >= 0)]
@@ -174,7 +217,16 @@ class MediumTracer:
                                 seg_sigma_t, seg_sigma_s, seg_cum, out)
             return beta0[rows] * out
 
-        return Propagation(Hits(prim, t_final, u, v), beta_next, scattered, stopped, scatter_g, lamp_beta)
+        centres, has_centre = self.eq_centre, self.eq_has_centre
+
+        def light_weight(rows, emitter):
+            out = np.empty(len(rows))
+            MK.scattering_light_weights(np.asarray(rows, np.int64), o, d, t_scatter, eq_segment, scatter_first,
+                                        scatter_density, centres, has_centre, np.asarray(emitter, np.int64), out)
+            return out
+
+        return Propagation(Hits(prim, t_final, u, v), beta_next, scattered, stopped, scatter_g, lamp_beta,
+                           light_weight, t_eq, beta * eq_weight, eq_g, eq_stack, u_choice)
 
     def transmittance(self, origin, d, dist, stack) -> np.ndarray:
         """(N,3) transmittance of shadow segments from ``origin`` (already off its surface)

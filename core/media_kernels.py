@@ -12,6 +12,21 @@ pbrt-v4), so a chromatic medium stays unbiased.  With S_c(t) = exp(-sigma_s,c t)
     reach the surface:     weight Tr(t_end) / mean_c(S_c(t_end))
 Volume emission is integrated in closed form over the whole segment (it does not depend on
 where the path scatters): Le (1 - Tr(t_end)) / sigma_t per channel (Le t_end where sigma_t = 0).
+Light sampling at medium vertices meets the 1/d^2 of a lamp inside a medium: distance
+sampling puts few vertices near it, each with a large contribution (fireflies).  So each
+propagation also draws one *equiangular* distance (Kulla and Fajardo 2012, "Importance
+sampling techniques for path tracing in participating media") on the first scattering
+segment: an emitter j is chosen as light sampling chooses it, and where j is a lamp with a
+position c, with Delta the ray distance of the point closest to c and D its distance to c,
+t = Delta + D tan(theta), theta uniform between the segment ends' angles, pdf
+D / ((theta_b - theta_a) (D^2 + (t - Delta)^2)).  The equiangular point takes a light sample
+of j only.  Both strategies estimate sum_j of the integral over t of Tr sigma_s L_j(t), with
+joint pdfs P(j) p_dist(t) and P(j) p_eq(t | j); P(j) cancels in the power heuristic, so the
+light sample of emitter j at the distance-sampled point weighs p_dist^2 / (p_dist^2 +
+p_eq(t | j)^2) (p_eq 0 for emitters without a position and beyond the first scattering
+segment), the equiangular one the complement.  The path continues from the
+distance-sampled point only.
+
 The phase function is Henyey-Greenstein in the propagation directions' cosine mu:
 p(mu) = (1 - g^2) / (4 pi (1 + g^2 - 2 g mu)^(3/2)), sampled exactly (f / pdf = 1).
 """
@@ -76,15 +91,45 @@ def stack_coefficients(stack, r, sigma_a, sigma_s, g, emission):
     return (st0, st1, st2), (ss0, ss1, ss2), (gw / w if w > 0.0 else 0.0), (le0, le1, le2)
 
 
+@device
+def equiangular_frame(origin, direction, r, c0, c1, c2, t0, t1):
+    """Kulla and Fajardo's parameters of the segment t0..t1 of ray r towards the point c:
+    Delta, D, theta_a, theta_b (module docstring)."""
+    e0, e1, e2 = c0 - origin[r, 0], c1 - origin[r, 1], c2 - origin[r, 2]
+    delta = e0 * direction[r, 0] + e1 * direction[r, 1] + e2 * direction[r, 2]
+    e0, e1, e2 = e0 - delta * direction[r, 0], e1 - delta * direction[r, 1], e2 - delta * direction[r, 2]
+    dist = max(math.sqrt(e0 * e0 + e1 * e1 + e2 * e2), 1e-9 * (1.0 + abs(delta)))
+    theta_a = math.atan2(t0 - delta, dist)
+    theta_b = math.atan2(t1 - delta, dist) if math.isfinite(t1) else 0.5 * math.pi
+    return delta, dist, theta_a, theta_b
+
+
+@device
+def equiangular_pdf(t, delta, dist, theta_a, theta_b):
+    return dist / ((theta_b - theta_a) * (dist * dist + (t - delta) * (t - delta)))
+
+
+@device
+def scatter_pdf(ss, tau):
+    """The density of the distance-sampling strategy at tau into a segment (module docstring)."""
+    return (ss[0] * math.exp(-ss[0] * tau) + ss[1] * math.exp(-ss[1] * tau) + ss[2] * math.exp(-ss[2] * tau)) / 3.0
+
+
 @kernel
 def sample_segments(rows, stack, sigma_a, sigma_s, g, emission, t_start, t_end, u, beta0, cum, path, radiance,
-                    seg_count, seg_start, seg_sigma_t, seg_sigma_s, seg_cum, t_scatter, scatter_weight, scatter_g):
+                    seg_count, seg_start, seg_sigma_t, seg_sigma_s, seg_cum, t_scatter, scatter_weight, scatter_g,
+                    origin, direction, centre, eq_draw, eq_pending, eq_segment, t_eq, eq_weight, eq_g,
+                    scatter_first, scatter_density):
     """One segment of each ray rows[i] (from t_start to t_end, inf: to the sky), in the medium
     of its stack: records the segment (for lamp_attenuation), adds the segment's volume
     emission at throughput beta0 * cum, and samples a scattering distance.  A ray that
     scatters gets t_scatter (from the ray's origin, else inf), its throughput factor
-    cum * sigma_s Tr / pdf in scatter_weight and the phase anisotropy; one that reaches t_end
-    has cum multiplied by Tr / P(reach)."""
+    cum * sigma_s Tr / pdf in scatter_weight, the phase anisotropy and the pdf
+    (scatter_density); one that reaches t_end has cum multiplied by Tr / P(reach).
+    The first segment that scatters (rows with eq_pending) is kept in eq_segment and, where
+    eq_draw, gets the equiangular distance towards ``centre`` (module docstring): t_eq (inf:
+    none), its throughput factor cum sigma_s Tr / pdf times its MIS weight, its anisotropy;
+    scatter_first says the distance-sampled vertex lies in that segment."""
     for i in range(len(rows)):
         r = rows[i]
         st, ss, gm, le = stack_coefficients(stack, r, sigma_a, sigma_s, g, emission)
@@ -108,13 +153,30 @@ def sample_segments(rows, stack, sigma_a, sigma_s, g, emission, t_start, t_end, 
             continue                       # no medium: the ray reaches t_end unchanged
         channel = min(int(u[r, 0] * 3.0), 2)
         s = -math.log1p(-u[r, 1]) / ss[channel] if ss[channel] > 0.0 else math.inf
+        first = eq_pending[r] and (ss[0] > 0.0 or ss[1] > 0.0 or ss[2] > 0.0)
+        if first:
+            eq_pending[r] = False
+            eq_segment[r, 0], eq_segment[r, 1] = t_start[r], t_end[r]
+            if eq_draw[r]:
+                delta, dist, theta_a, theta_b = equiangular_frame(origin, direction, r, centre[r, 0], centre[r, 1],
+                                                                  centre[r, 2], t_start[r], t_end[r])
+                if theta_b - theta_a > 1e-9:
+                    t = delta + dist * math.tan(theta_a + u[r, 2] * (theta_b - theta_a))
+                    t = min(max(t, t_start[r]), t_end[r])
+                    tau = t - t_start[r]
+                    p_eq = equiangular_pdf(t, delta, dist, theta_a, theta_b)
+                    p_ds = scatter_pdf(ss, tau)
+                    w = p_eq * p_eq / (p_eq * p_eq + p_ds * p_ds)
+                    t_eq[r] = t
+                    eq_g[r] = gm
+                    for c in range(3):
+                        eq_weight[r, c] = cum[r, c] * ss[c] * math.exp(-st[c] * tau) / p_eq * w
         if s < length:
-            pdf = 0.0
-            for c in range(3):
-                pdf += ss[c] * math.exp(-ss[c] * s)
-            pdf /= 3.0
+            pdf = scatter_pdf(ss, s)
             t_scatter[r] = t_start[r] + s
             scatter_g[r] = gm
+            scatter_density[r] = pdf
+            scatter_first[r] = first
             for c in range(3):
                 scatter_weight[r, c] = cum[r, c] * ss[c] * math.exp(-st[c] * s) / pdf if pdf > 0.0 else 0.0
         else:
@@ -125,6 +187,27 @@ def sample_segments(rows, stack, sigma_a, sigma_s, g, emission, t_start, t_end, 
             for c in range(3):
                 tr = math.exp(-st[c] * length) if st[c] > 0.0 else 1.0
                 cum[r, c] *= tr / reach if reach > 0.0 else 0.0
+
+
+@kernel
+def scattering_light_weights(rows, origin, direction, t, eq_segment, scatter_first, scatter_density, centre, has_centre,
+                             emitter, out):
+    """The power-heuristic weight of the light sample of emitter[i] taken at the
+    distance-sampled vertex t[rows[i]] of its ray against the equiangular strategy towards
+    that emitter (module docstring): 1 where the emitter has no centre or the vertex lies
+    beyond the first scattering segment, which equiangular sampling does not reach."""
+    for i in range(len(rows)):
+        r = rows[i]
+        e = emitter[i]
+        out[i] = 1.0
+        if not scatter_first[r] or not has_centre[e]:
+            continue
+        delta, dist, theta_a, theta_b = equiangular_frame(origin, direction, r, centre[e, 0], centre[e, 1],
+                                                          centre[e, 2], eq_segment[r, 0], eq_segment[r, 1])
+        if theta_b - theta_a > 1e-9:
+            p_eq = equiangular_pdf(t[r], delta, dist, theta_a, theta_b)
+            p_ds = scatter_density[r]
+            out[i] = p_ds * p_ds / (p_ds * p_ds + p_eq * p_eq)
 
 
 @kernel
@@ -210,10 +293,14 @@ def warm_up() -> None:
     stack = np.full((1, STACK_DEPTH), -1, np.int32)
     table3, table1 = np.zeros((1, 3)), np.zeros(1)
     one3, one = np.ones((1, 3)), np.ones(1)
-    sample_segments(rows, stack, table3, table3, table1, table3, np.zeros(1), one.copy(), np.full((1, 2), 0.5),
+    sample_segments(rows, stack, table3, table3, table1, table3, np.zeros(1), one.copy(), np.full((1, 3), 0.5),
                     one3, one3.copy(), rows, np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros((1, 2)),
                     np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), np.full(1, np.inf), np.zeros((1, 3)),
+                    np.zeros(1), np.zeros((1, 3)), one3.copy(), one3.copy(), np.ones(1, np.bool_), np.ones(1, np.bool_),
+                    np.zeros((1, 2)), np.full(1, np.inf), np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.bool_),
                     np.zeros(1))
+    scattering_light_weights(rows, np.zeros((1, 3)), one3.copy(), one.copy(), np.array([[0.0, 2.0]]),
+                             np.ones(1, np.bool_), one.copy(), one3.copy(), np.ones(1, np.bool_), rows, np.zeros(1))
     lamp_attenuation(rows, one, np.ones(1, np.int64), np.zeros((1, 2)), np.zeros((1, 2, 3)), np.zeros((1, 2, 3)),
                      np.ones((1, 2, 3)), np.zeros((1, 3)))
     attenuate(rows, stack, table3, table3, table1, table3, one, one3.copy())

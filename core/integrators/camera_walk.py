@@ -59,6 +59,13 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
         surf = np.nonzero(collect_emission(ctx, k, o, d, hits, rows, beta, prev_pdf, prev_delta, prev_p,
                                            radiance, prev_bsdf, world_rows, medium))[0]
+        if medium is not None and k <= max_depth:
+            # The equiangular point's light sample (core.media_kernels), MIS-weighted already.
+            eq = np.nonzero(np.isfinite(medium.t_equiangular))[0]
+            if len(eq):
+                medium_next_event(ctx, d[eq], medium.equiangular_g[eq], o[eq] + d[eq] * medium.t_equiangular[eq, None],
+                                  medium.equiangular_beta[eq], path[eq], medium.equiangular_stack[eq], radiance, rng,
+                                  choice=medium.equiangular_choice[eq])
         if k > max_depth or (len(surf) == 0 and (medium is None or not np.any(medium.scattered))):
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
@@ -99,8 +106,8 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
             scat = np.nonzero(medium.scattered)[0]
             if len(scat):
                 pm_ = o[scat] + d[scat] * hits.t[scat, None]
-                medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat],
-                                  radiance, rng)
+                medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat], radiance,
+                                  rng, distance_weight=lambda emitter: medium.light_weight(scat, emitter))
                 wi_m, pdf_m = np.empty((len(scat), 3)), np.empty(len(scat))
                 MK.sample_phase(np.ascontiguousarray(d[scat]), np.ascontiguousarray(medium.phase_g[scat]),
                                 rng.random((len(scat), 2)), wi_m, pdf_m)

@@ -118,7 +118,7 @@ class RenderContext:
         self.camera = CameraRays(scene.camera, scene.camera.filter_width)
         # Participating media (core.media); None in a scene without any, which then takes
         # none of the media code's paths.
-        self.media = MediumTracer(scene, self.accel) if scene.has_media else None
+        self.media = MediumTracer(scene, self.accel, self.lights) if scene.has_media else None
         stats.add_time("accel_build", time.perf_counter() - t0)
         if self.lights.empty:
             msg = "the scene has no lights (no lamps, emissive materials or world light): it renders black"
@@ -325,16 +325,23 @@ def shadowed_light(ctx, p, ng, rows, useful, ls, stack):
     return light_radiance, np.any(tr > 0.0, axis=1)
 
 
-def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng):
+def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng, choice=None, distance_weight=None):
     """One light sample per medium vertex (p, reached along d, phase anisotropy g), weighted
     by the power heuristic against the phase function's pdf (Henyey-Greenstein, sampled
-    exactly by the path's next direction)."""
+    exactly by the path's next direction).  ``choice``: the uniform numbers that choose the
+    emitters (equiangular points: their lamp); ``distance_weight(emitter)``: each sample's
+    weight against the equiangular strategy (core.media_kernels)."""
     lights = ctx.lights
     n = len(p)
     if n == 0 or lights.empty:
         return
     rows = np.arange(n)
-    ls = lights.sample(p, rng.random((n, 3)))
+    u = rng.random((n, 3))
+    if choice is not None:
+        u[:, 0] = choice
+    ls = lights.sample(p, u)
+    if distance_weight is not None:
+        beta = beta * distance_weight(ls.emitter)[:, None]
     phase = np.empty(n)
     MK.eval_phase(np.ascontiguousarray(d), rows, ls.wi, np.ascontiguousarray(g), phase)
     f = np.repeat(phase[:, None], 3, axis=1)

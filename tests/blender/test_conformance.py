@@ -81,13 +81,8 @@ CASES = [
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_point_soft_10cm", "light_point_soft_30cm", "light_spot_soft", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
     "user_scene",
-    "fog_world", "murky_glass", "absorber",
+    "fog_world", "fog_box", "murky_glass", "absorber",
 ]
-# fog_box (scenes/conformance.py) waits for equiangular sampling: its spot lamp inside the fog
-# gives pt fireflies at medium vertices near the lamp (one pixel 60x its neighbours at 16 x 4
-# spp; the mean's standard error 2 %, mean +3.3 %, z = 1.5), where Cycles samples distances
-# equiangularly towards the lamp.  At 2 x 128 x 4 spp it reads -0.1 % and +0.4 % against
-# 4096 spp of Cycles.
 # Cycles' recipe keeps single scattering in volumes (volume_bounces 0, tests/references.py);
 # Kaustika's max_depth counts scattering in media as bounces, as Cycles' max_bounces does.
 MEDIA_CASES = {"fog_world", "fog_box", "murky_glass", "absorber"}

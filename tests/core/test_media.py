@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kaustika.core.render import render
-from kaustika.core.scene import Camera, Materials, Media, Scene
+from kaustika.core.scene import LIGHT_POINT, Camera, Lights, Materials, Media, Scene
 from kaustika.core.settings import RenderSettings
 
 from builders import box, cornell_scene, furnace_scene, geometry, look_at, quad
@@ -130,3 +130,76 @@ def test_lighting_passes_are_left_out_in_media_with_a_warning():
                         light_passes=("Diffuse Direct",))
     assert np.all(np.isfinite(img))
     assert any("participating media" in w and "Diffuse Direct" in w for w in stats.warnings), stats.warnings
+
+
+def lamps_in_fog(size=16):
+    """Two point lamps of different power inside world fog, just outside the view of a camera
+    whose rays pass 0.06-0.1 from them (closer, a pixel's variance grows without bound: L ~
+    1/D for a ray passing at D) and end on a black backdrop at y = 3 (nothing but the fog
+    scatters)."""
+    parts = [(quad((-20, 3, -20), (0, 0, 40), (40, 0, 0)), 0)]
+    mats = Materials.from_rows([dict(name="backdrop", base_color=(0, 0, 0))])
+    lights = Lights.from_rows([dict(kind=LIGHT_POINT, position=(0.36, 1.1, 0.05), intensity=(1.0, 1.0, 1.0)),
+                               dict(kind=LIGHT_POINT, position=(-0.68, 2.2, -0.2), intensity=(6.0, 4.0, 2.0))])
+    cam = Camera(to_world=look_at((0, 0, 0), (0, 1, 0)), frame=(-0.25, -0.25, 0.25, 0.25), width=size, height=size)
+    scene = Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
+    scene.materials.medium = np.full(1, -1, np.int32)
+    scene.materials.null_surface = np.zeros(1, bool)
+    scene.media = Media.from_rows([dict(sigma_a=(0.2, 0.4, 0.1), sigma_s=(0.8, 0.5, 1.2), g=0.4)])
+    scene.world_medium = 0
+    return scene
+
+
+def single_scattering(scene, o, d, t_end, nodes=96):
+    """The radiance single scattering sends along rays (o, d) ending at t_end: for each lamp
+    j, the integral over t of sigma_s Tr(t) p(d . w_j) I_j Tr(d_j) / d_j^2, by Gauss-Legendre
+    in the equiangular angle (t = Delta + D tan theta: the 1/d_j^2 peak becomes smooth)."""
+    medium = scene.media
+    sigma_s, sigma_t = medium.sigma_s[0], medium.sigma_a[0] + medium.sigma_s[0]
+    g = float(medium.g[0])
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    out = np.zeros((len(o), 3))
+    for c, intensity in zip(scene.lights.position, scene.lights.intensity):
+        delta = np.einsum("ij,ij->i", c - o, d)
+        dist = np.linalg.norm(c - o - delta[:, None] * d, axis=1)
+        ta, tb = np.arctan2(-delta, dist), np.arctan2(t_end - delta, dist)
+        theta = 0.5 * (ta + tb)[:, None] + 0.5 * (tb - ta)[:, None] * x
+        t = delta[:, None] + dist[:, None] * np.tan(theta)
+        to_lamp = c - (o[:, None, :] + t[..., None] * d[:, None, :])
+        d_lamp = np.linalg.norm(to_lamp, axis=2)
+        mu = np.einsum("nkj,nj->nk", to_lamp, d) / d_lamp
+        phase = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * mu) ** 1.5)
+        # dt / d_lamp^2 = dtheta / D
+        f = phase[..., None] * np.exp(-sigma_t * (t + d_lamp)[..., None]) * (sigma_s * intensity)
+        out += np.einsum("nkc,k->nc", f, w) * (0.5 * (tb - ta) / dist)[:, None]
+    return out
+
+
+def test_single_scattering_from_lamps_in_fog_matches_the_integral():
+    """Equiangular and distance sampling together (core.media_kernels) against quadrature,
+    with two lamps of different power the camera's rays pass close by (max_depth 0: one
+    scattering).  The expectation of each pixel is the mean of the integral over the
+    camera's own rays for it."""
+    from kaustika.core.camera import CameraRays
+    scene = lamps_in_fog()
+    img, stats = run(scene, passes=32, samples_per_pass=32, max_depth=0, seed=9)
+    got = img[..., :3].reshape(-1, 3)
+    cam = CameraRays(scene.camera, scene.camera.filter_width)
+    rng = np.random.default_rng(4)
+    npix, rays = got.shape[0], 256
+    pixels = np.repeat(np.arange(npix), rays)
+    o, d, tmax = cam.primary(pixels, rng.random((len(pixels), cam.sample_dimensions)))
+    t_backdrop = (3.0 - o[:, 1]) / d[:, 1]          # every ray ends on the backdrop's plane y = 3
+    assert np.all((t_backdrop > 0) & (t_backdrop < tmax))
+    expect = single_scattering(scene, o, d, t_backdrop).reshape(npix, rays, 3)
+    expect_mean = expect.mean(axis=1)
+    # Pixels are independent: the residuals' spread is the render's noise per pixel (plus the
+    # expectation's own, from 256 rays per pixel).
+    residual = got - expect_mean
+    se = residual.std(axis=0) / np.sqrt(npix)
+    print("render", got.mean(axis=0), "integral", expect_mean.mean(axis=0), "s.e.", se)
+    assert np.all(np.abs(residual.mean(axis=0)) < 4 * se), (got.mean(axis=0), expect_mean.mean(axis=0), se)
+    # Precise enough to see a bias of a few per cent (the pixels the lamps project into are the
+    # noisiest: L ~ 1/D of a ray passing a lamp at distance D).
+    assert np.all(se < 0.0045 * expect_mean.mean(axis=0)), se
+    assert np.all(np.isfinite(got)) and not stats.warnings, stats.warnings
