@@ -115,6 +115,34 @@ class MediumTracer:
         stack[:len(entries)] = entries
         return stack
 
+    def unreachable(self, scene) -> list[str]:
+        """One message per medium no light path can reach: every material bounding it is
+        opaque (no transmission, diffuse transmission or null surface; metallic 1 counts as
+        opaque), and neither the camera nor a lamp is inside it.  Such a medium changes
+        nothing in the image, as in Cycles."""
+        mats = scene.materials
+        used = np.unique(scene.geometry.material)
+        inside = set(int(m) for m in self.camera_stack if m >= 0)
+        for position in np.asarray(scene.lights.position, np.float64)[np.asarray(scene.lights.kind) != LIGHT_SUN]:
+            inside.update(int(m) for m in self.stack_at(position) if m >= 0)
+        bounding: dict = {}
+        for m in used:
+            medium = int(mats.medium[m])
+            if medium < 0 or medium in inside:
+                continue
+            dielectric = 1.0 - float(mats.metallic[m])
+            transmits = (bool(mats.null_surface[m]) or dielectric * float(mats.transmission[m]) > 0.0
+                         or dielectric * (1.0 - float(mats.transmission[m])) * float(mats.translucent[m]) > 0.0)
+            bounding.setdefault(medium, []).append((mats.names[m], transmits))
+        out = []
+        for medium, boundaries in sorted(bounding.items()):
+            if not any(transmits for _, transmits in boundaries):
+                names = ", ".join(f"'{name}'" for name, _ in boundaries)
+                out.append(f"the volume of material {names} (medium '{scene.media.names[medium]}') is unreachable: its "
+                           "surface lets no light in (opaque, no transmission) and neither the camera nor a lamp is "
+                           "inside it; it changes nothing in the image")
+        return out
+
     def camera_stacks(self, n: int) -> np.ndarray:
         return np.ascontiguousarray(np.broadcast_to(self.camera_stack, (n, MK.STACK_DEPTH)))
 

@@ -120,6 +120,9 @@ class RenderContext:
         # none of the media code's paths.
         self.media = MediumTracer(scene, self.accel, self.lights) if scene.has_media else None
         stats.add_time("accel_build", time.perf_counter() - t0)
+        for msg in self.media.unreachable(scene) if self.media is not None else ():
+            if msg not in stats.warnings:
+                stats.warnings.append(msg)
         if self.lights.empty:
             msg = "the scene has no lights (no lamps, emissive materials or world light): it renders black"
             if msg not in stats.warnings:

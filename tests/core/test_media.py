@@ -203,3 +203,33 @@ def test_single_scattering_from_lamps_in_fog_matches_the_integral():
     # noisiest: L ~ 1/D of a ray passing a lamp at distance D).
     assert np.all(se < 0.0045 * expect_mean.mean(axis=0)), se
     assert np.all(np.isfinite(got)) and not stats.warnings, stats.warnings
+
+
+def cube_of_fog(surface, camera_inside=False, lamp_inside=False, null=False):
+    """A cube (material 1: ``surface``) holding a scattering medium on a grey floor, a point
+    lamp above it (or inside), the camera outside looking at it (or inside)."""
+    parts = [(quad((-4, -4, 0), (8, 0, 0), (0, 8, 0)), 0), (box((-0.5, -0.5, 0.01), (0.5, 0.5, 1.01)), 1)]
+    mats = Materials.from_rows([dict(name="floor"), dict(name="cube", **surface)])
+    lamp = (0.0, 0.0, 0.6) if lamp_inside else (1.0, -1.0, 3.0)
+    lights = Lights.from_rows([dict(kind=LIGHT_POINT, position=lamp, intensity=(20.0,) * 3)])
+    eye = (0.1, 0.1, 0.5) if camera_inside else (0.0, -4.0, 1.5)
+    cam = Camera(to_world=look_at(eye, (0, 0, 0.5) if not camera_inside else (0.1, 1.0, 0.5)), width=8, height=8)
+    scene = Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
+    return with_medium(scene, 1, dict(sigma_s=(2.0,) * 3, sigma_a=(0.5,) * 3), null=null)
+
+
+def unreachable_warnings(stats):
+    return [w for w in stats.warnings if "unreachable" in w]
+
+
+def test_a_medium_inside_an_opaque_surface_is_reported_unreachable():
+    for surface in (dict(base_color=(0.7, 0.7, 0.7)), dict(metallic=0.5), dict(metallic=1.0, transmission=1.0)):
+        _, stats = run(cube_of_fog(surface), passes=1)
+        [msg] = unreachable_warnings(stats)
+        assert "'cube'" in msg and "no light in" in msg, msg
+    # Light gets in, or the camera or a lamp is inside: nothing to report.
+    for surface, how in ((dict(transmission=1.0, ior=1.33, roughness=0.0), {}), (dict(transmission=1.0, ior=1.0), {}),
+                         (dict(translucent=0.5), {}), (dict(), dict(null=True)),
+                         (dict(), dict(camera_inside=True)), (dict(), dict(lamp_inside=True))):
+        _, stats = run(cube_of_fog(surface, **how), passes=1)
+        assert not unreachable_warnings(stats), (surface, how, stats.warnings)
