@@ -4,6 +4,12 @@ embreex traces in float32 and releases the GIL, so a batch is split across threa
 Hit points are recomputed in float64 from barycentrics (more accurate than o + t d), and
 ray origins are offset along the geometric normal by a distance relative to the point's
 magnitude and the scene size, which keeps self-intersection away at scene scales 1e-3..1e4.
+
+A Geometry with ``instances`` (meshes placed more than once) is traced through Embree
+instances instead (core.embree: one BVH per mesh, the rays through its instances'
+transforms), which builds in a fraction of the time; hits are the same rows, t and
+barycentrics to float32 rounding.  Without an Embree 4 library of embreex's own it falls
+back to the flat triangles, with a warning.
 """
 from __future__ import annotations
 
@@ -14,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import embree
 from . import geometry_kernels as GK
 from .scene import Geometry
 
@@ -48,6 +55,13 @@ def warm_up() -> None:
     GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
                        np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
                        np.zeros((1, 3, 2), np.float32))
+    lib = embree.library()
+    if lib is not None:        # the instanced scenes' ray kernels, on no rays
+        none3, none1 = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        ids = np.zeros(0, np.int64)
+        embree.intersect_rays(lib.intersect1, 0, none3, none3, none1, ids, np.zeros(0, np.bool_), ids, 0, ids.copy(),
+                              none1.copy(), none1.copy(), none1.copy())
+        embree.occluded_rays(lib.occluded1, 0, none3, none3, none1, np.zeros(0, np.bool_))
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
     rows = np.zeros(1, np.int64)
@@ -75,7 +89,26 @@ class Accelerator:
         self.tri_area = np.empty(geometry.count)
         GK.triangle_frames(self.vertices, self.tri_normal, self.tri_area)
         self._embree = None
-        if geometry.count:
+        self._instanced = None
+        self.instanced = False      # traced through Embree instances (core.embree)
+        self.instances_traced = 0   # how many
+        self.warnings: list[str] = []
+        if geometry.count and geometry.instances is not None:
+            lib = embree.library()
+            why = embree.unavailable()
+            if lib is not None:
+                try:
+                    self._instanced = embree.InstancedScene(geometry, lib)
+                    self.instanced = True
+                    self.instances_traced = geometry.instances.count
+                except embree.EmbreeError as ex:
+                    why = str(ex)
+            if self._instanced is None:
+                self.warnings.append(
+                    f"Embree instances unavailable ({why}): the {geometry.instances.count:,} instances are "
+                    f"traced as {geometry.count:,} world-space triangles through embreex (slower to build)")
+        if geometry.count and self._instanced is None:
+            # Every triangle in one mesh (no instances, or no Embree library of our own).
             from embreex import rtcore_scene
             from embreex.mesh_construction import TriangleMesh
             self._embree = rtcore_scene.EmbreeScene()
@@ -85,6 +118,9 @@ class Accelerator:
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
+        if self._instanced is not None:
+            self._instanced.close()
+            self._instanced = None
 
     # -- queries -------------------------------------------------------------------------
     def _run(self, origins, dirs, tmax, query):
@@ -95,14 +131,20 @@ class Accelerator:
         with self._count_lock:     # callers may trace from several threads
             self.rays_traced += n
         if query == "OCCLUDED":
-            out = np.empty(n, np.int32)
+            out = np.empty(n, np.bool_)
         else:
-            out = {"primID": np.empty(n, np.int32), "tfar": np.empty(n, np.float32),
+            out = {"primID": np.empty(n, np.int64), "tfar": np.empty(n, np.float32),
                    "u": np.empty(n, np.float32), "v": np.empty(n, np.float32)}
+        instanced = self._instanced
 
         def work(lo, hi):
-            if query == "OCCLUDED":
-                out[lo:hi] = self._embree.run(o32[lo:hi], d32[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED")
+            if instanced is not None and query == "OCCLUDED":
+                instanced.occluded(o32[lo:hi], d32[lo:hi], far[lo:hi], out[lo:hi])
+            elif instanced is not None:
+                instanced.intersect(o32[lo:hi], d32[lo:hi], far[lo:hi], out["primID"][lo:hi], out["tfar"][lo:hi],
+                                    out["u"][lo:hi], out["v"][lo:hi])
+            elif query == "OCCLUDED":
+                out[lo:hi] = self._embree.run(o32[lo:hi], d32[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") == 0
             else:
                 r = self._embree.run(o32[lo:hi], d32[lo:hi], dists=far[lo:hi].copy(), output=1)
                 for key in out:
@@ -119,19 +161,19 @@ class Accelerator:
     def intersect(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray | float = np.inf) -> Hits:
         n = len(origins)
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
-        if self._embree is None or n == 0:
+        if not self.geometry.count or n == 0:
             return Hits(np.full(n, -1, np.int64), np.full(n, np.inf), np.zeros(n), np.zeros(n))
         r = self._run(origins, dirs, tmax, "INTERSECT")
-        prim = r["primID"].astype(np.int64)
+        prim = r["primID"]
         hit = prim >= 0
         t = np.where(hit, r["tfar"].astype(np.float64), np.inf)
         return Hits(prim, t, r["u"].astype(np.float64), r["v"].astype(np.float64))
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         n = len(origins)
-        if self._embree is None or n == 0:
+        if not self.geometry.count or n == 0:
             return np.zeros(n, bool)
-        return self._run(origins, dirs, np.asarray(tmax), "OCCLUDED") == 0
+        return self._run(origins, dirs, np.asarray(tmax), "OCCLUDED")
 
     def segments_visible(self, p, ng, point_rows, w, dist, end, end_ng, to_surface, sample_rows) -> np.ndarray:
         """True where the shadow segment from point point_rows[i] of p (normal ng) to sample

@@ -23,13 +23,15 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped flag 1 = 105 B, allocated once at their final
   size (engine.export.place_instances writes every instance straight into them), plus each
   distinct mesh read once in local space (engine.export.mesh_arrays: float64 vertices 72 +
-  normals 72, float32 UVs 24, material index 4 + global material 4 = 176 B per local
-  triangle, however many instances it has), plus INSTANCE_BYTES per instance (its matrix,
-  the batch of matrices, their inverses and the instance's records: 927 B measured per
-  instance of a one-triangle mesh, 20,000 instances, arrays included).  Measured with
+  normals 72, float32 UVs 24, material index 4 + global material 4, and, for a mesh placed
+  more than once, its float32 corners 36 for Embree instances (core.scene.Instances) = 212 B
+  per local triangle, however many instances it has), plus INSTANCE_BYTES per instance (its
+  matrix, the batch of matrices, their inverses and the instance's records: 927 B measured
+  per instance of a one-triangle mesh, 20,000 instances, arrays included; 822 B with the
+  Instances records).  Measured with
   tracemalloc on the export of 50 linked duplicates of one 20,000-triangle grid
   (tests/blender/test_memory.py, the place_instances kernel loaded before: numba's first
-  load is not the scene's): peak 108.6 B per world-space triangle, the figure 108.6.
+  load is not the scene's): peak 109.29 B per world-space triangle, the figure 109.29.
 **Acceleration structure** (core.accel.Accelerator): face normal 24 + area 8 = 32 B kept
   (the kernels read the geometry's float32 corners, no float64 copy), plus Embree's copy of
   the mesh and its BVH, at the build's peak: ACCEL_BYTES_PER_TRIANGLE, measured (below).
@@ -77,7 +79,7 @@ MEMORY_FRACTION = 0.8
 
 FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272
 GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4 + 1                          # 105
-LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4                            # 176, per mesh read
+LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4 + 36                       # 212, per mesh read
 INSTANCE_BYTES = 1024
 # The acceleration structure at its peak, measured: the rise of the peak resident set
 # (VmHWM, reset just before, the kernels loaded) of a fresh process building

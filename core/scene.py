@@ -221,8 +221,36 @@ class Media:
 
 
 @dataclass
+class Instances:
+    """How a Geometry's rows were placed, for an acceleration structure that instances them
+    (core.embree): instance k of mesh ``mesh[k]`` fills rows first_row[k] .. first_row[k] +
+    T - 1 with that mesh's ``local`` (T,3,3) float32 corners through the 4x4 ``to_world[k]``,
+    its corners 1 and 2 swapped where ``mirrored[k]`` (a negative determinant).  Only meshes
+    placed more than once are listed; the other rows stand on their own."""
+    local: list = field(default_factory=list)                                             # [(T,3,3) float32]
+    mesh: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))               # (K,)
+    first_row: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))          # (K,)
+    to_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))             # (K,4,4)
+    mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))               # (K,)
+
+    @property
+    def count(self) -> int:
+        return int(len(self.mesh))
+
+    @property
+    def local_triangles(self) -> int:
+        return int(sum(len(v) for v in self.local))
+
+    @property
+    def placed_triangles(self) -> int:
+        """The Geometry rows the instances fill."""
+        return int(sum(len(self.local[m]) for m in self.mesh))
+
+
+@dataclass
 class Geometry:
-    """All triangles of all instances, already in world space."""
+    """All triangles of all instances, already in world space (``instances``, if given,
+    says which rows are copies of which mesh: an acceleration structure may instance them)."""
     vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))  # (T,3,3)
     normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))   # (T,3,3) per-corner shading normals
     uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))       # (T,3,2)
@@ -233,6 +261,7 @@ class Geometry:
     # Whether each triangle's mesh has a UV map (the UV pass's third channel: Cycles writes
     # 1 on meshes with one, 0 elsewhere); empty = every mesh has one.
     uv_mapped: np.ndarray = field(default_factory=lambda: np.ones(0, bool))                # (T,)
+    instances: Instances | None = None
 
     @property
     def count(self) -> int:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..core.budget import check_export_memory
 from ..core.scene import (AREA_ELLIPSE, AREA_RECTANGLE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT,
-                          LIGHT_SUN, Camera, Geometry, Lights, Materials, Scene)
+                          LIGHT_SUN, Camera, Geometry, Instances, Lights, Materials, Scene)
 
 # engine.test_break() is polled every TEST_BREAK_EVERY instances and after every mesh
 # conversion (to_mesh + loop_triangles + foreach_get, the export's costly step), so the work
@@ -121,21 +121,33 @@ def place_instances(entries: list, check_break=lambda: None) -> Geometry:
                         uvs=np.empty((total, 3, 2), np.float32), material=np.empty(total, np.int32),
                         object_index=np.empty(total, np.int32), uv_mapped=np.empty(total, bool))
     at = 0
+    shared: list = []              # the meshes placed more than once, for core.embree
     for entry, count in zip(entries, counts):
         local, placed = entry["local"], entry["instances"]
         matrices = np.stack([m for m, _ in placed])
         linear = matrices[:, :3, :3]
+        mirrored = np.linalg.det(linear) < 0
         rows = slice(at, at + count)
         geometry_kernels.place_instances(local["vertices"], local["normals"], local["uvs"], matrices,
-                                         np.linalg.inv(linear), np.linalg.det(linear) < 0,
+                                         np.linalg.inv(linear), mirrored,
                                          geometry.vertices[rows], geometry.normals[rows], geometry.uvs[rows])
         triangles = len(entry["material"])
+        if len(placed) > 1:
+            shared.append((local["vertices"].astype(np.float32),          # float32 positions, exactly
+                           at + triangles * np.arange(len(placed), dtype=np.int64), matrices, mirrored))
         geometry.material[rows].reshape(len(placed), triangles)[:] = entry["material"]
         geometry.object_index[rows].reshape(len(placed), triangles)[:] = \
             np.array([index for _, index in placed], np.int32)[:, None]
         geometry.uv_mapped[rows] = bool(local.get("uv_mapped", True))
         at += count
         check_break()
+    if shared:
+        geometry.instances = Instances(
+            local=[corners for corners, _, _, _ in shared],
+            mesh=np.concatenate([np.full(len(first), m, np.int32) for m, (_, first, _, _) in enumerate(shared)]),
+            first_row=np.concatenate([first for _, first, _, _ in shared]),
+            to_world=np.concatenate([matrices for _, _, matrices, _ in shared]),
+            mirrored=np.concatenate([mirrored for _, _, _, mirrored in shared]))
     return geometry
 
 

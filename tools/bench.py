@@ -17,6 +17,9 @@ cannot run writes "not available: <reason>" instead of failing the run):
   8. cancellation: seconds from a stop request at a random time inside each phase (setup,
      photon tracing, tree build, gathering / camera passes; export) to the return, per
      algorithm, and the non-interruptible kd-tree build at 1e6 and 1e7 photons.
+ 13. instancing: scenes/instances_10k.blend (10,209 instances of one mesh), F12 to the first
+     pass and the peak resident set of Kaustika (pt, one pass) beside Cycles (one sample),
+     each in a fresh process.
 
 References are long Cycles renders by the recipe in tests/references.py, rendered as two
 halves with different seeds and cached in .cache/references (keyed on recipe, samples,
@@ -1214,6 +1217,124 @@ def section_cores(budget: float, quick: bool) -> list[str]:
             f"- **Smallest speed-up: {worst:.2f}x** (goal: at least 1.7x for every algorithm)"]
 
 
+INSTANCED_RUN = r"""
+import json, os, sys, time
+try:
+    import resource
+except ImportError:              # Windows: no getrusage
+    resource = None
+from kaustika.engine import batch
+batch.ensure_registered()
+renderer, blend, out = sys.argv[1:4]
+scene = batch.open_blend(blend)
+
+
+def peak_rss():
+    if resource is None:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024      # macOS: bytes, Linux: KiB
+
+
+def reset_peak():
+    # Linux: the peak resident set restarts from the current one (clear_refs 5), so the
+    # peak after the render is the render's; elsewhere it stays the process's.
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+loaded = peak_rss()
+reset = reset_peak()
+t0 = time.perf_counter()
+if renderer == "cycles":
+    batch.render_cycles(scene, out, samples=1, threads=os.cpu_count())
+    stats = {}
+else:
+    batch.apply_overrides(scene, algorithm="pt", passes=1, sets=[("processes", 1)])
+    batch.render(scene, out)
+    stats = batch.last_stats()
+wall = time.perf_counter() - t0
+def vm_hwm():
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return peak_rss()
+
+
+print("RESULT " + json.dumps({"wall": wall, "rss_loaded": loaded, "rss_peak": vm_hwm() if reset else peak_rss(),
+                              "size": [scene.render.resolution_x, scene.render.resolution_y],
+                              "phases": stats.get("phases", {}), "export": stats.get("export", {})}))
+"""
+
+
+def section_instances(runs: int = 2) -> list[str]:
+    """issue 20 item 2: scenes/instances_10k.blend (10,209 geometry-nodes instances of a
+    960-triangle UV sphere, a floor, a sun), F12 to the first finished pass: Kaustika pt, one
+    pass, beside Cycles, one sample, at the file's resolution, each in a fresh process (the
+    peak resident set is the render's), alternated."""
+    import json
+    import subprocess
+    blend = _scene_path("instances_10k")
+    _bpy_with_kaustika()
+    # The kernels compiled / loaded once beforehand, so that the runs load them from the cache.
+    from kaustika.core.render import render
+    from kaustika.core.settings import RenderSettings
+    sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
+    from builders import cornell_scene
+    render(cornell_scene(size=8), RenderSettings().replace(algorithm="pt", passes=1, processes=1))
+    results: dict = {"kaustika": [], "cycles": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in range(runs):
+            for renderer in ("kaustika", "cycles"):
+                proc = subprocess.run([sys.executable, "-c", INSTANCED_RUN, renderer, blend,
+                                       os.path.join(tmp, f"{renderer}-{run}.exr")],
+                                      capture_output=True, text=True, timeout=1800)
+                line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+                if proc.returncode != 0 or not line:
+                    raise NotAvailable(f"{renderer} run failed: {(proc.stderr or proc.stdout)[-500:]}")
+                results[renderer].append(json.loads(line[-1][len("RESULT "):]))
+    kaustika, cycles = results["kaustika"], results["cycles"]
+    best_k = min(kaustika, key=lambda r: r["wall"])
+    best_c = min(cycles, key=lambda r: r["wall"])
+    ratio = best_k["wall"] / max(best_c["wall"], 1e-9)
+    width, height = best_k["size"]
+
+    def mib(value):
+        return "n/a" if value is None else f"{value / 2**20:,.0f}"
+
+    def _runs(rows):
+        return ", ".join(f"{r['wall']:.2f}" for r in rows)
+
+    phases = best_k["phases"]
+    export = best_k["export"]
+    order = ("kernels", "export", "accel_build", "camera_passes")
+    lines = [f"`scenes/instances_10k.blend`: 10,209 geometry-nodes instances of one 960-triangle UV sphere "
+             f"({export.get('triangles', 0):,} triangles with the floor, {export.get('meshes', '?')} meshes read), "
+             f"a sun, {width}x{height} px. Each render in a fresh process (`bpy.ops.render.render` through "
+             "`engine/batch.py`, timed from the call to its return: for Kaustika `pt` with one pass this is "
+             "F12 to the first finished pass; Cycles: 1 sample, CPU, every core), Kaustika's kernels "
+             f"already in the disk cache; {runs} runs each, alternated, best reported. Peak RSS = the "
+             "peak resident set during the render (Linux: VmHWM reset just before it; elsewhere the process's "
+             "getrusage peak); after loading = the process's peak before the render (bpy, the file, its "
+             "evaluated geometry nodes).", "",
+             "| renderer | F12 to first pass, best [s] | all runs [s] | peak RSS in the render [MiB] | "
+             "peak RSS after loading [MiB] |",
+             "| --- | --- | --- | --- | --- |",
+             f"| Kaustika `pt`, 1 pass | {best_k['wall']:.2f} | {_runs(kaustika)} | "
+             f"{mib(best_k['rss_peak'])} | {mib(best_k['rss_loaded'])} |",
+             f"| Cycles, 1 sample | {best_c['wall']:.2f} | {_runs(cycles)} | "
+             f"{mib(best_c['rss_peak'])} | {mib(best_c['rss_loaded'])} |", "",
+             f"- **Kaustika / Cycles: {ratio:.1f}x** (goal: within 2x: **{'met' if ratio <= 2 else 'NOT met'}**)",
+             "- Kaustika's phases in its best run: " + ", ".join(
+                 f"{name} {float(phases.get(name, 0.0)):.2f} s" for name in order if name in phases)]
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -1239,6 +1360,8 @@ def main(argv=None) -> int:
          lambda: section_auto(args.budget / 2, args.quick)),
         ("10. Compiled kernels: first compile and load from the cache", lambda: section_kernels()),
         ("12. Two cores beside one, every algorithm", lambda: section_cores(10.0 if args.quick else 20.0, args.quick)),
+        ("13. 10,209 instances: F12 to the first pass and memory, beside Cycles",
+         lambda: section_instances(1 if args.quick else 2)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     previous = _existing_sections(args.out)

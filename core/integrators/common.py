@@ -123,6 +123,9 @@ class RenderContext:
         for msg in self.media.unreachable(scene) if self.media is not None else ():
             if msg not in stats.warnings:
                 stats.warnings.append(msg)
+        stats.warnings.extend(w for w in self.accel.warnings if w not in stats.warnings)
+        # How many instances Embree traces as instances (0: every triangle flat, core.accel).
+        stats.counters["embree_instances"] = self.accel.instances_traced
         if self.lights.empty:
             msg = "the scene has no lights (no lamps, emissive materials or world light): it renders black"
             if msg not in stats.warnings:

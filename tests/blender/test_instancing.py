@@ -217,9 +217,13 @@ def test_instances_render_as_the_objects_made_real(bpy, tmp_path):
     image_r, stats_r = _render(bpy, tmp_path, "real")
     assert stats_i["export"]["meshes"] == 3 and stats_r["export"]["meshes"] == 3 * 2 + 4 + 5 + 1
     assert stats_i["export"]["triangles"] == stats_r["export"]["triangles"]
-    # The same triangles to float32 rounding, the same seed and samples: every path takes
-    # the same turns, and the pixels differ by rounding only (measured: at most 3.7e-6 at a
-    # mean of 0.40), far below the 8 passes' noise; a misplaced or missing instance moves
-    # whole pixels by the colour of a ball against the floor.
+    # Traced as Embree instances (core.embree): the ball's 3 + 5 and the pebble's 3 + 4
+    # placements; the objects made real are placed once each, flat.
+    assert stats_i["counters"]["embree_instances"] == 3 + 5 + 3 + 4 and stats_r["counters"]["embree_instances"] == 0
+    # The same triangles to float32 rounding (the instances' hits from their own frames,
+    # core.embree), the same seed and samples: every path takes the same turns, and the
+    # pixels differ by rounding only (measured: at most 1.3e-5 at a mean of 0.40; 3.7e-6
+    # with both traced flat), far below the 8 passes' noise; a misplaced or missing
+    # instance moves whole pixels by the colour of a ball against the floor.
     assert np.all(np.isfinite(image_i)) and image_i[..., :3].mean() > 0.05
     assert np.abs(image_i - image_r).max() <= 1e-4 * image_r[..., :3].mean()

@@ -1,0 +1,183 @@
+"""Embree instances (core.embree) against the same triangles flat (embreex): a Geometry with
+``instances`` is traced through one BVH per mesh and the instances' transforms, and must
+report the rows, distances and barycentrics that the flat world-space triangles give, to
+float32 rounding, for mirrored instances too (their corners 1 and 2 swap in the rows, so
+their barycentrics must swap); without the library it falls back to the flat triangles,
+with a warning."""
+from __future__ import annotations
+
+import copy
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from kaustika.core import accel as accel_module
+from kaustika.core import embree
+from kaustika.core import geometry_kernels as GK
+from kaustika.core.accel import Accelerator
+from kaustika.core.scene import Geometry, Instances
+
+pytestmark = pytest.mark.skipif(embree.library() is None, reason=f"no Embree 4 library: {embree.unavailable()}")
+
+# Hit points and distances agree to this many float32 ulps of the scene radius (measured
+# at most ~16: Embree moves the ray into the instance's frame in float32, the flat rows are
+# the corners moved in float64 and rounded).
+ULPS = 64
+
+
+def _uv_sphere(u_segments=16, v_segments=8) -> np.ndarray:
+    theta = np.linspace(0.0, np.pi, v_segments + 1)[:, None]
+    phi = np.linspace(0.0, 2.0 * np.pi, u_segments + 1)[None, :]
+    p = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta) + 0.0 * phi], -1)
+    triangles = []
+    for i in range(v_segments):
+        for j in range(u_segments):
+            a, b, c, d = p[i, j], p[i + 1, j], p[i + 1, j + 1], p[i, j + 1]
+            if i > 0:
+                triangles.append((a, b, d))
+            if i < v_segments - 1:
+                triangles.append((b, c, d))
+    return np.asarray(triangles, np.float32)
+
+
+def _rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def instanced_geometry(seed=1, count=40) -> Geometry:
+    """A floor placed once (world-space rows) and a UV sphere placed ``count`` times, rotated,
+    scaled non-uniformly, every 7th mirrored: rows as engine.export.place_instances writes
+    them (core.geometry_kernels.place_instances), with the Instances that describe them."""
+    rng = np.random.default_rng(seed)
+    floor = np.array([[[-5, -5, -3.5], [5, -5, -3.5], [5, 5, -3.5]],
+                      [[-5, -5, -3.5], [5, 5, -3.5], [-5, 5, -3.5]]], np.float32)
+    sphere = _uv_sphere()
+    to_world = np.tile(np.eye(4), (count, 1, 1))
+    for k in range(count):
+        scale = rng.uniform(0.2, 0.6, 3) * np.array([-1.0 if k % 7 == 3 else 1.0, 1.0, 1.0])
+        to_world[k, :3, :3] = _rotation(rng) @ np.diag(scale)
+        to_world[k, :3, 3] = rng.uniform(-3.0, 3.0, 3)
+    linear = to_world[:, :3, :3]
+    mirrored = np.linalg.det(linear) < 0
+    t = len(sphere)
+    total = len(floor) + count * t
+    vertices = np.empty((total, 3, 3), np.float32)
+    normals = np.empty((total, 3, 3), np.float32)
+    uvs = np.zeros((total, 3, 2), np.float32)
+    vertices[:2], normals[:2] = floor, (0.0, 0.0, 1.0)
+    local = sphere.astype(np.float64)
+    GK.place_instances(local, local / np.linalg.norm(local, axis=-1, keepdims=True), np.zeros((t, 3, 2), np.float32),
+                       to_world, np.linalg.inv(linear), mirrored, vertices[2:], normals[2:], uvs[2:])
+    geometry = Geometry(vertices=vertices, normals=normals, uvs=uvs, material=np.zeros(total, np.int32))
+    geometry.instances = Instances(local=[sphere], mesh=np.zeros(count, np.int32),
+                                   first_row=2 + t * np.arange(count, dtype=np.int64), to_world=to_world,
+                                   mirrored=mirrored)
+    return geometry
+
+
+def _flat(geometry: Geometry) -> Geometry:
+    flat = copy.copy(geometry)
+    flat.instances = None
+    return flat
+
+
+def _rays(seed=2, n=100_000):
+    rng = np.random.default_rng(seed)
+    o = rng.uniform(-4.0, 4.0, (n, 3))
+    d = rng.normal(size=(n, 3))
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True), rng.uniform(0.2, 8.0, n)
+
+
+def _points(geometry, hits) -> np.ndarray:
+    v = geometry.vertices[np.maximum(hits.prim, 0)].astype(np.float64)
+    return (1.0 - hits.u - hits.v)[:, None] * v[:, 0] + hits.u[:, None] * v[:, 1] + hits.v[:, None] * v[:, 2]
+
+
+def test_instances_hit_what_the_flat_triangles_hit():
+    geometry = instanced_geometry()
+    inst = geometry.instances
+    assert inst.count == 40 and inst.mirrored.sum() == 6 and inst.placed_triangles == geometry.count - 2
+    radius = 8.0
+    traced, flat = Accelerator(geometry, radius), Accelerator(_flat(geometry), radius)
+    try:
+        assert traced.instanced and not flat.instanced and traced.warnings == []
+        o, d, tmax = _rays()
+        a, b = traced.intersect(o, d), flat.intersect(o, d)
+        # The same rows: a ray may pick the other side of a shared edge by rounding, which
+        # these rays (none aimed at an edge) do not (measured: 0 of 100,000 differ).
+        assert b.hit.sum() > 20_000
+        differ = a.prim != b.prim
+        assert differ.sum() <= 2, np.nonzero(differ)[0]
+        same = ~differ & b.hit
+        tolerance = ULPS * np.finfo(np.float32).eps * radius
+        assert np.abs(a.t[same] - b.t[same]).max() < tolerance
+        gap = np.linalg.norm(_points(geometry, a) - _points(geometry, b), axis=1)[same]
+        assert gap.max() < tolerance, gap.max()
+        # Every flat row and every instance is hit, the mirrored ones too, and there the
+        # barycentrics are swapped back (unswapped, their points land a triangle away).
+        rows_of = np.searchsorted(inst.first_row, b.prim[same], side="right") - 1
+        assert np.any(b.prim[same] < 2)
+        assert set(rows_of[rows_of >= 0]) == set(range(inst.count))
+        on_mirrored = np.zeros(len(rows_of), bool)
+        on_mirrored[rows_of >= 0] = inst.mirrored[rows_of[rows_of >= 0]]
+        assert on_mirrored.sum() > 1000
+        hit_m = copy.copy(a)
+        hit_m.u, hit_m.v = a.v, a.u
+        unswapped = np.linalg.norm(_points(geometry, hit_m) - _points(geometry, b), axis=1)[same]
+        assert np.median(unswapped[on_mirrored]) > 100 * tolerance
+        # Shadow rays: the same answers.
+        blocked_a, blocked_b = traced.occluded(o, d, tmax), flat.occluded(o, d, tmax)
+        assert 10_000 < blocked_b.sum() < len(o) - 10_000
+        assert (blocked_a != blocked_b).sum() <= 2
+    finally:
+        traced.close()
+        flat.close()
+
+
+def test_without_the_library_the_flat_triangles_are_traced_with_a_warning(monkeypatch):
+    geometry = instanced_geometry(count=8)
+    monkeypatch.setattr(embree, "library", lambda: None)
+    monkeypatch.setattr(embree, "unavailable", lambda: "embreex's wheel holds no Embree 4 library")
+    fallback = Accelerator(geometry, 8.0)
+    flat = Accelerator(_flat(geometry), 8.0)
+    try:
+        assert not fallback.instanced and len(fallback.warnings) == 1
+        assert "no Embree 4 library" in fallback.warnings[0] and "8 instances" in fallback.warnings[0]
+        o, d, _ = _rays(n=5000)
+        a, b = fallback.intersect(o, d), flat.intersect(o, d)
+        np.testing.assert_array_equal(a.prim, b.prim)
+        np.testing.assert_array_equal(a.t, b.t)
+    finally:
+        fallback.close()
+        flat.close()
+
+
+@pytest.mark.parametrize("files, expected", [
+    (["embreex.libs/libembree4-4aef3270.so.4", "embreex.libs/libtbb-dcf63f8c.so.12"],
+     "embreex.libs/libembree4-4aef3270.so.4"),                                     # Linux, auditwheel
+    (["embreex.libs/embree4.dll", "embreex.libs/tbb12.dll", "embreex.libs/.load-order-embreex-4.4.0.post1"],
+     "embreex.libs/embree4.dll"),                                                  # Windows, delvewheel
+    (["embreex/.dylibs/libembree4.4.dylib", "embreex/.dylibs/libtbb.12.dylib"],
+     "embreex/.dylibs/libembree4.4.dylib"),                                        # macOS, delocate
+    (["embreex/rtcore.cpython-311-x86_64-linux-gnu.so"], None),                    # built against a system Embree
+])
+def test_the_library_is_found_where_each_platforms_wheel_puts_it(tmp_path, monkeypatch, files, expected):
+    for name in ["embreex/__init__.py"] + files:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("")
+    fake = types.ModuleType("embreex")
+    fake.__file__ = str(tmp_path / "embreex" / "__init__.py")
+    monkeypatch.setitem(sys.modules, "embreex", fake)
+    found = embree.library_path()
+    assert found == (None if expected is None else str(tmp_path / expected))
+
+
+def test_the_instanced_kernels_are_warmed_up():
+    accel_module.warm_up()        # compiles (or loads) them on no rays: nothing left for the first render
+    assert embree.intersect_rays.signatures and embree.occluded_rays.signatures
