@@ -55,13 +55,7 @@ def warm_up() -> None:
     GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
                        np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
                        np.zeros((1, 3, 2), np.float32))
-    lib = embree.library()
-    if lib is not None:        # the instanced scenes' ray kernels, on no rays
-        none3, none1 = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-        ids = np.zeros(0, np.int64)
-        embree.intersect_rays(lib.intersect1, 0, none3, none3, none1, ids, np.zeros(0, np.bool_), ids, 0, ids.copy(),
-                              none1.copy(), none1.copy(), none1.copy())
-        embree.occluded_rays(lib.occluded1, 0, none3, none3, none1, np.zeros(0, np.bool_))
+    embree.warm_up()           # the instanced scenes' ray kernels
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
     rows = np.zeros(1, np.int64)

@@ -224,6 +224,18 @@ class InstancedScene:
             self.device = None
 
 
+def warm_up() -> None:
+    """Compile (or load) the ray kernels on no rays, with or without the library: a function
+    pointer of their type that is never called stands in for rtcIntersect1 / rtcOccluded1
+    (so the disk cache holds them and core.jit.cache_is_warm is right either way)."""
+    never_called = ctypes.CFUNCTYPE(None, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t)(lambda *_: None)
+    none3, none1 = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+    ids = np.zeros(0, np.int64)
+    intersect_rays(never_called, 0, none3, none3, none1, ids, np.zeros(0, np.bool_), ids, 0, ids.copy(),
+                   none1.copy(), none1.copy(), none1.copy())
+    occluded_rays(never_called, 0, none3, none3, none1, np.zeros(0, np.bool_))
+
+
 @kernel
 def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, flat_rows, flat_id, prim, t, u, v):
     """Closest hits (rtcIntersect1 per ray) as Geometry rows: prim -1 on a miss."""

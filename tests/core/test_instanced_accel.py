@@ -178,6 +178,20 @@ def test_the_library_is_found_where_each_platforms_wheel_puts_it(tmp_path, monke
     assert found == (None if expected is None else str(tmp_path / expected))
 
 
-def test_the_instanced_kernels_are_warmed_up():
-    accel_module.warm_up()        # compiles (or loads) them on no rays: nothing left for the first render
-    assert embree.intersect_rays.signatures and embree.occluded_rays.signatures
+def test_the_instanced_kernels_are_warmed_up_without_the_library(monkeypatch):
+    """warm_up compiles (or loads) them on no rays with a stand-in pointer of their type, so
+    the first render compiles nothing and the cache is warm where the library is missing; the
+    real functions then find the same compiled code."""
+    monkeypatch.setattr(embree, "library", lambda: None)
+    accel_module.warm_up()
+    assert len(embree.intersect_rays.signatures) == len(embree.occluded_rays.signatures) == 1
+    monkeypatch.undo()
+    geometry = instanced_geometry(count=2)
+    traced = Accelerator(geometry, 8.0)
+    try:
+        o, d, _ = _rays(n=100)
+        traced.intersect(o, d)
+        traced.occluded(o, d, np.full(100, 1.0))
+    finally:
+        traced.close()
+    assert len(embree.intersect_rays.signatures) == len(embree.occluded_rays.signatures) == 1
