@@ -267,6 +267,31 @@ class Geometry:
     def count(self) -> int:
         return int(self.vertices.shape[0])
 
+    def corner_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) of every corner with finite coordinates (float64), or None if there is
+        none.  The float32 corners are reduced as they are (exact in float64), one column at
+        a time (numpy reduces a strided column ~20x faster than axis 0 of the (N,3) array),
+        without a float64 copy: 9.8 M triangles took 9.7 s and ~2 GiB of temporaries that way,
+        0.1 s and none this way.  NaN and inf show in the column extremes; only then are the
+        points left out, a chunk at a time."""
+        corners = self.vertices.reshape(-1, 3)
+        if len(corners) == 0:
+            return None
+        lo = np.array([corners[:, k].min() for k in range(3)], np.float64)
+        hi = np.array([corners[:, k].max() for k in range(3)], np.float64)
+        if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
+            return lo, hi
+        extremes = []
+        for start in range(0, len(corners), 1 << 20):
+            chunk = corners[start:start + (1 << 20)]
+            chunk = chunk[np.all(np.isfinite(chunk), axis=1)]
+            if len(chunk):
+                extremes += [chunk.min(axis=0), chunk.max(axis=0)]
+        if not extremes:
+            return None
+        extremes = np.asarray(extremes, np.float64)
+        return extremes.min(axis=0), extremes.max(axis=0)
+
     def surface_attributes(self) -> np.ndarray:
         """Per-corner (T, 3, SURFACE_ATTRS) float32: UV, dP/du, dP/dv, shading normal.
 
@@ -449,26 +474,10 @@ class Scene:
                                                   if len(mats.null_surface) == mats.count else False)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned bounds of geometry, lamps and camera (never empty); points with a
-        non-finite coordinate are left out.  The corners are reduced as they are (float32,
-        exact in float64), without a float64 copy: 9.8 M triangles took 9.7 s and ~2 GiB of
-        temporaries that way, 0.1 s and none this way."""
-        corners = self.geometry.vertices.reshape(-1, 3)
-        extremes = []
-        if len(corners):
-            # One column at a time (numpy reduces a strided column ~20x faster than axis 0
-            # of the (N,3) array); NaN and inf show in these.
-            lo = np.array([corners[:, k].min() for k in range(3)])
-            hi = np.array([corners[:, k].max() for k in range(3)])
-            if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
-                extremes += [lo, hi]
-            else:                  # some points are not finite: leave them out, a chunk at a time
-                for start in range(0, len(corners), 1 << 20):
-                    chunk = corners[start:start + (1 << 20)]
-                    chunk = chunk[np.all(np.isfinite(chunk), axis=1)]
-                    if len(chunk):
-                        extremes += [chunk.min(axis=0), chunk.max(axis=0)]
-        pts = [np.asarray(extremes, np.float64).reshape(-1, 3)]
+        """Axis-aligned bounds of geometry (:meth:`Geometry.corner_bounds`), lamps and camera
+        (never empty); points with a non-finite coordinate are left out."""
+        extremes = self.geometry.corner_bounds()
+        pts = [np.asarray(extremes, np.float64).reshape(-1, 3)] if extremes is not None else []
         if self.lights.count:
             pts.append(self.lights.position[self.lights.kind != LIGHT_SUN])
         pts.append(self.camera.to_world[:3, 3][None])

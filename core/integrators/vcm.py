@@ -110,11 +110,10 @@ def geometry_radius(scene, fallback: float) -> float:
     """Radius of the sphere around the scene's geometry: SmallVCM's scene sphere, which the
     merge radius is a fraction of.  The camera and lamps stay out (core.scene.bounds has
     them): the merge radius must not grow when the camera steps back."""
-    v = scene.geometry.vertices.reshape(-1, 3).astype(np.float64)
-    v = v[np.all(np.isfinite(v), axis=1)]
-    if len(v) == 0:
+    extremes = scene.geometry.corner_bounds()
+    if extremes is None:
         return fallback
-    r = 0.5 * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    r = 0.5 * float(np.linalg.norm(extremes[1] - extremes[0]))
     return r if r > 0 else fallback
 
 

@@ -1,5 +1,6 @@
-"""core.scene.Scene.bounds: the corners reduced in float32 without a float64 copy give the
-bounds of every finite point, as the float64 reduction over all points did; points with a
+"""core.scene bounds: Geometry.corner_bounds reduces the float32 corners without a float64
+copy and gives the bounds of every finite point, as the float64 reduction over all points
+did (Scene.bounds adds lamps and camera, vcm.geometry_radius reads it alone); points with a
 NaN or infinite coordinate are left out."""
 from __future__ import annotations
 
@@ -7,12 +8,14 @@ import dataclasses
 
 import numpy as np
 
+from kaustika.core.integrators.vcm import geometry_radius
+from kaustika.core.scene import LIGHT_SUN
+
 from builders import cornell_scene
 
 
 def _reference(scene):
     """The float64 reduction over every finite point (geometry, non-sun lamps, camera)."""
-    from kaustika.core.scene import LIGHT_SUN
     pts = [scene.geometry.vertices.reshape(-1, 3).astype(np.float64),
            scene.lights.position[scene.lights.kind != LIGHT_SUN], scene.camera.to_world[:3, 3][None]]
     allp = np.concatenate([p for p in pts if len(p)])
@@ -47,3 +50,17 @@ def test_bounds_of_finite_corners_match_the_float64_reduction():
     # No geometry at all: the lamps and the camera bound it.
     scene = _with_vertices(scene, np.zeros((0, 3, 3), np.float32))
     np.testing.assert_array_equal(scene.bounds()[0], _reference(scene)[0])
+
+
+def test_vcm_geometry_radius_is_the_corners_sphere():
+    """vcm's merge-radius scale reads the same corner bounds (no camera, no lamps): the
+    float64 formula it had, on finite corners, with a NaN corner left out."""
+    scene = cornell_scene(size=8)
+    rng = np.random.default_rng(5)
+    vertices = rng.normal(scale=2.0, size=(400_000, 3, 3)).astype(np.float32)
+    vertices[7, 2, 0] = np.nan
+    scene = _with_vertices(scene, vertices)
+    v = vertices.reshape(-1, 3).astype(np.float64)
+    v = v[np.all(np.isfinite(v), axis=1)]
+    assert geometry_radius(scene, 1.0) == 0.5 * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    assert geometry_radius(_with_vertices(scene, np.full((2, 3, 3), np.nan, np.float32)), 1.0) == 1.0
