@@ -355,6 +355,23 @@ def glass_caustic(name, use_kaustika):
     camera(G["camera"])
 
 
+def fog_caustic(name, use_kaustika):
+    glass_caustic(name, use_kaustika)
+    bpy = _bpy()
+    F = P.FOG_CAUSTIC
+    bpy.data.objects.remove(bpy.data.objects["Light"])
+    sp = F["spot"]
+    lamp("Spot", "SPOT", sp["location"], sp["rotation"], energy=sp["power"], shadow_soft_size=sp["radius"],
+         spot_size=math.radians(sp["spot_size_deg"]), spot_blend=sp["spot_blend"])
+    tree = bpy.context.scene.world.node_tree
+    fog = tree.nodes.new("ShaderNodeVolumeScatter")
+    fog.inputs["Density"].default_value = F["fog"]["density"]
+    fog.inputs["Anisotropy"].default_value = F["fog"]["anisotropy"]
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
+    tree.links.new(fog.outputs[0], out.inputs["Volume"])
+    bpy.context.scene.cycles.volume_bounces = 12
+
+
 def instance_on_grid(target, points: tuple, spacing: float):
     """A geometry-nodes object placing ``points`` = (nx, ny) instances of ``target`` on a
     grid (Mesh Grid -> Instance on Points <- Object Info as instance): one object holding
@@ -413,6 +430,7 @@ BUILDERS = {
     "light_area": lit_plane,
     "mirror_caustic": mirror_caustic,
     "glass_caustic": glass_caustic,
+    "fog_caustic": fog_caustic,
     "instances_10k": instances_10k,
 }
 assert set(BUILDERS) == set(P.SCENE_NAMES)

@@ -104,6 +104,15 @@ GLASS_CAUSTIC = {
                "type": "PERSP", "angle_deg": 40.0},
 }
 
+# --- fog_caustic (issue 19): the glass caustic scene in world fog, lit by a spot lamp whose
+# cone the ball focuses: a volumetric caustic (L S S V E) below the ball, the surface caustic
+# (L S S D E) on the floor, and the lamp's shaft through the fog around them.
+FOG_CAUSTIC = {
+    "spot": {"location": (0.0, 0.35, 3.0), "rotation": (math.radians(-6.7), 0.0, 0.0), "power": 800.0,
+             "radius": 0.05, "spot_size_deg": 30.0, "spot_blend": 0.1},
+    "fog": {"density": 0.12, "anisotropy": 0.3},
+}
+
 # --- resolutions ---------------------------------------------------------------------------
 RESOLUTION = {
     "demo": (256, 256),
@@ -116,6 +125,7 @@ RESOLUTION = {
     "light_area": (64, 64),
     "mirror_caustic": (64, 64),
     "glass_caustic": (128, 128),
+    "fog_caustic": (128, 128),
     "cornell_spheres": (128, 128),
     "instances_10k": (160, 120),
 }

@@ -14,6 +14,7 @@ cannot run writes "not available: <reason>" instead of failing the run):
   5. photon mapping: photons traced per second (beside bare Embree), cKDTree build and
      k-NN query rates at 1e6 and 1e7 photons, bytes per photon, and equal-time relMSE of
      ``pm`` vs. Cycles on the Cornell box and on scenes/glass_caustic.blend.
+  14. media: equal-time relMSE beside Cycles on scenes/fog_caustic.blend (a volumetric caustic).
   8. cancellation: seconds from a stop request at a random time inside each phase (setup,
      photon tracing, tree build, gathering / camera passes; export) to the return, per
      algorithm, and the non-interruptible kd-tree build at 1e6 and 1e7 photons.
@@ -203,22 +204,23 @@ def relmse_map(x, r):
     return (x - r) ** 2 / (r * r + 0.01)
 
 
-def reference(scene: str, samples: int, resolution=RES, seeds=(1000, 1001)):
+def reference(scene: str, samples: int, resolution=RES, seeds=(1000, 1001), overrides=None):
     """(mean image, per-pixel variance of that mean, seconds spent rendering) of a Cycles
-    reference made of two halves of ``samples // 2`` each, cached."""
+    reference made of two halves of ``samples // 2`` each, cached (``overrides``: recipe
+    settings changed, as tests/references.py takes them)."""
     import numpy as np
     import references as R
     half = max(1, samples // 2)
     imgs, spent = [], 0.0
     for seed in seeds:
-        key = R.recipe_key(scene, half, seed, {"bench_resolution": list(resolution)})
+        key = R.recipe_key(scene, half, seed, dict(overrides or {}, bench_resolution=list(resolution)))
         path = os.path.join(R.CACHE, f"bench-{scene}-{resolution[0]}x{resolution[1]}-{key}.exr")
         if not os.path.exists(path):
             os.makedirs(R.CACHE, exist_ok=True)
             print(f"bench: rendering the Cycles reference {scene} {half} spp seed {seed} ...", flush=True)
             t0 = time.perf_counter()
             tmp = path + ".tmp.exr"
-            R.render_cycles_local(scene, tmp, half, seed, None, tuple(resolution))
+            R.render_cycles_local(scene, tmp, half, seed, overrides, tuple(resolution))
             os.replace(tmp, path)
             spent += time.perf_counter() - t0
         imgs.append(R.read_exr(path)[..., :3].astype(np.float64))
@@ -248,7 +250,7 @@ def _cycles_threads() -> int:
     return int(bpy.context.scene.render.threads)
 
 
-def render_cycles_budget(scene_name: str, budget: float, resolution=RES, seed=1):
+def render_cycles_budget(scene_name: str, budget: float, resolution=RES, seed=1, overrides=None):
     """Cycles by the recipe, stopped by its own time limit (sample count unbounded)."""
     _bpy_with_kaustika()
     import bpy
@@ -257,7 +259,7 @@ def render_cycles_budget(scene_name: str, budget: float, resolution=RES, seed=1)
     out = os.path.join(tmp, "cycles.exr")
     bpy.ops.wm.open_mainfile(filepath=_scene_path(scene_name), load_ui=False)
     scene = bpy.context.scene
-    R.apply_recipe(scene, 1 << 24, seed)
+    R.apply_recipe(scene, 1 << 24, seed, overrides)
     scene.cycles.time_limit = budget
     scene.render.resolution_x, scene.render.resolution_y = resolution
     scene.render.resolution_percentage = 100
@@ -286,15 +288,17 @@ def render_kaustika_budget(scene_name: str, algorithm: str, budget: float, resol
     return batch.read_image(out)[..., :3], wall, st
 
 
-def equal_time(scene_name: str, algorithms, budget: float, ref_spp: int) -> tuple[list[str], dict]:
+def equal_time(scene_name: str, algorithms, budget: float, ref_spp: int,
+               overrides=None) -> tuple[list[str], dict]:
     """Render ``scene_name`` with each Kaustika algorithm and with Cycles for ``budget`` s
-    each, score all against the reference; returns markdown lines and the scores."""
-    ref, ref_var, ref_time = reference(scene_name, ref_spp)
+    each, score all against the reference (Cycles' recipe with ``overrides``); returns
+    markdown lines and the scores."""
+    ref, ref_var, ref_time = reference(scene_name, ref_spp, overrides=overrides)
     rows = []
     for alg in algorithms:
         img, wall, st = render_kaustika_budget(scene_name, alg, budget)
         rows.append((f"Kaustika `{alg}`", wall, st.get("passes"), score(img, ref, ref_var), st))
-    img, wall = render_cycles_budget(scene_name, budget)
+    img, wall = render_cycles_budget(scene_name, budget, overrides=overrides)
     rows.append(("Cycles (recipe, time limit)", wall, "-", score(img, ref, ref_var), None))
     made = f"rendered in this run in {ref_time:.0f} s" if ref_time else "from the cache"
     lines = [f"Scene `scenes/{scene_name}.blend` at {RES[0]}x{RES[1]}; budget {budget:g} s of wall-clock "
@@ -1182,6 +1186,23 @@ def section_kernels() -> list[str]:
             "the first compile is reported in the status line)"]
 
 
+def section_media(budget: float, quick: bool) -> list[str]:
+    """Issue 19's volumetric caustic: scenes/fog_caustic.blend at equal time beside Cycles,
+    both scattering up to 12 times in volumes."""
+    overrides = {"volume_bounces": 12}
+    lines = ["`scenes/fog_caustic.blend` (scenes/params.py FOG_CAUSTIC): the glass caustic scene in world "
+             "fog (Volume Scatter, density 0.12, anisotropy 0.3), lit by a spot lamp of radius 5 cm whose cone "
+             "the ball focuses: a volumetric caustic (L S S V E) below the ball, the surface caustic on the "
+             "floor, the lamp's shaft. Cycles renders with volume bounces 12 (the recipe's 0 otherwise). "
+             "Only `pt` carries light through media so far; the other algorithms render `pt` there.", ""]
+    table, out = equal_time("fog_caustic", ("pt",), budget, 1024 if quick else 4096, overrides=overrides)
+    lines += table
+    ratio = out["pt"]
+    lines.append(f"- **Best Kaustika method / Cycles at equal time: {ratio:.3g}** (`pt`; goal <= 0.3: "
+                 f"**{'met' if ratio <= 0.3 else 'NOT met'}**)")
+    return lines
+
+
 def section_cores(budget: float, quick: bool) -> list[str]:
     """issue 16: every algorithm on two cores beside one.  Each algorithm renders the core
     Cornell box for the same wall-time budget with processes = 1 and then 2 (pt, pm and the
@@ -1362,6 +1383,8 @@ def main(argv=None) -> int:
         ("12. Two cores beside one, every algorithm", lambda: section_cores(10.0 if args.quick else 20.0, args.quick)),
         ("13. 10,209 instances: F12 to the first pass and memory, beside Cycles",
          lambda: section_instances(1 if args.quick else 2)),
+        ("14. Participating media: a volumetric caustic at equal time (30 s)",
+         lambda: section_media(args.budget, args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     previous = _existing_sections(args.out)
