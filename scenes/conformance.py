@@ -135,9 +135,10 @@ def nodes(mat):
     return nt, nt.get_output_node("ALL") or next(n for n in nt.nodes if n.type == "OUTPUT_MATERIAL")
 
 
-def shader_material(name, idname, **inputs):
-    """A material with one shader node ``idname``; ``inputs`` set its socket defaults
-    (underscores for spaces); ``distribution=`` sets that property."""
+def shader_material(name, idname, output="Surface", **inputs):
+    """A material with one shader node ``idname`` on its output's ``output`` socket;
+    ``inputs`` set its socket defaults (underscores for spaces); ``distribution=`` sets that
+    property."""
     bpy = B._bpy()
     mat = bpy.data.materials.new(name)
     B._ensure_nodes(mat)
@@ -154,7 +155,7 @@ def shader_material(name, idname, **inputs):
         if isinstance(value, tuple) and len(value) == 3:
             value = (*value, 1.0)
         sock.default_value = value
-    nt.links.new(node.outputs[0], out.inputs["Surface"])
+    nt.links.new(node.outputs[0], out.inputs[output])
     return mat, node
 
 
@@ -721,20 +722,9 @@ def user_scene(name):
 def volume_material(name, idname, surface=None, **inputs):
     """A material whose output's Volume is node ``idname`` (inputs by socket name, underscores
     for spaces); its Surface is ``surface`` (a shader idname) or unconnected."""
-    bpy = B._bpy()
-    mat = bpy.data.materials.new(name)
-    B._ensure_nodes(mat)
-    nt = mat.node_tree
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    node = nt.nodes.new(idname)
-    for key, value in inputs.items():
-        if isinstance(value, tuple) and len(value) == 3:
-            value = (*value, 1.0)
-        node.inputs[key.replace("_", " ")].default_value = value
-    nt.links.new(node.outputs[0], out.inputs["Volume"])
+    mat, _ = shader_material(name, idname, output="Volume", **inputs)
     if surface is not None:
+        nt, out = nodes(mat)
         nt.links.new(nt.nodes.new(surface).outputs[0], out.inputs["Surface"])
     return mat
 
