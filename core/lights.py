@@ -139,10 +139,18 @@ class LightSet:
 
         mats = scene.materials
         geo = scene.geometry
-        emission = mats.emission[geo.material].astype(np.float64) if geo.count else np.zeros((0, 3))
-        tri_power = 2.0 * np.pi * accel.tri_area * luminance(emission) if geo.count else np.zeros(0)
-        self.tri_ids = np.nonzero(tri_power > 0.0)[0]
-        self.tri_emission = emission  # per triangle, all triangles
+        # Emission is per material: looked up through each row's material (emission_of), with
+        # no per-row copy (9.8 M rows held 224 MiB of it, and as much of selection probability).
+        self.material_emission = np.asarray(mats.emission, np.float64).reshape(-1, 3)
+        self.row_material = geo.material
+        if geo.count and len(self.material_emission):
+            material_luminance = luminance(self.material_emission)
+            candidates = np.nonzero((material_luminance > 0.0)[geo.material])[0]
+            tri_power = 2.0 * np.pi * accel.tri_area[candidates] * material_luminance[geo.material[candidates]]
+            self.tri_ids = candidates[tri_power > 0.0]
+            tri_power = tri_power[tri_power > 0.0]
+        else:
+            self.tri_ids, tri_power = np.zeros(0, np.int64), np.zeros(0)
         world = np.asarray(scene.world_radiance, np.float64)
         world_power = 4.0 * np.pi ** 2 * radius ** 2 * float(luminance(world[None])[0])
         self.world = world
@@ -152,7 +160,7 @@ class LightSet:
         if self.env is not None:
             world_power = np.pi * radius ** 2 * self.env.luminance_integral
 
-        powers = np.concatenate([np.where(self.lamp_area_ok, power, 0.0), tri_power[self.tri_ids], [world_power]])
+        powers = np.concatenate([np.where(self.lamp_area_ok, power, 0.0), tri_power, [world_power]])
         powers = np.where(np.isfinite(powers) & (powers > 0.0), powers, 0.0)
         self.kind = np.concatenate([np.full(L, KIND_LAMP), np.full(len(self.tri_ids), KIND_TRIANGLE), [KIND_WORLD]])
         self.index = np.concatenate([np.arange(L), self.tri_ids, [0]])
@@ -162,9 +170,10 @@ class LightSet:
         self.cdf = np.cumsum(self.prob)
         if self.total_power > 0:
             self.cdf[-1] = 1.0
-        # Selection probability by triangle id, for MIS when a path hits an emitter.
-        self.tri_prob = np.zeros(geo.count)
-        self.tri_prob[self.tri_ids] = self.prob[L:L + len(self.tri_ids)]
+        # The emitted radiance of each emitter row, for the sampling kernel (lamps and the
+        # world sample theirs from their own tables).
+        self.emitter_emission = np.zeros((len(self.kind), 3))
+        self.emitter_emission[L:L + len(self.tri_ids)] = self.emission_of(self.tri_ids)
         self.lamp_prob = self.prob[:L]
         self.world_prob = float(self.prob[-1]) if len(self.prob) else 0.0
         self.has_world = world_power > 0.0
@@ -210,7 +219,7 @@ class LightSet:
         env_rows = np.zeros(n, bool)
         LK.sample_lights(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(u, np.float64), self.cdf,
                          self.prob, self.kind, self.index, self.lamp_rows, self.accel.vertices, self.accel.tri_normal,
-                         self.accel.tri_area, self.tri_emission, self.world, self.env is not None, env_rows, wi, dist,
+                         self.accel.tri_area, self.emitter_emission, self.world, self.env is not None, env_rows, wi, dist,
                          rad, pdf, delta, emitter)
         if self.env is not None and np.any(env_rows):
             r = np.nonzero(env_rows)[0]
@@ -226,7 +235,20 @@ class LightSet:
         d2 = dot(d, d)
         w = d / np.sqrt(np.maximum(d2, 1e-300))[:, None]
         cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
-        return self.tri_prob[tri] * d2 / np.maximum(self.accel.tri_area[tri] * cos_l, 1e-300)
+        return self.triangle_prob(tri) * d2 / np.maximum(self.accel.tri_area[tri] * cos_l, 1e-300)
+
+    def emission_of(self, rows: np.ndarray) -> np.ndarray:
+        """Emitted radiance (N,3) of Geometry rows (their material's)."""
+        if len(self.material_emission) == 0:
+            return np.zeros((len(rows), 3))
+        return self.material_emission[self.row_material[rows]]
+
+    def triangle_prob(self, tri: np.ndarray) -> np.ndarray:
+        """Selection probability of Geometry rows as emitters (0 for rows that are not)."""
+        tri = np.asarray(tri, np.int64)
+        at = np.minimum(np.searchsorted(self.tri_ids, tri), max(len(self.tri_ids) - 1, 0))
+        found = (self.tri_ids[at] == tri) if len(self.tri_ids) else np.zeros(len(tri), bool)
+        return np.where(found, self.prob[self.lights.count + at] if len(self.tri_ids) else 0.0, 0.0)
 
     def world_pdf(self, d: np.ndarray) -> np.ndarray:
         """Solid-angle pdf (without the selection probability) with which world sampling

@@ -216,7 +216,7 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         u2 = np.stack([np.where(side > 0, 2 * u[rows, 3], 2 * u[rows, 3] - 1), u[rows, 4]], axis=1)
         local = cosine_hemisphere(np.clip(u2, 0, 1 - 1e-12))
         d[rows] = to_world(local, t, s, nrm)
-        flux[rows] = lights.tri_emission[tri] * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
+        flux[rows] = lights.emission_of(tri) * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
         epdf[rows] = local[:, 2] / (2.0 * np.pi * np.maximum(lights.accel.tri_area[tri], 1e-300))
         ecos[rows] = local[:, 2]
         if aim is not None:

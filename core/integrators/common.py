@@ -247,7 +247,7 @@ def collect_emission(ctx, k, o, d, hits, path, beta, prev_pdf, prev_delta, prev_
         PK.add_rows(radiance, (path if world_rows is None else world_rows)[e], beta[e] * contrib)
     surf = hits.hit
     s = np.nonzero(surf)[0]
-    emission = lights.tri_emission[hits.prim[s]] if len(s) else np.zeros((0, 3))
+    emission = lights.emission_of(hits.prim[s]) if len(s) else np.zeros((0, 3))
     emits = np.any(emission > 0.0, axis=1)
     if np.any(emits):
         i = s[emits]

@@ -580,7 +580,7 @@ class VertexMerging(Integrator):
             bsdf = BSDF(mats, mat, wo, ng, ns, uv)
             cos_in = np.maximum(bsdf.cos_shading(wo), 1e-12)
             # Emissive triangles (before the vertex update: the weight applies its own).
-            emission = L.tri_emission[prim]
+            emission = L.emission_of(prim)
             e = np.nonzero(np.any(emission > 0, axis=1))[0]
             if len(e):
                 em = len(lt.names) + np.searchsorted(L.tri_ids, prim[e])

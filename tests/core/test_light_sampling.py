@@ -117,3 +117,34 @@ def test_shadow_samples_are_latin_hypercube_stratified():
     assert np.all(np.sort(strata, axis=1) == np.arange(samples)[None, :, None])
     se = np.sqrt(1 / 12 / len(u))
     assert np.all(np.abs(u.mean(axis=0) - 0.5) < 5 * se)
+
+
+def test_emission_and_selection_of_rows_come_from_their_materials():
+    """Emission is looked up through each row's material and the selection probability of
+    the emissive rows by search (no per-row copies): rows of a dark material have neither,
+    two emissive materials keep their own radiance in the samples too."""
+    dim, bright = quad((-1, -1, 0), (2, 0, 0), (0, 2, 0)), quad((-0.4, -0.3, 0.7), (0.8, 0.0, 0.1), (0.0, 0.6, 0.0))
+    dimmer = quad((0.5, 0.5, 0.4), (0.3, 0, 0), (0, 0.3, 0.1))
+    mats = Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5)), dict(emission=(4.0, 2.0, 1.0)),
+                                dict(emission=(0.5, 0.5, 0.5))])
+    geo = geometry([(dim, 0), (bright, 1), (dimmer, 2)])
+    scene = Scene(geometry=geo, materials=mats, lights=Lights(), camera=Camera())
+    ctx = RenderContext(scene, RenderStats())
+    lights = ctx.lights
+    rows = np.arange(geo.count)
+    np.testing.assert_array_equal(lights.emission_of(rows), np.asarray(mats.emission, np.float64)[geo.material])
+    np.testing.assert_array_equal(lights.tri_ids, [2, 3, 4, 5])
+    prob = lights.triangle_prob(rows)
+    assert np.all(prob[:2] == 0.0) and np.all(prob[2:] > 0.0)
+    assert prob.sum() == pytest.approx(1.0)          # no lamps, no world: the triangles are all
+    # Power-proportional: area x luminance (each quad's two triangles have equal area).
+    area = ctx.accel.tri_area
+    lum = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    lum[2:4] = lights.emission_of(np.array([2]))[0] @ [0.2126, 0.7152, 0.0722]
+    lum[4:6] = 0.5
+    np.testing.assert_allclose(prob, area * lum / np.sum(area * lum), rtol=1e-3)
+    ls = lights.sample(np.repeat(X, 20_000, axis=0), np.random.default_rng(6).random((20_000, 3)))
+    picked = lights.index[ls.emitter]
+    hit = ls.pdf > 0
+    np.testing.assert_array_equal(ls.radiance[hit], lights.emission_of(picked[hit]))
+    assert set(picked[hit]) == {2, 3, 4, 5}
