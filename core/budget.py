@@ -47,8 +47,8 @@ The photon pass's estimate:
   and mirrors count as 1).  Caustic photons end at their first diffuse hit: at most 1.
 * Bytes per stored photon (core/photons.py): the float32 working copy while tracing
   (position 12 + incoming 12 + flux 12 + normal 12 + material 4 = 52 B, held twice while
-  the per-batch parts are concatenated), the compact record (18 B), its decoded incoming
-  direction and flux (24 B) and the kd-tree's index (8 B).
+  the per-batch parts are concatenated), the compact record (direction and flux, 6 B) and
+  the kd-tree's float64 positions (24 B) and index (8 B).
 
 **Available memory** (:func:`available_memory`), per system; a render may use at most
 ``MEMORY_FRACTION`` of it, and where the system will not say, nothing is refused:
@@ -74,7 +74,7 @@ import numpy as np
 from .settings import SettingsError
 
 FLOAT_COPY_BYTES = 52
-BYTES_PER_STORED_PHOTON = 2 * FLOAT_COPY_BYTES + 18 + 24 + 8   # 154 B at the peak
+BYTES_PER_STORED_PHOTON = 2 * FLOAT_COPY_BYTES + 6 + 24 + 8    # 142 B at the peak
 MEMORY_FRACTION = 0.8
 
 FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272

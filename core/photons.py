@@ -30,6 +30,7 @@ hit, so their maps need no bits.  None of this runs unless some lamp hides a ray
 """
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 
@@ -38,6 +39,7 @@ from scipy.spatial import cKDTree
 
 from . import path_kernels as PK
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, lobe_color, visible_share
+from .jit import kernel
 from .path_categories import lobe_split
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
@@ -282,11 +284,38 @@ def encode_direction(w: np.ndarray) -> np.ndarray:
     return out
 
 
-def decode_direction(code: np.ndarray) -> np.ndarray:
-    theta = (code[:, 0].astype(np.float32) + 0.5) * (np.pi / 256.0)
-    phi = (code[:, 1].astype(np.float32) + 0.5) * (2.0 * np.pi / 256.0)
-    st = np.sin(theta)
-    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1).astype(np.float32)
+# Jensen's tables: sin and cos of the 256 theta and phi bin centres (float32, as decoded).
+_BIN = np.arange(256, dtype=np.float32) + np.float32(0.5)
+_THETA, _PHI = _BIN * np.float32(np.pi / 256.0), _BIN * np.float32(2.0 * np.pi / 256.0)
+DIRECTION_TABLES = (np.sin(_THETA), np.cos(_THETA), np.sin(_PHI), np.cos(_PHI))
+
+
+@kernel
+def decode_directions(code, idx, sin_theta, cos_theta, sin_phi, cos_phi, out):
+    """Unit directions (float32) of records idx[i] from their 2-byte codes."""
+    for i in range(len(idx)):
+        t, p = code[idx[i], 0], code[idx[i], 1]
+        out[i, 0] = sin_theta[t] * cos_phi[p]
+        out[i, 1] = sin_theta[t] * sin_phi[p]
+        out[i, 2] = cos_theta[t]
+
+
+@kernel
+def decode_fluxes(code, idx, out):
+    """RGB (float32) of records idx[i] from their shared-exponent codes (encode_rgbe)."""
+    for i in range(len(idx)):
+        e = np.int64(code[idx[i], 3])
+        f = math.ldexp(1.0, e - (128 + 8)) if e > 0 else 0.0
+        for c in range(3):
+            out[i, c] = (np.float64(code[idx[i], c]) + 0.5) * f
+
+
+def decode_direction(code: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """Directions of codes (rows ``idx``, else all), (len, 3) float32."""
+    idx = np.arange(len(code), dtype=np.int64) if idx is None else np.ascontiguousarray(idx, np.int64)
+    out = np.empty((len(idx), 3), np.float32)
+    decode_directions(code, idx, *DIRECTION_TABLES, out)
+    return out
 
 
 def encode_rgbe(rgb: np.ndarray) -> np.ndarray:
@@ -301,13 +330,25 @@ def encode_rgbe(rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-def decode_rgbe(code: np.ndarray) -> np.ndarray:
-    e = code[:, 3].astype(np.int32)
-    f = np.where(e > 0, np.ldexp(1.0, e - (128 + 8)), 0.0)
-    return ((code[:, :3].astype(np.float64) + 0.5) * f[:, None] * (e > 0)[:, None]).astype(np.float32)
+def decode_rgbe(code: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """Flux of codes (rows ``idx``, else all), (len, 3) float32."""
+    idx = np.arange(len(code), dtype=np.int64) if idx is None else np.ascontiguousarray(idx, np.int64)
+    out = np.empty((len(idx), 3), np.float32)
+    decode_fluxes(code, idx, out)
+    return out
 
 
-PHOTON_RECORD = np.dtype([("position", np.float32, 3), ("direction", np.uint8, 2), ("flux", np.uint8, 4)])
+def warm_up() -> None:
+    """Compile (or load) the record decoders on a one-row call (core.render)."""
+    decode_direction(np.zeros((1, 2), np.uint8))
+    decode_rgbe(np.zeros((1, 4), np.uint8))
+    records = np.zeros(1, PHOTON_RECORD)
+    decode_direction(records["direction"])
+    decode_rgbe(records["flux"])
+
+
+# The position is the kd-tree's (PhotonMap).
+PHOTON_RECORD = np.dtype([("direction", np.uint8, 2), ("flux", np.uint8, 4)])
 
 
 # -- tracing -----------------------------------------------------------------------------------
@@ -447,28 +488,39 @@ def build_tree(points, poll=None, leafsize: int = 16, interval: float = 0.05):
 class PhotonMap:
     """Photons in compact records plus a balanced kd-tree over their positions.
 
-    ``records`` is the storage the lecture describes (float32 position, 2-byte direction,
-    4-byte RGBE flux: 18 bytes per photon); the estimate decodes them once per map."""
+    ``records`` hold what the lecture's record holds besides the position (2-byte
+    direction, 4-byte RGBE flux: 6 bytes per photon); the positions are the kd-tree's own
+    float64 copy (scipy's cKDTree keeps one whatever it is given), so they are not held
+    twice.  Lookups decode the records of the photons they find."""
 
     def __init__(self, batch: PhotonBatch, leafsize: int = 16, poll=None):
         self.count = len(batch)
         self.records = np.empty(self.count, PHOTON_RECORD)
-        self.records["position"] = batch.position
         self.records["direction"] = encode_direction(batch.incoming)
         self.records["flux"] = encode_rgbe(batch.flux)
-        self.position = self.records["position"]
-        self.incoming = decode_direction(self.records["direction"])
-        self.flux = decode_rgbe(self.records["flux"])
         # Direct photons' lamp visibility bits beside the record (a byte, only when some
         # stored photon has any; see the module docstring).
         hidden = batch.hidden
         self.hidden = hidden if hidden is not None and len(hidden) == self.count and np.any(hidden) else None
         # balanced_tree: median splits (Jensen's balanced kd-tree).
-        self.tree = build_tree(self.position, poll, leafsize=leafsize) if self.count else None
+        self.tree = build_tree(batch.position, poll, leafsize=leafsize) if self.count else None
 
     @property
-    def bytes_per_photon(self) -> int:
-        return PHOTON_RECORD.itemsize
+    def bytes_per_photon(self) -> float:
+        """What the map holds per photon: the records, the hidden-ray bits where kept, and
+        the kd-tree's positions and index (its node array, ~1/leafsize of that, aside)."""
+        held = self.records.nbytes + (self.hidden.nbytes if self.hidden is not None else 0)
+        if self.tree is not None:
+            held += self.tree.data.nbytes + self.tree.indices.nbytes
+        return held / max(self.count, 1)
+
+    def incoming_at(self, idx: np.ndarray) -> np.ndarray:
+        """Unit directions (idx.shape + (3,), float32) towards where photons idx came from."""
+        return decode_direction(self.records["direction"], idx.reshape(-1)).reshape(idx.shape + (3,))
+
+    def flux_at(self, idx: np.ndarray) -> np.ndarray:
+        """The flux (idx.shape + (3,), float32) of photons idx."""
+        return decode_rgbe(self.records["flux"], idx.reshape(-1)).reshape(idx.shape + (3,))
 
     def query(self, x: np.ndarray, k: int, r_max: float, workers: int = 2):
         """k nearest photons within r_max: (distances (Q,k), indices (Q,k), missing = count)."""
@@ -505,7 +557,7 @@ class PhotonMap:
                 found[:, -1] &= ~full
             safe_idx = np.where(found, idx, 0)
             kk = dist.shape[1]
-            w_in = self.incoming[safe_idx].reshape(-1, 3).astype(np.float64)
+            w_in = self.incoming_at(safe_idx).reshape(-1, 3).astype(np.float64)
             sub = bsdf.view(np.repeat(np.arange(lo, hi), kk))
             if self.hidden is None:
                 f, _ = sub.eval(w_in)
@@ -524,7 +576,7 @@ class PhotonMap:
                 kc = cone_filter
                 wcone = 1.0 - dist / (kc * r[:, None])
                 weight = weight * np.clip(np.where(found, wcone, 0.0), 0.0, 1.0).reshape(-1) / (1.0 - 2.0 / (3.0 * kc))
-            contrib = f * self.flux[safe_idx].reshape(-1, 3) * weight[:, None]
+            contrib = f * self.flux_at(safe_idx).reshape(-1, 3) * weight[:, None]
             if lobes:
                 total = (split * contrib[:, None, :]).reshape(hi - lo, kk, 3, 3).sum(axis=1)
             else:
@@ -573,19 +625,20 @@ class PrecomputedRadiance:
             found = np.isfinite(dist)
             safe = np.where(found, idx, 0)
             # Irradiance from photons arriving on the front side of the stored surface.
-            cosp = np.einsum("qkc,qc->qk", pmap.incoming[safe], normal32[lo:hi])
+            cosp = np.einsum("qkc,qc->qk", pmap.incoming_at(safe), normal32[lo:hi])
             r = np.where(found[:, -1], dist[:, -1], r_max).astype(np.float32)
             if dist.shape[1] > 1:   # the k-th photon lies on the rim (see PhotonMap.radiance)
                 found[:, -1] = False
             use = found & (cosp > 0.0)
             area = (np.pi * np.maximum(r.astype(np.float64), np.finfo(np.float32).eps * np.abs(self.position[lo:hi]).max(axis=1) + 1e-19) ** 2)[:, None]
             enough = use.sum(axis=1) >= min_photons
+            flux = pmap.flux_at(safe)
             if pmap.hidden is None:
-                e = np.einsum("qkc,qk->qc", pmap.flux[safe], use.astype(np.float32)) / area
+                e = np.einsum("qkc,qk->qc", flux, use.astype(np.float32)) / area
                 value = albedo[lo:hi] * e
             else:
-                e_d = np.einsum("qkc,qk->qc", pmap.flux[safe], use * see_d[safe]) / area
-                e_g = np.einsum("qkc,qk->qc", pmap.flux[safe], use * see_g[safe]) / area
+                e_d = np.einsum("qkc,qk->qc", flux, use * see_d[safe]) / area
+                e_g = np.einsum("qkc,qk->qc", flux, use * see_g[safe]) / area
                 value = albedo_d[lo:hi] * e_d + albedo_g[lo:hi] * e_g
             self.radiance[lo:hi] = np.where(enough[:, None], value / np.pi, 0.0)
             self.coverage[lo:hi] = r

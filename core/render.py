@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, aovs, bsdf, jit, lights, media_kernels, path_kernels, warp_kernels
+from . import accel, aovs, bsdf, jit, lights, media_kernels, path_kernels, photons, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -62,7 +62,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     # (whether the cache is warm is asked of every kernel made so far, core.jit.cache_is_warm).
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
                                                    path_kernels.warm_up(), warp_kernels.warm_up(), light_warm_up(),
-                                                   media_kernels.warm_up(), aovs.warm_up()))
+                                                   media_kernels.warm_up(), aovs.warm_up(), photons.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

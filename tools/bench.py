@@ -629,20 +629,17 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
               f"({at.seconds:.2f} s of {wall:.2f} s).", ""]
     # -- bytes per photon ----------------------------------------------------------------
     pm = kp.PhotonMap(gbatch)
-    held = {}
-    for name in ("records", "position", "incoming", "flux"):
-        a = getattr(pm, name, None)
-        if isinstance(a, np.ndarray):
-            held[name] = a.nbytes if a.base is None or name == "records" else 0
+    held = {"records": pm.records.nbytes}
+    if pm.hidden is not None:
+        held["hidden-ray bits"] = pm.hidden.nbytes
     if pm.tree is not None:
-        held["tree data (float64 copy)"] = pm.tree.data.nbytes
+        held["tree positions (float64)"] = pm.tree.data.nbytes
         held["tree indices"] = pm.tree.indices.nbytes
     total = sum(held.values())
-    lines += [f"Bytes per stored photon: `PhotonMap.bytes_per_photon` = **{pm.bytes_per_photon}** "
-              f"(the compact record: {kp.PHOTON_RECORD}). What a PhotonMap of {pm.count:,} photons actually "
-              f"holds in numpy arrays: {total / max(pm.count, 1):.1f} bytes per photon ("
+    lines += [f"Bytes held per stored photon (`PhotonMap.bytes_per_photon`, records, arrays and tree): "
+              f"**{pm.bytes_per_photon:.1f}** over a map of {pm.count:,} photons ("
               + ", ".join(f"{k} {v / max(pm.count, 1):.1f}" for k, v in held.items() if v)
-              + "; the kd-tree's node array is not counted).", ""]
+              + f"; the record: {kp.PHOTON_RECORD}; the kd-tree's node array is not counted; goal <= 40).", ""]
     # -- kd-tree build and k-NN query ----------------------------------------------------
     tris = scene.geometry.vertices.astype(np.float64)
     centre, radius = scene.bounding_sphere()
@@ -1108,7 +1105,7 @@ def section_cancel_latency(quick: bool) -> list[str]:
                 raise Cancelled()
 
         try:
-            kp.build_tree(pmap.position, stop_at_request)
+            kp.build_tree(b.position, stop_at_request)
         except Cancelled:
             latency = time.perf_counter() - request
         chunk_times = []

@@ -178,7 +178,7 @@ class PhotonMapper(Integrator):
         st.count("photons_emitted_caustic", int(self.settings.caustic_photons) if self.caustics else 0)
         st.count("photons_stored_caustic", stored_caustic)
         st.counters["caustic_aim_targets"] = self.aim.count if self.aim is not None else 0
-        st.counters["bytes_per_photon"] = gmap.bytes_per_photon
+        st.counters["bytes_per_photon"] = int(round(gmap.bytes_per_photon))
         return gmap, cmap, pre
 
     # -- camera pass -----------------------------------------------------------------------

@@ -105,7 +105,10 @@ def test_compact_records_roundtrip():
     assert np.all(np.abs(dec - rgb) <= 0.01 * rgb.max(axis=1, keepdims=True))
     batch = PhotonBatch(rng.random((100, 3)).astype(np.float32), w[:100].astype(np.float32),
                         rgb[:100].astype(np.float32), w[:100].astype(np.float32), np.zeros(100, np.int32))
-    assert PhotonMap(batch).bytes_per_photon == 18
+    # Held per photon: the 6-byte record, the kd-tree's float64 position and its index.
+    pmap = PhotonMap(batch)
+    assert pmap.records.itemsize == 6 and pmap.bytes_per_photon == 6 + 24 + 8
+    np.testing.assert_array_equal(pmap.incoming_at(np.arange(100)), decode_direction(encode_direction(w[:100])))
 
 
 def test_density_estimate_is_unbiased_for_uniform_photons():
@@ -127,7 +130,7 @@ def test_density_estimate_is_unbiased_for_uniform_photons():
     L = pmap.radiance(bsdf, x, k=50, r_max=1.0, min_photons=4)
     # E = total (decoded) flux / area 1, L = E / pi.  The queries overlap, so the noise of
     # their mean is far above the 1/sqrt(q k) of independent ones; 1.5% is ~4 sigma here.
-    expect = pmap.flux[:, 0].astype(np.float64).sum() / np.pi
+    expect = pmap.flux_at(np.arange(n))[:, 0].astype(np.float64).sum() / np.pi
     assert abs(L[:, 0].mean() / expect - 1) < 0.015
 
 
