@@ -60,32 +60,54 @@ class Integrator:
         if self.should_stop():
             raise Cancelled()
 
-    def parallel_map(self, fn, items) -> list:
+    def parallel_map(self, fn, items, fold=None) -> list | None:
         """[fn(item) for item in items], on ``threads`` threads of this process where the
         integrator has more than one (the kernels, Embree and scipy's trees release the
         GIL).  Each item must draw its random numbers from a stream of its own, so the result
         does not depend on the thread count.  Only this thread asks ``should_stop`` (it may
         be Blender's test_break); the items' polls see its answer, and a Cancelled raised in
-        one of them is raised here once the others have stopped at their next poll."""
+        one of them is raised here once the others have stopped at their next poll.  With
+        ``fold``, fold(result) is called on this thread for each result in item order as soon
+        as it and those before it are done, and the result is dropped then (None is returned):
+        results that are large and only summed are not all held at once."""
         items = list(items)
         if self.threads <= 1 or len(items) <= 1:
-            return [fn(item) for item in items]
+            if fold is None:
+                return [fn(item) for item in items]
+            for item in items:
+                fold(fn(item))
+            return None
         self._stop_seen.clear()
         pool = ThreadPoolExecutor(min(self.threads, len(items)))
         try:
             futures = [pool.submit(fn, item) for item in items]
             pending = set(futures)
+            folded = 0
             while pending:
                 _, pending = wait(pending, timeout=POLL_INTERVAL, return_when=FIRST_EXCEPTION)
                 if pending and not self._stop_seen.is_set() and self.should_stop():
                     self._stop_seen.set()
-                if any(f.done() and f.exception() is not None for f in futures):
+                if any(f is not None and f.done() and f.exception() is not None for f in futures):
                     self._stop_seen.set()      # the others stop at their next poll
-            errors = [f.exception() for f in futures if f.exception() is not None]
+                    continue
+                while fold is not None and folded < len(futures) and futures[folded].done():
+                    fold(futures[folded].result())
+                    futures[folded] = None
+                    folded += 1
+            errors = [f.exception() for f in futures if f is not None and f.exception() is not None]
             # A real error first: the other items' Cancelled may only be its echo.
             for error in sorted(errors, key=lambda e: isinstance(e, Cancelled)):
                 raise error
-            return [f.result() for f in futures]
+            if fold is None:
+                return [f.result() for f in futures]
+            while folded < len(futures):
+                fold(futures[folded].result())
+                futures[folded] = None
+                folded += 1
+            return None
+        except BaseException:
+            self._stop_seen.set()              # a fold that raised: the items stop too
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 

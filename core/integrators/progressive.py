@@ -261,14 +261,21 @@ class ProgressivePhotonMapper(Integrator):
             f, c = self._gather(vps, radius, photons)
             return f, c, len(photons), time.perf_counter() - t1
 
-        t_gather = 0.0
-        for f, c, stored, seconds in self.parallel_map(traced_and_gathered, range(len(sizes))):
+        seconds = [0.0]
+
+        def add(result):
+            nonlocal flux, count
+            f, c, stored, t = result
             flux += f
             count += c
-            t_gather += seconds
+            seconds[0] += t
             st.count("photons_stored", stored)
+
+        # Batches are added up in order as they finish: one (len(vps), ...) array per batch
+        # would otherwise be held for every batch of the pass.
+        self.parallel_map(traced_and_gathered, range(len(sizes)), fold=add)
         st.count("photons_emitted", self.photons_per_pass)
-        st.add_time("gathering", t_gather)
+        st.add_time("gathering", seconds[0])
         self.emitted += self.photons_per_pass
 
         # Per-pixel flux of this pass (one visible point per pixel at most).
