@@ -79,6 +79,8 @@ class Film:
         # Progressive photon mapping keeps its own per-pixel estimate (tau / (N_e pi R^2));
         # it is added on top of the averaged samples (emission and direct light).
         self.progressive = None
+        # ... and its share in each lighting pass (n, len(light_passes), 3; Color entries 0).
+        self.progressive_light = None
         self.dropped = 0
         # The two halves of the noise estimate: passes dealt to each, B's sums (made when a
         # first pass goes to B), the half the pass being rendered adds to (None: no pass is
@@ -182,11 +184,14 @@ class Film:
         if self.splat_passes:
             rgb = rgb + self.splat / self.splat_passes
         if self.progressive is not None:
-            # The progressive estimate passes the same check as every sample.
-            ok = np.all(np.isfinite(self.progressive), axis=1) & np.all(self.progressive >= 0.0, axis=1)
+            ok = self._progressive_kept()
             rgb = rgb + np.where(ok[:, None], self.progressive, 0.0)
             self.progressive_dropped = int(ok.size - np.count_nonzero(ok))
         return rgb
+
+    def _progressive_kept(self) -> np.ndarray:
+        """The pixels whose progressive estimate passes the same check as every sample."""
+        return np.all(np.isfinite(self.progressive), axis=1) & np.all(self.progressive >= 0.0, axis=1)
 
     def image(self) -> np.ndarray:
         """Current estimate as float32 RGBA, shape (height, width, 4), row 0 at the top."""
@@ -200,6 +205,9 @@ class Film:
         if self.light_sum is None:
             return {}
         averages = self.light_sum / np.maximum(self.samples, 1.0)[:, None, None]
+        if self.progressive_light is not None:
+            # Where Combined drops the progressive estimate, its passes drop it too.
+            averages = averages + np.where(self._progressive_kept()[:, None, None], self.progressive_light, 0.0)
         return {name: value.reshape(self.height, self.width, 3).astype(np.float32)
                 for name, value in light_passes.images(self.light_passes, averages).items()}
 

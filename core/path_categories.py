@@ -148,21 +148,52 @@ class PathCategories:
         self.state[path] = np.where(s == BEFORE_D, np.where(specular, BEFORE_D, AT_D),
                                     np.where((s == NOT_CAUSTIC) | ~specular, NOT_CAUSTIC, THROUGH_S))
 
-    def add_terminal(self, radiance, path, depth: int, scale, direct, gathered, caustic) -> None:
-        """A photon mapper's estimates at terminal vertices (core.integrators.camera_walk)
-        of paths ``path`` at bounce ``depth``, times their throughput ``scale`` (m,3): at the
-        first hit per lobe (m, 3 lobes, 3): light samples, final gather, caustic map; later,
-        (m,3) each, filed as the path's later light (the caustic map's as caustic where the
-        terminal vertex is the path's first D vertex)."""
-        if depth == 0:
-            for lobe in range(3):
-                PK.add_rows(radiance, self.rows(path, DIRECT_LIGHT + lobe), scale * direct[:, lobe])
-                PK.add_rows(radiance, self.rows(path, INDIRECT_BY_LOBE + lobe), scale * gathered[:, lobe])
-                PK.add_rows(radiance, self.rows(path, CAUSTIC_BY_LOBE + lobe), scale * caustic[:, lobe])
-            return
-        PK.add_rows(radiance, self.rows(path, LATER), scale * (direct + gathered))
-        first_d = self.state[path] == BEFORE_D
-        PK.add_rows(radiance, self.rows(path, np.where(first_d, CAUSTIC, LATER)), scale * caustic)
+    def add_terminal(self, radiance, path, first, scale, direct, gathered=None, caustic=None) -> None:
+        """A photon mapper's estimates at terminal vertices (core.integrators.camera_walk) of
+        paths ``path``, times their throughput ``scale`` (m,3): light samples, the photon
+        estimate without the caustic photons (final gather) and the caustic photons' (None:
+        none).  Where ``first`` (a bool, or one per row) the terminal is the first hit, they
+        are per lobe (m, 3 lobes, 3) and go to its lobes' slots; elsewhere, totals (m,3) or
+        per lobe (summed here), to the path's later light, the caustic photons' to caustic
+        where the terminal is the path's first D vertex."""
+        def total(value, rows):
+            return value[rows].sum(axis=1) if value.ndim == 3 else value[rows]
+
+        first = np.broadcast_to(np.asarray(first, bool), (len(path),))
+        estimates = [(slot, value) for slot, value in ((DIRECT_LIGHT, direct), (INDIRECT_BY_LOBE, gathered),
+                                                       (CAUSTIC_BY_LOBE, caustic)) if value is not None]
+        f = np.nonzero(first)[0]
+        if len(f):
+            for slot, value in estimates:
+                for lobe in range(3):
+                    PK.add_rows(radiance, self.rows(path[f], slot + lobe), scale[f] * value[f, lobe])
+        rest = np.nonzero(~first)[0]
+        if len(rest):
+            rows = path[rest]
+            later = sum(total(value, rest) for slot, value in estimates if slot != CAUSTIC_BY_LOBE)
+            PK.add_rows(radiance, self.rows(rows, LATER), scale[rest] * later)
+            if caustic is not None:
+                first_d = self.state[rows] == BEFORE_D
+                PK.add_rows(radiance, self.rows(rows, np.where(first_d, CAUSTIC, LATER)),
+                            scale[rest] * total(caustic, rest))
+
+    def add_settled(self, out, path, first, scale, gathered, caustic) -> None:
+        """As add_terminal for photon estimates alone, into ``out`` (n, 6, 3): per lobe the
+        light that is not caustic, then the caustic light (settled_passes), with the first
+        bounce's split applied now: a running estimate that sums the paths of many passes
+        (sppm's and ppm's tau) has no split of its own left to apply."""
+        first = np.broadcast_to(np.asarray(first, bool), (len(path),))
+        # Caustic photons are caustic light where the terminal is the path's first D vertex
+        # (the first hit is), other light otherwise.
+        own = (first | (self.state[path] == BEFORE_D))[:, None]
+        flat = out.reshape(-1, 3)
+        whole_g, whole_c = gathered.sum(axis=1), caustic.sum(axis=1)
+        for lobe in range(3):
+            share = self.split[path, lobe]
+            g = np.where(first[:, None], gathered[:, lobe], share * whole_g)
+            c = np.where(first[:, None], caustic[:, lobe], share * whole_c)
+            PK.add_rows(flat, path * 6 + lobe, scale * np.where(own, g, g + c))
+            PK.add_rows(flat, path * 6 + 3 + lobe, scale * np.where(own, c, 0.0))
 
     def finish(self, radiance: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
         """(Combined (n,3), the passes ``names`` (n, len(names), 3)) from the slot rows
@@ -173,6 +204,20 @@ class PathCategories:
         passes_from_slots(radiance.reshape(self.n, SLOTS, 3), self.split, self.albedo, pass_codes(names), combined,
                           out)
         return combined, out
+
+
+def settled_passes(settled: np.ndarray, names) -> np.ndarray:
+    """The passes ``names`` (n, len(names), 3) of a running photon estimate that
+    PathCategories.add_settled filled (n, 6, 3): no split left to apply, no albedo (its
+    Color entries are 0), through passes_from_slots."""
+    n = len(settled)
+    slots = np.zeros((n, SLOTS, 3))
+    slots[:, INDIRECT_BY_LOBE:INDIRECT_BY_LOBE + 3] = settled[:, :3]
+    slots[:, CAUSTIC_BY_LOBE:CAUSTIC_BY_LOBE + 3] = settled[:, 3:]
+    out = np.empty((n, len(names), 3))
+    none = np.zeros((n, 3, 3))
+    passes_from_slots(slots, none, none, pass_codes(names), np.empty((n, 3)), out)
+    return out
 
 
 # What passes_from_slots computes for a pass: (kind, lobe).

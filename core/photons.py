@@ -388,13 +388,16 @@ class PhotonBatch:
 
 
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
-                  skip_direct: bool = False, hidden=None):
-    """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch.
+                  skip_direct: bool = False, hidden=None, flag_caustic: bool = False):
+    """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch;
+    with ``flag_caustic`` the second is instead a bool per global photon, True for the L S+ D
+    ones (those the caustic batch would copy apart: the lighting passes' Caustics).
     With ``caustic_only`` paths end at their first non-delta hit and only LS+D photons are
     kept (the caustic map's dedicated photons).  ``skip_direct`` stores nothing at the
     first hit (progressive photon mapping samples direct light at its visible points).
     ``hidden`` (HIDE_* bits per photon, from emit ``with_hidden``; None: every ray type sees
     every lamp) applies the lamps' ray visibility at the first hit (module docstring)."""
+    assert not (flag_caustic and caustic_only)
     mats = ctx.scene.materials
     accel = ctx.accel
     global_parts, caustic_parts = [], []
@@ -438,7 +441,9 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             if not caustic_only:
                 global_parts.append(batch)
             c = specular_so_far[store]
-            if np.any(c):
+            if flag_caustic:
+                caustic_parts.append(c)
+            elif np.any(c):
                 caustic_parts.append(batch.subset(c))
         if depth == max_depth:
             break
@@ -458,6 +463,8 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
         flux, o, specular_so_far = flux[:alive], o[:alive], next_specular[:alive]
         d = wi[keep[:alive]]
         tmax = np.full(alive, np.inf)
+    if flag_caustic:
+        return PhotonBatch.concat(global_parts), np.concatenate(caustic_parts) if caustic_parts else np.zeros(0, bool)
     return PhotonBatch.concat(global_parts), PhotonBatch.concat(caustic_parts)
 
 

@@ -240,7 +240,7 @@ class PhotonMapper(Integrator):
                 else:
                     gathered = self.final_gather(nd, p, ng, rng, gmap, pre, lobes=lobes)[0]
             if categories is not None:
-                categories.add_terminal(out[0], rows, depth, scale, direct, gathered, caustic)
+                categories.add_terminal(out[0], rows, depth == 0, scale, direct, gathered, caustic)
             else:
                 np.add.at(out[0], rows, scale * (direct + caustic + gathered))
 

@@ -67,19 +67,22 @@ def test_lighting_passes_add_up_to_combined(demo_layers):
 
 
 # Small photon maps: the passes must add up and hold the caustic, not converge.
-PM = dict(algorithm="pm", global_photons=20000, caustic_photons=20000, final_gather_rays=4)
+PHOTONS = {"pt": dict(passes=16),
+           "pm": dict(passes=2, global_photons=20000, caustic_photons=20000, final_gather_rays=4),
+           "auto": dict(passes=4, photons_per_pass=20000), "pppm": dict(passes=4, photons_per_pass=20000)}
 
 
-@pytest.mark.parametrize("algorithm", ["pt", "pm"])
-def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path, algorithm):
+@pytest.mark.parametrize("algorithm,chosen", [("pt", "pt"), ("pm", "pm"), ("auto", "sppm"), ("pppm", "pppm")])
+def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path, algorithm, chosen):
     """Where the ball shadows the floor from the lamp (light samples cannot pass the glass),
     the floor's light is what came through the ball: the Caustics pass holds nearly all of it
     (the rest is light from the floor itself via the ball).  It is a part of the Indirect
     passes, and it is nothing where no specular surface is.  pm's comes from its caustic map,
-    pt's from the paths through the ball that hit the lamp; both add up to Combined."""
-    layers, stats = render(scenes, tmp_path, "glass_caustic.blend", **(PM if algorithm == "pm" else {}),
-                           passes=16 if algorithm == "pt" else 2)
-    assert stats["algorithm"] == algorithm and not [w for w in stats["warnings"] if "render pass" in w]
+    pt's from the paths through the ball that hit the lamp, sppm's (auto's choice for a caustic
+    seen through glass) and pppm's from their photons that came through it; all add up to
+    Combined."""
+    layers, stats = render(scenes, tmp_path, "glass_caustic.blend", algorithm=algorithm, **PHOTONS[algorithm])
+    assert stats["algorithm"] == chosen and not [w for w in stats["warnings"] if "render pass" in w]
     combined = layers["Combined"][..., :3]
     assert np.max(np.abs(composited(layers) - combined)) <= 1e-5 * combined.max()
     caustics = layers["Caustics"]
@@ -94,7 +97,11 @@ def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path, 
     assert np.all(caustics[floor & ~shadow].sum() < 0.2 * combined[floor & ~shadow].sum())
 
 
-def test_caustics_pass_is_zero_without_specular_surfaces(scenes, tmp_path):
-    layers, _ = render(scenes, tmp_path, "cornell.blend", passes=2)
-    assert layers["Combined"].max() > 0.1
+@pytest.mark.parametrize("algorithm", ["pt", "sppm"])
+def test_caustics_pass_is_zero_without_specular_surfaces(scenes, tmp_path, algorithm):
+    layers, stats = render(scenes, tmp_path, "cornell.blend", algorithm=algorithm, passes=2, photons_per_pass=20000)
+    assert stats["algorithm"] == algorithm and not [w for w in stats["warnings"] if "render pass" in w]
+    combined = layers["Combined"][..., :3]
+    assert combined.max() > 0.1
+    assert np.max(np.abs(composited(layers) - combined)) <= 1e-5 * combined.max()
     assert np.all(layers["Caustics"] == 0.0)

@@ -192,12 +192,13 @@ def mirror_sds_scene(size=32, params=MIRROR):
     return Scene(geometry=scene.geometry, materials=scene.materials, lights=scene.lights, camera=cam)
 
 
-def mirror_sds_exact(scene, params=MIRROR, ss=4, with_mirror_share=False):
+def mirror_sds_exact(scene, params=MIRROR, ss=4, with_mirror_share=False, radiance=None):
     """Exact image of mirror_sds_scene, box-filtered over ss x ss stratified sub-pixel rays
     (the core camera's own ray generation): each ray is followed analytically to the floor,
     via the mirror rectangle when it hits that first (reflectance 1), and the floor's exact
-    radiance (mirror_floor_radiance) is taken there.  With ``with_mirror_share`` also the
-    share of each pixel's sub-pixel rays that see the floor via the mirror."""
+    radiance (mirror_floor_radiance, or ``radiance(X, Y)``: a part of it) is taken there.
+    With ``with_mirror_share`` also the share of each pixel's sub-pixel rays that see the
+    floor via the mirror."""
     from kaustika.core.camera import CameraRays
     cam = scene.camera
     rays = CameraRays(cam, filter_width=0.0)
@@ -220,7 +221,8 @@ def mirror_sds_exact(scene, params=MIRROR, ss=4, with_mirror_share=False):
         floor = o2 + d2 * np.where(np.isfinite(t2), t2, 0.0)[:, None]
     fx0, fy0, fy1 = SDS_FLOOR
     on_floor = np.isfinite(t2) & (floor[:, 0] < mx) & (floor[:, 0] > fx0) & (floor[:, 1] > fy0) & (floor[:, 1] < fy1)
-    L = np.where(on_floor, mirror_floor_radiance(floor[:, 0], floor[:, 1], params), 0.0)
+    radiance = radiance or (lambda X, Y: mirror_floor_radiance(X, Y, params))
+    L = np.where(on_floor, radiance(floor[:, 0], floor[:, 1]), 0.0)
     image = L.reshape(cam.height, cam.width, len(u)).mean(axis=-1)
     if with_mirror_share:
         return image, (on_mirror & on_floor).reshape(cam.height, cam.width, len(u)).mean(axis=-1)

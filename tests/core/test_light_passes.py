@@ -18,7 +18,7 @@ from kaustika.core.render import render_film
 from kaustika.core.scene import Materials
 from kaustika.core.settings import RenderSettings
 
-from builders import cornell_scene
+from builders import MIRROR, cornell_scene, mirror_floor_radiance, mirror_sds_exact, mirror_sds_scene
 
 FLOAT32_SUM = 1e-5
 
@@ -50,7 +50,10 @@ def settings(**values):
     return RenderSettings.from_mapping({"seed": 4, "algorithm": "pt", "passes": 4, "processes": 1, **values})
 
 
-@pytest.mark.parametrize("algorithm,extra", [("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False})])
+@pytest.mark.parametrize("algorithm,extra", [
+    ("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False}),
+    ("sppm", {"photons_per_pass": 3000}), ("ppm", {"photons_per_pass": 3000}), ("pppm", {"photons_per_pass": 3000}),
+])
 def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):
     scene = glossy_box()
     plain, _ = render_film(scene, settings(algorithm=algorithm, **extra))
@@ -67,29 +70,88 @@ def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):
              for lobe in ("Diffuse", "Glossy") for name in (f"{lobe} Direct", f"{lobe} Indirect")}
     assert min(share.values()) > 0.01, share
     assert np.all(images["Transmission Color"] == 0.0) and np.all(images["Caustics"] == 0.0)
+    if split.progressive is not None:
+        # sppm's and ppm's running estimate (tau / (N_e pi R^2)) is split by the same rule
+        # as its whole: its passes (all Indirect, its Color 0) add up to it, to rounding.
+        lights = list(split.light_passes)
+        indirect = sum(split.progressive_light[:, lights.index(f"{lobe} Indirect")] for lobe in LOBES)
+        assert split.progressive.max() > 0.1 * combined.max()
+        np.testing.assert_allclose(indirect, split.progressive, rtol=1e-9, atol=1e-12 * split.progressive.max())
+
+
+NO_MIRROR = dict(MIRROR, mirror_z=(0.0, 0.0))
+
+
+def by_the_mirror(X, Y):
+    """The part of the floor's light in mirror_sds_scene that came by the mirror (L S D)."""
+    return mirror_floor_radiance(X, Y) - mirror_floor_radiance(X, Y, NO_MIRROR)
+
+
+@pytest.mark.parametrize("algorithm", ["sppm", "ppm", "pppm"])
+def test_the_progressive_mappers_caustics_pass_is_the_light_that_came_by_the_mirror(algorithm):
+    """mirror_sds_scene: a point lamp beside a mirror over a diffuse floor, seen directly
+    (E D) and in the mirror (E S D).  The Caustics pass is the floor's light that came by the
+    mirror, exactly known, in both parts of the view; where the floor is seen in the mirror,
+    it is a part of the mirror's Glossy Indirect.  Tolerance: the ratio of the sums over
+    each part, measured over 20 seeds (4 passes of 20k photons, 16 x 16): mean 1.005-1.022,
+    s.d. 0.025-0.034 (ppm by the mirror 0.058: its visible points are fixed, not spread over
+    the pixel); 0.25 is 4.3 s.d. of the worst, and the wrong filings give 0 (no caustic
+    found) or about 5 to 7 (all the floor's light taken for the caustic)."""
+    scene = mirror_sds_scene(16)
+    exact, via_mirror = mirror_sds_exact(scene, with_mirror_share=True, radiance=by_the_mirror)
+    film, stats = render_film(scene, settings(algorithm=algorithm, photons_per_pass=20000), light_passes=NAMES)
+    assert not stats.warnings, stats.warnings
+    images = film.light_pass_images()
+    combined = film.image()[..., :3]
+    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
+    caustics = images["Caustics"][..., 0]
+    for part in (via_mirror == 0.0, via_mirror == 1.0):
+        assert part.sum() > 50
+        assert abs(caustics[part].sum() / exact[part].sum() - 1.0) < 0.25, (caustics[part].sum(), exact[part].sum())
+    mirror = via_mirror == 1.0
+    glossy = (images["Glossy Indirect"] * images["Glossy Color"])[..., 0]
+    assert np.all(caustics[mirror] <= glossy[mirror] + FLOAT32_SUM * combined.max())
+    assert np.all(images["Diffuse Color"][mirror] == 0.0)
+
+
+def test_a_progressive_estimate_that_combined_drops_is_dropped_from_the_passes_too():
+    """A pixel whose running estimate is not finite loses it in Combined (core.film) and in
+    its lighting passes alike, so they still add up; the other pixels keep theirs."""
+    from kaustika.core.film import Film
+    names = ("Diffuse Indirect", "Diffuse Color")
+    film = Film(2, 1, names)
+    film.add_samples(np.arange(2), np.full((2, 3), 0.5), np.array([[[0.5] * 3, [1.0] * 3]] * 2))
+    film.progressive = np.array([[np.nan, 0.0, 0.0], [0.25, 0.25, 0.25]])
+    film.progressive_light = np.array([[[np.nan, 0.0, 0.0], [0.0] * 3], [[0.25] * 3, [0.0] * 3]])
+    combined = film.image()[0, :, :3]
+    indirect = film.light_pass_images()["Diffuse Indirect"][0]
+    np.testing.assert_array_equal(combined, [[0.5] * 3, [0.75] * 3])
+    np.testing.assert_array_equal(indirect, combined)
 
 
 def test_a_direct_pass_brings_its_colour():
     assert wanted(["Glossy Indirect", "Emission"]) == ("Glossy Indirect", "Glossy Color", "Emission")
 
 
-@pytest.mark.parametrize("algorithm", ["vcm", "sppm"])
+@pytest.mark.parametrize("algorithm", ["vcm", "lt"])
 def test_an_algorithm_that_cannot_split_warns_once_and_leaves_them_out(algorithm):
-    film, stats = render_film(cornell_scene(size=8), settings(algorithm=algorithm, passes=1, photons_per_pass=500,
-                                                               light_paths=64), light_passes=NAMES)
+    film, stats = render_film(cornell_scene(size=8), settings(algorithm=algorithm, passes=1, light_paths=64),
+                              light_passes=NAMES)
     warned = [w for w in stats.warnings if "render passes" in w]
     assert len(warned) == 1 and algorithm in warned[0] and "'Diffuse Direct'" in warned[0], stats.warnings
     assert film.light_pass_images() == {}
 
 
-def test_parts_and_worker_processes_carry_the_passes_exactly(tmp_path, monkeypatch):
-    """Two parts, each with a worker process: their merged passes are the one-process render's."""
+@pytest.mark.parametrize("extra", [{}, {"algorithm": "pppm", "photons_per_pass": 3000}])
+def test_parts_and_worker_processes_carry_the_passes_exactly(tmp_path, monkeypatch, extra):
+    """Two parts, each with a worker process: their merged passes are the one-process render's
+    (pt's, and pppm's: its passes are independent estimates, sppm's and ppm's are not)."""
     monkeypatch.setattr(core_render, "MIN_REMAINING_SECONDS", 0.0)
     scene = glossy_box(size=12)
-    one, _ = render_film(scene, settings(passes=6), light_passes=NAMES)
+    one, _ = render_film(scene, settings(passes=6, **extra), light_passes=NAMES)
     paths = []
     for k in (1, 2):
-        part = settings(passes=6, part_count=2, part_index=k, processes=2)
+        part = settings(passes=6, part_count=2, part_index=k, processes=2, **extra)
         film, stats = render_film(scene, part, light_passes=NAMES)
         assert stats.counters.get("worker_passes", 0) >= 1
         paths.append(write_part(str(tmp_path / f"p{k}.kpart.npz"), film, scene, part, stats))
