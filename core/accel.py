@@ -46,9 +46,9 @@ def warm_up() -> None:
     (float32 corner data, as core.scene.Geometry holds it)."""
     one = np.zeros((1, 3))
     corners = np.zeros((1, 3, 3), np.float32)
-    GK.triangle_frames(corners, one.copy(), np.zeros(1))
+    GK.triangle_frames(corners, np.zeros(1, np.int64), one.copy(), np.zeros(1))
     for width in (0, 2):
-        GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), corners, one, corners,
+        GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), corners, corners,
                    np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
                    np.zeros(1, np.int64), np.zeros((1, width)))
     # engine.export's instance placement (float64 local corners, float32 UVs and output).
@@ -78,10 +78,9 @@ class Accelerator:
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         # The float32 corners themselves (the kernels read them as float64): no float64 copy.
+        # Triangles' normals and areas are computed where they are read (frames_of, and the
+        # surface kernel), not held per row (32 B a row: 299 MiB for 9.8 M rows).
         self.vertices = np.ascontiguousarray(geometry.vertices, np.float32)
-        self.tri_normal = np.empty((geometry.count, 3))
-        self.tri_area = np.empty(geometry.count)
-        GK.triangle_frames(self.vertices, self.tri_normal, self.tri_area)
         self._embree = None
         self._instanced = None
         self.instanced = False      # traced through Embree instances (core.embree)
@@ -195,9 +194,23 @@ class Accelerator:
         mat = np.empty(n, np.int64)
         attrs = np.empty((n, width))
         GK.surface(np.asarray(prim, np.int64), np.asarray(u, np.float64), np.asarray(v, np.float64), self.vertices,
-                   self.tri_normal, corner_normals, material,
+                   corner_normals, material,
                    corner_attrs if width else np.zeros((1, 3, 0), np.float32), p, ng, ns, mat, attrs)
         return p, ng, ns, mat, (attrs if width else None)
+
+    def frames_of(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        """Unit geometric normals (N,3) and areas (N,) of triangles ``rows``
+        (core.geometry_kernels.frame: what the surface kernel computes at a hit)."""
+        rows = np.atleast_1d(np.asarray(rows, np.int64))
+        normal, area = np.empty((len(rows), 3)), np.empty(len(rows))
+        GK.triangle_frames(self.vertices, rows, normal, area)
+        return normal, area
+
+    def normal_of(self, rows) -> np.ndarray:
+        return self.frames_of(rows)[0]
+
+    def area_of(self, rows) -> np.ndarray:
+        return self.frames_of(rows)[1]
 
     def offset_scale(self, p: np.ndarray) -> np.ndarray:
         """Distance to push a spawned ray off a surface at p (float32-safe, scale-relative)."""

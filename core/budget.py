@@ -32,9 +32,10 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   tracemalloc on the export of 50 linked duplicates of one 20,000-triangle grid
   (tests/blender/test_memory.py, the place_instances kernel loaded before: numba's first
   load is not the scene's): peak 109.29 B per world-space triangle, the figure 109.29.
-**Acceleration structure** (core.accel.Accelerator): face normal 24 + area 8 = 32 B kept
-  (the kernels read the geometry's float32 corners, no float64 copy), plus Embree's copy of
-  the mesh and its BVH, at the build's peak: ACCEL_BYTES_PER_TRIANGLE, measured (below).
+**Acceleration structure** (core.accel.Accelerator): nothing kept per triangle (its normal
+  and area are computed where they are read, and the kernels read the geometry's float32
+  corners, no float64 copy), plus Embree's copy of the mesh and its BVH, at the build's
+  peak: ACCEL_BYTES_PER_TRIANGLE, measured (below).
 
 The photon pass's estimate:
 
@@ -83,11 +84,11 @@ LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4 + 36                       
 INSTANCE_BYTES = 1024
 # The acceleration structure at its peak, measured: the rise of the peak resident set
 # (VmHWM, reset just before, the kernels loaded) of a fresh process building
-# core.accel.Accelerator (its face normals and areas, then embreex 4.4.0.post1's
-# TriangleMesh copy, 60 B, and the BVH built at the first query) over a scattered soup of
-# small triangles: 209.1 B/triangle at 400k, 206.9 at 2M (284.6 and 278.7 while it held a
-# float64 copy of the corners).  embreex alone over the same 2M float32 triangles: 160-164 B
-# at the peak, 128-141 B kept after the build.  tests/core/test_memory.py repeats the 400k
+# core.accel.Accelerator (embreex 4.4.0.post1's TriangleMesh copy, 60 B, and the BVH
+# built at the first query) over a scattered soup of small triangles: 176.9-177.6 B/triangle
+# at 400k (209.1-209.4 while it held face normals and areas, 32 B; 206.9 at 2M then; 284.6
+# and 278.7 while it held a float64 copy of the corners).  embreex alone over the same 2M
+# float32 triangles: 160-164 B at the peak, 128-141 B kept after the build.  tests/core/test_memory.py repeats the 400k
 # soup and checks the figure bounds it.
 ACCEL_BYTES_PER_TRIANGLE = 240
 

@@ -9,20 +9,35 @@ import numpy as np
 from .jit import device, kernel
 
 
+@device
+def frame(vertices, t):
+    """Triangle t's unit geometric normal (from the winding: (v1 - v0) x (v2 - v0), zero for
+    a degenerate one) and its area, in float64 from the float32 corners."""
+    # np.float64, not float(): numba's float() of a float32 stays float32.
+    x0, y0, z0 = np.float64(vertices[t, 0, 0]), np.float64(vertices[t, 0, 1]), np.float64(vertices[t, 0, 2])
+    ax, ay, az = vertices[t, 1, 0] - x0, vertices[t, 1, 1] - y0, vertices[t, 1, 2] - z0
+    bx, by, bz = vertices[t, 2, 0] - x0, vertices[t, 2, 1] - y0, vertices[t, 2, 2] - z0
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    length = math.sqrt(cx * cx + cy * cy + cz * cz)
+    scale = length if length > 0.0 else 1.0
+    return cx / scale, cy / scale, cz / scale, 0.5 * length
+
+
 @kernel
-def surface(prim, u, v, verts, tri_normal, corner_normals, material, corner_attrs, p, ng, ns, mat, attrs):
-    """Per hit (triangle prim, barycentrics u, v): the point p, the geometric normal ng,
-    the shading normal ns interpolated from the corners (ng where that is degenerate or not
-    finite), the material and the corner attributes (UVs, or core.scene's surface
-    attributes) interpolated into ``attrs`` (width 0: none)."""
+def surface(prim, u, v, verts, corner_normals, material, corner_attrs, p, ng, ns, mat, attrs):
+    """Per hit (triangle prim, barycentrics u, v): the point p, the geometric normal ng
+    (the triangle's frame), the shading normal ns interpolated from the corners (ng where
+    that is degenerate or not finite), the material and the corner attributes (UVs, or
+    core.scene's surface attributes) interpolated into ``attrs`` (width 0: none)."""
     width = attrs.shape[1]
     for i in range(len(prim)):
         t = prim[i]
         b1, b2 = u[i], v[i]
         b0 = 1.0 - b1 - b2
+        g0, g1, g2, _ = frame(verts, t)
+        ng[i, 0], ng[i, 1], ng[i, 2] = g0, g1, g2
         for k in range(3):
             p[i, k] = b0 * verts[t, 0, k] + b1 * verts[t, 1, k] + b2 * verts[t, 2, k]
-            ng[i, k] = tri_normal[t, k]
         n0 = b0 * corner_normals[t, 0, 0] + b1 * corner_normals[t, 1, 0] + b2 * corner_normals[t, 2, 0]
         n1 = b0 * corner_normals[t, 0, 1] + b1 * corner_normals[t, 1, 1] + b2 * corner_normals[t, 2, 1]
         n2 = b0 * corner_normals[t, 0, 2] + b1 * corner_normals[t, 1, 2] + b2 * corner_normals[t, 2, 2]
@@ -30,26 +45,17 @@ def surface(prim, u, v, verts, tri_normal, corner_normals, material, corner_attr
         if length > 1e-12 and math.isfinite(n0) and math.isfinite(n1) and math.isfinite(n2):
             ns[i, 0], ns[i, 1], ns[i, 2] = n0 / length, n1 / length, n2 / length
         else:
-            ns[i, 0], ns[i, 1], ns[i, 2] = tri_normal[t, 0], tri_normal[t, 1], tri_normal[t, 2]
+            ns[i, 0], ns[i, 1], ns[i, 2] = g0, g1, g2
         mat[i] = material[t]
         for k in range(width):
             attrs[i, k] = b0 * corner_attrs[t, 0, k] + b1 * corner_attrs[t, 1, k] + b2 * corner_attrs[t, 2, k]
 
 
 @kernel
-def triangle_frames(vertices, normal, area):
-    """Per triangle: its unit geometric normal (from the winding: (v1 - v0) x (v2 - v0), zero
-    for a degenerate one) and its area, in float64 from the float32 corners."""
-    for t in range(vertices.shape[0]):
-        # np.float64, not float(): numba's float() of a float32 stays float32.
-        x0, y0, z0 = np.float64(vertices[t, 0, 0]), np.float64(vertices[t, 0, 1]), np.float64(vertices[t, 0, 2])
-        ax, ay, az = vertices[t, 1, 0] - x0, vertices[t, 1, 1] - y0, vertices[t, 1, 2] - z0
-        bx, by, bz = vertices[t, 2, 0] - x0, vertices[t, 2, 1] - y0, vertices[t, 2, 2] - z0
-        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-        length = math.sqrt(cx * cx + cy * cy + cz * cz)
-        area[t] = 0.5 * length
-        scale = length if length > 0.0 else 1.0
-        normal[t, 0], normal[t, 1], normal[t, 2] = cx / scale, cy / scale, cz / scale
+def triangle_frames(vertices, rows, normal, area):
+    """Per row r of ``rows``: triangle r's unit geometric normal and area (:func:`frame`)."""
+    for i in range(len(rows)):
+        normal[i, 0], normal[i, 1], normal[i, 2], area[i] = frame(vertices, rows[i])
 
 
 @kernel

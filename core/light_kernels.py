@@ -156,11 +156,11 @@ def sample_lamp(r, x, u1, u2):
 
 
 @kernel
-def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, tri_normal, tri_area, emitter_emission, world, has_env,
-                  env_rows, wi, dist, radiance, pdf, delta, emitter):
+def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, emitter_normal, emitter_area, emitter_emission, world,
+                  has_env, env_rows, wi, dist, radiance, pdf, delta, emitter):
     """One emitter sample per point x with u (N,3): emitter chosen by power (u0), then a
-    point or direction on it (u1, u2); a triangle emitter's radiance is its row of
-    ``emitter_emission``.  Outputs filled; pdf includes the selection.  Rows
+    point or direction on it (u1, u2); a triangle emitter's normal, area and radiance are
+    its rows of ``emitter_normal``, ``emitter_area`` and ``emitter_emission``.  Outputs filled; pdf includes the selection.  Rows
     that pick the world while an environment map is set are only marked (env_rows) and
     keep pdf 0, for core.lights to sample the map."""
     world_uniform = 1.0 / (4.0 * math.pi)
@@ -191,10 +191,10 @@ def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, tri_normal, tri_ar
             d = math.sqrt(d2)
             sd = d if d > 0.0 else 1.0
             w = (dv[0] / sd, dv[1] / sd, dv[2] / sd)
-            cos_l = abs(w[0] * tri_normal[tri, 0] + w[1] * tri_normal[tri, 1] + w[2] * tri_normal[tri, 2])
+            cos_l = abs(w[0] * emitter_normal[e, 0] + w[1] * emitter_normal[e, 1] + w[2] * emitter_normal[e, 2])
             if cos_l > 1e-8 and d > 0.0:
                 l0, l1, l2 = emitter_emission[e, 0], emitter_emission[e, 1], emitter_emission[e, 2]
-                p = d2 / max(tri_area[tri] * cos_l, 1e-300)
+                p = d2 / max(emitter_area[e] * cos_l, 1e-300)
         elif not has_env:
             w = uniform_sphere(u1, u2)
             l0, l1, l2 = world[0], world[1], world[2]

@@ -146,7 +146,7 @@ class LightSet:
         if geo.count and len(self.material_emission):
             material_luminance = luminance(self.material_emission)
             candidates = np.nonzero((material_luminance > 0.0)[geo.material])[0]
-            tri_power = 2.0 * np.pi * accel.tri_area[candidates] * material_luminance[geo.material[candidates]]
+            tri_power = 2.0 * np.pi * accel.area_of(candidates) * material_luminance[geo.material[candidates]]
             self.tri_ids = candidates[tri_power > 0.0]
             tri_power = tri_power[tri_power > 0.0]
         else:
@@ -174,6 +174,10 @@ class LightSet:
         # world sample theirs from their own tables).
         self.emitter_emission = np.zeros((len(self.kind), 3))
         self.emitter_emission[L:L + len(self.tri_ids)] = self.emission_of(self.tri_ids)
+        # ... and a triangle emitter's normal and area.
+        self.emitter_normal, self.emitter_area = np.zeros((len(self.kind), 3)), np.zeros(len(self.kind))
+        self.emitter_normal[L:L + len(self.tri_ids)], self.emitter_area[L:L + len(self.tri_ids)] = \
+            accel.frames_of(self.tri_ids)
         self.lamp_prob = self.prob[:L]
         self.world_prob = float(self.prob[-1]) if len(self.prob) else 0.0
         self.has_world = world_power > 0.0
@@ -199,7 +203,7 @@ class LightSet:
         on_surface = self.kind[emitter] == KIND_TRIANGLE
         normals = np.zeros((len(emitter), 3))
         if np.any(on_surface):
-            normals[on_surface] = self.accel.tri_normal[self.index[emitter[on_surface]]]
+            normals[on_surface] = self.emitter_normal[emitter[on_surface]]
         return on_surface, normals
 
     # -- next-event estimation -------------------------------------------------------------------
@@ -218,8 +222,8 @@ class LightSet:
             return LightSample(wi, dist, rad, pdf, delta, emitter)
         env_rows = np.zeros(n, bool)
         LK.sample_lights(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(u, np.float64), self.cdf,
-                         self.prob, self.kind, self.index, self.lamp_rows, self.accel.vertices, self.accel.tri_normal,
-                         self.accel.tri_area, self.emitter_emission, self.world, self.env is not None, env_rows, wi, dist,
+                         self.prob, self.kind, self.index, self.lamp_rows, self.accel.vertices, self.emitter_normal,
+                         self.emitter_area, self.emitter_emission, self.world, self.env is not None, env_rows, wi, dist,
                          rad, pdf, delta, emitter)
         if self.env is not None and np.any(env_rows):
             r = np.nonzero(env_rows)[0]
@@ -234,8 +238,9 @@ class LightSet:
         d = p - x_prev
         d2 = dot(d, d)
         w = d / np.sqrt(np.maximum(d2, 1e-300))[:, None]
-        cos_l = np.abs(dot(w, self.accel.tri_normal[tri]))
-        return self.triangle_prob(tri) * d2 / np.maximum(self.accel.tri_area[tri] * cos_l, 1e-300)
+        normal, area = self.accel.frames_of(tri)
+        cos_l = np.abs(dot(w, normal))
+        return self.triangle_prob(tri) * d2 / np.maximum(area * cos_l, 1e-300)
 
     def emission_of(self, rows: np.ndarray) -> np.ndarray:
         """Emitted radiance (N,3) of Geometry rows (their material's)."""

@@ -104,11 +104,11 @@ class MediumTracer:
             tri = int(hits.prim[0])
             m = int(self.tri_medium[tri])
             if m >= 0:
-                leaving = float(self.accel.tri_normal[tri] @ d[0]) > 0.0
+                leaving = float(self.accel.normal_of(tri)[0] @ d[0]) > 0.0
                 balance[m] = balance.get(m, 0) + (1 if leaving else -1)
             p = self.accel.surface(hits.prim, hits.u, hits.v, self.accel.geometry.normals,
                                    self.accel.geometry.material, None)[0]
-            o = self.accel.spawn(p, self.accel.tri_normal[hits.prim], d)
+            o = self.accel.spawn(p, self.accel.normal_of(hits.prim), d)
         for m, count in sorted(balance.items()):
             entries.extend([m] * max(count, 0))
         entries = entries[:MK.STACK_DEPTH]
@@ -151,7 +151,7 @@ class MediumTracer:
         (one row each): enter or leave the triangles' media."""
         if len(rows) == 0:
             return
-        entering = np.einsum("ij,ij->i", direction, self.accel.tri_normal[tri]) < 0.0
+        entering = np.einsum("ij,ij->i", direction, self.accel.normal_of(tri)) < 0.0
         MK.enter_exit(np.asarray(rows, np.int64), stack, self.tri_medium[tri], entering)
 
     def cross_bounces(self, stack, rows, mat, ng, wo, wi) -> None:
@@ -226,7 +226,7 @@ class MediumTracer:
             self.cross(stack, crossing_rows, tri, d[crossing_rows])
             p = self.accel.surface(tri, u[crossing_rows], v[crossing_rows], self.accel.geometry.normals,
                                    self.accel.geometry.material, None)[0]
-            origin = self.accel.spawn(p, self.accel.tri_normal[tri], d[crossing_rows])
+            origin = self.accel.spawn(p, self.accel.normal_of(tri), d[crossing_rows])
             t_start[crossing_rows] = t_end[crossing_rows]
             nxt = self.accel.intersect(origin, d[crossing_rows], tmax[crossing_rows] - t_start[crossing_rows])
             prim[crossing_rows], u[crossing_rows], v[crossing_rows] = nxt.prim, nxt.u, nxt.v
@@ -285,7 +285,7 @@ class MediumTracer:
             self.cross(stack, r, tri, d[r])
             p = self.accel.surface(tri, hits.u[c], hits.v[c], self.accel.geometry.normals,
                                    self.accel.geometry.material, None)[0]
-            o = self.accel.spawn(p, self.accel.tri_normal[tri], d[r])
+            o = self.accel.spawn(p, self.accel.normal_of(tri), d[r])
             remaining[r] = remaining[r] - hits.t[c]
             rows = r
         return tr

@@ -213,13 +213,14 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
         v = lights.accel.vertices[tri].astype(np.float64)
         o[rows] = (1.0 - b1 - b2)[:, None] * v[:, 0] + b1[:, None] * v[:, 1] + b2[:, None] * v[:, 2]
         side = np.where(u[rows, 3] < 0.5, 1.0, -1.0)
-        nrm = lights.accel.tri_normal[tri] * side[:, None]
+        normal, area = lights.accel.frames_of(tri)
+        nrm = normal * side[:, None]
         t, s = orthonormal_basis(nrm)
         u2 = np.stack([np.where(side > 0, 2 * u[rows, 3], 2 * u[rows, 3] - 1), u[rows, 4]], axis=1)
         local = cosine_hemisphere(np.clip(u2, 0, 1 - 1e-12))
         d[rows] = to_world(local, t, s, nrm)
-        flux[rows] = lights.emission_of(tri) * (2.0 * np.pi * lights.accel.tri_area[tri])[:, None]
-        epdf[rows] = local[:, 2] / (2.0 * np.pi * np.maximum(lights.accel.tri_area[tri], 1e-300))
+        flux[rows] = lights.emission_of(tri) * (2.0 * np.pi * area)[:, None]
+        epdf[rows] = local[:, 2] / (2.0 * np.pi * np.maximum(area, 1e-300))
         ecos[rows] = local[:, 2]
         if aim is not None:
             # Both sides emit: the own density is |cos| / (2 pi), on whichever side w leaves.

@@ -1080,7 +1080,7 @@ def section_cancel_latency(quick: bool) -> list[str]:
 
     def batch_of(n, seed):
         pos, t = _surface_points(tris, n, seed)
-        nrm = ctx.accel.tri_normal[t].astype(np.float32)
+        nrm = ctx.accel.normal_of(t).astype(np.float32)
         flux = np.full((n, 3), 1.0 / n, np.float32)
         return kp.PhotonBatch(pos, nrm, flux, nrm, scene.geometry.material[t].astype(np.int32))
 

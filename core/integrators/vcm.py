@@ -198,8 +198,9 @@ class VertexMerging(Integrator):
         tri = kind == KIND_TRIANGLE
         if np.any(tri):
             t = index[tri]
-            area = np.maximum(self.ctx.accel.tri_area[t], 1e-300)
-            c = np.abs(dot(w_out[tri], self.ctx.accel.tri_normal[t]))
+            normal, area = self.ctx.accel.frames_of(t)
+            area = np.maximum(area, 1e-300)
+            c = np.abs(dot(w_out[tri], normal))
             direct[tri], epdf[tri], cos_l[tri] = 1.0 / area, c / (2.0 * np.pi * area), c
         world = kind == KIND_WORLD
         if np.any(world):   # uniform, or the environment map's importance pdf (core.lights)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from kaustika.core.integrators.common import RenderContext
+from kaustika.core.lights import KIND_TRIANGLE
 from kaustika.core.photons import emit
 from kaustika.core.render import RenderStats
 from kaustika.core.scene import Camera, Lights, Materials, Scene
@@ -138,7 +139,7 @@ def test_emission_and_selection_of_rows_come_from_their_materials():
     assert np.all(prob[:2] == 0.0) and np.all(prob[2:] > 0.0)
     assert prob.sum() == pytest.approx(1.0)          # no lamps, no world: the triangles are all
     # Power-proportional: area x luminance (each quad's two triangles have equal area).
-    area = ctx.accel.tri_area
+    area = ctx.accel.area_of(rows)
     lum = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     lum[2:4] = lights.emission_of(np.array([2]))[0] @ [0.2126, 0.7152, 0.0722]
     lum[4:6] = 0.5
@@ -148,3 +149,11 @@ def test_emission_and_selection_of_rows_come_from_their_materials():
     hit = ls.pdf > 0
     np.testing.assert_array_equal(ls.radiance[hit], lights.emission_of(picked[hit]))
     assert set(picked[hit]) == {2, 3, 4, 5}
+    # The frames are computed where read: the surface kernel's ng at a hit is the row's
+    # normal_of, and areas are the triangles' (the floor quad's halves: 2 each).
+    normal, area = ctx.accel.frames_of(rows)
+    np.testing.assert_allclose(area[:2], 2.0, rtol=1e-7)
+    np.testing.assert_allclose(normal[:2], [[0.0, 0.0, 1.0]] * 2, atol=1e-12)
+    ng = ctx.accel.surface(rows, np.full(len(rows), 0.2), np.full(len(rows), 0.3), geo.normals, geo.material, None)[1]
+    np.testing.assert_array_equal(ng, normal)
+    np.testing.assert_array_equal(lights.emitter_normal[lights.kind == KIND_TRIANGLE], normal[2:])

@@ -152,9 +152,9 @@ ACCEL_PEAK = textwrap.dedent(r"""
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="measured with Linux's peak resident set (VmHWM)")
 def test_acceleration_structure_figure_bounds_embree_and_the_accelerator():
-    """A fresh process: building the Accelerator (its face normals and areas, Embree's mesh
-    and BVH) over 400k triangles raises the peak resident memory by no more than the
-    per-triangle figure (measured: 209.1 B of the 240)."""
+    """A fresh process: building the Accelerator (Embree's mesh and BVH) over 400k triangles
+    raises the peak resident memory by no more than the per-triangle figure (measured: 177.6 B
+    of the 240; 209.1 while it kept face normals and areas)."""
     n = 400_000
     proc = subprocess.run([sys.executable, "-c", ACCEL_PEAK, str(n)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
