@@ -1267,15 +1267,23 @@ def reset_peak():
 
 loaded = peak_rss()
 reset = reset_peak()
-t0 = time.perf_counter()
-if renderer == "cycles":
-    batch.render_cycles(scene, out, samples=1, threads=os.cpu_count())
-    stats = {}
-else:
-    batch.apply_overrides(scene, algorithm="pt", passes=1, sets=[("processes", 1)])
-    batch.render(scene, out)
-    stats = batch.last_stats()
-wall = time.perf_counter() - t0
+walls = []
+for _ in range(2):      # the first F12 of the process, then a second one in the same session
+    t0 = time.perf_counter()
+    if renderer == "cycles":
+        batch.render_cycles(scene, out, samples=1, threads=os.cpu_count())
+        stats = {}
+    else:
+        batch.apply_overrides(scene, algorithm="pt", passes=1, sets=[("processes", 1)])
+        batch.render(scene, out)
+        stats = batch.last_stats()
+    walls.append(time.perf_counter() - t0)
+    if len(walls) == 1:
+        first_stats = stats
+wall, second = walls
+stats = first_stats
+
+
 def vm_hwm():
     try:
         with open("/proc/self/status") as f:
@@ -1284,7 +1292,7 @@ def vm_hwm():
         return peak_rss()
 
 
-print("RESULT " + json.dumps({"wall": wall, "rss_loaded": loaded, "rss_peak": vm_hwm() if reset else peak_rss(),
+print("RESULT " + json.dumps({"wall": wall, "second": second, "rss_loaded": loaded, "rss_peak": vm_hwm() if reset else peak_rss(),
                               "size": [scene.render.resolution_x, scene.render.resolution_y],
                               "phases": stats.get("phases", {}), "export": stats.get("export", {})}))
 """
@@ -1320,6 +1328,7 @@ def section_instances(runs: int = 2) -> list[str]:
     best_k = min(kaustika, key=lambda r: r["wall"])
     best_c = min(cycles, key=lambda r: r["wall"])
     ratio = best_k["wall"] / max(best_c["wall"], 1e-9)
+    second_k, second_c = min(r["second"] for r in kaustika), min(r["second"] for r in cycles)
     width, height = best_k["size"]
 
     def mib(value):
@@ -1336,18 +1345,21 @@ def section_instances(runs: int = 2) -> list[str]:
              f"a sun, {width}x{height} px. Each render in a fresh process (`bpy.ops.render.render` through "
              "`engine/batch.py`, timed from the call to its return: for Kaustika `pt` with one pass this is "
              "F12 to the first finished pass; Cycles: 1 sample, CPU, every core), Kaustika's kernels "
-             f"already in the disk cache; {runs} runs each, alternated, best reported. Peak RSS = the "
-             "peak resident set during the render (Linux: VmHWM reset just before it; elsewhere the process's "
+             f"already in the disk cache; {runs} runs each, alternated, best reported; each process then "
+             "renders the file a second time. Peak RSS = the "
+             "peak resident set during the two renders (Linux: VmHWM reset just before them; elsewhere the process's "
              "getrusage peak); after loading = the process's peak before the render (bpy, the file, its "
              "evaluated geometry nodes).", "",
-             "| renderer | F12 to first pass, best [s] | all runs [s] | peak RSS in the render [MiB] | "
-             "peak RSS after loading [MiB] |",
-             "| --- | --- | --- | --- | --- |",
-             f"| Kaustika `pt`, 1 pass | {best_k['wall']:.2f} | {_runs(kaustika)} | "
+             "| renderer | F12 to first pass, best [s] | all runs [s] | second F12 in the same process, best [s] | "
+             "peak RSS in the renders [MiB] | peak RSS after loading [MiB] |",
+             "| --- | --- | --- | --- | --- | --- |",
+             f"| Kaustika `pt`, 1 pass | {best_k['wall']:.2f} | {_runs(kaustika)} | {second_k:.2f} | "
              f"{mib(best_k['rss_peak'])} | {mib(best_k['rss_loaded'])} |",
-             f"| Cycles, 1 sample | {best_c['wall']:.2f} | {_runs(cycles)} | "
+             f"| Cycles, 1 sample | {best_c['wall']:.2f} | {_runs(cycles)} | {second_c:.2f} | "
              f"{mib(best_c['rss_peak'])} | {mib(best_c['rss_loaded'])} |", "",
-             f"- **Kaustika / Cycles: {ratio:.1f}x** (goal: within 2x: **{'met' if ratio <= 2 else 'NOT met'}**)",
+             f"- **Kaustika / Cycles: {ratio:.1f}x** (goal: within 2x: **{'met' if ratio <= 2 else 'NOT met'}**); "
+             f"a second F12 in the same process (numba imported, kernels loaded, as in a Blender session "
+             f"after its first render): {second_k / max(second_c, 1e-9):.1f}x",
              "- Kaustika's phases in its best run: " + ", ".join(
                  f"{name} {float(phases.get(name, 0.0)):.2f} s" for name in order if name in phases)]
     return lines
