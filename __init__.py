@@ -1,14 +1,14 @@
 """Kaustika: a Blender render engine for caustics and hard light transport.
 
 Only registration lives here; ``engine/`` (render engine, export, command line) and
-``ui/`` (properties, panels) are imported lazily so that ``core/`` stays importable
+``ui/`` (panels, operators, presets) are imported lazily so that ``core/`` stays importable
 without bpy (``import kaustika.core`` does not load Blender).
 """
 
 
 def register():
-    from .ui import properties, panels
-    from .engine import render_engine
+    from .engine import properties, render_engine
+    from .ui import panels
 
     properties.register()
     render_engine.register()
@@ -16,8 +16,8 @@ def register():
 
 
 def unregister():
-    from .ui import properties, panels
-    from .engine import render_engine
+    from .engine import properties, render_engine
+    from .ui import panels
 
     panels.unregister()
     render_engine.unregister()

@@ -1,6 +1,6 @@
 """Every user-facing render setting, defined once.
 
-``ui/properties.py`` turns this table into Blender properties (with the same limits and
+``engine/properties.py`` turns this table into Blender properties (with the same limits and
 tooltips), the command line's ``--set NAME=VALUE`` parses against it, and
 :func:`validate` refuses out-of-range values with a reason before any work starts.
 """

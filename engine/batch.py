@@ -15,6 +15,7 @@ import numpy as np
 
 from ..core.settings import SETTINGS_BY_NAME, SettingsError
 from .inputs import InputError, check_output, check_scene_path, parse_resolution, parse_set
+from .properties import read_settings, set_setting
 
 ENGINE_ID = "KAUSTIKA"
 OUTPUT_FORMATS = {".exr": "OPEN_EXR", ".png": "PNG"}
@@ -111,7 +112,6 @@ def _first_line(ex) -> str:
 def apply_overrides(scene, *, resolution=None, frame=None, seed=None, algorithm=None,
                     passes=None, time_limit=None, sets=()) -> None:
     """Apply command-line style overrides to ``scene`` (validated, never clamped)."""
-    from ..ui.properties import read_settings, set_setting
     scene.render.engine = ENGINE_ID
     if scene.render.engine != ENGINE_ID:
         raise BatchError("the Kaustika engine is not registered", code=1)

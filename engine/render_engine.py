@@ -23,6 +23,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
+from .properties import read_settings
 from .status import TimeLeft, forget_auto_choices, remember_auto_choice, stop_reason
 
 ENGINE_ID = "KAUSTIKA"
@@ -138,7 +139,6 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
         try:
             result = self.begin_result(0, 0, width, height, layer=layer_name)
             stats_out.update(width=int(result.resolution_x), height=int(result.resolution_y))
-            from ..ui.properties import read_settings
             try:
                 settings = read_settings(scene)
             except SettingsError as ex:

@@ -31,6 +31,7 @@ import numpy as np
 from ..core.scene import Camera
 from ..core.settings import SettingsError
 from .export import thin_lens
+from .properties import read_settings, setting_changed_hooks
 from .status import TimeLeft, format_seconds, remember_auto_choice
 
 # The first image comes from a pass at this fraction of the resolution (per axis).
@@ -323,9 +324,12 @@ _sessions: "weakref.WeakSet[ViewportSession]" = weakref.WeakSet()
 
 
 def settings_changed(scene) -> None:
-    """A Kaustika setting of ``scene`` changed (ui/properties.py's update callback)."""
+    """A Kaustika setting of ``scene`` changed (engine.properties' update callback)."""
     for session in list(_sessions):
         session.update_settings(scene)
+
+
+setting_changed_hooks.append(settings_changed)
 
 
 class ViewportSession:
@@ -344,7 +348,6 @@ class ViewportSession:
     def update(self, depsgraph, view: ViewState | None = None) -> None:
         """view_update: export what changed, then restart (once) if anything did."""
         from . import export as export_mod
-        from ..ui.properties import read_settings
         scene = depsgraph.scene
         self.renderer.scene_name = scene.name
         view_changed = view is not None and view != self._view
@@ -374,7 +377,6 @@ class ViewportSession:
 
     def update_settings(self, scene) -> None:
         """Restart when ``scene`` is this session's and its settings differ from the last."""
-        from ..ui.properties import read_settings
         if self.closed or self._scene is None or scene.name != self.renderer.scene_name:
             return
         try:

@@ -26,7 +26,7 @@ def _blend_with_target(scenes, tmp_path, target):
     """scenes/cornell.blend with the property set in the panel's settings, saved as a copy."""
     import bpy
     from kaustika.engine import batch
-    from kaustika.ui.properties import set_setting
+    from kaustika.engine.properties import set_setting
     scene = batch.open_blend(os.path.join(scenes, "cornell.blend"))
     for name, value in (("algorithm", "pt"), ("passes", 4096), ("time_limit", 0.0), ("seed", 5),
                         ("noise_target", target)):

@@ -147,7 +147,7 @@ def test_first_frame_is_coarse_then_full_and_matches_f12(bpy, session):
     from kaustika.core.render import render
     from kaustika.engine import export
     from kaustika.engine.viewport import viewport_settings
-    from kaustika.ui.properties import read_settings
+    from kaustika.engine.properties import read_settings
     sizes = []
     original = session.renderer._publish
 

@@ -1,4 +1,5 @@
-"""``Scene.kaustika``: a PropertyGroup generated from :data:`core.settings.SETTINGS`.
+"""``Scene.kaustika``: a PropertyGroup generated from :data:`core.settings.SETTINGS`, and
+reading / writing it as a :class:`core.settings.RenderSettings`.
 
 Every row of the settings table becomes a Blender property with the same default, label,
 tooltip and limits, so a setting added to the table appears here (and in the panel, and on
@@ -20,12 +21,16 @@ def _int_limit(value, default):
     return int(max(INT32_MIN, min(INT32_MAX, value)))
 
 
+# Called with the scene whenever one of its Kaustika settings changes (engine.viewport adds
+# the rendered viewport's restart when it is first used).
+setting_changed_hooks: list = []
+
+
 def _setting_changed(group, context):
-    """Every setting's update callback: a running rendered viewport renders again with it.
-    (Assigning a Python-defined property does not tag the depsgraph, so view_update would
-    not hear of it.)"""
-    from ..engine import viewport
-    viewport.settings_changed(group.id_data)
+    """Every setting's update callback.  (Assigning a Python-defined property does not tag
+    the depsgraph, so view_update would not hear of it.)"""
+    for hook in setting_changed_hooks:
+        hook(group.id_data)
 
 
 def make_property(setting):
