@@ -91,6 +91,12 @@ INSTANCE_BYTES = 1024
 # float32 triangles: 160-164 B at the peak, 128-141 B kept after the build.  tests/core/test_memory.py repeats the 400k
 # soup and checks the figure bounds it.
 ACCEL_BYTES_PER_TRIANGLE = 240
+# Embree instances (core.embree), measured the same way: one 80-triangle mesh placed 20,000
+# / 100,000 times raised the peak by 630 / 590 B per instance (15.1 MB at 20,000 with the
+# rows' 1 B mask below, tests/core/test_memory.py, against the figure's 22.1 MB); a
+# 200,000-triangle mesh placed 10 times by 142 B per local triangle (under the flat figure,
+# which counts each mesh once); the build marks the rows instances cover, 1 B a row.
+EMBREE_INSTANCE_BYTES = 1024
 
 
 # A worker process (core.processes) before its scene: the interpreter, numpy, scipy, numba
@@ -180,8 +186,30 @@ def geometry_bytes(triangles: int, local_triangles: int = 0, instances: int = 0)
             + int(instances) * INSTANCE_BYTES)
 
 
-def accel_bytes(triangles: int) -> int:
-    return int(triangles) * ACCEL_BYTES_PER_TRIANGLE
+def accel_bytes(triangles: int, local_triangles: int = 0, instances: int = 0, instanced_rows: int = 0) -> int:
+    """The acceleration structure over ``triangles`` flat ones and, traced as Embree
+    instances (core.embree), ``instances`` of meshes of ``local_triangles`` in all that cover
+    ``instanced_rows`` rows of the geometry."""
+    return ((int(triangles) + int(local_triangles)) * ACCEL_BYTES_PER_TRIANGLE + int(instances) * EMBREE_INSTANCE_BYTES
+            + int(instanced_rows))
+
+
+def instancing_available() -> bool:
+    """Whether instanced meshes will be traced as Embree instances (core.embree's library)."""
+    # Imported here: engine.export imports this module at registration, and core.embree's
+    # kernels would bring numba along.
+    from .embree import library
+    return library() is not None
+
+
+def geometry_accel_bytes(geometry) -> int:
+    """accel_bytes of a Geometry as core.accel.Accelerator will build it: its instances as
+    Embree instances where the library is there, every row flat otherwise."""
+    inst = geometry.instances
+    if inst is None or not instancing_available():
+        return accel_bytes(geometry.count)
+    placed = inst.placed_triangles
+    return accel_bytes(geometry.count - placed, inst.local_triangles, inst.count, placed)
 
 
 def _gib(b: float) -> str:
@@ -217,13 +245,15 @@ def check_film_memory(width: int, height: int, available: int | None = None) -> 
 
 
 def check_export_memory(triangles: int, local_triangles: int, instances: int, width: int, height: int,
-                        available: int | None = None) -> int:
+                        available: int | None = None, shared: tuple[int, int, int] | None = None) -> int:
     """Before the export flattens the instances: their triangles (``instances`` of meshes of
     ``local_triangles`` in all, each read once), the acceleration structure over them and
-    the film."""
+    the film.  ``shared``: (rows, local triangles, instances) of the meshes placed more than
+    once, which the acceleration structure instances where it can (geometry_accel_bytes)."""
+    rows, local, count = shared if shared is not None and instancing_available() else (0, 0, 0)
     return check_memory([
         (geometry_bytes(triangles, local_triangles, instances), f"the geometry ({int(triangles):,} triangles)"),
-        (accel_bytes(triangles), "the acceleration structure"),
+        (accel_bytes(int(triangles) - rows, local, count, rows), "the acceleration structure"),
         film_need(width, height)], available)
 
 
@@ -233,7 +263,7 @@ def worker_bytes(scene) -> int:
     its one-pass films (none of which this process's budget counted: it holds its own)."""
     x0, y0, x1, y1 = scene.camera.render_region
     triangles = scene.geometry.count
-    return (WORKER_BASE_BYTES + triangles * (GEOMETRY_BYTES_PER_TRIANGLE + ACCEL_BYTES_PER_TRIANGLE)
+    return (WORKER_BASE_BYTES + triangles * GEOMETRY_BYTES_PER_TRIANGLE + geometry_accel_bytes(scene.geometry)
             + (x1 - x0) * (y1 - y0) * WORKER_FILM_BYTES_PER_PIXEL)
 
 
@@ -241,7 +271,7 @@ def check_render_memory(scene, available: int | None = None) -> int:
     """Before core.render makes its film and Embree scene (the geometry exists already)."""
     x0, y0, x1, y1 = scene.camera.render_region
     triangles = scene.geometry.count
-    return check_memory([(accel_bytes(triangles), f"the acceleration structure ({triangles:,} triangles)"),
+    return check_memory([(geometry_accel_bytes(scene.geometry), f"the acceleration structure ({triangles:,} triangles)"),
                          film_need(x1 - x0, y1 - y0)], available)
 
 

@@ -533,8 +533,10 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     # their geometry, the acceleration structure over it and the film must fit together.
     placed_meshes = [(len(meshes[key]["material"]), len(placed)) for key, placed in instances.items() if placed]
     x0, y0, x1, y1 = cam.render_region
+    shared = [(t, k) for t, k in placed_meshes if k > 1]      # instanced by core.accel where it can
     check_export_memory(sum(t * k for t, k in placed_meshes), sum(t for t, _ in placed_meshes), n_instances,
-                        x1 - x0, y1 - y0)
+                        x1 - x0, y1 - y0, shared=(sum(t * k for t, k in shared), sum(t for t, _ in shared),
+                                                  sum(k for _, k in shared)))
 
     geometry = place_instances([dict(meshes[key], instances=placed) for key, placed in instances.items() if placed],
                                check_break)

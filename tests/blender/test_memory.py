@@ -72,13 +72,14 @@ def _instanced_grids(bpy, instances: int) -> int:
 def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
     from kaustika.core import budget
     total = _instanced_grids(bpy, 100)                                  # ~2,000,000
-    need = budget.geometry_bytes(total, total // 100, 100) + budget.accel_bytes(total)     # 774 MiB
-    monkeypatch.setattr(budget, "available_memory", lambda: GiB // 2)
+    # The grid's 100 placements are Embree instances (core.embree): its BVH once, 100 instances.
+    need = budget.geometry_bytes(total, total // 100, 100) + budget.accel_bytes(0, total // 100, 100, total)  # ~210 MiB
+    monkeypatch.setattr(budget, "available_memory", lambda: GiB // 8)
     message, stats, peak = _render(bpy, tmp_path, 64, 48)
     assert f"for the geometry ({total:,} triangles)" in message, message
     assert "for the acceleration structure" in message and "for the film (64 x 48 px)" in message
     assert f"= {(need + budget.film_bytes(64, 48)) / MiB:.1f} MiB" in message
-    assert "this machine has 512.0 MiB available" in message
+    assert "this machine has 128.0 MiB available" in message
     # The one grid was read (its ~20,000 local triangles), its ~2,000,000 world-space
     # copies were not made: they alone would be 2,000,000 x 104 B = 198 MiB.
     assert peak < 64 * MiB, peak

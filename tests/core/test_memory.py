@@ -198,3 +198,76 @@ def test_workers_are_limited_by_their_own_copy_of_the_scene(monkeypatch):
     # The photon pass and the copy add up; without a copy, the old rule (one pass for this process).
     assert processes.affordable_workers(3, 10, 100, process_bytes=25) == 2      # (80 - 10) // 35
     assert processes.affordable_workers(3, 10, 100) == 3 and processes.affordable_workers(9, 10, 100) == 7
+
+
+INSTANCED_PEAK = textwrap.dedent(r"""
+    import json, sys
+    import numpy as np
+    from kaustika.core import budget
+    from kaustika.core.accel import Accelerator
+    from kaustika.core.scene import Geometry, Instances
+    n, t = int(sys.argv[1]), int(sys.argv[2])
+    rng = np.random.default_rng(2)
+    local = (rng.random((t, 3, 3)) * 0.1).astype(np.float32)
+    to_world = np.tile(np.eye(4), (n, 1, 1))
+    to_world[:, :3, 3] = rng.random((n, 3)) * 100
+    rows = np.zeros((n * t, 3, 3), np.float32)       # the rows' corners: not what is measured
+    geometry = Geometry(vertices=rows, normals=rows, uvs=np.zeros((n * t, 3, 2), np.float32),
+                        material=np.zeros(n * t, np.int32))
+    geometry.instances = Instances(local=[local], mesh=np.zeros(n, np.int32), first_row=t * np.arange(n, dtype=np.int64),
+                                   to_world=to_world, mirrored=np.zeros(n, bool))
+    def peak():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    from kaustika.core import accel as accel_module
+    accel_module.warm_up()
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = peak()
+    accel = Accelerator(geometry, 100.0, threads=1)
+    assert accel.instanced
+    accel.intersect(np.array([[50.0, 50.0, 200.0]]), np.array([[0.0, 0.0, -1.0]]))
+    print(json.dumps({"peak_rise": peak() - before, "figure": budget.geometry_accel_bytes(geometry),
+                      "flat": budget.accel_bytes(geometry.count)}))
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="measured with Linux's peak resident set (VmHWM)")
+def test_instanced_acceleration_structure_figure_bounds_embree_instances():
+    """A fresh process: 20,000 Embree instances of one 80-triangle mesh raise the peak
+    resident memory by no more than core.budget's instanced figure (measured: 15.1 MB of
+    22.1), a small part of the flat figure for their 1.6 M rows (384 MB)."""
+    from kaustika.core import embree
+    if embree.library() is None:
+        pytest.skip(f"no Embree 4 library: {embree.unavailable()}")
+    proc = subprocess.run([sys.executable, "-c", INSTANCED_PEAK, "20000", "80"], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["peak_rise"] <= out["figure"], out
+    assert out["peak_rise"] >= 0.4 * out["figure"], out
+    assert out["figure"] < 0.1 * out["flat"], out
+
+
+def test_instanced_geometry_is_budgeted_as_instances_only_where_they_are_traced_so(monkeypatch):
+    """check_render_memory and the worker's copy count the instanced acceleration structure
+    where core.embree's library is there, the flat one otherwise (core.accel falls back)."""
+    from kaustika.core.scene import Instances
+    scene = cornell_scene(size=8)
+    g = scene.geometry
+    g = dataclasses.replace(g, instances=Instances(local=[g.vertices[:12].copy()], mesh=np.zeros(2, np.int32),
+                                                   first_row=np.array([0, 12], np.int64), to_world=np.tile(np.eye(4), (2, 1, 1)),
+                                                   mirrored=np.zeros(2, bool)))
+    scene = dataclasses.replace(scene, geometry=g)
+    monkeypatch.setattr(budget, "instancing_available", lambda: True)
+    instanced = budget.geometry_accel_bytes(g)
+    assert instanced == budget.accel_bytes(g.count - 24, 12, 2, 24)
+    assert budget.check_render_memory(scene, available=10**12) == instanced + budget.film_bytes(8, 8)
+    monkeypatch.setattr(budget, "instancing_available", lambda: False)
+    assert budget.geometry_accel_bytes(g) == budget.accel_bytes(g.count)
+    assert budget.check_render_memory(scene, available=10**12) == budget.accel_bytes(g.count) + budget.film_bytes(8, 8)
+    # The export's check before flattening: the shared meshes' rows as instances, or flat.
+    flat = budget.check_export_memory(1_000_000, 1000, 1000, 64, 64, available=10**12, shared=(1_000_000, 1000, 1000))
+    monkeypatch.setattr(budget, "instancing_available", lambda: True)
+    shared = budget.check_export_memory(1_000_000, 1000, 1000, 64, 64, available=10**12, shared=(1_000_000, 1000, 1000))
+    assert flat - shared == budget.accel_bytes(1_000_000) - budget.accel_bytes(0, 1000, 1000, 1_000_000)
