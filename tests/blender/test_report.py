@@ -145,9 +145,10 @@ def test_index_html_links_resolve_and_show_the_table(cornell_report):
         assert not os.path.isabs(link) and (out / link).is_file(), link
     assert page.count("<tr><td>cycles</td>") >= 2       # table rows (and the slope table)
     from kaustika.engine import report
+    from kaustika.engine import report_output
     with open(out / "errors.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    fit = report.slopes([report.Measurement(r["algorithm"], float(r["budget_seconds"]),
+    fit = report_output.slopes([report.Measurement(r["algorithm"], float(r["budget_seconds"]),
                                             float(r["seconds"]), relmse=float(r["relmse"]))
                          for r in rows])
     for algorithm, slope in fit.items():
@@ -309,21 +310,22 @@ kaustika.unregister()   # as Blender does before quitting (bpy 4.2 crashes at ex
 def test_plots_without_matplotlib(tmp_path, monkeypatch, bpy_session):
     """Blender does not ship matplotlib: the plot and the sheets fall back to plain rasters."""
     from kaustika.engine import report
+    from kaustika.engine import report_output
     from kaustika.engine.batch import read_image
-    monkeypatch.setattr(report, "_mpl", lambda: None)
+    monkeypatch.setattr(report_output, "_mpl", lambda: None)
     ms = [report.Measurement(a, b, b * 1.05, relmse=e / b) for a, e in (("pt", 0.2), ("cycles", 0.02))
           for b in (1.0, 2.0, 4.0)]
-    report.write_convergence_plot(str(tmp_path / "c.png"), ms)
+    report_output.write_convergence_plot(str(tmp_path / "c.png"), ms)
     plot = read_image(str(tmp_path / "c.png"))
     assert plot.shape[:2] == (440, 640) and (plot[..., :3] < 0.5).any()
     # The fallback writes text (OpenImageIO's render_text): the title band over the axes.
     assert (plot[:30, 100:540, :3] < 0.5).any()
     # The error maps are magma (matplotlib's magma(0.2) = #3b0f70, magma(1) = #fcfdbf).
-    assert np.allclose(report._magma(np.array([[0.2, 1.0]])) * 255, [[(59, 15, 112), (252, 253, 191)]], atol=3)
+    assert np.allclose(report_output._magma(np.array([[0.2, 1.0]])) * 255, [[(59, 15, 112), (252, 253, 191)]], atol=3)
     rng = np.random.default_rng(0)
     ref = rng.random((20, 30, 4)).astype(np.float32)
     images = {("pt", 1.0): ref * 1.1, ("pt", 2.0): ref * 0.9}
-    report.write_sheets(str(tmp_path / "i.png"), str(tmp_path / "e.png"), images, ref, ["pt"],
-                        [1.0, 2.0], report.crop_box(ref.shape))
+    report_output.write_sheets(str(tmp_path / "i.png"), str(tmp_path / "e.png"), images, ref, ["pt"],
+                               [1.0, 2.0], report_output.crop_box(ref.shape))
     assert read_image(str(tmp_path / "i.png")).shape[:2] == (28, 3 * 34 + 4)
     assert read_image(str(tmp_path / "e.png")).shape[:2] == (28, 2 * 34 + 4)
