@@ -51,7 +51,7 @@ def warm_up() -> None:
         GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), corners, corners,
                    np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
                    np.zeros(1, np.int64), np.zeros((1, width)))
-    # engine.export's instance placement (float64 local corners, float32 UVs and output).
+    # engine.meshes' instance placement (float64 local corners, float32 UVs and output).
     GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
                        np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
                        np.zeros((1, 3, 2), np.float32))

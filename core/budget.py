@@ -21,8 +21,8 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   not counted (Blender allocates it).
 **Geometry** (core.scene.Geometry, float32 world-space triangles): vertices 36 + shading
   normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped flag 1 = 105 B, allocated once at their final
-  size (engine.export.place_instances writes every instance straight into them), plus each
-  distinct mesh read once in local space (engine.export.mesh_arrays: float64 vertices 72 +
+  size (engine.meshes.place_instances writes every instance straight into them), plus each
+  distinct mesh read once in local space (engine.meshes.mesh_arrays: float64 vertices 72 +
   normals 72, float32 UVs 24, material index 4 + global material 4, and, for a mesh placed
   more than once, its float32 corners 36 for Embree instances (core.scene.Instances) = 212 B
   per local triangle, however many instances it has), plus INSTANCE_BYTES per instance (its

@@ -12,7 +12,7 @@ the function pointer passed in as an argument so the kernels stay in numba's dis
 
 Hits are reported in core.scene.Geometry's rows, which still hold every instance's
 world-space triangles (the surface, lights and every integrator read them): instance k's
-local triangle t is row first_row[k] + t, as engine.export.place_instances writes it.  A
+local triangle t is row first_row[k] + t, as engine.meshes.place_instances writes it.  A
 mirrored instance has its corners 1 and 2 swapped there, so its barycentrics swap too.
 Triangles of meshes placed once go into one triangle geometry of world-space corners.
 """

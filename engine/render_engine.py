@@ -23,6 +23,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
+from .camera import render_size
 from .properties import read_settings
 from .status import TimeLeft, forget_auto_choices, remember_auto_choice, stop_reason
 
@@ -134,7 +135,7 @@ class KaustikaRenderEngine(bpy.types.RenderEngine):
         scene = depsgraph.scene
         layer_name = depsgraph.view_layer.name
         render = scene.render
-        width, height = export_mod.render_size(render)
+        width, height = render_size(render)
         result = None
         try:
             result = self.begin_result(0, 0, width, height, layer=layer_name)

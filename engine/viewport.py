@@ -30,7 +30,7 @@ import numpy as np
 
 from ..core.scene import Camera
 from ..core.settings import SettingsError
-from .export import thin_lens
+from .camera import thin_lens
 from .properties import read_settings, setting_changed_hooks
 from .status import TimeLeft, format_seconds, remember_auto_choice
 

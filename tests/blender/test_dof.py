@@ -1,4 +1,4 @@
-"""Depth of field through Blender (engine/export.py's thin lens against Cycles on the same
+"""Depth of field through Blender (engine/camera.py's thin lens against Cycles on the same
 .blend) and the warnings for what the export drops: motion blur, hair, displacement and
 volumes, each once and naming the object."""
 from __future__ import annotations

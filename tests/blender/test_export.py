@@ -201,7 +201,7 @@ def test_principled_and_simple_bsdfs(bpy):
     # Rough transmission is a GGX dielectric now: nothing here is approximated.
     assert s.warnings == []
 
-    from kaustika.engine.export import convert_shader_node
+    from kaustika.engine.materials import convert_shader_node
     nt = mat.node_tree
     cases = {
         "ShaderNodeEmission": dict(base_color=(0, 0, 0), specular=0.0, emission=(3, 3, 3)),

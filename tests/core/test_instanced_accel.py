@@ -52,7 +52,7 @@ def _rotation(rng) -> np.ndarray:
 
 def instanced_geometry(seed=1, count=40) -> Geometry:
     """A floor placed once (world-space rows) and a UV sphere placed ``count`` times, rotated,
-    scaled non-uniformly, every 7th mirrored: rows as engine.export.place_instances writes
+    scaled non-uniformly, every 7th mirrored: rows as engine.meshes.place_instances writes
     them (core.geometry_kernels.place_instances), with the Instances that describe them."""
     rng = np.random.default_rng(seed)
     floor = np.array([[[-5, -5, -3.5], [5, -5, -3.5], [5, 5, -3.5]],
