@@ -166,6 +166,9 @@ def denoise(color: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndar
             lib.oidnReleaseFilter(flt)
     finally:
         lib.oidnReleaseDevice(device)
+    bad = int(out.size - np.count_nonzero(np.isfinite(out)))
+    if bad:
+        raise DenoiserUnavailable(f"Open Image Denoise returned {bad} non-finite values")
     result = img.copy()
-    result[..., :3] = np.maximum(np.nan_to_num(out), 0.0)
+    result[..., :3] = np.maximum(out, 0.0)     # OIDN's HDR filter may undershoot to below 0
     return result
