@@ -24,7 +24,7 @@ import os
 
 import numpy as np
 
-from .jit import kernel
+from .jit import device, kernel
 
 # Embree 4's rtcore_common.h / rtcore_geometry.h / rtcore_scene.h.
 GEOMETRY_TRIANGLE, GEOMETRY_INSTANCE = 0, 121
@@ -236,6 +236,16 @@ def warm_up() -> None:
     occluded_rays(never_called, 0, none3, none3, none1, np.zeros(0, np.bool_))
 
 
+@device
+def set_ray(ray, ids, origins, dirs, tfar, i):
+    """RTCRay i of the batch in ``ray`` (float32 words, ``ids`` their uint32 view): origin,
+    tnear 0, direction, time 0, tfar, mask all, id 0, flags 0."""
+    ray[0], ray[1], ray[2], ray[3] = origins[i, 0], origins[i, 1], origins[i, 2], 0.0
+    ray[4], ray[5], ray[6], ray[7] = dirs[i, 0], dirs[i, 1], dirs[i, 2], 0.0
+    ray[8] = tfar[i]
+    ids[9], ids[10], ids[11] = INVALID_ID, 0, 0
+
+
 @kernel
 def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, flat_rows, flat_id, prim, t, u, v):
     """Closest hits (rtcIntersect1 per ray) as Geometry rows: prim -1 on a miss."""
@@ -245,10 +255,7 @@ def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, flat_row
     ids = ray.view(np.uint32)
     address = ray.ctypes.data
     for i in range(len(origins)):
-        ray[0], ray[1], ray[2], ray[3] = origins[i, 0], origins[i, 1], origins[i, 2], 0.0
-        ray[4], ray[5], ray[6], ray[7] = dirs[i, 0], dirs[i, 1], dirs[i, 2], 0.0
-        ray[8] = tfar[i]
-        ids[9], ids[10], ids[11] = INVALID_ID, 0, 0
+        set_ray(ray, ids, origins, dirs, tfar, i)
         ids[17], ids[18], ids[19] = INVALID_ID, INVALID_ID, INVALID_ID
         fn(scene, address, 0)
         if ids[18] == INVALID_ID:
@@ -275,9 +282,6 @@ def occluded_rays(fn, scene, origins, dirs, tfar, blocked):
     ids = ray.view(np.uint32)
     address = ray.ctypes.data
     for i in range(len(origins)):
-        ray[0], ray[1], ray[2], ray[3] = origins[i, 0], origins[i, 1], origins[i, 2], 0.0
-        ray[4], ray[5], ray[6], ray[7] = dirs[i, 0], dirs[i, 1], dirs[i, 2], 0.0
-        ray[8] = tfar[i]
-        ids[9], ids[10], ids[11] = INVALID_ID, 0, 0
+        set_ray(ray, ids, origins, dirs, tfar, i)
         fn(scene, address, 0)
         blocked[i] = ray[8] < 0.0
