@@ -49,6 +49,16 @@ def scenes(bpy_session):
 
 
 @pytest.fixture(scope="session")
+def conformance_scenes(scenes):
+    """scenes/conformance/*.blend, built by scenes/conformance.py (which skips an
+    up-to-date build): the conformance cases and the tests that render one of them."""
+    out = os.path.join(references.scenes_dir(), "conformance")
+    subprocess.run([sys.executable, os.path.join(REPO, "scenes", "conformance.py"), "--out", out],
+                   check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+@pytest.fixture(scope="session")
 def cycles_reference(scenes):
     def get(scene: str, samples: int, seed: int = 0, overrides: dict | None = None):
         return references.cycles_reference(scene, samples, seed, overrides)

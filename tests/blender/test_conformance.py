@@ -14,17 +14,13 @@ numbers in the reason (strict: a case that starts passing is reported).
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-import references
 import stats as S
 
-REPO = references.REPO
-SUBDIR = "conformance"
+SUBDIR = "conformance"      # the conformance_scenes fixture's folder (conftest.py)
 PASSES = 16
 SAMPLES_PER_PASS = 4
 SEEDS = (31, 32)
@@ -87,14 +83,6 @@ CASES = [
 # Kaustika's max_depth counts scattering in media as bounces, as Cycles' max_bounces does.
 MEDIA_CASES = {"fog_world", "fog_box", "murky_glass", "absorber"}
 CASE_OVERRIDES = {c: {"volume_bounces": 12} for c in MEDIA_CASES}
-
-
-@pytest.fixture(scope="module")
-def conformance_scenes(scenes):
-    out = os.path.join(references.scenes_dir(), SUBDIR)
-    subprocess.run([sys.executable, os.path.join(REPO, "scenes", "conformance.py"), "--out", out],
-                   check=True, stdout=subprocess.DEVNULL)
-    return out
 
 
 # Gaps that differ between Blender versions' Cycles: xfail, but a pass is not an error.

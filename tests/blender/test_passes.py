@@ -188,9 +188,9 @@ def test_data_passes_are_timed(cornell_layers, scenes, tmp_path):
     assert "data_passes" not in plain["phases"] and "data passes" not in plain["status"]
 
 
-def test_uv_matches_cycles(scenes, tmp_path):
+def test_uv_matches_cycles(conformance_scenes, tmp_path):
     """A UV-mapped ball on a floor without a UV map: (u, v, 1) on the ball, 0 on the floor."""
-    blend = os.path.join(scenes, "conformance", "image_srgb.blend")
+    blend = os.path.join(conformance_scenes, "image_srgb.blend")
     flags = ("use_pass_uv", "use_pass_normal")
     k, _ = render_layers(blend, str(tmp_path / "k.exr"), "KAUSTIKA", flags=flags, denoising_data=False, passes=1)
     c, _ = render_layers(blend, str(tmp_path / "c.exr"), "CYCLES", flags=flags, denoising_data=False)
