@@ -62,11 +62,13 @@ def cache_folders() -> set[str]:
         return set()
 
 
-def cache_is_warm() -> bool:
-    """Whether every kernel made so far has compiled code in the disk cache for its current
-    source (numba's cache index, read without loading the code); False when unsure."""
+def cache_is_warm(skip_modules=()) -> bool:
+    """Whether every kernel made so far (but those of ``skip_modules``, module names) has
+    compiled code in the disk cache for its current source (numba's cache index, read
+    without loading the code); False when unsure."""
     try:
-        return all(bool(k._cache._cache_file._load_index()) for k in _COMPILED)
+        return all(bool(k._cache._cache_file._load_index()) for k in _COMPILED
+                   if k.py_func.__module__ not in skip_modules)
     except Exception:     # numba's cache layout is not public API
         return False
 

@@ -13,12 +13,11 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, aovs, bsdf, jit, lights, media_kernels, path_kernels, photons, warp_kernels
+from . import accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
 from .light_passes import wanted as wanted_light_passes
-from .path_categories import warm_up as light_warm_up
 from .parts import PartSpec
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
 from .progress import Cancelled, Progress, RenderStats
@@ -56,12 +55,16 @@ def render_film(scene: Scene, settings: RenderSettings,
     stats.warnings.extend(w for w in scene.warnings if w not in stats.warnings)
     check_render_memory(scene)     # film + Embree scene: refused before either is made
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
-    if on_status is not None and not jit.cache_is_warm():
+    # The lighting passes' kernels inline the whole BSDF (over a minute to compile): loaded
+    # only for a render that asks for the passes, and only then asked about.
+    with_passes = bool(wanted_light_passes(light_passes))
+    if on_status is not None and not jit.cache_is_warm(() if with_passes else (path_categories.__name__,)):
         on_status("Compiling kernels (first render only)")
-    # Every kernel a render may call is loaded here, the lighting passes' and the media's too
-    # (whether the cache is warm is asked of every kernel made so far, core.jit.cache_is_warm).
+    # Every other kernel a render may call is loaded here, the media's too (whether the cache
+    # is warm is asked of every kernel made so far, core.jit.cache_is_warm).
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                   path_kernels.warm_up(), warp_kernels.warm_up(), light_warm_up(),
+                                                   path_kernels.warm_up(), warp_kernels.warm_up(),
+                                                   path_categories.warm_up() if with_passes else None,
                                                    media_kernels.warm_up(), aovs.warm_up(), photons.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
