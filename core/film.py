@@ -74,6 +74,11 @@ class Film:
         # Light-tracing splats are normalised by the number of light paths, not by
         # the pixel's own sample count, so they have their own buffer.
         self.splat = np.zeros((n, 3), np.float64)
+        # ... and their lighting passes (made at the first splat that brings them): Color
+        # entries there sum the albedos of the light vertices splatted, of which
+        # splat_vertices counts the pixel's (light_pass_images).
+        self.light_splat = None
+        self.splat_vertices = None
         self.samples = np.zeros(n, np.float64)
         self.splat_passes = 0
         # Progressive photon mapping keeps its own per-pixel estimate (tau / (N_e pi R^2));
@@ -124,8 +129,21 @@ class Film:
             PK.add_passes_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
                                   np.ascontiguousarray(passes, np.float64), self.light_sum)
 
-    def add_splats(self, pixel: np.ndarray, radiance: np.ndarray) -> None:
+    def add_splats(self, pixel: np.ndarray, radiance: np.ndarray, passes: np.ndarray | None = None,
+                   vertices: np.ndarray | None = None) -> None:
+        """Light-tracing splats; ``passes`` as add_samples', their Color entries the summed
+        albedos of the ``vertices`` light vertices splatted into each entry's pixel."""
         self._add(pixel, radiance, "splat", count_samples=False)
+        if passes is not None and self.light_passes:
+            self._splat_buffers()
+            PK.add_passes_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
+                                  np.ascontiguousarray(passes, np.float64), self.light_splat)
+            np.add.at(self.splat_vertices, np.asarray(pixel, np.int64), vertices)
+
+    def _splat_buffers(self) -> None:
+        if self.light_splat is None:
+            self.light_splat = np.zeros_like(self.light_sum)
+            self.splat_vertices = np.zeros(len(self.light_sum))
 
     def _add(self, pixel, radiance, name: str, count_samples: bool) -> None:
         half = self._b() if self._open_half == 1 else None
@@ -143,6 +161,8 @@ class Film:
                "splat_passes": self.splat_passes, "dropped": self.dropped}
         if self.light_sum is not None:
             out["light_sum"] = self.light_sum
+        if self.light_splat is not None:
+            out.update(light_splat=self.light_splat, splat_vertices=self.splat_vertices)
         if any(self.half_passes):
             self._settle_splat_passes()
             b = self._b()
@@ -161,6 +181,10 @@ class Film:
         self.dropped += int(sums["dropped"])
         if self.light_sum is not None and "light_sum" in sums:
             self.light_sum += sums["light_sum"]
+        if self.light_sum is not None and "light_splat" in sums:
+            self._splat_buffers()
+            self.light_splat += sums["light_splat"]
+            self.splat_vertices += sums["splat_vertices"]
         if "half_passes" in sums:
             b = self._b()
             self.half_passes = [h + int(k) for h, k in zip(self.half_passes, sums["half_passes"])]
@@ -205,6 +229,17 @@ class Film:
         if self.light_sum is None:
             return {}
         averages = self.light_sum / np.maximum(self.samples, 1.0)[:, None, None]
+        if self.light_splat is not None and self.splat_passes:
+            # Splats (the light tracer's, normalised by the passes) add to the light; the
+            # Color stays the camera samples' first-hit albedo, as pt's, but where those saw
+            # no albedo of a lobe that splats lit (the pixel's edge: splats are box-filtered,
+            # camera samples follow the pixel filter) it is the mean albedo of the light
+            # vertices splatted there, so that the passes still add up to Combined.
+            colour = np.array([name.endswith(" Color") for name in self.light_passes])
+            averages[:, ~colour] += self.light_splat[:, ~colour] / self.splat_passes
+            seen = averages[:, colour]
+            splatted = self.light_splat[:, colour] / np.maximum(self.splat_vertices, 1.0)[:, None, None]
+            averages[:, colour] = np.where(seen > 0.0, seen, splatted)
         if self.progressive_light is not None:
             # Where Combined drops the progressive estimate, its passes drop it too.
             averages = averages + np.where(self._progressive_kept()[:, None, None], self.progressive_light, 0.0)

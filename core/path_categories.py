@@ -8,6 +8,14 @@ are the same, only the index arrays differ (core.integrators.camera_walk, common
 ``lobes``, collect_emission ``world_rows``).  The first bounce's lobe split (per sample,
 3 lobes x RGB) and the first hit's albedos are kept beside; :meth:`PathCategories.finish`
 turns the slots into the passes.  Without passes nothing of this runs.
+
+The bidirectional algorithms (core.integrators.vcm) file a contribution by the same rule,
+decided at its camera-side end: for a light sample, a connection or a merge at a camera
+vertex, the camera subpath's first vertex and the lobe it leaves by (the vertex itself, split
+by lobe toward the light side, where it is the first: PathCategories.technique_rows); for a
+light-tracing splat the light vertex the camera sees is that first vertex.  Direct is a path
+with one scattering vertex; the caustic test joins the camera side's state (read from the
+camera) with the light side's (read from the light, light_state_after).
 """
 from __future__ import annotations
 
@@ -32,6 +40,33 @@ SLOTS = 14
 # The caustic state of a camera path (the paths E S* D S+ L): before its first D vertex, at
 # it (the next bounce decides), after it and specular bounces only, or none of these.
 BEFORE_D, AT_D, THROUGH_S, NOT_CAUSTIC = 0, 1, 2, 3
+# The same paths read from the light (a light subpath's vertices so far): none yet, S+ only,
+# S+ D S* (the D that a caustic ends at), or none of these.
+NO_VERTEX, ALL_S, S_THEN_D, LIGHT_NOT_CAUSTIC = 0, 1, 2, 3
+
+
+def camera_state_after(state, specular):
+    """The caustic state of camera paths in ``state`` after one more vertex (``specular``: a
+    delta bounce, or rough glass; core.photons' S)."""
+    return np.where(state == BEFORE_D, np.where(specular, BEFORE_D, AT_D),
+                    np.where((state == NOT_CAUSTIC) | ~specular, NOT_CAUSTIC, THROUGH_S)).astype(np.int8)
+
+
+def light_state_after(state, specular):
+    """The caustic state of light subpaths in ``state`` (read from the light) after one more
+    vertex: a D straight after the emitter is no caustic, a second D ends any."""
+    return np.select([state == NO_VERTEX, state == ALL_S, state == S_THEN_D],
+                     [np.where(specular, ALL_S, LIGHT_NOT_CAUSTIC), np.where(specular, ALL_S, S_THEN_D),
+                      np.where(specular, S_THEN_D, LIGHT_NOT_CAUSTIC)], LIGHT_NOT_CAUSTIC).astype(np.int8)
+
+
+def joined_caustic(camera_state, light_state):
+    """True where a camera side in ``camera_state`` (its vertices up to the joint) and a light
+    side in ``light_state`` make one path E S* D S+ L: the D on the camera side with S+ from
+    there to the light, or the D on the light side with S only from it to the camera."""
+    return (((camera_state == BEFORE_D) & (light_state == S_THEN_D))
+            | (((camera_state == AT_D) | (camera_state == THROUGH_S)) & (light_state == ALL_S))
+            | ((camera_state == THROUGH_S) & (light_state == NO_VERTEX)))
 
 
 @kernel
@@ -101,6 +136,8 @@ class PathCategories:
         self.split[:, 0] = 1.0                  # paths that never scatter: nothing to split
         self.albedo = np.zeros((n, 3, 3))
         self.state = np.zeros(n, np.int8)
+        # Light-tracing splats (core.integrators.vcm): the light vertices each pixel saw.
+        self.vertices_seen = np.zeros(n)
 
     @staticmethod
     def rows(path, slot):
@@ -129,6 +166,15 @@ class PathCategories:
         lobe_albedos(*bsdf.parameter_rows(), albedo)
         self.albedo[path] = albedo
 
+    def add_seen(self, pixel: np.ndarray, bsdf) -> None:
+        """Light vertices ``bsdf`` (built towards the camera) splatted into ``pixel``: their
+        lobe albedos are summed into the albedo and counted, the Color of pixels whose camera
+        samples saw none (core.film.Film.light_pass_images)."""
+        albedo = np.empty((len(pixel), 3, 3))
+        lobe_albedos(*bsdf.parameter_rows(), albedo)
+        np.add.at(self.albedo, pixel, albedo)
+        np.add.at(self.vertices_seen, pixel, 1.0)
+
     def bounce(self, k: int, path: np.ndarray, bsdf, wi, delta) -> None:
         """The k-th hits scattered into wi (``delta`` their flags): the first bounce's lobe
         split, and the paths' caustic state."""
@@ -143,10 +189,32 @@ class PathCategories:
                 split[dl, 1] = front[:, None]
                 split[dl, 2] = ~front[:, None]
             self.split[path] = split
-        specular = delta | bsdf.rough_glass_only
-        s = self.state[path]
-        self.state[path] = np.where(s == BEFORE_D, np.where(specular, BEFORE_D, AT_D),
-                                    np.where((s == NOT_CAUSTIC) | ~specular, NOT_CAUSTIC, THROUGH_S))
+        self.state[path] = camera_state_after(self.state[path], delta | bsdf.rough_glass_only)
+
+    def technique_rows(self, first, path, specular, light_state, direct):
+        """(rows, lobe slots or None) for contributions of the bidirectional techniques joined
+        at camera vertices of paths ``path`` (module docstring): ``first`` where that vertex
+        is the first hit, ``specular`` its S flag as the technique evaluates it (rough glass:
+        its non-delta lobes only), ``light_state`` the light side's caustic state from the
+        joint (NO_VERTEX for a light sample), ``direct`` (with ``first``) where the path has
+        no other scattering vertex.  At the first vertex the rows are the path's base row and
+        the slots, one per contribution, the first of three per-lobe slots (add_split);
+        elsewhere the rows are the later light's or the caustic's."""
+        caustic = joined_caustic(camera_state_after(self.state[path], specular), light_state)
+        if first:
+            slot = np.where(direct, DIRECT_LIGHT, np.where(caustic, CAUSTIC_BY_LOBE, INDIRECT_BY_LOBE))
+            return self.rows(path, 0), slot
+        return self.rows(path, np.where(caustic, CAUSTIC, LATER)), None
+
+    @staticmethod
+    def add_split(radiance, rows, slots, contrib, split) -> None:
+        """Contributions ``contrib`` into technique_rows' ``rows`` (and per-lobe ``slots``, by
+        the lobe shares ``split`` (m, 3 lobes, 3) of the first vertex's BSDF)."""
+        if slots is None:
+            PK.add_rows(radiance, rows, contrib)
+            return
+        for lobe in range(3):
+            PK.add_rows(radiance, rows + slots + lobe, contrib * split[:, lobe])
 
     def add_terminal(self, radiance, path, first, scale, direct, gathered=None, caustic=None) -> None:
         """A photon mapper's estimates at terminal vertices (core.integrators.camera_walk) of

@@ -91,7 +91,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     if light_passes and not integrator.splits_light:
         names = ", ".join(f"'{name}'" for name in light_passes)
         stats.warnings.append(f"render passes {names} are not produced by {integrator.name}, which does not split "
-                              "its light by path type yet: they are left out (pt, pm, ppm, sppm and pppm produce them)")
+                              "its light by path type yet: they are left out "
+                              "(pt, pm, ppm, sppm, pppm and lt produce them)")
         light_passes = ()
     if light_passes and integrator.ctx.media is not None:
         names = ", ".join(f"'{name}'" for name in light_passes)

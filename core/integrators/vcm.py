@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 from .. import path_kernels as PK
 from ..bsdf import BSDF, visible_share
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
+from ..path_categories import NO_VERTEX, SLOTS, PathCategories, light_state_after, lobe_split
 from ..photons import emit
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
@@ -59,14 +60,19 @@ MODES = {  # use_vc, use_vm, light_trace_only
 class LightVertices:
     """Stored light-subpath vertices (struct of arrays), sorted by subpath."""
 
-    # ``hidden``: the HIDE_* bits of the lamp that lit a first vertex (0 on later vertices).
-    FIELDS = ("p", "beta", "length", "dvcm", "dvc", "dvm", "path", "mat", "wo", "ng", "ns", "uv", "hidden")
+    # ``hidden``: the HIDE_* bits of the lamp that lit a first vertex (0 on later vertices);
+    # ``light_state``: the caustic state of the subpath's vertices before this one, read from
+    # the light, and ``rough``: this vertex is rough glass, an S vertex where it is joined
+    # (core.path_categories; the lighting passes').
+    FIELDS = ("p", "beta", "length", "dvcm", "dvc", "dvm", "path", "mat", "wo", "ng", "ns", "uv", "hidden",
+              "light_state", "rough")
 
     def __init__(self, parts, n_paths):
         for f in self.FIELDS:
             width = {"p": 3, "beta": 3, "wo": 3, "ng": 3, "ns": 3, "uv": 2}.get(f)
-            empty = np.zeros((0, width) if width else 0,
-                             np.int64 if f in ("length", "path", "mat", "hidden") else float)
+            empty = np.zeros((0, width) if width else 0, {"length": np.int64, "path": np.int64, "mat": np.int64,
+                                                          "hidden": np.int64, "light_state": np.int8,
+                                                          "rough": bool}.get(f, float))
             setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else empty)
         order = np.argsort(self.path, kind="stable")
         for f in self.FIELDS:
@@ -152,6 +158,8 @@ class VertexMerging(Integrator):
             self.use_vm = False
             effects.skipped["merging"] = "no SDS paths: vcm connects only (bidirectional path tracing)"
             stats.effects = effects.as_dict()
+        # Lighting passes (core.path_categories): light tracing's splats so far.
+        self.splits_light = self.lt_only
         if not self.pinhole and self.lt_only:
             raise SettingsError("lt (light tracing) cannot render through an orthographic camera: its aperture is "
                                 "a delta (one direction per image point), so a light vertex connects to it with "
@@ -368,27 +376,39 @@ class VertexMerging(Integrator):
         radius = self.begin_pass(pass_index)
         rng = rng_for(self.settings.seed, pass_index, 0)
         t0 = time.perf_counter()
-        splat = np.zeros((self.npix, 3))
-        lv = self.trace_light_paths(rng, splat)
+        names = film.light_passes if self.splits_light else ()
+        # With lighting passes the splats go to the slots of core.path_categories, one
+        # "camera path" per pixel, whose first vertex is the light vertex the camera sees.
+        seen = PathCategories(self.npix) if names else None
+        splat = np.zeros((self.npix * (SLOTS if names else 1), 3))
+        lv = self.trace_light_paths(rng, splat, splat_categories=seen)
         st.add_time("light_paths", time.perf_counter() - t0)
-        film.add_splats(np.arange(self.npix), splat)
+        if names:
+            combined, passes = seen.finish(splat, names)
+            film.add_splats(np.arange(self.npix), combined, passes, seen.vertices_seen)
+        else:
+            film.add_splats(np.arange(self.npix), splat)
         film.splat_passes += 1
         t0 = time.perf_counter()
         pixels = np.arange(self.npix, dtype=np.int64)
         for lo in range(0, self.npix, self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
-            film.add_samples(chunk, self.trace_camera(chunk, rng, lv))
+            if names:
+                film.add_samples(chunk, *self.trace_camera(chunk, rng, lv, names))
+            else:
+                film.add_samples(chunk, self.trace_camera(chunk, rng, lv))
         st.add_time("camera_paths", time.perf_counter() - t0)
         st.counters["rays"] = self.ctx.accel.rays_traced
         st.counters["light_vertices"] = len(lv)
         st.counters["merge_radius"] = radius
 
     # -- light subpaths --------------------------------------------------------------------------
-    def trace_light_paths(self, rng, splat, keep_all=False):
+    def trace_light_paths(self, rng, splat, keep_all=False, splat_categories=None):
         """Light subpaths of one pass: their stored vertices, and the light-tracing splats into
         ``splat`` (None: no camera connections; ``keep_all``: store the vertices whatever
-        the mode, for the radius probe)."""
+        the mode, for the radius probe; ``splat_categories``: the lighting passes' splats,
+        ``splat`` has their slot rows, connect_to_camera)."""
         ctx = self.ctx
         mats = self.scene.materials
         parts = []
@@ -400,10 +420,12 @@ class VertexMerging(Integrator):
             safe_e = np.where(rec.pdf > 0, rec.pdf, 1.0)
             dvc, dvm = self.light_start(rec)
             dvcm = np.zeros(m)
+            light_state = np.full(m, NO_VERTEX, np.int8)
             origin, emitter, e_pdf, finite = o.copy(), rec.emitter, safe_e, rec.finite
             ok = np.any(beta > 0, axis=1) & (rec.pdf > 0)
             keep = np.nonzero(ok)[0]
             o, d, beta, path, dvc, dvm, dvcm = o[keep], d[keep], beta[keep], path[keep], dvc[keep], dvm[keep], dvcm[keep]
+            light_state = light_state[keep]
             origin, emitter, e_pdf, finite = origin[keep], emitter[keep], e_pdf[keep], finite[keep]
             length = 1
             while len(o):
@@ -413,6 +435,7 @@ class VertexMerging(Integrator):
                 if len(h) == 0:
                     break
                 o, d, beta, path, dvc, dvm, dvcm = o[h], d[h], beta[h], path[h], dvc[h], dvm[h], dvcm[h]
+                light_state = light_state[h]
                 p, ng, ns, mat, uv = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
                 t = hits.t[h]
                 wo = -d
@@ -430,15 +453,17 @@ class VertexMerging(Integrator):
                     s = np.nonzero(store)[0]
                     rec_v = dict(p=p[s], beta=beta[s], length=np.full(len(s), length), dvcm=dvcm[s], dvc=dvc[s],
                                  dvm=dvm[s], path=path[s], mat=mat[s], wo=wo[s], ng=bsdf.ng[s], ns=bsdf.ns[s], uv=uv[s],
-                                 hidden=hidden[s] if length == 1 else np.zeros(len(s), np.int64))
+                                 hidden=hidden[s] if length == 1 else np.zeros(len(s), np.int64),
+                                 light_state=light_state[s], rough=bsdf.rough_glass_only[s])
                     if self.use_vc or self.use_vm or keep_all:
                         parts.append(rec_v)
                     if (self.use_vc or self.lt_only) and self.pinhole and splat is not None:
-                        self.connect_to_camera(rec_v, bsdf.view(s), splat, rng)
+                        self.connect_to_camera(rec_v, bsdf.view(s), splat, rng, splat_categories)
                 if length + 2 > self.max_len:
                     break
                 wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
                 dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
+                light_state = light_state_after(light_state, delta | bsdf.rough_glass_only)
                 previous = beta
                 beta = beta * weight
                 if length == 1 and np.any(hidden):
@@ -456,6 +481,7 @@ class VertexMerging(Integrator):
                 a = np.nonzero(alive)[0]
                 o = ctx.accel.spawn(p[a], ng[a], wi[a])
                 d, beta, path, dvc, dvm, dvcm = wi[a], beta[a], path[a], dvc[a], dvm[a], dvcm[a]
+                light_state = light_state[a]
                 length += 1
         return LightVertices(parts, self.n_light)
 
@@ -473,9 +499,12 @@ class VertexMerging(Integrator):
         new_dvcm = np.where(delta, 0.0, self.mis(1.0 / safe))
         return new_dvcm, new_dvc, new_dvm
 
-    def connect_to_camera(self, v, bsdf, splat, rng):
+    def connect_to_camera(self, v, bsdf, splat, rng, categories=None):
         """Light tracing (t = 1): the light vertex seen by the pinhole camera, or connected
-        to a point sampled on its thin lens (core.camera.CameraRays.project)."""
+        to a point sampled on its thin lens (core.camera.CameraRays.project).  With
+        ``categories`` (the lighting passes) the vertex is the first one of its path as the
+        camera sees it: its BSDF towards the camera splits the splat by lobe and gives the
+        albedos of the splats' Color (core.film)."""
         cam = self.ctx.camera
         lens_u = rng.random((len(v["p"]), 2)) if cam.has_lens else None
         pixel, w, dist, cos_cam = cam.project(v["p"], lens_u)
@@ -494,7 +523,14 @@ class VertexMerging(Integrator):
         if len(j) == 0:
             return
         vis = self.ctx.shadow_rays_visible(v["p"][i[j]], sub.ng[j], w[i[j]], dist[i[j]])
-        PK.add_rows(splat, pixel[i[j]][vis], contrib[j][vis])
+        if categories is None:
+            PK.add_rows(splat, pixel[i[j]][vis], contrib[j][vis])
+            return
+        k = i[j[vis]]
+        seen = BSDF(self.scene.materials, v["mat"][k], w[k], v["ng"][k], v["ns"][k], v["uv"][k])
+        rows, slots = categories.technique_rows(True, pixel[k], v["rough"][k], v["light_state"][k], v["length"][k] == 1)
+        categories.add_split(splat, rows, slots, contrib[j[vis]], lobe_split(seen, v["wo"][k]))
+        categories.add_seen(pixel[k], seen)
 
     # -- camera subpaths ---------------------------------------------------------------------------
     def emission_weight(self, emitter, y, w_out, x_prev, t, dvcm, dvc, length, specular):
@@ -513,14 +549,18 @@ class VertexMerging(Integrator):
         w_cam = self.mis(direct) * dvcm_hit + self.mis(epdf) * dvc_hit
         return np.where(length == 1, 1.0, 1.0 / (1.0 + w_cam))
 
-    def trace_camera(self, pixels, rng, lv):
+    def trace_camera(self, pixels, rng, lv, names=()):
+        """One camera subpath per entry of ``pixels``: its radiance, or with lighting passes
+        ``names`` (Combined, the passes), each contribution filed by its camera-side end
+        (core.path_categories)."""
         ctx = self.ctx
         L = ctx.lights
         lt = L.lights
         mats = self.scene.materials
         n = len(pixels)
         o, d, tmax = ctx.camera.primary(pixels, rng.random((n, ctx.camera.sample_dimensions)))
-        radiance = np.zeros((n, 3))
+        categories = PathCategories(n) if names else None
+        radiance = np.zeros((n if categories is None else n * SLOTS, 3))
         beta = np.ones((n, 3))
         path = np.arange(n)
         light_path = pixels % self.n_light
@@ -537,6 +577,12 @@ class VertexMerging(Integrator):
             # (bench section 8 measured 1.8 s to stop with one check per chunk).
             self.poll()
             lens = np.full(len(path), length)
+            # The rows of what this segment sees of the emitters (and of the world).
+            if categories is None:
+                emission_rows = world_rows = path
+            else:
+                emission_rows, world_rows = categories.emission_rows(length - 1, path)
+                world_rows = emission_rows if world_rows is None else world_rows
             hits = ctx.accel.intersect(o, d, tmax)
             # Lamps along the segment (they do not block rays, as in Cycles).
             lamp, t_lamp, lamp_rad, _ = L.intersect_lamps(o, d, hits.t)
@@ -550,7 +596,7 @@ class VertexMerging(Integrator):
                 contrib = beta[on] * lamp_rad[on] * w[:, None]
                 if hides and length > 1:
                     contrib *= lamp_visibility(L, lamp[on], on, d, prev_bsdf, prev_delta)
-                PK.add_rows(radiance, path[on], contrib)
+                PK.add_rows(radiance, emission_rows[on], contrib)
             esc = np.nonzero(~hits.hit)[0]
             if len(esc):
                 rad, _, suns = L.escaped(d[esc])
@@ -568,12 +614,13 @@ class VertexMerging(Integrator):
                     if hides and length > 1 and L.lamp_hidden[li]:
                         sun *= lamp_visibility(L, em, esc, d, prev_bsdf, prev_delta)
                     contrib += sun
-                PK.add_rows(radiance, path[esc], beta[esc] * contrib)
+                PK.add_rows(radiance, world_rows[esc], beta[esc] * contrib)
             s = np.nonzero(hits.hit)[0]
             if len(s) == 0:
                 break
             o, d, beta, path, light_path = o[s], d[s], beta[s], path[s], light_path[s]
             dvcm, dvc, dvm, prev, lens, spec = dvcm[s], dvc[s], dvm[s], prev[s], lens[s], spec[s]
+            emission_rows = emission_rows[s]
             prim = hits.prim[s]
             t = hits.t[s]
             p, ng, ns, mat, uv = ctx.surface(prim, hits.u[s], hits.v[s], with_uv=True)
@@ -586,7 +633,9 @@ class VertexMerging(Integrator):
             if len(e):
                 em = len(lt.names) + np.searchsorted(L.tri_ids, prim[e])
                 w = self.emission_weight(em, p[e], wo[e], prev[e], t[e], dvcm[e], dvc[e], lens[e], spec[e])
-                PK.add_rows(radiance, path[e], beta[e] * emission[e] * w[:, None])
+                PK.add_rows(radiance, emission_rows[e], beta[e] * emission[e] * w[:, None])
+            if categories is not None and length == 1:
+                categories.first_hit(path, bsdf)
             if self.lt_only or length >= self.max_len:
                 break
             if length == 1:
@@ -614,7 +663,7 @@ class VertexMerging(Integrator):
             prev_bsdf, prev_delta = (bsdf.view(a) if hides else None), delta[a]
             tmax = np.full(len(a), np.inf)
             length += 1
-        return radiance
+        return radiance if categories is None else categories.finish(radiance, names)
 
     def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, rng):
         """eq. 44: light sampling at a camera vertex, weighted against BSDF sampling (w_light)

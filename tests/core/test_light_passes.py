@@ -7,17 +7,20 @@ shares that add up to 1; the images are float32, and Direct / Indirect are divid
 and multiplied back, a few ulps of the pixel's value (bounded here by 1e-5 of the brightest).
 """
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
 
 import kaustika.core.render as core_render
+from kaustika.core.integrators.vcm import VertexMerging
 from kaustika.core.light_passes import LOBES, NAMES, wanted
 from kaustika.core.parts import merge_parts, write_part
 from kaustika.core.render import render_film
 from kaustika.core.scene import Materials
 from kaustika.core.settings import RenderSettings
 
+import stats as S
 from builders import MIRROR, cornell_scene, mirror_floor_radiance, mirror_sds_exact, mirror_sds_scene
 
 FLOAT32_SUM = 1e-5
@@ -42,8 +45,27 @@ def glossy_box(size=16):
     ]))
 
 
+def glass_block_box(size=16, roughness=0.3):
+    """glossy_box with its block made of clear glass (``roughness`` 0: a delta lobe, which
+    the light tracer cannot see through; rough: an S vertex it can): Transmission at the
+    first hit and a caustic under the block that pt finds too (the lamp is an area lamp).
+    A box pixel filter, as light tracing's splats have."""
+    scene = glossy_box(size)
+    material = scene.geometry.material.copy()
+    material[-12:] = 3                      # the block: the last of cornell_scene's parts
+    rows = [dict(name="white", base_color=(0.73, 0.73, 0.73), metallic=0.5, roughness=0.35),
+            dict(name="red", base_color=(0.65, 0.05, 0.05), metallic=1.0, roughness=0.3),
+            dict(name="green", base_color=(0.12, 0.45, 0.15), specular=0.5, roughness=0.2),
+            dict(name="glass", base_color=(1.0, 1.0, 1.0), transmission=1.0, roughness=roughness, ior=1.5)]
+    return dataclasses.replace(scene, geometry=dataclasses.replace(scene.geometry, material=material),
+                               materials=Materials.from_rows(rows),
+                               camera=dataclasses.replace(scene.camera, filter_width=0.0))
+
+
 # Small photon counts: the passes must add up, not converge.
 PHOTONS = {"global_photons": 3000, "caustic_photons": 3000, "final_gather_rays": 4}
+# The bidirectional algorithms' light subpaths per pass (the box is 16^2).
+LIGHT_PATHS = {"light_paths": 1024}
 
 
 def settings(**values):
@@ -53,6 +75,7 @@ def settings(**values):
 @pytest.mark.parametrize("algorithm,extra", [
     ("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False}),
     ("sppm", {"photons_per_pass": 3000}), ("ppm", {"photons_per_pass": 3000}), ("pppm", {"photons_per_pass": 3000}),
+    ("lt", LIGHT_PATHS),
 ])
 def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):
     scene = glossy_box()
@@ -133,7 +156,49 @@ def test_a_direct_pass_brings_its_colour():
     assert wanted(["Glossy Indirect", "Emission"]) == ("Glossy Indirect", "Glossy Color", "Emission")
 
 
-@pytest.mark.parametrize("algorithm", ["vcm", "lt"])
+def light_of(images) -> dict:
+    """The passes' light as the film averaged it: Direct and Indirect times their Color."""
+    out = {}
+    for name, image in images.items():
+        lobe, _, kind = name.partition(" ")
+        out[name] = image * images[f"{lobe} Color"] if kind in ("Direct", "Indirect") else image
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def pt_passes(roughness):
+    scene = glass_block_box(roughness=roughness)
+    film, _ = render_film(scene, settings(passes=512, seed=1), light_passes=NAMES)
+    return scene, light_of(film.light_pass_images())
+
+
+@pytest.mark.parametrize("algorithm,roughness,passes", [("lt", 0.3, 128)])
+def test_the_bidirectional_algorithms_passes_agree_with_pt(algorithm, roughness, passes):
+    """Every lighting pass of an algorithm against pt's on the same scene: the image means,
+    by the z-test of independent renders (tests/stats.py: the standard error from the
+    pixels' own differences), |z| <= 4.  Measured (16^2, pt 512 passes, seeds 1 and 2):
+    lt |z| <= 1.3 over the passes on the rough-glass box; a filing that swapped Diffuse
+    Direct and Indirect would give z ~ 20, one that lost the caustic z ~ 8.  The passes add
+    up to Combined here too, with Transmission and Caustics in them."""
+    scene, reference = pt_passes(roughness)
+    film, stats = render_film(scene, settings(algorithm=algorithm, passes=passes, seed=2, **LIGHT_PATHS),
+                              light_passes=NAMES)
+    assert stats.algorithm == algorithm and not stats.warnings, stats.warnings
+    combined = film.image()[..., :3]
+    images = film.light_pass_images()
+    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
+    light = light_of(images)
+    for name in NAMES:
+        if np.abs(reference[name]).max() < 1e-12 * combined.max():       # Emission, Environment, ...
+            assert np.abs(light[name]).max() < 1e-12 * combined.max(), name
+            continue
+        t = S.mean_test(light[name], reference[name])
+        assert abs(t.z) <= 4.0, f"{name}: {t}"
+    assert reference["Caustics"].mean() > 0.005 * combined.mean()
+    assert reference["Transmission Indirect"].mean() > 0.03 * combined.mean()
+
+
+@pytest.mark.parametrize("algorithm", ["vcm", "bpt"])
 def test_an_algorithm_that_cannot_split_warns_once_and_leaves_them_out(algorithm):
     film, stats = render_film(cornell_scene(size=8), settings(algorithm=algorithm, passes=1, light_paths=64),
                               light_passes=NAMES)
@@ -142,7 +207,8 @@ def test_an_algorithm_that_cannot_split_warns_once_and_leaves_them_out(algorithm
     assert film.light_pass_images() == {}
 
 
-@pytest.mark.parametrize("extra", [{}, {"algorithm": "pppm", "photons_per_pass": 3000}])
+@pytest.mark.parametrize("extra", [{}, {"algorithm": "pppm", "photons_per_pass": 3000},
+                                   {"algorithm": "lt", "light_paths": 576}])
 def test_parts_and_worker_processes_carry_the_passes_exactly(tmp_path, monkeypatch, extra):
     """Two parts, each with a worker process: their merged passes are the one-process render's
     (pt's, and pppm's: its passes are independent estimates, sppm's and ppm's are not)."""
