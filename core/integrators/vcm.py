@@ -158,8 +158,8 @@ class VertexMerging(Integrator):
             self.use_vm = False
             effects.skipped["merging"] = "no SDS paths: vcm connects only (bidirectional path tracing)"
             stats.effects = effects.as_dict()
-        # Lighting passes (core.path_categories): light tracing's splats so far.
-        self.splits_light = self.lt_only
+        # Lighting passes (core.path_categories): light tracing and connections so far, not merging.
+        self.splits_light = self.lt_only or (self.use_vc and not self.use_vm)
         if not self.pinhole and self.lt_only:
             raise SettingsError("lt (light tracing) cannot render through an orthographic camera: its aperture is "
                                 "a delta (one direction per image point), so a light vertex connects to it with "
@@ -645,12 +645,14 @@ class VertexMerging(Integrator):
             nd = np.nonzero(~bsdf.delta_only)[0]
             if len(nd):
                 if self.use_vc:
-                    self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, rng)
+                    self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, rng, length, categories)
                     self.connect(bsdf, nd, p, ng, beta, path, light_path, dvcm, dvc, length, lv,
-                                 radiance)
+                                 radiance, categories)
                 if self.use_vm and len(lv):
                     self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance)
             wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
+            if categories is not None:
+                categories.bounce(length - 1, path, bsdf, wi, delta)
             dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
             beta = beta * weight
             alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
@@ -665,9 +667,11 @@ class VertexMerging(Integrator):
             length += 1
         return radiance if categories is None else categories.finish(radiance, names)
 
-    def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, rng):
+    def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, rng, length=1, categories=None):
         """eq. 44: light sampling at a camera vertex, weighted against BSDF sampling (w_light)
-        and against all techniques that end the light subpath here (w_camera)."""
+        and against all techniques that end the light subpath here (w_camera).  ``length``:
+        the camera vertices' index (1: the first hit), for ``categories`` (the lighting
+        passes, core.path_categories)."""
         L = self.ctx.lights
         if L.empty or self.max_len < 2:
             return
@@ -689,10 +693,17 @@ class VertexMerging(Integrator):
         w = self.nee_weight(pdf_dir[i], pdf_rev, ls.pdf[i], d_pdf, epdf, cos_x[i], cos_l, delta, dvcm[r], dvc[r])
         contrib = beta[r] * f[i] * ls.radiance[i] * (w * cos_x[i] / ls.pdf[i])[:, None]
         vis = self.ctx.light_samples_visible(p[r], ng[r], wi, ls.dist[i], ls.emitter[i])
-        PK.add_rows(radiance, path[r][vis], contrib[vis])
+        if categories is None:
+            PK.add_rows(radiance, path[r][vis], contrib[vis])
+            return
+        v = np.nonzero(vis)[0]
+        at = sub.view(i[v])
+        out, slots = categories.technique_rows(length == 1, path[r[v]], at.rough_glass_only, NO_VERTEX, True)
+        categories.add_split(radiance, out, slots, contrib[v], lobe_split(at, wi[v]) if slots is not None else None)
 
-    def connect(self, bsdf, rows, p, ng, beta, path, light_path, dvcm, dvc, length, lv, radiance):
-        """eq. 40: connect camera vertices to every vertex of their light subpath."""
+    def connect(self, bsdf, rows, p, ng, beta, path, light_path, dvcm, dvc, length, lv, radiance, categories=None):
+        """eq. 40: connect camera vertices to every vertex of their light subpath (with
+        ``categories``, filed as next_event's)."""
         if len(lv) == 0:
             return
         lp = light_path[rows]
@@ -722,7 +733,14 @@ class VertexMerging(Integrator):
             if len(k) == 0:
                 continue
             vis = self.ctx.accel.segments_visible(p, ng, r[k], lv.p, no_dist, lv.p, lv.ng, to_surface, lj[k])
-            PK.add_rows(radiance, path[r[k]][vis], contrib[k][vis])
+            if categories is None:
+                PK.add_rows(radiance, path[r[k]][vis], contrib[k][vis])
+                continue
+            k = k[vis]
+            at = cam.view(k)
+            light_side = light_state_after(lv.light_state[lj[k]], lv.rough[lj[k]])
+            out, slots = categories.technique_rows(length == 1, path[r[k]], at.rough_glass_only, light_side, False)
+            categories.add_split(radiance, out, slots, contrib[k], lobe_split(at, w[k]) if slots is not None else None)
 
     def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance):
         """eq. 47: merge camera vertices with the light vertices within the pass radius."""
