@@ -92,7 +92,7 @@ def render_film(scene: Scene, settings: RenderSettings,
         names = ", ".join(f"'{name}'" for name in light_passes)
         stats.warnings.append(f"render passes {names} are not produced by {integrator.name}, which does not split "
                               "its light by path type yet: they are left out "
-                              "(pt, pm, ppm, sppm, pppm, lt and bpt produce them)")
+                              "(pt, pm, ppm, sppm, pppm, lt, bpt, bpm and vcm produce them)")
         light_passes = ()
     if light_passes and integrator.ctx.media is not None:
         names = ", ".join(f"'{name}'" for name in light_passes)

@@ -159,7 +159,7 @@ class VIEWLAYER_PT_kaustika_passes(bpy.types.Panel):
         col = layout.column(heading="Include", align=True)
         for owner, prop, label in pass_toggles(context.view_layer, context.scene):
             col.prop(owner, prop, text=label)
-        layout.label(text="Lighting passes: pt, pm, ppm, sppm, pppm, lt, bpt; AO, Shadow, Cryptomatte and AOVs "
+        layout.label(text="Lighting passes: every algorithm; AO, Shadow, Cryptomatte and AOVs "
                           "are not rendered yet", icon="INFO")
 
 

@@ -25,6 +25,10 @@ connections) or the camera BSDF merging with it leave the hidden lobes out, ligh
 at camera vertices does the same and camera rays that hit such a lamp are corrected by their
 last bounce; pdfs and MIS weights stay those of the whole BSDFs.
 
+Lighting passes (core.path_categories): every technique's contribution is filed by its
+camera-side end, as Cycles files a path by its first vertex; a light-tracing splat's first
+vertex is the light vertex the camera sees.
+
 Russian roulette is not folded into the pdfs of the weights: the weights of all techniques
 of a path are still computed from the same pdfs and sum to one, so the estimate stays
 unbiased (only slightly less well weighted).  Camera importance assumes a uniformly
@@ -139,6 +143,7 @@ RADIUS_PROBE_PIXELS = 1 << 14
 class VertexMerging(Integrator):
     CHUNK = 1 << 13
     independent_passes = True     # r_i depends on the pass index alone, r_0 on pass 0's probe
+    splits_light = True
 
     def __init__(self, scene, settings, stats, should_stop, mode="vcm", ctx=None, effects=None):
         super().__init__(scene, settings, stats, should_stop, ctx)
@@ -158,8 +163,6 @@ class VertexMerging(Integrator):
             self.use_vm = False
             effects.skipped["merging"] = "no SDS paths: vcm connects only (bidirectional path tracing)"
             stats.effects = effects.as_dict()
-        # Lighting passes (core.path_categories): light tracing and connections so far, not merging.
-        self.splits_light = self.lt_only or (self.use_vc and not self.use_vm)
         if not self.pinhole and self.lt_only:
             raise SettingsError("lt (light tracing) cannot render through an orthographic camera: its aperture is "
                                 "a delta (one direction per image point), so a light vertex connects to it with "
@@ -649,7 +652,7 @@ class VertexMerging(Integrator):
                     self.connect(bsdf, nd, p, ng, beta, path, light_path, dvcm, dvc, length, lv,
                                  radiance, categories)
                 if self.use_vm and len(lv):
-                    self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance)
+                    self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance, categories)
             wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
             if categories is not None:
                 categories.bounce(length - 1, path, bsdf, wi, delta)
@@ -742,8 +745,10 @@ class VertexMerging(Integrator):
             out, slots = categories.technique_rows(length == 1, path[r[k]], at.rough_glass_only, light_side, False)
             categories.add_split(radiance, out, slots, contrib[k], lobe_split(at, w[k]) if slots is not None else None)
 
-    def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance):
-        """eq. 47: merge camera vertices with the light vertices within the pass radius."""
+    def merge(self, bsdf, rows, p, beta, path, dvcm, dvm, length, lv, radiance, categories=None):
+        """eq. 47: merge camera vertices with the light vertices within the pass radius.  With
+        ``categories`` (the lighting passes) the merged path is the camera subpath and the
+        light vertices before the one merged with (core.path_categories)."""
         qi, lj, _ = pairs_within(p[rows], self.radius, lv.p, lv.tree)
         keep = lv.length[lj] + length <= self.max_len
         qi, lj = qi[keep], lj[keep]
@@ -754,5 +759,21 @@ class VertexMerging(Integrator):
         w_in = lv.wo[lj]
         f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True, **self._hiding(lv.hidden[lj]))
         cos_ratio = cam.density_cos_ratio(w_in)
-        PK.add_merges(radiance, path, r, lj, beta, lv.beta, f_c, pdf_c, pdf_c_rev, cos_ratio, lv.dvcm, lv.dvm, dvcm,
-                      dvm, self.power, self.mis_vc, self.vm_norm)
+        if categories is None:
+            PK.add_merges(radiance, path, r, lj, beta, lv.beta, f_c, pdf_c, pdf_c_rev, cos_ratio, lv.dvcm, lv.dvm,
+                          dvcm, dvm, self.power, self.mis_vc, self.vm_norm)
+            return
+        out, slots = categories.technique_rows(length == 1, path[r], cam.rough_glass_only, lv.light_state[lj],
+                                               lv.length[lj] == 1)
+        # add_merges adds pair k into target[rows[k]]: with one row of camera quantities per
+        # pair, each pair goes to its own slot.
+        pair = np.arange(len(r))
+        if slots is None:
+            shares = [(out, f_c)]
+        else:
+            split = lobe_split(cam, w_in)
+            shares = [(out + slots + lobe, np.ascontiguousarray(f_c * split[:, lobe])) for lobe in range(3)]
+        camera_beta, camera_dvcm, camera_dvm = beta[r], dvcm[r], dvm[r]
+        for target, f in shares:
+            PK.add_merges(radiance, target, pair, lj, camera_beta, lv.beta, f, pdf_c, pdf_c_rev, cos_ratio, lv.dvcm,
+                          lv.dvm, camera_dvcm, camera_dvm, self.power, self.mis_vc, self.vm_norm)

@@ -69,18 +69,21 @@ def test_lighting_passes_add_up_to_combined(demo_layers):
 # Small photon maps: the passes must add up and hold the caustic, not converge.
 PHOTONS = {"pt": dict(passes=16),
            "pm": dict(passes=2, global_photons=20000, caustic_photons=20000, final_gather_rays=4),
-           "auto": dict(passes=4, photons_per_pass=20000), "pppm": dict(passes=4, photons_per_pass=20000)}
+           "auto": dict(passes=4, photons_per_pass=20000), "pppm": dict(passes=4, photons_per_pass=20000),
+           "vcm": dict(passes=4, light_paths=20000)}
 
 
-@pytest.mark.parametrize("algorithm,chosen", [("pt", "pt"), ("pm", "pm"), ("auto", "sppm"), ("pppm", "pppm")])
+@pytest.mark.parametrize("algorithm,chosen", [("pt", "pt"), ("pm", "pm"), ("auto", "sppm"), ("pppm", "pppm"),
+                                              ("vcm", "vcm")])
 def test_caustics_pass_holds_the_caustic_under_the_glass_ball(scenes, tmp_path, algorithm, chosen):
     """Where the ball shadows the floor from the lamp (light samples cannot pass the glass),
     the floor's light is what came through the ball: the Caustics pass holds nearly all of it
     (the rest is light from the floor itself via the ball).  It is a part of the Indirect
     passes, and it is nothing where no specular surface is.  pm's comes from its caustic map,
     pt's from the paths through the ball that hit the lamp, sppm's (auto's choice for a caustic
-    seen through glass) and pppm's from their photons that came through it; all add up to
-    Combined."""
+    seen through glass) and pppm's from their photons that came through it, vcm's from its
+    light-tracing splats, connections and merges of light vertices that came through it; all
+    add up to Combined."""
     layers, stats = render(scenes, tmp_path, "glass_caustic.blend", algorithm=algorithm, **PHOTONS[algorithm])
     assert stats["algorithm"] == chosen and not [w for w in stats["warnings"] if "render pass" in w]
     combined = layers["Combined"][..., :3]

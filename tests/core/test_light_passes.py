@@ -75,7 +75,7 @@ def settings(**values):
 @pytest.mark.parametrize("algorithm,extra", [
     ("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False}),
     ("sppm", {"photons_per_pass": 3000}), ("ppm", {"photons_per_pass": 3000}), ("pppm", {"photons_per_pass": 3000}),
-    ("lt", LIGHT_PATHS), ("bpt", LIGHT_PATHS),
+    ("lt", LIGHT_PATHS), ("bpt", LIGHT_PATHS), ("bpm", LIGHT_PATHS),
 ])
 def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):
     scene = glossy_box()
@@ -110,7 +110,8 @@ def by_the_mirror(X, Y):
     return mirror_floor_radiance(X, Y) - mirror_floor_radiance(X, Y, NO_MIRROR)
 
 
-@pytest.mark.parametrize("algorithm,parts", [("sppm", 2), ("ppm", 2), ("pppm", 2), ("lt", 1), ("bpt", 1)])
+@pytest.mark.parametrize("algorithm,parts", [("sppm", 2), ("ppm", 2), ("pppm", 2), ("lt", 1), ("bpt", 1), ("bpm", 2),
+                                             ("vcm", 2)])
 def test_the_caustics_pass_is_the_light_that_came_by_the_mirror(algorithm, parts):
     """mirror_sds_scene: a point lamp beside a mirror over a diffuse floor, seen directly
     (E D) and in the mirror (E S D).  The Caustics pass is the floor's light that came by the
@@ -120,13 +121,15 @@ def test_the_caustics_pass_is_the_light_that_came_by_the_mirror(algorithm, parts
     Indirect.  Tolerance: the ratio of the sums over each part, measured over 20 seeds
     (4 passes of 20k photons, 16 x 16): mean 1.005-1.022, s.d. 0.025-0.034 (ppm by the mirror
     0.058: its visible points are fixed, not spread over the pixel); lt's and bpt's (their
-    splats, 20k light paths) 1.011 +- 0.022 over 10 seeds; 0.25 is 4.3 s.d. of the worst,
+    splats, 20k light paths) 1.011 +- 0.022 over 10 seeds, bpm's 1.041 +- 0.041 and 1.002 +-
+    0.054, vcm's 1.021 +- 0.025 and the same 1.002 +- 0.054 by the mirror (merging alone finds
+    it; radius factor 0.02: the automatic radius gave s.d. 0.11); 0.25 is 4.3 s.d. of the worst,
     and the wrong filings give 0 (no caustic found) or about 5 to 7 (all the floor's light
     taken for the caustic)."""
     scene = mirror_sds_scene(16)
     exact, via_mirror = mirror_sds_exact(scene, with_mirror_share=True, radiance=by_the_mirror)
-    film, stats = render_film(scene, settings(algorithm=algorithm, photons_per_pass=20000, light_paths=20000),
-                              light_passes=NAMES)
+    film, stats = render_film(scene, settings(algorithm=algorithm, photons_per_pass=20000, light_paths=20000,
+                                              radius_factor=0.02), light_passes=NAMES)
     assert not stats.warnings, stats.warnings
     images = film.light_pass_images()
     combined = film.image()[..., :3]
@@ -176,13 +179,15 @@ def pt_passes(roughness):
     return scene, light_of(film.light_pass_images())
 
 
-@pytest.mark.parametrize("algorithm,roughness,passes", [("lt", 0.3, 128), ("bpt", 0.0, 64)])
+@pytest.mark.parametrize("algorithm,roughness,passes", [("lt", 0.3, 128), ("bpt", 0.0, 64), ("bpm", 0.0, 64),
+                                                      ("vcm", 0.0, 64)])
 def test_the_bidirectional_algorithms_passes_agree_with_pt(algorithm, roughness, passes):
     """Every lighting pass of an algorithm against pt's on the same scene: the image means,
     by the z-test of independent renders (tests/stats.py: the standard error from the
     pixels' own differences), |z| <= 4.  Measured (16^2, pt 512 passes, seeds 1 and 2):
-    lt |z| <= 1.3 over the passes on the rough-glass box, bpt |z| <= 2.1 on the clear-glass
-    box (through whose delta lobes the camera sees the floor); a filing that swapped Diffuse
+    lt |z| <= 1.3 over the passes on the rough-glass box, bpt |z| <= 2.1, bpm and vcm <= 1.4
+    on the clear-glass box (through whose delta lobes the camera sees the floor: SDS paths,
+    so vcm merges); a filing that swapped Diffuse
     Direct and Indirect would give z ~ 20, one that lost the caustic z ~ 8.  The passes add
     up to Combined here too, with Transmission and Caustics in them."""
     scene, reference = pt_passes(roughness)
@@ -203,10 +208,11 @@ def test_the_bidirectional_algorithms_passes_agree_with_pt(algorithm, roughness,
     assert reference["Transmission Indirect"].mean() > 0.03 * combined.mean()
 
 
-@pytest.mark.parametrize("algorithm", ["vcm", "bpm"])
-def test_an_algorithm_that_cannot_split_warns_once_and_leaves_them_out(algorithm):
-    # vcm merges only where there are SDS paths (without, it is bpt, which splits).
-    film, stats = render_film(mirror_sds_scene(8), settings(algorithm=algorithm, passes=1, light_paths=64),
+def test_an_algorithm_that_cannot_split_warns_once_and_leaves_them_out(monkeypatch):
+    # Every algorithm splits now: one that would not (Integrator.splits_light False), as vcm.
+    algorithm = "vcm"
+    monkeypatch.setattr(VertexMerging, "splits_light", False)
+    film, stats = render_film(cornell_scene(size=8), settings(algorithm=algorithm, passes=1, light_paths=64),
                               light_passes=NAMES)
     warned = [w for w in stats.warnings if "render passes" in w]
     assert len(warned) == 1 and algorithm in warned[0] and "'Diffuse Direct'" in warned[0], stats.warnings
