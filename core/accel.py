@@ -5,11 +5,14 @@ Hit points are recomputed in float64 from barycentrics (more accurate than o + t
 ray origins are offset along the geometric normal by a distance relative to the point's
 magnitude and the scene size, which keeps self-intersection away at scene scales 1e-3..1e4.
 
-A Geometry with ``instances`` (meshes placed more than once) is traced through Embree
-instances instead (core.embree: one BVH per mesh, the rays through its instances'
-transforms), which builds in a fraction of the time; hits are the same rows, t and
-barycentrics to float32 rounding.  Without an Embree 4 library of embreex's own it falls
-back to the flat triangles, with a warning.
+A Geometry with ``instances`` (meshes placed more than once, held once as prototypes and
+a transform per instance) is traced through Embree instances instead (core.embree: one BVH
+per mesh, the rays through its instances' transforms), which builds in a fraction of the
+time; a hit on instance k's triangle t is the row first_row[k] + t, and every per-hit
+reader here (surface, frames_of) places that prototype triangle through the instance's
+transform where it reads it (core.geometry_kernels), so nothing of the instances is held in
+world space.  Without an Embree 4 library of embreex's own the instances are written out
+as world-space triangles for embreex (the same rows, in the same order), with a warning.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import numpy as np
 
 from . import embree
 from . import geometry_kernels as GK
-from .scene import Geometry
+from .scene import Geometry, no_instance_tables
 
 # Offset = REL_OFFSET * (|p|_inf + scene_radius * SCENE_FLOOR): ~170 float32 ulps of |p|.
 REL_OFFSET = 1.0e-5
@@ -46,11 +49,12 @@ def warm_up() -> None:
     (float32 corner data, as core.scene.Geometry holds it)."""
     one = np.zeros((1, 3))
     corners = np.zeros((1, 3, 3), np.float32)
-    GK.triangle_frames(corners, np.zeros(1, np.int64), one.copy(), np.zeros(1))
+    tables = no_instance_tables()
+    GK.triangle_frames(corners, np.zeros(1, np.int64), tables, one.copy(), np.zeros(1))
     for width in (0, 2):
         GK.surface(np.zeros(1, np.int64), np.zeros(1), np.zeros(1), corners, corners,
-                   np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), one.copy(), one.copy(), one.copy(),
-                   np.zeros(1, np.int64), np.zeros((1, width)))
+                   np.zeros(1, np.int32), np.zeros((1, 3, width), np.float32), tables, one.copy(), one.copy(),
+                   one.copy(), np.zeros(1, np.int64), np.zeros((1, width)))
     # engine.meshes' instance placement (float64 local corners, float32 UVs and output).
     GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
                        np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
@@ -80,7 +84,10 @@ class Accelerator:
         # The float32 corners themselves (the kernels read them as float64): no float64 copy.
         # Triangles' normals and areas are computed where they are read (frames_of, and the
         # surface kernel), not held per row (32 B a row: 299 MiB for 9.8 M rows).
+        # The flat rows' corners; the instances' rows are placed from these tables (a
+        # Geometry without instances passes empty ones: one compiled signature for both).
         self.vertices = np.ascontiguousarray(geometry.vertices, np.float32)
+        self.tables = geometry.instances.kernel_tables() if geometry.instances is not None else no_instance_tables()
         self._embree = None
         self._instanced = None
         self.instanced = False      # traced through Embree instances (core.embree)
@@ -105,7 +112,8 @@ class Accelerator:
             from embreex import rtcore_scene
             from embreex.mesh_construction import TriangleMesh
             self._embree = rtcore_scene.EmbreeScene()
-            TriangleMesh(self._embree, np.ascontiguousarray(geometry.vertices, np.float32))
+            corners = self.vertices if geometry.instances is None else geometry.world_corners(np.arange(geometry.count))
+            TriangleMesh(self._embree, corners)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -184,26 +192,29 @@ class Accelerator:
         return ok & ~self.occluded(origin, direction, tmax)
 
     # -- geometry at hits -----------------------------------------------------------------
-    def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, corner_normals: np.ndarray,
-                material: np.ndarray, corner_attrs: np.ndarray | None):
-        """Hit point, geometric normal, interpolated shading normal, material and the
-        interpolated corner attributes (None: none) of hits (core.geometry_kernels.surface)."""
+    def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, with_attrs: bool = False):
+        """Hit point, geometric normal, interpolated shading normal, material and, with
+        ``with_attrs``, the interpolated corner attributes (UVs or core.scene's surface
+        attributes; None where the geometry has none) of hits on Geometry rows prim, flat or
+        instances' (core.geometry_kernels.surface)."""
+        geo = self.geometry
         n = len(prim)
+        corner_attrs = geo.uvs if with_attrs and geo.uvs.ndim == 3 and len(geo.uvs) == geo.flat_count else None
         width = 0 if corner_attrs is None else corner_attrs.shape[2]
         p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         mat = np.empty(n, np.int64)
         attrs = np.empty((n, width))
         GK.surface(np.asarray(prim, np.int64), np.asarray(u, np.float64), np.asarray(v, np.float64), self.vertices,
-                   corner_normals, material,
-                   corner_attrs if width else np.zeros((1, 3, 0), np.float32), p, ng, ns, mat, attrs)
+                   geo.normals, geo.material, corner_attrs if width else np.zeros((1, 3, 0), np.float32),
+                   self.tables, p, ng, ns, mat, attrs)
         return p, ng, ns, mat, (attrs if width else None)
 
     def frames_of(self, rows) -> tuple[np.ndarray, np.ndarray]:
-        """Unit geometric normals (N,3) and areas (N,) of triangles ``rows``
-        (core.geometry_kernels.frame: what the surface kernel computes at a hit)."""
+        """Unit geometric normals (N,3) and areas (N,) of Geometry rows ``rows``, flat or
+        instances' (core.geometry_kernels.frame: what the surface kernel computes at a hit)."""
         rows = np.atleast_1d(np.asarray(rows, np.int64))
         normal, area = np.empty((len(rows), 3)), np.empty(len(rows))
-        GK.triangle_frames(self.vertices, rows, normal, area)
+        GK.triangle_frames(self.vertices, rows, self.tables, normal, area)
         return normal, area
 
     def normal_of(self, rows) -> np.ndarray:

@@ -63,7 +63,7 @@ def analyse(ctx, settings) -> SceneEffects:
     lights = ctx.lights
     mats = scene.materials
     fx = SceneEffects()
-    used = np.unique(scene.geometry.material) if scene.geometry.count else np.zeros(0, np.int64)
+    used = scene.geometry.used_materials() if scene.geometry.count else np.zeros(0, np.int64)
     spec = specular_materials(mats)[used] if len(used) else np.zeros(0, bool)
     opaque = (1 - mats.metallic[used]) * (1 - mats.transmission[used]) if len(used) else np.zeros(0)
     diffuse = (opaque > 0) & (np.max(mats.base_color[used], axis=1) > 0) if len(used) else np.zeros(0, bool)
@@ -92,7 +92,7 @@ def analyse(ctx, settings) -> SceneEffects:
         fx.enabled["indirect"] = "diffuse surfaces and bounces > 0"
 
     if ctx.media is not None:
-        named = sorted({scene.media.names[m] for m in np.unique(ctx.media.tri_medium) if m >= 0})
+        named = sorted({scene.media.names[m] for m in np.unique(ctx.media.media_used) if m >= 0})
         if ctx.media.world_medium >= 0:
             named.insert(0, f"world: {scene.media.names[ctx.media.world_medium]}")
         fx.enabled["media"] = "participating media present (" + ", ".join(named) + ")"

@@ -128,7 +128,7 @@ class DataPassRenderer:
 
     def __init__(self, scene, names, object_index=None, material_index=None, mist: Mist | None = None,
                  samples: int = PASS_SAMPLES, seed: int = 0, accel: Accelerator | None = None):
-        """``object_index``: per triangle, ``material_index``: per material row (Blender's
+        """``object_index``: per Geometry row (default: the geometry's own pass indices), ``material_index``: per material row (Blender's
         pass_index values; None = 0).  ``accel``: the render's Embree scene, else one is built.
         Each block of pixels draws numbers seeded by its first pixel: the passes do not depend
         on the order blocks run in (two threads over the blocks measured no faster on this
@@ -139,8 +139,8 @@ class DataPassRenderer:
         self.scene = scene
         self.names = [n for n in CHANNELS if n in set(names)]
         geo = scene.geometry
-        self.object_index = (np.zeros(geo.count) if object_index is None
-                             else np.asarray(object_index, np.float64))
+        # Per Geometry row; None: the geometry's own (Geometry.object_index_of).
+        self.object_index = None if object_index is None else np.asarray(object_index, np.float64)
         self.material_index = (np.zeros(max(scene.materials.count, 1)) if material_index is None
                                else np.asarray(material_index, np.float64))
         self.mist = mist or Mist()
@@ -209,9 +209,8 @@ class DataPassRenderer:
         n = len(pix)
         geo, scene = self.scene.geometry, self.scene
         prim = np.where(hit, hits.prim, 0)
-        corners = geo.uvs if len(geo.uvs) == geo.count else None
         if geo.count:
-            p, ng, ns, mat, attrs = self.accel.surface(prim, hits.u, hits.v, geo.normals, geo.material, corners)
+            p, ng, ns, mat, attrs = self.accel.surface(prim, hits.u, hits.v, with_attrs=True)
         else:                      # nothing to hit: every pass is the background's
             p, ng, ns, mat, attrs = o, -d, -d, np.zeros(n, np.int64), None
         values = {}
@@ -224,7 +223,7 @@ class DataPassRenderer:
         if "Position" in want:
             values["Position"] = np.where(hit[:, None], p, 0.0)[first]
         if "Object Index" in want:
-            ids = self.object_index[prim] if len(self.object_index) else np.zeros(n)
+            ids = self.object_index[prim] if self.object_index is not None else geo.object_index_of(prim)
             values["Object Index"] = np.where(hit, ids, 0.0)[first, None]
         if "Material Index" in want:
             values["Material Index"] = np.where(hit, self.material_index[np.clip(mat, 0, len(self.material_index) - 1)],
@@ -238,7 +237,7 @@ class DataPassRenderer:
             uv = np.zeros((n, 3))
             if attrs is not None:
                 uv[:, :2] = attrs[:, :2]
-            uv[:, 2] = geo.uv_mapped[prim] if len(geo.uv_mapped) == geo.count else 1.0
+            uv[:, 2] = geo.uv_mapped_of(prim)
             values["UV"] = self._mean(np.where(hit[:, None], uv, 0.0), s)
         if "Mist" in want:
             dist = np.linalg.norm(p - cam, axis=1) if self.rays.is_pinhole else (p - cam) @ self.rays.forward
@@ -265,12 +264,11 @@ class DataPassRenderer:
         idx = np.arange(n)
         throughput = np.ones((n, 3))
         emission = scene.materials.emission
-        corners = geo.uvs if len(geo.uvs) == geo.count else None
         for bounce in range(MAX_SPECULAR_BOUNCES + 1):
             if bounce:
                 hits = self.accel.intersect(o, d)
                 p, ng, ns, mat, attrs = self.accel.surface(np.where(hits.hit, hits.prim, 0), hits.u, hits.v,
-                                                           geo.normals, geo.material, corners)
+                                                           with_attrs=True)
                 bsdf = None
             hit = hits.hit
             miss = ~hit

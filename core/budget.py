@@ -19,19 +19,22 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   checks the figure bounds it).  272 B in all: a 60000 x 60000 film is 912 GiB (one of its
   float64 RGB buffers alone is the 80.5 GiB numpy names).  Blender's own render result is
   not counted (Blender allocates it).
-**Geometry** (core.scene.Geometry, float32 world-space triangles): vertices 36 + shading
-  normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped flag 1 = 105 B, allocated once at their final
-  size (engine.meshes.place_instances writes every instance straight into them), plus each
-  distinct mesh read once in local space (engine.meshes.mesh_arrays: float64 vertices 72 +
-  normals 72, float32 UVs 24, material index 4 + global material 4, and, for a mesh placed
-  more than once, its float32 corners 36 for Embree instances (core.scene.Instances) = 212 B
-  per local triangle, however many instances it has), plus INSTANCE_BYTES per instance (its
+**Geometry** (core.scene.Geometry, float32 world-space triangles of the meshes placed
+  once): vertices 36 + shading normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped
+  flag 1 = 105 B, allocated once at their final size (engine.meshes.place_instances writes
+  them straight into them), plus each distinct mesh read once in local space
+  (engine.meshes.mesh_arrays: float64 vertices 72 + normals 72, float32 UVs 24, material
+  index 4 + global material 4 = 176 B per local triangle, and 8 B of transients: 184), plus,
+  for a mesh placed more than once, its prototype (core.scene.Instances: float32 corners
+  36 + normals 36 + UVs 24 + material 4 = 100 B per local triangle, however many instances
+  it has; its instances' rows are never written out), plus INSTANCE_BYTES per instance (its
   matrix, the batch of matrices, their inverses and the instance's records: 927 B measured
   per instance of a one-triangle mesh, 20,000 instances, arrays included; 822 B with the
-  Instances records).  Measured with
-  tracemalloc on the export of 50 linked duplicates of one 20,000-triangle grid
-  (tests/blender/test_memory.py, the place_instances kernel loaded before: numba's first
-  load is not the scene's): peak 109.29 B per world-space triangle, the figure 109.29.
+  Instances records).  Measured with tracemalloc on the export of 50 linked duplicates of
+  one 20,000-triangle grid (tests/blender/test_memory.py, the place_instances kernel loaded
+  before: numba's first load is not the scene's): peak 282.7 B per local triangle, the
+  figure 284 (while every instance was written out as world-space rows: 109.29 B per
+  world-space triangle, the figure then 109.29).
 **Acceleration structure** (core.accel.Accelerator): nothing kept per triangle (its normal
   and area are computed where they are read, and the kernels read the geometry's float32
   corners, no float64 copy), plus Embree's copy of the mesh and its BVH, at the build's
@@ -80,7 +83,11 @@ MEMORY_FRACTION = 0.8
 
 FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272
 GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4 + 1                          # 105
-LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4 + 36                       # 212, per mesh read
+# Per mesh read: its held arrays 176 B, and 8 B of the export's transients besides (the
+# export of 50 instances of one 20,000-triangle grid, tests/blender/test_memory.py, peaks at
+# 282.7 B per local triangle in tracemalloc, against 176 + 100 for what it holds).
+LOCAL_MESH_BYTES_PER_TRIANGLE = 72 + 72 + 24 + 4 + 4 + 8                        # 184
+PROTOTYPE_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4                                  # 100, per instanced mesh
 INSTANCE_BYTES = 1024
 # The acceleration structure at its peak, measured: the rise of the peak resident set
 # (VmHWM, reset just before, the kernels loaded) of a fresh process building
@@ -178,12 +185,14 @@ def film_bytes(width: int, height: int) -> int:
     return int(width) * int(height) * FILM_BYTES_PER_PIXEL
 
 
-def geometry_bytes(triangles: int, local_triangles: int = 0, instances: int = 0) -> int:
-    """The export's geometry: ``triangles`` world-space triangles (every instance's), the
-    ``local_triangles`` of the distinct meshes they are instances of (each read once) and
-    the ``instances``' records."""
+def geometry_bytes(triangles: int, local_triangles: int = 0, instances: int = 0,
+                   prototype_triangles: int = 0) -> int:
+    """The export's geometry: ``triangles`` world-space triangles (the meshes placed once),
+    the ``local_triangles`` of the distinct meshes (each read once), the
+    ``prototype_triangles`` of those placed more than once (kept once, core.scene.Instances)
+    and the ``instances``' records."""
     return (int(triangles) * GEOMETRY_BYTES_PER_TRIANGLE + int(local_triangles) * LOCAL_MESH_BYTES_PER_TRIANGLE
-            + int(instances) * INSTANCE_BYTES)
+            + int(prototype_triangles) * PROTOTYPE_BYTES_PER_TRIANGLE + int(instances) * INSTANCE_BYTES)
 
 
 def accel_bytes(triangles: int, local_triangles: int = 0, instances: int = 0, instanced_rows: int = 0) -> int:
@@ -204,12 +213,15 @@ def instancing_available() -> bool:
 
 def geometry_accel_bytes(geometry) -> int:
     """accel_bytes of a Geometry as core.accel.Accelerator will build it: its instances as
-    Embree instances where the library is there, every row flat otherwise."""
+    Embree instances where the library is there, otherwise every row flat, the instances'
+    written out as float32 corners (36 B a row) for embreex."""
     inst = geometry.instances
-    if inst is None or not instancing_available():
+    if inst is None:
         return accel_bytes(geometry.count)
     placed = inst.placed_triangles
-    return accel_bytes(geometry.count - placed, inst.local_triangles, inst.count, placed)
+    if not instancing_available():
+        return accel_bytes(geometry.count) + 36 * placed
+    return accel_bytes(geometry.flat_count, inst.local_triangles, inst.count, placed)
 
 
 def _gib(b: float) -> str:
@@ -246,14 +258,20 @@ def check_film_memory(width: int, height: int, available: int | None = None) -> 
 
 def check_export_memory(triangles: int, local_triangles: int, instances: int, width: int, height: int,
                         available: int | None = None, shared: tuple[int, int, int] | None = None) -> int:
-    """Before the export flattens the instances: their triangles (``instances`` of meshes of
-    ``local_triangles`` in all, each read once), the acceleration structure over them and
+    """Before the export places the instances: their ``triangles`` (``instances`` of meshes
+    of ``local_triangles`` in all, each read once), the acceleration structure over them and
     the film.  ``shared``: (rows, local triangles, instances) of the meshes placed more than
-    once, which the acceleration structure instances where it can (geometry_accel_bytes)."""
-    rows, local, count = shared if shared is not None and instancing_available() else (0, 0, 0)
+    once, which the geometry keeps once (core.scene.Instances) and the acceleration
+    structure instances where it can (geometry_accel_bytes)."""
+    rows, local, count = shared if shared is not None else (0, 0, 0)
+    if instancing_available():
+        accel = accel_bytes(int(triangles) - rows, local, count, rows)
+    else:
+        accel = accel_bytes(triangles) + 36 * int(rows)
     return check_memory([
-        (geometry_bytes(triangles, local_triangles, instances), f"the geometry ({int(triangles):,} triangles)"),
-        (accel_bytes(int(triangles) - rows, local, count, rows), "the acceleration structure"),
+        (geometry_bytes(int(triangles) - rows, local_triangles, instances, local),
+         f"the geometry ({int(triangles):,} triangles)"),
+        (accel, "the acceleration structure"),
         film_need(width, height)], available)
 
 
@@ -262,8 +280,11 @@ def worker_bytes(scene) -> int:
     interpreter and libraries, its copy of the geometry, its own acceleration structure and
     its one-pass films (none of which this process's budget counted: it holds its own)."""
     x0, y0, x1, y1 = scene.camera.render_region
-    triangles = scene.geometry.count
-    return (WORKER_BASE_BYTES + triangles * GEOMETRY_BYTES_PER_TRIANGLE + geometry_accel_bytes(scene.geometry)
+    geo = scene.geometry
+    inst = geo.instances
+    held = (geometry_bytes(geo.flat_count) if inst is None else
+            geometry_bytes(geo.flat_count, 0, inst.count, inst.local_triangles))
+    return (WORKER_BASE_BYTES + held + geometry_accel_bytes(geo)
             + (x1 - x0) * (y1 - y0) * WORKER_FILM_BYTES_PER_PIXEL)
 
 

@@ -10,11 +10,11 @@ the set-up (device, scenes, buffers, instances: a few calls per instance) and fr
 kernels for the rays (rtcIntersect1 / rtcOccluded1 per ray, as EmbreeScene.run does, with
 the function pointer passed in as an argument so the kernels stay in numba's disk cache).
 
-Hits are reported in core.scene.Geometry's rows, which still hold every instance's
-world-space triangles (the surface, lights and every integrator read them): instance k's
-local triangle t is row first_row[k] + t, as engine.meshes.place_instances writes it.  A
-mirrored instance has its corners 1 and 2 swapped there, so its barycentrics swap too.
-Triangles of meshes placed once go into one triangle geometry of world-space corners.
+Hits are reported in core.scene.Geometry's rows: instance k's local triangle t is row
+first_row[k] + t (core.scene.Instances), whose corners the readers place from the prototype
+with corners 1 and 2 swapped for a mirrored instance, so its barycentrics swap too.  The
+flat rows (meshes placed once) go into one triangle geometry of world-space corners, their
+primitive ids the rows themselves.
 """
 from __future__ import annotations
 
@@ -143,14 +143,10 @@ class InstancedScene:
                 self._add_triangles(mesh, local, 0)
                 self._commit(mesh)
                 self.meshes.append(mesh)
-            # Rows no instance covers: meshes placed once, as world-space triangles.
-            covered = np.zeros(geometry.count, bool)
-            for first, m in zip(inst.first_row.tolist(), inst.mesh.tolist()):
-                covered[first:first + len(inst.local[m])] = True
-            self.flat_rows = np.nonzero(~covered)[0].astype(np.int64)
+            # The flat rows (meshes placed once), as world-space triangles.
             self.flat_id = len(inst.mesh)      # geomID of the world-space triangles
-            if len(self.flat_rows):
-                self._add_triangles(self.scene, geometry.vertices[self.flat_rows], self.flat_id)
+            if geometry.flat_count:
+                self._add_triangles(self.scene, geometry.vertices, self.flat_id)
             transforms = np.ascontiguousarray(inst.to_world[:, :3, :4], np.float32)
             for k, m in enumerate(inst.mesh):
                 g = lib.new_geometry(self.device, GEOMETRY_INSTANCE)
@@ -200,7 +196,7 @@ class InstancedScene:
 
     def intersect(self, origins, dirs, tfar, prim, t, u, v) -> None:
         intersect_rays(self.lib.intersect1, self.scene, origins, dirs, tfar, self.first_row, self.mirrored,
-                       self.flat_rows, self.flat_id, prim, t, u, v)
+                       prim, t, u, v)
 
     def occluded(self, origins, dirs, tfar, blocked) -> None:
         occluded_rays(self.lib.occluded1, self.scene, origins, dirs, tfar, blocked)
@@ -231,7 +227,7 @@ def warm_up() -> None:
     never_called = ctypes.CFUNCTYPE(None, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t)(lambda *_: None)
     none3, none1 = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
     ids = np.zeros(0, np.int64)
-    intersect_rays(never_called, 0, none3, none3, none1, ids, np.zeros(0, np.bool_), ids, 0, ids.copy(),
+    intersect_rays(never_called, 0, none3, none3, none1, ids, np.zeros(0, np.bool_), ids.copy(),
                    none1.copy(), none1.copy(), none1.copy())
     occluded_rays(never_called, 0, none3, none3, none1, np.zeros(0, np.bool_))
 
@@ -247,7 +243,7 @@ def set_ray(ray, ids, origins, dirs, tfar, i):
 
 
 @kernel
-def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, flat_rows, flat_id, prim, t, u, v):
+def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, prim, t, u, v):
     """Closest hits (rtcIntersect1 per ray) as Geometry rows: prim -1 on a miss."""
     words = np.zeros(RAYHIT_WORDS + 4, np.float32)
     skip = ((16 - words.ctypes.data % 16) % 16) // 4
@@ -262,8 +258,8 @@ def intersect_rays(fn, scene, origins, dirs, tfar, first_row, mirrored, flat_row
             prim[i], t[i], u[i], v[i] = -1, np.inf, 0.0, 0.0
             continue
         t[i] = ray[8]
-        if ids[19] == INVALID_ID:                       # a world-space triangle
-            prim[i], u[i], v[i] = flat_rows[ids[17]], ray[15], ray[16]
+        if ids[19] == INVALID_ID:                       # a flat row
+            prim[i], u[i], v[i] = ids[17], ray[15], ray[16]
         else:
             k = ids[19]
             prim[i] = first_row[k] + ids[17]

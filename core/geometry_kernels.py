@@ -23,39 +23,179 @@ def frame(vertices, t):
     return cx / scale, cy / scale, cz / scale, 0.5 * length
 
 
+@device
+def instance_row(tables, row):
+    """(instance k, prototype row s) of a Geometry row past the flat ones (core.scene.Instances:
+    instance k's rows start at first_row[k], ascending): a binary search over first_row."""
+    first_row, proto_first = tables[0], tables[1]
+    lo, hi = 0, len(first_row) - 1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if first_row[mid] <= row:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo, proto_first[lo] + (row - first_row[lo])
+
+
+@device
+def placed_corners(tables, k, s, out):
+    """Prototype triangle s placed by instance k into out[0] (float32): the arithmetic of
+    :func:`place_instances`, so the corners are the flattened row's exactly."""
+    M, mirrored, local = tables[2][k], tables[4][k], tables[5]
+    for c in range(3):
+        src = c if not mirrored or c == 0 else 3 - c
+        x, y, z = np.float64(local[s, src, 0]), np.float64(local[s, src, 1]), np.float64(local[s, src, 2])
+        for i in range(3):
+            out[0, c, i] = M[i, 0] * x + M[i, 1] * y + M[i, 2] * z + M[i, 3]
+
+
+@device
+def placed_normals(tables, k, s, out):
+    """Prototype triangle s's corner normals placed by instance k into out[0] (float32), as
+    :func:`place_instances` writes them."""
+    N, mirrored, local = tables[3][k], tables[4][k], tables[6]
+    for c in range(3):
+        src = c if not mirrored or c == 0 else 3 - c
+        nx, ny, nz = np.float64(local[s, src, 0]), np.float64(local[s, src, 1]), np.float64(local[s, src, 2])
+        wx = nx * N[0, 0] + ny * N[1, 0] + nz * N[2, 0]
+        wy = nx * N[0, 1] + ny * N[1, 1] + nz * N[2, 1]
+        wz = nx * N[0, 2] + ny * N[1, 2] + nz * N[2, 2]
+        length = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if length > 0.0:
+            length = max(length, 1e-30)
+            out[0, c, 0], out[0, c, 1], out[0, c, 2] = wx / length, wy / length, wz / length
+        else:
+            out[0, c, 0], out[0, c, 1], out[0, c, 2] = 0.0, 0.0, 0.0
+
+
+@device
+def placed_attributes(tables, k, s, corners, normals, out):
+    """The corner attributes of prototype triangle s placed by instance k (its corners and
+    normals already placed) into out[0] (float32): the UV, and where out is wide enough
+    core.scene's tangent frame (Geometry.surface_attributes' arithmetic, on these corners)."""
+    mirrored, uvs = tables[4][k], tables[7]
+    width = out.shape[2]
+    for c in range(3):
+        src = c if not mirrored or c == 0 else 3 - c
+        out[0, c, 0], out[0, c, 1] = uvs[s, src, 0], uvs[s, src, 1]
+    if width < 11:
+        return
+    d1x, d1y = np.float64(out[0, 1, 0]) - np.float64(out[0, 0, 0]), np.float64(out[0, 1, 1]) - np.float64(out[0, 0, 1])
+    d2x, d2y = np.float64(out[0, 2, 0]) - np.float64(out[0, 0, 0]), np.float64(out[0, 2, 1]) - np.float64(out[0, 0, 1])
+    det = d1x * d2y - d2x * d1y
+    scale = max(abs(d1x), abs(d1y)) * max(abs(d2x), abs(d2y))
+    ok = math.isfinite(det) and abs(det) > 1e-9 * max(scale, 1e-30) and scale > 0
+    inv = 1.0 / det if ok else 0.0
+    for i in range(3):
+        e1 = np.float64(corners[0, 1, i]) - np.float64(corners[0, 0, i])
+        e2 = np.float64(corners[0, 2, i]) - np.float64(corners[0, 0, i])
+        dpdu = (d2y * e1 - d1y * e2) * inv
+        dpdv = (d1x * e2 - d2x * e1) * inv
+        for c in range(3):
+            out[0, c, 2 + i] = dpdu
+            out[0, c, 5 + i] = dpdv
+            out[0, c, 8 + i] = normals[0, c, i]
+
+
+@device
+def shade(i, b0, b1, b2, verts, corner_normals, t, p, ng, ns):
+    """Hit i on triangle t of ``verts``: point, geometric and interpolated shading normal."""
+    g0, g1, g2, _ = frame(verts, t)
+    ng[i, 0], ng[i, 1], ng[i, 2] = g0, g1, g2
+    for k in range(3):
+        p[i, k] = b0 * verts[t, 0, k] + b1 * verts[t, 1, k] + b2 * verts[t, 2, k]
+    n0 = b0 * corner_normals[t, 0, 0] + b1 * corner_normals[t, 1, 0] + b2 * corner_normals[t, 2, 0]
+    n1 = b0 * corner_normals[t, 0, 1] + b1 * corner_normals[t, 1, 1] + b2 * corner_normals[t, 2, 1]
+    n2 = b0 * corner_normals[t, 0, 2] + b1 * corner_normals[t, 1, 2] + b2 * corner_normals[t, 2, 2]
+    length = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if length > 1e-12 and math.isfinite(n0) and math.isfinite(n1) and math.isfinite(n2):
+        ns[i, 0], ns[i, 1], ns[i, 2] = n0 / length, n1 / length, n2 / length
+    else:
+        ns[i, 0], ns[i, 1], ns[i, 2] = g0, g1, g2
+
+
+@device
+def interpolate(i, b0, b1, b2, corner_attrs, t, attrs):
+    for k in range(attrs.shape[1]):
+        attrs[i, k] = b0 * corner_attrs[t, 0, k] + b1 * corner_attrs[t, 1, k] + b2 * corner_attrs[t, 2, k]
+
+
 @kernel
-def surface(prim, u, v, verts, corner_normals, material, corner_attrs, p, ng, ns, mat, attrs):
-    """Per hit (triangle prim, barycentrics u, v): the point p, the geometric normal ng
+def surface(prim, u, v, verts, corner_normals, material, corner_attrs, tables, p, ng, ns, mat, attrs):
+    """Per hit (Geometry row prim, barycentrics u, v): the point p, the geometric normal ng
     (the triangle's frame), the shading normal ns interpolated from the corners (ng where
     that is degenerate or not finite), the material and the corner attributes (UVs, or
-    core.scene's surface attributes) interpolated into ``attrs`` (width 0: none)."""
+    core.scene's surface attributes) interpolated into ``attrs`` (width 0: none).  Rows past
+    the flat ones (``verts`` .. ``corner_attrs``) are instances' (``tables``:
+    core.scene.Instances.kernel_tables), placed here from their prototype."""
     width = attrs.shape[1]
+    flat = verts.shape[0]
+    placed_v = np.empty((1, 3, 3), np.float32)
+    placed_n = np.empty((1, 3, 3), np.float32)
+    placed_a = np.empty((1, 3, max(width, 2)), np.float32)
     for i in range(len(prim)):
         t = prim[i]
         b1, b2 = u[i], v[i]
         b0 = 1.0 - b1 - b2
-        g0, g1, g2, _ = frame(verts, t)
-        ng[i, 0], ng[i, 1], ng[i, 2] = g0, g1, g2
-        for k in range(3):
-            p[i, k] = b0 * verts[t, 0, k] + b1 * verts[t, 1, k] + b2 * verts[t, 2, k]
-        n0 = b0 * corner_normals[t, 0, 0] + b1 * corner_normals[t, 1, 0] + b2 * corner_normals[t, 2, 0]
-        n1 = b0 * corner_normals[t, 0, 1] + b1 * corner_normals[t, 1, 1] + b2 * corner_normals[t, 2, 1]
-        n2 = b0 * corner_normals[t, 0, 2] + b1 * corner_normals[t, 1, 2] + b2 * corner_normals[t, 2, 2]
-        length = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        if length > 1e-12 and math.isfinite(n0) and math.isfinite(n1) and math.isfinite(n2):
-            ns[i, 0], ns[i, 1], ns[i, 2] = n0 / length, n1 / length, n2 / length
+        if t < flat:
+            shade(i, b0, b1, b2, verts, corner_normals, t, p, ng, ns)
+            mat[i] = material[t]
+            interpolate(i, b0, b1, b2, corner_attrs, t, attrs)
         else:
-            ns[i, 0], ns[i, 1], ns[i, 2] = g0, g1, g2
-        mat[i] = material[t]
-        for k in range(width):
-            attrs[i, k] = b0 * corner_attrs[t, 0, k] + b1 * corner_attrs[t, 1, k] + b2 * corner_attrs[t, 2, k]
+            k, s = instance_row(tables, t)
+            placed_corners(tables, k, s, placed_v)
+            placed_normals(tables, k, s, placed_n)
+            shade(i, b0, b1, b2, placed_v, placed_n, 0, p, ng, ns)
+            mat[i] = tables[8][s]
+            if width:
+                placed_attributes(tables, k, s, placed_v, placed_n, placed_a)
+                interpolate(i, b0, b1, b2, placed_a, 0, attrs)
 
 
 @kernel
-def triangle_frames(vertices, rows, normal, area):
-    """Per row r of ``rows``: triangle r's unit geometric normal and area (:func:`frame`)."""
+def triangle_frames(vertices, rows, tables, normal, area):
+    """Per row r of ``rows`` (flat, or an instance's: ``tables`` as :func:`surface`'s):
+    triangle r's unit geometric normal and area (:func:`frame`)."""
+    placed = np.empty((1, 3, 3), np.float32)
     for i in range(len(rows)):
-        normal[i, 0], normal[i, 1], normal[i, 2], area[i] = frame(vertices, rows[i])
+        r = rows[i]
+        if r < vertices.shape[0]:
+            normal[i, 0], normal[i, 1], normal[i, 2], area[i] = frame(vertices, r)
+        else:
+            k, s = instance_row(tables, r)
+            placed_corners(tables, k, s, placed)
+            normal[i, 0], normal[i, 1], normal[i, 2], area[i] = frame(placed, 0)
+
+
+@kernel
+def corners_of_rows(rows, vertices, tables, out):
+    """World-space corners of Geometry rows (flat, or placed from an instance's prototype)."""
+    placed = np.empty((1, 3, 3), np.float32)
+    for i in range(len(rows)):
+        r = rows[i]
+        if r < vertices.shape[0]:
+            out[i] = vertices[r]
+        else:
+            k, s = instance_row(tables, r)
+            placed_corners(tables, k, s, placed)
+            out[i] = placed[0]
+
+
+@kernel
+def instance_bounds(tables, triangles, lo, hi):
+    """Widen (lo, hi) by every placed corner with finite coordinates of every instance k
+    (its ``triangles[k]`` prototype rows), without writing the rows out."""
+    placed = np.empty((1, 3, 3), np.float32)
+    proto_first = tables[1]
+    for k in range(len(triangles)):
+        for s in range(proto_first[k], proto_first[k] + triangles[k]):
+            placed_corners(tables, k, s, placed)
+            for c in range(3):
+                x, y, z = placed[0, c, 0], placed[0, c, 1], placed[0, c, 2]
+                if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+                    lo[0], lo[1], lo[2] = min(lo[0], x), min(lo[1], y), min(lo[2], z)
+                    hi[0], hi[1], hi[2] = max(hi[0], x), max(hi[1], y), max(hi[2], z)
 
 
 @kernel

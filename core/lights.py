@@ -142,8 +142,10 @@ class LightSet:
         # Emission is per material: looked up through each row's material (emission_of), with
         # no per-row copy (9.8 M rows held 224 MiB of it, and as much of selection probability).
         self.material_emission = np.asarray(mats.emission, np.float64).reshape(-1, 3)
-        self.row_material = geo.material
-        if geo.count and len(self.material_emission):
+        self.geometry = geo
+        # Emissive triangles are flat rows: core.scene.Scene flattens the instances of
+        # emissive meshes (the sampling and photon-emission kernels read flat rows' corners).
+        if geo.flat_count and len(self.material_emission):
             material_luminance = luminance(self.material_emission)
             candidates = np.nonzero((material_luminance > 0.0)[geo.material])[0]
             tri_power = 2.0 * np.pi * accel.area_of(candidates) * material_luminance[geo.material[candidates]]
@@ -246,7 +248,7 @@ class LightSet:
         """Emitted radiance (N,3) of Geometry rows (their material's)."""
         if len(self.material_emission) == 0:
             return np.zeros((len(rows), 3))
-        return self.material_emission[self.row_material[rows]]
+        return self.material_emission[self.geometry.material_of(rows)]
 
     def triangle_prob(self, tri: np.ndarray) -> np.ndarray:
         """Selection probability of Geometry rows as emitters (0 for rows that are not)."""

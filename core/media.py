@@ -67,9 +67,13 @@ class MediumTracer:
         medium = mats.medium if len(mats.medium) == mats.count else np.full(mats.count, -1, np.int32)
         null = mats.null_surface if len(mats.null_surface) == mats.count else np.zeros(mats.count, bool)
         self.material_medium = medium.astype(np.int32)
-        self.tri_medium = self.material_medium[geo.material] if geo.count else np.zeros(0, np.int32)
-        self.tri_null = null[geo.material] if geo.count else np.zeros(0, bool)
-        self.any_null = bool(np.any(self.tri_null))
+        # Per material; a row's through Geometry.material_of (instances' rows have no
+        # per-row copy).
+        self.geometry = geo
+        self.material_null = null.astype(bool)
+        used = geo.used_materials() if geo.count else np.zeros(0, np.int64)
+        self.media_used = self.material_medium[used]
+        self.any_null = bool(np.any(self.material_null[used]))
         self.world_medium = int(scene.world_medium)
         self.camera_stack = self.stack_at(np.asarray(scene.camera.to_world, np.float64)[:3, 3])
         # Equiangular sampling's centres (core.media_kernels), per emitter of the light set:
@@ -84,6 +88,14 @@ class MediumTracer:
             self.eq_centre[placed] = np.asarray(scene.lights.position, np.float64)[lights.index[placed]]
             self.eq_has_centre[placed] = True
         self.equiangular = bool(np.any(self.eq_has_centre))
+
+    def tri_medium(self, rows) -> np.ndarray:
+        """The medium (-1 none) inside the surface of Geometry rows."""
+        return self.material_medium[self.geometry.material_of(rows)]
+
+    def tri_null(self, rows) -> np.ndarray:
+        """Whether Geometry rows only bound a medium (crossed without a bounce)."""
+        return self.material_null[self.geometry.material_of(rows)]
 
     def _table(self):
         return self.sigma_a, self.sigma_s, self.g, self.emission
@@ -102,12 +114,11 @@ class MediumTracer:
             if not hits.hit[0]:
                 break
             tri = int(hits.prim[0])
-            m = int(self.tri_medium[tri])
+            m = int(self.tri_medium(tri)[0])
             if m >= 0:
                 leaving = float(self.accel.normal_of(tri)[0] @ d[0]) > 0.0
                 balance[m] = balance.get(m, 0) + (1 if leaving else -1)
-            p = self.accel.surface(hits.prim, hits.u, hits.v, self.accel.geometry.normals,
-                                   self.accel.geometry.material, None)[0]
+            p = self.accel.surface(hits.prim, hits.u, hits.v)[0]
             o = self.accel.spawn(p, self.accel.normal_of(hits.prim), d)
         for m, count in sorted(balance.items()):
             entries.extend([m] * max(count, 0))
@@ -121,7 +132,7 @@ class MediumTracer:
         opaque), and neither the camera nor a lamp is inside it.  Such a medium changes
         nothing in the image, as in Cycles."""
         mats = scene.materials
-        used = np.unique(scene.geometry.material)
+        used = scene.geometry.used_materials()
         inside = set(int(m) for m in self.camera_stack if m >= 0)
         for position in np.asarray(scene.lights.position, np.float64)[np.asarray(scene.lights.kind) != LIGHT_SUN]:
             inside.update(int(m) for m in self.stack_at(position) if m >= 0)
@@ -152,7 +163,7 @@ class MediumTracer:
         if len(rows) == 0:
             return
         entering = np.einsum("ij,ij->i", direction, self.accel.normal_of(tri)) < 0.0
-        MK.enter_exit(np.asarray(rows, np.int64), stack, self.tri_medium[tri], entering)
+        MK.enter_exit(np.asarray(rows, np.int64), stack, self.tri_medium(tri), entering)
 
     def cross_bounces(self, stack, rows, mat, ng, wo, wi) -> None:
         """After a surface scattering: rows whose new direction wi is on the other side of the
@@ -215,7 +226,7 @@ class MediumTracer:
             if not self.any_null:
                 break
             reached = active[~np.isfinite(t_scatter[active]) & (prim[active] >= 0)]
-            crossing_rows = reached[self.tri_null[prim[reached]]]
+            crossing_rows = reached[self.tri_null(prim[reached])]
             if len(crossing_rows) == 0:
                 break
             if crossing == MAX_CROSSINGS:
@@ -224,8 +235,7 @@ class MediumTracer:
                 break
             tri = prim[crossing_rows]
             self.cross(stack, crossing_rows, tri, d[crossing_rows])
-            p = self.accel.surface(tri, u[crossing_rows], v[crossing_rows], self.accel.geometry.normals,
-                                   self.accel.geometry.material, None)[0]
+            p = self.accel.surface(tri, u[crossing_rows], v[crossing_rows])[0]
             origin = self.accel.spawn(p, self.accel.normal_of(tri), d[crossing_rows])
             t_start[crossing_rows] = t_end[crossing_rows]
             nxt = self.accel.intersect(origin, d[crossing_rows], tmax[crossing_rows] - t_start[crossing_rows])
@@ -270,7 +280,7 @@ class MediumTracer:
             hits = self.accel.intersect(o, d[rows], remaining[rows])
             blocked = hits.hit & (hits.t < remaining[rows])
             null = np.zeros(len(rows), bool)
-            null[blocked] = self.tri_null[hits.prim[blocked]]
+            null[blocked] = self.tri_null(hits.prim[blocked])
             tr[rows[blocked & ~null]] = 0.0
             free = ~blocked
             length = np.where(free, remaining[rows], hits.t)
@@ -283,8 +293,7 @@ class MediumTracer:
             r = rows[c]
             tri = hits.prim[c]
             self.cross(stack, r, tri, d[r])
-            p = self.accel.surface(tri, hits.u[c], hits.v[c], self.accel.geometry.normals,
-                                   self.accel.geometry.material, None)[0]
+            p = self.accel.surface(tri, hits.u[c], hits.v[c])[0]
             o = self.accel.spawn(p, self.accel.normal_of(tri), d[r])
             remaining[r] = remaining[r] - hits.t[c]
             rows = r

@@ -66,8 +66,19 @@ class SpecularTargets:
         geo = scene.geometry
         if geo.count == 0:
             return cls(np.zeros((0, 3)), np.zeros(0))
-        spec = may_scatter_specularly(scene.materials)[geo.material]
-        verts = geo.vertices[spec].astype(np.float64)          # (S, 3, 3)
+        specular = may_scatter_specularly(scene.materials)
+        spec = np.nonzero(specular[geo.material])[0]
+        if geo.instances is not None and geo.instances.count:
+            # The instances' specular rows, placed (world space) for the connected components.
+            inst = geo.instances
+            rows = [spec]
+            for k in np.nonzero([np.any(specular[inst.material[inst.mesh_first[m]:inst.mesh_first[m + 1]]])
+                                 for m in inst.mesh])[0]:
+                a = int(inst.mesh_first[inst.mesh[k]])
+                local = np.nonzero(specular[inst.material[a:int(inst.mesh_first[inst.mesh[k] + 1])]])[0]
+                rows.append(inst.first_row[k] + local)
+            spec = np.concatenate(rows)
+        verts = (geo.vertices[spec] if geo.instances is None else geo.world_corners(spec)).astype(np.float64)
         if len(verts) == 0:
             return cls(np.zeros((0, 3)), np.zeros(0))
         # Connected surfaces: triangles sharing a vertex position belong together.

@@ -222,50 +222,255 @@ class Media:
 
 @dataclass
 class Instances:
-    """How a Geometry's rows were placed, for an acceleration structure that instances them
-    (core.embree): instance k of mesh ``mesh[k]`` fills rows first_row[k] .. first_row[k] +
-    T - 1 with that mesh's ``local`` (T,3,3) float32 corners through the 4x4 ``to_world[k]``,
-    its corners 1 and 2 swapped where ``mirrored[k]`` (a negative determinant).  Only meshes
-    placed more than once are listed; the other rows stand on their own."""
-    local: list = field(default_factory=list)                                             # [(T,3,3) float32]
-    mesh: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))               # (K,)
-    first_row: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))          # (K,)
-    to_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))             # (K,4,4)
-    mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))               # (K,)
+    """Meshes placed more than once, held once: each mesh's local triangles (the prototype
+    tables, every mesh's rows one after another: mesh m owns prototype rows mesh_first[m] ..
+    mesh_first[m + 1] - 1) and, per instance k, its mesh, 4x4 ``to_world`` matrix, whether
+    it is ``mirrored`` (a negative determinant: its corners 1 and 2 swap, so the winding
+    keeps agreeing with the shading normals) and its object's pass index.
+
+    Instance k's triangles are the Geometry's rows first_row[k] .. first_row[k] + T - 1 (T
+    its mesh's triangles), after every flat row and in instance order, as Embree reports a
+    hit on them: (instance, primitive) is the row first_row[k] + primitive.  Nothing of them
+    is stored in world space; the readers (core.geometry_kernels' surface and frames, the
+    Geometry's per-row look-ups) place the prototype's corners through the matrix where they
+    read them, with the arithmetic of engine.meshes' placement (flattened() writes the same
+    world-space rows)."""
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))      # (P,3,3) local
+    normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))       # (P,3,3) local
+    uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))           # (P,3,2)
+    material: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))                # (P,)
+    mesh_first: np.ndarray = field(default_factory=lambda: np.zeros(1, np.int64))              # (M+1,)
+    uv_mapped: np.ndarray = field(default_factory=lambda: np.ones(0, bool))                    # (M,)
+    mesh: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))                    # (K,)
+    to_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))                  # (K,4,4)
+    mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))                    # (K,)
+    object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (K,)
+    first_row: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))               # (K,)
+
+    @classmethod
+    def of_meshes(cls, meshes: list[dict], placements: list[list], first_row: int) -> "Instances":
+        """From per-mesh local arrays (dicts of vertices, normals, uvs (T,3,2), material (T,)
+        and optionally uv_mapped) and their placements [(4x4 matrix, pass index), ...]; the
+        first instance's rows start at ``first_row`` (the flat rows before them)."""
+        sizes = np.array([len(m["material"]) for m in meshes], np.int64)
+        counts = [len(p) for p in placements]
+        mesh = np.repeat(np.arange(len(meshes), dtype=np.int32), counts)
+        to_world = (np.stack([np.asarray(matrix, np.float64) for p in placements for matrix, _ in p])
+                    if mesh.size else np.zeros((0, 4, 4)))
+        rows = sizes[mesh]
+        mesh_first = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        # Allocated at their final size and filled mesh by mesh (cast in place: no float32
+        # temporaries of the engine's float64 local arrays to concatenate).
+        total = int(mesh_first[-1])
+        tables = {"vertices": np.empty((total, 3, 3), np.float32), "normals": np.empty((total, 3, 3), np.float32),
+                  "uvs": np.empty((total, 3, 2), np.float32), "material": np.empty(total, np.int32)}
+        for m, a, b in zip(meshes, mesh_first[:-1], mesh_first[1:]):
+            for name, table in tables.items():
+                table[a:b] = m[name][..., :2] if name == "uvs" else m[name]
+        return cls(**tables, mesh_first=mesh_first,
+                   uv_mapped=np.array([bool(m.get("uv_mapped", True)) for m in meshes], bool),
+                   mesh=mesh, to_world=to_world, mirrored=np.linalg.det(to_world[:, :3, :3]) < 0,
+                   object_index=np.array([index for p in placements for _, index in p], np.int32),
+                   first_row=(first_row + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64)
+                   if mesh.size else np.zeros(0, np.int64))
 
     @property
     def count(self) -> int:
         return int(len(self.mesh))
 
     @property
+    def meshes(self) -> int:
+        return int(len(self.mesh_first) - 1)
+
+    @property
+    def mesh_triangles(self) -> np.ndarray:
+        """(M,) triangles of each mesh."""
+        return np.diff(self.mesh_first)
+
+    @property
+    def local(self) -> list:
+        """Each mesh's local (T,3,3) float32 corners (views of the prototype table)."""
+        return [self.vertices[a:b] for a, b in zip(self.mesh_first[:-1].tolist(), self.mesh_first[1:].tolist())]
+
+    @property
     def local_triangles(self) -> int:
-        return int(sum(len(v) for v in self.local))
+        return int(len(self.material))
 
     @property
     def placed_triangles(self) -> int:
-        """The Geometry rows the instances fill."""
-        return int(sum(len(self.local[m]) for m in self.mesh))
+        """The Geometry rows the instances stand for."""
+        return int(self.mesh_triangles[self.mesh].sum()) if self.count else 0
+
+    def normal_matrices(self) -> np.ndarray:
+        """(K,3,3) inverses of the instances' linear parts (normals go by their transpose, as
+        engine.meshes' placement applies them)."""
+        return np.linalg.inv(self.to_world[:, :3, :3]) if self.count else np.zeros((0, 3, 3))
+
+    def kernel_tables(self) -> tuple:
+        """The tables core.geometry_kernels' readers take, in their order and dtypes
+        (first row, prototype offset, matrix, normal matrix and mirrored flag per instance;
+        prototype corners, normals, UVs and material)."""
+        return (np.ascontiguousarray(self.first_row, np.int64),
+                np.ascontiguousarray(self.mesh_first[:-1][self.mesh], np.int64),
+                np.ascontiguousarray(self.to_world, np.float64),
+                np.ascontiguousarray(self.normal_matrices(), np.float64),
+                np.ascontiguousarray(self.mirrored, np.bool_),
+                np.ascontiguousarray(self.vertices, np.float32), np.ascontiguousarray(self.normals, np.float32),
+                np.ascontiguousarray(self.uvs[..., :2], np.float32), np.ascontiguousarray(self.material, np.int32))
+
+    def instance_of(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(instance, prototype row) of Geometry rows that are instances' (none flat)."""
+        k = np.searchsorted(self.first_row, rows, side="right") - 1
+        return k, self.mesh_first[self.mesh[k]] + (rows - self.first_row[k])
+
+
+def no_instance_tables() -> tuple:
+    """Instances.kernel_tables of a Geometry without instances (one signature for both)."""
+    return Instances().kernel_tables()
 
 
 @dataclass
 class Geometry:
-    """All triangles of all instances, already in world space (``instances``, if given,
-    says which rows are copies of which mesh: an acceleration structure may instance them)."""
-    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))  # (T,3,3)
-    normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))   # (T,3,3) per-corner shading normals
-    uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))       # (T,3,2)
-    material: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (T,)
+    """The triangles of the scene, in world space, one row each; ``instances``, if given,
+    adds the rows of meshes placed more than once after these (``count`` counts both), held
+    as their local triangles once and a transform per instance.  ``vertices`` .. ``uv_mapped``
+    are the flat rows only: read per-row data of any row through ``material_of`` and the
+    like, or core.accel.Accelerator (hit points, normals, attributes, frames)."""
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))  # (F,3,3)
+    normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))   # (F,3,3) per-corner shading normals
+    uvs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2), np.float32))       # (F,3,2)
+    material: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (F,)
     # Blender's Object pass_index of each triangle's object (the Object Index pass, core.aovs);
     # empty = 0 everywhere.
-    object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))        # (T,)
+    object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))        # (F,)
     # Whether each triangle's mesh has a UV map (the UV pass's third channel: Cycles writes
     # 1 on meshes with one, 0 elsewhere); empty = every mesh has one.
-    uv_mapped: np.ndarray = field(default_factory=lambda: np.ones(0, bool))                # (T,)
+    uv_mapped: np.ndarray = field(default_factory=lambda: np.ones(0, bool))                # (F,)
     instances: Instances | None = None
 
     @property
-    def count(self) -> int:
+    def flat_count(self) -> int:
+        """Rows held in world space (the first ones)."""
         return int(self.vertices.shape[0])
+
+    @property
+    def count(self) -> int:
+        """Every row: the flat ones and the instances'."""
+        return self.flat_count + (self.instances.placed_triangles if self.instances is not None else 0)
+
+    # -- per-row look-ups of any row (flat or an instance's) -------------------------------
+    def _split(self, rows):
+        rows = np.asarray(rows, np.int64)
+        flat = rows < self.flat_count
+        return rows, flat, ~flat if self.instances is not None else np.zeros(len(rows), bool)
+
+    def material_of(self, rows) -> np.ndarray:
+        """Material row of Geometry rows."""
+        if self.instances is None:
+            return self.material[rows] if isinstance(rows, np.ndarray) else self.material[np.atleast_1d(rows)]
+        rows, flat, placed = self._split(np.atleast_1d(rows))
+        if not np.any(placed):
+            return self.material[rows]
+        out = np.empty(len(rows), np.int32)
+        out[flat] = self.material[rows[flat]]
+        out[placed] = self.instances.material[self.instances.instance_of(rows[placed])[1]]
+        return out
+
+    def object_index_of(self, rows) -> np.ndarray:
+        """Object pass index of Geometry rows (0 where the geometry holds none)."""
+        rows, flat, placed = self._split(np.atleast_1d(rows))
+        out = np.zeros(len(rows), np.int32)
+        if len(self.object_index) == self.flat_count:
+            out[flat] = self.object_index[rows[flat]]
+        if np.any(placed) and len(self.instances.object_index) == self.instances.count:
+            out[placed] = self.instances.object_index[self.instances.instance_of(rows[placed])[0]]
+        return out
+
+    def uv_mapped_of(self, rows) -> np.ndarray:
+        """Whether the meshes of Geometry rows have a UV map (True where not recorded)."""
+        rows, flat, placed = self._split(np.atleast_1d(rows))
+        out = np.ones(len(rows), bool)
+        if len(self.uv_mapped) == self.flat_count:
+            out[flat] = self.uv_mapped[rows[flat]]
+        inst = self.instances
+        if np.any(placed) and len(inst.uv_mapped) == inst.meshes:
+            out[placed] = inst.uv_mapped[inst.mesh[inst.instance_of(rows[placed])[0]]]
+        return out
+
+    def used_materials(self) -> np.ndarray:
+        """The material rows some triangle uses (sorted, unique)."""
+        used = [self.material]
+        if self.instances is not None and self.instances.count:
+            inst = self.instances
+            placed = np.unique(inst.mesh)
+            used += [inst.material[a:b] for a, b in zip(inst.mesh_first[placed], inst.mesh_first[placed + 1])]
+        return np.unique(np.concatenate(used)) if len(used) > 1 else np.unique(self.material)
+
+    # -- world-space rows of instances, where a reader needs them all -----------------------
+    def placed_rows(self, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World-space (vertices, normals, uvs) of every instance of ``mesh``, instance after
+        instance (engine.meshes' placement kernel: the flattened scene's rows exactly)."""
+        from . import geometry_kernels as GK      # numba: not at import
+        inst = self.instances
+        which = np.nonzero(inst.mesh == mesh)[0]
+        a, b = int(inst.mesh_first[mesh]), int(inst.mesh_first[mesh + 1])
+        n = len(which) * (b - a)
+        vertices, normals = np.empty((n, 3, 3), np.float32), np.empty((n, 3, 3), np.float32)
+        uvs = np.empty((n, 3, 2), np.float32)
+        matrices = np.ascontiguousarray(inst.to_world[which], np.float64)
+        GK.place_instances(inst.vertices[a:b].astype(np.float64), inst.normals[a:b].astype(np.float64),
+                           np.ascontiguousarray(inst.uvs[a:b, :, :2], np.float32), matrices,
+                           np.linalg.inv(matrices[:, :3, :3]), np.ascontiguousarray(inst.mirrored[which]),
+                           vertices, normals, uvs)
+        return vertices, normals, uvs
+
+    def flattened(self, meshes=None) -> "Geometry":
+        """This geometry with the instances of ``meshes`` (default: all) written out as flat
+        world-space rows, placed after the flat rows in row order (so a geometry flattened
+        whole has the same rows in the same order as this one: what every reader sees of it).
+        UVs come out UV-only (core.scene.Scene widens them again where materials need it)."""
+        inst = self.instances
+        if inst is None:
+            return self
+        chosen = set(range(inst.meshes) if meshes is None else (int(m) for m in meshes))
+        keep = np.array([int(m) not in chosen for m in inst.mesh], bool)
+        parts = {"vertices": [self.vertices], "normals": [self.normals],
+                 "uvs": [np.ascontiguousarray(self.uvs[..., :2])], "material": [self.material],
+                 "object_index": [self.object_index if len(self.object_index) == self.flat_count
+                                  else np.zeros(self.flat_count, np.int32)],
+                 "uv_mapped": [self.uv_mapped if len(self.uv_mapped) == self.flat_count
+                               else np.ones(self.flat_count, bool)]}
+        placed = {m: self.placed_rows(m) for m in sorted(chosen)}
+        at = {m: 0 for m in placed}
+        sizes = inst.mesh_triangles
+        for k in np.nonzero(~keep)[0]:      # the flattened instances, in row order
+            m = int(inst.mesh[k])
+            t = int(sizes[m])
+            v, n, uv = (a[at[m]:at[m] + t] for a in placed[m])
+            at[m] += t
+            parts["vertices"].append(v)
+            parts["normals"].append(n)
+            parts["uvs"].append(uv)
+            parts["material"].append(inst.material[inst.mesh_first[m]:inst.mesh_first[m + 1]])
+            parts["object_index"].append(np.full(t, inst.object_index[k] if len(inst.object_index) else 0, np.int32))
+            parts["uv_mapped"].append(np.full(t, inst.uv_mapped[m] if len(inst.uv_mapped) else True, bool))
+        flat = Geometry(**{name: np.concatenate(arrays) for name, arrays in parts.items()})
+        if np.any(keep):
+            rows = sizes[inst.mesh[keep]]
+            flat.instances = replace(inst, mesh=inst.mesh[keep], to_world=inst.to_world[keep],
+                                     mirrored=inst.mirrored[keep],
+                                     object_index=inst.object_index[keep] if len(inst.object_index) else inst.object_index,
+                                     first_row=(flat.flat_count + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64))
+        return flat
+
+    def world_corners(self, rows) -> np.ndarray:
+        """(N,3,3) float32 world-space corners of Geometry rows (flat or instances')."""
+        from . import geometry_kernels as GK      # numba: not at import
+        rows = np.ascontiguousarray(np.atleast_1d(rows), np.int64)
+        out = np.empty((len(rows), 3, 3), np.float32)
+        tables = self.instances.kernel_tables() if self.instances is not None else no_instance_tables()
+        GK.corners_of_rows(rows, self.vertices, tables, out)
+        return out
 
     def corner_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi) of every corner with finite coordinates (float64), or None if there is
@@ -274,6 +479,17 @@ class Geometry:
         without a float64 copy: 9.8 M triangles took 9.7 s and ~2 GiB of temporaries that way,
         0.1 s and none this way.  NaN and inf show in the column extremes; only then are the
         points left out, a chunk at a time."""
+        extremes = self._flat_bounds()
+        if self.instances is None or not self.instances.count:
+            return extremes
+        from . import geometry_kernels as GK      # numba: not at import
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        GK.instance_bounds(self.instances.kernel_tables(), self.instances.mesh_triangles[self.instances.mesh], lo, hi)
+        if extremes is not None:
+            lo, hi = np.minimum(lo, extremes[0]), np.maximum(hi, extremes[1])
+        return (lo, hi) if np.all(lo <= hi) else None
+
+    def _flat_bounds(self):
         corners = self.vertices.reshape(-1, 3)
         if len(corners) == 0:
             return None
@@ -293,13 +509,13 @@ class Geometry:
         return extremes.min(axis=0), extremes.max(axis=0)
 
     def surface_attributes(self) -> np.ndarray:
-        """Per-corner (T, 3, SURFACE_ATTRS) float32: UV, dP/du, dP/dv, shading normal.
+        """Per-corner (F, 3, SURFACE_ATTRS) float32 of the flat rows: UV, dP/du, dP/dv, shading normal.
 
         dP/du and dP/dv solve e1 = dPdu du1 + dPdv dv1, e2 = dPdu du2 + dPdv dv2 over the
         triangle's edges (one tangent frame per triangle, the MikkTSpace frame of a planar
         face; MikkTSpace additionally averages the frames of the faces around a vertex).
         Triangles with degenerate UVs get zero vectors: no perturbation there."""
-        t = self.count
+        t = self.flat_count     # the instances' rows: core.geometry_kernels.surface, at each hit
         v = self.vertices.astype(np.float64)
         uv = self.uvs[..., :2].astype(np.float64) if len(self.uvs) == t else np.zeros((t, 3, 2))
         e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
@@ -451,6 +667,16 @@ class Scene:
         # the per-corner attributes once (see SURFACE_ATTRS); the caller's Geometry is left
         # as it is.
         geo = self.geometry
+        if geo.instances is not None and geo.instances.count and len(self.materials.emission):
+            # Emissive meshes are light sources: LightSet's emitter tables (and the sampling
+            # and photon-emission kernels) read world-space rows, so their instances are
+            # flattened; the rest stay instances.
+            emissive = np.max(np.asarray(self.materials.emission, np.float64).reshape(-1, 3), axis=1) > 0.0
+            inst = geo.instances
+            lit = [m for m in range(inst.meshes)
+                   if np.any(emissive[inst.material[inst.mesh_first[m]:inst.mesh_first[m + 1]]])]
+            if lit:
+                geo = self.geometry = geo.flattened(lit)
         if (self.materials.needs_surface_attributes and geo.count
                 and (geo.uvs.ndim != 3 or geo.uvs.shape[-1] < SURFACE_ATTRS)):
             self.geometry = replace(geo, uvs=geo.surface_attributes())
@@ -468,9 +694,10 @@ class Scene:
         mats = self.materials
         if len(mats.medium) != mats.count or not self.geometry.count:
             return False
-        used = mats.medium[np.unique(self.geometry.material)]
+        materials = self.geometry.used_materials()
+        used = mats.medium[materials]
         used = used[(used >= 0) & (used < media.count)]
-        return bool(np.any(active[used])) or bool(np.any(mats.null_surface[np.unique(self.geometry.material)])
+        return bool(np.any(active[used])) or bool(np.any(mats.null_surface[materials])
                                                   if len(mats.null_surface) == mats.count else False)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

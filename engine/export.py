@@ -114,8 +114,7 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
                 continue
             if slots:
                 gids = np.array([table.get(m) for m in slots], np.int32)
-                mi = np.clip(local["material_index"], 0, len(gids) - 1)
-                global_mat = gids[mi]
+                global_mat = gids[np.clip(local["material_index"], 0, len(gids) - 1)]
             else:
                 global_mat = np.full(len(local["material_index"]), table.get(None), np.int32)
             meshes[key] = {"local": local, "material": global_mat}
@@ -127,11 +126,12 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     check_break()
     dropped.finish(cam_ob)
     world_medium = table.medium(scene.world.node_tree, f"World '{scene.world.name}'") if scene.world else None
-    # Refuse before the instances are flattened into world-space triangles (core.budget):
-    # their geometry, the acceleration structure over it and the film must fit together.
+    # Refuse before the meshes are placed (core.budget): their geometry (world-space rows of
+    # the meshes placed once, the others kept once with their instances' transforms), the
+    # acceleration structure over it and the film must fit together.
     placed_meshes = [(len(meshes[key]["material"]), len(placed)) for key, placed in instances.items() if placed]
     x0, y0, x1, y1 = cam.render_region
-    shared = [(t, k) for t, k in placed_meshes if k > 1]      # instanced by core.accel where it can
+    shared = [(t, k) for t, k in placed_meshes if k > 1]      # kept once, instanced by core.accel where it can
     check_export_memory(sum(t * k for t, k in placed_meshes), sum(t for t, _ in placed_meshes), n_instances,
                         x1 - x0, y1 - y0, shared=(sum(t * k for t, k in shared), sum(t for t, _ in shared),
                                                   sum(k for _, k in shared)))

@@ -1,5 +1,6 @@
 """Meshes and their instances: each evaluated mesh's local triangle arrays read once with
-foreach_get, and every instance written into the world-space arrays by one compiled loop."""
+foreach_get; a mesh placed once written into the world-space arrays by one compiled loop, a
+mesh placed more than once kept once with its instances' transforms."""
 from __future__ import annotations
 
 import numpy as np
@@ -42,45 +43,41 @@ def mesh_arrays(me) -> dict:
 
 
 def place_instances(entries: list, check_break=lambda: None) -> Geometry:
-    """World-space Geometry of every instance of every mesh: ``entries`` holds per mesh its
-    local arrays (mesh_arrays), its triangles' global material ids and its instances as
-    [(4x4 matrix, pass_index), ...].  Each mesh was read once; the world-space arrays are
-    allocated once at their final size and its instances are written straight into them by
-    one compiled loop (core.geometry_kernels.place_instances: points by the matrix, normals
-    by its inverse transpose, mirrored instances' winding flipped), without float64 or
-    per-mesh intermediates to concatenate."""
+    """The Geometry of every instance of every mesh: ``entries`` holds per mesh its local
+    arrays (mesh_arrays), its triangles' global material ids and its instances as
+    [(4x4 matrix, pass_index), ...].  Each mesh was read once.  A mesh placed once is written
+    in world space, straight into the flat rows allocated once at their final size, by one
+    compiled loop (core.geometry_kernels.place_instances: points by the matrix, normals by
+    its inverse transpose, mirrored instances' winding flipped), without float64 or per-mesh
+    intermediates to concatenate.  A mesh placed more than once is kept once, in local space,
+    with its instances' transforms (core.scene.Instances): the readers place its triangles
+    where they read them."""
     from ..core import geometry_kernels      # numba: loaded with the first render, not at registration
-    counts = [len(e["material"]) * len(e["instances"]) for e in entries]
-    total = int(sum(counts))
+    single = [e for e in entries if len(e["instances"]) == 1]
+    shared = [e for e in entries if len(e["instances"]) > 1]
+    total = int(sum(len(e["material"]) for e in single))
     geometry = Geometry(vertices=np.empty((total, 3, 3), np.float32), normals=np.empty((total, 3, 3), np.float32),
                         uvs=np.empty((total, 3, 2), np.float32), material=np.empty(total, np.int32),
                         object_index=np.empty(total, np.int32), uv_mapped=np.empty(total, bool))
     at = 0
-    shared: list = []              # the meshes placed more than once, for core.embree
-    for entry, count in zip(entries, counts):
+    for entry in single:
         local, placed = entry["local"], entry["instances"]
         matrices = np.stack([m for m, _ in placed])
         linear = matrices[:, :3, :3]
-        mirrored = np.linalg.det(linear) < 0
+        count = len(entry["material"])
         rows = slice(at, at + count)
         geometry_kernels.place_instances(local["vertices"], local["normals"], local["uvs"], matrices,
-                                         np.linalg.inv(linear), mirrored,
+                                         np.linalg.inv(linear), np.linalg.det(linear) < 0,
                                          geometry.vertices[rows], geometry.normals[rows], geometry.uvs[rows])
-        triangles = len(entry["material"])
-        if len(placed) > 1:
-            shared.append((local["vertices"].astype(np.float32),          # float32 positions, exactly
-                           at + triangles * np.arange(len(placed), dtype=np.int64), matrices, mirrored))
-        geometry.material[rows].reshape(len(placed), triangles)[:] = entry["material"]
-        geometry.object_index[rows].reshape(len(placed), triangles)[:] = \
-            np.array([index for _, index in placed], np.int32)[:, None]
+        geometry.material[rows] = entry["material"]
+        geometry.object_index[rows] = placed[0][1]
         geometry.uv_mapped[rows] = bool(local.get("uv_mapped", True))
         at += count
         check_break()
     if shared:
-        geometry.instances = Instances(
-            local=[corners for corners, _, _, _ in shared],
-            mesh=np.concatenate([np.full(len(first), m, np.int32) for m, (_, first, _, _) in enumerate(shared)]),
-            first_row=np.concatenate([first for _, first, _, _ in shared]),
-            to_world=np.concatenate([matrices for _, _, matrices, _ in shared]),
-            mirrored=np.concatenate([mirrored for _, _, _, mirrored in shared]))
+        geometry.instances = Instances.of_meshes(
+            [dict(vertices=e["local"]["vertices"], normals=e["local"]["normals"], uvs=e["local"]["uvs"],
+                  material=e["material"], uv_mapped=e["local"].get("uv_mapped", True)) for e in shared],
+            [e["instances"] for e in shared], first_row=total)
+        check_break()
     return geometry

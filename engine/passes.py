@@ -211,9 +211,8 @@ def layer_images(depsgraph, core_scene, settings, image: np.ndarray, warn, shoul
         needed += [n for n in ("Denoising Albedo", "Denoising Normal") if n not in needed]
     out = {"Combined": image, **(lighting or {})}
     if needed:
-        geo = core_scene.geometry
-        object_index = geo.object_index if len(geo.object_index) == geo.count else None
-        images = aovs.data_passes(core_scene, needed, object_index=object_index,
+        # The Object Index pass reads each row's pass index from the geometry (instances' too).
+        images = aovs.data_passes(core_scene, needed,
                                   material_index=material_pass_indices(core_scene),
                                   mist=mist_settings(depsgraph.scene.world), seed=int(settings.seed),
                                   should_stop=should_stop, warn=warn)

@@ -157,9 +157,7 @@ class RenderContext:
         """Hit point, geometric normal, interpolated shading normal and material (and, with
         ``with_uv``, the interpolated texture coordinates or surface attributes as a fifth
         value: zeros (N,2) for geometry without UVs)."""
-        geo = self.scene.geometry
-        corners = geo.uvs if with_uv and len(geo.uvs) == geo.count else None
-        p, ng, ns, mat, attrs = self.accel.surface(prim, u, v, geo.normals, geo.material, corners)
+        p, ng, ns, mat, attrs = self.accel.surface(prim, u, v, with_attrs=with_uv)
         if with_uv:
             return p, ng, ns, mat, attrs if attrs is not None else np.zeros((len(prim), 2))
         return p, ng, ns, mat

@@ -151,9 +151,11 @@ def test_instanced_collection_is_exported_once_per_instance(bpy):
     s = export(bpy, info)
     assert s.geometry.count == 24
     assert info["instances"] == 2 and info["meshes"] == 1
-    xs = s.geometry.vertices[..., 0]
+    # The mesh is kept once with the two transforms; written out, its rows are both copies.
+    assert s.geometry.flat_count == 0 and s.geometry.instances.local_triangles == 12
+    xs = s.geometry.flattened().vertices[..., 0]
     assert xs.min() == pytest.approx(-6) and xs.max() == pytest.approx(6)
-    assert np.sum(s.geometry.vertices[..., 0].mean(axis=1) < 0) == 12
+    assert np.sum(xs.mean(axis=1) < 0) == 12
 
 
 def test_two_materials_and_default_material(bpy):

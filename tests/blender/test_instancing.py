@@ -164,9 +164,11 @@ def _export_counting_reads(bpy, monkeypatch):
 
 def _matched(scene_a, scene_b):
     """For every triangle of scene_a the triangle of scene_b with the nearest corners (a
-    k-d tree over the 9 corner coordinates); the pairing must be one to one."""
+    k-d tree over the 9 corner coordinates, the instances' rows written out); the pairing must
+    be one to one."""
     from scipy.spatial import cKDTree
-    a, b = scene_a.geometry.vertices.reshape(-1, 9), scene_b.geometry.vertices.reshape(-1, 9)
+    a = scene_a.geometry.flattened().vertices.reshape(-1, 9)
+    b = scene_b.geometry.flattened().vertices.reshape(-1, 9)
     distance, partner = cKDTree(b).query(a)
     assert len(np.unique(partner)) == len(a)
     return distance, partner
@@ -198,9 +200,12 @@ def test_instances_read_each_mesh_once_and_match_the_objects_made_real(bpy, monk
     # instance's matrix through Blender's location / rotation / scale, which rounds it.
     distance, partner = _matched(scene_i, scene_r)
     assert distance.max() < 1e-5 * 8.0, distance.max()
-    g_i, g_r = scene_i.geometry, scene_r.geometry
+    # The instanced meshes are held once, not as world-space rows (core.scene.Instances).
+    assert scene_i.geometry.flat_count == 2 and scene_r.geometry.instances is None
+    assert scene_i.geometry.instances.local_triangles == 224 + 80
+    g_i, g_r = scene_i.geometry.flattened(), scene_r.geometry
     np.testing.assert_allclose(g_i.normals, g_r.normals[partner], atol=1e-5)
-    np.testing.assert_array_equal(g_i.uvs, g_r.uvs[partner])
+    np.testing.assert_array_equal(g_i.uvs, g_r.uvs[partner][..., :2])
     names_i, names_r = scene_i.materials.names, scene_r.materials.names
     assert [names_i[m] for m in g_i.material] == [names_r[m] for m in g_r.material[partner]]
     # The mirrored instance keeps its winding agreeing with its shading normals (the

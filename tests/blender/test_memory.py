@@ -72,23 +72,25 @@ def _instanced_grids(bpy, instances: int) -> int:
 def test_instanced_geometry_that_cannot_fit_is_refused_before_flattening(bpy, tmp_path, monkeypatch):
     from kaustika.core import budget
     total = _instanced_grids(bpy, 100)                                  # ~2,000,000
-    # The grid's 100 placements are Embree instances (core.embree): its BVH once, 100 instances.
-    need = budget.geometry_bytes(total, total // 100, 100) + budget.accel_bytes(0, total // 100, 100, total)  # ~210 MiB
-    monkeypatch.setattr(budget, "available_memory", lambda: GiB // 8)
+    # The grid is kept once with its 100 transforms (core.scene.Instances) and traced as
+    # Embree instances (core.embree): its BVH once, 100 instances (~13 MiB with the film).
+    local = total // 100
+    need = budget.geometry_bytes(0, local, 100, local) + budget.accel_bytes(0, local, 100, total)
+    monkeypatch.setattr(budget, "available_memory", lambda: 8 * MiB)
     message, stats, peak = _render(bpy, tmp_path, 64, 48)
     assert f"for the geometry ({total:,} triangles)" in message, message
     assert "for the acceleration structure" in message and "for the film (64 x 48 px)" in message
     assert f"= {(need + budget.film_bytes(64, 48)) / MiB:.1f} MiB" in message
-    assert "this machine has 128.0 MiB available" in message
-    # The one grid was read (its ~20,000 local triangles), its ~2,000,000 world-space
-    # copies were not made: they alone would be 2,000,000 x 104 B = 198 MiB.
+    assert "this machine has 8.0 MiB available" in message
+    # The one grid was read (its ~20,000 local triangles), nothing was placed: its
+    # ~2,000,000 world-space copies alone would be 2,000,000 x 105 B = 200 MiB.
     assert peak < 64 * MiB, peak
 
 
 def test_geometry_figure_bounds_what_the_export_allocates(bpy):
     """Peak numpy memory of the export (tracemalloc) of 50 instances of one grid is within
-    core.budget's figure for their world-space triangles and the one grid read (all its
-    instances are written straight into the final arrays)."""
+    core.budget's figure for the one grid read and kept once with its 50 transforms (no
+    world-space rows are written)."""
     from kaustika.core import budget
     from kaustika.engine import export
     total = _instanced_grids(bpy, 50)
@@ -100,7 +102,7 @@ def test_geometry_figure_bounds_what_the_export_allocates(bpy):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert scene.geometry.count == total
-    figure = budget.geometry_bytes(total, total // 50, 50)
+    assert scene.geometry.count == total and scene.geometry.flat_count == 0
+    figure = budget.geometry_bytes(0, total // 50, 50, total // 50)
     assert peak <= figure, (peak / total, figure / total)
     assert peak >= 0.5 * figure

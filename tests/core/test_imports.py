@@ -14,6 +14,9 @@ DEFERRED_BY_DESIGN = {
     "processes",
     # engine.export imports it at registration; core.bsdf would bring numba along.
     "budget",
+    # engine.export imports it at registration; the kernels that place instances' rows
+    # (core.geometry_kernels: flattened, world_corners, corner_bounds) would bring numba along.
+    "scene",
 }
 
 

@@ -7,6 +7,7 @@ with a warning."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import sys
 import types
 
@@ -15,7 +16,6 @@ import pytest
 
 from kaustika.core import accel as accel_module
 from kaustika.core import embree
-from kaustika.core import geometry_kernels as GK
 from kaustika.core.accel import Accelerator
 from kaustika.core.scene import Geometry, Instances
 
@@ -52,8 +52,8 @@ def _rotation(rng) -> np.ndarray:
 
 def instanced_geometry(seed=1, count=40) -> Geometry:
     """A floor placed once (world-space rows) and a UV sphere placed ``count`` times, rotated,
-    scaled non-uniformly, every 7th mirrored: rows as engine.meshes.place_instances writes
-    them (core.geometry_kernels.place_instances), with the Instances that describe them."""
+    scaled non-uniformly, every 7th mirrored: the sphere held once with its instances'
+    transforms (core.scene.Instances), as engine.meshes.place_instances makes them."""
     rng = np.random.default_rng(seed)
     floor = np.array([[[-5, -5, -3.5], [5, -5, -3.5], [5, 5, -3.5]],
                       [[-5, -5, -3.5], [5, 5, -3.5], [-5, 5, -3.5]]], np.float32)
@@ -63,28 +63,20 @@ def instanced_geometry(seed=1, count=40) -> Geometry:
         scale = rng.uniform(0.2, 0.6, 3) * np.array([-1.0 if k % 7 == 3 else 1.0, 1.0, 1.0])
         to_world[k, :3, :3] = _rotation(rng) @ np.diag(scale)
         to_world[k, :3, 3] = rng.uniform(-3.0, 3.0, 3)
-    linear = to_world[:, :3, :3]
-    mirrored = np.linalg.det(linear) < 0
     t = len(sphere)
-    total = len(floor) + count * t
-    vertices = np.empty((total, 3, 3), np.float32)
-    normals = np.empty((total, 3, 3), np.float32)
-    uvs = np.zeros((total, 3, 2), np.float32)
-    vertices[:2], normals[:2] = floor, (0.0, 0.0, 1.0)
     local = sphere.astype(np.float64)
-    GK.place_instances(local, local / np.linalg.norm(local, axis=-1, keepdims=True), np.zeros((t, 3, 2), np.float32),
-                       to_world, np.linalg.inv(linear), mirrored, vertices[2:], normals[2:], uvs[2:])
-    geometry = Geometry(vertices=vertices, normals=normals, uvs=uvs, material=np.zeros(total, np.int32))
-    geometry.instances = Instances(local=[sphere], mesh=np.zeros(count, np.int32),
-                                   first_row=2 + t * np.arange(count, dtype=np.int64), to_world=to_world,
-                                   mirrored=mirrored)
-    return geometry
+    instances = Instances.of_meshes(
+        [dict(vertices=sphere, normals=local / np.linalg.norm(local, axis=-1, keepdims=True),
+              uvs=np.zeros((t, 3, 2), np.float32), material=np.zeros(t, np.int32))],
+        [[(to_world[k], 0) for k in range(count)]], first_row=len(floor))
+    normals = np.zeros((2, 3, 3), np.float32)
+    normals[..., 2] = 1.0
+    return Geometry(vertices=floor, normals=normals, uvs=np.zeros((2, 3, 2), np.float32),
+                    material=np.zeros(2, np.int32), instances=instances)
 
 
 def _flat(geometry: Geometry) -> Geometry:
-    flat = copy.copy(geometry)
-    flat.instances = None
-    return flat
+    return geometry.flattened()
 
 
 def _rays(seed=2, n=100_000):
@@ -95,7 +87,7 @@ def _rays(seed=2, n=100_000):
 
 
 def _points(geometry, hits) -> np.ndarray:
-    v = geometry.vertices[np.maximum(hits.prim, 0)].astype(np.float64)
+    v = geometry.world_corners(np.maximum(hits.prim, 0)).astype(np.float64)
     return (1.0 - hits.u - hits.v)[:, None] * v[:, 0] + hits.u[:, None] * v[:, 1] + hits.v[:, None] * v[:, 2]
 
 
@@ -195,3 +187,39 @@ def test_the_instanced_kernels_are_warmed_up_without_the_library(monkeypatch):
     finally:
         traced.close()
     assert len(embree.intersect_rays.signatures) == len(embree.occluded_rays.signatures) == 1
+
+
+def test_instance_rows_read_as_their_flattened_rows():
+    """Every per-hit reader places an instance's prototype triangle with the arithmetic that
+    writes the flattened rows, so hit points, normals, attributes (the tangent frame of
+    normal-mapped materials too), frames, corners and bounds are the flattened scene's
+    exactly, on the same (row, u, v)."""
+    from kaustika.core.scene import SURFACE_ATTRS
+    geometry = instanced_geometry(count=12)
+    rng = np.random.default_rng(4)
+    inst = geometry.instances
+    inst.uvs[:] = rng.random(inst.uvs.shape).astype(np.float32)
+    inst.material[:] = np.arange(len(inst.material)) % 3
+    geometry.instances = dataclasses.replace(inst, object_index=np.arange(inst.count, dtype=np.int32) + 5)
+    flat = geometry.flattened()
+    assert flat.instances is None and flat.count == geometry.count == flat.flat_count
+    for g in (geometry, flat):      # the tangent frame, as core.scene.Scene widens it
+        g.uvs = g.surface_attributes()
+        assert g.uvs.shape[-1] == SURFACE_ATTRS
+    rows = rng.integers(0, geometry.count, 5000)
+    u, v = rng.random(5000) * 0.5, rng.random(5000) * 0.5
+    a, b = Accelerator(geometry, 8.0), Accelerator(flat, 8.0)
+    try:
+        for x, y in zip(a.surface(rows, u, v, with_attrs=True), b.surface(rows, u, v, with_attrs=True)):
+            np.testing.assert_array_equal(x, y)
+        for x, y in zip(a.frames_of(rows), b.frames_of(rows)):
+            np.testing.assert_array_equal(x, y)
+    finally:
+        a.close()
+        b.close()
+    np.testing.assert_array_equal(geometry.world_corners(rows), flat.vertices[rows])
+    np.testing.assert_array_equal(geometry.material_of(rows), flat.material[rows])
+    np.testing.assert_array_equal(geometry.object_index_of(rows), flat.object_index[rows])
+    for x, y in zip(geometry.corner_bounds(), flat.corner_bounds()):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(geometry.used_materials(), np.unique(flat.material))

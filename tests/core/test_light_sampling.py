@@ -154,6 +154,6 @@ def test_emission_and_selection_of_rows_come_from_their_materials():
     normal, area = ctx.accel.frames_of(rows)
     np.testing.assert_allclose(area[:2], 2.0, rtol=1e-7)
     np.testing.assert_allclose(normal[:2], [[0.0, 0.0, 1.0]] * 2, atol=1e-12)
-    ng = ctx.accel.surface(rows, np.full(len(rows), 0.2), np.full(len(rows), 0.3), geo.normals, geo.material, None)[1]
+    ng = ctx.accel.surface(rows, np.full(len(rows), 0.2), np.full(len(rows), 0.3))[1]
     np.testing.assert_array_equal(ng, normal)
     np.testing.assert_array_equal(lights.emitter_normal[lights.kind == KIND_TRIANGLE], normal[2:])

@@ -211,11 +211,9 @@ INSTANCED_PEAK = textwrap.dedent(r"""
     local = (rng.random((t, 3, 3)) * 0.1).astype(np.float32)
     to_world = np.tile(np.eye(4), (n, 1, 1))
     to_world[:, :3, 3] = rng.random((n, 3)) * 100
-    rows = np.zeros((n * t, 3, 3), np.float32)       # the rows' corners: not what is measured
-    geometry = Geometry(vertices=rows, normals=rows, uvs=np.zeros((n * t, 3, 2), np.float32),
-                        material=np.zeros(n * t, np.int32))
-    geometry.instances = Instances(local=[local], mesh=np.zeros(n, np.int32), first_row=t * np.arange(n, dtype=np.int64),
-                                   to_world=to_world, mirrored=np.zeros(n, bool))
+    geometry = Geometry(instances=Instances.of_meshes(
+        [dict(vertices=local, normals=local, uvs=np.zeros((t, 3, 2), np.float32), material=np.zeros(t, np.int32))],
+        [[(m, 0) for m in to_world]], first_row=0))
     def peak():
         with open("/proc/self/status") as f:
             return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
@@ -255,19 +253,28 @@ def test_instanced_geometry_is_budgeted_as_instances_only_where_they_are_traced_
     from kaustika.core.scene import Instances
     scene = cornell_scene(size=8)
     g = scene.geometry
-    g = dataclasses.replace(g, instances=Instances(local=[g.vertices[:12].copy()], mesh=np.zeros(2, np.int32),
-                                                   first_row=np.array([0, 12], np.int64), to_world=np.tile(np.eye(4), (2, 1, 1)),
-                                                   mirrored=np.zeros(2, bool)))
+    # The first 12 rows become a mesh placed twice (24 rows); the others stay flat.
+    prototype = dict(vertices=g.vertices[:12], normals=g.normals[:12], uvs=g.uvs[:12], material=g.material[:12])
+    g = dataclasses.replace(g, vertices=g.vertices[12:], normals=g.normals[12:], uvs=g.uvs[12:],
+                            material=g.material[12:], object_index=g.object_index[12:], uv_mapped=g.uv_mapped[12:],
+                            instances=Instances.of_meshes([prototype], [[(np.eye(4), 0), (np.eye(4), 0)]],
+                                                          first_row=g.count - 12))
     scene = dataclasses.replace(scene, geometry=g)
+    assert g.count == g.flat_count + 24
     monkeypatch.setattr(budget, "instancing_available", lambda: True)
     instanced = budget.geometry_accel_bytes(g)
     assert instanced == budget.accel_bytes(g.count - 24, 12, 2, 24)
     assert budget.check_render_memory(scene, available=10**12) == instanced + budget.film_bytes(8, 8)
     monkeypatch.setattr(budget, "instancing_available", lambda: False)
-    assert budget.geometry_accel_bytes(g) == budget.accel_bytes(g.count)
-    assert budget.check_render_memory(scene, available=10**12) == budget.accel_bytes(g.count) + budget.film_bytes(8, 8)
-    # The export's check before flattening: the shared meshes' rows as instances, or flat.
+    # Without the library core.accel writes the instances' rows out for embreex (36 B a row).
+    assert budget.geometry_accel_bytes(g) == budget.accel_bytes(g.count) + 36 * 24
+    assert budget.check_render_memory(scene, available=10**12) == budget.geometry_accel_bytes(g) + budget.film_bytes(8, 8)
+    # The export's check: the shared meshes' rows as instances, or written out flat; their
+    # geometry is the prototypes either way.
     flat = budget.check_export_memory(1_000_000, 1000, 1000, 64, 64, available=10**12, shared=(1_000_000, 1000, 1000))
     monkeypatch.setattr(budget, "instancing_available", lambda: True)
     shared = budget.check_export_memory(1_000_000, 1000, 1000, 64, 64, available=10**12, shared=(1_000_000, 1000, 1000))
-    assert flat - shared == budget.accel_bytes(1_000_000) - budget.accel_bytes(0, 1000, 1000, 1_000_000)
+    assert flat - shared == (budget.accel_bytes(1_000_000) + 36 * 1_000_000
+                             - budget.accel_bytes(0, 1000, 1000, 1_000_000))
+    assert shared - budget.accel_bytes(0, 1000, 1000, 1_000_000) - budget.film_bytes(64, 64) == \
+        budget.geometry_bytes(0, 1000, 1000, 1000)
