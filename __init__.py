@@ -7,16 +7,18 @@ without bpy (``import kaustika.core`` does not load Blender).
 
 
 def register():
-    from .engine import registration
+    from .engine import properties, render_engine
     from .ui import panels
 
-    registration.register()      # the settings and the render engine (engine/registration.py)
-    panels.register()            # panels, operators, presets
+    properties.register()
+    render_engine.register()
+    panels.register()
 
 
 def unregister():
-    from .engine import registration
+    from .engine import properties, render_engine
     from .ui import panels
 
     panels.unregister()
-    registration.unregister()
+    render_engine.unregister()
+    properties.unregister()

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .jit import device, kernel, row_layout
+from .jit import borrowed, device, kernel, row_layout
 from .warp_kernels import cosine_hemisphere, orthonormal_basis
 
 COS_EPS = 1.0e-7
@@ -244,30 +244,25 @@ def coat_attenuation(r, cos_view):
 
 
 @device
-def lobe_probabilities(r, cos_out, e_out, out):
+def lobe_probabilities(r, cos_out, e_out):
     """Lobe selection probabilities (diffuse, specular, metal, glass, translucent, coat) for
-    an outgoing direction at cosine ``cos_out`` to the shading normal, into ``out``: roughly
-    proportional to each lobe's albedo (the base lobes' times the coat's attenuation)."""
-    out[0] = r[DIFFUSE_BASE_MAX] * (1.0 - e_out)
-    out[1] = r[W_SPEC] * e_out
-    out[2] = r[P_METAL_RAW]
-    out[3] = r[P_GLASS_RAW]
-    out[4] = r[P_TRANSLUCENT_RAW]
-    out[5] = 0.0
+    an outgoing direction at cosine ``cos_out`` to the shading normal: roughly proportional
+    to each lobe's albedo (the base lobes' times the coat's attenuation)."""
+    p0 = r[DIFFUSE_BASE_MAX] * (1.0 - e_out)
+    p1 = r[W_SPEC] * e_out
+    p2 = r[P_METAL_RAW]
+    p3 = r[P_GLASS_RAW]
+    p4 = r[P_TRANSLUCENT_RAW]
+    p5 = 0.0
     if r[W_COAT] > 0.0:
         a = coat_attenuation(r, cos_out)
         m = max(a[0], max(a[1], a[2]))
-        for k in range(5):
-            out[k] *= m
-        out[5] = r[W_COAT] * fresnel_dielectric(abs(cos_out), r[COAT_IOR])
-    total = 0.0
-    for k in range(6):
-        total += out[k]
+        p0, p1, p2, p3, p4 = p0 * m, p1 * m, p2 * m, p3 * m, p4 * m
+        p5 = r[W_COAT] * fresnel_dielectric(abs(cos_out), r[COAT_IOR])
+    total = p0 + p1 + p2 + p3 + p4 + p5
     if total <= 0.0:
-        out[0] = 1.0
-    else:
-        for k in range(6):
-            out[k] /= total
+        return 1.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return p0 / total, p1 / total, p2 / total, p3 / total, p4 / total, p5 / total
 
 
 @device
@@ -397,9 +392,9 @@ def coat_lobe(r, wo, wi):
 
 # -- evaluation ----------------------------------------------------------------------------------
 @device
-def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckmann, p_rev):
+def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckmann):
     """f (no cosine), pdf of wi and (with ``reverse``) pdf of wo from wi, for one row: the
-    non-delta lobes (core.bsdf.BSDF.eval).  ``p_rev``: scratch for the reverse lobe choice."""
+    non-delta lobes (core.bsdf.BSDF.eval)."""
     wil = to_local(r, wi)
     wol = vec(r, WOL)
     ng = vec(r, NG)
@@ -426,8 +421,9 @@ def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckma
         f0, f1, f2 = f0 * g, f1 * g, f2 * g
     pdf = r[P] * max(wil[2], 0.0) * INV_PI
     pdf_rev = 0.0
+    # The reverse lobe choice: as if wi were the outgoing direction.
+    p_rev = lobe_probabilities(r, wil[2], e_wi) if reverse else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if reverse:
-        lobe_probabilities(r, wil[2], e_wi, p_rev)
         pdf_rev = p_rev[0] * wol[2] * INV_PI
     if r[GLOSSY_DELTA] == 0.0 and (r[W_SPEC] > 0.0 or r[W_METAL] > 0.0):
         value, c, pg, pg_rev = glossy(r, wol, wil, reverse)
@@ -508,11 +504,11 @@ def bsdf_eval(params, rows, wi, hidden, adjoint, reverse, by_bounce, table_ggx, 
               cos):
     """Rows ``rows`` of params and directions wi -> f (N,3), pdf (N), pdf_rev (N) and the
     cosine |wi.ns| (N) (filled)."""
-    p_rev = np.empty(6)
+    params, table_ggx, table_beckmann = borrowed(params), borrowed(table_ggx), borrowed(table_beckmann)
     for i in range(len(rows)):
         r = params[rows[i]]
         w = (wi[i, 0], wi[i, 1], wi[i, 2])
-        f0, f1, f2, p, pr = eval_row(r, w, adjoint, reverse, hidden[i], by_bounce, table_ggx, table_beckmann, p_rev)
+        f0, f1, f2, p, pr = eval_row(r, w, adjoint, reverse, hidden[i], by_bounce, table_ggx, table_beckmann)
         f[i, 0], f[i, 1], f[i, 2] = f0, f1, f2
         pdf[i] = p
         pdf_rev[i] = pr
@@ -524,7 +520,7 @@ def bsdf_eval(params, rows, wi, hidden, adjoint, reverse, by_bounce, table_ggx, 
 def bsdf_sample(params, rows, u, adjoint, table_ggx, table_beckmann, wi_out, weight, pdf, delta):
     """Sample wi per row with u (N,3): wi, weight = f |cos| / pdf, pdf (0 for delta samples)
     and the delta flag (core.bsdf.BSDF.sample).  A failed sample has weight 0."""
-    p_rev = np.empty(6)
+    params, table_ggx, table_beckmann = borrowed(params), borrowed(table_ggx), borrowed(table_beckmann)
     for i in range(len(rows)):
         r = params[rows[i]]
         u0, u1, u2 = u[i, 0], u[i, 1], u[i, 2]
@@ -588,7 +584,7 @@ def bsdf_sample(params, rows, u, adjoint, table_ggx, table_beckmann, wi_out, wei
                 # away from wo: the sample fails.
                 failed = (only and fr >= 1.0) or vdot(wol, m) <= 0.0
             w = to_world(r, local)
-            f0, f1, f2, p, _ = eval_row(r, w, adjoint, False, 0, False, table_ggx, table_beckmann, p_rev)
+            f0, f1, f2, p, _ = eval_row(r, w, adjoint, False, 0, False, table_ggx, table_beckmann)
             # A reflection leaving below the surface (or a refraction above it) is not where
             # the mixture's pdf counts that lobe: rejected.
             cng = vdot(w, ng)
@@ -678,7 +674,9 @@ def finish_row(r, table_ggx, table_beckmann):
         r[DIFFUSE_COLOR + k] = r[DIFFUSE_BASE + k] * (1.0 - e_wo)
     a = coat_attenuation(r, cos_o)
     r[COAT_WO], r[COAT_WO + 1], r[COAT_WO + 2] = a[0], a[1], a[2]
-    lobe_probabilities(r, cos_o, e_wo, r[P:P + 6])
+    p = lobe_probabilities(r, cos_o, e_wo)
+    for k in range(6):
+        r[P + k] = p[k]
     glossy_delta = r[GLOSSY_DELTA] > 0.0
     # Every lobe with weight is a delta lobe: next-event estimation is pointless.
     r[DELTA_ONLY] = 1.0 if (r[P] == 0.0 and (r[P + 1] + r[P + 2] == 0.0 or glossy_delta)
@@ -811,6 +809,8 @@ def bsdf_build(params, mat, wo_in, ng_in, ns_in, ns_base_in, mapped, ns_fixed, h
     table (or, with ``textured``, base colour, roughness and metallic per hit), then the
     direction-dependent parts (finish_row).  ``ns_fixed`` replaces the shading normal of
     rows ``has_fixed`` (mapped normals made valid for specular reflection)."""
+    params, materials, ggx_table = borrowed(params), borrowed(materials), borrowed(ggx_table)
+    table_ggx, table_beckmann = borrowed(table_ggx), borrowed(table_beckmann)
     nr = layer_shape[0]
     nz = layer_shape[2]
     for i in range(len(mat)):

@@ -13,6 +13,8 @@ from __future__ import annotations
 import time
 
 import numba
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 _COMPILED = []      # every kernel made here, for warm_up
 
@@ -29,6 +31,40 @@ def device(fn):
     between compiled functions that passes arrays costs reference counting (measured
     ~65 ns a call, more than the work of most of them)."""
     return numba.njit(inline="always", nogil=True, error_model="numpy")(fn)
+
+
+def _borrowed_array(context, builder, array_type, value):
+    src = context.make_array(array_type)(context, builder, value=value)
+    out = context.make_array(array_type)(context, builder)
+    for field in ("parent", "nitems", "itemsize", "data", "shape", "strides"):
+        setattr(out, field, getattr(src, field))
+    out.meminfo = cgutils.get_null_value(out.meminfo.type)
+    return out._getvalue()
+
+
+@intrinsic
+def borrowed(typingctx, value):
+    """The array (or tuple of arrays) itself without its reference count, for a kernel's
+    array arguments (the caller holds them for the whole call).  Numba counts references to
+    an array passed on into inlined functions, and where such a function reads it only on
+    some branch the counting stays in the loop as two atomic operations per element, which
+    LLVM's reference-count pruning does not remove (measured: a BSDF evaluation of a diffuse
+    row 90 ns instead of ~10).  A borrowed array (and every view of it) has no meminfo, so
+    there is nothing to count.  Only for arrays that outlive the kernel: never for one the
+    kernel allocates."""
+    if isinstance(value, types.Array):
+        def codegen(context, builder, signature, args):
+            return _borrowed_array(context, builder, value, args[0])
+        return value(value), codegen
+    if isinstance(value, types.BaseTuple) and all(isinstance(t, types.Array) for t in value.types):
+        def codegen(context, builder, signature, args):
+            out = args[0]
+            for i, t in enumerate(value.types):
+                item = builder.extract_value(args[0], i)
+                out = builder.insert_value(out, _borrowed_array(context, builder, t, item), i)
+            return out
+        return value(value), codegen
+    return None
 
 
 def row_layout(names) -> tuple[dict, int]:

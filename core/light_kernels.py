@@ -3,7 +3,8 @@
 core.lights packs every lamp into one row of parameters (the columns below) and hands
 these kernels its emitter table (selection cdf, kind, index), the emissive triangles and
 the world colour; the model and its references are in core.lights' docstring.  An
-environment map (importance-sampled from its table) is left to core.lights.
+environment map is importance-sampled from the tables core.lights.EnvironmentMap builds
+(sample_environment, after the emitter choice).
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import math
 import numpy as np
 
 from .bsdf_kernels import vdot, vec
-from .jit import device, kernel, row_layout
+from .jit import borrowed, device, kernel, row_layout
+from .texture_kernels import texture_rgb
 from .warp_kernels import (concentric_disk, frame, orthonormal_basis, uniform_cone, uniform_sphere,
                            uniform_triangle)
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN
@@ -163,6 +165,7 @@ def sample_lights(x, u, cdf, prob, kind, index, lamps, tri_v, emitter_normal, em
     its rows of ``emitter_normal``, ``emitter_area`` and ``emitter_emission``.  Outputs filled; pdf includes the selection.  Rows
     that pick the world while an environment map is set are only marked (env_rows) and
     keep pdf 0, for core.lights to sample the map."""
+    lamps, tri_v, cdf = borrowed(lamps), borrowed(tri_v), borrowed(cdf)
     world_uniform = 1.0 / (4.0 * math.pi)
     for i in range(len(x)):
         e = min(np.searchsorted(cdf, u[i, 0], side="right"), len(cdf) - 1)
@@ -265,6 +268,7 @@ def intersect_lamps(lamps, lamp_prob, o, d, tmax, best, best_t, radiance, pdf):
     sampling from o picks that direction: t^2 / (A cos) on an area lamp, the cone's
     1 / (2 pi (1 - cos_max)) on a sphere, disk_pdf on a Soft Falloff disk.  Rays without a
     lamp get best -1, best_t tmax, radiance and pdf 0."""
+    lamps = borrowed(lamps)
     for i in range(len(o)):
         oi = (o[i, 0], o[i, 1], o[i, 2])
         di = (d[i, 0], d[i, 1], d[i, 2])
@@ -301,3 +305,89 @@ def intersect_lamps(lamps, lamp_prob, o, d, tmax, best, best_t, radiance, pdf):
         for k in range(3):
             radiance[i, k] = r[RADIANCE + k] * mask
         pdf[i] = lamp_prob[b] * p
+
+
+# -- the world's environment map (core.lights.EnvironmentMap) -----------------------------------
+@device
+def equirect_uv(dx, dy, dz):
+    """Cycles' equirectangular mapping of a direction: u = 0.5 - atan2(y, x) / (2 pi) in
+    [0, 1), v = 1 - acos(z) / pi (1 at the zenith); also z of the unit direction."""
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if n > 0.0:
+        dx, dy, dz = dx / n, dy / n, dz / n
+    u = (0.5 - math.atan2(dy, dx) / (2.0 * math.pi)) % 1.0
+    v = 1.0 - math.acos(min(max(dz, -1.0), 1.0)) / math.pi
+    return u, min(max(v, 0.0), 1.0), dz
+
+
+@device
+def upper_bound(cdf, x):
+    """The number of entries of the non-decreasing ``cdf`` that are <= x (numpy's
+    searchsorted(cdf, x, side="right")), by bisection."""
+    lo, hi = 0, len(cdf)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cdf[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@device
+def texel_pdf(texel_p, j, i, sin_t):
+    """Solid-angle pdf of directions in texel (i, j) sampled uniformly in (u, v):
+    p_texel W H / (2 pi^2 sin(theta)); 0 at the poles."""
+    if sin_t <= 1e-12:
+        return 0.0
+    h, w = texel_p.shape[0], texel_p.shape[1]
+    return texel_p[j, i] * w * h / (2.0 * math.pi * math.pi * sin_t)
+
+
+@kernel
+def environment_radiance(pixels, wrap, closest, d, out):
+    """out[i] = the environment's radiance towards -d[i] (d leaving the scene): the texture
+    at the direction's (u, v), v kept half a texel from the poles (no wrap across them)."""
+    pixels = borrowed(pixels)
+    half = 0.5 / pixels.shape[0]
+    for i in range(len(d)):
+        u, v, _ = equirect_uv(d[i, 0], d[i, 1], d[i, 2])
+        v = min(max(v, half), 1.0 - half)
+        out[i, 0], out[i, 1], out[i, 2] = texture_rgb(pixels, u, v, wrap, closest)
+
+
+@kernel
+def environment_pdf(texel_p, d, out):
+    """out[i] = the solid-angle pdf with which sample_environment picks direction d[i]."""
+    texel_p = borrowed(texel_p)
+    h, w = texel_p.shape[0], texel_p.shape[1]
+    for i in range(len(d)):
+        u, v, z = equirect_uv(d[i, 0], d[i, 1], d[i, 2])
+        col = min(int(u * w), w - 1)
+        row = min(int(v * h), h - 1)
+        out[i] = texel_pdf(texel_p, row, col, math.sqrt(max(0.0, 1.0 - z * z)))
+
+
+@kernel
+def sample_environment(row_cdf, row_p, col_cdf, texel_p, u2, d_out, pdf_out):
+    """Directions d_out (N,3) and their solid-angle pdfs from uniform numbers u2 (N,2): a
+    texel row by its marginal cdf (u2[:, 0]), a texel in it by the row's conditional cdf
+    (u2[:, 1]), then uniform in (u, v) within the texel (the numbers reused)."""
+    row_cdf, row_p, col_cdf, texel_p = borrowed(row_cdf), borrowed(row_p), borrowed(col_cdf), borrowed(texel_p)
+    h, w = col_cdf.shape[0], col_cdf.shape[1]
+    for k in range(len(u2)):
+        x, y = u2[k, 0], u2[k, 1]
+        j = min(upper_bound(row_cdf, x), h - 1)
+        lo = row_cdf[j - 1] if j > 0 else 0.0
+        fv = min(max((x - lo) / max(row_p[j], 1e-300), 0.0), 1.0 - 1e-9)
+        cdf = col_cdf[j]
+        i = min(upper_bound(cdf, y), w - 1)
+        clo = cdf[i - 1] if i > 0 else 0.0
+        fu = min(max((y - clo) / max(cdf[i] - clo, 1e-300), 0.0), 1.0 - 1e-9)
+        phi = math.pi - 2.0 * math.pi * (i + fu) / w
+        theta = math.pi * (1.0 - (j + fv) / h)
+        st = math.sin(theta)
+        d_out[k, 0] = st * math.cos(phi)
+        d_out[k, 1] = st * math.sin(phi)
+        d_out[k, 2] = math.cos(theta)
+        pdf_out[k] = texel_pdf(texel_p, j, i, st)

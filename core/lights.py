@@ -43,6 +43,7 @@ import numpy as np
 
 from . import light_kernels as LK
 from .sampling import dot, luminance, normalize
+from .textures import Texture
 from .scene import AREA_ELLIPSE, LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_SUN, Scene
 
 # Emitter kinds in the combined table.
@@ -95,6 +96,10 @@ def warm_up() -> None:
     LK.disk_pdfs(lamps, np.zeros(1, np.int64), one, one, np.zeros(1))
     LK.intersect_lamps(lamps, np.ones(1), one, one, np.ones(1), np.zeros(1, np.int64), np.ones(1), np.zeros((1, 3)),
                        np.zeros(1))
+    env = EnvironmentMap(Texture(np.ones((2, 2, 3), np.float32)))
+    d, _ = env.sample(np.full((1, 2), 0.5))
+    env.eval(d)
+    env.pdf(d)
 
 
 class LightSet:
@@ -350,41 +355,27 @@ class EnvironmentMap:
         self.row_cdf[-1] = 1.0
         self.col_cdf = np.cumsum(w, axis=1) / row[:, None]
         self.col_cdf[:, -1] = 1.0
-
-    def _uv(self, d):
-        d = normalize(d)
-        u = 0.5 - np.arctan2(d[:, 1], d[:, 0]) / (2.0 * np.pi)
-        v = 1.0 - np.arccos(np.clip(d[:, 2], -1.0, 1.0)) / np.pi
-        return np.mod(u, 1.0), np.clip(v, 0.0, 1.0), d
+        # The texture as the kernels read it (core.texture_kernels).
+        self.pixels = np.ascontiguousarray(texture.pixels, np.float32)
 
     def eval(self, d: np.ndarray) -> np.ndarray:
-        u, v, _ = self._uv(d)
-        v = np.clip(v, 0.5 / self.H, 1.0 - 0.5 / self.H)   # no wrap across the poles
-        return self.tex.lookup(np.stack([u, v], axis=1))
+        """Radiance (N,3) the world sends back along directions d (N,3) leaving the scene."""
+        tex = self.tex
+        out = np.empty((len(d), 3))
+        LK.environment_radiance(self.pixels, tex.wrap_code, tex.interpolation == "Closest",
+                                np.ascontiguousarray(d, np.float64), out)
+        return out
 
     def pdf(self, d: np.ndarray) -> np.ndarray:
-        u, v, dn = self._uv(d)
-        i = np.minimum((u * self.W).astype(np.int64), self.W - 1)
-        j = np.minimum((v * self.H).astype(np.int64), self.H - 1)
-        sin_t = np.sqrt(np.maximum(0.0, 1.0 - dn[:, 2] ** 2))
-        p = self.texel_p[j, i] * self.W * self.H / (2.0 * np.pi * np.pi * np.maximum(sin_t, 1e-12))
-        return np.where(sin_t > 1e-12, p, 0.0)
+        """Solid-angle pdf with which :meth:`sample` picks the directions d (N,3)."""
+        out = np.empty(len(d))
+        LK.environment_pdf(self.texel_p, np.ascontiguousarray(d, np.float64), out)
+        return out
 
     def sample(self, u2: np.ndarray):
         """Directions (N,3) and their solid-angle pdfs from uniform numbers u2 (N,2)."""
-        j = np.minimum(np.searchsorted(self.row_cdf, u2[:, 0], side="right"), self.H - 1)
-        lo = np.where(j > 0, self.row_cdf[np.maximum(j - 1, 0)], 0.0)
-        fv = np.clip((u2[:, 0] - lo) / np.maximum(self.row_p[j], 1e-300), 0.0, 1.0 - 1e-9)
-        cdf = self.col_cdf[j]
-        i = np.minimum(np.sum(cdf <= u2[:, 1:2], axis=1), self.W - 1)
-        clo = np.where(i > 0, cdf[np.arange(len(j)), np.maximum(i - 1, 0)], 0.0)
-        chi = cdf[np.arange(len(j)), i]
-        fu = np.clip((u2[:, 1] - clo) / np.maximum(chi - clo, 1e-300), 0.0, 1.0 - 1e-9)
-        u = (i + fu) / self.W
-        v = (j + fv) / self.H
-        phi = np.pi - 2.0 * np.pi * u
-        theta = np.pi * (1.0 - v)
-        st = np.sin(theta)
-        d = np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1)
-        pdf = self.texel_p[j, i] * self.W * self.H / (2.0 * np.pi * np.pi * np.maximum(st, 1e-12))
-        return d, np.where(st > 1e-12, pdf, 0.0)
+        d = np.empty((len(u2), 3))
+        pdf = np.empty(len(u2))
+        LK.sample_environment(self.row_cdf, self.row_p, self.col_cdf, self.texel_p,
+                              np.ascontiguousarray(u2, np.float64), d, pdf)
+        return d, pdf

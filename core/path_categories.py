@@ -23,7 +23,7 @@ import numpy as np
 
 from . import bsdf_kernels as K, path_kernels as PK
 from .bsdf import layer_albedo_table
-from .jit import kernel
+from .jit import borrowed, kernel
 from .light_passes import CAUSTICS, LOBES
 
 # Slots of a camera sample's rows in the walk's radiance array.
@@ -92,18 +92,16 @@ def lobe_albedos(params, rows, out):
 def lobe_shares(params, rows, wi, table_ggx, table_beckmann, out):
     """out[j] (3 lobes x RGB): the shares of f(wo, wi[j]) of hit rows[j] (its non-delta
     lobes) that its diffuse, glossy and transmission lobes give (lobe_split)."""
-    p_rev = np.empty(6)
+    params, table_ggx, table_beckmann = borrowed(params), borrowed(table_ggx), borrowed(table_beckmann)
     for j in range(len(rows)):
         r = params[rows[j]]
         w = (wi[j, 0], wi[j, 1], wi[j, 2])
-        f = K.eval_row(r, w, False, False, 0, False, table_ggx, table_beckmann, p_rev)
+        f = K.eval_row(r, w, False, False, 0, False, table_ggx, table_beckmann)
         # By closure, hiding glossy and transmission leaves the diffuse and translucent
         # lobes; by bounce, hiding diffuse and transmission leaves every reflection but the
         # diffuse one.
-        fd = K.eval_row(r, w, False, False, K.HIDE_GLOSSY | K.HIDE_TRANSMISSION, False, table_ggx, table_beckmann,
-                        p_rev)
-        fg = K.eval_row(r, w, False, False, K.HIDE_DIFFUSE | K.HIDE_TRANSMISSION, True, table_ggx, table_beckmann,
-                        p_rev)
+        fd = K.eval_row(r, w, False, False, K.HIDE_GLOSSY | K.HIDE_TRANSMISSION, False, table_ggx, table_beckmann)
+        fg = K.eval_row(r, w, False, False, K.HIDE_DIFFUSE | K.HIDE_TRANSMISSION, True, table_ggx, table_beckmann)
         for c in range(3):
             if f[c] > 0.0:
                 out[j, 0, c] = fd[c] / f[c]

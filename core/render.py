@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, warp_kernels
+from . import accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, textures, warp_kernels
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -65,7 +65,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
                                                    path_kernels.warm_up(), warp_kernels.warm_up(),
                                                    path_categories.warm_up() if with_passes else None,
-                                                   media_kernels.warm_up(), aovs.warm_up(), photons.warm_up()))
+                                                   media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
+                                                   textures.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

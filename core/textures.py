@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import texture_kernels as TK
 from .scene import (ATTR_DPDU, ATTR_DPDV, ATTR_NORMAL, ATTR_UV, NORMAL_BLENDER_WORLD, NORMAL_TANGENT, NORMAL_WORLD,
                     SURFACE_ATTRS)
 
@@ -55,50 +56,18 @@ class Texture:
     def mean(self) -> np.ndarray:
         return self.pixels.reshape(-1, 3).mean(axis=0)
 
-    def _index(self, i: np.ndarray, n: int):
-        """Integer texel indices wrapped into [0, n); also a validity mask (CLIP)."""
-        if self.wrap == "REPEAT":
-            return np.mod(i, n), None
-        if self.wrap == "MIRROR":
-            m = np.mod(i, 2 * n)
-            return np.where(m < n, m, 2 * n - 1 - m), None
-        valid = (i >= 0) & (i < n) if self.wrap == "CLIP" else None
-        return np.clip(i, 0, n - 1), valid
+    @property
+    def wrap_code(self) -> int:
+        """The wrap mode as core.texture_kernels numbers it (an unknown one extends)."""
+        return WRAP_MODES.index(self.wrap) if self.wrap in WRAP_MODES else TK.WRAP_EXTEND
 
     def lookup(self, uv: np.ndarray) -> np.ndarray:
-        """RGB at UVs (N, 2) -> (N, 3) float64."""
-        uv = np.asarray(uv, np.float64)
-        h, w = self.pixels.shape[:2]
-        x = uv[:, 0] * w
-        y = uv[:, 1] * h
-        ok = np.isfinite(x) & np.isfinite(y)
-        x = np.where(ok, x, 0.0)
-        y = np.where(ok, y, 0.0)
-        if self.wrap == "CLIP":
-            ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1)
-        if self.interpolation == "Closest":
-            xi, vx = self._index(np.floor(x).astype(np.int64), w)
-            yi, vy = self._index(np.floor(y).astype(np.int64), h)
-            out = self.pixels[yi, xi].astype(np.float64)
-        else:
-            x, y = x - 0.5, y - 0.5
-            x0, y0 = np.floor(x), np.floor(y)
-            fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-            x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-            xa, va = self._index(x0, w)
-            xb, vb = self._index(x0 + 1, w)
-            ya, wa = self._index(y0, h)
-            yb, wb = self._index(y0 + 1, h)
-            P = self.pixels
-
-            def tex(yy, xx, vy, vx):
-                t = P[yy, xx].astype(np.float64)
-                if vy is not None:
-                    t = np.where((vy & vx)[:, None], t, 0.0)
-                return t
-            out = ((1 - fy) * ((1 - fx) * tex(ya, xa, wa, va) + fx * tex(ya, xb, wa, vb))
-                   + fy * ((1 - fx) * tex(yb, xa, wb, va) + fx * tex(yb, xb, wb, vb)))
-        return np.where(ok[:, None], out, 0.0)
+        """RGB at UVs (N, 2) -> (N, 3) float64 (core.texture_kernels)."""
+        uv = np.ascontiguousarray(uv, np.float64)
+        out = np.empty((len(uv), 3))
+        TK.lookup(np.ascontiguousarray(self.pixels, np.float32), self.wrap_code, self.interpolation == "Closest", uv,
+                  out)
+        return out
 
 
 def _column(materials, name):
@@ -265,3 +234,8 @@ def perturb_normals(materials, mat: np.ndarray, attrs, ns: np.ndarray):
     ns_out[r] = out
     base[r] = N
     return ns_out, base, rows
+
+
+def warm_up() -> None:
+    """Compile (or load) the texture lookup kernel on a one-texel image."""
+    Texture(np.ones((1, 1, 3), np.float32)).lookup(np.zeros((1, 2)))

@@ -351,3 +351,17 @@ def test_bump_shadowing_matches_cycles(tilt, light, cycles):
     scene.materials.bump_correction[:] = 0.0
     f, _ = BSDF(scene.materials, np.zeros(1, np.int64), wo, z, z, a).eval(l)
     assert abs(f[0, 0] * np.pi - 1.0) < 1e-9
+
+
+def test_edges_and_bad_coordinates():
+    """CLIP keeps the edge texels at u or v = 1 (Cycles clamps once inside [0, 1]^2) and is
+    black just outside; non-finite coordinates give black in every mode."""
+    t = checker()
+    t.wrap, t.interpolation = "CLIP", "Closest"
+    assert np.allclose(t.lookup(np.array([[1.0, 1.0], [1.0001, 0.5], [0.0, 0.0]])), [[0, 1, 0], [0, 0, 0], [0, 0, 1]])
+    for wrap in ("REPEAT", "EXTEND", "CLIP", "MIRROR"):
+        for interpolation in ("Linear", "Closest"):
+            t.wrap, t.interpolation = wrap, interpolation
+            assert np.all(t.lookup(np.array([[np.nan, 0.5], [0.5, np.inf], [-np.inf, 0.2]])) == 0.0)
+    t.wrap, t.interpolation = "MIRROR", "Linear"       # mirrored: u = -0.25 is u = 0.25
+    assert np.allclose(t.lookup(np.array([[-0.25, 0.25]])), t.lookup(np.array([[0.25, 0.25]])))
