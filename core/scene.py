@@ -456,11 +456,20 @@ class Geometry:
             parts["uv_mapped"].append(np.full(t, inst.uv_mapped[m] if len(inst.uv_mapped) else True, bool))
         flat = Geometry(**{name: np.concatenate(arrays) for name, arrays in parts.items()})
         if np.any(keep):
+            # Only the meshes still instanced keep their prototypes (core.embree builds a BVH
+            # for each), renumbered in their order.
+            kept = np.unique(inst.mesh[keep])
+            renumber = np.full(inst.meshes, -1, np.int32)
+            renumber[kept] = np.arange(len(kept), dtype=np.int32)
+            proto = np.concatenate([np.arange(inst.mesh_first[m], inst.mesh_first[m + 1]) for m in kept])
             rows = sizes[inst.mesh[keep]]
-            flat.instances = replace(inst, mesh=inst.mesh[keep], to_world=inst.to_world[keep],
-                                     mirrored=inst.mirrored[keep],
-                                     object_index=inst.object_index[keep] if len(inst.object_index) else inst.object_index,
-                                     first_row=(flat.flat_count + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64))
+            flat.instances = Instances(
+                vertices=inst.vertices[proto], normals=inst.normals[proto], uvs=inst.uvs[proto],
+                material=inst.material[proto], mesh_first=np.concatenate([[0], np.cumsum(sizes[kept])]).astype(np.int64),
+                uv_mapped=inst.uv_mapped[kept] if len(inst.uv_mapped) == inst.meshes else inst.uv_mapped,
+                mesh=renumber[inst.mesh[keep]], to_world=inst.to_world[keep], mirrored=inst.mirrored[keep],
+                object_index=inst.object_index[keep] if len(inst.object_index) else inst.object_index,
+                first_row=(flat.flat_count + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64))
         return flat
 
     def world_corners(self, rows) -> np.ndarray:

@@ -91,6 +91,7 @@ def test_the_emissive_mesh_is_flattened_and_the_others_stay_instances():
     scene = instanced_scene()
     geo = scene.geometry
     assert geo.instances.count == 6 + 4 and geo.flat_count == 2 + 2 * 2
+    assert geo.instances.meshes == 2 and geo.instances.local_triangles == len(_uv_sphere(16, 8)) + 12
     assert np.all(scene.materials.emission[geo.material[2:]] > 0)
     assert geo.count == 2 + 6 * len(_uv_sphere(16, 8)) + 4 * 12 + 4
     assert geo.uvs.shape[-1] == 11            # the normal map's tangent frame (flat rows)
