@@ -7,18 +7,16 @@ without bpy (``import kaustika.core`` does not load Blender).
 
 
 def register():
-    from .engine import properties, render_engine
+    from .engine import registration
     from .ui import panels
 
-    properties.register()
-    render_engine.register()
-    panels.register()
+    registration.register()      # the settings and the render engine (engine/registration.py)
+    panels.register()            # panels, operators, presets
 
 
 def unregister():
-    from .engine import properties, render_engine
+    from .engine import registration
     from .ui import panels
 
     panels.unregister()
-    render_engine.unregister()
-    properties.unregister()
+    registration.unregister()

@@ -88,6 +88,7 @@ class Accelerator:
         # Geometry without instances passes empty ones: one compiled signature for both).
         self.vertices = np.ascontiguousarray(geometry.vertices, np.float32)
         self.tables = geometry.instances.kernel_tables() if geometry.instances is not None else no_instance_tables()
+        self.rows = geometry.count   # flat and instances' (Instances sums its meshes' rows: not per query)
         self._embree = None
         self._instanced = None
         self.instanced = False      # traced through Embree instances (core.embree)
@@ -162,7 +163,7 @@ class Accelerator:
     def intersect(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray | float = np.inf) -> Hits:
         n = len(origins)
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
-        if not self.geometry.count or n == 0:
+        if not self.rows or n == 0:
             return Hits(np.full(n, -1, np.int64), np.full(n, np.inf), np.zeros(n), np.zeros(n))
         r = self._run(origins, dirs, tmax, "INTERSECT")
         prim = r["primID"]
@@ -172,7 +173,7 @@ class Accelerator:
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         n = len(origins)
-        if not self.geometry.count or n == 0:
+        if not self.rows or n == 0:
             return np.zeros(n, bool)
         return self._run(origins, dirs, np.asarray(tmax), "OCCLUDED")
 

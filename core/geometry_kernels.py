@@ -185,19 +185,21 @@ def corners_of_rows(rows, vertices, tables, out):
 
 
 @kernel
-def instance_bounds(tables, triangles, lo, hi):
-    """Widen (lo, hi) by every placed corner with finite coordinates of every instance k
-    (its ``triangles[k]`` prototype rows), without writing the rows out."""
-    placed = np.empty((1, 3, 3), np.float32)
-    proto_first = tables[1]
-    for k in range(len(triangles)):
-        for s in range(proto_first[k], proto_first[k] + triangles[k]):
-            placed_corners(tables, k, s, placed)
-            for c in range(3):
-                x, y, z = placed[0, c, 0], placed[0, c, 1], placed[0, c, 2]
-                if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
-                    lo[0], lo[1], lo[2] = min(lo[0], x), min(lo[1], y), min(lo[2], z)
-                    hi[0], hi[1], hi[2] = max(hi[0], x), max(hi[1], y), max(hi[2], z)
+def instance_bounds(points, point_first, mesh, to_world, lo, hi):
+    """Widen (lo, hi) by every placed corner with finite coordinates of every instance k,
+    without writing the rows out: its mesh's distinct local corner points (``points`` rows
+    point_first[m] .. point_first[m + 1] - 1, float32) through to_world[k], rounded to
+    float32 as :func:`placed_corners` places them."""
+    for k in range(len(mesh)):
+        M = to_world[k]
+        for q in range(point_first[mesh[k]], point_first[mesh[k] + 1]):
+            x, y, z = np.float64(points[q, 0]), np.float64(points[q, 1]), np.float64(points[q, 2])
+            wx = np.float32(M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3])
+            wy = np.float32(M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3])
+            wz = np.float32(M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])
+            if math.isfinite(wx) and math.isfinite(wy) and math.isfinite(wz):
+                lo[0], lo[1], lo[2] = min(lo[0], wx), min(lo[1], wy), min(lo[2], wz)
+                hi[0], hi[1], hi[2] = max(hi[0], wx), max(hi[1], wy), max(hi[2], wz)
 
 
 @kernel

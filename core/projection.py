@@ -67,21 +67,26 @@ class SpecularTargets:
         if geo.count == 0:
             return cls(np.zeros((0, 3)), np.zeros(0))
         specular = may_scatter_specularly(scene.materials)
-        spec = np.nonzero(specular[geo.material])[0]
-        if geo.instances is not None and geo.instances.count:
-            # The instances' specular rows, placed (world space) for the connected components.
-            inst = geo.instances
-            rows = [spec]
-            for k in np.nonzero([np.any(specular[inst.material[inst.mesh_first[m]:inst.mesh_first[m + 1]]])
-                                 for m in inst.mesh])[0]:
-                a = int(inst.mesh_first[inst.mesh[k]])
-                local = np.nonzero(specular[inst.material[a:int(inst.mesh_first[inst.mesh[k] + 1])]])[0]
-                rows.append(inst.first_row[k] + local)
-            spec = np.concatenate(rows)
-        verts = (geo.vertices[spec] if geo.instances is None else geo.world_corners(spec)).astype(np.float64)
-        if len(verts) == 0:
-            return cls(np.zeros((0, 3)), np.zeros(0))
-        # Connected surfaces: triangles sharing a vertex position belong together.
+        verts = geo.vertices[specular[geo.material]].astype(np.float64)          # (S, 3, 3)
+        placed = cls._placed_spheres(geo, specular)
+        if placed is None:
+            if len(verts) == 0:
+                return cls(np.zeros((0, 3)), np.zeros(0))
+            return cls._of_triangles(verts)
+        # Instanced specular meshes: each instance's spheres placed from its mesh's, beside
+        # the flat rows' own; too many share a grid cell's enclosing sphere.
+        flat = cls._of_triangles(verts, merge=False) if len(verts) else cls(np.zeros((0, 3)), np.zeros(0))
+        centre = np.concatenate([flat.centre, placed.centre])
+        radius = np.concatenate([flat.radius, placed.radius])
+        if len(radius) > MAX_TARGETS:
+            return cls._enclosing(centre, radius, cls._merge_by_grid(centre, np.arange(len(radius))))
+        return cls(centre, radius)
+
+    @classmethod
+    def _of_triangles(cls, verts, merge=True) -> "SpecularTargets":
+        """Spheres around the connected surfaces of world-space triangles (S,3,3) float64:
+        triangles sharing a vertex position belong together; more than MAX_TARGETS share
+        grid cells (unless ``merge`` is False)."""
         _, vid = np.unique(verts.reshape(-1, 3), axis=0, return_inverse=True)
         vid = vid.reshape(-1)
         tri = np.repeat(np.arange(len(verts)), 3)
@@ -90,9 +95,51 @@ class SpecularTargets:
         n_comp, label = connected_components(graph, directed=False)
         comp = label[:n_tri]
         _, comp = np.unique(comp, return_inverse=True)
-        if comp.max() + 1 > MAX_TARGETS:
+        if merge and comp.max() + 1 > MAX_TARGETS:
             comp = cls._merge_by_grid(verts.mean(axis=1), comp)
         return cls._spheres(verts, comp)
+
+    @classmethod
+    def _placed_spheres(cls, geo, specular):
+        """The spheres of the instances of meshes with specular triangles (None: the geometry
+        has none): each mesh's connected surfaces bounded once in local space, every instance's
+        sphere its centre through the matrix and its radius times the matrix's largest
+        stretch (its spectral norm), so it encloses the placed surface without placing it."""
+        inst = geo.instances
+        if inst is None or not inst.count:
+            return None
+        centres, radii = [], []
+        for m in range(inst.meshes):
+            a, b = int(inst.mesh_first[m]), int(inst.mesh_first[m + 1])
+            rows = np.nonzero(specular[inst.material[a:b]])[0]
+            which = np.nonzero(inst.mesh == m)[0]
+            if not len(rows) or not len(which):
+                continue
+            local = cls._of_triangles(inst.vertices[a:b][rows].astype(np.float64), merge=False)
+            matrices = inst.to_world[which]
+            centre = np.einsum("kij,cj->kci", matrices[:, :3, :3], local.centre) + matrices[:, None, :3, 3]
+            stretch = np.linalg.norm(matrices[:, :3, :3], ord=2, axis=(1, 2))
+            radius = stretch[:, None] * local.radius[None, :]
+            # The placed corners are rounded to float32: the same slack as _spheres'.
+            radius = radius * (1.0 + 1e-4) + 1e-6 * (np.abs(centre).max(axis=2) + radius)
+            centres.append(centre.reshape(-1, 3))
+            radii.append(radius.reshape(-1))
+        if not centres:
+            return None
+        return cls(np.concatenate(centres), np.concatenate(radii))
+
+    @classmethod
+    def _enclosing(cls, centre, radius, group) -> "SpecularTargets":
+        """One sphere per group enclosing the group's spheres."""
+        m = group.max() + 1
+        lo, hi = np.full((m, 3), np.inf), np.full((m, 3), -np.inf)
+        np.minimum.at(lo, group, centre - radius[:, None])
+        np.maximum.at(hi, group, centre + radius[:, None])
+        middle = 0.5 * (lo + hi)
+        reach = np.linalg.norm(centre - middle[group], axis=1) + radius
+        out = np.zeros(m)
+        np.maximum.at(out, group, reach)
+        return cls(middle, out * (1.0 + 1e-9))
 
     @staticmethod
     def _merge_by_grid(centroids, comp):

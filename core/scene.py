@@ -492,8 +492,15 @@ class Geometry:
         if self.instances is None or not self.instances.count:
             return extremes
         from . import geometry_kernels as GK      # numba: not at import
+        inst = self.instances
+        # Each mesh's distinct corner points (a closed mesh's vertex is a corner of ~6
+        # triangles): the same points placed, a sixth of the work.
+        points = [np.unique(corners.reshape(-1, 3), axis=0) for corners in inst.local]
+        point_first = np.concatenate([[0], np.cumsum([len(p) for p in points])]).astype(np.int64)
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-        GK.instance_bounds(self.instances.kernel_tables(), self.instances.mesh_triangles[self.instances.mesh], lo, hi)
+        GK.instance_bounds(np.ascontiguousarray(np.concatenate(points), np.float32), point_first,
+                           np.ascontiguousarray(inst.mesh, np.int32), np.ascontiguousarray(inst.to_world, np.float64),
+                           lo, hi)
         if extremes is not None:
             lo, hi = np.minimum(lo, extremes[0]), np.maximum(hi, extremes[1])
         return (lo, hi) if np.all(lo <= hi) else None

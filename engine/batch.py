@@ -40,12 +40,13 @@ _registered_here = False
 
 
 def ensure_registered() -> None:
-    """Register the add-on unless an engine KAUSTIKA exists (call BEFORE opening a .blend:
-    a file opened while the engine is missing loses its engine setting)."""
+    """Register the engine and its settings (engine.registration: what a render needs; the
+    add-on's panels are the UI's) unless an engine KAUSTIKA exists (call BEFORE opening a
+    .blend: a file opened while the engine is missing loses its engine setting)."""
     global _registered_here
     if _engine_class() is None:
-        from .. import register
-        register()
+        from . import registration
+        registration.register()
         if not _registered_here:
             import atexit
             atexit.register(release)   # before the interpreter tears bpy down
@@ -58,9 +59,9 @@ def release() -> None:
     while a Python Panel is still registered, turning a finished render into exit -11."""
     global _registered_here
     if _registered_here:
-        from .. import unregister
+        from . import registration
         try:
-            unregister()
+            registration.unregister()
         except Exception:
             pass
         _registered_here = False

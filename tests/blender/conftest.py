@@ -1,7 +1,8 @@
 """Fixtures for tests against the real ``bpy`` module (one Blender per pytest process).
 
-* ``bpy_session`` (session): ``import bpy`` with the Kaustika add-on registered (before any
-  .blend is opened: a file opened while the engine is missing loses its engine setting).
+* ``bpy_session`` (session): ``import bpy`` with the Kaustika add-on registered, the engine
+  through ``engine.batch`` and the UI beside it (before any .blend is opened: a file opened
+  while the engine is missing loses its engine setting).
 * ``scenes``: the directory of generated scenes (``scenes/build.py`` runs if they are
   missing; ``KAUSTIKA_SCENES_DIR`` overrides, e.g. for the compat runs).
 * ``cycles_reference(scene, samples, seed=0)``: the cached Cycles reference (recipe in
@@ -37,8 +38,12 @@ def _ensure_scenes(directory: str) -> None:
 def bpy_session():
     import bpy
     from kaustika.engine import batch
-    batch.ensure_registered()
-    return bpy
+    from kaustika.ui import panels
+    batch.ensure_registered()     # the engine and its settings (what a headless render registers)
+    panels.register()             # the add-on's UI too (panels, presets, operators), as Blender has it
+    yield bpy
+    # Before the interpreter exits: bpy 4.2 crashes at exit while a Python Panel is registered.
+    panels.unregister()
 
 
 @pytest.fixture(scope="session")

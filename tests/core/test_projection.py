@@ -121,3 +121,33 @@ def test_targets_merge_many_components():
     v = scene.geometry.vertices[scene.geometry.material == 1].reshape(-1, 3)
     inside = np.linalg.norm(v[:, None, :] - targets.centre[None], axis=2) <= targets.radius[None]
     assert inside.any(axis=1).all()
+
+
+@pytest.mark.parametrize("count", [5, 300])
+def test_instanced_beads_are_enclosed_without_placing_them(count):
+    """Glass beads as instances of one box (rotated, scaled, one mirrored): every placed
+    vertex lies inside some target sphere, one sphere per bead while they fit in
+    MAX_TARGETS, grid cells' enclosing spheres beyond."""
+    from kaustika.core.projection import MAX_TARGETS
+    from kaustika.core.scene import Geometry, Instances
+    rng = np.random.default_rng(1)
+    floor = geometry([(quad((-3, -3, 0), (6, 0, 0), (0, 6, 0)), 0)])
+    bead = geometry([(box((-0.01, -0.01, -0.01), (0.01, 0.01, 0.01)), 1)])
+    placements = []
+    for k, c in enumerate(rng.uniform(-1, 1, (count, 3)) + (0, 0, 1.5)):
+        m = np.eye(4)
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        m[:3, :3] = q @ np.diag(rng.uniform(0.5, 3.0, 3) * (-1.0 if k == 1 else 1.0))
+        m[:3, 3] = c
+        placements.append((m, 0))
+    geo = Geometry(vertices=floor.vertices, normals=floor.normals, uvs=floor.uvs, material=floor.material,
+                   instances=Instances.of_meshes([dict(vertices=bead.vertices, normals=bead.normals, uvs=bead.uvs,
+                                                       material=bead.material)], [placements], first_row=2))
+    mats = Materials.from_rows([dict(name="floor"), dict(name="glass", transmission=1.0, roughness=0.0)])
+    scene = Scene(geometry=geo, materials=mats, lights=Lights.from_rows([]), camera=Camera())
+    targets = SpecularTargets.from_scene(scene)
+    assert targets.count == (count if count <= MAX_TARGETS else targets.count) and targets.count <= MAX_TARGETS
+    flat = scene.geometry.flattened()
+    v = flat.vertices[flat.material == 1].reshape(-1, 3).astype(np.float64)
+    inside = np.linalg.norm(v[:, None, :] - targets.centre[None], axis=2) <= targets.radius[None]
+    assert inside.any(axis=1).all()
