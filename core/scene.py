@@ -119,6 +119,16 @@ class Materials:
     # Empty = no media.
     medium: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     null_surface: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # Subsurface scattering (core.subsurface; Principled BSDF's Subsurface): the weight, the
+    # share of the diffuse base that random-walks inside the mesh instead; Radius (RGB) and
+    # Scale (their product is the mean free path before Cycles' 1 / (4 pi)), Anisotropy (the
+    # walk's Henyey-Greenstein g) and IOR (the Subsurface IOR; Random Walk refracts in at
+    # the material's IOR, only Random Walk (Skin) reads this one).  Empty = none.
+    subsurface: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    subsurface_radius: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    subsurface_scale: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    subsurface_anisotropy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    subsurface_ior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def count(self) -> int:
@@ -168,6 +178,11 @@ class Materials:
             coat_tint=col("coat_tint", (1.0, 1.0, 1.0), 3),
             medium=np.asarray([r.get("medium", -1) for r in rows], np.int32).reshape(len(rows)),
             null_surface=np.asarray([bool(r.get("null_surface", False)) for r in rows], bool).reshape(len(rows)),
+            subsurface=col("subsurface", 0.0),
+            subsurface_radius=col("subsurface_radius", (1.0, 0.2, 0.1), 3),
+            subsurface_scale=col("subsurface_scale", 0.05),
+            subsurface_anisotropy=col("subsurface_anisotropy", 0.0),
+            subsurface_ior=col("subsurface_ior", 1.4),
         )
 
     @property

@@ -409,6 +409,26 @@ class MaterialReader:
             c, _ = self.input(node, "Color", (1.0, 1.0, 1.0))
             row.update(base_color=c, transmission=1.0, ior=1.0, roughness=0.0, specular=0.0)
             return row
+        if kind == "SUBSURFACE_SCATTERING":
+            # Cycles' bssrdf closure alone (svm closure.h): albedo and weight the Color, the
+            # entry through a microfacet interface of the node's IOR and of alpha = Roughness
+            # (not squared, unlike the Principled BSDF's: the core's roughness is sqrt of it).
+            c, tex = self.color_input(node, "Color", GREY)
+            rough, _ = self.input(node, "Roughness", 1.0)
+            ior, _ = self.input(node, "IOR", 1.4)
+            radius, _ = self.input(node, "Radius", (1.0, 0.2, 0.1))
+            scale, _ = self.input(node, "Scale", 0.05)
+            aniso, _ = self.input(node, "Anisotropy", 0.0)
+            method = getattr(node, "falloff", "RANDOM_WALK")
+            if method != "RANDOM_WALK":
+                label = {"RANDOM_WALK_SKIN": "Random Walk (Skin)", "BURLEY": "Christensen-Burley"}.get(method, method)
+                self.note(f"Subsurface Scattering '{node.name}' method {label} is approximated by Random Walk")
+            row.update(base_color=c, base_color_tex=tex, specular=0.0,
+                       roughness=float(np.sqrt(np.clip(rough, 0.0, 1.0))), ior=float(ior), subsurface=1.0,
+                       subsurface_radius=tuple(max(0.0, float(v)) for v in tuple(radius)[:3]),
+                       subsurface_scale=max(0.0, float(scale)), subsurface_anisotropy=float(aniso),
+                       subsurface_ior=float(ior), **self.normal_input(node))
+            return row
         if kind == "BSDF_TRANSLUCENT":
             c, tex = self.color_input(node, "Color", GREY)
             # Roughness does not shape the lobe; 1 keeps the photon integrators' camera walk
@@ -458,6 +478,26 @@ class MaterialReader:
                                                         tuple(a["base_color"]), tuple(b["base_color"]))))
         return out
 
+    def subsurface(self, node) -> dict:
+        """The Principled BSDF's subsurface (core.subsurface: a random walk inside the mesh,
+        Cycles' Random Walk): Weight, Radius, Scale, Anisotropy and IOR.  Random Walk (Skin)
+        and Christensen-Burley are rendered as Random Walk, with a warning naming the method."""
+        weight, _ = self.input(node, ("Subsurface Weight", "Subsurface"), 0.0)
+        if not weight or weight <= 0.0:
+            return {}
+        radius, _ = self.input(node, "Subsurface Radius", (1.0, 0.2, 0.1))
+        scale, _ = self.input(node, "Subsurface Scale", 0.05)
+        aniso, _ = self.input(node, "Subsurface Anisotropy", 0.0)
+        ior, _ = self.input(node, "Subsurface IOR", 1.4)
+        method = getattr(node, "subsurface_method", "RANDOM_WALK")
+        if method != "RANDOM_WALK":
+            label = {"RANDOM_WALK_SKIN": "Random Walk (Skin)", "BURLEY": "Christensen-Burley"}.get(method, method)
+            self.note(f"Principled BSDF '{node.name}' subsurface method {label} is approximated by Random Walk")
+        return dict(subsurface=float(np.clip(weight, 0.0, 1.0)),
+                    subsurface_radius=tuple(max(0.0, float(c)) for c in tuple(radius)[:3]),
+                    subsurface_scale=max(0.0, float(scale)), subsurface_anisotropy=float(aniso),
+                    subsurface_ior=float(ior))
+
     def principled(self, node) -> dict:
         row = diffuse_row(self.name)
         base, btex = self.color_input(node, "Base Color", GREY)
@@ -499,9 +539,9 @@ class MaterialReader:
             if coat_normal is not None and coat_normal.is_linked:
                 self.note(f"Principled BSDF '{node.name}' Coat Normal is not supported; the coat uses "
                           "the shading normal")
+        row.update(self.subsurface(node))
         ignored = []
-        for sock_name, label in (("Subsurface Weight", "Subsurface"),
-                                 ("Sheen Weight", "Sheen"), ("Thin Film Thickness", "Thin Film")):
+        for sock_name, label in (("Sheen Weight", "Sheen"), ("Thin Film Thickness", "Thin Film")):
             v, _ = self.input(node, sock_name, 0.0)
             if v not in (0.0, None):
                 ignored.append(label)
@@ -613,6 +653,20 @@ def combine(parts, reader=None) -> dict:
                     "(with Fresnel reflection)")
     out.update(base_color=tuple(base), metallic=m, transmission=t, specular=spec, translucent=tl,
                roughness=rough_s / rough_w, ior=ior_s / ior_w, emission=tuple(emission))
+    # Subsurface is a share of the diffuse base: the mix's share is the parts' shares
+    # weighted by their diffuse weights; its radius, scale, anisotropy and IOR are those of
+    # the part with the most of it (exact when one part has subsurface, or all alike).
+    walkers = [(f * _lobes(row)["d"][0] * float(row.get("subsurface", 0.0)), row) for f, row in parts if f > 0.0]
+    walkers = [(w, row) for w, row in walkers if w > 0.0]
+    if walkers and W["d"] > 0:
+        out["subsurface"] = float(min(1.0, sum(w for w, _ in walkers) / W["d"]))
+        top = max(walkers, key=lambda wr: wr[0])[1]
+        for key in ("subsurface_radius", "subsurface_scale", "subsurface_anisotropy", "subsurface_ior"):
+            if key in top:
+                out[key] = top[key]
+        if len({tuple(np.ravel(r.get("subsurface_radius", ()))) + (r.get("subsurface_scale"),) for _, r in walkers}) > 1 \
+                and reader is not None:
+            reader.note("subsurface of different radii inside a Mix/Add Shader: the largest share's is used for all")
     if W["m"] > 0 and not np.allclose(col["m"], base):
         out["metal_color"] = tuple(col["m"])
     if W["g"] > 0 and not np.allclose(col["g"], base):

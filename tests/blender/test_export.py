@@ -787,7 +787,7 @@ def test_one_warning_per_material_naming_every_node(bpy):
     p.inputs["Alpha"].default_value = 0.5
     bump = nt.nodes.new("ShaderNodeBump")
     nt.links.new(bump.outputs[0], p.inputs["Normal"])
-    tl = nt.nodes.new("ShaderNodeSubsurfaceScattering")
+    tl = nt.nodes.new("ShaderNodeBsdfSheen")
     toon = nt.nodes.new("ShaderNodeBsdfToon") if hasattr(bpy.types, "ShaderNodeBsdfToon") else nt.nodes.new("ShaderNodeHoldout")
     add1 = nt.nodes.new("ShaderNodeAddShader")
     add2 = nt.nodes.new("ShaderNodeAddShader")
@@ -836,3 +836,34 @@ def test_world_environment_texture_and_light_toggles(bpy, tmp_path):
     assert not s.lights.visible_glossy[i] and s.lights.visible_diffuse[i] and s.lights.visible_transmission[i]
     assert s.lights.hidden_categories()[i] == 2
     assert not any("'Shy'" in w for w in s.warnings), s.warnings
+
+
+def test_principled_subsurface_columns_and_methods(bpy):
+    mat = bpy.data.materials.new("Wax")
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    p = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    p.inputs["Subsurface Weight"].default_value = 0.75
+    p.inputs["Subsurface Radius"].default_value = (1.0, 0.5, 0.25)
+    p.inputs["Subsurface Scale"].default_value = 0.2
+    p.inputs["Subsurface Anisotropy"].default_value = 0.3
+    add_mesh(bpy, "W").data.materials.append(mat)
+    skin = bpy.data.materials.new("Skin")
+    if skin.node_tree is None:
+        skin.use_nodes = True
+    q = next(n for n in skin.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    q.subsurface_method = "RANDOM_WALK_SKIN"
+    q.inputs["Subsurface Weight"].default_value = 1.0
+    q.inputs["Subsurface IOR"].default_value = 1.3      # an input of Random Walk (Skin) only
+    add_mesh(bpy, "S").data.materials.append(skin)
+    s = export(bpy)
+    M = s.materials
+    i = M.names.index("Wax")
+    assert M.subsurface[i] == pytest.approx(0.75)
+    assert np.allclose(M.subsurface_radius[i], (1.0, 0.5, 0.25))
+    assert M.subsurface_scale[i] == pytest.approx(0.2) and M.subsurface_anisotropy[i] == pytest.approx(0.3)
+    # Random Walk is rendered as Cycles does: no warning; Skin is approximated by it, named.
+    assert not any("'Wax'" in w for w in s.warnings), s.warnings
+    assert any("'Skin'" in w and "Random Walk (Skin)" in w for w in s.warnings), s.warnings
+    j = M.names.index("Skin")
+    assert M.subsurface[j] == pytest.approx(1.0) and M.subsurface_ior[j] == pytest.approx(1.3)
