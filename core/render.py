@@ -13,7 +13,8 @@ from typing import Callable
 
 import numpy as np
 
-from . import accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, textures, warp_kernels
+from . import (accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, subsurface,
+               textures, warp_kernels)
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -66,7 +67,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                                                    path_kernels.warm_up(), warp_kernels.warm_up(),
                                                    path_categories.warm_up() if with_passes else None,
                                                    media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
-                                                   textures.warm_up()))
+                                                   textures.warm_up(), subsurface.warm_up()))
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region
@@ -100,6 +101,11 @@ def render_film(scene: Scene, settings: RenderSettings,
         stats.warnings.append(f"render passes {names} are not produced in scenes with participating media yet: "
                               "they are left out")
         light_passes = ()
+    if subsurface.has_subsurface(scene.materials, scene.geometry) and (integrator.name != "pt" or light_passes):
+        why = f"{integrator.name} does not walk inside surfaces yet" if integrator.name != "pt" else \
+            "pt with lighting passes does not walk inside surfaces yet"
+        stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only pt without lighting "
+                              "passes random-walks)")
     film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(

@@ -17,6 +17,7 @@ from ..bsdf import BSDF, LOBE_TRANSLUCENT
 from .. import media_kernels as MK
 from .. import path_kernels as PK
 from ..path_categories import SLOTS
+from .. import subsurface
 from .common import collect_emission, medium_next_event, next_event
 
 GLOSSY_ROUGHNESS = 0.3
@@ -49,6 +50,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
     media = ctx.media
     stack = media.camera_stacks(n) if media is not None else None
     assert media is None or categories is None, "lighting passes are not split in media (core.render)"
+    # Subsurface random walks (core.subsurface) in the path tracer; the photon-based walks
+    # and the lighting passes render the subsurface share as diffuse (core.render warns).
+    walks = on_terminal is None and categories is None and subsurface.has_subsurface(mats)
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
@@ -75,10 +79,21 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         rows, lobes = (pid, None) if categories is None else categories.light_rows(k, pid, bsdf)
         if categories is not None and k == 0:
             categories.first_hit(pid, bsdf)
+        corrected = media is None
+        if walks:
+            # The subsurface lobe leaves the BSDF; rows whose lobe choice picks it walk
+            # (below) instead of continuing from here.
+            bsdf, q_subsurface, entry_weight = subsurface.split(bsdf, mats)
+            # The walks' exits join the next bounce without a BSDF of the surface rows': lamps
+            # hidden from some ray types are then left to light sampling, as in media.
+            corrected = corrected and not (ctx.lights.hides_any and np.any(q_subsurface > 0.0))
         if on_terminal is None:
-            next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=media is None, lobes=lobes,
+            next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=corrected, lobes=lobes,
                        stack=stack[surf] if media is not None else None)
-        wi, weight, pdf, delta = bsdf.sample(rng.random((len(surf), 3)))
+        u_bsdf = rng.random((len(surf), 3))
+        wi, weight, pdf, delta = bsdf.sample(u_bsdf)
+        if walks:
+            entering = subsurface.entering(q_subsurface, u_bsdf[:, 0])
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
         else:
@@ -98,10 +113,13 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
                 on_terminal(nd, p[t], ng[t], scale, pid[t], k)
         if categories is not None:
             categories.bounce(k, pid, bsdf, wi, delta)
+        if walks and len(entering):
+            terminal[entering] = True
         cont = np.nonzero(~terminal)[0]
         if medium is not None:
             # Surface rows first, then the medium vertices (ng 0: no ray offset there).
             vertex_stack = stack[surf]
+            entry_stack = vertex_stack[entering] if walks and len(entering) else None
             media.cross_bounces(vertex_stack, np.arange(len(surf)), mat, ng, -d[surf], wi)
             scat = np.nonzero(medium.scattered)[0]
             if len(scat):
@@ -121,6 +139,33 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
                 pdf = np.concatenate([pdf, pdf_m])
                 delta = np.concatenate([delta, np.zeros(len(scat), bool)])
                 vertex_stack = np.concatenate([vertex_stack, stack[scat]])
+        if walks and len(entering):
+            # The walks' exits join as diffuse vertices: light sampling there, then the next
+            # bounce.  Their medium stack is the entry's (the path is outside again).
+            left, x_prim, x_u, x_v, x_dir, x_beta = subsurface.walk(
+                ctx.accel, ctx.scene.geometry, mats, bsdf.view(entering), p[entering],
+                b[entering] * entry_weight[entering], rng)
+            if len(left):
+                px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
+                exit_bsdf = subsurface.exit_bsdf(x_dir, ngx, nsx)
+                ngx = exit_bsdf.ng
+                pid_x = pid[entering[left]]
+                x_stack = entry_stack[left] if medium is not None else None
+                next_event(ctx, exit_bsdf, px, ngx, x_beta, pid_x, radiance, rng, visibility_corrected=corrected,
+                           stack=x_stack)
+                wi_x, weight_x, pdf_x, delta_x = exit_bsdf.sample(rng.random((len(left), 3)))
+                start = len(b)
+                cont = np.concatenate([cont, start + np.arange(len(left))])
+                b = np.concatenate([b, x_beta])
+                weight = np.concatenate([weight, weight_x])
+                wi = np.concatenate([wi, wi_x])
+                p = np.concatenate([p, px])
+                ng = np.concatenate([ng, ngx])
+                pid = np.concatenate([pid, pid_x])
+                pdf = np.concatenate([pdf, pdf_x])
+                delta = np.concatenate([delta, delta_x])
+                if medium is not None:
+                    vertex_stack = np.concatenate([vertex_stack, x_stack])
         roulette = k + 1 >= rr_depth
         u_rr = rng.random(len(cont)) if roulette else np.zeros(0)
         idx = np.empty(len(cont), np.int64)
@@ -137,7 +182,8 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
         prev_p = p[idx]
         if medium is not None:
             stack = vertex_stack[idx]
-        # With media, lamps hidden from some ray types are left to light sampling (the medium
-        # vertices have no BSDF to classify their bounce by).
-        prev_bsdf = bsdf.view(idx) if ctx.lights.hides_any and medium is None else None
+        # With media or subsurface exits, lamps hidden from some ray types are left to light
+        # sampling (the medium vertices and the exits have no BSDF row here to classify their
+        # bounce by).
+        prev_bsdf = bsdf.view(idx) if ctx.lights.hides_any and corrected else None
     return radiance

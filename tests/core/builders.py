@@ -283,3 +283,22 @@ def open_cornell_scene(size=32, camera_distance=0.8, scale=1.0, lamp=(0.13, 0.10
     cam = Camera(to_world=look_at((0.5 * W, -camera_distance * s, 0.5 * H), (0.5 * W, D, 0.5 * H)),
                  frame=(-t, -t, t, t), width=size, height=size, clip_start=clip_start)
     return Scene(geometry=geometry(parts), materials=mats, lights=Lights.from_rows(rows), camera=cam)
+
+
+def sphere(centre, radius, rings=24, segments=48):
+    """A closed UV sphere (flat triangles, normals outward)."""
+    c = np.asarray(centre, float)
+    th = np.linspace(0.0, np.pi, rings + 1)
+    ph = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+
+    def point(i, j):
+        return c + radius * np.array([np.sin(th[i]) * np.cos(ph[j]), np.sin(th[i]) * np.sin(ph[j]), np.cos(th[i])])
+    tris = []
+    for i in range(rings):
+        for j in range(segments):
+            a, b, d, e = point(i, j), point(i + 1, j), point(i + 1, j + 1), point(i, j + 1)
+            if i > 0:
+                tris.append((a, b, e))
+            if i < rings - 1:
+                tris.append((b, d, e))
+    return tris

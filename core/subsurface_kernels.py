@@ -1,0 +1,211 @@
+"""Subsurface scattering as a random walk, compiled kernels (core.subsurface runs the walk
+between Embree's batches).
+
+The model is Cycles' Random Walk as Blender 5.0 ships it (the v5.0.0 tag of Cycles:
+kernel/closure/bssrdf.h, kernel/integrator/subsurface.h and subsurface_random_walk.h;
+later Cycles changed the albedo remapping, these follow the released one):
+
+* the Principled BSDF's subsurface closure has weight base_color * Subsurface Weight times
+  the layering above it (what the diffuse base would get); its radius is Radius * Scale,
+  scaled by 1 / (4 pi) for Random Walk (bssrdf_setup_radius), its anisotropy clamped to
+  [0, 0.9] and its IOR (the material's, clamped to [1.01, 3.8]);
+* entry: the path refracts into the surface through a GGX microfacet interface of the
+  material's roughness and IOR (subsurface_entry_bounce: a visible normal, Heitz 2018, and
+  Snell's law; no Fresnel or shadowing weight), and is dropped when that leaves above the
+  geometric surface;
+* inside: a homogeneous medium per colour channel from the surface albedo A (the base
+  colour) and the mean free path d (the radius), by the fit of Chiang, Kutz and Burley 2016
+  ("Practical and controllable subsurface scattering for production path tracing"),
+  extended to anisotropy (Wrenninge, Villemin and Hery 2017): single-scattering albedo
+  alpha(A, g), sigma_t = 1 / (d (1 - g)), sigma_s = alpha sigma_t.  The path's weight is
+  divided by A (the walk puts it back), and alpha is raised to at least 0.2 with the weight
+  scaled by alpha / 0.2 (Cycles' min_alpha);
+* the walk: per step a colour channel is chosen in proportion to throughput * alpha, a
+  distance from sigma_t of that channel, and the step is weighted by the one-sample MIS
+  (balance heuristic) over the three channels: sigma_s T / sum_c P(c) sigma_t,c T_c at a
+  scattering, T / sum_c P(c) T_c where the ray reaches the surface.  Scattering follows
+  Henyey-Greenstein (core.media_kernels).  After SIMILARITY_LEVEL bounces the medium is
+  replaced by its isotropic similar one (sigma_s* = sigma_s (1 - g), g = 0), as Cycles;
+  the walk ends at the surface, after MAX_BOUNCES steps (lost), or when its throughput
+  falls below THROUGHPUT_EPSILON (lost);
+* exit: a diffuse (Lambert) vertex of weight 1 on the outside of the surface where the
+  walk left it.
+Cycles' Dwivedi guiding of the walk's directions changes its noise, not its mean; it is not
+done here.
+"""
+from __future__ import annotations
+
+import math
+
+from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR
+from .jit import device, kernel
+from .media_kernels import hg_sample_mu
+from .warp_kernels import orthonormal_basis
+
+MAX_BOUNCES = 256           # Cycles' BSSRDF_MAX_BOUNCES
+SIMILARITY_LEVEL = 9        # Cycles' SUBSURFACE_RANDOM_WALK_SIMILARITY_LEVEL
+THROUGHPUT_EPSILON = 1e-6   # Cycles' VOLUME_THROUGHPUT_EPSILON
+MIN_RADIUS = 1e-8           # Cycles' BSSRDF_MIN_RADIUS: a channel below it is diffuse
+MIN_ALPHA = 0.2
+RANDOM_WALK_RADIUS_SCALE = 0.25 / math.pi
+# Status of a walking row after a step.
+WALKING, EXITED, LOST = 0, 1, 2
+
+
+@device
+def remap_channel(albedo, d, g):
+    """(sigma_t, single-scattering albedo) of one channel from the surface albedo and the
+    mean free path d (Chiang et al. 2016 eq. 6 extended to anisotropy; Cycles'
+    subsurface_random_walk_remap, coefficients from there)."""
+    g2 = g * g
+    g3 = g2 * g
+    g4 = g3 * g
+    g5 = g4 * g
+    g6 = g5 * g
+    g7 = g6 * g
+    A = (1.8260523782 - 1.28451056436 * g - 1.79904629312 * g2 + 9.19393289202 * g3 - 22.8215585862 * g4
+         + 32.0234874259 * g5 - 23.6264803333 * g6 + 7.21067002658 * g7)
+    B = 4.98511194385 + 0.127355959438 * math.exp(
+        31.1491581433 * g - 201.847017512 * g2 + 841.576016723 * g3 - 2018.09288505 * g4 + 2731.71560286 * g5
+        - 1935.41424244 * g6 + 559.009054474 * g7)
+    C = (1.09686102424 - 0.394704063468 * g + 1.05258115941 * g2 - 8.83963712726 * g3 + 28.8643230661 * g4
+         - 46.8802913581 * g5 + 38.5402837518 * g6 - 12.7181042538 * g7)
+    D = (0.496310210422 + 0.360146581622 * g - 2.15139309747 * g2 + 17.8896899217 * g3 - 55.2984010333 * g4
+         + 82.065982243 * g5 - 58.5106008578 * g6 + 15.8478295021 * g7)
+    E = 4.23190299701 + 0.00310603949088 * math.exp(
+        76.7316253952 * g - 594.356773233 * g2 + 2448.8834203 * g3 - 5576.68528998 * g4 + 7116.60171912 * g5
+        - 4763.54467887 * g6 + 1303.5318055 * g7)
+    F = (2.40602999408 - 2.51814844609 * g + 9.18494908356 * g2 - 79.2191708682 * g3 + 259.082868209 * g4
+         - 403.613804597 * g5 + 302.85712436 * g6 - 87.4370473567 * g7)
+    a = max(albedo, 0.0)
+    blend = a ** 0.25
+    alpha = (1.0 - blend) * A * math.atan(B * a) ** C + blend * D * math.atan(E * a) ** F
+    alpha = min(max(alpha, 0.0), 0.999999)
+    return 1.0 / (max(d, 1e-16) * (1.0 - g)), alpha
+
+
+@kernel
+def enter(params, rows, u, wi_out, ok):
+    """The entry bounce of rows ``rows`` of BSDF parameter rows (core.bsdf_kernels): a GGX
+    visible normal of the material's roughness, Snell's law at the subsurface IOR (clamped
+    to [1.01, 3.8], so never total internal reflection), as Cycles' subsurface_entry_bounce;
+    ``ok`` false where the refracted direction does not go below the geometric surface."""
+    for i in range(len(rows)):
+        r = params[rows[i]]
+        wol = vec(r, WOL)
+        alpha = math.sqrt(r[A2])
+        m = ggx_sample_visible(wol, alpha, u[i, 0], u[i, 1])
+        neta = 1.0 / min(max(r[IOR], 1.01), 3.8)
+        cos_hi = wol[0] * m[0] + wol[1] * m[1] + wol[2] * m[2]
+        arg = 1.0 - neta * neta * (1.0 - cos_hi * cos_hi)
+        nk = neta * cos_hi - max(math.sqrt(max(arg, 0.0)), 1e-7)
+        local = (-neta * wol[0] + nk * m[0], -neta * wol[1] + nk * m[1], -neta * wol[2] + nk * m[2])
+        w = to_world(r, local)
+        norm = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        ng = vec(r, NG)
+        for c in range(3):
+            wi_out[i, c] = w[c] / norm if norm > 0.0 else 0.0
+        ok[i] = norm > 0.0 and (wi_out[i, 0] * ng[0] + wi_out[i, 1] * ng[1] + wi_out[i, 2] * ng[2]) < 0.0
+
+
+@kernel
+def coefficients(albedo, radius, g, throughput, sigma_t, alpha):
+    """The walk's medium per row and channel (module docstring): sigma_t and the
+    single-scattering albedo from the surface albedo and the (already scaled) radius; the
+    throughput is divided by the albedo (0 where it is 0) and scaled where alpha is raised
+    to MIN_ALPHA."""
+    for i in range(len(albedo)):
+        for c in range(3):
+            st, a = remap_channel(albedo[i, c], radius[i, c], g[i])
+            sigma_t[i, c] = st
+            throughput[i, c] = throughput[i, c] / albedo[i, c] if albedo[i, c] > 0.0 else 0.0
+            if a < MIN_ALPHA:
+                throughput[i, c] *= a / MIN_ALPHA
+                a = MIN_ALPHA
+            alpha[i, c] = a
+
+
+@device
+def step_medium(sigma_t, alpha, g, i, bounce):
+    """(sigma_t, sigma_s, g) of row i's walk at this bounce: the medium itself, or after
+    SIMILARITY_LEVEL bounces its isotropic similar one (Wrenninge et al. 2017)."""
+    st = (sigma_t[i, 0], sigma_t[i, 1], sigma_t[i, 2])
+    ss = (st[0] * alpha[i, 0], st[1] * alpha[i, 1], st[2] * alpha[i, 2])
+    if bounce <= SIMILARITY_LEVEL:
+        return st, ss, g[i]
+    k = 1.0 - g[i]
+    ss2 = (ss[0] * k, ss[1] * k, ss[2] * k)
+    return (st[0] - ss[0] + ss2[0], st[1] - ss[1] + ss2[1], st[2] - ss[2] + ss2[2]), ss2, 0.0
+
+
+@device
+def channel_pdf(throughput, alpha, i):
+    """Cycles' volume_sample_channel: probabilities in proportion to |throughput * alpha|."""
+    w0 = abs(throughput[i, 0] * alpha[i, 0])
+    w1 = abs(throughput[i, 1] * alpha[i, 1])
+    w2 = abs(throughput[i, 2] * alpha[i, 2])
+    total = w0 + w1 + w2
+    if not total > 0.0:
+        return 1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0
+    return w0 / total, w1 / total, w2 / total
+
+
+@kernel
+def sample_distances(rows, bounce, sigma_t, alpha, g, throughput, u, t_out):
+    """The distance to the next scattering of each walking row: channel chosen with
+    channel_pdf by u[j, 0], exponential in that channel's sigma_t by u[j, 1]."""
+    for j in range(len(rows)):
+        i = rows[j]
+        st, _, _ = step_medium(sigma_t, alpha, g, i, bounce[i])
+        p0, p1, _ = channel_pdf(throughput, alpha, i)
+        c = 0 if u[j, 0] < p0 else (1 if u[j, 0] < p0 + p1 else 2)
+        t_out[j] = -math.log(max(1.0 - u[j, 1], 1e-300)) / max(st[c], 1e-300)
+
+
+@kernel
+def advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, t, hit, u, status):
+    """One step of each walking row over distance t[j] (to the surface where hit[j]): the
+    throughput's MIS weight over the channels, the new position and, at a scattering, a
+    Henyey-Greenstein direction from u[j]; status WALKING, EXITED or LOST."""
+    for j in range(len(rows)):
+        i = rows[j]
+        st, ss, _ = step_medium(sigma_t, alpha, g, i, bounce[i])
+        p0, p1, p2 = channel_pdf(throughput, alpha, i)
+        tj = t[j]
+        tr0 = math.exp(-st[0] * tj)
+        tr1 = math.exp(-st[1] * tj)
+        tr2 = math.exp(-st[2] * tj)
+        if hit[j]:
+            den = p0 * tr0 + p1 * tr1 + p2 * tr2
+            f0, f1, f2 = tr0, tr1, tr2
+        else:
+            den = p0 * st[0] * tr0 + p1 * st[1] * tr1 + p2 * st[2] * tr2
+            f0, f1, f2 = ss[0] * tr0, ss[1] * tr1, ss[2] * tr2
+        if den > 0.0:
+            throughput[i, 0] *= f0 / den
+            throughput[i, 1] *= f1 / den
+            throughput[i, 2] *= f2 / den
+        else:
+            throughput[i, 0] = throughput[i, 1] = throughput[i, 2] = 0.0
+        for c in range(3):
+            position[i, c] += tj * direction[i, c]
+        ok = (math.isfinite(throughput[i, 0]) and math.isfinite(throughput[i, 1])
+              and math.isfinite(throughput[i, 2]))
+        if hit[j]:
+            status[j] = EXITED if ok else LOST
+            continue
+        bounce[i] += 1
+        if not ok or max(throughput[i, 0], max(throughput[i, 1], throughput[i, 2])) < THROUGHPUT_EPSILON \
+                or bounce[i] >= MAX_BOUNCES:
+            status[j] = LOST
+            continue
+        g_next = g[i] if bounce[i] <= SIMILARITY_LEVEL else 0.0     # the next step's anisotropy
+        mu = hg_sample_mu(g_next, u[j, 0])
+        sin_t = math.sqrt(max(0.0, 1.0 - mu * mu))
+        phi = 2.0 * math.pi * u[j, 1]
+        n = (direction[i, 0], direction[i, 1], direction[i, 2])
+        tt, s = orthonormal_basis(n)
+        cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
+        for c in range(3):
+            direction[i, c] = cx * tt[c] + cy * s[c] + mu * n[c]
+        status[j] = WALKING

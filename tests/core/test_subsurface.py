@@ -1,0 +1,87 @@
+"""Subsurface scattering as a random walk (core.subsurface) in the path tracer.
+
+* A white, non-absorbing subsurface sphere in a furnace of black walls emitting 1: every
+  walk that leaves the surface carries its whole weight, so the sphere shows radiance 1
+  (grey or chromatic radius, any anisotropy).  Walks are lost only after 256 bounces
+  (Cycles' cap), which the radii here make rare.
+* Weight 0 leaves the plain diffuse image exactly, with the walk machinery switched on.
+* Radii of 1e-4 and 1e4 (mean free paths 1e-5 and 1e3 times the sphere) stay finite and
+  never gain energy.
+* The other algorithms render the subsurface share as diffuse and say so.
+"""
+import numpy as np
+import pytest
+
+from kaustika.core.render import render
+from kaustika.core.scene import Camera, Materials, Scene
+from kaustika.core.settings import RenderSettings
+
+from builders import box, geometry, look_at, sphere
+
+
+def sss_furnace(radius=(4.0, 4.0, 4.0), g=0.0, weight=1.0, size=16, base=(1.0, 1.0, 1.0), extra=()):
+    """A sphere of radius 0.5 filling the view inside a black furnace emitting 1."""
+    geo = geometry([(box((-2,) * 3, (2,) * 3), 0), (sphere((0, 0, 0), 0.5), 1)])
+    mats = Materials.from_rows([dict(name="furnace", base_color=(0, 0, 0), specular=0.0, emission=(1, 1, 1)),
+                                dict(name="wax", base_color=base, specular=0.0, roughness=0.0, subsurface=weight,
+                                     subsurface_radius=radius, subsurface_scale=1.0, subsurface_anisotropy=g),
+                                *extra])
+    cam = Camera(to_world=look_at((0, -1.8, 0), (0, 0, 0)), width=size, height=size, frame=(-0.3, -0.3, 0.3, 0.3),
+                 clip_start=1e-3)
+    return Scene(geometry=geo, materials=mats, camera=cam)
+
+
+def run(scene, **kw):
+    kw.setdefault("algorithm", "pt")
+    kw.setdefault("max_depth", 64)
+    return render(scene, RenderSettings().replace(**kw))
+
+
+def sphere_pixels(img):
+    """The pixels inside the sphere's outline (its centre 10 x 10 of 16 x 16)."""
+    return img[3:13, 3:13, :3].reshape(-1, 3)
+
+
+@pytest.mark.parametrize("radius,g", [((4.0,) * 3, 0.0), ((4.0, 2.0, 1.0), 0.5), ((4.0,) * 3, 0.9)])
+def test_white_subsurface_sphere_in_a_furnace_keeps_its_radiance(radius, g):
+    img, stats = run(sss_furnace(radius, g), passes=32, seed=7)
+    rgb = sphere_pixels(img)
+    assert np.all(np.isfinite(img))
+    assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+    # Pixels are independent estimates: the standard error of their mean, per channel.
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
+    assert np.all(err < 0.02), err
+
+
+def test_weight_zero_is_the_plain_diffuse_image():
+    # Another material of the scene (on no triangle) has subsurface, so the path tracer splits
+    # every BSDF; a weight of 0 must leave the image bit for bit.
+    lit = dict(name="unused walker", subsurface=1.0)
+    plain = sss_furnace(weight=0.0, base=(0.6, 0.5, 0.4))
+    plain.materials.emission[0] = (0.0, 0.0, 0.0)
+    plain.materials.emission[0, 2] = 1.0
+    walking = sss_furnace(weight=0.0, base=(0.6, 0.5, 0.4), extra=(lit,))
+    walking.materials.emission[0] = plain.materials.emission[0]
+    a, _ = run(plain, passes=2, seed=3)
+    b, _ = run(walking, passes=2, seed=3)
+    assert np.array_equal(a, b)
+    assert a[..., :3].mean() > 0.0
+
+
+@pytest.mark.parametrize("radius", [1e-4, 1e4])
+def test_extreme_radii_stay_finite_without_gain(radius):
+    img, _ = run(sss_furnace((radius,) * 3, g=0.5), passes=8, seed=5, max_depth=128)
+    assert np.all(np.isfinite(img))
+    rgb = sphere_pixels(img)
+    assert np.all(rgb >= 0.0)
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    # Never above the furnace (walks lost after 256 bounces only lose energy: at 1e-4 the
+    # walk is a half-space one starting a ray offset deep, ~15 % of them lost).
+    assert np.all(rgb.mean(axis=0) < 1.0 + 5 * err + 2e-3), (rgb.mean(axis=0), err)
+    assert np.all(rgb.mean(axis=0) > 0.7), rgb.mean(axis=0)
+
+
+def test_other_algorithms_render_subsurface_as_diffuse_with_a_warning():
+    _, stats = run(sss_furnace(size=8), algorithm="pm", passes=1, global_photons=2000, caustic_photons=2000)
+    assert any("subsurface scattering is rendered as diffuse: pm" in w for w in stats.warnings), stats.warnings
