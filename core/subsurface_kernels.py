@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 
 from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR
-from .jit import device, kernel
+from .jit import borrowed, device, kernel
 from .media_kernels import hg_sample_mu
 from .warp_kernels import orthonormal_basis
 
@@ -90,6 +90,7 @@ def enter(params, rows, u, wi_out, ok):
     visible normal of the material's roughness, Snell's law at the subsurface IOR (clamped
     to [1.01, 3.8], so never total internal reflection), as Cycles' subsurface_entry_bounce;
     ``ok`` false where the refracted direction does not go below the geometric surface."""
+    params = borrowed(params)
     for i in range(len(rows)):
         r = params[rows[i]]
         wol = vec(r, WOL)
