@@ -274,6 +274,18 @@ def principled_sheen(name):
 
 
 @case
+def principled_subsurface(name):
+    # Translucent wax: Random Walk subsurface of mean free paths 1/6 .. 1/20 of the ball
+    # (Radius x Scale / (4 pi), Cycles 5.0) under the default specular layer; translucent
+    # enough that rendering it diffuse fails the per-pixel test (test_conformance).
+    mat, node = shader_material(name, "ShaderNodeBsdfPrincipled", Base_Color=(0.9, 0.7, 0.45), Roughness=0.4,
+                                IOR=1.45, Subsurface_Weight=1.0, Subsurface_Scale=1.0)
+    node.subsurface_method = "RANDOM_WALK"
+    node.inputs["Subsurface Radius"].default_value = (1.0, 0.6, 0.3)
+    stage(name, mat)
+
+
+@case
 def diffuse(name):
     mat, _ = shader_material(name, "ShaderNodeBsdfDiffuse", Color=ORANGE, Roughness=0.0)
     stage(name, mat)

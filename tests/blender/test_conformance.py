@@ -46,6 +46,12 @@ NOISE_FLOOR = 2e-4
 XFAIL = {
     "principled_sheen": "Sheen is ignored (warned): mean -6.5 %, per-pixel relMSE 7.3x noise",
 }
+# principled_subsurface (translucent wax, Random Walk) passes since the random walk
+# (core.subsurface; issue 19's goal: within 3 % of Cycles' Random Walk in the mean): measured
+# at 32 passes x 4 samples, mean -0.62 % (the ball's region per channel -0.47, +0.16,
+# +0.80 %), relMSE 0.99x noise; the same ball rendered diffuse (subsurface as the other
+# algorithms draw it) reads -1.16 % (ball -4.2, -7.0, +3.4 %), relMSE 2.9x noise.  The scene's
+# floor and world give -0.5 % alone (the ball diffuse against Cycles' diffuse ball: -0.49 %).
 # normal_map_principled passes since the diffuse base under the specular layer is weighted
 # for the camera-side view only, by the rough lobe's albedo, as Cycles' Principled (reciprocal
 # base (1-E(wo))(1-E(wi))/(1-Eavg) before: -0.42 %, relMSE 3.4x noise; now -0.19 %, 1.00x).
@@ -68,7 +74,8 @@ XFAIL = {
 
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
-    "principled_emission", "principled_coat", "principled_coat_default", "principled_coat_tinted", "principled_sheen", "diffuse",
+    "principled_emission", "principled_coat", "principled_coat_default", "principled_coat_tinted", "principled_sheen",
+    "principled_subsurface", "diffuse",
     "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "glass_beckmann",
     "principled_rough_transmission",
     "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",
