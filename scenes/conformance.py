@@ -784,6 +784,21 @@ def absorber(name):
     stage(name, volume_material("Ink", "ShaderNodeVolumeAbsorption", Color=(0.2, 0.5, 0.9), Density=1.5))
 
 
+@case
+def subsurface_slab(name):
+    # A thin wax slab (4 cm) standing between the camera and an area lamp that lights only its
+    # back: on the camera side it glows with what the random walk carries through (drawn
+    # diffuse it would show the room light alone).  Lifted off the floor: no coplanar faces.
+    stage(name, None, lamp=None, sphere=False)
+    mat, node = shader_material("Wax", "ShaderNodeBsdfPrincipled", Base_Color=(0.9, 0.7, 0.45), Roughness=0.4,
+                                IOR=1.45, Subsurface_Weight=1.0, Subsurface_Scale=0.5)
+    node.subsurface_method = "RANDOM_WALK"
+    node.inputs["Subsurface Radius"].default_value = (1.0, 0.6, 0.3)
+    cube("Slab", (-0.7, -0.02, 0.02), (0.7, 0.02, 1.22), mat)
+    B.lamp("Back", "AREA", (0.0, 0.8, 0.62), (math.radians(-90.0), 0.0, 0.0), shape="SQUARE", size=1.0,
+           energy=100.0)
+
+
 def build(out_dir: str, force=False, only=None) -> list:
     bpy = B._bpy()
     os.makedirs(out_dir, exist_ok=True)

@@ -52,6 +52,8 @@ XFAIL = {
 # +0.80 %), relMSE 0.99x noise; the same ball rendered diffuse (subsurface as the other
 # algorithms draw it) reads -1.16 % (ball -4.2, -7.0, +3.4 %), relMSE 2.9x noise.  The scene's
 # floor and world give -0.5 % alone (the ball diffuse against Cycles' diffuse ball: -0.49 %).
+# subsurface_slab (a 4 cm wax slab lit from behind only) passes: mean -0.005 % (z = -0.01),
+# relMSE 1.04x noise; drawn diffuse it shows the room light alone, -92.7 %, relMSE 59x noise.
 # normal_map_principled passes since the diffuse base under the specular layer is weighted
 # for the camera-side view only, by the rough lobe's albedo, as Cycles' Principled (reciprocal
 # base (1-E(wo))(1-E(wi))/(1-Eavg) before: -0.42 %, relMSE 3.4x noise; now -0.19 %, 1.00x).
@@ -75,7 +77,7 @@ XFAIL = {
 CASES = [
     "principled_dielectric", "principled_metal", "principled_specular", "principled_glass",
     "principled_emission", "principled_coat", "principled_coat_default", "principled_coat_tinted", "principled_sheen",
-    "principled_subsurface", "diffuse",
+    "principled_subsurface", "subsurface_slab", "diffuse",
     "glossy_ggx", "glossy_multiscatter", "glossy_beckmann", "glass", "glass_rough", "glass_beckmann",
     "principled_rough_transmission",
     "refraction", "refraction_rough", "transparent", "translucent", "emission", "mix_diffuse_glossy",
