@@ -17,8 +17,13 @@ Embree scene are made; a photon pass is checked when the photon mapper is set up
   passes of samples and splats: peak 185 B/px while adding a pass, 176 while making the
   image, 256 in the noise estimate, 272 with the image kept (tests/core/test_memory.py
   checks the figure bounds it).  272 B in all: a 60000 x 60000 film is 912 GiB (one of its
-  float64 RGB buffers alone is the 80.5 GiB numpy names).  Blender's own render result is
-  not counted (Blender allocates it).
+  float64 RGB buffers alone is the 80.5 GiB numpy names).  Each lighting pass the film
+  keeps (core.light_passes) adds FILM_BYTES_PER_LIGHT_PASS: its camera-sample sums 3 x 8 and
+  splat sums 3 x 8 (lt, bpt, vcm), the averages and their transients while
+  ``light_pass_images`` makes the pass (3 x 8 each) and the float32 image handed out (12);
+  measured the same way with every lighting pass (12) and with four, samples and splats
+  added: 117 and 98 B/px more per pass.  Blender's own render result is not counted
+  (Blender allocates it).
 **Geometry** (core.scene.Geometry, float32 world-space triangles of the meshes placed
   once): vertices 36 + shading normals 36 + UVs 24 + material 4 + object index 4 + UV-mapped
   flag 1 = 105 B, allocated once at their final size (engine.meshes.place_instances writes
@@ -82,6 +87,7 @@ BYTES_PER_STORED_PHOTON = 2 * FLOAT_COPY_BYTES + 6 + 24 + 8    # 142 B at the pe
 MEMORY_FRACTION = 0.8
 
 FILM_BYTES_PER_PIXEL = 2 * (3 * 8 + 3 * 8 + 8) + 16 + 144                     # 272
+FILM_BYTES_PER_LIGHT_PASS = 120
 GEOMETRY_BYTES_PER_TRIANGLE = 36 + 36 + 24 + 4 + 4 + 1                          # 105
 # Per mesh read: its held arrays 176 B, and 8 B of the export's transients besides (the
 # export of 50 instances of one 20,000-triangle grid, tests/blender/test_memory.py, peaks at
@@ -110,9 +116,11 @@ EMBREE_INSTANCE_BYTES = 1024
 # with the kernels loaded from the disk cache, Embree: 167 MiB resident measured after one
 # pt pass over a 24-triangle scene (Linux, CPython 3.11), rounded up.
 WORKER_BASE_BYTES = 192 * 2**20
-# A worker's one-pass film (sums, splats, counts: 56 B/px), its pickled copy on the way
-# out and the copy this process unpickles.
+# A worker's one-pass film (sums, splats, counts: 56 B/px; with lighting passes 48 B/px
+# more per pass: their sample and splat sums), its pickled copy on the way out and the copy
+# this process unpickles.
 WORKER_FILM_BYTES_PER_PIXEL = 3 * 56
+WORKER_FILM_BYTES_PER_LIGHT_PASS = 3 * 48
 
 
 class MemoryBudgetError(SettingsError):
@@ -181,8 +189,9 @@ def _sysconf_available() -> int | None:
     return int(pages) * int(size) if pages > 0 and size > 0 else None
 
 
-def film_bytes(width: int, height: int) -> int:
-    return int(width) * int(height) * FILM_BYTES_PER_PIXEL
+def film_bytes(width: int, height: int, light_passes: int = 0) -> int:
+    """The film of a width x height region keeping ``light_passes`` lighting passes."""
+    return int(width) * int(height) * (FILM_BYTES_PER_PIXEL + int(light_passes) * FILM_BYTES_PER_LIGHT_PASS)
 
 
 def geometry_bytes(triangles: int, local_triangles: int = 0, instances: int = 0,
@@ -247,13 +256,14 @@ def check_memory(needs: list[tuple[int, str]], available: int | None = None) -> 
     return total
 
 
-def film_need(width: int, height: int) -> tuple[int, str]:
-    return film_bytes(width, height), f"the film ({int(width)} x {int(height)} px)"
+def film_need(width: int, height: int, light_passes: int = 0) -> tuple[int, str]:
+    passes = f", {int(light_passes)} lighting passes" if light_passes else ""
+    return film_bytes(width, height, light_passes), f"the film ({int(width)} x {int(height)} px{passes})"
 
 
-def check_film_memory(width: int, height: int, available: int | None = None) -> int:
-    """Before the export: a film that alone cannot fit."""
-    return check_memory([film_need(width, height)], available)
+def check_film_memory(width: int, height: int, available: int | None = None, light_passes: int = 0) -> int:
+    """Before the export: a film (with ``light_passes`` lighting passes) that alone cannot fit."""
+    return check_memory([film_need(width, height, light_passes)], available)
 
 
 def check_export_memory(triangles: int, local_triangles: int, instances: int, width: int, height: int,
@@ -275,25 +285,28 @@ def check_export_memory(triangles: int, local_triangles: int, instances: int, wi
         film_need(width, height)], available)
 
 
-def worker_bytes(scene) -> int:
+def worker_bytes(scene, light_passes: int = 0) -> int:
     """Memory one worker process takes beside its passes' own (core.processes): its
     interpreter and libraries, its copy of the geometry, its own acceleration structure and
-    its one-pass films (none of which this process's budget counted: it holds its own)."""
+    its one-pass films, with ``light_passes`` lighting passes (none of which this process's
+    budget counted: it holds its own)."""
     x0, y0, x1, y1 = scene.camera.render_region
     geo = scene.geometry
     inst = geo.instances
     held = (geometry_bytes(geo.flat_count) if inst is None else
             geometry_bytes(geo.flat_count, 0, inst.count, inst.local_triangles))
     return (WORKER_BASE_BYTES + held + geometry_accel_bytes(geo)
-            + (x1 - x0) * (y1 - y0) * WORKER_FILM_BYTES_PER_PIXEL)
+            + (x1 - x0) * (y1 - y0) * (WORKER_FILM_BYTES_PER_PIXEL
+                                       + int(light_passes) * WORKER_FILM_BYTES_PER_LIGHT_PASS))
 
 
-def check_render_memory(scene, available: int | None = None) -> int:
-    """Before core.render makes its film and Embree scene (the geometry exists already)."""
+def check_render_memory(scene, available: int | None = None, light_passes: int = 0) -> int:
+    """Before core.render makes its film (keeping ``light_passes`` lighting passes) and
+    Embree scene (the geometry exists already)."""
     x0, y0, x1, y1 = scene.camera.render_region
     triangles = scene.geometry.count
     return check_memory([(geometry_accel_bytes(scene.geometry), f"the acceleration structure ({triangles:,} triangles)"),
-                         film_need(x1 - x0, y1 - y0)], available)
+                         film_need(x1 - x0, y1 - y0, light_passes)], available)
 
 
 def max_reflectance(materials) -> float:

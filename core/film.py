@@ -127,7 +127,7 @@ class Film:
         self._add(pixel, radiance, "sum", count_samples=True)
         if passes is not None and self.light_sum is not None:
             PK.add_passes_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
-                                  np.ascontiguousarray(passes, np.float64), self.light_sum)
+                                  self._checked(passes, pixel), self.light_sum)
 
     def add_splats(self, pixel: np.ndarray, radiance: np.ndarray, passes: np.ndarray | None = None,
                    vertices: np.ndarray | None = None) -> None:
@@ -137,8 +137,17 @@ class Film:
         if passes is not None and self.light_passes:
             self._splat_buffers()
             PK.add_passes_to_film(np.asarray(pixel, np.int64), np.ascontiguousarray(radiance, np.float64),
-                                  np.ascontiguousarray(passes, np.float64), self.light_splat)
+                                  self._checked(passes, pixel), self.light_splat)
             np.add.at(self.splat_vertices, np.asarray(pixel, np.int64), vertices)
+
+    def _checked(self, passes, pixel) -> np.ndarray:
+        """``passes`` as the kernel reads them, refused unless (len(pixel), len(light_passes),
+        3): the kernel does not check bounds, and a wider array would write past the film."""
+        passes = np.ascontiguousarray(passes, np.float64)
+        if passes.shape != (len(pixel), len(self.light_passes), 3):
+            raise ValueError(f"lighting passes of shape {passes.shape} for {len(pixel)} samples of a film keeping "
+                             f"{len(self.light_passes)} passes")
+        return passes
 
     def _splat_buffers(self) -> None:
         if self.light_splat is None:

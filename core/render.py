@@ -54,7 +54,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     only algorithms with independent passes accept it."""
     stats = stats or RenderStats()
     stats.warnings.extend(w for w in scene.warnings if w not in stats.warnings)
-    check_render_memory(scene)     # film + Embree scene: refused before either is made
+    # Film (with the lighting passes asked for) + Embree scene: refused before either is made.
+    check_render_memory(scene, light_passes=len(wanted_light_passes(light_passes)))
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
     # The lighting passes' kernels inline the whole BSDF (over a minute to compile): loaded
     # only for a render that asks for the passes, and only then asked about.
@@ -219,7 +220,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                 if remaining >= MIN_REMAINING_SECONDS:
                     wanted = min(spare, passes_wanted - queue["next"]) if passes_total else spare
                     need = integrator.pass_bytes()
-                    own = worker_bytes(scene)      # a worker's scene, Embree scene and films
+                    own = worker_bytes(scene, len(light_passes))   # a worker's scene, Embree scene, films
                     count = affordable_workers(wanted, need, process_bytes=own)
                     if count < wanted:
                         stats.warnings.append(

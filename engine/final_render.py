@@ -133,8 +133,10 @@ class FinalRender:
             settings = settings.replace(processes=max(1, int(self.scene.render.threads)))
         self.stats["settings"] = dict(settings.values)
         from ..core.budget import MemoryBudgetError, check_film_memory
+        from ..core.light_passes import wanted
         try:      # a film that cannot fit is refused before the export (core.budget)
-            check_film_memory(int(self.result.resolution_x), int(self.result.resolution_y))
+            check_film_memory(int(self.result.resolution_x), int(self.result.resolution_y),
+                              light_passes=len(wanted(self.lighting_passes(settings))))
         except MemoryBudgetError as ex:
             self.engine._fail(str(ex))          # no black image: it would not fit either
             self.stats.update(error=str(ex), error_kind="settings")
@@ -168,7 +170,6 @@ class FinalRender:
         """core.render's passes, each one's whole estimate written into the Combined pass
         as it finishes; (film, RenderStats, the lighting passes asked for)."""
         from ..core import render as core_render  # imported late: needs the integrators
-        from . import passes
         engine, result = self.engine, self.result
         rw, rh = int(result.resolution_x), int(result.resolution_y)
         combined = combined_pass(result)
@@ -180,12 +181,16 @@ class FinalRender:
             engine.update_progress(float(progress.fraction))
             engine.update_stats("", f"Kaustika | {progress.message}{time_left.text(progress)}")
 
-        lighting = () if self.preview else passes.light_passes_wanted(self.depsgraph.view_layer,
-                                                                      settings.caustics_pass)
+        lighting = self.lighting_passes(settings)
         film, stats = core_render.render_film(core_scene, settings, on_pass=on_pass, should_stop=engine.test_break,
                                               on_status=lambda msg: engine.update_stats("", f"Kaustika | {msg}"),
                                               light_passes=lighting)
         return film, stats, lighting
+
+    def lighting_passes(self, settings) -> list[str]:
+        """The lighting passes the view layer asks for (none for a thumbnail)."""
+        from . import passes
+        return [] if self.preview else passes.light_passes_wanted(self.depsgraph.view_layer, settings.caustics_pass)
 
     def write_passes(self, core_scene, settings, film, lighting):
         """The layer's passes (the data and lighting passes, denoising; a thumbnail only

@@ -56,6 +56,23 @@ def test_a_film_that_cannot_fit_is_refused_before_the_export(bpy, tmp_path, monk
     assert peak < 64 * MiB, peak                       # nor the film (or a black image) made
 
 
+
+def test_the_lighting_passes_count_in_the_film_refusal(bpy, tmp_path, monkeypatch):
+    """A film that fits alone is refused once the view layer's lighting passes are on, and
+    the message says so (core.budget.FILM_BYTES_PER_LIGHT_PASS per pass and pixel)."""
+    from kaustika.core import budget
+    monkeypatch.setattr(budget, "available_memory", lambda: 1 * GiB)
+    bpy.ops.mesh.primitive_cube_add()
+    layer = bpy.context.scene.view_layers[0]
+    # 1000 x 1000 px: 272 MB alone fits in 80 % of 1 GiB; with the three Diffuse passes
+    # and Glossy Direct (which brings Glossy Color) 5 x 120 B more per pixel does not.
+    for prop in ("use_pass_diffuse_direct", "use_pass_diffuse_indirect", "use_pass_diffuse_color",
+                 "use_pass_glossy_direct"):
+        setattr(layer, prop, True)
+    message, stats, peak = _render(bpy, tmp_path, 1000, 1000)
+    assert "for the film (1000 x 1000 px, 5 lighting passes)" in message, message
+    assert stats["export"] == {} and peak < 64 * MiB, peak
+
 def _instanced_grids(bpy, instances: int) -> int:
     """``instances`` linked duplicates of one ~20,000-triangle grid (one mesh, exported once
     and placed ``instances`` times); returns the triangles of all of them."""

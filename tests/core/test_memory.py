@@ -121,6 +121,47 @@ def test_film_figure_bounds_what_the_film_allocates():
     assert peak >= 0.5 * budget.film_bytes(width, height)     # and not a wild overestimate
 
 
+
+def test_film_figure_counts_the_lighting_passes():
+    """With every lighting pass kept, samples and splats added and the passes' images made,
+    the film's peak (tracemalloc) is within film_bytes(..., light_passes) and above the
+    figure without them; a render asking for them is refused on that figure."""
+    from kaustika.core.film import Film
+    from kaustika.core.light_passes import NAMES
+    width, height = 200, 150
+    n = width * height
+    pixel = np.arange(n)
+    rng = np.random.default_rng(0)
+    radiance, passes = rng.random((n, 3)), rng.random((n, len(NAMES), 3))
+    Film(4, 4, NAMES).light_pass_images()          # kernels and modules loaded before measuring
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        film = Film(width, height, NAMES)
+        for _ in range(3):
+            film.begin_pass()
+            film.add_samples(pixel, radiance, passes)
+            film.add_splats(pixel, radiance, passes, np.ones(n))
+            film.splat_passes += 1
+            film.end_pass()
+        images = film.light_pass_images()
+        film.image()
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    assert len(images) == len(NAMES)
+    assert budget.film_bytes(width, height) < peak <= budget.film_bytes(width, height, len(NAMES)) + 64 * 1024, \
+        (peak / n, budget.FILM_BYTES_PER_PIXEL, budget.FILM_BYTES_PER_LIGHT_PASS)
+    assert peak >= 0.5 * budget.film_bytes(width, height, len(NAMES))
+    with pytest.raises(ValueError):                # a passes array of another width is refused
+        film.add_samples(pixel, radiance, passes[:, :3])
+    scene = cornell_scene(size=64)
+    need = budget.check_render_memory(scene, available=10**12, light_passes=len(NAMES))
+    assert need - budget.check_render_memory(scene, available=10**12) == 64 * 64 * len(NAMES) * \
+        budget.FILM_BYTES_PER_LIGHT_PASS
+    with pytest.raises(budget.MemoryBudgetError, match="12 lighting passes"):
+        budget.check_render_memory(scene, available=int(need * 0.9 / budget.MEMORY_FRACTION), light_passes=len(NAMES))
+
 ACCEL_PEAK = textwrap.dedent(r"""
     import json, sys
     import numpy as np
