@@ -51,22 +51,28 @@ def placed_corners(tables, k, s, out):
 
 
 @device
+def placed_normal(N, nx, ny, nz):
+    """A local shading normal placed by the normal matrix N (inv(A), applied in row form
+    n inv(A)) and normalised; a zero normal stays zero (:func:`place_instances`)."""
+    wx = nx * N[0, 0] + ny * N[1, 0] + nz * N[2, 0]
+    wy = nx * N[0, 1] + ny * N[1, 1] + nz * N[2, 1]
+    wz = nx * N[0, 2] + ny * N[1, 2] + nz * N[2, 2]
+    length = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if length > 0.0:
+        length = max(length, 1e-30)
+        return wx / length, wy / length, wz / length
+    return 0.0, 0.0, 0.0
+
+
+@device
 def placed_normals(tables, k, s, out):
     """Prototype triangle s's corner normals placed by instance k into out[0] (float32), as
     :func:`place_instances` writes them."""
     N, mirrored, local = tables[3][k], tables[4][k], tables[6]
     for c in range(3):
         src = c if not mirrored or c == 0 else 3 - c
-        nx, ny, nz = np.float64(local[s, src, 0]), np.float64(local[s, src, 1]), np.float64(local[s, src, 2])
-        wx = nx * N[0, 0] + ny * N[1, 0] + nz * N[2, 0]
-        wy = nx * N[0, 1] + ny * N[1, 1] + nz * N[2, 1]
-        wz = nx * N[0, 2] + ny * N[1, 2] + nz * N[2, 2]
-        length = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if length > 0.0:
-            length = max(length, 1e-30)
-            out[0, c, 0], out[0, c, 1], out[0, c, 2] = wx / length, wy / length, wz / length
-        else:
-            out[0, c, 0], out[0, c, 1], out[0, c, 2] = 0.0, 0.0, 0.0
+        out[0, c, 0], out[0, c, 1], out[0, c, 2] = placed_normal(
+            N, np.float64(local[s, src, 0]), np.float64(local[s, src, 1]), np.float64(local[s, src, 2]))
 
 
 @device
@@ -299,15 +305,6 @@ def place_instances(vertices, normals, uvs, to_world, normal_matrix, mirrored, o
                 x, y, z = vertices[t, src, 0], vertices[t, src, 1], vertices[t, src, 2]
                 for i in range(3):
                     out_vertices[row, c, i] = M[i, 0] * x + M[i, 1] * y + M[i, 2] * z + M[i, 3]
-                nx, ny, nz = normals[t, src, 0], normals[t, src, 1], normals[t, src, 2]
-                wx = nx * N[0, 0] + ny * N[1, 0] + nz * N[2, 0]
-                wy = nx * N[0, 1] + ny * N[1, 1] + nz * N[2, 1]
-                wz = nx * N[0, 2] + ny * N[1, 2] + nz * N[2, 2]
-                length = math.sqrt(wx * wx + wy * wy + wz * wz)
-                if length > 0.0:
-                    length = max(length, 1e-30)
-                    out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = \
-                        wx / length, wy / length, wz / length
-                else:
-                    out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = 0.0, 0.0, 0.0
+                out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = placed_normal(
+                    N, normals[t, src, 0], normals[t, src, 1], normals[t, src, 2])
                 out_uvs[row, c, 0], out_uvs[row, c, 1] = uvs[t, src, 0], uvs[t, src, 1]
