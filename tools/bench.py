@@ -15,6 +15,8 @@ cannot run writes "not available: <reason>" instead of failing the run):
      k-NN query rates at 1e6 and 1e7 photons, bytes per photon, and equal-time relMSE of
      ``pm`` vs. Cycles on the Cornell box and on scenes/glass_caustic.blend.
   14. media: equal-time relMSE beside Cycles on scenes/fog_caustic.blend (a volumetric caustic).
+  15. subsurface: equal-time relMSE beside Cycles' Random Walk on the conformance suite's wax
+      ball and wax slab lit from behind (scenes/conformance.py), rendered at 128x128.
   8. cancellation: seconds from a stop request at a random time inside each phase (setup,
      photon tracing, tree build, gathering / camera passes; export) to the return, per
      algorithm, and the non-interruptible kd-tree build at 1e6 and 1e7 photons.
@@ -1200,6 +1202,32 @@ def section_media(budget: float, quick: bool) -> list[str]:
     return lines
 
 
+def section_subsurface(budget: float, quick: bool) -> list[str]:
+    """Issue 19's subsurface rows: Kaustika pt's random walk (core.subsurface) beside Cycles'
+    Random Walk at equal time, on the conformance suite's wax scenes at RES (built by the
+    suite: scenes/conformance.py)."""
+    lines = ["The conformance suite's `principled_subsurface` (a translucent wax Principled ball: Random Walk, "
+             "Radius (1, 0.6, 0.3), Scale 1, roughness 0.4) and `subsurface_slab` (a 4 cm wax slab, Scale 0.5, "
+             "lit from behind only, so its camera side shows what the walks carry through), rendered at "
+             f"{RES[0]}x{RES[1]}. Issue 19's goal: within 3 % of Cycles' Random Walk in the mean and within "
+             "2x Cycles' relMSE at equal time. Only `pt` walks; the other algorithms render subsurface as "
+             "diffuse.", ""]
+    import subprocess
+    import references as R
+    # The suite's scenes, built as its conftest builds them (skipped when up to date).
+    subprocess.run([sys.executable, os.path.join(ROOT, "scenes", "conformance.py"), "--out",
+                    os.path.join(R.scenes_dir(), "conformance")], check=True, stdout=subprocess.DEVNULL)
+    for scene in ("principled_subsurface", "subsurface_slab"):
+        lines += [f"### `{scene}`", ""]
+        table, out = equal_time(f"conformance/{scene}", ("pt",), budget, 1024 if quick else 4096)
+        lines += table
+        ratio = out["pt"]
+        lines.append(f"- **pt / Cycles relMSE at equal time: {ratio:.3g}** (goal <= 2: "
+                     f"**{'met' if ratio <= 2.0 else 'NOT met'}**)")
+        lines.append("")
+    return lines
+
+
 def section_cores(budget: float, quick: bool) -> list[str]:
     """issue 16: every algorithm on two cores beside one.  Each algorithm renders the core
     Cornell box for the same wall-time budget with processes = 1 and then 2 (pt, pm and the
@@ -1394,6 +1422,8 @@ def main(argv=None) -> int:
          lambda: section_instances(1 if args.quick else 2)),
         ("14. Participating media: a volumetric caustic at equal time (30 s)",
          lambda: section_media(args.budget, args.quick)),
+        (f"15. Subsurface scattering: wax at equal time beside Cycles' Random Walk ({args.budget:g} s)",
+         lambda: section_subsurface(args.budget, args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     previous = _existing_sections(args.out)

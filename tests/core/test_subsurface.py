@@ -4,6 +4,8 @@
   walk that leaves the surface carries its whole weight, so the sphere shows radiance 1
   (grey or chromatic radius, any anisotropy).  Walks are lost only after 256 bounces
   (Cycles' cap), which the radii here make rare.
+* The same inside a white scattering medium filling the furnace (the walks' exits keep the
+  medium stack of their entry).
 * Weight 0 leaves the plain diffuse image exactly, with the walk machinery switched on.
 * Radii of 1e-4 and 1e4 (mean free paths 1e-5 and 1e3 times the sphere) stay finite and
   never gain energy.
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 
 from kaustika.core.render import render
-from kaustika.core.scene import Camera, Materials, Scene
+from kaustika.core.scene import Camera, Materials, Media, Scene
 from kaustika.core.settings import RenderSettings
 
 from builders import box, geometry, look_at, sphere
@@ -49,6 +51,20 @@ def test_white_subsurface_sphere_in_a_furnace_keeps_its_radiance(radius, g):
     assert np.all(np.isfinite(img))
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
     # Pixels are independent estimates: the standard error of their mean, per channel.
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
+    assert np.all(err < 0.02), err
+
+
+def test_white_subsurface_sphere_in_a_white_medium_keeps_the_furnace_radiance():
+    scene = sss_furnace()
+    mats = scene.materials
+    mats.medium = np.array([0, -1], np.int32)          # the furnace box holds the medium
+    mats.null_surface = np.zeros(mats.count, bool)
+    scene.media = Media.from_rows([dict(sigma_s=(1.0, 1.0, 1.0), g=0.3)])
+    img, stats = run(scene, passes=32, seed=11, max_depth=256)
+    assert np.all(np.isfinite(img))
+    rgb = img[..., :3].reshape(-1, 3)
     err = rgb.std(axis=0) / np.sqrt(len(rgb))
     assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
     assert np.all(err < 0.02), err
