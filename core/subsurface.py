@@ -97,21 +97,38 @@ def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
     sigma_t, alpha = np.empty((n, 3)), np.empty((n, 3))
     SK.coefficients(albedo, walk_radius(materials, mat), g, throughput, sigma_t, alpha)
     position = accel.spawn(p, bsdf.ng, direction)
+    # Dwivedi guiding (core.subsurface_kernels): about the entry's shading normal, from its point.
+    entry_p, entry_n = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(bsdf.ns, np.float64)
+    v, phase_log, fraction = np.empty(n), np.empty(n), np.empty(n)
+    SK.guiding(alpha, g, v, phase_log, fraction)
+    have_opposite, opposite = np.zeros(n, np.bool_), np.zeros(n)
     bounce = np.zeros(n, np.int64)
     exit_prim = np.full(n, -1, np.int64)
     exit_u, exit_v = np.zeros(n), np.zeros(n)
-    rows = np.nonzero(ok)[0].astype(np.int64)
-    for _ in range(SK.MAX_BOUNCES + 1):
+    rows = np.nonzero(ok & (v > 1.0 + 1e-12))[0].astype(np.int64)
+    for step in range(SK.MAX_BOUNCES + 1):
         if len(rows) == 0:
             break
-        t = np.empty(len(rows))
-        SK.sample_distances(rows, bounce, sigma_t, alpha, g, throughput, rng.random((len(rows), 2)), t)
-        hit, t_hit, prim, u, v = _first_own_surface(accel, geometry, mat[rows], position[rows], direction[rows], t)
-        status = np.empty(len(rows), np.int64)
-        SK.advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, np.where(hit, t_hit, t), hit,
-                   rng.random((len(rows), 2)), status)
+        m = len(rows)
+        t, trace, factors = np.empty(m), np.empty(m), np.empty((m, 6))
+        SK.sample_steps(rows, bounce, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v,
+                        phase_log, fraction, have_opposite, opposite, rng.random((m, 6)), t, trace, factors)
+        hit, t_hit, prim, u, vv = _first_own_surface(accel, geometry, mat[rows], position[rows], direction[rows],
+                                                     trace)
+        if step == 0:
+            # The first step looked further: the opposite surface, if found, guides the walk
+            # away from the entry; the step itself ends there only within its own distance.
+            found = np.nonzero(hit)[0]
+            r = rows[found]
+            have_opposite[r] = True
+            far = position[r] + t_hit[found, None] * direction[r] - entry_p[r]
+            opposite[r] = np.einsum("ij,ij->i", far, -entry_n[r])
+            hit &= t_hit < t
+        status = np.empty(m, np.int64)
+        SK.advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, have_opposite,
+                   np.where(hit, t_hit, t), hit, factors, status)
         out = status == SK.EXITED
-        exit_prim[rows[out]], exit_u[rows[out]], exit_v[rows[out]] = prim[out], u[out], v[out]
+        exit_prim[rows[out]], exit_u[rows[out]], exit_v[rows[out]] = prim[out], u[out], vv[out]
         rows = rows[status == SK.WALKING]
     left = np.nonzero(exit_prim >= 0)[0]
     if len(left) == 0:
@@ -167,7 +184,11 @@ def warm_up() -> None:
     sigma_t, alpha, throughput = np.empty((1, 3)), np.empty((1, 3)), np.ones((1, 3))
     SK.coefficients(one3, one3.copy(), g, throughput, sigma_t, alpha)
     rows = np.zeros(1, np.int64)
-    bounce, t = np.zeros(1, np.int64), np.empty(1)
-    SK.sample_distances(rows, bounce, sigma_t, alpha, g, throughput, one3[:, :2].copy(), t)
-    SK.advance(rows, bounce, sigma_t, alpha, g, throughput, np.zeros((1, 3)), z.copy(), t, np.zeros(1, np.bool_),
-               one3[:, :2].copy(), np.empty(1, np.int64))
+    v, lg, fr = np.empty(1), np.empty(1), np.empty(1)
+    SK.guiding(alpha, g, v, lg, fr)
+    bounce, t, trace, factors = np.ones(1, np.int64), np.empty(1), np.empty(1), np.empty((1, 6))
+    yes = np.ones(1, np.bool_)
+    SK.sample_steps(rows, bounce, sigma_t, alpha, g, throughput, np.zeros((1, 3)), z.copy(), np.zeros((1, 3)),
+                    z.copy(), v, lg, fr, yes, np.ones(1), np.full((1, 6), 0.5), t, trace, factors)
+    SK.advance(rows, bounce, sigma_t, alpha, g, throughput, np.zeros((1, 3)), z.copy(), yes, t,
+               np.zeros(1, np.bool_), factors, np.empty(1, np.int64))

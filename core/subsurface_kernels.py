@@ -30,8 +30,11 @@ later Cycles changed the albedo remapping, these follow the released one):
   falls below THROUGHPUT_EPSILON (lost);
 * exit: a diffuse (Lambert) vertex of weight 1 on the outside of the surface where the
   walk left it.
-Cycles' Dwivedi guiding of the walk's directions changes its noise, not its mean; it is not
-done here.
+As Cycles, the walk's directions after the first are guided (Dwivedi sampling: Krivanek and
+d'Eon 2014, "A zero-variance-based sampling scheme for Monte Carlo subsurface scattering";
+Meng, Hanika and Dachsbacher 2016; d'Eon and Krivanek 2020) for a share of the steps, towards
+the entry plane or, where the first step's ray found the opposite surface, away from it, and
+every step is weighted by the MIS of all its strategies and channels (sample_steps, advance).
 """
 from __future__ import annotations
 
@@ -39,7 +42,7 @@ import math
 
 from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR
 from .jit import borrowed, device, kernel
-from .media_kernels import hg_sample_mu
+from .media_kernels import hg_pdf, hg_sample_mu
 from .warp_kernels import orthonormal_basis
 
 MAX_BOUNCES = 256           # Cycles' BSSRDF_MAX_BOUNCES
@@ -151,41 +154,134 @@ def channel_pdf(throughput, alpha, i):
     return w0 / total, w1 / total, w2 / total
 
 
+@device
+def dwivedi_phase(v, phase_log, cos_theta):
+    """The Dwivedi direction density in cos_theta to the entry normal (Meng, Hanika and
+    Dachsbacher 2016, eq. 9)."""
+    return 1.0 / ((v - cos_theta) * phase_log)
+
+
 @kernel
-def sample_distances(rows, bounce, sigma_t, alpha, g, throughput, u, t_out):
-    """The distance to the next scattering of each walking row: channel chosen with
-    channel_pdf by u[j, 0], exponential in that channel's sigma_t by u[j, 1]."""
+def guiding(alpha, g, v_out, phase_log_out, fraction_out):
+    """Per row the Dwivedi guiding's diffusion length (d'Eon and Krivanek 2020, eq. 67, of the
+    largest channel albedo), its log term, and the share of guided steps (Cycles' heuristic
+    1 - max(0.5, |g|^(1/8))); v <= 1 marks a walk Cycles does not start."""
+    for i in range(len(alpha)):
+        a = max(alpha[i, 0], max(alpha[i, 1], alpha[i, 2]))
+        v = 1.0 / math.sqrt(max(1.0 - a ** (2.44294 - 0.0215813 * a + 0.578637 / a), 1e-300))
+        v_out[i] = v
+        phase_log_out[i] = math.log((v + 1.0) / (v - 1.0)) if v > 1.0 + 1e-12 else 0.0
+        fraction_out[i] = 1.0 - max(0.5, abs(g[i]) ** 0.125)
+
+
+@kernel
+def sample_steps(rows, bounce, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v, phase_log,
+                 fraction, have_opposite, opposite, u, t_out, trace_out, factors):
+    """The next step of each walking row (Cycles' subsurface_random_walk): after the first,
+    a new direction -- Henyey-Greenstein about the last one, or with the guided share
+    Dwivedi's distribution about the entry normal N (towards the entry plane, or, where an
+    opposite surface was found, with probability 1 / (1 + exp((D - 2x) / v)) away from it,
+    x the depth below the entry plane, D the opposite surface's) -- then the distance,
+    exponential in the chosen channel's sigma_t, stretched by (1 -+ cos / v) on guided
+    steps.  ``factors[j]``: forward and backward pdf factors and stretchings, the backward
+    share and the guided share, for ``advance``'s MIS.  The first step traces at least
+    10 / min(sigma_t) (``trace_out``) to look for the opposite surface."""
     for j in range(len(rows)):
         i = rows[j]
-        st, _, _ = step_medium(sigma_t, alpha, g, i, bounce[i])
+        b = bounce[i]
+        st, _, gi = step_medium(sigma_t, alpha, g, i, b)
+        gf = fraction[i] if b <= SIMILARITY_LEVEL else 0.75
         p0, p1, _ = channel_pdf(throughput, alpha, i)
         c = 0 if u[j, 0] < p0 else (1 if u[j, 0] < p0 + p1 else 2)
-        t_out[j] = -math.log(max(1.0 - u[j, 1], 1e-300)) / max(st[c], 1e-300)
+        sst = st[c]
+        ff = bf = back = 0.0
+        fs = bs = 1.0
+        if b > 0:
+            vi, lg = v[i], phase_log[i]
+            n = (entry_n[i, 0], entry_n[i, 1], entry_n[i, 2])
+            d = (direction[i, 0], direction[i, 1], direction[i, 2])
+            guided = u[j, 2] < gf
+            backward = False
+            if have_opposite[i]:
+                x = ((position[i, 0] - entry_p[i, 0]) * -n[0] + (position[i, 1] - entry_p[i, 1]) * -n[1]
+                     + (position[i, 2] - entry_p[i, 2]) * -n[2])
+                x = min(max(x, 0.0), opposite[i])
+                back = 1.0 / (1.0 + math.exp(min((opposite[i] - 2.0 * x) / vi, 700.0)))
+                backward = u[j, 3] < back
+            if guided:
+                cos_t = vi - (vi + 1.0) * math.exp(-u[j, 4] * lg)
+                if backward:
+                    cos_t = -cos_t
+                cos_t = min(max(cos_t, -1.0), 1.0)
+                frame = n
+            else:
+                cos_t = hg_sample_mu(gi, u[j, 4])
+                frame = d
+            sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+            phi = 2.0 * math.pi * u[j, 5]
+            tt, ss = orthonormal_basis(frame)
+            cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
+            w = (cx * tt[0] + cy * ss[0] + cos_t * frame[0], cx * tt[1] + cy * ss[1] + cos_t * frame[1],
+                 cx * tt[2] + cy * ss[2] + cos_t * frame[2])
+            hg = hg_pdf(gi, d[0] * w[0] + d[1] * w[1] + d[2] * w[2])
+            cos_n = w[0] * n[0] + w[1] * n[1] + w[2] * n[2]
+            ff = dwivedi_phase(vi, lg, cos_n) / (2.0 * math.pi * hg)
+            bf = dwivedi_phase(vi, lg, -cos_n) / (2.0 * math.pi * hg)
+            fs = 1.0 - cos_n / vi
+            bs = 1.0 + cos_n / vi
+            if guided:
+                sst *= bs if backward else fs
+            for k in range(3):
+                direction[i, k] = w[k]
+        t = -math.log(max(1.0 - u[j, 1], 1e-300)) / max(sst, 1e-300)
+        t_out[j] = t
+        trace_out[j] = max(t, 10.0 / max(min(st[0], min(st[1], st[2])), 1e-300)) if b == 0 else t
+        factors[j, 0], factors[j, 1], factors[j, 2], factors[j, 3] = ff, bf, fs, bs
+        factors[j, 4], factors[j, 5] = back, gf
 
 
 @kernel
-def advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, t, hit, u, status):
+def advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, have_opposite, t, hit, factors,
+            status):
     """One step of each walking row over distance t[j] (to the surface where hit[j]): the
-    throughput's MIS weight over the channels, the new position and, at a scattering, a
-    Henyey-Greenstein direction from u[j]; status WALKING, EXITED or LOST."""
+    throughput times its value over the pdf of all the ways the step could have been drawn
+    (Cycles: classic, guided and backward-guided, times the three channels, by the balance
+    heuristic), and the new position; status WALKING, EXITED or LOST."""
     for j in range(len(rows)):
         i = rows[j]
-        st, ss, _ = step_medium(sigma_t, alpha, g, i, bounce[i])
+        b = bounce[i]
+        st, ss, _ = step_medium(sigma_t, alpha, g, i, b)
         p0, p1, p2 = channel_pdf(throughput, alpha, i)
         tj = t[j]
-        tr0 = math.exp(-st[0] * tj)
-        tr1 = math.exp(-st[1] * tj)
-        tr2 = math.exp(-st[2] * tj)
-        if hit[j]:
-            den = p0 * tr0 + p1 * tr1 + p2 * tr2
-            f0, f1, f2 = tr0, tr1, tr2
-        else:
-            den = p0 * st[0] * tr0 + p1 * st[1] * tr1 + p2 * st[2] * tr2
-            f0, f1, f2 = ss[0] * tr0, ss[1] * tr1, ss[2] * tr2
+        ff, bf, fs, bs, back, gf = (factors[j, 0], factors[j, 1], factors[j, 2], factors[j, 3], factors[j, 4],
+                                    factors[j, 5])
+        num0 = num1 = num2 = 0.0
+        den = 0.0
+        for c in range(3):
+            tr = math.exp(-st[c] * tj)
+            pdf = tr if hit[j] else st[c] * tr
+            if b > 0:
+                trf = math.exp(-fs * st[c] * tj)
+                guided = trf if hit[j] else fs * st[c] * trf
+                if have_opposite[i]:
+                    trb = math.exp(-bs * st[c] * tj)
+                    backward = trb if hit[j] else bs * st[c] * trb
+                    guided = (1.0 - back) * guided * ff + back * backward * bf
+                else:
+                    guided *= ff
+                pdf = (1.0 - gf) * pdf + gf * guided
+            den += (p0 if c == 0 else (p1 if c == 1 else p2)) * pdf
+            value = tr if hit[j] else ss[c] * tr
+            if c == 0:
+                num0 = value
+            elif c == 1:
+                num1 = value
+            else:
+                num2 = value
         if den > 0.0:
-            throughput[i, 0] *= f0 / den
-            throughput[i, 1] *= f1 / den
-            throughput[i, 2] *= f2 / den
+            throughput[i, 0] *= num0 / den
+            throughput[i, 1] *= num1 / den
+            throughput[i, 2] *= num2 / den
         else:
             throughput[i, 0] = throughput[i, 1] = throughput[i, 2] = 0.0
         for c in range(3):
@@ -200,13 +296,4 @@ def advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, t,
                 or bounce[i] >= MAX_BOUNCES:
             status[j] = LOST
             continue
-        g_next = g[i] if bounce[i] <= SIMILARITY_LEVEL else 0.0     # the next step's anisotropy
-        mu = hg_sample_mu(g_next, u[j, 0])
-        sin_t = math.sqrt(max(0.0, 1.0 - mu * mu))
-        phi = 2.0 * math.pi * u[j, 1]
-        n = (direction[i, 0], direction[i, 1], direction[i, 2])
-        tt, s = orthonormal_basis(n)
-        cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
-        for c in range(3):
-            direction[i, c] = cx * tt[c] + cy * s[c] + mu * n[c]
         status[j] = WALKING

@@ -46,7 +46,7 @@ def sphere_pixels(img):
 
 @pytest.mark.parametrize("radius,g", [((4.0,) * 3, 0.0), ((4.0, 2.0, 1.0), 0.5), ((4.0,) * 3, 0.9)])
 def test_white_subsurface_sphere_in_a_furnace_keeps_its_radiance(radius, g):
-    img, stats = run(sss_furnace(radius, g), passes=32, seed=7)
+    img, stats = run(sss_furnace(radius, g), passes=48, seed=7)
     rgb = sphere_pixels(img)
     assert np.all(np.isfinite(img))
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
