@@ -99,6 +99,13 @@ def analyse(ctx, settings) -> SceneEffects:
     else:
         fx.skipped["media"] = "no participating medium"
 
+    walkers = [mats.names[m] for m in used if len(mats.subsurface) == mats.count and mats.subsurface[m] > 0]
+    if walkers:
+        fx.enabled["subsurface"] = ("subsurface scattering in " + ", ".join(f"'{n}'" for n in walkers)
+                                    + " (pt random-walks inside; the other algorithms draw it diffuse)")
+    else:
+        fx.skipped["subsurface"] = "no subsurface material"
+
     if np.any(mats.transmission[used] > 0) if len(used) else False:
         fx.enabled["transmission"] = "refractive materials present"
     else:

@@ -50,6 +50,7 @@ def test_white_subsurface_sphere_in_a_furnace_keeps_its_radiance(radius, g):
     rgb = sphere_pixels(img)
     assert np.all(np.isfinite(img))
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+    assert "subsurface" in stats.effects["enabled"] and "'wax'" in stats.effects["reasons"]["subsurface"]
     # Pixels are independent estimates: the standard error of their mean, per channel.
     err = rgb.std(axis=0) / np.sqrt(len(rgb))
     assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
