@@ -59,6 +59,10 @@ def warm_up() -> None:
     GK.place_instances(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 2), np.float32), np.eye(4)[None],
                        np.eye(3)[None], np.zeros(1, np.bool_), corners.copy(), corners.copy(),
                        np.zeros((1, 3, 2), np.float32))
+    # core.scene.Geometry's instanced rows: world corners and bounds (the same dtypes).
+    GK.corners_of_rows(np.zeros(1, np.int64), corners, tables, corners.copy())
+    GK.instance_bounds(np.zeros((1, 3), np.float32), np.array([0, 1], np.int64), np.zeros(1, np.int32),
+                       np.eye(4)[None], np.full(3, np.inf), np.full(3, -np.inf))
     embree.warm_up()           # the instanced scenes' ray kernels
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())
