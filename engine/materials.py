@@ -416,18 +416,11 @@ class MaterialReader:
             c, tex = self.color_input(node, "Color", GREY)
             rough, _ = self.input(node, "Roughness", 1.0)
             ior, _ = self.input(node, "IOR", 1.4)
-            radius, _ = self.input(node, "Radius", (1.0, 0.2, 0.1))
-            scale, _ = self.input(node, "Scale", 0.05)
-            aniso, _ = self.input(node, "Anisotropy", 0.0)
-            method = getattr(node, "falloff", "RANDOM_WALK")
-            if method != "RANDOM_WALK":
-                label = {"RANDOM_WALK_SKIN": "Random Walk (Skin)", "BURLEY": "Christensen-Burley"}.get(method, method)
-                self.note(f"Subsurface Scattering '{node.name}' method {label} is approximated by Random Walk")
+            walk = self.random_walk(node, "", getattr(node, "falloff", "RANDOM_WALK"),
+                                    f"Subsurface Scattering '{node.name}' method")
             row.update(base_color=c, base_color_tex=tex, specular=0.0,
                        roughness=float(np.sqrt(np.clip(rough, 0.0, 1.0))), ior=float(ior), subsurface=1.0,
-                       subsurface_radius=tuple(max(0.0, float(v)) for v in tuple(radius)[:3]),
-                       subsurface_scale=max(0.0, float(scale)), subsurface_anisotropy=float(aniso),
-                       subsurface_ior=float(ior), **self.normal_input(node))
+                       subsurface_ior=float(ior), **walk, **self.normal_input(node))
             return row
         if kind == "BSDF_TRANSLUCENT":
             c, tex = self.color_input(node, "Color", GREY)
@@ -485,18 +478,22 @@ class MaterialReader:
         weight, _ = self.input(node, ("Subsurface Weight", "Subsurface"), 0.0)
         if not weight or weight <= 0.0:
             return {}
-        radius, _ = self.input(node, "Subsurface Radius", (1.0, 0.2, 0.1))
-        scale, _ = self.input(node, "Subsurface Scale", 0.05)
-        aniso, _ = self.input(node, "Subsurface Anisotropy", 0.0)
         ior, _ = self.input(node, "Subsurface IOR", 1.4)
-        method = getattr(node, "subsurface_method", "RANDOM_WALK")
+        walk = self.random_walk(node, "Subsurface ", getattr(node, "subsurface_method", "RANDOM_WALK"),
+                                f"Principled BSDF '{node.name}' subsurface method")
+        return dict(subsurface=float(np.clip(weight, 0.0, 1.0)), subsurface_ior=float(ior), **walk)
+
+    def random_walk(self, node, prefix: str, method: str, what: str) -> dict:
+        """The random walk's Radius, Scale and Anisotropy inputs (named ``prefix`` + ...) as
+        Materials columns; a method other than Random Walk is noted as approximated by it."""
+        radius, _ = self.input(node, prefix + "Radius", (1.0, 0.2, 0.1))
+        scale, _ = self.input(node, prefix + "Scale", 0.05)
+        aniso, _ = self.input(node, prefix + "Anisotropy", 0.0)
         if method != "RANDOM_WALK":
             label = {"RANDOM_WALK_SKIN": "Random Walk (Skin)", "BURLEY": "Christensen-Burley"}.get(method, method)
-            self.note(f"Principled BSDF '{node.name}' subsurface method {label} is approximated by Random Walk")
-        return dict(subsurface=float(np.clip(weight, 0.0, 1.0)),
-                    subsurface_radius=tuple(max(0.0, float(c)) for c in tuple(radius)[:3]),
-                    subsurface_scale=max(0.0, float(scale)), subsurface_anisotropy=float(aniso),
-                    subsurface_ior=float(ior))
+            self.note(f"{what} {label} is approximated by Random Walk")
+        return dict(subsurface_radius=tuple(max(0.0, float(c)) for c in tuple(radius)[:3]),
+                    subsurface_scale=max(0.0, float(scale)), subsurface_anisotropy=float(aniso))
 
     def principled(self, node) -> dict:
         row = diffuse_row(self.name)

@@ -867,3 +867,29 @@ def test_principled_subsurface_columns_and_methods(bpy):
     assert any("'Skin'" in w and "Random Walk (Skin)" in w for w in s.warnings), s.warnings
     j = M.names.index("Skin")
     assert M.subsurface[j] == pytest.approx(1.0) and M.subsurface_ior[j] == pytest.approx(1.3)
+
+
+def test_subsurface_scattering_node_columns_and_method(bpy):
+    """The Subsurface Scattering node alone: the whole closure is the walk (weight 1), its
+    Radius and Scale read as the Principled BSDF's Subsurface inputs; Christensen-Burley is
+    named as approximated by Random Walk."""
+    mat = bpy.data.materials.new("Jade")
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    for n in list(nodes):
+        if n.type == "BSDF_PRINCIPLED":
+            nodes.remove(n)
+    sss = nodes.new("ShaderNodeSubsurfaceScattering")
+    sss.inputs["Radius"].default_value = (0.5, 1.0, 2.0)
+    sss.inputs["Scale"].default_value = 0.3
+    sss.falloff = "BURLEY"
+    out = next(n for n in nodes if n.type == "OUTPUT_MATERIAL")
+    mat.node_tree.links.new(sss.outputs["BSSRDF"], out.inputs["Surface"])
+    add_mesh(bpy, "J").data.materials.append(mat)
+    s = export(bpy)
+    M = s.materials
+    i = M.names.index("Jade")
+    assert M.subsurface[i] == pytest.approx(1.0)
+    assert np.allclose(M.subsurface_radius[i], (0.5, 1.0, 2.0)) and M.subsurface_scale[i] == pytest.approx(0.3)
+    assert any("'Jade'" in w and "Christensen-Burley" in w and "Random Walk" in w for w in s.warnings), s.warnings
