@@ -194,9 +194,12 @@ def _cut(img, box):
 
 def _magma(v: np.ndarray) -> np.ndarray:
     """Values in [0, 1] -> display RGB in [0, 1] by the magma colour map (OpenImageIO's
-    ``color_map``, whose colours are linear: encoded as sRGB, as every sheet tile is)."""
+    ``color_map``, whose colours are linear: encoded as sRGB, as every sheet tile is).  A
+    NaN shows as the top of the scale, as +inf does: an error map must not paint a pixel
+    whose error is undefined as one without error."""
     import OpenImageIO as oiio
-    a = np.ascontiguousarray(np.clip(np.nan_to_num(np.asarray(v, np.float32)), 0, 1)[..., None])
+    v = np.asarray(v, np.float32)
+    a = np.ascontiguousarray(np.clip(np.where(np.isnan(v), 1.0, v), 0, 1)[..., None])
     mapped = oiio.ImageBufAlgo.color_map(oiio.ImageBuf(a.reshape(a.shape[0], -1, 1)), 0, "magma")
     if mapped.has_error:
         raise ReportError(f"OpenImageIO color_map: {mapped.geterror()}", code=1)

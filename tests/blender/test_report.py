@@ -322,6 +322,9 @@ def test_plots_without_matplotlib(tmp_path, monkeypatch, bpy_session):
     assert (plot[:30, 100:540, :3] < 0.5).any()
     # The error maps are magma (matplotlib's magma(0.2) = #3b0f70, magma(1) = #fcfdbf).
     assert np.allclose(report_output._magma(np.array([[0.2, 1.0]])) * 255, [[(59, 15, 112), (252, 253, 191)]], atol=3)
+    # An undefined error (NaN) shows as the worst, never as none.
+    worst, none = report_output._magma(np.array([[np.nan, np.inf, 0.0]]))[0, :2], report_output._magma(np.zeros((1, 1)))
+    assert np.allclose(worst, report_output._magma(np.ones((1, 2)))[0]) and not np.allclose(worst[0], none[0, 0])
     rng = np.random.default_rng(0)
     ref = rng.random((20, 30, 4)).astype(np.float32)
     images = {("pt", 1.0): ref * 1.1, ("pt", 2.0): ref * 0.9}
