@@ -355,14 +355,12 @@ class EnvironmentMap:
         self.row_cdf[-1] = 1.0
         self.col_cdf = np.cumsum(w, axis=1) / row[:, None]
         self.col_cdf[:, -1] = 1.0
-        # The texture as the kernels read it (core.texture_kernels).
-        self.pixels = np.ascontiguousarray(texture.pixels, np.float32)
 
     def eval(self, d: np.ndarray) -> np.ndarray:
         """Radiance (N,3) the world sends back along directions d (N,3) leaving the scene."""
         tex = self.tex
         out = np.empty((len(d), 3))
-        LK.environment_radiance(self.pixels, tex.wrap_code, tex.interpolation == "Closest",
+        LK.environment_radiance(tex.texels, tex.wrap_code, tex.interpolation == "Closest",
                                 np.ascontiguousarray(d, np.float64), out)
         return out
 

@@ -57,6 +57,11 @@ class Texture:
         return self.pixels.reshape(-1, 3).mean(axis=0)
 
     @property
+    def texels(self) -> np.ndarray:
+        """The pixels as the kernels read them (core.texture_kernels): C-ordered float32."""
+        return np.ascontiguousarray(self.pixels, np.float32)
+
+    @property
     def wrap_code(self) -> int:
         """The wrap mode as core.texture_kernels numbers it (an unknown one extends)."""
         return WRAP_MODES.index(self.wrap) if self.wrap in WRAP_MODES else TK.WRAP_EXTEND
@@ -65,8 +70,7 @@ class Texture:
         """RGB at UVs (N, 2) -> (N, 3) float64 (core.texture_kernels)."""
         uv = np.ascontiguousarray(uv, np.float64)
         out = np.empty((len(uv), 3))
-        TK.lookup(np.ascontiguousarray(self.pixels, np.float32), self.wrap_code, self.interpolation == "Closest", uv,
-                  out)
+        TK.lookup(self.texels, self.wrap_code, self.interpolation == "Closest", uv, out)
         return out
 
 
