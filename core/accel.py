@@ -164,6 +164,12 @@ class Accelerator:
                 work(*b)
         return out
 
+    def count_rays(self, n: int) -> None:
+        """Adds n rays traced outside these queries (core.subsurface's walks call Embree
+        from their kernel) to rays_traced."""
+        with self._count_lock:
+            self.rays_traced += int(n)
+
     def intersect(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray | float = np.inf) -> Hits:
         n = len(origins)
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))

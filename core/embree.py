@@ -220,6 +220,52 @@ class InstancedScene:
             self.device = None
 
 
+class TriangleScenes:
+    """Separate Embree scenes of world-space triangles, one per corner set (None or an empty
+    set gives no scene, handle 0): for queries that must see some triangles alone
+    (core.subsurface's walks see only the surfaces of their own material).  ``handles`` are
+    the scenes as uint64, for kernels that call rtcIntersect1 themselves."""
+
+    _new_scene = InstancedScene._new_scene
+    _add_triangles = InstancedScene._add_triangles
+    _commit = InstancedScene._commit
+
+    def __init__(self, corner_sets, lib: _Library):
+        self.lib = lib
+        self.device = lib.new_device(None)
+        if not self.device:
+            raise EmbreeError("rtcNewDevice failed")
+        self.scenes = []
+        self.handles = np.zeros(len(corner_sets), np.uint64)
+        try:
+            for k, corners in enumerate(corner_sets):
+                if corners is None or len(corners) == 0:
+                    continue
+                scene = self._new_scene()
+                self.scenes.append(scene)
+                self._add_triangles(scene, corners, 0)
+                self._commit(scene)
+                self.handles[k] = scene
+        except BaseException:
+            self.close()
+            raise
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:      # interpreter shutdown: the library may be gone already
+            pass
+
+    def close(self) -> None:
+        for scene in self.scenes:
+            self.lib.release_scene(scene)
+        self.scenes = []
+        self.handles[:] = 0
+        if self.device:
+            self.lib.release_device(self.device)
+            self.device = None
+
+
 def warm_up() -> None:
     """Compile (or load) the ray kernels on no rays, with or without the library: a function
     pointer of their type that is never called stands in for rtcIntersect1 / rtcOccluded1

@@ -13,19 +13,22 @@ The walk ends at the first surface of the entry's material it reaches; surfaces 
 materials inside the mesh are passed through (Cycles intersects the entry's object alone;
 the core has no object identity, and one material per closed mesh gives the same).
 
-Only the path tracer walks; the other algorithms render the subsurface share as diffuse
-(the BSDF kernels ignore the subsurface columns) and core.render names them in a warning.
+Only the path tracer walks, and only where embreex's Embree 4 library is at hand (the walk's
+kernel calls it, core.embree); otherwise, and in the other algorithms, the subsurface share
+renders as diffuse (the BSDF kernels ignore the subsurface columns) and core.render says so.
 """
 from __future__ import annotations
 
+import ctypes
+import threading
+import weakref
+
 import numpy as np
 
+from . import embree
 from . import subsurface_kernels as SK
 from .bsdf import BSDF
 from .scene import Materials
-
-# Surfaces of other materials a walk step may pass through before the step ends there.
-MAX_PASS_THROUGH = 8
 
 _WHITE_LAMBERT = Materials.from_rows([dict(name="subsurface exit", base_color=(1.0, 1.0, 1.0), specular=0.0)])
 
@@ -39,6 +42,18 @@ def has_subsurface(materials: Materials, geometry=None) -> bool:
         used = geometry.used_materials() if geometry.count else np.zeros(0, np.int64)
         w = w[used]
     return bool(np.any(w > 0.0))
+
+
+def available() -> bool:
+    """Whether the walks can run: their kernel calls the Embree 4 library of embreex's wheel
+    itself (core.embree); without it pt renders subsurface as diffuse, as the other
+    algorithms (core.render warns)."""
+    return embree.library() is not None
+
+
+def unavailable() -> str:
+    """Why the walks cannot run ('' where they can)."""
+    return embree.unavailable()
 
 
 def channel_weights(materials: Materials, mat: np.ndarray) -> np.ndarray:
@@ -86,11 +101,12 @@ def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
              np.zeros((0, 3)))
     if n == 0:
         return empty
+    scenes = walk_scenes(accel, geometry, materials)
     params, prow = bsdf.parameter_rows()
     direction = np.empty((n, 3))
     ok = np.empty(n, np.bool_)
     SK.enter(params, prow, rng.random((n, 2)), direction, ok)
-    mat = bsdf.mat
+    mat = np.ascontiguousarray(bsdf.mat, np.int64)
     albedo = np.clip(bsdf.base, 0.0, 1.0)
     g = np.clip(materials.subsurface_anisotropy[mat].astype(np.float64), 0.0, 0.9)
     throughput = np.ascontiguousarray(beta, np.float64).copy()
@@ -102,69 +118,68 @@ def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
     v, phase_log, fraction = np.empty(n), np.empty(n), np.empty(n)
     SK.guiding(alpha, g, v, phase_log, fraction)
     have_opposite, opposite = np.zeros(n, np.bool_), np.zeros(n)
-    bounce = np.zeros(n, np.int64)
     exit_prim = np.full(n, -1, np.int64)
     exit_u, exit_v = np.zeros(n), np.zeros(n)
     rows = np.nonzero(ok & (v > 1.0 + 1e-12))[0].astype(np.int64)
-    for step in range(SK.MAX_BOUNCES + 1):
-        if len(rows) == 0:
-            break
-        m = len(rows)
-        t, trace, factors = np.empty(m), np.empty(m), np.empty((m, 6))
-        SK.sample_steps(rows, bounce, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v,
-                        phase_log, fraction, have_opposite, opposite, rng.random((m, 6)), t, trace, factors)
-        hit, t_hit, prim, u, vv = _first_own_surface(accel, geometry, mat[rows], position[rows], direction[rows],
-                                                     trace)
-        if step == 0:
-            # The first step looked further: the opposite surface, if found, guides the walk
-            # away from the entry; the step itself ends there only within its own distance.
-            found = np.nonzero(hit)[0]
-            r = rows[found]
-            have_opposite[r] = True
-            far = position[r] + t_hit[found, None] * direction[r] - entry_p[r]
-            opposite[r] = np.einsum("ij,ij->i", far, -entry_n[r])
-            hit &= t_hit < t
-        status = np.empty(m, np.int64)
-        SK.advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, have_opposite,
-                   np.where(hit, t_hit, t), hit, factors, status)
-        out = status == SK.EXITED
-        exit_prim[rows[out]], exit_u[rows[out]], exit_v[rows[out]] = prim[out], u[out], vv[out]
-        rows = rows[status == SK.WALKING]
+    # Each walk's own random stream (SK.uniform), seeded from the path tracer's generator.
+    state = rng.integers(0, np.iinfo(np.int64).max, size=n, dtype=np.int64).view(np.uint64)
+    rays = SK.walk_rows(scenes.intersect1, scenes.handles, scenes.first, scenes.prim_rows, rows, mat, state,
+                        sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v, phase_log, fraction,
+                        have_opposite, opposite, exit_prim, exit_u, exit_v)
+    accel.count_rays(rays)
     left = np.nonzero(exit_prim >= 0)[0]
     if len(left) == 0:
         return empty
     return left, exit_prim[left], exit_u[left], exit_v[left], direction[left], throughput[left]
 
 
-def _first_own_surface(accel, geometry, mat, o, d, t):
-    """The first surface of material ``mat`` (per ray) within t along (o, d), passing
-    through surfaces of other materials: (hit, distance, prim, u, v)."""
-    m = len(o)
-    hit = np.zeros(m, bool)
-    dist = np.zeros(m)
-    prim, u, v = np.full(m, -1, np.int64), np.zeros(m), np.zeros(m)
-    rows = np.arange(m)
-    origin = o
-    travelled = np.zeros(m)
-    for crossing in range(MAX_PASS_THROUGH + 1):
-        h = accel.intersect(origin, d[rows], t[rows] - travelled[rows])
-        found = h.hit & (h.t < t[rows] - travelled[rows])
-        r = rows[found]
-        prim[r], u[r], v[r] = h.prim[found], h.u[found], h.v[found]
-        dist[r] = travelled[r] + h.t[found]
-        own = geometry.material_of(h.prim[found]) == mat[r]
-        hit[r[own]] = True
-        other = np.nonzero(found)[0][~own]
-        if len(other) == 0 or crossing == MAX_PASS_THROUGH:
-            # Still inside a foreign surface after MAX_PASS_THROUGH: the walk leaves there.
-            hit[rows[other]] = True
-            break
-        rr = rows[other]
-        q = accel.surface(h.prim[other], h.u[other], h.v[other])[0]
-        travelled[rr] = dist[rr]
-        origin = accel.spawn(q, accel.normal_of(h.prim[other]), d[rr])
-        rows = rr
-    return hit, dist, prim, u, v
+class WalkScenes:
+    """What the walks trace against: per material with subsurface, an Embree scene of its
+    triangles alone (core.embree.TriangleScenes), so a step's ray finds the nearest surface
+    of the walk's own material and passes through every other (Cycles intersects the entry's
+    object alone; the core has no object identity, and one material per closed mesh gives
+    the same).  ``prim_rows[first[m] + k]`` is the Geometry row of material m's triangle k.
+    Instanced rows are placed in world space here (36 B a triangle, and Embree's BVH over
+    them), only those of subsurface materials."""
+
+    def __init__(self, geometry, materials: Materials):
+        lib = embree.library()
+        if lib is None:
+            raise RuntimeError(f"subsurface walks need embreex's Embree 4 library: {embree.unavailable()}")
+        self.intersect1 = lib.intersect1
+        count = materials.count
+        weight = getattr(materials, "subsurface", None)
+        walking = np.zeros(count, bool) if weight is None or len(weight) != count else np.asarray(weight) > 0.0
+        all_rows = np.arange(geometry.count, dtype=np.int64)
+        row_mat = np.asarray(geometry.material_of(all_rows), np.int64) if geometry.count else all_rows
+        keep = walking[row_mat] if geometry.count else np.zeros(0, bool)
+        rows = all_rows[keep]
+        order = np.argsort(row_mat[rows], kind="stable")
+        self.prim_rows = np.ascontiguousarray(rows[order], np.int64)
+        sorted_mat = row_mat[self.prim_rows]
+        self.first = np.searchsorted(sorted_mat, np.arange(count)).astype(np.int64)
+        last = np.searchsorted(sorted_mat, np.arange(count), side="right")
+        corners = geometry.world_corners(self.prim_rows) if len(self.prim_rows) else np.zeros((0, 3, 3), np.float32)
+        self._scenes = embree.TriangleScenes(
+            [corners[self.first[m]:last[m]] if walking[m] else None for m in range(count)], lib)
+        self.handles = self._scenes.handles
+
+    def close(self) -> None:
+        self._scenes.close()
+
+
+_SCENES = weakref.WeakKeyDictionary()     # accelerator -> its WalkScenes (built once a render)
+_SCENES_LOCK = threading.Lock()
+
+
+def walk_scenes(accel, geometry, materials: Materials) -> WalkScenes:
+    """The accelerator's WalkScenes, built on the first walk of a render (threads of one
+    render share them)."""
+    with _SCENES_LOCK:
+        scenes = _SCENES.get(accel)
+        if scenes is None:
+            scenes = _SCENES[accel] = WalkScenes(geometry, materials)
+        return scenes
 
 
 def exit_bsdf(d_out, ng, ns):
@@ -183,12 +198,11 @@ def warm_up() -> None:
     one3, g = np.full((1, 3), 0.5), np.zeros(1)
     sigma_t, alpha, throughput = np.empty((1, 3)), np.empty((1, 3)), np.ones((1, 3))
     SK.coefficients(one3, one3.copy(), g, throughput, sigma_t, alpha)
-    rows = np.zeros(1, np.int64)
     v, lg, fr = np.empty(1), np.empty(1), np.empty(1)
     SK.guiding(alpha, g, v, lg, fr)
-    bounce, t, trace, factors = np.ones(1, np.int64), np.empty(1), np.empty(1), np.empty((1, 6))
-    yes = np.ones(1, np.bool_)
-    SK.sample_steps(rows, bounce, sigma_t, alpha, g, throughput, np.zeros((1, 3)), z.copy(), np.zeros((1, 3)),
-                    z.copy(), v, lg, fr, yes, np.ones(1), np.full((1, 6), 0.5), t, trace, factors)
-    SK.advance(rows, bounce, sigma_t, alpha, g, throughput, np.zeros((1, 3)), z.copy(), yes, t,
-               np.zeros(1, np.bool_), factors, np.empty(1, np.int64))
+    # The walk on no rows, with a never-called stand-in for rtcIntersect1 (as core.embree.warm_up).
+    never_called = ctypes.CFUNCTYPE(None, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t)(lambda *_: None)
+    none, one = np.zeros(0, np.int64), np.zeros(1, np.int64)
+    SK.walk_rows(never_called, np.zeros(1, np.uint64), one, none, none, one, np.zeros(1, np.uint64), sigma_t, alpha,
+                 g, throughput, np.zeros((1, 3)), z.copy(), np.zeros((1, 3)), z.copy(), v, lg, fr,
+                 np.zeros(1, np.bool_), np.zeros(1), np.full(1, -1, np.int64), np.zeros(1), np.zeros(1))

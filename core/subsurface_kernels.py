@@ -1,5 +1,5 @@
-"""Subsurface scattering as a random walk, compiled kernels (core.subsurface runs the walk
-between Embree's batches).
+"""Subsurface scattering as a random walk, compiled kernels (core.subsurface prepares the
+walks; walk_rows runs them whole, calling Embree per step itself).
 
 The model is Cycles' Random Walk as Blender 5.0 ships it (the v5.0.0 tag of Cycles:
 kernel/closure/bssrdf.h, kernel/integrator/subsurface.h and subsurface_random_walk.h;
@@ -34,13 +34,16 @@ As Cycles, the walk's directions after the first are guided (Dwivedi sampling: K
 d'Eon 2014, "A zero-variance-based sampling scheme for Monte Carlo subsurface scattering";
 Meng, Hanika and Dachsbacher 2016; d'Eon and Krivanek 2020) for a share of the steps, towards
 the entry plane or, where the first step's ray found the opposite surface, away from it, and
-every step is weighted by the MIS of all its strategies and channels (sample_steps, advance).
+every step is weighted by the MIS of all its strategies and channels (sample_step, advance_step).
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR
+from .embree import INVALID_ID, RAYHIT_WORDS
 from .jit import borrowed, device, kernel
 from .media_kernels import hg_pdf, hg_sample_mu
 from .warp_kernels import orthonormal_basis
@@ -174,126 +177,194 @@ def guiding(alpha, g, v_out, phase_log_out, fraction_out):
         fraction_out[i] = 1.0 - max(0.5, abs(g[i]) ** 0.125)
 
 
-@kernel
-def sample_steps(rows, bounce, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v, phase_log,
-                 fraction, have_opposite, opposite, u, t_out, trace_out, factors):
-    """The next step of each walking row (Cycles' subsurface_random_walk): after the first,
-    a new direction -- Henyey-Greenstein about the last one, or with the guided share
-    Dwivedi's distribution about the entry normal N (towards the entry plane, or, where an
-    opposite surface was found, with probability 1 / (1 + exp((D - 2x) / v)) away from it,
-    x the depth below the entry plane, D the opposite surface's) -- then the distance,
-    exponential in the chosen channel's sigma_t, stretched by (1 -+ cos / v) on guided
-    steps.  ``factors[j]``: forward and backward pdf factors and stretchings, the backward
-    share and the guided share, for ``advance``'s MIS.  The first step traces at least
-    10 / min(sigma_t) (``trace_out``) to look for the opposite surface."""
-    for j in range(len(rows)):
-        i = rows[j]
-        b = bounce[i]
-        st, _, gi = step_medium(sigma_t, alpha, g, i, b)
-        gf = fraction[i] if b <= SIMILARITY_LEVEL else 0.75
-        p0, p1, _ = channel_pdf(throughput, alpha, i)
-        c = 0 if u[j, 0] < p0 else (1 if u[j, 0] < p0 + p1 else 2)
-        sst = st[c]
-        ff = bf = back = 0.0
-        fs = bs = 1.0
-        if b > 0:
-            vi, lg = v[i], phase_log[i]
-            n = (entry_n[i, 0], entry_n[i, 1], entry_n[i, 2])
-            d = (direction[i, 0], direction[i, 1], direction[i, 2])
-            guided = u[j, 2] < gf
-            backward = False
-            if have_opposite[i]:
-                x = ((position[i, 0] - entry_p[i, 0]) * -n[0] + (position[i, 1] - entry_p[i, 1]) * -n[1]
-                     + (position[i, 2] - entry_p[i, 2]) * -n[2])
-                x = min(max(x, 0.0), opposite[i])
-                back = 1.0 / (1.0 + math.exp(min((opposite[i] - 2.0 * x) / vi, 700.0)))
-                backward = u[j, 3] < back
-            if guided:
-                cos_t = vi - (vi + 1.0) * math.exp(-u[j, 4] * lg)
-                if backward:
-                    cos_t = -cos_t
-                cos_t = min(max(cos_t, -1.0), 1.0)
-                frame = n
-            else:
-                cos_t = hg_sample_mu(gi, u[j, 4])
-                frame = d
-            sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-            phi = 2.0 * math.pi * u[j, 5]
-            tt, ss = orthonormal_basis(frame)
-            cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
-            w = (cx * tt[0] + cy * ss[0] + cos_t * frame[0], cx * tt[1] + cy * ss[1] + cos_t * frame[1],
-                 cx * tt[2] + cy * ss[2] + cos_t * frame[2])
-            hg = hg_pdf(gi, d[0] * w[0] + d[1] * w[1] + d[2] * w[2])
-            cos_n = w[0] * n[0] + w[1] * n[1] + w[2] * n[2]
-            ff = dwivedi_phase(vi, lg, cos_n) / (2.0 * math.pi * hg)
-            bf = dwivedi_phase(vi, lg, -cos_n) / (2.0 * math.pi * hg)
-            fs = 1.0 - cos_n / vi
-            bs = 1.0 + cos_n / vi
-            if guided:
-                sst *= bs if backward else fs
-            for k in range(3):
-                direction[i, k] = w[k]
-        t = -math.log(max(1.0 - u[j, 1], 1e-300)) / max(sst, 1e-300)
-        t_out[j] = t
-        trace_out[j] = max(t, 10.0 / max(min(st[0], min(st[1], st[2])), 1e-300)) if b == 0 else t
-        factors[j, 0], factors[j, 1], factors[j, 2], factors[j, 3] = ff, bf, fs, bs
-        factors[j, 4], factors[j, 5] = back, gf
+@device
+def uniform(state, i):
+    """The next number in [0, 1) of row i's stream (SplitMix64, Steele, Lea and Flood 2014:
+    a 64-bit counter through a bijective mix, equidistributed over its 2^64 period; 53 bits
+    kept).  Each walk draws from its own stream, so its numbers do not depend on how many
+    steps the other walks of the batch take."""
+    s = state[i] + np.uint64(0x9E3779B97F4A7C15)
+    state[i] = s
+    z = (s ^ (s >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@kernel
-def advance(rows, bounce, sigma_t, alpha, g, throughput, position, direction, have_opposite, t, hit, factors,
-            status):
-    """One step of each walking row over distance t[j] (to the surface where hit[j]): the
-    throughput times its value over the pdf of all the ways the step could have been drawn
-    (Cycles: classic, guided and backward-guided, times the three channels, by the balance
-    heuristic), and the new position; status WALKING, EXITED or LOST."""
-    for j in range(len(rows)):
-        i = rows[j]
-        b = bounce[i]
-        st, ss, _ = step_medium(sigma_t, alpha, g, i, b)
-        p0, p1, p2 = channel_pdf(throughput, alpha, i)
-        tj = t[j]
-        ff, bf, fs, bs, back, gf = (factors[j, 0], factors[j, 1], factors[j, 2], factors[j, 3], factors[j, 4],
-                                    factors[j, 5])
-        num0 = num1 = num2 = 0.0
-        den = 0.0
-        for c in range(3):
-            tr = math.exp(-st[c] * tj)
-            pdf = tr if hit[j] else st[c] * tr
-            if b > 0:
-                trf = math.exp(-fs * st[c] * tj)
-                guided = trf if hit[j] else fs * st[c] * trf
-                if have_opposite[i]:
-                    trb = math.exp(-bs * st[c] * tj)
-                    backward = trb if hit[j] else bs * st[c] * trb
-                    guided = (1.0 - back) * guided * ff + back * backward * bf
-                else:
-                    guided *= ff
-                pdf = (1.0 - gf) * pdf + gf * guided
-            den += (p0 if c == 0 else (p1 if c == 1 else p2)) * pdf
-            value = tr if hit[j] else ss[c] * tr
-            if c == 0:
-                num0 = value
-            elif c == 1:
-                num1 = value
-            else:
-                num2 = value
-        if den > 0.0:
-            throughput[i, 0] *= num0 / den
-            throughput[i, 1] *= num1 / den
-            throughput[i, 2] *= num2 / den
+@device
+def sample_step(i, b, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v, phase_log, fraction,
+                have_opposite, opposite, u):
+    """The next step of row i (Cycles' subsurface_random_walk): after the first, a new
+    direction -- Henyey-Greenstein about the last one, or with the guided share Dwivedi's
+    distribution about the entry normal N (towards the entry plane, or, where an opposite
+    surface was found, with probability 1 / (1 + exp((D - 2x) / v)) away from it, x the
+    depth below the entry plane, D the opposite surface's) -- then the distance, exponential
+    in the chosen channel's sigma_t, stretched by (1 -+ cos / v) on guided steps.  Returns
+    (distance, distance to trace, forward and backward pdf factors and stretchings, the
+    backward share, the guided share) for advance_step's MIS.  The first step traces at
+    least 10 / min(sigma_t) to look for the opposite surface."""
+    st, _, gi = step_medium(sigma_t, alpha, g, i, b)
+    gf = fraction[i] if b <= SIMILARITY_LEVEL else 0.75
+    p0, p1, _ = channel_pdf(throughput, alpha, i)
+    c = 0 if u[0] < p0 else (1 if u[0] < p0 + p1 else 2)
+    sst = st[c]
+    ff = bf = back = 0.0
+    fs = bs = 1.0
+    if b > 0:
+        vi, lg = v[i], phase_log[i]
+        n = (entry_n[i, 0], entry_n[i, 1], entry_n[i, 2])
+        d = (direction[i, 0], direction[i, 1], direction[i, 2])
+        guided = u[2] < gf
+        backward = False
+        if have_opposite[i]:
+            x = ((position[i, 0] - entry_p[i, 0]) * -n[0] + (position[i, 1] - entry_p[i, 1]) * -n[1]
+                 + (position[i, 2] - entry_p[i, 2]) * -n[2])
+            x = min(max(x, 0.0), opposite[i])
+            back = 1.0 / (1.0 + math.exp(min((opposite[i] - 2.0 * x) / vi, 700.0)))
+            backward = u[3] < back
+        if guided:
+            cos_t = vi - (vi + 1.0) * math.exp(-u[4] * lg)
+            if backward:
+                cos_t = -cos_t
+            cos_t = min(max(cos_t, -1.0), 1.0)
+            frame = n
         else:
-            throughput[i, 0] = throughput[i, 1] = throughput[i, 2] = 0.0
-        for c in range(3):
-            position[i, c] += tj * direction[i, c]
-        ok = (math.isfinite(throughput[i, 0]) and math.isfinite(throughput[i, 1])
-              and math.isfinite(throughput[i, 2]))
-        if hit[j]:
-            status[j] = EXITED if ok else LOST
+            cos_t = hg_sample_mu(gi, u[4])
+            frame = d
+        sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+        phi = 2.0 * math.pi * u[5]
+        tt, ss = orthonormal_basis(frame)
+        cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
+        w = (cx * tt[0] + cy * ss[0] + cos_t * frame[0], cx * tt[1] + cy * ss[1] + cos_t * frame[1],
+             cx * tt[2] + cy * ss[2] + cos_t * frame[2])
+        hg = hg_pdf(gi, d[0] * w[0] + d[1] * w[1] + d[2] * w[2])
+        cos_n = w[0] * n[0] + w[1] * n[1] + w[2] * n[2]
+        ff = dwivedi_phase(vi, lg, cos_n) / (2.0 * math.pi * hg)
+        bf = dwivedi_phase(vi, lg, -cos_n) / (2.0 * math.pi * hg)
+        fs = 1.0 - cos_n / vi
+        bs = 1.0 + cos_n / vi
+        if guided:
+            sst *= bs if backward else fs
+        for k in range(3):
+            direction[i, k] = w[k]
+    t = -math.log(max(1.0 - u[1], 1e-300)) / max(sst, 1e-300)
+    trace = max(t, 10.0 / max(min(st[0], min(st[1], st[2])), 1e-300)) if b == 0 else t
+    return t, trace, ff, bf, fs, bs, back, gf
+
+
+@device
+def advance_step(i, b, sigma_t, alpha, g, throughput, position, direction, have_opposite, tj, hit, ff, bf, fs, bs,
+                 back, gf):
+    """Row i's step over distance tj (to the surface where ``hit``): the throughput times its
+    value over the pdf of all the ways the step could have been drawn (Cycles: classic,
+    guided and backward-guided, times the three channels, by the balance heuristic), and the
+    new position; returns the status, WALKING, EXITED or LOST, and the bounce count after it."""
+    st, ss, _ = step_medium(sigma_t, alpha, g, i, b)
+    p0, p1, p2 = channel_pdf(throughput, alpha, i)
+    num0 = num1 = num2 = 0.0
+    den = 0.0
+    for c in range(3):
+        tr = math.exp(-st[c] * tj)
+        pdf = tr if hit else st[c] * tr
+        if b > 0:
+            trf = math.exp(-fs * st[c] * tj)
+            guided = trf if hit else fs * st[c] * trf
+            if have_opposite[i]:
+                trb = math.exp(-bs * st[c] * tj)
+                backward = trb if hit else bs * st[c] * trb
+                guided = (1.0 - back) * guided * ff + back * backward * bf
+            else:
+                guided *= ff
+            pdf = (1.0 - gf) * pdf + gf * guided
+        den += (p0 if c == 0 else (p1 if c == 1 else p2)) * pdf
+        value = tr if hit else ss[c] * tr
+        if c == 0:
+            num0 = value
+        elif c == 1:
+            num1 = value
+        else:
+            num2 = value
+    if den > 0.0:
+        throughput[i, 0] *= num0 / den
+        throughput[i, 1] *= num1 / den
+        throughput[i, 2] *= num2 / den
+    else:
+        throughput[i, 0] = throughput[i, 1] = throughput[i, 2] = 0.0
+    for c in range(3):
+        position[i, c] += tj * direction[i, c]
+    ok = (math.isfinite(throughput[i, 0]) and math.isfinite(throughput[i, 1])
+          and math.isfinite(throughput[i, 2]))
+    if hit:
+        return (EXITED if ok else LOST), b
+    b += 1
+    if not ok or max(throughput[i, 0], max(throughput[i, 1], throughput[i, 2])) < THROUGHPUT_EPSILON \
+            or b >= MAX_BOUNCES:
+        return LOST, b
+    return WALKING, b
+
+
+@kernel
+def walk_rows(fn, scenes, first, prim_rows, rows, mat, state, sigma_t, alpha, g, throughput, position, direction,
+              entry_p, entry_n, v, phase_log, fraction, have_opposite, opposite, exit_prim, exit_u, exit_v):
+    """The whole walk of each row in ``rows``, step after step (sample_step, a ray to the
+    nearest surface of the row's material within the step, advance_step) until it leaves
+    the surface (exit_prim, exit_u, exit_v: the Geometry row and barycentrics it left
+    through; -1 where it was lost); returns how many rays it traced.  The rays go through
+    rtcIntersect1 (``fn``, as core.embree.intersect_rays) into ``scenes[mat]``, the Embree
+    scene of material mat's triangles alone (core.embree.TriangleScenes), whose triangle k
+    is the Geometry row prim_rows[first[mat] + k].  One call walks the whole batch: a step
+    costs no Python, numpy or Embree call of its own (the wavefront loop before cost
+    ~100 us a step in Python, numpy and embreex glue on shrinking batches: 1.39 of 1.99
+    CPU-s of 16 passes of the wax ball, 13,947 steps of 87 rows on average, measured with
+    thread_time).  ``state``: each row's random stream (uniform)."""
+    sigma_t, alpha, g, throughput, position, direction = (borrowed(sigma_t), borrowed(alpha), borrowed(g),
+                                                          borrowed(throughput), borrowed(position),
+                                                          borrowed(direction))
+    entry_p, entry_n, v, phase_log, fraction = (borrowed(entry_p), borrowed(entry_n), borrowed(v),
+                                                borrowed(phase_log), borrowed(fraction))
+    have_opposite, opposite, state = borrowed(have_opposite), borrowed(opposite), borrowed(state)
+    words = np.zeros(RAYHIT_WORDS + 4, np.float32)
+    skip = ((16 - words.ctypes.data % 16) % 16) // 4
+    ray = words[skip:skip + RAYHIT_WORDS]
+    ids = ray.view(np.uint32)
+    address = ray.ctypes.data
+    u = np.empty(6)
+    rays = 0
+    for j in range(len(rows)):
+        i = rows[j]
+        exit_prim[i] = -1
+        scene = scenes[mat[i]]
+        if scene == 0:
             continue
-        bounce[i] += 1
-        if not ok or max(throughput[i, 0], max(throughput[i, 1], throughput[i, 2])) < THROUGHPUT_EPSILON \
-                or bounce[i] >= MAX_BOUNCES:
-            status[j] = LOST
-            continue
-        status[j] = WALKING
+        b = 0
+        for step in range(MAX_BOUNCES + 1):
+            for k in range(6):
+                u[k] = uniform(state, i)
+            t, trace, ff, bf, fs, bs, back, gf = sample_step(i, b, sigma_t, alpha, g, throughput, position, direction,
+                                                             entry_p, entry_n, v, phase_log, fraction, have_opposite,
+                                                             opposite, u)
+            ray[0], ray[1], ray[2], ray[3] = position[i, 0], position[i, 1], position[i, 2], 0.0
+            ray[4], ray[5], ray[6], ray[7] = direction[i, 0], direction[i, 1], direction[i, 2], 0.0
+            ray[8] = min(trace, 3.0e38)
+            ids[9], ids[10], ids[11] = INVALID_ID, 0, 0
+            ids[17], ids[18], ids[19] = INVALID_ID, INVALID_ID, INVALID_ID
+            fn(scene, address, 0)
+            rays += 1
+            t_hit = float(ray[8])
+            hit = ids[18] != INVALID_ID and t_hit < trace
+            if step == 0 and hit:
+                # The first step looked further: the opposite surface guides the walk away
+                # from the entry; the step itself ends there only within its own distance.
+                have_opposite[i] = True
+                opposite[i] = ((position[i, 0] + t_hit * direction[i, 0] - entry_p[i, 0]) * -entry_n[i, 0]
+                               + (position[i, 1] + t_hit * direction[i, 1] - entry_p[i, 1]) * -entry_n[i, 1]
+                               + (position[i, 2] + t_hit * direction[i, 2] - entry_p[i, 2]) * -entry_n[i, 2])
+                hit = t_hit < t
+            status, b = advance_step(i, b, sigma_t, alpha, g, throughput, position, direction, have_opposite,
+                                     t_hit if hit else t, hit, ff, bf, fs, bs, back, gf)
+            if status == EXITED:
+                exit_prim[i] = prim_rows[first[mat[i]] + ids[17]]
+                exit_u[i], exit_v[i] = ray[15], ray[16]
+            if status != WALKING:
+                break
+    return rays

@@ -52,7 +52,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
     assert media is None or categories is None, "lighting passes are not split in media (core.render)"
     # Subsurface random walks (core.subsurface) in the path tracer; the photon-based walks
     # and the lighting passes render the subsurface share as diffuse (core.render warns).
-    walks = on_terminal is None and categories is None and subsurface.has_subsurface(mats)
+    walks = on_terminal is None and categories is None and subsurface.has_subsurface(mats) and subsurface.available()
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
