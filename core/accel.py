@@ -63,6 +63,7 @@ def warm_up() -> None:
     GK.corners_of_rows(np.zeros(1, np.int64), corners, tables, corners.copy())
     GK.instance_bounds(np.zeros((1, 3), np.float32), np.array([0, 1], np.int64), np.zeros(1, np.int32),
                        np.eye(4)[None], np.full(3, np.inf), np.full(3, -np.inf))
+    GK.inverse_linear_parts(np.eye(4)[None])
     embree.warm_up()           # the instanced scenes' ray kernels
     GK.offset_scale(one, REL_OFFSET, 1.0, np.zeros(1))
     GK.spawn(one, one, one, REL_OFFSET, 1.0, one.copy())

@@ -148,13 +148,20 @@ class InstancedScene:
             if geometry.flat_count:
                 self._add_triangles(self.scene, geometry.vertices, self.flat_id)
             transforms = np.ascontiguousarray(inst.to_world[:, :3, :4], np.float32)
-            for k, m in enumerate(inst.mesh):
-                g = lib.new_geometry(self.device, GEOMETRY_INSTANCE)
-                lib.set_instanced_scene(g, self.meshes[m])
-                lib.set_transform(g, 0, FORMAT_FLOAT3X4_ROW_MAJOR, transforms[k].ctypes.data)
-                lib.commit_geometry(g)
-                lib.attach_geometry_by_id(self.scene, g, k)
-                lib.release_geometry(g)
+            # Five foreign calls per instance, 10k instances: the functions and addresses are
+            # looked up once (a numpy row's .ctypes costs more than the calls themselves).
+            new_geometry, set_instanced_scene = lib.new_geometry, lib.set_instanced_scene
+            set_transform, commit_geometry = lib.set_transform, lib.commit_geometry
+            attach, release = lib.attach_geometry_by_id, lib.release_geometry
+            device, top, meshes = self.device, self.scene, self.meshes
+            base, stride = transforms.ctypes.data, transforms.strides[0]
+            for k, m in enumerate(inst.mesh.tolist()):
+                g = new_geometry(device, GEOMETRY_INSTANCE)
+                set_instanced_scene(g, meshes[m])
+                set_transform(g, 0, FORMAT_FLOAT3X4_ROW_MAJOR, base + stride * k)
+                commit_geometry(g)
+                attach(top, g, k)
+                release(g)
             self._commit(self.scene)
         except BaseException:
             self.close()

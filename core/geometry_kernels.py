@@ -308,3 +308,41 @@ def place_instances(vertices, normals, uvs, to_world, normal_matrix, mirrored, o
                 out_normals[row, c, 0], out_normals[row, c, 1], out_normals[row, c, 2] = placed_normal(
                     N, normals[t, src, 0], normals[t, src, 1], normals[t, src, 2])
                 out_uvs[row, c, 0], out_uvs[row, c, 1] = uvs[t, src, 0], uvs[t, src, 1]
+
+
+@kernel
+def linear_inverses(to_world, out):
+    """out[k] = inverse of the linear part (upper-left 3x3) of the affine to_world[k], by the
+    adjugate over the determinant (numpy's batched LAPACK inverse took 5 us per 3x3 matrix,
+    50 ms for 10k instances at render start).  A singular matrix (an instance scaled to zero:
+    its triangles have no area and are never hit) gets zeros rather than inf."""
+    for k in range(to_world.shape[0]):
+        M = to_world[k]
+        c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
+        c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
+        c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
+        det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
+        if det == 0.0 or not math.isfinite(det):
+            for i in range(3):
+                for j in range(3):
+                    out[k, i, j] = 0.0
+            continue
+        r = 1.0 / det
+        out[k, 0, 0] = c00 * r
+        out[k, 1, 0] = c01 * r
+        out[k, 2, 0] = c02 * r
+        out[k, 0, 1] = (M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]) * r
+        out[k, 1, 1] = (M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]) * r
+        out[k, 2, 1] = (M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]) * r
+        out[k, 0, 2] = (M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]) * r
+        out[k, 1, 2] = (M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]) * r
+        out[k, 2, 2] = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]) * r
+
+
+def inverse_linear_parts(to_world) -> np.ndarray:
+    """(K,3,3) inverses of the linear parts of (K,4,4) (or (K,3,3)) matrices
+    (:func:`linear_inverses`)."""
+    to_world = np.ascontiguousarray(to_world, np.float64)
+    out = np.empty((len(to_world), 3, 3))
+    linear_inverses(to_world, out)
+    return out

@@ -103,11 +103,13 @@ def warm_up() -> None:
 
 
 class LightSet:
-    def __init__(self, scene: Scene, accel):
+    def __init__(self, scene: Scene, accel, sphere: tuple | None = None):
+        """``sphere``: the scene's bounding sphere (centre, radius) if already known
+        (Scene.bounding_sphere reduces every corner of the geometry)."""
         self.scene = scene
         self.accel = accel
         self.lights = scene.lights
-        centre, radius = scene.bounding_sphere()
+        centre, radius = sphere if sphere is not None else scene.bounding_sphere()
         self.scene_centre, self.scene_radius = centre, radius
         lt = scene.lights
         L = lt.count

@@ -8,6 +8,7 @@ after every pass, ``should_stop()`` is polled between passes and inside long one
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import Callable
 
@@ -25,7 +26,33 @@ from .progress import Cancelled, Progress, RenderStats
 from .scene import Scene
 from .settings import MIN_NOISE_PASSES, RenderSettings, SettingsError
 
-__all__ = ["Cancelled", "Progress", "RenderStats", "render", "render_film"]
+__all__ = ["Cancelled", "Progress", "RenderStats", "kernels_cached", "load_kernels", "render", "render_film"]
+
+
+# One warm-up at a time: a render waits for one already running (engine.preload's, in the
+# background) instead of loading the same kernels beside it.
+_KERNELS_LOCK = threading.Lock()
+
+
+def kernels_cached(with_passes: bool = False) -> bool:
+    """Whether the kernels a render loads are all in the disk cache (core.jit.cache_is_warm);
+    ``with_passes``: the lighting passes' kernels too (over a minute to compile, loaded only
+    for a render that asks for the passes)."""
+    return jit.cache_is_warm(() if with_passes else (path_categories.__name__,))
+
+
+def load_kernels(with_passes: bool = False) -> tuple[float, bool]:
+    """Load (or compile, on a cold cache) every kernel a render may call, the media's too:
+    its seconds (waiting for a warm-up already under way included) and whether anything was
+    compiled (core.jit.timed_warm_up).  Later calls in the process find them loaded."""
+    t0 = time.perf_counter()
+    with _KERNELS_LOCK:
+        _, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
+                                                 path_kernels.warm_up(), warp_kernels.warm_up(),
+                                                 path_categories.warm_up() if with_passes else None,
+                                                 media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
+                                                 textures.warm_up(), subsurface.warm_up()))
+    return time.perf_counter() - t0, compiled
 
 
 def render(scene: Scene, settings: RenderSettings,
@@ -60,15 +87,9 @@ def render_film(scene: Scene, settings: RenderSettings,
     # The lighting passes' kernels inline the whole BSDF (over a minute to compile): loaded
     # only for a render that asks for the passes, and only then asked about.
     with_passes = bool(wanted_light_passes(light_passes))
-    if on_status is not None and not jit.cache_is_warm(() if with_passes else (path_categories.__name__,)):
+    if on_status is not None and not kernels_cached(with_passes):
         on_status("Compiling kernels (first render only)")
-    # Every other kernel a render may call is loaded here, the media's too (whether the cache
-    # is warm is asked of every kernel made so far, core.jit.cache_is_warm).
-    seconds, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                   path_kernels.warm_up(), warp_kernels.warm_up(),
-                                                   path_categories.warm_up() if with_passes else None,
-                                                   media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
-                                                   textures.warm_up(), subsurface.warm_up()))
+    seconds, compiled = load_kernels(with_passes)
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

@@ -261,6 +261,7 @@ class Instances:
     mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))                    # (K,)
     object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (K,)
     first_row: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))               # (K,)
+    _kernel_tables: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def of_meshes(cls, meshes: list[dict], placements: list[list], first_row: int) -> "Instances":
@@ -319,12 +320,23 @@ class Instances:
     def normal_matrices(self) -> np.ndarray:
         """(K,3,3) inverses of the instances' linear parts (normals go by their transpose, as
         engine.meshes' placement applies them)."""
-        return np.linalg.inv(self.to_world[:, :3, :3]) if self.count else np.zeros((0, 3, 3))
+        from . import geometry_kernels as GK      # numba: not at import
+        return GK.inverse_linear_parts(self.to_world)
 
     def kernel_tables(self) -> tuple:
         """The tables core.geometry_kernels' readers take, in their order and dtypes
         (first row, prototype offset, matrix, normal matrix and mirrored flag per instance;
-        prototype corners, normals, UVs and material)."""
+        prototype corners, normals, UVs and material).  Made once: the placement is fixed
+        when the instances are made, and the normal matrices of 10k instances take 20 ms."""
+        if self._kernel_tables is None:
+            self._kernel_tables = self._make_kernel_tables()
+        return self._kernel_tables
+
+    def __getstate__(self):
+        # A worker process (core.processes) makes its own tables rather than receive them.
+        return dict(self.__dict__, _kernel_tables=None)
+
+    def _make_kernel_tables(self) -> tuple:
         return (np.ascontiguousarray(self.first_row, np.int64),
                 np.ascontiguousarray(self.mesh_first[:-1][self.mesh], np.int64),
                 np.ascontiguousarray(self.to_world, np.float64),
@@ -435,7 +447,7 @@ class Geometry:
         matrices = np.ascontiguousarray(inst.to_world[which], np.float64)
         GK.place_instances(inst.vertices[a:b].astype(np.float64), inst.normals[a:b].astype(np.float64),
                            np.ascontiguousarray(inst.uvs[a:b, :, :2], np.float32), matrices,
-                           np.linalg.inv(matrices[:, :3, :3]), np.ascontiguousarray(inst.mirrored[which]),
+                           GK.inverse_linear_parts(matrices), np.ascontiguousarray(inst.mirrored[which]),
                            vertices, normals, uvs)
         return vertices, normals, uvs
 

@@ -71,6 +71,20 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
     instances: dict = {}       # key -> list of 4x4 matrices
     light_rows: list = []
     n_instances = 0
+    instance_keys: dict = {}   # (object, original, data) pointers -> mesh_key's answer
+
+    def mesh_key(ob, data):
+        """The meshes table's key of an instance's object (its data and material slots), or
+        False for an object that exports no geometry.  As Cycles: geometry is what evaluates
+        to a Mesh.  Curves, text and the like appear once as their own type and once more as
+        an instance holding the evaluated Mesh (geometry sets); only the latter is exported."""
+        if not isinstance(data, bpy.types.Mesh):
+            dropped.check(ob)
+            return False
+        slots = [slot.material for slot in ob.material_slots]
+        dropped.check(ob, slots, geometry=True)
+        return (data.as_pointer(), tuple(None if m is None else m.as_pointer() for m in slots))
+
     for i, inst in enumerate(depsgraph.object_instances):
         if i % TEST_BREAK_EVERY == 0:
             check_break()
@@ -84,19 +98,19 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
             if row is not None:
                 light_rows.append(row)
             continue
-        # As Cycles: geometry is what evaluates to a Mesh.  Curves, text and the like
-        # appear once as their own type and once more as an instance holding the
-        # evaluated Mesh (geometry sets); only the latter is exported.
-        if not isinstance(ob.data, bpy.types.Mesh):
-            dropped.check(ob)
+        # What an instance's object exports is the same for every instance of it (10k
+        # geometry-nodes instances share a handful): looked up by the object, its original
+        # (a dupli's temporary object is reused for every source object) and its data.
+        data = ob.data
+        seen_as = (ob.as_pointer(), (ob.original or ob).as_pointer(), 0 if data is None else data.as_pointer())
+        key = instance_keys.get(seen_as)
+        if key is None:
+            key = instance_keys[seen_as] = mesh_key(ob, data)
+        if key is False:
             continue
         M = np.array(inst.matrix_world, np.float64)
-        slots = [slot.material for slot in ob.material_slots]
-        dropped.check(ob, slots, geometry=True)
-        data = ob.data
-        data_key = data.as_pointer() if data is not None else ob.as_pointer()
-        key = (data_key, tuple(None if m is None else m.as_pointer() for m in slots))
         if key not in meshes:
+            slots = [slot.material for slot in ob.material_slots]
             me, local = None, None
             try:
                 me = ob.to_mesh()

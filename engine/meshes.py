@@ -67,7 +67,7 @@ def place_instances(entries: list, check_break=lambda: None) -> Geometry:
         count = len(entry["material"])
         rows = slice(at, at + count)
         geometry_kernels.place_instances(local["vertices"], local["normals"], local["uvs"], matrices,
-                                         np.linalg.inv(linear), np.linalg.det(linear) < 0,
+                                         geometry_kernels.inverse_linear_parts(matrices), np.linalg.det(linear) < 0,
                                          geometry.vertices[rows], geometry.normals[rows], geometry.uvs[rows])
         geometry.material[rows] = entry["material"]
         geometry.object_index[rows] = placed[0][1]

@@ -22,6 +22,7 @@ import bpy
 
 # PREVIEW_SETTINGS and the status line's summaries are named here by their callers too.
 from .final_render import PREVIEW_SETTINGS, FinalRender, effects_summary, phase_summary, write_black  # noqa: F401
+from . import preload
 from .status import forget_auto_choices
 
 ENGINE_ID = "KAUSTIKA"
@@ -218,6 +219,8 @@ def compat_panels():
 @bpy.app.handlers.persistent          # Blender drops handlers without it at every file load
 def _file_loaded(*_args):
     forget_auto_choices()
+    if any(scene.render.engine == ENGINE_ID for scene in bpy.data.scenes):
+        preload.start()
 
 
 def register():
@@ -234,6 +237,7 @@ def register():
 def unregister():
     if _file_loaded in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_file_loaded)
+    preload.wait()            # no thread of the add-on outlives it
     for p in _panels_added:
         p.COMPAT_ENGINES.discard(ENGINE_ID)
     _panels_added.clear()

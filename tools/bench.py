@@ -1271,8 +1271,11 @@ except ImportError:              # Windows: no getrusage
     resource = None
 from kaustika.engine import batch
 batch.ensure_registered()
-renderer, blend, out = sys.argv[1:4]
+renderer, blend, out, idle = sys.argv[1:5]
 scene = batch.open_blend(blend)
+# A user looks at the file before pressing F12: Kaustika loads its kernels meanwhile
+# (engine.preload); idle 0 is F12 straight after opening.
+time.sleep(float(idle))
 
 
 def peak_rss():
@@ -1326,6 +1329,9 @@ print("RESULT " + json.dumps({"wall": wall, "second": second, "rss_loaded": load
 """
 
 
+IDLE_BEFORE_F12 = 2.0      # seconds between opening the file and F12 in section 13's second variant
+
+
 def section_instances(runs: int = 2) -> list[str]:
     """issue 20 item 2: scenes/instances_10k.blend (10,209 geometry-nodes instances of a
     960-triangle UV sphere, a floor, a sun), F12 to the first finished pass: Kaustika pt, one
@@ -1341,18 +1347,20 @@ def section_instances(runs: int = 2) -> list[str]:
     sys.path.insert(0, os.path.join(ROOT, "tests", "core"))
     from builders import cornell_scene
     render(cornell_scene(size=8), RenderSettings().replace(algorithm="pt", passes=1, processes=1))
-    results: dict = {"kaustika": [], "cycles": []}
+    results: dict = {(renderer, idle): [] for renderer in ("kaustika", "cycles") for idle in (0.0, IDLE_BEFORE_F12)}
     with tempfile.TemporaryDirectory() as tmp:
         for run in range(runs):
-            for renderer in ("kaustika", "cycles"):
+            for renderer, idle in results:
                 proc = subprocess.run([sys.executable, "-c", INSTANCED_RUN, renderer, blend,
-                                       os.path.join(tmp, f"{renderer}-{run}.exr")],
+                                       os.path.join(tmp, f"{renderer}-{run}.exr"), str(idle)],
                                       capture_output=True, text=True, timeout=1800)
                 line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
                 if proc.returncode != 0 or not line:
                     raise NotAvailable(f"{renderer} run failed: {(proc.stderr or proc.stdout)[-500:]}")
-                results[renderer].append(json.loads(line[-1][len("RESULT "):]))
-    kaustika, cycles = results["kaustika"], results["cycles"]
+                results[renderer, idle].append(json.loads(line[-1][len("RESULT "):]))
+    kaustika, cycles = results["kaustika", 0.0], results["cycles", 0.0]
+    idle_k = min(r["wall"] for r in results["kaustika", IDLE_BEFORE_F12])
+    idle_c = min(r["wall"] for r in results["cycles", IDLE_BEFORE_F12])
     best_k = min(kaustika, key=lambda r: r["wall"])
     best_c = min(cycles, key=lambda r: r["wall"])
     ratio = best_k["wall"] / max(best_c["wall"], 1e-9)
@@ -1385,8 +1393,12 @@ def section_instances(runs: int = 2) -> list[str]:
              f"{mib(best_k['rss_peak'])} | {mib(best_k['rss_loaded'])} |",
              f"| Cycles, 1 sample | {best_c['wall']:.2f} | {_runs(cycles)} | {second_c:.2f} | "
              f"{mib(best_c['rss_peak'])} | {mib(best_c['rss_loaded'])} |", "",
-             f"- **Kaustika / Cycles: {ratio:.1f}x** (goal: within 2x: **{'met' if ratio <= 2 else 'NOT met'}**); "
-             f"a second F12 in the same process (numba imported, kernels loaded, as in a Blender session "
+             f"- **Kaustika / Cycles, F12 straight after opening: {ratio:.1f}x** (goal: within 2x: "
+             f"**{'met' if ratio <= 2 else 'NOT met'}**)",
+             f"- **F12 {IDLE_BEFORE_F12:g} s after opening** (a user looking at the file first; Kaustika loads its "
+             f"kernels in the background meanwhile, engine.preload): Kaustika {idle_k:.2f} s, Cycles {idle_c:.2f} s: "
+             f"**{idle_k / max(idle_c, 1e-9):.1f}x** (goal within 2x: **{'met' if idle_k <= 2 * idle_c else 'NOT met'}**)",
+             f"- a second F12 in the same process (numba imported, kernels loaded, as in a Blender session "
              f"after its first render): {second_k / max(second_c, 1e-9):.1f}x",
              "- Kaustika's phases in its best run: " + ", ".join(
                  f"{name} {float(phases.get(name, 0.0)):.2f} s" for name in order if name in phases)]

@@ -136,7 +136,7 @@ class RenderContext:
         self.scene = scene
         self.centre, self.radius = scene.bounding_sphere()
         self.accel = Accelerator(scene.geometry, self.radius)
-        self.lights = LightSet(scene, self.accel)
+        self.lights = LightSet(scene, self.accel, (self.centre, self.radius))
         self.camera = CameraRays(scene.camera, scene.camera.filter_width)
         # Participating media (core.media); None in a scene without any, which then takes
         # none of the media code's paths.

@@ -232,3 +232,47 @@ def test_instances_render_as_the_objects_made_real(bpy, tmp_path):
     # instance moves whole pixels by the colour of a ball against the floor.
     assert np.all(np.isfinite(image_i)) and image_i[..., :3].mean() > 0.05
     assert np.abs(image_i - image_r).max() <= 1e-4 * image_r[..., :3].mean()
+
+
+def test_geometry_nodes_instances_of_objects_sharing_a_mesh_keep_their_own_materials(bpy):
+    """Two objects share one mesh, each with its own material linked to the object; geometry
+    nodes instance both, alternately, from a collection (Collection Info, separate children,
+    Pick Instance by index).  The export looks each instance's object up once (engine.export)
+    but must tell the two apart: every instance keeps its source object's material."""
+    scene = bpy.context.scene
+    props = bpy.data.collections.new("Pair")
+    red, green = _material(bpy, "Red", (0.8, 0.1, 0.1)), _material(bpy, "Green", (0.1, 0.8, 0.1))
+    first = _sphere(bpy, "First", props, red, subdivisions=1)
+    second = bpy.data.objects.new("Second", first.data)
+    props.objects.link(second)
+    for ob, mat in ((first, red), (second, green)):
+        ob.material_slots[0].link = "OBJECT"
+        ob.material_slots[0].material = mat
+    tree = bpy.data.node_groups.new("Alternate", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    line = tree.nodes.new("GeometryNodeMeshLine")
+    line.inputs["Count"].default_value = 6
+    line.inputs["Offset"].default_value = (1.3, 0.0, 0.0)
+    info = tree.nodes.new("GeometryNodeCollectionInfo")
+    info.inputs["Collection"].default_value = props
+    info.inputs["Separate Children"].default_value = True
+    place = tree.nodes.new("GeometryNodeInstanceOnPoints")
+    place.inputs["Pick Instance"].default_value = True
+    index = tree.nodes.new("GeometryNodeInputIndex")
+    out = tree.nodes.new("NodeGroupOutput")
+    tree.links.new(line.outputs["Mesh"], place.inputs["Points"])
+    tree.links.new(info.outputs["Instances"], place.inputs["Instance"])
+    tree.links.new(index.outputs["Index"], place.inputs["Instance Index"])
+    tree.links.new(place.outputs["Instances"], out.inputs["Geometry"])
+    holder = bpy.data.objects.new("Alternate", bpy.data.meshes.new("Alternate"))
+    holder.modifiers.new("Alternate", "NODES").node_group = tree
+    scene.collection.objects.link(holder)
+    from kaustika.engine.export import export
+    exported = export(bpy.context.evaluated_depsgraph_get())
+    geometry = exported.geometry.flattened()
+    names = np.array(exported.materials.names)[geometry.material]
+    centres = geometry.vertices.astype(np.float64).mean(axis=1)
+    slot = np.rint(centres[:, 0] / 1.3).astype(int)       # which point of the line
+    assert sorted(set(slot.tolist())) == list(range(6))
+    for k in range(6):
+        assert set(names[slot == k]) == {"Red" if k % 2 == 0 else "Green"}, (k, set(names[slot == k]))

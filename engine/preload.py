@@ -1,0 +1,61 @@
+"""The compiled kernels, loaded in the background when a file that renders with Kaustika
+opens, so that its first F12 does not wait for them.
+
+A render's first second goes to importing numba (with llvmlite and the BLAS bindings it
+loads on first use) and to loading every kernel from the disk cache (core.render.
+load_kernels); Cycles, whose kernels are part of Blender, has nothing of the kind.  When a
+file is opened whose scenes render with Kaustika, one daemon thread does that work while the
+user looks at the file; a render that starts before it is done waits for it (core.render's
+lock) rather than loading the kernels beside it.
+
+Only a warm cache is loaded here: compiling (the first render after installing, minutes of
+every core) is left to the first render, which says so in the status line.  The thread never
+touches bpy (the handler reads the scenes on Blender's main thread) and is joined when the
+add-on unregisters.
+"""
+from __future__ import annotations
+
+import threading
+
+_thread: threading.Thread | None = None
+_outcome: dict = {}
+
+
+def start() -> threading.Thread:
+    """Start loading the kernels in the background, once per process; returns the thread."""
+    global _thread
+    if _thread is None:
+        _thread = threading.Thread(target=_load, name="kaustika-kernels", daemon=True)
+        _thread.start()
+    return _thread
+
+
+def _load() -> None:
+    try:
+        from ..core import render
+        if not render.kernels_cached():
+            _outcome["state"] = "skipped: the kernel cache is cold (the first render compiles them)"
+            return
+        seconds, compiled = render.load_kernels()
+        _outcome.update(state="loaded", seconds=seconds, compiled=compiled)
+    except Exception as ex:       # the render reports it again, on the main thread
+        _outcome["state"] = f"failed: {type(ex).__name__}: {ex}"
+
+
+def started() -> bool:
+    """Whether this process has started the background load."""
+    return _thread is not None
+
+
+def outcome() -> dict:
+    """What the background load did: ``state`` (absent while it runs or before it starts)
+    and, once loaded, its ``seconds``."""
+    return dict(_outcome)
+
+
+def wait(timeout: float | None = None) -> bool:
+    """Wait for a background load under way; whether none is running any more."""
+    if _thread is not None:
+        _thread.join(timeout)
+        return not _thread.is_alive()
+    return True
