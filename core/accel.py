@@ -16,6 +16,7 @@ as world-space triangles for embreex (the same rows, in the same order), with a 
 """
 from __future__ import annotations
 
+import copy
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -84,6 +85,7 @@ class Accelerator:
         self.offset_floor = self.scene_radius * SCENE_FLOOR
         self.rays_traced = 0
         self._count_lock = threading.Lock()
+        self._shared = False        # with_scene_radius's views leave the Embree scene to its owner
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         # The float32 corners themselves (the kernels read them as float64): no float64 copy.
@@ -121,7 +123,22 @@ class Accelerator:
             corners = self.vertices if geometry.instances is None else geometry.world_corners(np.arange(geometry.count))
             TriangleMesh(self._embree, corners)
 
+    def with_scene_radius(self, scene_radius: float) -> "Accelerator":
+        """This accelerator's Embree scene for another render of the same geometry in a scene
+        of another size (the rendered viewport's view moved: the scene's bounds hold the
+        camera), with its own offset floor and ray count.  Closing it leaves the shared
+        Embree scene and thread pool to this one."""
+        view = copy.copy(self)
+        view.scene_radius = float(scene_radius)
+        view.offset_floor = view.scene_radius * SCENE_FLOOR
+        view.rays_traced = 0
+        view._count_lock = threading.Lock()
+        view._shared = True
+        return view
+
     def close(self) -> None:
+        if self._shared:
+            return
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
@@ -247,3 +264,35 @@ class Accelerator:
         GK.spawn(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(ng, np.float64),
                  np.ascontiguousarray(d, np.float64), self.rel_offset, self.offset_floor, out)
         return out
+
+
+class AcceleratorCache:
+    """The Embree scene of the last Geometry rendered, kept for the next render of the same
+    Geometry object: the rendered viewport restarts for a moved view and for each of its
+    stages without exporting again, and building Embree over 1.3 M triangles took 1.1-2.0 s
+    a restart.  Renders ask for it one after another (a restart's render starts when the one
+    before it has ended), so the accelerator it replaces is no longer traced."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._geometry = None
+        self._accel: Accelerator | None = None
+        self.builds = 0
+
+    def get(self, geometry: Geometry, scene_radius: float) -> Accelerator:
+        with self._lock:
+            if self._geometry is not geometry:
+                self._close()
+                self._accel = Accelerator(geometry, scene_radius)
+                self._geometry = geometry
+                self.builds += 1
+            return self._accel.with_scene_radius(scene_radius)
+
+    def close(self) -> None:
+        with self._lock:
+            self._close()
+
+    def _close(self) -> None:
+        if self._accel is not None:
+            self._accel.close()
+        self._accel, self._geometry = None, None

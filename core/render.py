@@ -59,10 +59,11 @@ def render(scene: Scene, settings: RenderSettings,
            on_pass: Callable[[np.ndarray, Progress], None] | None = None,
            should_stop: Callable[[], bool] = lambda: False,
            stats: RenderStats | None = None,
-           on_status: Callable[[str], None] | None = None, light_passes=()) -> tuple[np.ndarray, RenderStats]:
+           on_status: Callable[[str], None] | None = None, light_passes=(),
+           accelerators=None) -> tuple[np.ndarray, RenderStats]:
     """Render ``scene``; returns the final RGBA image (row 0 on top) and the stats.
     ``on_status`` hears of work before the first pass (compiling the kernels)."""
-    film, stats = render_film(scene, settings, on_pass, should_stop, stats, on_status, light_passes)
+    film, stats = render_film(scene, settings, on_pass, should_stop, stats, on_status, light_passes, accelerators)
     return film.image(), stats
 
 
@@ -70,11 +71,14 @@ def render_film(scene: Scene, settings: RenderSettings,
                 on_pass: Callable[[np.ndarray, Progress], None] | None = None,
                 should_stop: Callable[[], bool] = lambda: False,
                 stats: RenderStats | None = None,
-                on_status: Callable[[str], None] | None = None, light_passes=()) -> tuple[Film, RenderStats]:
+                on_status: Callable[[str], None] | None = None, light_passes=(),
+                accelerators=None) -> tuple[Film, RenderStats]:
     """:func:`render`, returning the film itself (its sums make a part file, core.parts).
 
     ``light_passes``: names of lighting passes (core.light_passes) to keep in the film, where
     the integrator can split its light (else one warning names them and the algorithm).
+    ``accelerators``: a core.accel.AcceleratorCache, whose Embree scene is reused when it
+    was built for this scene's Geometry object (the rendered viewport's restarts).
 
     With ``part_count`` set, only the part's passes are rendered (core.parts.PartSpec:
     passes part_index-1, part_index-1+part_count, ... of ``passes``, by global index), and
@@ -109,7 +113,7 @@ def render_film(scene: Scene, settings: RenderSettings,
             return True
         return False
 
-    integrator = make_integrator(scene, settings, stats, stop_inside_pass)
+    integrator = make_integrator(scene, settings, stats, stop_inside_pass, accelerators=accelerators)
     stats.algorithm = integrator.name
     light_passes = wanted_light_passes(light_passes)
     if light_passes and not integrator.splits_light:

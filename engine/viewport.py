@@ -162,9 +162,13 @@ class BackgroundRender:
     """One core render at a time in a daemon thread, restartable without waiting."""
 
     def __init__(self, render: Callable | None = None):
+        from ..core.accel import AcceleratorCache
         if render is None:
             from ..core.render import render
         self._render = render
+        # One Embree scene for every restart and stage that renders the same exported
+        # geometry (a moved view, a new stage, a settings change: no export, no rebuild).
+        self.accelerators = AcceleratorCache()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop: threading.Event | None = None
@@ -200,6 +204,7 @@ class BackgroundRender:
             if thread.is_alive():
                 print(f"Kaustika: the viewport render did not stop within {timeout:.0f} s")
                 return False
+        self.accelerators.close()
         return True
 
     def fail(self, message: str) -> None:
@@ -274,7 +279,7 @@ class BackgroundRender:
 
             try:
                 image, final_stats = self._render(stage_scene, stage_settings, on_pass=on_pass,
-                                                  should_stop=stop.is_set)
+                                                  should_stop=stop.is_set, accelerators=self.accelerators)
             except SettingsError as ex:
                 self._publish(generation, None, f"Kaustika | {ex}", done=True, error=str(ex))
                 return

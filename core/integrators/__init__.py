@@ -15,13 +15,14 @@ from .vcm import VertexMerging
 MEDIA_ALGORITHMS = ("pt",)
 
 
-def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None):
+def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None, accelerators=None):
     """Build the integrator the settings name, after the scene analysis (core.analysis):
     ``auto`` picks the algorithm from it, and every algorithm skips the effects that cannot
     occur.  The analysis and the choice are recorded in ``stats.effects`` and warnings.
     ``effects``: an analysis already made (a worker process gets the main process's,
-    core.processes); the integrator keeps it as ``scene_effects``."""
-    ctx = RenderContext(scene, stats)
+    core.processes); the integrator keeps it as ``scene_effects``.  ``accelerators``: an
+    Embree scene to reuse (core.accel.AcceleratorCache)."""
+    ctx = RenderContext(scene, stats, accelerators)
     if effects is None:
         effects = analyse(ctx, settings)
     stats.effects = effects.as_dict()

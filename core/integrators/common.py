@@ -131,11 +131,14 @@ class Integrator:
 class RenderContext:
     """Built once per render: the Embree scene, the emitter table and the camera."""
 
-    def __init__(self, scene, stats):
+    def __init__(self, scene, stats, accelerators=None):
+        """``accelerators``: a core.accel.AcceleratorCache whose Embree scene is reused when
+        it holds this scene's Geometry (the rendered viewport's restarts)."""
         t0 = time.perf_counter()
         self.scene = scene
         self.centre, self.radius = scene.bounding_sphere()
-        self.accel = Accelerator(scene.geometry, self.radius)
+        self.accel = (accelerators.get(scene.geometry, self.radius) if accelerators is not None
+                      else Accelerator(scene.geometry, self.radius))
         self.lights = LightSet(scene, self.accel, (self.centre, self.radius))
         self.camera = CameraRays(scene.camera, scene.camera.filter_width)
         # Participating media (core.media); None in a scene without any, which then takes

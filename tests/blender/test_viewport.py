@@ -152,14 +152,16 @@ def test_first_frame_is_coarse_then_full_and_matches_f12(bpy, session):
     original = session.renderer._publish
 
     def spy(generation, image, *args, **kwargs):
-        if image is not None and generation == session.renderer.generation:
-            sizes.append(image.shape[:2])
+        if image is not None:
+            sizes.append((generation, image.shape[:2]))
         original(generation, image, *args, **kwargs)
 
     session.renderer._publish = spy
     session.update_view(camera_view(bpy, W, H + 1))   # a changed view restarts
     session.update_view(camera_view(bpy))
     viewport = finished(session)
+    # The last restart's images (the one before may publish its coarse pass before it stops).
+    sizes = [size for generation, size in sizes if generation == session.renderer.generation]
     assert sizes[0] == (H // 4, W // 4) and sizes[-1] == (H, W)
     assert len(sizes) == 1 + 4 + 1          # coarse pass, 4 viewport passes, the final frame
     scene = bpy.context.scene
@@ -174,10 +176,12 @@ def test_scene_edit_restarts_and_next_frame_shows_it(bpy, session):
     frame is four times as bright (same seed: the same paths, so exactly 4x)."""
     before = finished(session)
     exports, restarts = session.exports, session.renderer.restarts
+    builds = session.renderer.accelerators.builds
     bpy.data.lights["Lamp"].energy *= 4.0
     bpy.context.view_layer.update()          # -> depsgraph_update_post -> session.update
     assert session.exports == exports + 1 and session.renderer.restarts == restarts + 1
     after = finished(session)
+    assert session.renderer.accelerators.builds == builds + 1    # a new export: a new Embree scene
     assert after[..., :3].mean() / before[..., :3].mean() == pytest.approx(4.0, rel=1e-4)
 
 
@@ -197,6 +201,7 @@ def test_view_and_settings_changes_restart_without_export(bpy, session):
     import mathutils
     before = finished(session)
     exports, restarts = session.exports, session.renderer.restarts
+    builds = session.renderer.accelerators.builds
     view = camera_view(bpy)
     moved = mathutils.Matrix.Translation((0.5, 0.0, 0.0)) @ mathutils.Matrix(
         [view.view_matrix[i:i + 4] for i in (0, 4, 8, 12)])
@@ -212,6 +217,8 @@ def test_view_and_settings_changes_restart_without_export(bpy, session):
     bpy.context.view_layer.update()
     assert session.exports == exports and session.renderer.restarts == restarts + 2
     assert direct_only.mean() > 0.0
+    # Neither restart (nor either's two stages) built Embree again (core.accel.AcceleratorCache).
+    assert session.renderer.accelerators.builds == builds
 
 
 def test_restart_mid_render_and_free_leave_no_thread(bpy, session):
@@ -225,7 +232,9 @@ def test_restart_mid_render_and_free_leave_no_thread(bpy, session):
 
     def spy(generation, *args, **kwargs):
         original(generation, *args, **kwargs)
-        generations.append(session.frame().generation)
+        frame = session.frame()      # None until a restart's first image (a stopped one's is dropped)
+        if frame is not None:
+            generations.append(frame.generation)
 
     session.renderer._publish = spy
     for width in (W + 2, W, W + 2, W):
