@@ -25,7 +25,7 @@ from .camera import ExportError, convert_camera  # noqa: F401  (ExportError: wha
 from .dropped import DroppedFeatures
 from .lights import convert_light
 from .materials import MaterialTable, world_environment
-from .meshes import mesh_arrays, place_instances
+from .meshes import MeshCache, mesh_arrays, place_instances
 from .world import convert_world
 
 # engine.test_break() is polled every TEST_BREAK_EVERY instances and after every mesh
@@ -39,12 +39,14 @@ class ExportCancelled(RuntimeError):
 
 
 
-def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Scene:
+def export(depsgraph, engine=None, camera=None, info: dict | None = None, meshes_read: MeshCache | None = None) -> Scene:
     """Export the evaluated ``depsgraph`` into a :class:`Scene`.
 
     ``camera`` overrides the scene camera (default: ``engine.camera_override`` or
     ``scene.camera``): a camera object, or a core :class:`Camera` already built (the
-    viewport's, from the 3D view); ``info`` (if given) receives counts and the export time.
+    viewport's, from the 3D view); ``info`` (if given) receives counts and the export time;
+    ``meshes_read``: the meshes of an earlier export of this scene (engine.meshes.MeshCache,
+    the rendered viewport's), reused where the depsgraph did not change them.
     """
     t0 = time.perf_counter()
     scene = depsgraph.scene
@@ -110,18 +112,21 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
             continue
         M = np.array(inst.matrix_world, np.float64)
         if key not in meshes:
-            slots = [slot.material for slot in ob.material_slots]
-            me, local = None, None
-            try:
-                me = ob.to_mesh()
-                local = mesh_arrays(me) if me is not None else None
-                if not slots and me is not None:
-                    slots = list(me.materials)
-            except RuntimeError as ex:
-                warnings.append(f"Object '{ob.name}': cannot be converted to a mesh ({ex}); skipped")
-            finally:
-                if me is not None:
-                    ob.to_mesh_clear()
+            slots = [slot.material for slot in ob.material_slots] or list(data.materials)
+
+            def read(ob=ob):
+                me = None
+                try:
+                    me = ob.to_mesh()
+                    return mesh_arrays(me) if me is not None else None
+                except RuntimeError as ex:
+                    warnings.append(f"Object '{ob.name}': cannot be converted to a mesh ({ex}); skipped")
+                    return None
+                finally:
+                    if me is not None:
+                        ob.to_mesh_clear()
+
+            local = read() if meshes_read is None else meshes_read.local(key, ob, read)
             check_break()          # a conversion is the export's big unit of work: poll after each
             if local is None or len(local["material_index"]) == 0:
                 meshes[key] = None
@@ -150,8 +155,9 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None) -> Sce
                         x1 - x0, y1 - y0, shared=(sum(t * k for t, k in shared), sum(t for t, _ in shared),
                                                   sum(k for _, k in shared)))
 
-    geometry = place_instances([dict(meshes[key], instances=placed) for key, placed in instances.items() if placed],
-                               check_break)
+    entries = [dict(meshes[key], instances=placed) for key, placed in instances.items() if placed]
+    geometry = (place_instances(entries, check_break) if meshes_read is None
+                else meshes_read.geometry(entries, lambda e: place_instances(e, check_break)))
     if table.rows == []:
         table.get(None)  # keep at least one material row
 

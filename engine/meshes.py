@@ -81,3 +81,65 @@ def place_instances(entries: list, check_break=lambda: None) -> Geometry:
             [e["instances"] for e in shared], first_row=total)
         check_break()
     return geometry
+
+
+class MeshCache:
+    """What one export read of the meshes, for the next export of the same scene (the
+    rendered viewport's, after an edit): each mesh's local arrays (mesh_arrays) and the
+    Geometry placed from them.
+
+    A mesh is read again only when the depsgraph reports its object's or its data's geometry
+    as updated (:meth:`forget_updated`, called with the depsgraph before the export) or when
+    its vertex or face count differs from the one read.  An export that places the same
+    meshes with the same materials at the same matrices (a lamp, the world or a material
+    edited) hands back the previous Geometry object itself, so the Embree scene built over it
+    is kept too (core.accel.AcceleratorCache)."""
+
+    def __init__(self):
+        self._local: dict = {}        # mesh key -> (local arrays, vertex count, face count)
+        self._owners: dict = {}       # original object / mesh pointer -> mesh keys read for it
+        self._placement = None        # the last Geometry's placement (meshes, materials, matrices)
+        self._geometry = None
+        self.reads = 0                # meshes read (mesh_arrays) through this cache
+
+    def forget_updated(self, depsgraph) -> None:
+        """Drop the meshes whose object or data the depsgraph's updates say changed shape."""
+        for update in depsgraph.updates:
+            if not update.is_updated_geometry:
+                continue
+            data = update.id
+            original = getattr(data, "original", None) or data
+            for key in self._owners.pop(original.as_pointer(), ()):
+                self._local.pop(key, None)
+
+    def local(self, key, ob, read) -> dict | None:
+        """The local arrays of the mesh ``key`` of evaluated object ``ob``: the ones read
+        before if still valid, else ``read()``'s (None: nothing to read)."""
+        data = ob.data
+        counts = (len(data.vertices), len(data.polygons))
+        cached = self._local.get(key)
+        if cached is not None and cached[1] == counts:
+            return cached[0]
+        local = read()
+        self.reads += 1
+        if local is None:
+            return None
+        self._local[key] = (local, counts)
+        for owner in (ob.original or ob, data.original or data):
+            self._owners.setdefault(owner.as_pointer(), set()).add(key)
+        return local
+
+    def geometry(self, entries: list, place) -> Geometry:
+        """``place(entries)``'s Geometry, or the previous one when ``entries`` (per mesh its
+        local arrays, global materials and instances, as place_instances takes them) place
+        the same meshes, materials and matrices as last time."""
+        # The local arrays are compared as objects (held here, so a re-read mesh is never
+        # mistaken for the one before it), the rest by value.
+        placement = [(e["local"], e["material"].tobytes(), np.stack([m for m, _ in e["instances"]]).tobytes(),
+                      tuple(i for _, i in e["instances"])) for e in entries]
+        previous = self._placement
+        same = (self._geometry is not None and len(placement) == len(previous)
+                and all(a[0] is b[0] and a[1:] == b[1:] for a, b in zip(placement, previous)))
+        if not same:
+            self._geometry, self._placement = place(entries), placement
+        return self._geometry

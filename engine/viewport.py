@@ -5,9 +5,11 @@ to a :class:`ViewportSession`; ``engine/viewport_draw.py`` only uploads the
 :class:`Frame` it gets back into a GPU texture.  The session
 
 * exports the scene on the main thread (bpy is not thread-safe) when the depsgraph says
-  that scene data changed; a change of the view alone, or of the Kaustika settings alone,
+  that scene data changed, reading again only the meshes whose geometry changed
+  (engine.meshes.MeshCache); a change of the view alone, or of the Kaustika settings alone,
   restarts the render without exporting again (the 3D view is the camera, so camera
-  objects never cause an export);
+  objects never cause an export); renders of the same geometry share one Embree scene
+  (core.accel.AcceleratorCache);
 * renders with the same ``core.render.render`` and the same algorithm as F12, in a
   background thread (:class:`BackgroundRender`): one pass at a quarter of the resolution
   first, then the viewport's passes / time budget at full resolution;
@@ -348,6 +350,10 @@ class ViewportSession:
         self._scene_properties = None
         self.exports = 0
         self.closed = False
+        # The meshes read by the last export: an edit re-reads only the meshes it changed,
+        # and one that moves no mesh keeps the Geometry (and with it the Embree scene).
+        from .meshes import MeshCache
+        self.meshes = MeshCache()
         _sessions.add(self)
 
     def update(self, depsgraph, view: ViewState | None = None) -> None:
@@ -369,8 +375,9 @@ class ViewportSession:
         if self._scene is None or properties != self._scene_properties or data_changed(depsgraph):
             self._scene_properties = properties
             placeholder = Camera(filter_width=float(scene.render.filter_size))  # replaced per stage
+            self.meshes.forget_updated(depsgraph)
             try:
-                self._scene = export_mod.export(depsgraph, camera=placeholder)
+                self._scene = export_mod.export(depsgraph, camera=placeholder, meshes_read=self.meshes)
             except export_mod.ExportError as ex:
                 self._scene = None
                 self._show_error(str(ex))

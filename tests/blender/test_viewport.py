@@ -181,8 +181,38 @@ def test_scene_edit_restarts_and_next_frame_shows_it(bpy, session):
     bpy.context.view_layer.update()          # -> depsgraph_update_post -> session.update
     assert session.exports == exports + 1 and session.renderer.restarts == restarts + 1
     after = finished(session)
-    assert session.renderer.accelerators.builds == builds + 1    # a new export: a new Embree scene
+    # No mesh changed: none is read again, and the Embree scene is kept.
+    assert session.renderer.accelerators.builds == builds
     assert after[..., :3].mean() / before[..., :3].mean() == pytest.approx(4.0, rel=1e-4)
+
+
+def test_mesh_edits_read_again_only_what_changed(bpy, session):
+    """Moving the cube re-places the meshes without reading them; editing its vertices
+    reads the cube alone again; each shows in the next frame, and matches F12's render of
+    the edited scene (same seed)."""
+    from kaustika.core.render import render
+    from kaustika.engine import export
+    from kaustika.engine.viewport import viewport_settings
+    from kaustika.engine.properties import read_settings
+    before = finished(session)
+    reads, builds = session.meshes.reads, session.renderer.accelerators.builds
+    bpy.data.objects["Cube"].location.x += 1.0
+    bpy.context.view_layer.update()
+    moved = finished(session)
+    assert session.meshes.reads == reads and session.renderer.accelerators.builds == builds + 1
+    assert np.abs(moved - before).mean() > 1e-3
+    cube = bpy.data.meshes["Cube"]
+    for v in cube.vertices:
+        if v.co.z > 1.0:
+            v.co.z = 2.5            # a taller cube
+    cube.update()
+    bpy.context.view_layer.update()
+    taller = finished(session)
+    assert session.meshes.reads == reads + 1 and session.renderer.accelerators.builds == builds + 2
+    assert np.abs(taller - moved).mean() > 1e-3
+    f12, _ = render(export.export(bpy.context.evaluated_depsgraph_get()),
+                    viewport_settings(read_settings(bpy.context.scene)))
+    np.testing.assert_allclose(taller, f12[::-1], rtol=1e-4, atol=1e-5)
 
 
 def test_material_edit_shows_in_the_next_frame(bpy, session):
