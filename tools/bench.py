@@ -17,6 +17,8 @@ cannot run writes "not available: <reason>" instead of failing the run):
   14. media: equal-time relMSE beside Cycles on scenes/fog_caustic.blend (a volumetric caustic).
   15. subsurface: equal-time relMSE beside Cycles' Random Walk on the conformance suite's wax
       ball and wax slab lit from behind (scenes/conformance.py), rendered at 128x128.
+  16. viewport: from an edit (view, lamp, object, mesh) to the restarted render's first frame
+      on a 1.3 M-triangle mesh, beside a restart that keeps nothing (export + Embree build).
   8. cancellation: seconds from a stop request at a random time inside each phase (setup,
      photon tracing, tree build, gathering / camera passes; export) to the return, per
      algorithm, and the non-interruptible kd-tree build at 1e6 and 1e7 photons.
@@ -378,18 +380,14 @@ def _meminfo() -> str:
         return "?"
 
 
-def section_export(quick: bool) -> list[str]:
-    _bpy_with_kaustika()
+def _big_mesh_scene(subdiv: int):
+    """A fresh Blender scene of one smooth, UV-mapped bmesh ico sphere ("Big": 20 * 4^(s-1)
+    triangles: 8 -> 327,680, 9 -> 1,310,720), a camera looking at it from 5 m and a point
+    lamp ("Lamp"); returns (the sphere object, the evaluated depsgraph)."""
     import bmesh
     import bpy
     import numpy as np
-    try:
-        from kaustika.engine import export as kexport
-    except Exception as ex:
-        raise NotAvailable(f"engine/export.py cannot be imported ({ex})")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    # bmesh's ico sphere with subdivisions s has 20 * 4^(s-1) triangles: 8 -> 327,680, 9 -> 1,310,720.
-    subdiv = 8 if quick else 9
     me = bpy.data.meshes.new("Big")
     bm = bmesh.new()
     try:
@@ -407,8 +405,19 @@ def section_export(quick: bool) -> list[str]:
     bpy.context.scene.collection.objects.link(cam)
     bpy.context.scene.camera = cam
     lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    lamp.location = (3.0, -3.0, 3.0)
     bpy.context.scene.collection.objects.link(lamp)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
+    return ob, bpy.context.evaluated_depsgraph_get()
+
+
+def section_export(quick: bool) -> list[str]:
+    _bpy_with_kaustika()
+    import numpy as np
+    try:
+        from kaustika.engine import export as kexport
+    except Exception as ex:
+        raise NotAvailable(f"engine/export.py cannot be imported ({ex})")
+    ob, depsgraph = _big_mesh_scene(8 if quick else 9)
 
     def blender_own():
         """What any exporter must at least do: to_mesh and foreach_get of the same arrays
@@ -1405,6 +1414,100 @@ def section_instances(runs: int = 2) -> list[str]:
     return lines
 
 
+def section_viewport(quick: bool, size=(320, 240), runs: int = 2) -> list[str]:
+    """issue 18 item 1: how soon the rendered viewport shows an edit on a big mesh.  Each
+    edit goes through engine.viewport.ViewportSession as Blender's view_update / view_draw
+    hand it over; the peer is, in the same run, what a restart cost with nothing kept
+    (export the scene and build its render context, Embree included), which every restart
+    paid before the session kept its meshes and Embree scene."""
+    _bpy_with_kaustika()
+    import bpy
+    import mathutils
+    from kaustika.core.integrators.common import RenderContext
+    from kaustika.core.progress import RenderStats
+    from kaustika.core.render import load_kernels
+    from kaustika.engine import export as kexport
+    from kaustika.engine.viewport import ViewportSession, ViewState
+    load_kernels()
+    big, depsgraph = _big_mesh_scene(8 if quick else 9)
+    scene = bpy.context.scene
+    scene.render.engine = "KAUSTIKA"
+    scene.kaustika.algorithm, scene.kaustika.viewport_passes, scene.kaustika.viewport_time = "pt", 2, 0.0
+    lamp = bpy.data.objects["Lamp"]
+    lamp.data.energy = 500.0
+    bpy.context.view_layer.update()
+    width, height = size
+
+    def view(dx):
+        cam = scene.camera.evaluated_get(depsgraph)
+        matrix = mathutils.Matrix.Translation((dx, 0.0, 0.0)) @ cam.matrix_world.inverted()
+        return ViewState.from_matrices(matrix, cam.calc_matrix_camera(depsgraph, x=width, y=height), width, height)
+
+    session = ViewportSession()
+    session.update(depsgraph, view(0.0))
+    session.renderer.wait(timeout=600)
+
+    def on_update(_scene, graph):
+        session.update(graph)
+
+    def timed(edit):
+        t0 = time.perf_counter()
+        edit()
+        while session.frame() is None or session.frame().generation != session.renderer.generation:
+            time.sleep(0.002)
+        first = time.perf_counter() - t0
+        session.renderer.wait(timeout=600)
+        return first, time.perf_counter() - t0
+
+    def vertex_edit():
+        co = big.data.vertices[0].co
+        co.z += 0.01
+        big.data.update()
+        bpy.context.view_layer.update()
+
+    moves = iter(range(1, 1000))
+    edits = [("view moved", lambda: session.update_view(view(0.05 * next(moves)))),
+             ("lamp edited (energy)", lambda: (setattr(lamp.data, "energy", lamp.data.energy * 1.5),
+                                              bpy.context.view_layer.update())),
+             ("object moved", lambda: (setattr(big, "location", (big.location.x + 0.01, 0.0, 0.0)),
+                                       bpy.context.view_layer.update())),
+             ("mesh edited (a vertex)", vertex_edit)]
+    bpy.app.handlers.depsgraph_update_post.append(on_update)
+    try:
+        results = {name: [] for name, _ in edits}
+        for _ in range(runs):
+            for name, edit in edits:
+                results[name].append(timed(edit))
+    finally:
+        bpy.app.handlers.depsgraph_update_post.remove(on_update)
+        session.free()
+    scratch = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        core_scene = kexport.export(bpy.context.evaluated_depsgraph_get())
+        RenderContext(core_scene, RenderStats())
+        scratch.append(time.perf_counter() - t0)
+    nothing_kept = min(scratch)
+    triangles = core_scene.geometry.count
+    rows = []
+    for name, _ in edits:
+        first = min(f for f, _ in results[name])
+        done = min(d for _, d in results[name])
+        rows.append(f"| {name} | {first:.3f} | {done:.3f} | {first / nothing_kept:.3f} |")
+    return [f"One smooth ico sphere of {triangles:,} triangles, a point lamp, the viewport {width}x{height} px "
+            "through `engine.viewport.ViewportSession` (as Blender's view_update / view_draw feed it; depsgraph "
+            f"updates through `depsgraph_update_post`), `pt`, 2 viewport passes after a 1/4-resolution pass, one "
+            f"process. Each edit {runs} times, best reported. First frame = from the edit to the first image of "
+            "the restarted render; done = to the viewport's last pass. Peer, same run: export + render context "
+            f"(Embree build included) from scratch, what every restart paid with nothing kept: {nothing_kept:.2f} s "
+            f"(best of {', '.join(f'{t:.2f}' for t in scratch)}).", "",
+            "| edit | first frame [s] | done [s] | first frame / nothing kept |", "| --- | --- | --- | --- |",
+            *rows, "",
+            "- View moves and lamp, world or material edits keep the meshes and the Embree scene; moving an object "
+            "places the meshes again and builds Embree; a mesh edit reads that mesh again (engine.meshes.MeshCache, "
+            "core.accel.AcceleratorCache)."]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Kaustika benchmarks -> BENCHMARKS.md")
     ap.add_argument("--budget", type=float, default=30.0, help="equal-time budget in seconds (default 30)")
@@ -1436,6 +1539,8 @@ def main(argv=None) -> int:
          lambda: section_media(args.budget, args.quick)),
         (f"15. Subsurface scattering: wax at equal time beside Cycles' Random Walk ({args.budget:g} s)",
          lambda: section_subsurface(args.budget, args.quick)),
+        ("16. Rendered viewport: from an edit to the next frame on a 1.3 M-triangle mesh",
+         lambda: section_viewport(args.quick)),
     ]
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     previous = _existing_sections(args.out)
