@@ -76,14 +76,13 @@ def split(bsdf, materials: Materials):
     The other lobes' BSDF keeps its lobe choice unnormalised (it sums to 1 - q), so its
     samples, drawn with a first random number u below 1 - q (the rows with u >= 1 - q take
     the subsurface lobe, ``entering``), and its pdfs are those of the whole mixture: light
-    sampling's MIS sees the true density of a BSDF-sampled continuation."""
-    wc = channel_weights(materials, bsdf.mat)
-    share = wc.mean(axis=1)
-    p = bsdf.p.copy()
-    q = p[:, 0] * share
-    p[:, 0] -= q
-    rest = bsdf._with(diffuse_color=bsdf.diffuse_color * (1.0 - wc), diffuse_base=bsdf.diffuse_base * (1.0 - wc), p=p)
-    weight = wc * bsdf.diffuse_color * bsdf.coat_wo / np.where(q > 0.0, q, 1.0)[:, None]
+    sampling's MIS sees the true density of a BSDF-sampled continuation (SK.split_rows, on a
+    copy of the rows)."""
+    rest = bsdf._with()                      # a copy of the rows: the caller's bsdf stays as it was
+    params, rows = rest.parameter_rows()
+    table = np.ascontiguousarray(channel_weights(materials, np.arange(materials.count)), np.float64)
+    q, weight = np.empty(rest.n), np.empty((rest.n, 3))
+    SK.split_rows(params, rows, np.ascontiguousarray(rest.mat, np.int64), table, q, weight)
     return rest, q, weight
 
 
@@ -193,6 +192,7 @@ def warm_up() -> None:
     z = np.tile([0.0, 0.0, 1.0], (1, 1))
     b = BSDF(_WHITE_LAMBERT, np.zeros(1, np.int64), z, z, z)
     params, rows = b.parameter_rows()
+    SK.split_rows(params.copy(), rows, np.zeros(1, np.int64), np.zeros((1, 3)), np.empty(1), np.empty((1, 3)))
     wi, ok = np.empty((1, 3)), np.empty(1, np.bool_)
     SK.enter(params, rows, np.full((1, 2), 0.5), wi, ok)
     one3, g = np.full((1, 3), 0.5), np.zeros(1)

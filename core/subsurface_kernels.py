@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 
-from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR
+from .bsdf_kernels import ggx_sample_visible, to_world, vec, WOL, NG, A2, IOR, P, DIFFUSE_COLOR, DIFFUSE_BASE, COAT_WO
 from .embree import INVALID_ID, RAYHIT_WORDS
 from .jit import borrowed, device, kernel
 from .media_kernels import hg_pdf, hg_sample_mu
@@ -113,6 +113,29 @@ def enter(params, rows, u, wi_out, ok):
         for c in range(3):
             wi_out[i, c] = w[c] / norm if norm > 0.0 else 0.0
         ok[i] = norm > 0.0 and (wi_out[i, 0] * ng[0] + wi_out[i, 1] * ng[1] + wi_out[i, 2] * ng[2]) < 0.0
+
+
+@kernel
+def split_rows(params, rows, mat, channel_weight, q_out, weight_out):
+    """The subsurface lobe taken out of the diffuse base of parameter rows ``rows`` of
+    ``params`` (core.bsdf_kernels' columns; core.subsurface.split): with w the row's
+    material's channel_weight, the diffuse colour and base keep (1 - w), the diffuse lobe's
+    choice probability gives q = p_diffuse * mean(w) to the subsurface lobe, whose sample
+    weight is w * diffuse colour * coat transmission / q (0 rows where q is 0)."""
+    for j in range(len(rows)):
+        r = rows[j]
+        m = mat[j]
+        w0, w1, w2 = channel_weight[m, 0], channel_weight[m, 1], channel_weight[m, 2]
+        q = params[r, P] * (w0 + w1 + w2) / 3.0
+        params[r, P] -= q
+        q_out[j] = q
+        den = q if q > 0.0 else 1.0
+        for c in range(3):
+            w = w0 if c == 0 else (w1 if c == 1 else w2)
+            dc = params[r, DIFFUSE_COLOR + c]
+            weight_out[j, c] = w * dc * params[r, COAT_WO + c] / den
+            params[r, DIFFUSE_COLOR + c] = dc * (1.0 - w)
+            params[r, DIFFUSE_BASE + c] *= 1.0 - w
 
 
 @kernel
@@ -192,21 +215,21 @@ def uniform(state, i):
 
 
 @device
-def sample_step(i, b, sigma_t, alpha, g, throughput, position, direction, entry_p, entry_n, v, phase_log, fraction,
-                have_opposite, opposite, u):
+def sample_step(i, b, st, gi, p0, p1, position, direction, entry_p, entry_n, v, phase_log, fraction, have_opposite,
+                opposite, u0, u1, u2, u3, u4, u5):
     """The next step of row i (Cycles' subsurface_random_walk): after the first, a new
     direction -- Henyey-Greenstein about the last one, or with the guided share Dwivedi's
     distribution about the entry normal N (towards the entry plane, or, where an opposite
     surface was found, with probability 1 / (1 + exp((D - 2x) / v)) away from it, x the
     depth below the entry plane, D the opposite surface's) -- then the distance, exponential
-    in the chosen channel's sigma_t, stretched by (1 -+ cos / v) on guided steps.  Returns
+    in the chosen channel's sigma_t, stretched by (1 -+ cos / v) on guided steps; st, gi
+    and p0, p1 are the step's medium (step_medium) and channel probabilities (channel_pdf),
+    u0 .. u5 its random numbers.  Returns
     (distance, distance to trace, forward and backward pdf factors and stretchings, the
     backward share, the guided share) for advance_step's MIS.  The first step traces at
     least 10 / min(sigma_t) to look for the opposite surface."""
-    st, _, gi = step_medium(sigma_t, alpha, g, i, b)
     gf = fraction[i] if b <= SIMILARITY_LEVEL else 0.75
-    p0, p1, _ = channel_pdf(throughput, alpha, i)
-    c = 0 if u[0] < p0 else (1 if u[0] < p0 + p1 else 2)
+    c = 0 if u0 < p0 else (1 if u0 < p0 + p1 else 2)
     sst = st[c]
     ff = bf = back = 0.0
     fs = bs = 1.0
@@ -214,25 +237,25 @@ def sample_step(i, b, sigma_t, alpha, g, throughput, position, direction, entry_
         vi, lg = v[i], phase_log[i]
         n = (entry_n[i, 0], entry_n[i, 1], entry_n[i, 2])
         d = (direction[i, 0], direction[i, 1], direction[i, 2])
-        guided = u[2] < gf
+        guided = u2 < gf
         backward = False
         if have_opposite[i]:
             x = ((position[i, 0] - entry_p[i, 0]) * -n[0] + (position[i, 1] - entry_p[i, 1]) * -n[1]
                  + (position[i, 2] - entry_p[i, 2]) * -n[2])
             x = min(max(x, 0.0), opposite[i])
             back = 1.0 / (1.0 + math.exp(min((opposite[i] - 2.0 * x) / vi, 700.0)))
-            backward = u[3] < back
+            backward = u3 < back
         if guided:
-            cos_t = vi - (vi + 1.0) * math.exp(-u[4] * lg)
+            cos_t = vi - (vi + 1.0) * math.exp(-u4 * lg)
             if backward:
                 cos_t = -cos_t
             cos_t = min(max(cos_t, -1.0), 1.0)
             frame = n
         else:
-            cos_t = hg_sample_mu(gi, u[4])
+            cos_t = hg_sample_mu(gi, u4)
             frame = d
         sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-        phi = 2.0 * math.pi * u[5]
+        phi = 2.0 * math.pi * u5
         tt, ss = orthonormal_basis(frame)
         cx, cy = sin_t * math.cos(phi), sin_t * math.sin(phi)
         w = (cx * tt[0] + cy * ss[0] + cos_t * frame[0], cx * tt[1] + cy * ss[1] + cos_t * frame[1],
@@ -247,20 +270,19 @@ def sample_step(i, b, sigma_t, alpha, g, throughput, position, direction, entry_
             sst *= bs if backward else fs
         for k in range(3):
             direction[i, k] = w[k]
-    t = -math.log(max(1.0 - u[1], 1e-300)) / max(sst, 1e-300)
+    t = -math.log(max(1.0 - u1, 1e-300)) / max(sst, 1e-300)
     trace = max(t, 10.0 / max(min(st[0], min(st[1], st[2])), 1e-300)) if b == 0 else t
     return t, trace, ff, bf, fs, bs, back, gf
 
 
 @device
-def advance_step(i, b, sigma_t, alpha, g, throughput, position, direction, have_opposite, tj, hit, ff, bf, fs, bs,
+def advance_step(i, b, st, ss, p0, p1, p2, throughput, position, direction, have_opposite, tj, hit, ff, bf, fs, bs,
                  back, gf):
     """Row i's step over distance tj (to the surface where ``hit``): the throughput times its
     value over the pdf of all the ways the step could have been drawn (Cycles: classic,
-    guided and backward-guided, times the three channels, by the balance heuristic), and the
-    new position; returns the status, WALKING, EXITED or LOST, and the bounce count after it."""
-    st, ss, _ = step_medium(sigma_t, alpha, g, i, b)
-    p0, p1, p2 = channel_pdf(throughput, alpha, i)
+    guided and backward-guided, times the three channels, by the balance heuristic; the
+    medium and the channel probabilities sample_step drew it with), and the new position;
+    returns the status, WALKING, EXITED or LOST, and the bounce count after it."""
     num0 = num1 = num2 = 0.0
     den = 0.0
     for c in range(3):
@@ -328,7 +350,6 @@ def walk_rows(fn, scenes, first, prim_rows, rows, mat, state, sigma_t, alpha, g,
     ray = words[skip:skip + RAYHIT_WORDS]
     ids = ray.view(np.uint32)
     address = ray.ctypes.data
-    u = np.empty(6)
     rays = 0
     for j in range(len(rows)):
         i = rows[j]
@@ -338,11 +359,13 @@ def walk_rows(fn, scenes, first, prim_rows, rows, mat, state, sigma_t, alpha, g,
             continue
         b = 0
         for step in range(MAX_BOUNCES + 1):
-            for k in range(6):
-                u[k] = uniform(state, i)
-            t, trace, ff, bf, fs, bs, back, gf = sample_step(i, b, sigma_t, alpha, g, throughput, position, direction,
-                                                             entry_p, entry_n, v, phase_log, fraction, have_opposite,
-                                                             opposite, u)
+            st, ss, gi = step_medium(sigma_t, alpha, g, i, b)
+            p0, p1, p2 = channel_pdf(throughput, alpha, i)
+            u0, u1, u2 = uniform(state, i), uniform(state, i), uniform(state, i)
+            u3, u4, u5 = uniform(state, i), uniform(state, i), uniform(state, i)
+            t, trace, ff, bf, fs, bs, back, gf = sample_step(i, b, st, gi, p0, p1, position, direction, entry_p, entry_n,
+                                                             v, phase_log, fraction, have_opposite, opposite, u0, u1,
+                                                             u2, u3, u4, u5)
             ray[0], ray[1], ray[2], ray[3] = position[i, 0], position[i, 1], position[i, 2], 0.0
             ray[4], ray[5], ray[6], ray[7] = direction[i, 0], direction[i, 1], direction[i, 2], 0.0
             ray[8] = min(trace, 3.0e38)
@@ -360,7 +383,7 @@ def walk_rows(fn, scenes, first, prim_rows, rows, mat, state, sigma_t, alpha, g,
                                + (position[i, 1] + t_hit * direction[i, 1] - entry_p[i, 1]) * -entry_n[i, 1]
                                + (position[i, 2] + t_hit * direction[i, 2] - entry_p[i, 2]) * -entry_n[i, 2])
                 hit = t_hit < t
-            status, b = advance_step(i, b, sigma_t, alpha, g, throughput, position, direction, have_opposite,
+            status, b = advance_step(i, b, st, ss, p0, p1, p2, throughput, position, direction, have_opposite,
                                      t_hit if hit else t, hit, ff, bf, fs, bs, back, gf)
             if status == EXITED:
                 exit_prim[i] = prim_rows[first[mat[i]] + ids[17]]
