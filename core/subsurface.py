@@ -162,6 +162,7 @@ class WalkScenes:
         self._scenes = embree.TriangleScenes(
             [corners[self.first[m]:last[m]] if walking[m] else None for m in range(count)], lib)
         self.handles = self._scenes.handles
+        self.built_for = (id(geometry), id(materials))    # walk_scenes rebuilds for others
 
     def close(self) -> None:
         self._scenes.close()
@@ -173,10 +174,10 @@ _SCENES_LOCK = threading.Lock()
 
 def walk_scenes(accel, geometry, materials: Materials) -> WalkScenes:
     """The accelerator's WalkScenes, built on the first walk of a render (threads of one
-    render share them)."""
+    render share them), again if the geometry or the materials are other objects."""
     with _SCENES_LOCK:
         scenes = _SCENES.get(accel)
-        if scenes is None:
+        if scenes is None or scenes.built_for != (id(geometry), id(materials)):
             scenes = _SCENES[accel] = WalkScenes(geometry, materials)
         return scenes
 

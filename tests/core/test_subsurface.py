@@ -10,6 +10,8 @@
 * Radii of 1e-4 and 1e4 (mean free paths 1e-5 and 1e3 times the sphere) stay finite and
   never gain energy.
 * The other algorithms render the subsurface share as diffuse and say so.
+* The walks' Embree scenes hold their material's triangles alone, as the accelerator's rows
+  (instanced and mirrored rows too).
 """
 import numpy as np
 import pytest
@@ -102,3 +104,50 @@ def test_extreme_radii_stay_finite_without_gain(radius):
 def test_other_algorithms_render_subsurface_as_diffuse_with_a_warning():
     _, stats = run(sss_furnace(size=8), algorithm="pm", passes=1, global_photons=2000, caustic_photons=2000)
     assert any("subsurface scattering is rendered as diffuse: pm" in w for w in stats.warnings), stats.warnings
+
+
+def test_walk_scenes_see_their_material_alone_with_the_accelerators_rows():
+    """The walks trace their own material's triangles (core.subsurface.WalkScenes: an Embree
+    scene per subsurface material, instanced rows placed in world space): where the
+    accelerator's first hit is a row of the subsurface material, the walk scene reports the
+    same row and barycentrics (mirrored instances too); the floor of another material has
+    no scene."""
+    import dataclasses
+
+    from test_instanced_accel import instanced_geometry
+
+    from kaustika.core import embree, subsurface
+    from kaustika.core.accel import Accelerator
+    if embree.library() is None:
+        pytest.skip(f"no Embree 4 library: {embree.unavailable()}")
+    geo = instanced_geometry()
+    geo = dataclasses.replace(geo, material=np.ones(2, np.int32))     # the floor: material 1
+    mats = Materials.from_rows([dict(name="wax", base_color=(0.8, 0.8, 0.8), subsurface=1.0,
+                                     subsurface_radius=(1.0, 1.0, 1.0), subsurface_scale=1.0),
+                                dict(name="floor", base_color=(0.5, 0.5, 0.5))])
+    scenes = subsurface.WalkScenes(geo, mats)
+    assert scenes.handles[0] != 0 and scenes.handles[1] == 0
+    assert len(scenes.prim_rows) == geo.count - 2 and np.all(geo.material_of(scenes.prim_rows) == 0)
+    rng = np.random.default_rng(4)
+    n = 20_000
+    o = rng.uniform(-4.0, 4.0, (n, 3)).astype(np.float32)
+    d = rng.normal(size=(n, 3))
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    accel = Accelerator(geo, 8.0)
+    h = accel.intersect(o, d)
+    prim, t, u, v = np.empty(n, np.int64), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+    embree.intersect_rays(scenes.intersect1, int(scenes.handles[0]), o, d, np.full(n, np.inf, np.float32),
+                          np.zeros(1, np.int64), np.zeros(1, np.bool_), prim, t, u, v)
+    on_wax = h.prim >= 2
+    rows = np.where(prim >= 0, scenes.prim_rows[scenes.first[0] + np.maximum(prim, 0)], -1)
+    mirrored_rows = np.concatenate([geo.instances.first_row[k] + np.arange(len(geo.instances.vertices))
+                                    for k in np.nonzero(geo.instances.mirrored)[0]])
+    assert on_wax.sum() > 1000 and np.isin(h.prim[on_wax], mirrored_rows).sum() > 20
+    assert np.all(rows[on_wax] == h.prim[on_wax])
+    assert np.allclose(u[on_wax], h.u[on_wax], atol=1e-3) and np.allclose(v[on_wax], h.v[on_wax], atol=1e-3)
+    # Rays that meet the floor first go on to the wax behind it, or miss.
+    floor = h.prim >= 0
+    floor[h.prim >= 2] = False
+    assert np.all((rows[floor] >= 2) | (rows[floor] == -1)) and np.any(rows[floor] >= 2)
+    scenes.close()
+    accel.close()
