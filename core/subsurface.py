@@ -100,7 +100,7 @@ def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
              np.zeros((0, 3)))
     if n == 0:
         return empty
-    scenes = walk_scenes(accel, geometry, materials)
+    scenes = walk_scenes(geometry, materials)
     params, prow = bsdf.parameter_rows()
     direction = np.empty((n, 3))
     ok = np.empty(n, np.bool_)
@@ -147,8 +147,7 @@ class WalkScenes:
             raise RuntimeError(f"subsurface walks need embreex's Embree 4 library: {embree.unavailable()}")
         self.intersect1 = lib.intersect1
         count = materials.count
-        weight = getattr(materials, "subsurface", None)
-        walking = np.zeros(count, bool) if weight is None or len(weight) != count else np.asarray(weight) > 0.0
+        walking = _walking(materials)
         all_rows = np.arange(geometry.count, dtype=np.int64)
         row_mat = np.asarray(geometry.material_of(all_rows), np.int64) if geometry.count else all_rows
         keep = walking[row_mat] if geometry.count else np.zeros(0, bool)
@@ -162,24 +161,39 @@ class WalkScenes:
         self._scenes = embree.TriangleScenes(
             [corners[self.first[m]:last[m]] if walking[m] else None for m in range(count)], lib)
         self.handles = self._scenes.handles
-        self.built_for = (id(geometry), id(materials))    # walk_scenes rebuilds for others
 
     def close(self) -> None:
         self._scenes.close()
 
 
-_SCENES = weakref.WeakKeyDictionary()     # accelerator -> its WalkScenes (built once a render)
+def _walking(materials: Materials) -> np.ndarray:
+    """Per material, whether it has subsurface (walks enter it)."""
+    weight = getattr(materials, "subsurface", None)
+    if weight is None or len(weight) != materials.count:
+        return np.zeros(materials.count, bool)
+    return np.asarray(weight) > 0.0
+
+
+# id(Geometry) -> (a weak reference to it, the materials with subsurface, its WalkScenes);
+# an entry goes with its Geometry (Geometry, a dataclass, is not hashable).
+_SCENES: dict = {}
 _SCENES_LOCK = threading.Lock()
 
 
-def walk_scenes(accel, geometry, materials: Materials) -> WalkScenes:
-    """The accelerator's WalkScenes, built on the first walk of a render (threads of one
-    render share them), again if the geometry or the materials are other objects."""
+def walk_scenes(geometry, materials: Materials) -> WalkScenes:
+    """The WalkScenes of ``geometry`` for the materials that have subsurface, built on the
+    first walk over it and kept while the Geometry object lives: threads of one render share
+    them, and so do the rendered viewport's restarts, which keep the Geometry object (and its
+    Embree scene, core.accel.AcceleratorCache) across view moves and edits of the materials;
+    built again where other materials have subsurface."""
+    walking = _walking(materials).tobytes()
+    gid = id(geometry)
     with _SCENES_LOCK:
-        scenes = _SCENES.get(accel)
-        if scenes is None or scenes.built_for != (id(geometry), id(materials)):
-            scenes = _SCENES[accel] = WalkScenes(geometry, materials)
-        return scenes
+        entry = _SCENES.get(gid)
+        if entry is None or entry[0]() is not geometry or entry[1] != walking:
+            ref = weakref.ref(geometry, lambda _, gid=gid: _SCENES.pop(gid, None))
+            entry = _SCENES[gid] = (ref, walking, WalkScenes(geometry, materials))
+        return entry[2]
 
 
 def exit_bsdf(d_out, ng, ns):

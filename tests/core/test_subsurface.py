@@ -151,3 +151,40 @@ def test_walk_scenes_see_their_material_alone_with_the_accelerators_rows():
     assert np.all((rows[floor] >= 2) | (rows[floor] == -1)) and np.any(rows[floor] >= 2)
     scenes.close()
     accel.close()
+
+
+def test_walk_scenes_follow_a_material_edit_on_the_same_geometry():
+    """The rendered viewport keeps the accelerator and the Geometry object across material
+    edits (core.accel.AcceleratorCache): a material that gains subsurface gets its walk
+    scene, and the walks reach its surface (the furnace sphere keeps radiance 1)."""
+    from kaustika.core.accel import AcceleratorCache
+    scene = sss_furnace(weight=0.0, size=8)
+    cache = AcceleratorCache()
+    try:
+        render(scene, RenderSettings().replace(algorithm="pt", max_depth=64, passes=2, seed=3), accelerators=cache)
+        mats = scene.materials
+        edited = Materials.from_rows([dict(name="furnace", base_color=(0, 0, 0), specular=0.0, emission=(1, 1, 1)),
+                                      dict(name="wax", base_color=(1, 1, 1), specular=0.0, roughness=0.0,
+                                           subsurface=1.0, subsurface_radius=(4.0, 4.0, 4.0), subsurface_scale=1.0)])
+        assert mats.subsurface[1] == 0.0
+        scene2 = Scene(geometry=scene.geometry, materials=edited, camera=scene.camera)
+        img, stats = render(scene2, RenderSettings().replace(algorithm="pt", max_depth=64, passes=16, seed=3),
+                            accelerators=cache)
+        assert cache.builds == 1
+        rgb = img[2:6, 2:6, :3].reshape(-1, 3)
+        err = rgb.std(axis=0) / np.sqrt(len(rgb))
+        assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
+    finally:
+        cache.close()
+
+
+def test_walk_scenes_are_kept_per_geometry_and_rebuilt_for_other_subsurface_materials():
+    from kaustika.core import subsurface
+    scene = sss_furnace(size=8)
+    geo, mats = scene.geometry, scene.materials
+    a = subsurface.walk_scenes(geo, mats)
+    assert subsurface.walk_scenes(geo, Materials.from_rows([dict(name="furnace"), dict(name="wax", subsurface=0.5)])) is a
+    assert a.handles[0] == 0 and a.handles[1] != 0
+    both = Materials.from_rows([dict(name="furnace", subsurface=1.0), dict(name="wax", subsurface=1.0)])
+    b = subsurface.walk_scenes(geo, both)
+    assert b is not a and b.handles[0] != 0 and b.handles[1] != 0
