@@ -171,6 +171,8 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None, meshes
     out = Scene(geometry=geometry, materials=table.materials(), lights=lights, camera=cam,
                 world_radiance=world, world_texture=world_tex, warnings=list(dict.fromkeys(warnings)),
                 media=table.media(), world_medium=-1 if world_medium is None else world_medium)
+    if meshes_read is not None:
+        meshes_read.scene_made(out.geometry)
     if info is not None:
         info.update(triangles=geometry.count, instances=n_instances,
                     meshes=sum(1 for v in meshes.values() if v is not None),

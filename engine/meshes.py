@@ -143,3 +143,10 @@ class MeshCache:
         if not same:
             self._geometry, self._placement = place(entries), placement
         return self._geometry
+
+    def scene_made(self, geometry: Geometry) -> None:
+        """The Geometry the export's core Scene holds: what it made of the one placed here
+        (core.scene.Scene widens the UVs for materials that need surface attributes and
+        writes emissive instances out), returned next time in its place.  Doing that again is
+        a no-op, so the Geometry, and the Embree scene over it, stays the same object."""
+        self._geometry = geometry

@@ -183,6 +183,17 @@ def test_scene_edit_restarts_and_next_frame_shows_it(bpy, session):
     after = finished(session)
     # No mesh changed: none is read again, and the Embree scene is kept.
     assert session.renderer.accelerators.builds == builds
+    # So too when the core scene widens the rows' surface attributes (a rough dielectric
+    # needs more than the UV at every hit: core.scene.Scene makes a new Geometry of them).
+    nodes = bpy.data.materials["Grey"].node_tree.nodes["Principled BSDF"]
+    nodes.inputs["Transmission Weight"].default_value, nodes.inputs["Roughness"].default_value = 1.0, 0.3
+    bpy.context.view_layer.update()
+    finished(session)
+    builds = session.renderer.accelerators.builds
+    bpy.data.lights["Lamp"].energy *= 0.5
+    bpy.context.view_layer.update()
+    finished(session)
+    assert session.renderer.accelerators.builds == builds
     assert after[..., :3].mean() / before[..., :3].mean() == pytest.approx(4.0, rel=1e-4)
 
 
