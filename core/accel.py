@@ -77,7 +77,10 @@ def warm_up() -> None:
 class Accelerator:
     CHUNK = 1 << 15
 
-    def __init__(self, geometry: Geometry, scene_radius: float, threads: int | None = None):
+    def __init__(self, geometry: Geometry, scene_radius: float, threads: int | None = None,
+                 reuse: "Accelerator | None" = None):
+        """``reuse``: an earlier accelerator whose per-mesh Embree BVHs serve this geometry's
+        instanced meshes of equal token (core.embree.InstancedScene)."""
         self.geometry = geometry
         self.scene_radius = float(scene_radius)
         # A spawned ray's origin moves rel_offset (|p|_inf + offset_floor) off the surface.
@@ -106,7 +109,8 @@ class Accelerator:
             why = embree.unavailable()
             if lib is not None:
                 try:
-                    self._instanced = embree.InstancedScene(geometry, lib)
+                    self._instanced = embree.InstancedScene(
+                        geometry, lib, reuse=reuse._instanced if reuse is not None else None)
                     self.instanced = True
                     self.instances_traced = geometry.instances.count
                 except embree.EmbreeError as ex:
@@ -122,6 +126,11 @@ class Accelerator:
             self._embree = rtcore_scene.EmbreeScene()
             corners = self.vertices if geometry.instances is None else geometry.world_corners(np.arange(geometry.count))
             TriangleMesh(self._embree, corners)
+
+    @property
+    def meshes_built(self) -> int:
+        """BVHs of instanced meshes this accelerator built (not taken over from ``reuse``)."""
+        return self._instanced.meshes_built if self._instanced is not None else 0
 
     def with_scene_radius(self, scene_radius: float) -> "Accelerator":
         """This accelerator's Embree scene for another render of the same geometry in a scene
@@ -277,15 +286,18 @@ class AcceleratorCache:
         self._lock = threading.Lock()
         self._geometry = None
         self._accel: Accelerator | None = None
-        self.builds = 0
+        self.builds = 0           # Embree scenes built
+        self.mesh_builds = 0      # BVHs of instanced meshes among them (the others were kept)
 
     def get(self, geometry: Geometry, scene_radius: float) -> Accelerator:
         with self._lock:
             if self._geometry is not geometry:
+                # The meshes of equal token keep their BVHs (the viewport's object moves).
+                accel = Accelerator(geometry, scene_radius, reuse=self._accel)
                 self._close()
-                self._accel = Accelerator(geometry, scene_radius)
-                self._geometry = geometry
+                self._accel, self._geometry = accel, geometry
                 self.builds += 1
+                self.mesh_builds += accel.meshes_built
             return self._accel.with_scene_radius(scene_radius)
 
     def close(self) -> None:

@@ -76,11 +76,13 @@ class _Library:
         self.new_device = bind("rtcNewDevice", P, ctypes.c_char_p)
         self.device_property = bind("rtcGetDeviceProperty", ctypes.c_ssize_t, P, I)
         self.release_device = bind("rtcReleaseDevice", None, P)
+        self.retain_device = bind("rtcRetainDevice", None, P)
         self.device_error = bind("rtcGetDeviceError", I, P)
         self.new_scene = bind("rtcNewScene", P, P)
         self.set_scene_flags = bind("rtcSetSceneFlags", None, P, I)
         self.commit_scene = bind("rtcCommitScene", None, P)
         self.release_scene = bind("rtcReleaseScene", None, P)
+        self.retain_scene = bind("rtcRetainScene", None, P)
         self.new_geometry = bind("rtcNewGeometry", P, P, I)
         self.new_buffer = bind("rtcSetNewGeometryBuffer", P, P, I, U, I, P, P)
         self.set_instanced_scene = bind("rtcSetGeometryInstancedScene", None, P, P)
@@ -126,23 +128,43 @@ class EmbreeError(RuntimeError):
 
 
 class InstancedScene:
-    """The Embree scene of a Geometry with ``instances`` (core.scene.Instances)."""
+    """The Embree scene of a Geometry with ``instances`` (core.scene.Instances).
 
-    def __init__(self, geometry, lib: _Library):
+    ``reuse``: an earlier InstancedScene whose mesh BVHs are taken over (retained: Embree
+    counts references) for the meshes of equal token (Instances.mesh_tokens), on its
+    device; only the other meshes and the top-level scene of instances are built (the
+    rendered viewport after an object moved)."""
+
+    def __init__(self, geometry, lib: _Library, reuse: "InstancedScene | None" = None):
         inst = geometry.instances
         self.lib = lib
         self.scene = None
-        self.device = lib.new_device(None)
+        kept = reuse.by_token if reuse is not None and reuse.device else {}
+        if kept:
+            self.device = reuse.device
+            lib.retain_device(self.device)
+        else:
+            self.device = lib.new_device(None)
         if not self.device:
             raise EmbreeError("rtcNewDevice failed")
         self.meshes = []
+        self.by_token: dict = {}
+        self.meshes_built = 0
+        tokens = inst.mesh_tokens if len(inst.mesh_tokens) == inst.meshes else (None,) * inst.meshes
         try:
             self.scene = self._new_scene()
-            for local in inst.local:
-                mesh = self._new_scene()
-                self._add_triangles(mesh, local, 0)
-                self._commit(mesh)
+            for local, token in zip(inst.local, tokens):
+                mesh = kept.get(token) if token is not None else None
+                if mesh is not None:
+                    lib.retain_scene(mesh)
+                else:
+                    mesh = self._new_scene()
+                    self._add_triangles(mesh, local, 0)
+                    self._commit(mesh)
+                    self.meshes_built += 1
                 self.meshes.append(mesh)
+                if token is not None:
+                    self.by_token[token] = mesh
             # The flat rows (meshes placed once), as world-space triangles.
             self.flat_id = len(inst.mesh)      # geomID of the world-space triangles
             if geometry.flat_count:
@@ -219,6 +241,7 @@ class InstancedScene:
         for scene in self.meshes:
             lib.release_scene(scene)
         self.meshes = []
+        self.by_token = {}
         if self.scene:
             lib.release_scene(self.scene)
             self.scene = None

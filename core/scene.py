@@ -235,6 +235,11 @@ class Media:
                    g=col("g", 0.0), emission=col("emission", (0.0, 0.0, 0.0), 3))
 
 
+# Instances of one mesh from which its bounds are taken over its distinct corner points
+# (Instances.bound_points).
+DEDUPLICATE_FROM = 16
+
+
 @dataclass
 class Instances:
     """Meshes placed more than once, held once: each mesh's local triangles (the prototype
@@ -261,7 +266,11 @@ class Instances:
     mirrored: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))                    # (K,)
     object_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))            # (K,)
     first_row: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))               # (K,)
+    # Per mesh, a token naming its prototype's content (equal tokens: the same triangles) or
+    # None: core.embree keeps a mesh's BVH for the next Embree scene of the same token.
+    mesh_tokens: tuple = ()
     _kernel_tables: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _bound_points: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def of_meshes(cls, meshes: list[dict], placements: list[list], first_row: int) -> "Instances":
@@ -288,7 +297,8 @@ class Instances:
                    mesh=mesh, to_world=to_world, mirrored=np.linalg.det(to_world[:, :3, :3]) < 0,
                    object_index=np.array([index for p in placements for _, index in p], np.int32),
                    first_row=(first_row + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64)
-                   if mesh.size else np.zeros(0, np.int64))
+                   if mesh.size else np.zeros(0, np.int64),
+                   mesh_tokens=tuple(m.get("token") for m in meshes))
 
     @property
     def count(self) -> int:
@@ -334,7 +344,22 @@ class Instances:
 
     def __getstate__(self):
         # A worker process (core.processes) makes its own tables rather than receive them.
-        return dict(self.__dict__, _kernel_tables=None)
+        return dict(self.__dict__, _kernel_tables=None, _bound_points=None)
+
+    def bound_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The local points whose placements bound the instances (core.geometry_kernels.
+        instance_bounds): float32 (P,3) and each mesh's first row (M+1,).  A mesh placed
+        DEDUPLICATE_FROM times or more gives its distinct corner points (a closed mesh's
+        vertex is a corner of ~6 triangles: a sixth of the work per instance); one placed
+        fewer times gives its corners as they are (np.unique sorted a 1.3 M-triangle mesh's
+        corners in 2.8 s, where placing them all took milliseconds).  Made once."""
+        if self._bound_points is None:
+            placed = np.bincount(self.mesh, minlength=self.meshes)
+            points = [np.unique(corners.reshape(-1, 3), axis=0) if placed[m] >= DEDUPLICATE_FROM
+                      else corners.reshape(-1, 3) for m, corners in enumerate(self.local)]
+            first = np.concatenate([[0], np.cumsum([len(p) for p in points])]).astype(np.int64)
+            self._bound_points = (np.ascontiguousarray(np.concatenate(points), np.float32), first)
+        return self._bound_points
 
     def _make_kernel_tables(self) -> tuple:
         return (np.ascontiguousarray(self.first_row, np.int64),
@@ -496,7 +521,8 @@ class Geometry:
                 uv_mapped=inst.uv_mapped[kept] if len(inst.uv_mapped) == inst.meshes else inst.uv_mapped,
                 mesh=renumber[inst.mesh[keep]], to_world=inst.to_world[keep], mirrored=inst.mirrored[keep],
                 object_index=inst.object_index[keep] if len(inst.object_index) else inst.object_index,
-                first_row=(flat.flat_count + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64))
+                first_row=(flat.flat_count + np.concatenate([[0], np.cumsum(rows)[:-1]])).astype(np.int64),
+                mesh_tokens=tuple(inst.mesh_tokens[m] for m in kept) if inst.mesh_tokens else ())
         return flat
 
     def world_corners(self, rows) -> np.ndarray:
@@ -520,14 +546,10 @@ class Geometry:
             return extremes
         from . import geometry_kernels as GK      # numba: not at import
         inst = self.instances
-        # Each mesh's distinct corner points (a closed mesh's vertex is a corner of ~6
-        # triangles): the same points placed, a sixth of the work.
-        points = [np.unique(corners.reshape(-1, 3), axis=0) for corners in inst.local]
-        point_first = np.concatenate([[0], np.cumsum([len(p) for p in points])]).astype(np.int64)
+        points, point_first = inst.bound_points()
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-        GK.instance_bounds(np.ascontiguousarray(np.concatenate(points), np.float32), point_first,
-                           np.ascontiguousarray(inst.mesh, np.int32), np.ascontiguousarray(inst.to_world, np.float64),
-                           lo, hi)
+        GK.instance_bounds(points, point_first, np.ascontiguousarray(inst.mesh, np.int32),
+                           np.ascontiguousarray(inst.to_world, np.float64), lo, hi)
         if extremes is not None:
             lo, hi = np.minimum(lo, extremes[0]), np.maximum(hi, extremes[1])
         return (lo, hi) if np.all(lo <= hi) else None

@@ -157,7 +157,7 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None, meshes
 
     entries = [dict(meshes[key], instances=placed) for key, placed in instances.items() if placed]
     geometry = (place_instances(entries, check_break) if meshes_read is None
-                else meshes_read.geometry(entries, lambda e: place_instances(e, check_break)))
+                else meshes_read.geometry(entries, lambda e: place_instances(e, check_break, share_all=True)))
     if table.rows == []:
         table.get(None)  # keep at least one material row
 

@@ -3,6 +3,8 @@ foreach_get; a mesh placed once written into the world-space arrays by one compi
 mesh placed more than once kept once with its instances' transforms."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from ..core.scene import Geometry, Instances
@@ -42,7 +44,7 @@ def mesh_arrays(me) -> dict:
     }
 
 
-def place_instances(entries: list, check_break=lambda: None) -> Geometry:
+def place_instances(entries: list, check_break=lambda: None, share_all: bool = False) -> Geometry:
     """The Geometry of every instance of every mesh: ``entries`` holds per mesh its local
     arrays (mesh_arrays), its triangles' global material ids and its instances as
     [(4x4 matrix, pass_index), ...].  Each mesh was read once.  A mesh placed once is written
@@ -51,10 +53,12 @@ def place_instances(entries: list, check_break=lambda: None) -> Geometry:
     its inverse transpose, mirrored instances' winding flipped), without float64 or per-mesh
     intermediates to concatenate.  A mesh placed more than once is kept once, in local space,
     with its instances' transforms (core.scene.Instances): the readers place its triangles
-    where they read them."""
+    where they read them.  ``share_all``: every mesh is kept once with its transforms, also
+    those placed once (the rendered viewport's, so that moving an object moves an Embree
+    instance and rebuilds no mesh's BVH)."""
     from ..core import geometry_kernels      # numba: loaded with the first render, not at registration
-    single = [e for e in entries if len(e["instances"]) == 1]
-    shared = [e for e in entries if len(e["instances"]) > 1]
+    single = [] if share_all else [e for e in entries if len(e["instances"]) == 1]
+    shared = entries if share_all else [e for e in entries if len(e["instances"]) > 1]
     total = int(sum(len(e["material"]) for e in single))
     geometry = Geometry(vertices=np.empty((total, 3, 3), np.float32), normals=np.empty((total, 3, 3), np.float32),
                         uvs=np.empty((total, 3, 2), np.float32), material=np.empty(total, np.int32),
@@ -77,10 +81,15 @@ def place_instances(entries: list, check_break=lambda: None) -> Geometry:
     if shared:
         geometry.instances = Instances.of_meshes(
             [dict(vertices=e["local"]["vertices"], normals=e["local"]["normals"], uvs=e["local"]["uvs"],
-                  material=e["material"], uv_mapped=e["local"].get("uv_mapped", True)) for e in shared],
+                  material=e["material"], uv_mapped=e["local"].get("uv_mapped", True),
+                  token=e["local"].get("token")) for e in shared],
             [e["instances"] for e in shared], first_row=total)
         check_break()
     return geometry
+
+
+# Tokens of the meshes read through a MeshCache: unique in the process, never reused.
+_TOKENS = itertools.count(1)
 
 
 class MeshCache:
@@ -93,7 +102,9 @@ class MeshCache:
     its vertex or face count differs from the one read.  An export that places the same
     meshes with the same materials at the same matrices (a lamp, the world or a material
     edited) hands back the previous Geometry object itself, so the Embree scene built over it
-    is kept too (core.accel.AcceleratorCache)."""
+    is kept too (core.accel.AcceleratorCache).  Every mesh is placed as an instance, with a
+    token per read (core.scene.Instances.mesh_tokens), so an export that moves an object
+    builds Embree's top-level scene alone and keeps every mesh's BVH."""
 
     def __init__(self):
         self._local: dict = {}        # mesh key -> (local arrays, vertex count, face count)
@@ -124,6 +135,7 @@ class MeshCache:
         self.reads += 1
         if local is None:
             return None
+        local["token"] = next(_TOKENS)       # names this read's triangles (core.scene.Instances)
         self._local[key] = (local, counts)
         for owner in (ob.original or ob, data.original or data):
             self._owners.setdefault(owner.as_pointer(), set()).add(key)

@@ -1503,9 +1503,10 @@ def section_viewport(quick: bool, size=(320, 240), runs: int = 2) -> list[str]:
             f"(best of {', '.join(f'{t:.2f}' for t in scratch)}).", "",
             "| edit | first frame [s] | done [s] | first frame / nothing kept |", "| --- | --- | --- | --- |",
             *rows, "",
-            "- View moves and lamp, world or material edits keep the meshes and the Embree scene; moving an object "
-            "places the meshes again and builds Embree; a mesh edit reads that mesh again (engine.meshes.MeshCache, "
-            "core.accel.AcceleratorCache)."]
+            "- View moves and lamp, world or material edits keep the meshes and the Embree scene; in the viewport "
+            "every mesh is an Embree instance, so moving an object builds the top-level scene alone; a mesh edit "
+            "reads that mesh again and builds its BVH (engine.meshes.MeshCache, core.accel.AcceleratorCache, "
+            "core.embree.InstancedScene)."]
 
 
 def main(argv=None) -> int:

@@ -198,19 +198,22 @@ def test_scene_edit_restarts_and_next_frame_shows_it(bpy, session):
 
 
 def test_mesh_edits_read_again_only_what_changed(bpy, session):
-    """Moving the cube re-places the meshes without reading them; editing its vertices
-    reads the cube alone again; each shows in the next frame, and matches F12's render of
-    the edited scene (same seed)."""
+    """Moving the cube re-places the meshes without reading them and builds no mesh's BVH;
+    editing its vertices reads and builds the cube alone again; each shows in the next
+    frame, and matches F12's render of the edited scene (same seed)."""
     from kaustika.core.render import render
     from kaustika.engine import export
     from kaustika.engine.viewport import viewport_settings
     from kaustika.engine.properties import read_settings
     before = finished(session)
-    reads, builds = session.meshes.reads, session.renderer.accelerators.builds
+    accelerators = session.renderer.accelerators
+    reads, builds, mesh_builds = session.meshes.reads, accelerators.builds, accelerators.mesh_builds
     bpy.data.objects["Cube"].location.x += 1.0
     bpy.context.view_layer.update()
     moved = finished(session)
-    assert session.meshes.reads == reads and session.renderer.accelerators.builds == builds + 1
+    # A new Embree scene of instances, every mesh's BVH kept (core.embree.InstancedScene).
+    assert session.meshes.reads == reads and accelerators.builds == builds + 1
+    assert accelerators.mesh_builds == mesh_builds
     assert np.abs(moved - before).mean() > 1e-3
     cube = bpy.data.meshes["Cube"]
     for v in cube.vertices:
@@ -219,7 +222,8 @@ def test_mesh_edits_read_again_only_what_changed(bpy, session):
     cube.update()
     bpy.context.view_layer.update()
     taller = finished(session)
-    assert session.meshes.reads == reads + 1 and session.renderer.accelerators.builds == builds + 2
+    assert session.meshes.reads == reads + 1 and accelerators.builds == builds + 2
+    assert accelerators.mesh_builds == mesh_builds + 1          # the cube's alone
     assert np.abs(taller - moved).mean() > 1e-3
     f12, _ = render(export.export(bpy.context.evaluated_depsgraph_get()),
                     viewport_settings(read_settings(bpy.context.scene)))

@@ -223,3 +223,35 @@ def test_instance_rows_read_as_their_flattened_rows():
     for x, y in zip(geometry.corner_bounds(), flat.corner_bounds()):
         np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(geometry.used_materials(), np.unique(flat.material))
+
+
+def _with_tokens(geometry: Geometry, tokens: tuple) -> Geometry:
+    return dataclasses.replace(geometry, instances=dataclasses.replace(geometry.instances, mesh_tokens=tokens))
+
+
+def test_a_mesh_bvh_of_equal_token_is_kept_for_the_next_embree_scene():
+    """The rendered viewport after an object moved (core.accel.AcceleratorCache): the next
+    Embree scene takes over the mesh BVHs of equal token from the one before (retained: that
+    one may be closed first) and builds only the top-level scene, and traces exactly what a
+    scene built from nothing traces; a mesh of another token is built."""
+    before = _with_tokens(instanced_geometry(seed=1), ("sphere",))
+    moved = _with_tokens(instanced_geometry(seed=5), ("sphere",))     # the same sphere, other transforms
+    first = Accelerator(before, 8.0)
+    kept = Accelerator(moved, 8.0, reuse=first)
+    assert first.meshes_built == 1 and kept.meshes_built == 0
+    first.close()                 # the kept BVH lives on in `kept`
+    fresh = Accelerator(moved, 8.0)
+    try:
+        assert fresh.meshes_built == 1
+        o, d, tmax = _rays()
+        a, b = kept.intersect(o, d, tmax), fresh.intersect(o, d, tmax)
+        assert b.hit.sum() > 10_000
+        np.testing.assert_array_equal(a.prim, b.prim)
+        np.testing.assert_array_equal(a.t, b.t)
+        np.testing.assert_array_equal(a.u, b.u)
+        other = Accelerator(_with_tokens(moved, ("edited sphere",)), 8.0, reuse=kept)
+        assert other.meshes_built == 1
+        other.close()
+    finally:
+        kept.close()
+        fresh.close()
