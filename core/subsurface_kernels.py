@@ -59,10 +59,10 @@ WALKING, EXITED, LOST = 0, 1, 2
 
 
 @device
-def remap_channel(albedo, d, g):
-    """(sigma_t, single-scattering albedo) of one channel from the surface albedo and the
-    mean free path d (Chiang et al. 2016 eq. 6 extended to anisotropy; Cycles'
-    subsurface_random_walk_remap, coefficients from there)."""
+def remap_fit(g):
+    """The coefficients (A .. F) of the single-scattering albedo fit at anisotropy g (Chiang
+    et al. 2016 eq. 6 extended to anisotropy; Cycles' subsurface_random_walk_remap,
+    coefficients from there): the same for a row's three channels."""
     g2 = g * g
     g3 = g2 * g
     g4 = g3 * g
@@ -83,6 +83,14 @@ def remap_channel(albedo, d, g):
         - 4763.54467887 * g6 + 1303.5318055 * g7)
     F = (2.40602999408 - 2.51814844609 * g + 9.18494908356 * g2 - 79.2191708682 * g3 + 259.082868209 * g4
          - 403.613804597 * g5 + 302.85712436 * g6 - 87.4370473567 * g7)
+    return A, B, C, D, E, F
+
+
+@device
+def remap_channel(albedo, d, g, fit):
+    """(sigma_t, single-scattering albedo) of one channel from the surface albedo and the
+    mean free path d, with ``fit`` = remap_fit(g)."""
+    A, B, C, D, E, F = fit
     a = max(albedo, 0.0)
     blend = a ** 0.25
     alpha = (1.0 - blend) * A * math.atan(B * a) ** C + blend * D * math.atan(E * a) ** F
@@ -145,8 +153,9 @@ def coefficients(albedo, radius, g, throughput, sigma_t, alpha):
     throughput is divided by the albedo (0 where it is 0) and scaled where alpha is raised
     to MIN_ALPHA."""
     for i in range(len(albedo)):
+        fit = remap_fit(g[i])
         for c in range(3):
-            st, a = remap_channel(albedo[i, c], radius[i, c], g[i])
+            st, a = remap_channel(albedo[i, c], radius[i, c], g[i], fit)
             sigma_t[i, c] = st
             throughput[i, c] = throughput[i, c] / albedo[i, c] if albedo[i, c] > 0.0 else 0.0
             if a < MIN_ALPHA:
