@@ -89,6 +89,13 @@ class MediumTracer:
             self.eq_has_centre[placed] = True
         self.equiangular = bool(np.any(self.eq_has_centre))
 
+    def used_media(self) -> np.ndarray:
+        """The media the scene uses (its materials' and the world's), as indices."""
+        used = [int(m) for m in np.unique(self.media_used) if m >= 0]
+        if self.world_medium >= 0:
+            used.append(self.world_medium)
+        return np.asarray(sorted(set(used)), np.int64)
+
     def tri_medium(self, rows) -> np.ndarray:
         """The medium (-1 none) inside the surface of Geometry rows."""
         return self.material_medium[self.geometry.material_of(rows)]
@@ -124,6 +131,38 @@ class MediumTracer:
             entries.extend([m] * max(count, 0))
         entries = entries[:MK.STACK_DEPTH]
         stack[:len(entries)] = entries
+        return stack
+
+    def stacks_at(self, points: np.ndarray) -> np.ndarray:
+        """stack_at for many points at once (photon origins): one probe ray each along
+        PROBE_DIRECTION, traced in batches through every surface.  Where no material holds a
+        medium (only the world's, or none) every point has the world's stack, without a probe."""
+        n = len(points)
+        stack = np.full((n, MK.STACK_DEPTH), -1, np.int32)
+        bounded = np.nonzero(self.media_used >= 0)[0]
+        if len(bounded) == 0 or n == 0:
+            if self.world_medium >= 0:
+                stack[:, 0] = self.world_medium
+            return stack
+        balance = np.zeros((n, len(self.sigma_s)), np.int32)
+        rows = np.arange(n, dtype=np.int64)
+        o = np.ascontiguousarray(points, np.float64)
+        d_all = np.ascontiguousarray(np.broadcast_to(PROBE_DIRECTION, (n, 3)))
+        for _ in range(256):
+            hits = self.accel.intersect(o, d_all[:len(rows)])
+            h = hits.hit
+            rows, prim = rows[h], hits.prim[h]
+            if len(rows) == 0:
+                break
+            m = self.tri_medium(prim)
+            normal = self.accel.normal_of(prim)
+            sel = np.nonzero(m >= 0)[0]
+            if len(sel):
+                leaving = normal[sel] @ PROBE_DIRECTION > 0.0
+                np.add.at(balance, (rows[sel], m[sel]), np.where(leaving, 1, -1).astype(np.int32))
+            p = self.accel.surface(prim, hits.u[h], hits.v[h])[0]
+            o = self.accel.spawn(p, normal, d_all[:len(rows)])
+        MK.stacks_from_balance(balance, self.world_medium, stack)
         return stack
 
     def unreachable(self, scene) -> list[str]:

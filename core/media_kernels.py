@@ -287,6 +287,39 @@ def eval_phase(d, rows, wi, g, f):
         f[j] = hg_pdf(g[a], mu)
 
 
+@kernel
+def fluence_flux(rows, stack, sigma_a, sigma_s, g, emission, flux, out):
+    """out[i] = flux[rows[i]] / sigma_s per channel of row rows[i]'s medium (0 where a channel
+    does not scatter): what a volume photon stores (core.photons, VolumeMap).  A photon's flux
+    after a distance-sampled scattering carries sigma_s Tr / pdf, so the sum of stored flux
+    over a volume estimates the phase-weighted fluence integral of L, not sigma_s times it."""
+    for i in range(len(rows)):
+        r = rows[i]
+        _, ss, _, _ = stack_coefficients(stack, r, sigma_a, sigma_s, g, emission)
+        for c in range(3):
+            out[i, c] = flux[r, c] / ss[c] if ss[c] > 0.0 else 0.0
+
+
+@kernel
+def stacks_from_balance(balance, world, stack):
+    """Medium stacks of points from how often a probe ray left (+1) or entered (-1) each
+    medium's boundary (core.media.MediumTracer.stacks_at): the world's medium, then every
+    medium left more often than entered, in medium order (MediumTracer.stack_at's rule)."""
+    depth = stack.shape[1]
+    for i in range(balance.shape[0]):
+        e = 0
+        for j in range(depth):
+            stack[i, j] = -1
+        if world >= 0:
+            stack[i, 0] = world
+            e = 1
+        for m in range(balance.shape[1]):
+            for _ in range(balance[i, m]):
+                if e < depth:
+                    stack[i, e] = m
+                    e += 1
+
+
 def warm_up() -> None:
     """Compile (or load) every media kernel on one-element inputs."""
     rows = np.zeros(1, np.int64)
@@ -308,3 +341,5 @@ def warm_up() -> None:
     d = np.array([[0.0, 0.0, 1.0]])
     sample_phase(d, np.full(1, 0.5), np.full((1, 2), 0.5), np.zeros((1, 3)), np.zeros(1))
     eval_phase(d, rows, d, np.full(1, 0.5), np.zeros(1))
+    fluence_flux(rows, stack, table3, table3, table1, table3, one3, np.zeros((1, 3)))
+    stacks_from_balance(np.zeros((1, 1), np.int32), 0, stack.copy())

@@ -27,6 +27,29 @@ the expected value of dropping the samples of hidden lobes, so a photon whose on
 there are hidden dies at the roulette.  Caustic photons are never stored at their first
 hit, so their maps need no bits.  None of this runs unless some lamp hides a ray type
 (``LightSet.hides_any``).
+
+Participating media (core.media; Jensen and Christensen 1998, "Efficient simulation of light
+transport in scenes with participating media using photon maps").  In a scene with media
+each photon carries a medium stack (its origin's, MediumTracer.stacks_at) and every flight is
+MediumTracer.propagate's distance sampling, as the path tracer's rays: a photon reaching a
+surface arrives attenuated (flux <- flux Tr / P(reach), core.media_kernels), one scattering in
+a medium at x_p arrives with flux Phi' = Phi sigma_s Tr / pdf(t) and is stored there as a
+*volume photon* (VolumeBatch), then goes on in a Henyey-Greenstein direction (f / pdf = 1)
+after Russian roulette by the photon rule.  Each volume photon keeps how many times it
+scattered before (surface or medium) and whether every one of those was specular, so the
+direct ones (0) and the volumetric caustics (L S+ V) can be told apart.  What it stores is
+Phi' / sigma_s(x_p) (per channel; core.media_kernels.fluence_flux): with scattering events
+of density sigma_s times the photons' fluence, E[sum over a volume V of Phi'_p h(w_p)] =
+int_V sigma_s int L(x, w) h(w) dw dx, so the stored sum estimates the phase-weighted
+fluence and VolumeMap.radiance's
+    L_i(x, w) = int p(w, w') L(x, w') dw' ~= sum_p p(w . w_p) (Phi'_p / sigma_s(x_p)) / ((4/3) pi r^3)
+(Jensen and Christensen's eq. 21 with the 1/sigma_s moved to each photon) is what a camera
+path's medium vertex multiplies its throughput by -- the throughput there already carries
+sigma_s Tr / pdf, as the photon's does.  Keeping 1/sigma_s with the photon makes the estimate
+independent of the query point's coefficients (overlapping or neighbouring media).  Light from
+emitters at infinity (the world, the sun) does not cross infinite world fog (its transmittance
+is 0, as the path tracer's escaped rays and shadow rays find), so their photons are dropped
+when the world has a medium.
 """
 from __future__ import annotations
 
@@ -40,6 +63,7 @@ from scipy.spatial import cKDTree
 from . import path_kernels as PK
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, lobe_color, visible_share
 from .jit import kernel
+from .media_kernels import hg_pdf
 from .path_categories import lobe_split
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
 from .sampling import (concentric_disk, cosine_hemisphere, dot, normalize, orthonormal_basis, sample_discrete,
@@ -64,7 +88,7 @@ class EmissionPdfs:
 
 
 def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False,
-         aim=None, with_hidden: bool = False):
+         aim=None, with_hidden: bool = False, with_infinite: bool = False):
     """n photons from the scene's emitters: origins, unit directions and flux (N,3).
     ``n_total`` is the number of emitted photons the flux is shared over (defaults to n).
     With ``with_pdfs`` an EmissionPdfs record comes fourth.  With ``with_hidden`` the
@@ -72,7 +96,9 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     ``hidden``) come last, or None when no lamp hides any ray type.  With ``aim`` (a
     core.projection.SpecularTargets) directions from finite emitters, and origins of
     emitters at infinity, are drawn towards the targets instead, and the flux carries
-    p_emission / p_aimed (see core.projection)."""
+    p_emission / p_aimed (see core.projection).  With ``with_infinite`` a bool per photon
+    comes after everything else: True for photons of emitters at infinity (the world and
+    sun lamps; trace_photons drops them in world fog)."""
     if aim is not None and with_pdfs:
         raise ValueError("aimed photons have no bidirectional emission pdfs")
     n_total = n if n_total is None else n_total
@@ -84,7 +110,8 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     if lights.empty or n == 0:
         rec = EmissionPdfs(epdf, ecos, np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64))
         out = (o, d, flux, rec) if with_pdfs else (o, d, flux)
-        return out + (None,) if with_hidden else out
+        out = out + (None,) if with_hidden else out
+        return out + (np.zeros(n, bool),) if with_infinite else out
     u = rng.random((n, 5))
     u_aim = rng.random((n, 3)) if aim is not None else None
     emitter = sample_discrete(lights.cdf, u[:, 0])
@@ -249,6 +276,11 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
             flux[rows] *= factor[:, None]
     flux /= (sel * n_total)[:, None]
     hidden = (lights.emitter_hidden(emitter).astype(np.uint8) if lights.hides_any else None,) if with_hidden else ()
+    if with_infinite:
+        infinite = kind == KIND_WORLD
+        lamp_rows = np.nonzero(kind == KIND_LAMP)[0]
+        infinite[lamp_rows] = lt.kind[index[lamp_rows]] == LIGHT_SUN
+        hidden = hidden + (infinite,)
     if not with_pdfs:
         return (o, d, flux) + hidden
     lamp = kind == KIND_LAMP
@@ -346,6 +378,8 @@ def warm_up() -> None:
     records = np.zeros(1, PHOTON_RECORD)
     decode_direction(records["direction"])
     decode_rgbe(records["flux"])
+    volume_estimates(np.zeros((1, 1)), np.zeros((1, 1), np.int64), np.ones(1), records["direction"],
+                     records["flux"], *DIRECTION_TABLES, np.ones((1, 3)), np.zeros(1), 1, np.zeros((1, 3)))
 
 
 # The position is the kd-tree's (PhotonMap).
@@ -388,8 +422,36 @@ class PhotonBatch:
                            None if self.hidden is None else self.hidden[keep])
 
 
+@dataclass
+class VolumeBatch:
+    """Volume photons in float form (module docstring): where each scattered in a medium,
+    the unit direction towards where it came from, the stored flux Phi' / sigma_s, how many
+    times it scattered before (surface or medium; uint8, saturating) and whether there was
+    at least one scattering before and every one was specular (L S+ V)."""
+    position: np.ndarray
+    incoming: np.ndarray
+    flux: np.ndarray
+    bounces: np.ndarray
+    specular: np.ndarray
+
+    FIELDS = ("position", "incoming", "flux", "bounces", "specular")
+
+    @classmethod
+    def concat(cls, parts):
+        if not parts:
+            z = np.zeros((0, 3), np.float32)
+            return cls(z, z, z, np.zeros(0, np.uint8), np.zeros(0, bool))
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.FIELDS))
+
+    def __len__(self):
+        return len(self.position)
+
+    def subset(self, keep) -> "VolumeBatch":
+        return VolumeBatch(*(getattr(self, f)[keep] for f in self.FIELDS))
+
+
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
-                  skip_direct: bool = False, hidden=None, flag_caustic: bool = False):
+                  skip_direct: bool = False, hidden=None, flag_caustic: bool = False, volume=None, infinite=None):
     """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch;
     with ``flag_caustic`` the second is instead a bool per global photon, True for the L S+ D
     ones (those the caustic batch would copy apart: the lighting passes' Caustics).
@@ -397,76 +459,173 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
     kept (the caustic map's dedicated photons).  ``skip_direct`` stores nothing at the
     first hit (progressive photon mapping samples direct light at its visible points).
     ``hidden`` (HIDE_* bits per photon, from emit ``with_hidden``; None: every ray type sees
-    every lamp) applies the lamps' ray visibility at the first hit (module docstring)."""
+    every lamp) applies the lamps' ray visibility at the first hit (module docstring).
+    In scenes with media (module docstring) photons fly through them; ``volume`` (a list)
+    receives the VolumeBatch of the photons that scattered in a medium (with
+    ``caustic_only``: the L S+ V ones, whose paths end there), and ``infinite`` (emit's
+    ``with_infinite``) marks the photons of emitters at infinity, dropped in world fog."""
     assert not (flag_caustic and caustic_only)
     mats = ctx.scene.materials
     accel = ctx.accel
+    media = ctx.media
     global_parts, caustic_parts = [], []
     n = len(o)
     specular_so_far = np.zeros(n, bool)   # at least one bounce and every bounce specular
     tmax = np.full(n, np.inf)
+    if media is not None:
+        if infinite is not None and media.world_medium >= 0 and np.any(infinite):
+            keep = np.nonzero(~np.asarray(infinite, bool))[0]
+            o, d, flux, specular_so_far, tmax = o[keep], d[keep], flux[keep], specular_so_far[keep], tmax[keep]
+            hidden = None if hidden is None else np.asarray(hidden)[keep]
+        stack = media.stacks_at(o)
+        bounces = np.zeros(len(o), np.int64)     # scatterings so far, surface or medium
+        no_emission = np.zeros((1, 3))           # photons gather no volume emission
     for depth in range(max_depth + 1):
         if len(o) == 0:
             break
         if on_bounce is not None:
             on_bounce()
         hits = accel.intersect(o, d, tmax)
+        medium_next = None
+        if media is not None:
+            # Distance sampling (core.media): flux becomes the flux arriving at the next
+            # vertex; flux_out (leaving the last one) is what Russian roulette compares with.
+            flux_out = flux
+            prop = media.propagate(o, d, tmax, hits, stack, flux, np.zeros(len(o), np.int64), no_emission, rng)
+            hits, flux = prop.hits, prop.beta
+            scat = np.nonzero(prop.scattered)[0]
+            if len(scat):
+                medium_next = _scatter_in_medium(media, scat, o, d, hits.t, flux, flux_out, prop.phase_g, stack,
+                                                 bounces, specular_so_far, rng, depth, max_depth, caustic_only,
+                                                 skip_direct, volume)
         h = np.nonzero(hits.hit)[0]
-        if len(h) == 0:
+        if len(h) == 0 and medium_next is None:
             break
-        o, d, flux, specular_so_far = o[h], d[h], flux[h], specular_so_far[h]
-        # The lamp's bits matter up to the first hit only, and only for photons with some.
-        first_hidden = None
-        if depth == 0 and hidden is not None:
-            first_hidden = np.asarray(hidden)[h]
-            if not np.any(first_hidden):
-                first_hidden = None
-        prim = hits.prim[h]
-        p, ng, ns, mat, uv = ctx.surface(prim, hits.u[h], hits.v[h], with_uv=True)
-        wo = -d
-        bsdf = BSDF(mats, mat, wo, ng, ns, uv)
-        # Rough glass is passed through like a specular surface (BSDF.rough_glass_only):
-        # nothing stored on it, and a path through it can still be a caustic.
-        through = bsdf.rough_glass_only
-        store = ~bsdf.delta_only & ~through
-        if skip_direct and depth == 0:
-            store = np.zeros_like(store)
-        if np.any(store):
-            # The normal is kept facing the side the photon arrived from, so the two sides
-            # of a thin surface keep separate radiance.
-            batch = PhotonBatch(p[store].astype(np.float32), wo[store].astype(np.float32),
-                                flux[store].astype(np.float32), bsdf.ng[store].astype(np.float32),
-                                mat[store].astype(np.int32),
-                                uv[store].astype(np.float32) if mats.textures else None,
-                                None if first_hidden is None else first_hidden[store].astype(np.uint8))
-            if not caustic_only:
-                global_parts.append(batch)
-            c = specular_so_far[store]
-            if flag_caustic:
-                caustic_parts.append(c)
-            elif np.any(c):
-                caustic_parts.append(batch.subset(c))
-        if depth == max_depth:
+        if len(h):
+            surface_next = _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, depth,
+                                               max_depth, hidden, caustic_only, skip_direct, flag_caustic,
+                                               global_parts, caustic_parts, rng,
+                                               None if media is None else (flux_out, stack, bounces))
+        else:
+            surface_next = None
+        parts = [x for x in (surface_next, medium_next) if x is not None and len(x[0])]
+        if not parts:
             break
-        wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
-        if first_hidden is not None:
-            # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
-            r = np.nonzero(first_hidden)[0]
-            weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], adjoint=True)
-        u_rr = rng.random(len(h))
-        flux_in, flux = flux, np.empty((len(h), 3))
-        keep = np.empty(len(h), np.int64)
-        o = np.empty((len(h), 3))
-        next_specular = np.empty(len(h), bool)
-        alive = PK.continue_photons(flux_in, weight, wi, delta, through, *bsdf.parameter_rows(), p, ng,
-                                    specular_so_far, depth == 0, caustic_only, u_rr, accel.rel_offset,
-                                    accel.offset_floor, keep, flux, o, next_specular)
-        flux, o, specular_so_far = flux[:alive], o[:alive], next_specular[:alive]
-        d = wi[keep[:alive]]
-        tmax = np.full(alive, np.inf)
+        o, d, flux, specular_so_far = (np.concatenate([x[i] for x in parts]) for i in range(4))
+        if media is not None:
+            stack = np.concatenate([x[4] for x in parts])
+            bounces = np.concatenate([x[5] for x in parts])
+        tmax = np.full(len(o), np.inf)
     if flag_caustic:
         return PhotonBatch.concat(global_parts), np.concatenate(caustic_parts) if caustic_parts else np.zeros(0, bool)
     return PhotonBatch.concat(global_parts), PhotonBatch.concat(caustic_parts)
+
+
+def _scatter_in_medium(media, scat, o, d, t, flux, flux_out, phase_g, stack, bounces, specular_so_far, rng, depth,
+                       max_depth, caustic_only, skip_direct, volume):
+    """Photons ``scat`` scattered in a medium at distance t: store them as volume photons
+    (module docstring), then Russian roulette by the photon rule against the flux that left
+    the last vertex, and a Henyey-Greenstein direction (f / pdf = 1, flux unchanged).  Returns
+    the survivors (origin, direction, flux, specular so far, stack, bounces), or None."""
+    from . import media_kernels as MK
+    x = o[scat] + d[scat] * t[scat, None]
+    store = specular_so_far[scat] if caustic_only else np.ones(len(scat), bool)
+    if skip_direct and depth == 0:
+        store = np.zeros(len(scat), bool)
+    if volume is not None and np.any(store):
+        rows = scat[store].astype(np.int64)
+        stored = np.empty((len(rows), 3))
+        MK.fluence_flux(rows, stack, *media._table(), np.ascontiguousarray(flux), stored)
+        volume.append(VolumeBatch(x[store].astype(np.float32), (-d[rows]).astype(np.float32),
+                                  stored.astype(np.float32), np.minimum(bounces[rows], 255).astype(np.uint8),
+                                  specular_so_far[rows].copy()))
+    if caustic_only or depth == max_depth:
+        return None
+    beta = np.array(flux[scat], np.float64, order="C")
+    alive = np.ones(len(scat), np.bool_)
+    PK.russian_roulette(beta, rng.random(len(scat)), np.ascontiguousarray(flux_out[scat], np.float64), True, alive)
+    a = np.nonzero(alive & np.all(np.isfinite(beta), axis=1))[0]
+    if len(a) == 0:
+        return None
+    rows = scat[a]
+    wi, pdf = np.empty((len(a), 3)), np.empty(len(a))
+    MK.sample_phase(np.ascontiguousarray(d[rows]), np.ascontiguousarray(phase_g[rows]), rng.random((len(a), 2)), wi,
+                    pdf)
+    return x[a], wi, beta[a], np.zeros(len(a), bool), stack[rows], bounces[rows] + 1
+
+
+def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, depth, max_depth, hidden,
+                        caustic_only, skip_direct, flag_caustic, global_parts, caustic_parts, rng, medium):
+    """Photons ``h`` reached a surface: store them where the BSDF is not delta, then the
+    adjoint BSDF bounce with Russian roulette (core.path_kernels.continue_photons).  With
+    ``medium`` (flux leaving the last vertex, stacks, bounces; scenes with media) the
+    roulette compares with the flux that left the last vertex, so the attenuation on the
+    way counts, and the stacks cross the surface where the photon passes through it.
+    Returns the survivors (origin, direction, flux, specular so far[, stack, bounces]), or None."""
+    flux_arrived = flux[h]
+    d, specular_so_far = d[h], specular_so_far[h]
+    flux = flux_arrived
+    # The lamp's bits matter up to the first hit only, and only for photons with some.
+    first_hidden = None
+    if depth == 0 and hidden is not None:
+        first_hidden = np.asarray(hidden)[h]
+        if not np.any(first_hidden):
+            first_hidden = None
+    prim = hits.prim[h]
+    p, ng, ns, mat, uv = ctx.surface(prim, hits.u[h], hits.v[h], with_uv=True)
+    wo = -d
+    bsdf = BSDF(mats, mat, wo, ng, ns, uv)
+    # Rough glass is passed through like a specular surface (BSDF.rough_glass_only):
+    # nothing stored on it, and a path through it can still be a caustic.
+    through = bsdf.rough_glass_only
+    store = ~bsdf.delta_only & ~through
+    if skip_direct and depth == 0:
+        store = np.zeros_like(store)
+    if np.any(store):
+        # The normal is kept facing the side the photon arrived from, so the two sides
+        # of a thin surface keep separate radiance.
+        batch = PhotonBatch(p[store].astype(np.float32), wo[store].astype(np.float32),
+                            flux[store].astype(np.float32), bsdf.ng[store].astype(np.float32),
+                            mat[store].astype(np.int32),
+                            uv[store].astype(np.float32) if mats.textures else None,
+                            None if first_hidden is None else first_hidden[store].astype(np.uint8))
+        if not caustic_only:
+            global_parts.append(batch)
+        c = specular_so_far[store]
+        if flag_caustic:
+            caustic_parts.append(c)
+        elif np.any(c):
+            caustic_parts.append(batch.subset(c))
+    if depth == max_depth:
+        return None
+    wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+    if first_hidden is not None:
+        # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
+        r = np.nonzero(first_hidden)[0]
+        weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], adjoint=True)
+    flux_in = flux
+    if medium is not None:
+        # flux_in leaving the last vertex and weight times the attenuation since: the same
+        # new flux, the roulette's q by the photon rule over the whole step.
+        flux_out = medium[0][h]
+        ok = flux_out > 0.0
+        weight = weight * np.where(ok, flux_arrived / np.where(ok, flux_out, 1.0), 0.0)
+        flux_in = np.ascontiguousarray(flux_out, np.float64)
+    u_rr = rng.random(len(h))
+    flux = np.empty((len(h), 3))
+    keep = np.empty(len(h), np.int64)
+    o = np.empty((len(h), 3))
+    next_specular = np.empty(len(h), bool)
+    alive = PK.continue_photons(flux_in, weight, wi, delta, through, *bsdf.parameter_rows(), p, ng,
+                                specular_so_far, depth == 0, caustic_only, u_rr, accel.rel_offset,
+                                accel.offset_floor, keep, flux, o, next_specular)
+    k = keep[:alive]
+    out = (o[:alive], wi[k], flux[:alive], next_specular[:alive])
+    if medium is None:
+        return out
+    stack = medium[1][h][k]
+    ctx.media.cross_bounces(stack, np.arange(alive), mat[k], ng[k], wo[k], wi[k])
+    return out + (stack, medium[2][h][k] + 1)
 
 
 # -- the map -----------------------------------------------------------------------------------
@@ -593,6 +752,92 @@ class PhotonMap:
             enough = (found & front.reshape(hi - lo, kk)).sum(axis=1) >= min_photons
             shape = (-1,) + (1,) * (total.ndim - 1)
             out[lo:hi] = np.where(enough.reshape(shape), total / area.reshape(shape), 0.0)
+        return out
+
+
+@kernel
+def volume_estimates(dist, idx, r, direction_code, flux_code, sin_theta, cos_theta, sin_phi, cos_phi, d, g,
+                     min_photons, out):
+    """Jensen and Christensen's volume radiance estimate (module docstring) at query q from
+    its k nearest photons (dist ascending, inf: none; idx their records): r[q] is the
+    search radius, replaced by the k-th distance when all k were found (that photon, on the
+    sphere's rim, is then left out, as in PhotonMap.radiance); out[q] = sum of
+    p_HG(g[q], mu) Phi'_p / ((4/3) pi r^3), mu the cosine between the direction towards the
+    photon's origin and the query ray's propagation direction d[q] (core.media_kernels'
+    convention), 0 with fewer than min_photons."""
+    k = dist.shape[1]
+    for q in range(dist.shape[0]):
+        out[q, 0] = out[q, 1] = out[q, 2] = 0.0
+        found = 0
+        for j in range(k):
+            if math.isfinite(dist[q, j]):
+                found += 1
+        full = found >= k
+        radius = dist[q, k - 1] if full else r[q]
+        use = found - 1 if (full and k > 1) else found
+        if use < min_photons or use <= 0:
+            continue
+        s0 = s1 = s2 = 0.0
+        for j in range(use):
+            i = idx[q, j]
+            t, p = direction_code[i, 0], direction_code[i, 1]
+            w0 = sin_theta[t] * cos_phi[p]
+            w1 = sin_theta[t] * sin_phi[p]
+            w2 = cos_theta[t]
+            f = hg_pdf(g[q], w0 * d[q, 0] + w1 * d[q, 1] + w2 * d[q, 2])
+            e = np.int64(flux_code[i, 3])
+            scale = f * math.ldexp(1.0, e - (128 + 8)) if e > 0 else 0.0
+            s0 += (np.float64(flux_code[i, 0]) + 0.5) * scale
+            s1 += (np.float64(flux_code[i, 1]) + 0.5) * scale
+            s2 += (np.float64(flux_code[i, 2]) + 0.5) * scale
+        volume = 4.0 / 3.0 * math.pi * radius * radius * radius
+        if volume > 0.0 and math.isfinite(volume):
+            out[q, 0], out[q, 1], out[q, 2] = s0 / volume, s1 / volume, s2 / volume
+
+
+class VolumeMap:
+    """Volume photons (VolumeBatch) in the surface map's compact records (2-byte direction,
+    4-byte RGBE of the stored Phi' / sigma_s) plus a balanced kd-tree over their positions."""
+
+    def __init__(self, batch: VolumeBatch, leafsize: int = 16, poll=None):
+        self.count = len(batch)
+        self.records = np.empty(self.count, PHOTON_RECORD)
+        self.records["direction"] = encode_direction(batch.incoming)
+        self.records["flux"] = encode_rgbe(batch.flux)
+        self.tree = build_tree(batch.position, poll, leafsize=leafsize) if self.count else None
+
+    @property
+    def bytes_per_photon(self) -> float:
+        held = self.records.nbytes
+        if self.tree is not None:
+            held += self.tree.data.nbytes + self.tree.indices.nbytes
+        return held / max(self.count, 1)
+
+    def radiance(self, x, d, g, k: int, r_max: float, min_photons: int = 4, chunk: int = 1 << 14) -> np.ndarray:
+        """L_i(x, -d) = int p(d, w') L(x, w') dw' (module docstring) at points x in a medium
+        reached along propagation directions d, phase anisotropy g: the k nearest volume
+        photons within r_max."""
+        q = len(x)
+        out = np.zeros((q, 3))
+        if self.count == 0 or q == 0:
+            return out
+        k = max(1, min(int(k), self.count))
+        x = np.ascontiguousarray(x, np.float64)
+        d = np.ascontiguousarray(d, np.float64)
+        g = np.ascontiguousarray(np.broadcast_to(g, (q,)), np.float64)
+        for lo in range(0, q, chunk):
+            hi = min(lo + chunk, q)
+            dist, idx = self.tree.query(x[lo:hi], k=k, distance_upper_bound=r_max, workers=2)
+            if k == 1:
+                dist, idx = dist[:, None], idx[:, None]
+            idx = np.where(np.isfinite(dist), idx, 0).astype(np.int64)
+            # float32 positions: no radius finer than their spacing.
+            r = np.full(hi - lo, float(r_max))
+            floor = np.finfo(np.float32).eps * np.abs(x[lo:hi]).max(axis=1) + 1e-100
+            dist = np.where(np.isfinite(dist), np.maximum(dist, floor[:, None]), np.inf)
+            volume_estimates(np.ascontiguousarray(dist), idx, r, self.records["direction"], self.records["flux"],
+                             *DIRECTION_TABLES, d[lo:hi], g[lo:hi], 4 if min_photons is None else int(min_photons),
+                             out[lo:hi])
         return out
 
 

@@ -2,6 +2,8 @@
 ``render_pass(pass_index, film)``; :func:`make_integrator` resolves the user's choice."""
 from __future__ import annotations
 
+import numpy as np
+
 from ..analysis import analyse, choose_algorithm
 from ..settings import RenderSettings, SettingsError
 from .common import RenderContext
@@ -11,8 +13,10 @@ from .progressive import ProgressivePhotonMapper
 from .vcm import VertexMerging
 
 
-# The algorithms that carry light through participating media (core.media).
-MEDIA_ALGORITHMS = ("pt",)
+# The algorithms that carry light through participating media (core.media): pt, and pm with
+# volume photons (core.integrators.photon_mapping), except in media that emit light (pm emits
+# no photons from volume emission: those render with pt, with a warning).
+MEDIA_ALGORITHMS = ("pt", "pm")
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None, accelerators=None):
@@ -33,6 +37,10 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects
     if ctx.media is not None and algorithm not in MEDIA_ALGORITHMS:
         stats.warnings.append(f"participating media are rendered by {', '.join(MEDIA_ALGORITHMS)} only so far: "
                               f"rendering with pt instead of {algorithm}")
+        algorithm = "pt"
+    if ctx.media is not None and algorithm == "pm" and np.any(ctx.media.emission[ctx.media.used_media()] > 0.0):
+        stats.warnings.append("pm emits no photons from volume emission: media that emit light are rendered by pt "
+                              "only so far: rendering with pt instead of pm")
         algorithm = "pt"
     # With the analysis switched off nothing is skipped (the analysis is still reported).
     kwargs = dict(ctx=ctx, effects=effects if settings.scene_analysis else None)

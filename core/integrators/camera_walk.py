@@ -8,6 +8,12 @@ non-delta vertex is *terminal*: the walk hands it to the
 integrator (final gathering in pm, a visible point in ppm/sppm), with the BSDF restricted
 to its non-delta lobes and the throughput divided by P_nd, the probability the one-sample
 lobe choice gave those lobes.  Emission seen along the way is added to ``radiance``.
+
+In media (core.media) the path tracer scatters on at every medium vertex.  A photon-based
+walk (``on_medium``) ends its path at the first one instead: the vertex takes its light
+sample (and the equiangular one) without the phase-sampling MIS partner, as the terminal
+surface vertices take theirs, and hands the vertex to ``on_medium`` for the rest (pm's volume
+photon maps); terminal surface vertices get their medium stack.
 """
 from __future__ import annotations
 
@@ -23,14 +29,18 @@ from .common import collect_emission, medium_next_event, next_event
 GLOSSY_ROUGHNESS = 0.3
 
 
-def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
+def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_medium=None):
     """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
     depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
     ``beta`` already includes 1 / P_nd).  Without ``on_terminal`` no vertex is terminal:
     every non-delta vertex samples a light and the path goes on, which is the path tracer.
     Russian roulette from rr_depth on (survival min(1, max_rgb(throughput))).  Returns the
     radiance the walk itself gathered; with ``categories`` (core.light_passes.PathCategories,
-    the lighting passes) its rows are those of the categories' slots, SLOTS per path."""
+    the lighting passes) its rows are those of the categories' slots, SLOTS per path.
+    ``on_medium(d, g, x, beta, rows, stack)`` (with ``on_terminal``, in scenes with media)
+    receives the medium vertices (x reached along d, anisotropy g, throughput beta, medium
+    stacks), where the paths end; ``on_terminal`` then also gets ``stack=`` (the terminal
+    vertices' medium stacks)."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
@@ -69,7 +79,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
             if len(eq):
                 medium_next_event(ctx, d[eq], medium.equiangular_g[eq], o[eq] + d[eq] * medium.t_equiangular[eq, None],
                                   medium.equiangular_beta[eq], path[eq], medium.equiangular_stack[eq], radiance, rng,
-                                  choice=medium.equiangular_choice[eq])
+                                  choice=medium.equiangular_choice[eq], mis=on_medium is None)
         if k > max_depth or (len(surf) == 0 and (medium is None or not np.any(medium.scattered))):
             break
         p, ng, ns, mat, uv = ctx.surface(hits.prim[surf], hits.u[surf], hits.v[surf], with_uv=True)
@@ -105,12 +115,15 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]
                 next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], rows[g], radiance, rng, visibility_corrected=True,
-                           lobes=lobes)
+                           lobes=lobes, stack=stack[surf[g]] if media is not None else None)
             if np.any(terminal):
                 t = np.nonzero(terminal)[0]
                 nd, p_nd = bsdf.view(t).nondelta()
                 scale = b[t] / np.where(p_nd > 0, p_nd, 1.0)[:, None]
-                on_terminal(nd, p[t], ng[t], scale, pid[t], k)
+                if media is None:
+                    on_terminal(nd, p[t], ng[t], scale, pid[t], k)
+                else:
+                    on_terminal(nd, p[t], ng[t], scale, pid[t], k, stack=stack[surf[t]])
         if categories is not None:
             categories.bounce(k, pid, bsdf, wi, delta)
         if walks and len(entering):
@@ -125,7 +138,11 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None):
             if len(scat):
                 pm_ = o[scat] + d[scat] * hits.t[scat, None]
                 medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat], radiance,
-                                  rng, distance_weight=lambda emitter: medium.light_weight(scat, emitter))
+                                  rng, distance_weight=lambda emitter: medium.light_weight(scat, emitter),
+                                  mis=on_medium is None)
+            if len(scat) and on_medium is not None:
+                on_medium(d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat])
+            elif len(scat):
                 wi_m, pdf_m = np.empty((len(scat), 3)), np.empty(len(scat))
                 MK.sample_phase(np.ascontiguousarray(d[scat]), np.ascontiguousarray(medium.phase_g[scat]),
                                 rng.random((len(scat), 2)), wi_m, pdf_m)

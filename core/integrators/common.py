@@ -354,12 +354,14 @@ def shadowed_light(ctx, p, ng, rows, useful, ls, stack):
     return light_radiance, np.any(tr > 0.0, axis=1)
 
 
-def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng, choice=None, distance_weight=None):
+def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng, choice=None, distance_weight=None, mis=True):
     """One light sample per medium vertex (p, reached along d, phase anisotropy g), weighted
     by the power heuristic against the phase function's pdf (Henyey-Greenstein, sampled
     exactly by the path's next direction).  ``choice``: the uniform numbers that choose the
     emitters (equiangular points: their lamp); ``distance_weight(emitter)``: each sample's
-    weight against the equiangular strategy (core.media_kernels)."""
+    weight against the equiangular strategy (core.media_kernels).  ``mis=False``: weight 1
+    against phase sampling, for walks whose paths end at the vertex (pm: nothing collects
+    the emission a phase-sampled ray would find)."""
     lights = ctx.lights
     n = len(p)
     if n == 0 or lights.empty:
@@ -378,8 +380,9 @@ def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng, choice=Non
     if len(useful) == 0:
         return
     light_radiance, visible = shadowed_light(ctx, p, np.zeros_like(p), rows, useful, ls, stack)
+    no_partner = ls.delta.copy() if mis else np.ones(n, bool)
     PK.add_light_samples(radiance, path, beta, rows, useful, f, light_radiance, np.ones(n), ls.pdf, phase,
-                         ls.delta.copy(), visible, 1.0)
+                         no_partner, visible, 1.0)
 
 
 def russian_roulette(beta, rng, active, previous=None):

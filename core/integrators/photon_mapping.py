@@ -23,6 +23,26 @@ estimate at y drops the hidden lobes, as does the precomputed radiance) and the 
 bounce's lobe decides whether the photon goes on.  The caustic map stores no first hits,
 and the irradiance cache interpolates final-gather values whose photon lookups already
 honour the bits, so neither needs more; direct light at x is next_event's.
+
+Participating media (core.media; Jensen and Christensen 1998).  Photons fly through media and
+are also stored where they scatter in one (core.photons: volume photons, stored as
+Phi' / sigma_s).  The camera walk ends a path at its first medium vertex x (camera_walk
+``on_medium``), where the in-scattered radiance is split as at a surface:
+  L_i(x) = direct light (a light sample through the media, transmittance-weighted, with
+           distance and equiangular sampling MIS-combined as pt does; camera_walk)
+         + the volume caustic map (L S+ V: the dedicated caustic photons that scattered in
+           a medium after specular bounces only)
+         + the rest of the global volume map (photons that scattered before, not L S+ V);
+so each light path is counted once: direct light (0 scatterings) by light sampling only.
+Without caustic photons the global volume map's L S+ V photons stand in for the caustic map.
+Surface vertices keep the split above, with their light samples attenuated through media and
+photons that arrive attenuated.  Final-gather rays fly through media too: one that scatters
+at y reads the whole global volume map there (direct photons included: at y the map carries
+y's direct light, as the surface global map does at a surface), one that reaches a surface
+reads the global map at its attenuated throughput.  The throughput at x (or y) carries
+sigma_s Tr / pdf and the map estimates int p L dw' (core.photons VolumeMap), so their product
+is the vertex's in-scattered share of the pixel.  Volume emission is not emitted as photons:
+pm refuses media that emit (core.integrators.make_integrator renders them with pt).
 """
 from __future__ import annotations
 
@@ -31,7 +51,7 @@ import time
 import numpy as np
 
 from ..bsdf import BSDF
-from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, emit, trace_photons
+from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, VolumeBatch, VolumeMap, emit, trace_photons
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..visibility import CulledPhotonMap, VisibleCells
@@ -40,6 +60,7 @@ from ..path_categories import SLOTS, PathCategories, lobe_split
 from .camera_walk import walk
 from ..budget import check_photon_budget, photon_pass_bytes
 from .common import Integrator, next_event
+from .. import media_kernels as MK
 
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 16     # photons traced between two stop polls (~1 s on 2 cores)
@@ -61,6 +82,11 @@ class PhotonMapper(Integrator):
         self.r_global = 0.1 * R if auto else float(settings.max_radius)
         self.r_caustic = 0.05 * R if auto else float(settings.max_radius)
         self.k = int(settings.photons_per_estimate)
+        # Volume estimates use a third of the photons (at least 8): a sphere's radius grows as
+        # k^(1/3), and spheres cut by a medium's boundary (a wall, the floor, a null surface)
+        # read low there.  Measured on the fog-filled Cornell box (tests/core/test_media_photons):
+        # -1.5 % against pt with k = 50, -0.7 % with the radius shrunk to ~0.5x.
+        self.k_volume = max(8, self.k // 3)
         possible = effects.on("caustics") if effects is not None else True   # analysis off: nothing skipped
         self.caustics = possible and int(settings.caustic_photons) > 0
         self.gather_rays = int(settings.final_gather_rays)
@@ -82,6 +108,12 @@ class PhotonMapper(Integrator):
             self.aim = targets if targets.count else None
         # Without indirect light the global map feeds nothing: no global photons, no gathering.
         self.indirect = effects.on("indirect") if effects is not None else True
+        # Participating media: volume photon maps (module docstring); the global photons feed
+        # the medium's multiple scattering even without diffuse surfaces.
+        self.media = self.ctx.media
+        if self.media is not None and effects is not None:
+            effects.enabled["volume_photons"] = ("photons stored where they scatter in media: volume radiance "
+                                                 "estimate at the camera's medium vertices and the gather rays'")
         if effects is not None:
             if possible and not self.caustics:
                 effects.enabled.pop("caustics", None)
@@ -101,17 +133,21 @@ class PhotonMapper(Integrator):
 
     # -- photon pass -----------------------------------------------------------------------
     def _trace(self, rng, count, caustic_only):
-        parts_g, parts_c = [], []
+        """Surface photons (global, caustic) and, in media, the volume photons."""
+        parts_g, parts_c, parts_v = [], [], []
+        media = self.media is not None
         for lo in range(0, count, PHOTON_BATCH):
             self.poll()
             n = min(PHOTON_BATCH, count - lo)
-            o, d, flux, hidden = emit(self.ctx.lights, n, rng, n_total=count,
-                                      aim=self.aim if caustic_only else None, with_hidden=True)
+            emitted = emit(self.ctx.lights, n, rng, n_total=count, aim=self.aim if caustic_only else None,
+                           with_hidden=True, with_infinite=media)
+            o, d, flux, hidden = emitted[:4]
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
-                                 caustic_only=caustic_only, hidden=hidden)
+                                 caustic_only=caustic_only, hidden=hidden, volume=parts_v if media else None,
+                                 infinite=emitted[4] if media else None)
             parts_g.append(g)
             parts_c.append(c)
-        return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c)
+        return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c), VolumeBatch.concat(parts_v)
 
     def pass_bytes(self) -> int:
         return photon_pass_bytes(self.settings, self.scene.materials)[0]
@@ -137,7 +173,7 @@ class PhotonMapper(Integrator):
         if self.caustic_cells is None:
             return
 
-        def on_terminal(nd, p, ng, scale, rows, depth):
+        def on_terminal(nd, p, ng, scale, rows, depth, stack=None):
             self.caustic_cells.add(p)
 
         for lo in range(0, len(pixels), self.CHUNK):
@@ -152,11 +188,15 @@ class PhotonMapper(Integrator):
             self.probe_visibility()
         rng = rng_for(self.settings.seed, pass_index, 1)
         t0 = time.perf_counter()
-        n_global = int(self.settings.global_photons) if self.indirect and self.gather_rays > 0 else 0
-        global_batch, _ = self._trace(rng, n_global, caustic_only=False)
+        wanted = (self.indirect and self.gather_rays > 0) or (self.media is not None and int(self.settings.max_depth) > 0)
+        n_global = int(self.settings.global_photons) if wanted else 0
+        global_batch, _, global_volume = self._trace(rng, n_global, caustic_only=False)
         caustic_batch = PhotonBatch.concat([])
+        caustic_volume = VolumeBatch.concat([])
         if self.caustics:
-            _, caustic_batch = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
+            _, caustic_batch, caustic_volume = self._trace(rng, int(self.settings.caustic_photons), caustic_only=True)
+        if not (self.indirect and self.gather_rays > 0):
+            global_batch = PhotonBatch.concat([])     # traced for the volume maps only
         t1 = time.perf_counter()
         st.add_time("photon_tracing", t1 - t0)
         gmap = PhotonMap(global_batch, poll=self.poll)
@@ -172,6 +212,7 @@ class PhotonMapper(Integrator):
         if self.settings.precompute_radiance:
             pre = PrecomputedRadiance(gmap, global_batch, self.scene.materials, self.k, self.r_global,
                                       poll=self.poll)
+        volume = self.volume_maps(global_volume, caustic_volume) if self.media is not None else None
         st.add_time("tree_build", time.perf_counter() - t1)
         st.count("photons_emitted_global", n_global)
         st.count("photons_stored_global", gmap.count)
@@ -179,7 +220,34 @@ class PhotonMapper(Integrator):
         st.count("photons_stored_caustic", stored_caustic)
         st.counters["caustic_aim_targets"] = self.aim.count if self.aim is not None else 0
         st.counters["bytes_per_photon"] = int(round(gmap.bytes_per_photon))
-        return gmap, cmap, pre
+        if volume is not None:
+            st.count("photons_stored_volume", len(global_volume))
+            st.count("photons_stored_volume_caustic", len(caustic_volume))
+        return gmap, cmap, pre, volume
+
+    def volume_maps(self, global_volume: VolumeBatch, caustic_volume: VolumeBatch) -> dict:
+        """The volume photon maps (module docstring): ``camera``, the (map, radius) pairs a
+        camera path's medium vertex reads (everything but direct light: the caustic map's
+        L S+ V photons and the global photons that scattered before and are not L S+ V, or
+        without caustic photons all the global ones that scattered before), ``gather`` the
+        map a final-gather ray's medium vertex reads (every global volume photon)."""
+        b = global_volume.bounces
+        maps = {"gather": (VolumeMap(global_volume, poll=self.poll), self.r_global)}
+        if self.caustics:
+            other = global_volume.subset((b > 0) & ~global_volume.specular)
+            maps["camera"] = [(VolumeMap(other, poll=self.poll), self.r_global),
+                              (VolumeMap(caustic_volume, poll=self.poll), self.r_caustic)]
+        else:
+            maps["camera"] = [(VolumeMap(global_volume.subset(b > 0), poll=self.poll), self.r_global)]
+        return maps
+
+    def volume_radiance(self, pairs, x, d, g) -> np.ndarray:
+        """Sum of the volume estimates of (map, radius) pairs at medium points x."""
+        out = np.zeros((len(x), 3))
+        for vmap, radius in pairs:
+            if vmap.count:
+                out += vmap.radiance(x, d, g, self.k_volume, radius, min_photons=4)
+        return out
 
     # -- camera pass -----------------------------------------------------------------------
     def render_pass(self, pass_index: int, film) -> None:
@@ -215,46 +283,58 @@ class PhotonMapper(Integrator):
                 self.stats.count("visibility_non_finite_points", cmap.non_finite)
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
-    def trace(self, pixels, rng, gmap, cmap, pre, cache=None, categories=None):
+    def trace(self, pixels, rng, gmap, cmap, pre, volume=None, cache=None, categories=None):
         """The radiance of one camera path per pixel entry; with ``categories``
         (core.path_categories, the lighting passes) its rows are the categories' slots,
-        and the terminal vertices at the first hit estimate per lobe."""
+        and the terminal vertices at the first hit estimate per lobe.  ``volume``: the
+        volume maps (volume_maps), in scenes with media."""
         out = [None]
 
-        def terminal(nd, p, ng, scale, rows, depth):
+        def terminal(nd, p, ng, scale, rows, depth, stack=None):
             m = len(p)
             lobes = categories is not None and depth == 0
             shape = (m, 3, 3) if lobes else (m, 3)
             direct = np.zeros((3 * m, 3) if lobes else (m, 3))
             idx = np.arange(m)
             next_event(self.ctx, nd, p, ng, np.ones((m, 3)), 3 * idx if lobes else idx, direct, rng, mis=False,
-                       samples=int(self.settings.light_samples), lobes=(0, 1, 2) if lobes else None)
+                       samples=int(self.settings.light_samples), lobes=(0, 1, 2) if lobes else None, stack=stack)
             direct = direct.reshape(shape)
             caustic = np.zeros(shape)
             if self.caustics and cmap.count:
                 caustic = cmap.radiance(nd, p, self.k, self.r_caustic, min_photons=4, cone_filter=1.0, lobes=lobes)
             gathered = np.zeros(shape)
-            if self.gather_rays > 0 and gmap.count:
+            if self.gather_rays > 0 and (gmap.count or volume is not None):
                 if cache is not None:
-                    gathered = self.cached_gather(nd, p, ng, rng, gmap, pre, cache, lobes=lobes)
+                    gathered = self.cached_gather(nd, p, ng, rng, gmap, pre, cache, lobes=lobes, volume=volume,
+                                                  stack=stack)
                 else:
-                    gathered = self.final_gather(nd, p, ng, rng, gmap, pre, lobes=lobes)[0]
+                    gathered = self.final_gather(nd, p, ng, rng, gmap, pre, lobes=lobes, volume=volume,
+                                                 stack=stack)[0]
             if categories is not None:
                 categories.add_terminal(out[0], rows, depth == 0, scale, direct, gathered, caustic)
             else:
                 np.add.at(out[0], rows, scale * (direct + caustic + gathered))
 
+        def in_medium(d, g, x, beta, rows, stack):
+            # The medium vertex's direct light was the walk's light sample; the rest is the
+            # volume maps' (module docstring).
+            np.add.at(out[0], rows, beta * self.volume_radiance(volume["camera"], x, d, g))
+
         out[0] = np.zeros((len(pixels) * (1 if categories is None else SLOTS), 3))
-        radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories)
+        radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
+                        on_medium=in_medium if volume is not None else None)
         return radiance + out[0]
 
-    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False):
+    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None):
         """Gather rays (``rays`` per point) sampled from ``bsdf``, followed through delta
         bounces to their first non-delta hit.  Yields per bounce (owner and distance of the
         rays that hit, then for those stopping at a non-delta surface: owner, throughput
         f cos / pdf, position and BSDF there, and with ``lobes`` the lobe split of each one's
-        first direction, core.path_categories.lobe_split, else None)."""
+        first direction, core.path_categories.lobe_split, else None; last, in media, the
+        rays that scattered in a medium: (owner, throughput, position, direction, anisotropy),
+        else None).  ``stack``: the points' medium stacks, in scenes with media."""
         ctx = self.ctx
+        media = ctx.media if stack is not None else None
         mats = self.scene.materials
         rows = np.repeat(np.arange(len(p)), rays)
         sub = bsdf.view(rows)
@@ -263,13 +343,30 @@ class PhotonMapper(Integrator):
         owner, beta, d = rows[ok], weight[ok], wi[ok]
         split = lobe_split(sub.view(ok), d) if lobes else None
         o = ctx.accel.spawn(p[owner], ng[owner], d)
+        if media is not None:
+            ray_stack = stack[owner]
+            kept = np.nonzero(ok)[0]
+            media.cross_bounces(ray_stack, np.arange(len(owner)), sub.mat[kept], ng[owner], sub.wo[kept], d)
+            no_emission = np.zeros((1, 3))      # gather rays collect no emission (module docstring)
         for _ in range(GATHER_SPECULAR_DEPTH):
             if len(owner) == 0:
                 break
             hits = ctx.accel.intersect(o, d)
+            scattered = None
+            if media is not None:
+                prop = media.propagate(o, d, np.inf, hits, ray_stack, beta, np.zeros(len(o), np.int64), no_emission,
+                                       rng)
+                hits, beta = prop.hits, prop.beta
+                m = np.nonzero(prop.scattered)[0]
+                if len(m):
+                    scattered = (owner[m], beta[m], o[m] + d[m] * hits.t[m, None], d[m], prop.phase_g[m])
+                hit_or_scatter = np.nonzero(hits.hit | prop.scattered)[0]
             h = np.nonzero(hits.hit)[0]
-            hit_owner, hit_t = owner[h], hits.t[h]
+            near = h if media is None else hit_or_scatter
+            hit_owner, hit_t = owner[near], hits.t[near]
             owner, beta, d = owner[h], beta[h], d[h]
+            if media is not None:
+                ray_stack = ray_stack[h]
             split = split[h] if lobes else None
             y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
@@ -279,25 +376,34 @@ class PhotonMapper(Integrator):
             stop = ~delta & ~by.rough_glass_only
             s = np.nonzero(stop)[0]
             yield (hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s),
-                   split[s] if lobes else None)
+                   split[s] if lobes else None, scattered)
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
+            if media is not None:
+                ray_stack = ray_stack[c]
+                media.cross_bounces(ray_stack, np.arange(len(c)), maty[c], ny[c], -d[c], wi[c])
             owner, beta, d = owner[c], beta[c] * weight[c], wi[c]
             split = split[c] if lobes else None
             o = ctx.accel.spawn(y[c], ny[c], d)
 
-    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None, lobes=False):
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None, lobes=False, volume=None, stack=None):
         """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
         f cos / pdf * L_global(y) ((m, 3 lobes, 3) with ``lobes``: split by the lobes of each
         ray's direction), and the harmonic mean distance of the rays' first hits (inf where
-        none hit; the irradiance cache's record radius)."""
+        none hit; the irradiance cache's record radius).  In media (``volume``, the volume
+        maps, and ``stack``, the points' medium stacks) rays that scatter in a medium at y
+        read the global volume map there (module docstring)."""
         rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
         out = np.zeros((len(p), 3, 3) if lobes else (len(p), 3))
         inverse_distance = np.zeros(len(p))
-        for bounce, (hit_owner, hit_t, owner, beta, y, by, split) in enumerate(
-                self.gather_paths(bsdf, p, ng, rng, rays, lobes)):
+        for bounce, (hit_owner, hit_t, owner, beta, y, by, split, scattered) in enumerate(
+                self.gather_paths(bsdf, p, ng, rng, rays, lobes, stack=stack if volume is not None else None)):
             if bounce == 0:
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
-            if len(owner) == 0:
+            if scattered is not None:
+                m_owner, m_beta, m_y, m_d, m_g = scattered
+                L = self.volume_radiance([volume["gather"]], m_y, m_d, m_g)
+                np.add.at(out, m_owner, m_beta * L)     # lighting passes are not split in media
+            if len(owner) == 0 or gmap.count == 0:
                 continue
             if pre is not None:
                 # Precomputed values are diffuse reflection only: translucent surfaces, and
@@ -316,7 +422,7 @@ class PhotonMapper(Integrator):
         harmonic = np.where(inverse_distance > 0, rays / np.where(inverse_distance > 0, inverse_distance, 1.0), np.inf)
         return out / n_rays.reshape((-1,) + (1,) * (out.ndim - 1)), harmonic
 
-    def cached_gather(self, nd, p, ng, rng, gmap, pre, cache, lobes=False):
+    def cached_gather(self, nd, p, ng, rng, gmap, pre, cache, lobes=False, volume=None, stack=None):
         """Final gathering with the diffuse lobe from the irradiance cache: diffuse_color(x)
         times the interpolated E of core.irradiance_cache, plus the other non-delta lobes
         (glossy) by gather rays sampled from them alone, in proportion to their share
@@ -329,7 +435,8 @@ class PhotonMapper(Integrator):
 
             def gather(rows):
                 return self.final_gather(white.view(rows), p[d][rows], ng[d][rows], rng, gmap, pre,
-                                         rays=self.record_rays)
+                                         rays=self.record_rays, volume=volume,
+                                         stack=stack[d][rows] if stack is not None else None)
 
             e = place_records(cache, p[d], white.ns, white.mat, gather, rng)
             if lobes:
@@ -341,5 +448,6 @@ class PhotonMapper(Integrator):
         if len(g):
             rest = nd.view(g).without_diffuse()
             rays = np.maximum(1, np.ceil(self.gather_rays * others[g])).astype(np.int64)
-            out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays, lobes=lobes)[0]
+            out[g] += self.final_gather(rest, p[g], ng[g], rng, gmap, pre, rays=rays, lobes=lobes, volume=volume,
+                                        stack=stack[g] if stack is not None else None)[0]
         return out

@@ -134,10 +134,11 @@ def _params():
     return out
 
 
-def measure(case, kaustika_render, cycles_reference):
+def measure(case, kaustika_render, cycles_reference, algorithm="pt", passes=None, samples_per_pass=None):
     scene = f"{SUBDIR}/{case}"
-    passes = CASE_PASSES.get(case, PASSES)
-    runs = [kaustika_render(scene, seed=s, passes=passes, samples_per_pass=SAMPLES_PER_PASS) for s in SEEDS]
+    passes = passes or CASE_PASSES.get(case, PASSES)
+    runs = [kaustika_render(scene, seed=s, passes=passes, samples_per_pass=samples_per_pass or SAMPLES_PER_PASS,
+                            algorithm=algorithm) for s in SEEDS]
     xs = [r[0] for r in runs]
     refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
     mean = S.mean_test(np.mean(xs, axis=0), np.mean(refs, axis=0))
@@ -191,3 +192,22 @@ def test_bump_is_exported(conformance_scenes, bpy_session):
     assert m.bump_tex[i] >= 0 and m.normal_tex[i] == -1
     assert abs(m.bump_distance[i] - 0.1) < 1e-6 and m.bump_strength[i] == 1.0
     assert not [w for w in s.warnings if "bump" in w], s.warnings
+
+
+# pm with volume photons (core.integrators.photon_mapping) on the fog cases, against the same
+# Cycles references.  pm's photon maps are fresh every pass, so its noise is independent from
+# pass to pass and the two seeds' spread covers it as pt's does.
+PM_MEDIA_CASES = ("fog_world", "fog_box")
+PM_PASSES = 8
+PM_SAMPLES_PER_PASS = 8
+
+
+@pytest.mark.parametrize("case", PM_MEDIA_CASES)
+def test_conformance_pm_in_media(case, conformance_scenes, kaustika_render, cycles_reference):
+    mean, noise, stats = measure(case, kaustika_render, cycles_reference, algorithm="pm", passes=PM_PASSES,
+                                 samples_per_pass=PM_SAMPLES_PER_PASS)
+    msg = f"{case} (pm): {mean}; {noise}; warnings {stats.get('warnings', [])}"
+    print(msg)
+    assert stats.get("algorithm") == "pm", msg
+    assert abs(mean.relative) <= MEAN_TOL, msg
+    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg

@@ -79,11 +79,13 @@ def test_absorbing_slab_transmits_beer_lambert():
     assert not stats.warnings, stats.warnings
 
 
-def test_density_zero_is_the_scene_without_medium():
-    plain, _ = run(cornell_scene(size=12), passes=2)
+@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+def test_density_zero_is_the_scene_without_medium(algorithm):
+    kw = dict(passes=2, algorithm=algorithm, global_photons=20000)
+    plain, _ = run(cornell_scene(size=12), **kw)
     scene = with_medium(cornell_scene(size=12), 0, dict(sigma_s=(0.0,) * 3, sigma_a=(0.0,) * 3))
     scene.world_medium = 0            # the world's fog, of density 0
-    img, stats = run(scene, passes=2)
+    img, stats = run(scene, **kw)
     assert "media" in stats.effects["skipped"]
     assert np.array_equal(img, plain)
 
@@ -104,25 +106,34 @@ def test_medium_scaled_with_the_scene_gives_the_same_image():
         assert abs(mean - mean_ref) < 0.03 * mean_ref, (scale, mean, mean_ref)
 
 
+@pytest.mark.parametrize("algorithm", ["pt", "pm"])
 @pytest.mark.parametrize("row", [dict(sigma_s=(1e4,) * 3, sigma_a=(1e2,) * 3, g=0.99),
                                  dict(sigma_s=(1e4, 1.0, 0.0), g=-0.99),
+                                 dict(sigma_s=(2.0, 1.0, 0.5), g=0.99),
                                  dict(sigma_a=(1e4,) * 3, emission=(5.0, 0.0, 1.0))])
-def test_extreme_media_stay_finite(row):
+def test_extreme_media_stay_finite(row, algorithm):
     scene = cornell_scene(size=10)
     scene.media = Media.from_rows([row])
     scene.world_medium = 0
-    img, stats = run(scene, passes=1, max_depth=8)
+    img, stats = run(scene, passes=1, max_depth=8, algorithm=algorithm, global_photons=20000)
     assert np.all(np.isfinite(img)) and np.all(img >= 0.0)
     assert stats.dropped_samples == 0
 
 
 def test_photon_algorithms_fall_back_to_pt_with_a_warning():
+    """pm carries light through media (tests/core/test_media_photons.py); the other photon
+    algorithms, and pm in a medium that emits (no volume emission photons), render with pt."""
     scene = fog_cornell(1.0, size=8)
-    img, stats = run(scene, passes=1, algorithm="pm")
+    img, stats = run(scene, passes=1, algorithm="sppm")
     assert stats.algorithm == "pt"
-    assert any("participating media" in w and "pm" in w for w in stats.warnings), stats.warnings
-    _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm="auto")
-    assert stats.algorithm == "pt" and "media" in stats.auto_choice["reason"]
+    assert any("participating media" in w and "sppm" in w for w in stats.warnings), stats.warnings
+    _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm="pm", global_photons=5000, caustic_photons=5000)
+    assert stats.algorithm == "pm" and not stats.warnings, stats.warnings
+    glowing = fog_cornell(1.0, size=8)
+    glowing.media = Media.from_rows([dict(sigma_s=(0.5,) * 3, emission=(0.2, 0.1, 0.0))])
+    _, stats = run(glowing, passes=1, algorithm="pm")
+    assert stats.algorithm == "pt"
+    assert any("volume emission" in w for w in stats.warnings), stats.warnings
 
 
 def test_lighting_passes_are_left_out_in_media_with_a_warning():

@@ -1,0 +1,129 @@
+"""Photon mapping (pm) in participating media: volume photons (core.photons, Jensen and
+Christensen 1998) against answers known exactly and against the path tracer.
+
+* The volume radiance estimate of a uniform cloud of photons with isotropic directions is
+  the cloud's flux density over 4 pi, for any anisotropy (the (4/3) pi r^3 and the k-th
+  photon on the rim, core.photons.volume_estimates).
+* A white medium in a furnace of black walls emitting 1 keeps radiance 1: the stored
+  Phi' / sigma_s convention, the camera's medium vertices (light sample + photons that
+  scattered before) and the photons' transport together.
+* A fog-filled Cornell box: pm's mean agrees with pt's; a glass box of fog lit from outside
+  (all light in the medium arrives through the glass: L S+ V, the volume caustic map).
+
+pm's photon maps are shared by every pixel of a pass, so its noise is correlated across
+pixels: the spread of independent renders (seeds) gives its standard error, not the pixels.
+"""
+import numpy as np
+import pytest
+
+from kaustika.core.photons import VolumeBatch, VolumeMap
+from kaustika.core.render import render
+from kaustika.core.scene import LIGHT_POINT, Camera, Lights, Materials, Scene
+from kaustika.core.settings import RenderSettings
+
+from builders import box, geometry, look_at, quad
+from test_media import black_furnace, fog_cornell, with_medium
+
+
+def run(scene, **kw):
+    return render(scene, RenderSettings().replace(**kw))
+
+
+def pt_mean(make, passes):
+    """pt's image mean (3,) and its standard error, from the pixel differences of two seeds
+    (pt's pixels are independent estimates; tests/stats.py)."""
+    a, b = (run(make(), algorithm="pt", passes=passes, seed=seed)[0][..., :3].reshape(-1, 3) for seed in (1, 2))
+    return (a + b).mean(axis=0) / 2, (a - b).std(axis=0) / (2 * np.sqrt(len(a)))
+
+
+def seed_means(make, seeds, **kw):
+    """(per-seed image means (seeds, 3), the last stats)."""
+    out, stats = [], None
+    for seed in seeds:
+        img, stats = run(make(), seed=seed, **kw)
+        assert np.all(np.isfinite(img))
+        out.append(img[..., :3].reshape(-1, 3).mean(axis=0))
+    return np.array(out), stats
+
+
+@pytest.mark.parametrize("g", [0.0, 0.5, -0.5])
+def test_volume_estimate_of_a_uniform_cloud(g):
+    rng = np.random.default_rng(1)
+    n = 100_000
+    w = rng.normal(size=(n, 3))
+    w /= np.linalg.norm(w, axis=1)[:, None]
+    flux = np.full((n, 3), 2.0 / n, np.float32)               # 2 per unit volume
+    vmap = VolumeMap(VolumeBatch(rng.random((n, 3)).astype(np.float32), w.astype(np.float32), flux,
+                                 np.ones(n, np.uint8), np.zeros(n, bool)))
+    q = 4000
+    x = 0.3 + 0.4 * rng.random((q, 3))                          # spheres inside the cloud
+    d = rng.normal(size=(q, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    L = vmap.radiance(x, d, np.full(q, g), k=50, r_max=0.2)
+    got = L.mean(axis=0) * 4.0 * np.pi / 2.0
+    # Neighbouring queries share photons: 3 % is far outside their spread (0.3-0.6 % measured).
+    assert np.allclose(got, 1.0, atol=0.03), got
+    # Fewer than min_photons within r_max: 0, not a huge estimate from a tiny sphere.
+    assert np.all(vmap.radiance(np.full((2, 3), 5.0), d[:2], np.zeros(2), k=50, r_max=0.2) == 0.0)
+
+
+@pytest.mark.parametrize("sigma_s,g", [((2.0,) * 3, 0.0), ((2.0,) * 3, 0.4), ((1.0, 2.0, 3.0), 0.3)])
+def test_white_medium_in_a_black_furnace_keeps_its_radiance_with_pm(sigma_s, g):
+    means, stats = seed_means(lambda: black_furnace(dict(sigma_s=sigma_s, g=g), size=8), range(6),
+                              algorithm="pm", passes=2, max_depth=256, photon_max_depth=256, global_photons=40_000)
+    assert stats.algorithm == "pm" and not stats.warnings, stats.warnings
+    assert "volume_photons" in stats.effects["enabled"]
+    mean, se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    print("mean", mean, "s.e.", se)
+    assert np.all(np.abs(mean - 1.0) < 4 * se + 0.01), (mean, se)
+    # Precise enough for the mean to tell (the chromatic red, sampled by one channel in three
+    # with weights up to 3x, is the noisiest: 0.043 measured).
+    assert np.all(se < 0.06), se
+
+
+def test_pm_matches_pt_in_a_fog_box():
+    """World fog (absorbing, chromatic, g 0.4) in the lamp-lit Cornell box: surface vertices
+    (light samples through fog, final gather rays scattering in it), medium vertices."""
+    make = lambda: fog_cornell(1.0, size=12)
+    pt, pt_se = pt_mean(make, 512)
+    means, stats = seed_means(make, range(4), algorithm="pm", passes=4, global_photons=40_000)
+    assert stats.algorithm == "pm" and stats.counters["photons_stored_volume"] > 0
+    pm_mean, pm_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    se = np.sqrt(pt_se ** 2 + pm_se ** 2)
+    print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
+    # Density estimation's blur (spheres cut by the walls read low there: boundary bias) is
+    # allowed 1.5 %; measured -0.6 % to -1.1 % at 16x16 against 2048-pass pt references (-1.3 %
+    # to -2.2 % with volume estimates of k = 50 photons instead of pm's k / 3), -1.3 % here.
+    assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.015 * pt), (pm_mean, pt, se)
+
+
+def glass_box_of_fog(size=8):
+    """A glass box (IOR 1.33) of fog on a grey floor under a large emitting quad: every bit of
+    light in the medium came through the glass (L S+ V), which light samples cannot reach (the
+    glass blocks shadow rays); the caustic photons' volume map carries it in pm, refracted
+    phase-sampled rays finding the quad in pt."""
+    parts = [(quad((-4, -4, 0), (8, 0, 0), (0, 8, 0)), 0), (box((-0.5, -0.5, 0.01), (0.5, 0.5, 1.01)), 1),
+             (quad((-3, -3, 2.5), (0, 6, 0), (6, 0, 0)), 2)]
+    mats = Materials.from_rows([dict(name="floor"), dict(name="glass", transmission=1.0, ior=1.33, roughness=0.0),
+                                dict(name="sky", base_color=(0, 0, 0), emission=(1.0, 1.0, 1.0))])
+    cam = Camera(to_world=look_at((0.0, -4.0, 1.2), (0, 0, 0.5)), width=size, height=size,
+                 frame=(-0.16, -0.16, 0.16, 0.16))
+    scene = Scene(geometry=geometry(parts), materials=mats, camera=cam)
+    return with_medium(scene, 1, dict(sigma_s=(1.5,) * 3, sigma_a=(0.2,) * 3, g=0.3))
+
+
+def test_pm_matches_pt_in_a_glass_box_of_fog():
+    pt, pt_se = pt_mean(glass_box_of_fog, 1024)
+    means, stats = seed_means(glass_box_of_fog, range(4), algorithm="pm", passes=2, global_photons=50_000,
+                              caustic_photons=100_000, photons_per_estimate=20)
+    assert stats.counters["photons_stored_volume_caustic"] > 0
+    pm_mean, pm_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    se = np.sqrt(pt_se ** 2 + pm_se ** 2)
+    print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
+    # The box is small beside the volume estimate's spheres (k-th photon at ~0.1 here): near the
+    # glass they reach out of the medium, where no photon is, and read low (boundary bias,
+    # shrinking with the radius).  Measured (volume estimates with k = 50 photons): -14 % at
+    # 40k caustic photons, -7 % at 400k and k = 15; here (100k, photons_per_estimate 20, so
+    # 8 per volume estimate) -6.4 %; allowed 10 %.  Without the L S+ V photons the medium
+    # would be dark.
+    assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.10 * pt), (pm_mean, pt, se)
