@@ -127,13 +127,11 @@ def render_film(scene: Scene, settings: RenderSettings,
         stats.warnings.append(f"render passes {names} are not produced in scenes with participating media yet: "
                               "they are left out")
         light_passes = ()
-    if subsurface.has_subsurface(scene.materials, scene.geometry) and (integrator.name != "pt" or light_passes
+    if subsurface.has_subsurface(scene.materials, scene.geometry) and (integrator.name != "pt"
                                                                         or not subsurface.available()):
         why = f"{integrator.name} does not walk inside surfaces yet" if integrator.name != "pt" else \
-            "pt with lighting passes does not walk inside surfaces yet" if light_passes else \
             f"the walks need embreex's Embree 4 library ({subsurface.unavailable()})"
-        stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only pt without lighting "
-                              "passes random-walks)")
+        stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only pt random-walks)")
     film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(

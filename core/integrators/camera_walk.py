@@ -61,8 +61,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     stack = media.camera_stacks(n) if media is not None else None
     assert media is None or categories is None, "lighting passes are not split in media (core.render)"
     # Subsurface random walks (core.subsurface) in the path tracer; the photon-based walks
-    # and the lighting passes render the subsurface share as diffuse (core.render warns).
-    walks = on_terminal is None and categories is None and subsurface.has_subsurface(mats) and subsurface.available()
+    # render the subsurface share as diffuse (core.render warns).  In the lighting passes a
+    # walk is a Diffuse bounce, as in Cycles: its exit's light samples are Diffuse Direct at
+    # the first hit, what follows Diffuse Indirect.
+    walks = on_terminal is None and subsurface.has_subsurface(mats) and subsurface.available()
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
@@ -125,7 +127,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 else:
                     on_terminal(nd, p[t], ng[t], scale, pid[t], k, stack=stack[surf[t]])
         if categories is not None:
-            categories.bounce(k, pid, bsdf, wi, delta)
+            # The rows that walk bounce at their exits (below), not by the sampled wi.
+            bounced = np.setdiff1d(np.arange(len(surf)), entering) if walks and len(entering) else slice(None)
+            categories.bounce(k, pid[bounced], bsdf.view(bounced) if walks and len(entering) else bsdf,
+                              wi[bounced], delta[bounced])
         if walks and len(entering):
             terminal[entering] = True
         cont = np.nonzero(~terminal)[0]
@@ -168,9 +173,12 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 ngx = exit_bsdf.ng
                 pid_x = pid[entering[left]]
                 x_stack = entry_stack[left] if medium is not None else None
-                next_event(ctx, exit_bsdf, px, ngx, x_beta, pid_x, radiance, rng, visibility_corrected=corrected,
-                           stack=x_stack)
+                rows_x, lobes_x = (pid_x, None) if categories is None else categories.light_rows(k, pid_x, exit_bsdf)
+                next_event(ctx, exit_bsdf, px, ngx, x_beta, rows_x, radiance, rng, visibility_corrected=corrected,
+                           stack=x_stack, lobes=lobes_x)
                 wi_x, weight_x, pdf_x, delta_x = exit_bsdf.sample(rng.random((len(left), 3)))
+                if categories is not None:
+                    categories.bounce(k, pid_x, exit_bsdf, wi_x, delta_x)
                 start = len(b)
                 cont = np.concatenate([cont, start + np.arange(len(left))])
                 b = np.concatenate([b, x_beta])

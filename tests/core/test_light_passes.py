@@ -239,3 +239,40 @@ def test_parts_and_worker_processes_carry_the_passes_exactly(tmp_path, monkeypat
     for name, image in merged.light_pass_images().items():
         np.testing.assert_allclose(image, expected[name], rtol=1e-5, atol=1e-6 * float(np.max(expected[name]) + 1e-30),
                                    err_msg=name)
+
+
+def wax_block_box(size=16, weight=1.0):
+    """The Cornell box, its surfaces without a specular layer, its block of wax (Principled
+    subsurface, mean free paths a fifth to a twentieth of the block): every lobe is
+    diffuse, and pt random-walks inside the block (core.subsurface)."""
+    scene = cornell_scene(size=size)
+    material = scene.geometry.material.copy()
+    material[-12:] = 3                      # the block: the last of cornell_scene's parts
+    rows = [dict(name="white", base_color=(0.73, 0.73, 0.73), specular=0.0),
+            dict(name="red", base_color=(0.65, 0.05, 0.05), specular=0.0),
+            dict(name="green", base_color=(0.12, 0.45, 0.15), specular=0.0),
+            dict(name="wax", base_color=(0.9, 0.8, 0.6), specular=0.0, subsurface=weight,
+                 subsurface_radius=(0.05, 0.025, 0.0125), subsurface_scale=1.0)]
+    return dataclasses.replace(scene, geometry=dataclasses.replace(scene.geometry, material=material),
+                               materials=Materials.from_rows(rows))
+
+
+def test_subsurface_walks_are_diffuse_bounces_in_the_passes():
+    """pt with the passes random-walks inside the wax (no 'rendered as diffuse' warning), with
+    Combined as without the passes; every walk is filed as a Diffuse bounce (Cycles), so the
+    passes add up with Glossy and Transmission empty, and the exits' light samples at the
+    first hit are Diffuse Direct: the wax's Direct differs from the same block drawn diffuse."""
+    wax = wax_block_box()
+    plain, _ = render_film(wax, settings(passes=8))
+    split, stats = render_film(wax, settings(passes=8), light_passes=NAMES)
+    assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+    combined = split.image()[..., :3]
+    np.testing.assert_allclose(combined, plain.image()[..., :3], rtol=1e-6, atol=1e-7)
+    images = split.light_pass_images()
+    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
+    for lobe in ("Glossy", "Transmission"):
+        for part in ("Direct", "Indirect"):
+            assert np.all(images[f"{lobe} {part}"] == 0.0), lobe
+    drawn_diffuse, _ = render_film(wax_block_box(weight=0.0), settings(passes=8), light_passes=NAMES)
+    direct, direct_diffuse = images["Diffuse Direct"], drawn_diffuse.light_pass_images()["Diffuse Direct"]
+    assert np.abs(direct - direct_diffuse).max() > 0.05 * direct.max()
