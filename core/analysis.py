@@ -9,13 +9,16 @@ Effects (plain names, as the render stats report them):
   direct_<kind>  direct light from each kind of emitter present
   indirect       diffuse inter-reflection (diffuse surfaces, bounces > 0)
   caustics       LS+D: a specular surface light reaches and that reaches a diffuse one
+  volume_caustics  L S+ V in the world's fog: light focused by specular surfaces into open fog
+                 (the photon probe's caustic photons that scatter in a medium)
   sds            caustics seen through specular surfaces (camera -> S+ -> D <- S+ <- light)
   transmission   refractive surfaces
   emissive_meshes, environment
 A probe can miss a rare path; it never invents one, so a skipped effect is cheap to be wrong
 about only where its contribution is tiny.  ``auto`` picks the algorithm from the result:
 pt without caustics, pm with caustics, sppm with SDS paths (the best of our algorithms on
-the benchmark's SDS scene at equal time), and pm for indirect light from lamps alone.
+the benchmark's SDS scene at equal time), and pm for indirect light from lamps alone.  In
+media: pm where light is focused into the world's fog (volume caustics), pt otherwise.
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ import numpy as np
 
 from .bsdf import BSDF, DELTA_ALPHA
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
-from .photons import emit, trace_photons
+from .photons import VolumeBatch, emit, trace_photons
 from .sampling import rng_for
 from .scene import LIGHT_KIND_NAMES
 
@@ -39,6 +42,7 @@ class SceneEffects:
     skipped: dict = field(default_factory=dict)
     camera_sees_through_specular: bool = False
     caustic_photons_found: int = 0
+    volume_caustic_photons_found: int = 0
 
     def on(self, name: str) -> bool:
         return name in self.enabled
@@ -118,8 +122,14 @@ def analyse(ctx, settings) -> SceneEffects:
     if lights.empty:
         fx.skipped["caustics"] = fx.skipped["sds"] = "the scene has no lights"
         return fx
-    fx.caustic_photons_found = _photon_probe(ctx, settings)
+    fx.caustic_photons_found, fx.volume_caustic_photons_found = _photon_probe(ctx, settings)
     fx.camera_sees_through_specular = _camera_probe(ctx)
+    if ctx.media is not None:
+        if fx.volume_caustic_photons_found:
+            fx.enabled["volume_caustics"] = (f"light is focused by specular surfaces into the world's fog "
+                                             f"({fx.volume_caustic_photons_found} of {PROBE_PHOTONS} probe photons)")
+        else:
+            fx.skipped["volume_caustics"] = "no probe photon scattered in the world's fog after specular bounces only"
     if fx.caustic_photons_found:
         fx.enabled["caustics"] = (f"light reaches diffuse surfaces through specular ones "
                                   f"({fx.caustic_photons_found} of {PROBE_PHOTONS} probe photons)")
@@ -133,14 +143,25 @@ def analyse(ctx, settings) -> SceneEffects:
     return fx
 
 
-def _photon_probe(ctx, settings) -> int:
+def _photon_probe(ctx, settings) -> tuple[int, int]:
+    """(caustic photons stored on diffuse surfaces, L S+ V photons scattered in the world's fog
+    alone: inside no bounded medium; 0 without media)."""
     rng = rng_for(settings.seed, 2**21, 11)
     # With the lamps' ray visibility bits: a caustic only lamps hidden from its bounces make
     # does not turn the caustic work on.
-    o, d, flux, hidden = emit(ctx.lights, PROBE_PHOTONS, rng, with_hidden=True)
+    media = ctx.media
+    o, d, flux, hidden, infinite = emit(ctx.lights, PROBE_PHOTONS, rng, with_hidden=True, with_infinite=True)
+    volume = [] if media is not None else None
     _, caustic = trace_photons(ctx, o, d, flux, rng, min(int(settings.photon_max_depth), 8), caustic_only=True,
-                               hidden=hidden)
-    return len(caustic)
+                               hidden=hidden, volume=volume, infinite=infinite)
+    in_fog = 0
+    if volume and media.world_medium >= 0:
+        vol = VolumeBatch.concat(volume)
+        stacks = media.stacks_at(vol.position.astype(np.float64))
+        # Only the world's medium there (a bounded medium -- murky water in its glass -- is
+        # small beside pm's volume estimate and reads low near its boundary: pt stays).
+        in_fog = int(np.count_nonzero((stacks[:, 0] == media.world_medium) & np.all(stacks[:, 1:] < 0, axis=1)))
+    return len(caustic), in_fog
 
 
 def _camera_probe(ctx) -> bool:
@@ -174,7 +195,13 @@ def _camera_probe(ctx) -> bool:
 def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
     """auto: the algorithm for the effects found, and why."""
     if fx.on("media"):
-        return "pt", "participating media: path tracing with distance sampling (the photon methods do not enter media yet)"
+        if fx.on("volume_caustics"):
+            # Measured (BENCHMARKS.md section 14, scenes/fog_caustic.blend, equal time 30 s):
+            # pm 0.021x Cycles' relMSE, pt 1.42x.
+            return "pm", ("participating media with light focused into the fog by specular surfaces (volume "
+                          "caustics): photon mapping with volume photons")
+        return "pt", ("participating media: path tracing with distance sampling (pm's volume estimate reads low "
+                      "near media boundaries; it is picked for volume caustics in the world's fog)")
     if fx.on("sds"):
         # Measured (BENCHMARKS.md section 7, glass caustic, equal time): sppm 0.32x Cycles'
         # relMSE, vcm 0.42x, bpt 1.47x; sppm also needs no camera connection.

@@ -1196,17 +1196,22 @@ def section_kernels() -> list[str]:
 
 def section_media(budget: float, quick: bool) -> list[str]:
     """Issue 19's volumetric caustic: scenes/fog_caustic.blend at equal time beside Cycles,
-    both scattering up to 12 times in volumes."""
+    both scattering up to 12 times in volumes; pt and pm (volume photons) with their default
+    settings."""
     overrides = {"volume_bounces": 12}
+    algorithms = ("pt", "pm")
     lines = ["`scenes/fog_caustic.blend` (scenes/params.py FOG_CAUSTIC): the glass caustic scene in world "
              "fog (Volume Scatter, density 0.12, anisotropy 0.3), lit by a spot lamp of radius 5 cm whose cone "
              "the ball focuses: a volumetric caustic (L S S V E) below the ball, the surface caustic on the "
              "floor, the lamp's shaft. Cycles renders with volume bounces 12 (the recipe's 0 otherwise). "
-             "Only `pt` carries light through media so far; the other algorithms render `pt` there.", ""]
-    table, out = equal_time("fog_caustic", ("pt",), budget, 1024 if quick else 4096, overrides=overrides)
+             "`pt` and `pm` (volume photons: the camera path's first medium vertex takes direct light by light "
+             "sampling, L S+ V from the caustic photons' volume map, the rest from the global volume map) carry "
+             "light through media; the other algorithms render `pt` there.", ""]
+    table, out = equal_time("fog_caustic", algorithms, budget, 1024 if quick else 4096, overrides=overrides)
     lines += table
-    ratio = out["pt"]
-    lines.append(f"- **Best Kaustika method / Cycles at equal time: {ratio:.3g}** (`pt`; goal <= 0.3: "
+    best = min(algorithms, key=lambda a: out[a])
+    ratio = out[best]
+    lines.append(f"- **Best Kaustika method / Cycles at equal time: {ratio:.3g}** (`{best}`; goal <= 0.3: "
                  f"**{'met' if ratio <= 0.3 else 'NOT met'}**)")
     return lines
 

@@ -127,3 +127,32 @@ def test_pm_matches_pt_in_a_glass_box_of_fog():
     # 8 per volume estimate) -6.4 %; allowed 10 %.  Without the L S+ V photons the medium
     # would be dark.
     assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.10 * pt), (pm_mean, pt, se)
+
+
+def glass_ball_in_fog(size=8):
+    """A glass ball under a point lamp in world fog: light focused into open fog (the
+    volumetric caustic of scenes/fog_caustic.blend, issue 19)."""
+    from builders import sphere
+    parts = [(quad((-4, -4, 0), (8, 0, 0), (0, 8, 0)), 0), (sphere((0, 0, 1.0), 0.5), 1)]
+    mats = Materials.from_rows([dict(name="floor"), dict(name="glass", transmission=1.0, ior=1.5, roughness=0.0)])
+    lights = Lights.from_rows([dict(kind=LIGHT_POINT, position=(0.0, 0.0, 3.0), intensity=(50.0,) * 3)])
+    cam = Camera(to_world=look_at((0.0, -5.0, 1.0), (0, 0, 0.8)), width=size, height=size)
+    scene = Scene(geometry=geometry(parts), materials=mats, lights=lights, camera=cam)
+    scene.materials.medium = np.full(2, -1, np.int32)
+    scene.materials.null_surface = np.zeros(2, bool)
+    from kaustika.core.scene import Media
+    scene.media = Media.from_rows([dict(sigma_s=(0.15,) * 3, g=0.3)])
+    scene.world_medium = 0
+    return scene
+
+
+def test_auto_picks_pm_for_light_focused_into_the_worlds_fog():
+    img, stats = run(glass_ball_in_fog(), algorithm="auto", passes=1, global_photons=5000, caustic_photons=5000)
+    assert stats.algorithm == "pm", stats.auto_choice
+    assert "volume_caustics" in stats.effects["enabled"] and "volume" in stats.auto_choice["reason"]
+    assert np.all(np.isfinite(img))
+    # Focused into a bounded medium (fog in a glass box) or no specular surface: pt.
+    _, stats = run(glass_box_of_fog(), algorithm="auto", passes=1)
+    assert stats.algorithm == "pt" and "volume_caustics" in stats.effects["skipped"], stats.effects
+    _, stats = run(fog_cornell(1.0, size=8), algorithm="auto", passes=1)
+    assert stats.algorithm == "pt"
