@@ -1,4 +1,5 @@
-"""Participating media (core.media) in the path tracer, against answers known exactly.
+"""Participating media (core.media) in the path tracer (and, where marked, in pm: more in
+test_media_photons.py), against answers known exactly.
 
 * A furnace of black walls emitting 1, filled with a white (non-absorbing) medium: radiance
   is 1 everywhere whatever the medium does (grey or chromatic, any anisotropy).
@@ -98,10 +99,12 @@ def fog_cornell(scale, size=12):
     return scene
 
 
-def test_medium_scaled_with_the_scene_gives_the_same_image():
-    ref, _ = run(fog_cornell(1.0), passes=4, seed=3)
+@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+def test_medium_scaled_with_the_scene_gives_the_same_image(algorithm):
+    kw = dict(seed=3, algorithm=algorithm, passes=4 if algorithm == "pt" else 2, global_photons=20000)
+    ref, _ = run(fog_cornell(1.0), **kw)
     for scale in (1e-3, 1e4):
-        img, _ = run(fog_cornell(scale), passes=4, seed=3)
+        img, _ = run(fog_cornell(scale), **kw)
         mean_ref, mean = ref[..., :3].mean(), img[..., :3].mean()
         assert abs(mean - mean_ref) < 0.03 * mean_ref, (scale, mean, mean_ref)
 
