@@ -230,16 +230,18 @@ class PhotonMapper(Integrator):
         camera path's medium vertex reads (everything but direct light: the caustic map's
         L S+ V photons and the global photons that scattered before and are not L S+ V, or
         without caustic photons all the global ones that scattered before), ``gather`` the
-        map a final-gather ray's medium vertex reads (every global volume photon)."""
+        pairs a final-gather ray's medium vertex reads (every global volume photon).  The
+        global photons are split into two maps, not copied: "other" (read by both) and the
+        rest (direct, and L S+ V where the caustic map stands in for them at the camera); a
+        sum of the two maps' estimates estimates the whole."""
         b = global_volume.bounces
-        maps = {"gather": (VolumeMap(global_volume, poll=self.poll), self.r_global)}
+        other = (b > 0) & ~global_volume.specular if self.caustics else b > 0
+        other_map = (VolumeMap(global_volume.subset(other), poll=self.poll), self.r_global)
+        rest_map = (VolumeMap(global_volume.subset(~other), poll=self.poll), self.r_global)
+        camera = [other_map]
         if self.caustics:
-            other = global_volume.subset((b > 0) & ~global_volume.specular)
-            maps["camera"] = [(VolumeMap(other, poll=self.poll), self.r_global),
-                              (VolumeMap(caustic_volume, poll=self.poll), self.r_caustic)]
-        else:
-            maps["camera"] = [(VolumeMap(global_volume.subset(b > 0), poll=self.poll), self.r_global)]
-        return maps
+            camera.append((VolumeMap(caustic_volume, poll=self.poll), self.r_caustic))
+        return {"camera": camera, "gather": [other_map, rest_map]}
 
     def volume_radiance(self, pairs, x, d, g) -> np.ndarray:
         """Sum of the volume estimates of (map, radius) pairs at medium points x."""
@@ -401,7 +403,7 @@ class PhotonMapper(Integrator):
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if scattered is not None:
                 m_owner, m_beta, m_y, m_d, m_g = scattered
-                L = self.volume_radiance([volume["gather"]], m_y, m_d, m_g)
+                L = self.volume_radiance(volume["gather"], m_y, m_d, m_g)
                 np.add.at(out, m_owner, m_beta * L)     # lighting passes are not split in media
             if len(owner) == 0 or gmap.count == 0:
                 continue
