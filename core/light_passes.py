@@ -11,12 +11,16 @@ contribution by the camera path's first scattering vertex:
     bounce is glossy when it leaves on the front side, transmission otherwise; glass counts
     as glossy when reflected, as transmission when refracted, Cycles' bsdf_eval_init);
   * Direct where the light reached the first vertex's lobe straight from the emitter (its
-    light sample, or its BSDF-sampled ray's hit on an emitter), Indirect for the rest.
+    light sample, or its BSDF-sampled ray's hit on an emitter), Indirect for the rest;
+  * a path whose first scattering vertex is in a medium goes to Volume Direct (that
+    vertex's light samples, its phase-sampled ray's hit on an emitter) or Volume Indirect
+    (the rest); Volume passes have no Color and are written as they are.
 The Color passes are the first vertex's lobe albedos (Cycles' surface_shader_diffuse /
 _glossy / _transmission: closure_albedo), averaged over the pixel's samples like every pass.
 Cycles writes Direct and Indirect divided by Color (its pass accessor's divide_type), so the
 compositor's rule, Combined = (Diffuse Direct + Diffuse Indirect) x Diffuse Color + Glossy
-(the same) + Transmission (the same) + Emission + Environment, holds; Kaustika writes them
+(the same) + Transmission (the same) + Volume Direct + Volume Indirect + Emission +
+Environment, holds; Kaustika writes them
 the same way.
 
 **Caustics** (not in Cycles): the light that reached a diffuse surface through specular ones,
@@ -42,9 +46,13 @@ LIGHT_PASSES = (
     ("Transmission Color", "use_pass_transmission_color"),
     ("Emission", "use_pass_emit"), ("Environment", "use_pass_environment"),
 )
+# Volume Direct / Indirect: properties of the view layer's Cycles settings (view_layer.cycles),
+# as Blender keeps them; no Color (Cycles writes them undivided).
+VOLUME_PASSES = (("Volume Direct", "use_pass_volume_direct"), ("Volume Indirect", "use_pass_volume_indirect"))
 CAUSTICS = "Caustics"
-NAMES = tuple(name for name, _ in LIGHT_PASSES) + (CAUSTICS,)
+NAMES = tuple(name for name, _ in LIGHT_PASSES + VOLUME_PASSES) + (CAUSTICS,)
 LOBES = ("Diffuse", "Glossy", "Transmission")
+VOLUME = "Volume"
 
 def wanted(names) -> tuple[str, ...]:
     """The passes of ``names`` this module produces, in its order; a Direct or Indirect pass
@@ -65,7 +73,7 @@ def images(names, averages: np.ndarray) -> dict:
     for i, name in enumerate(names):
         value = averages[:, i]
         lobe_name, _, kind = name.partition(" ")
-        if kind in ("Direct", "Indirect"):
+        if kind in ("Direct", "Indirect") and lobe_name in LOBES:
             colour = averages[:, names.index(f"{lobe_name} Color")]
             value = np.divide(value, colour, out=np.zeros_like(value), where=colour > 0.0)
         out[name] = value

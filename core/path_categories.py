@@ -24,7 +24,7 @@ import numpy as np
 from . import bsdf_kernels as K, path_kernels as PK
 from .bsdf import layer_albedo_table
 from .jit import borrowed, kernel
-from .light_passes import CAUSTICS, LOBES
+from .light_passes import CAUSTICS, LOBES, VOLUME
 
 # Slots of a camera sample's rows in the walk's radiance array.
 EMISSION, ENVIRONMENT = 0, 1            # seen directly (before any scattering)
@@ -35,7 +35,8 @@ CAUSTIC = 7                             # ... of it, what came through S+ to the
 # What a photon mapper's terminal vertex at the first hit estimates per lobe (its final
 # gather, its caustic map lookup), with no first bounce to split by: 8-10 and 11-13.
 INDIRECT_BY_LOBE, CAUSTIC_BY_LOBE = 8, 11
-SLOTS = 14
+VOLUME_DIRECT = 14                      # light samples in the medium along the camera ray
+SLOTS = 15
 
 # The caustic state of a camera path (the paths E S* D S+ L): before its first D vertex, at
 # it (the next bounce decides), after it and specular bounces only, or none of these.
@@ -134,6 +135,9 @@ class PathCategories:
         self.split[:, 0] = 1.0                  # paths that never scatter: nothing to split
         self.albedo = np.zeros((n, 3, 3))
         self.state = np.zeros(n, np.int8)
+        # Paths whose first scattering vertex is in a medium (their split is 0: the Volume
+        # passes take what the split would share out).
+        self.volume_first = np.zeros(n, np.bool_)
         # Light-tracing splats (core.integrators.vcm): the light vertices each pixel saw.
         self.vertices_seen = np.zeros(n)
 
@@ -158,6 +162,19 @@ class PathCategories:
         state = self.state[path]
         caustic = (state != BEFORE_D) & (state != NOT_CAUSTIC) & bsdf.rough_glass_only
         return self.rows(path, np.where(caustic, CAUSTIC, LATER)), None
+
+    def medium_light_rows(self, k: int, path: np.ndarray) -> np.ndarray:
+        """Rows for the light samples at the k-th vertices of ``path`` where those are in a
+        medium: Volume Direct at the first, later light otherwise."""
+        return self.rows(path, VOLUME_DIRECT if k == 0 else LATER)
+
+    def medium_bounce(self, k: int, path: np.ndarray) -> None:
+        """The k-th vertices of ``path`` scattered in a medium (a non-specular vertex, D for
+        the caustic state); at the first the path is the Volume passes'."""
+        if k == 0:
+            self.split[path] = 0.0
+            self.volume_first[path] = True
+        self.state[path] = camera_state_after(self.state[path], np.zeros(len(path), bool))
 
     def first_hit(self, path: np.ndarray, bsdf) -> None:
         albedo = np.empty((len(path), 3, 3))
@@ -267,8 +284,8 @@ class PathCategories:
         film averages them, and core.light_passes.images divides by Color after."""
         combined = np.empty((self.n, 3))
         out = np.empty((self.n, len(names), 3))
-        passes_from_slots(radiance.reshape(self.n, SLOTS, 3), self.split, self.albedo, pass_codes(names), combined,
-                          out)
+        passes_from_slots(radiance.reshape(self.n, SLOTS, 3), self.split, self.albedo, self.volume_first,
+                          pass_codes(names), combined, out)
         return combined, out
 
 
@@ -282,12 +299,13 @@ def settled_passes(settled: np.ndarray, names) -> np.ndarray:
     slots[:, CAUSTIC_BY_LOBE:CAUSTIC_BY_LOBE + 3] = settled[:, 3:]
     out = np.empty((n, len(names), 3))
     none = np.zeros((n, 3, 3))
-    passes_from_slots(slots, none, none, pass_codes(names), np.empty((n, 3)), out)
+    passes_from_slots(slots, none, none, np.zeros(n, np.bool_), pass_codes(names), np.empty((n, 3)), out)
     return out
 
 
-# What passes_from_slots computes for a pass: (kind, lobe).
+# What passes_from_slots computes for a pass: (kind, lobe); the Volume passes' lobe.
 _EMISSION, _ENVIRONMENT, _CAUSTICS, _COLOR, _DIRECT, _INDIRECT = range(6)
+_VOLUME_LOBE = 3
 
 
 def pass_codes(names) -> np.ndarray:
@@ -298,17 +316,20 @@ def pass_codes(names) -> np.ndarray:
             codes[i, 0] = simple[name]
         else:
             lobe, kind = name.split(" ")
-            codes[i] = ({"Color": _COLOR, "Direct": _DIRECT, "Indirect": _INDIRECT}[kind], LOBES.index(lobe))
+            codes[i] = ({"Color": _COLOR, "Direct": _DIRECT, "Indirect": _INDIRECT}[kind],
+                        _VOLUME_LOBE if lobe == VOLUME else LOBES.index(lobe))
     return codes
 
 
 @kernel
-def passes_from_slots(slots, split, albedo, codes, combined, out):
+def passes_from_slots(slots, split, albedo, volume_first, codes, combined, out):
     """Per sample i: Combined = the sum of its slots, and for each pass j (codes[j] = kind,
     lobe): Emission / Environment their slots; Caustics the caustic slot and the per-lobe
     caustic slots; Color the first hit's lobe albedo; Direct the lobe's light-sample slot plus
     its split share of the first BSDF ray's emitter hits; Indirect its split share of the
-    later light plus its per-lobe gather and caustic slots."""
+    later light plus its per-lobe gather and caustic slots.  A sample whose first vertex was
+    in a medium (``volume_first``, its split 0) gives those two to Volume Direct and Volume
+    Indirect; the light samples in the medium along a camera ray are Volume Direct."""
     for i in range(slots.shape[0]):
         for c in range(3):
             total = 0.0
@@ -326,6 +347,12 @@ def passes_from_slots(slots, split, albedo, codes, combined, out):
                     v = slots[i, CAUSTIC, c]
                     for m in range(3):
                         v += slots[i, CAUSTIC_BY_LOBE + m, c]
+                elif lobe == _VOLUME_LOBE:
+                    # The first segment's medium light samples are Volume Direct whatever the
+                    # path does next (the equiangular ones are taken on every camera ray).
+                    v = slots[i, VOLUME_DIRECT, c] if kind == 4 else 0.0
+                    if volume_first[i]:
+                        v += slots[i, FIRST_BOUNCE_HIT, c] if kind == 4 else later
                 elif kind == 3:
                     v = albedo[i, lobe, c]
                 elif kind == 4:
@@ -342,5 +369,5 @@ def warm_up() -> None:
     lobe_albedos(np.zeros((1, K.WIDTH)), np.zeros(1, np.int64), np.zeros((1, 3, 3)))
     lobe_shares(np.zeros((1, K.WIDTH)), np.zeros(1, np.int64), np.ones((1, 3)), layer_albedo_table(False),
                 layer_albedo_table(True), np.zeros((1, 3, 3)))
-    passes_from_slots(np.zeros((1, SLOTS, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), pass_codes(("Emission",)),
-                      np.zeros((1, 3)), np.zeros((1, 1, 3)))
+    passes_from_slots(np.zeros((1, SLOTS, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros(1, np.bool_),
+                      pass_codes(("Emission",)), np.zeros((1, 3)), np.zeros((1, 1, 3)))

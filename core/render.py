@@ -122,10 +122,10 @@ def render_film(scene: Scene, settings: RenderSettings,
                               "its light by path type yet: they are left out "
                               "(pt, pm, ppm, sppm, pppm, lt, bpt, bpm and vcm produce them)")
         light_passes = ()
-    if light_passes and integrator.ctx.media is not None:
+    if light_passes and integrator.ctx.media is not None and integrator.name != "pt":
         names = ", ".join(f"'{name}'" for name in light_passes)
-        stats.warnings.append(f"render passes {names} are not produced in scenes with participating media yet: "
-                              "they are left out")
+        stats.warnings.append(f"render passes {names} are not produced by {integrator.name} in scenes with "
+                              "participating media yet (pt produces them): they are left out")
         light_passes = ()
     if subsurface.has_subsurface(scene.materials, scene.geometry) and (integrator.name != "pt"
                                                                         or not subsurface.available()):

@@ -45,8 +45,6 @@ UNSUPPORTED = (
     (None, "use_pass_cryptomatte_object", "Cryptomatte Object"),
     (None, "use_pass_cryptomatte_material", "Cryptomatte Material"),
     (None, "use_pass_cryptomatte_asset", "Cryptomatte Asset"),
-    ("cycles", "use_pass_volume_direct", "Volume Direct"),
-    ("cycles", "use_pass_volume_indirect", "Volume Indirect"),
     ("cycles", "use_pass_volume_scatter", "Volume Scatter"),
     ("cycles", "use_pass_volume_transmit", "Volume Transmit"),
     ("cycles", "use_pass_volume_majorant", "Volume Majorant"),
@@ -69,8 +67,10 @@ def stores_denoising_data(view_layer) -> bool:
 def light_passes_wanted(view_layer, caustics: bool = False) -> list[str]:
     """Names of the lighting passes the view layer enables (and Caustics, with the scene's
     caustics_pass setting), in core.light_passes' order."""
-    names = [name for name, prop in light_passes.LIGHT_PASSES if _flag(view_layer, prop)]
-    return names + ([light_passes.CAUSTICS] if caustics else [])
+    cycles = getattr(view_layer, "cycles", None)
+    wanted = {name for name, prop in light_passes.LIGHT_PASSES if _flag(view_layer, prop)}
+    wanted |= {name for name, prop in light_passes.VOLUME_PASSES if _flag(cycles, prop)}
+    return [name for name in light_passes.NAMES if name in wanted] + ([light_passes.CAUSTICS] if caustics else [])
 
 
 def enabled_passes(view_layer, denoise: bool = False, caustics: bool = False) -> list[tuple[str, str, str]]:

@@ -126,7 +126,7 @@ def pass_toggles(view_layer, scene=None) -> list[tuple[object, str, str]]:
     """(owner, property, label) of the view layer's pass toggles for the passes Kaustika
     writes (engine.passes); Denoising Data is Cycles' toggle, where the Cycles add-on is on;
     the lighting passes, and with ``scene`` its Caustics setting (Kaustika's own pass)."""
-    from ..core.light_passes import LIGHT_PASSES
+    from ..core.light_passes import LIGHT_PASSES, VOLUME_PASSES
     from ..engine.passes import DATA_PASSES
     out = [(view_layer, "use_pass_combined", "Combined")]
     out += [(view_layer, prop, name) for prop, name, _, _ in DATA_PASSES]
@@ -134,6 +134,8 @@ def pass_toggles(view_layer, scene=None) -> list[tuple[object, str, str]]:
     if cycles is not None and hasattr(cycles, "denoising_store_passes"):
         out.append((cycles, "denoising_store_passes", "Denoising Data"))
     out += [(view_layer, prop, name) for name, prop in LIGHT_PASSES]
+    if cycles is not None:
+        out += [(cycles, prop, name) for name, prop in VOLUME_PASSES if hasattr(cycles, prop)]
     if scene is not None and getattr(scene, "kaustika", None) is not None:
         out.append((scene.kaustika, "caustics_pass", "Caustics"))
     return out

@@ -59,7 +59,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     # medium (scattering events) join the surface vertices after the BSDF sampling below.
     media = ctx.media
     stack = media.camera_stacks(n) if media is not None else None
-    assert media is None or categories is None, "lighting passes are not split in media (core.render)"
+    # With the lighting passes a medium vertex is a scattering vertex of its own kind: the
+    # first one makes the path the Volume passes' (core.path_categories).  pm's walks, which
+    # end at medium vertices, do not split their light there (core.render).
+    assert on_medium is None or categories is None, "pm's lighting passes are not split in media (core.render)"
     # Subsurface random walks (core.subsurface) in the path tracer; the photon-based walks
     # render the subsurface share as diffuse (core.render warns).  In the lighting passes a
     # walk is a Diffuse bounce, as in Cycles: its exit's light samples are Diffuse Direct at
@@ -69,18 +72,20 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
         if len(path) == 0:
             break
         hits = ctx.accel.intersect(o, d, tmax)
-        medium = media.propagate(o, d, tmax, hits, stack, beta, path, radiance, rng) if media is not None else None
+        rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
+        # Volume emission on the way is filed as emitters hit by this bounce's rays are.
+        medium = media.propagate(o, d, tmax, hits, stack, beta, rows, radiance, rng) if media is not None else None
         if medium is not None:
             hits, beta = medium.hits, medium.beta
-        rows, world_rows = (path, None) if categories is None else categories.emission_rows(k, path)
         surf = np.nonzero(collect_emission(ctx, k, o, d, hits, rows, beta, prev_pdf, prev_delta, prev_p,
                                            radiance, prev_bsdf, world_rows, medium))[0]
         if medium is not None and k <= max_depth:
             # The equiangular point's light sample (core.media_kernels), MIS-weighted already.
             eq = np.nonzero(np.isfinite(medium.t_equiangular))[0]
             if len(eq):
+                eq_rows = path[eq] if categories is None else categories.medium_light_rows(k, path[eq])
                 medium_next_event(ctx, d[eq], medium.equiangular_g[eq], o[eq] + d[eq] * medium.t_equiangular[eq, None],
-                                  medium.equiangular_beta[eq], path[eq], medium.equiangular_stack[eq], radiance, rng,
+                                  medium.equiangular_beta[eq], eq_rows, medium.equiangular_stack[eq], radiance, rng,
                                   choice=medium.equiangular_choice[eq], mis=on_medium is None)
         if k > max_depth or (len(surf) == 0 and (medium is None or not np.any(medium.scattered))):
             break
@@ -142,9 +147,12 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
             scat = np.nonzero(medium.scattered)[0]
             if len(scat):
                 pm_ = o[scat] + d[scat] * hits.t[scat, None]
-                medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat], radiance,
+                scat_rows = path[scat] if categories is None else categories.medium_light_rows(k, path[scat])
+                medium_next_event(ctx, d[scat], medium.phase_g[scat], pm_, beta[scat], scat_rows, stack[scat], radiance,
                                   rng, distance_weight=lambda emitter: medium.light_weight(scat, emitter),
                                   mis=on_medium is None)
+                if categories is not None:
+                    categories.medium_bounce(k, path[scat])
             if len(scat) and on_medium is not None:
                 on_medium(d[scat], medium.phase_g[scat], pm_, beta[scat], path[scat], stack[scat])
             elif len(scat):

@@ -207,7 +207,7 @@ def test_view_layer_panel_offers_the_passes_kaustika_writes(bpy_session):
     shown too."""
     import types
     bpy = bpy_session
-    from kaustika.core.light_passes import LIGHT_PASSES
+    from kaustika.core.light_passes import LIGHT_PASSES, VOLUME_PASSES
     from kaustika.engine.passes import DATA_PASSES
     from kaustika.ui.panels import VIEWLAYER_PT_kaustika_passes, pass_toggles
     scene = bpy.context.scene
@@ -216,7 +216,7 @@ def test_view_layer_panel_offers_the_passes_kaustika_writes(bpy_session):
     toggles = pass_toggles(layer, scene)
     props = {prop for _, prop, _ in toggles}
     assert props == {"use_pass_combined", "denoising_store_passes", "caustics_pass"} \
-        | {p for p, _, _, _ in DATA_PASSES} | {p for _, p in LIGHT_PASSES}
+        | {p for p, _, _, _ in DATA_PASSES} | {p for _, p in LIGHT_PASSES + VOLUME_PASSES}
     assert all(hasattr(owner, prop) for owner, prop, _ in toggles)
     assert VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="KAUSTIKA", scene=scene))
     assert not VIEWLAYER_PT_kaustika_passes.poll(types.SimpleNamespace(engine="CYCLES", scene=scene))

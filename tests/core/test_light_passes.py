@@ -27,8 +27,9 @@ FLOAT32_SUM = 1e-5
 
 
 def composited(images) -> np.ndarray:
-    """Cycles' compositing rule: (Direct + Indirect) x Color per lobe, + Emission + Environment."""
-    out = images["Emission"] + images["Environment"]
+    """Cycles' compositing rule: (Direct + Indirect) x Color per lobe, + Volume Direct and
+    Indirect + Emission + Environment."""
+    out = images["Emission"] + images["Environment"] + images["Volume Direct"] + images["Volume Indirect"]
     for lobe in LOBES:
         out = out + (images[f"{lobe} Direct"] + images[f"{lobe} Indirect"]) * images[f"{lobe} Color"]
     return out
@@ -168,7 +169,7 @@ def light_of(images) -> dict:
     out = {}
     for name, image in images.items():
         lobe, _, kind = name.partition(" ")
-        out[name] = image * images[f"{lobe} Color"] if kind in ("Direct", "Indirect") else image
+        out[name] = image * images[f"{lobe} Color"] if kind in ("Direct", "Indirect") and lobe in LOBES else image
     return out
 
 
@@ -276,3 +277,29 @@ def test_subsurface_walks_are_diffuse_bounces_in_the_passes():
     drawn_diffuse, _ = render_film(wax_block_box(weight=0.0), settings(passes=8), light_passes=NAMES)
     direct, direct_diffuse = images["Diffuse Direct"], drawn_diffuse.light_pass_images()["Diffuse Direct"]
     assert np.abs(direct - direct_diffuse).max() > 0.05 * direct.max()
+
+
+def test_media_split_into_the_volume_passes_in_pt():
+    """pt in a fog-filled Cornell box with the passes: no warning, Combined as without them,
+    the passes add up to it, and a path whose first vertex is in the fog goes to Volume Direct
+    (its light samples, its phase ray's emitter hits) or Volume Indirect, the others to the
+    surface lobes; with the fog alone scattering (lamps in fog before a black backdrop) every
+    light is Volume light."""
+    from test_media import fog_cornell, lamps_in_fog
+    fog = fog_cornell(1.0, size=12)
+    plain, _ = render_film(fog, settings(passes=8))
+    split, stats = render_film(fog, settings(passes=8), light_passes=NAMES)
+    assert not any("render passes" in w for w in stats.warnings), stats.warnings
+    combined = split.image()[..., :3]
+    np.testing.assert_allclose(combined, plain.image()[..., :3], rtol=1e-6, atol=1e-7)
+    images = split.light_pass_images()
+    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
+    share = {name: float(images[name].sum() / combined.sum()) for name in ("Volume Direct", "Volume Indirect")}
+    share["Diffuse"] = float(((images["Diffuse Direct"] + images["Diffuse Indirect"]) * images["Diffuse Color"]).sum()
+                             / combined.sum())
+    assert min(share.values()) > 0.01, share
+    only_fog, _ = render_film(lamps_in_fog(size=8), settings(passes=8), light_passes=NAMES)
+    images = only_fog.light_pass_images()
+    volume = images["Volume Direct"] + images["Volume Indirect"]
+    assert volume.max() > 0.0
+    np.testing.assert_allclose(volume, only_fog.image()[..., :3], rtol=1e-5, atol=1e-6 * volume.max())

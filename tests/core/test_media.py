@@ -139,11 +139,14 @@ def test_photon_algorithms_fall_back_to_pt_with_a_warning():
     assert any("volume emission" in w for w in stats.warnings), stats.warnings
 
 
-def test_lighting_passes_are_left_out_in_media_with_a_warning():
-    img, stats = render(fog_cornell(1.0, size=8), RenderSettings().replace(algorithm="pt", passes=1),
-                        light_passes=("Diffuse Direct",))
+def test_pm_leaves_the_lighting_passes_out_in_media_with_a_warning():
+    """pt splits its light in media (test_light_passes); pm's walks, which end at medium
+    vertices, do not yet."""
+    img, stats = render(fog_cornell(1.0, size=8), RenderSettings().replace(
+        algorithm="pm", passes=1, global_photons=2000, caustic_photons=2000), light_passes=("Diffuse Direct",))
     assert np.all(np.isfinite(img))
-    assert any("participating media" in w and "Diffuse Direct" in w for w in stats.warnings), stats.warnings
+    assert any("participating media" in w and "Diffuse Direct" in w and "pm" in w for w in stats.warnings), \
+        stats.warnings
 
 
 def lamps_in_fog(size=16):
