@@ -197,7 +197,8 @@ def choose_algorithm(fx: SceneEffects, pinhole: bool) -> tuple[str, str]:
     if fx.on("media"):
         if fx.on("volume_caustics"):
             # Measured (BENCHMARKS.md section 14, scenes/fog_caustic.blend, equal time 30 s):
-            # pm 0.021x Cycles' relMSE, pt 1.42x.
+            # pm 0.0087x and 0.021x Cycles' relMSE in two runs, pt 0.83x and 1.42x (Cycles' and pt's error
+            # is fireflies, which swing from run to run; pm's relMSE was 1.17-1.18 both times).
             return "pm", ("participating media with light focused into the fog by specular surfaces (volume "
                           "caustics): photon mapping with volume photons")
         return "pt", ("participating media: path tracing with distance sampling (pm's volume estimate reads low "

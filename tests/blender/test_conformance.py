@@ -197,7 +197,10 @@ def test_bump_is_exported(conformance_scenes, bpy_session):
 # pm with volume photons (core.integrators.photon_mapping) on the fog cases, against the same
 # Cycles references.  pm's photon maps are fresh every pass, so its noise is independent from
 # pass to pass and the two seeds' spread covers it as pt's does.
-PM_MEDIA_CASES = ("fog_world", "fog_box")
+# Measured (8 passes x 8 samples, seeds 31 / 32): fog_world -0.89 % (relMSE 1.08x noise),
+# fog_box -1.37 % (1.16x; the fog's box is a boundary the volume estimate's spheres cross),
+# murky_glass -0.56 % (1.08x), absorber -0.02 % (0.98x).
+PM_MEDIA_CASES = ("fog_world", "fog_box", "murky_glass", "absorber")
 PM_PASSES = 8
 PM_SAMPLES_PER_PASS = 8
 
