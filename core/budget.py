@@ -336,9 +336,24 @@ def stored_per_emitted(albedo: float, max_depth: int) -> float:
     return float((1.0 - albedo ** (d + 1)) / (1.0 - albedo))
 
 
-def photon_pass_bytes(settings, materials) -> tuple[int, float]:
-    """(estimated peak bytes of one photon pass, stored photons per emitted photon)."""
-    per = stored_per_emitted(max_reflectance(materials), int(settings.photon_max_depth))
+def max_medium_albedo(media) -> float:
+    """Largest share of a photon's power a scattering event in any medium keeps (sigma_s /
+    sigma_t per channel; 0 without media): pm stores a volume photon at every one
+    (core.photons), so in a white fog each photon stores about one per bounce."""
+    if media is None or getattr(media, "count", 0) == 0:
+        return 0.0
+    sigma_s = np.asarray(media.sigma_s, np.float64).reshape(-1, 3)
+    sigma_t = sigma_s + np.asarray(media.sigma_a, np.float64).reshape(-1, 3)
+    albedo = np.divide(sigma_s, sigma_t, out=np.zeros_like(sigma_s), where=sigma_t > 0.0)
+    return float(np.clip(albedo.max(), 0.0, 1.0)) if albedo.size else 0.0
+
+
+def photon_pass_bytes(settings, materials, media=None) -> tuple[int, float]:
+    """(estimated peak bytes of one photon pass, stored photons per emitted photon): every
+    bounce, off a surface or in a medium (``media``), stores at most one photon, surface or
+    volume, of about the same size."""
+    albedo = max(max_reflectance(materials), max_medium_albedo(media))
+    per = stored_per_emitted(albedo, int(settings.photon_max_depth))
     n_global = int(settings.global_photons)
     n_caustic = int(getattr(settings, "caustic_photons", 0) or 0)
     stored = n_global * per + n_caustic
@@ -352,7 +367,7 @@ def _gb(b: float) -> str:
 def check_photon_budget(settings, scene, available: int | None = None) -> int:
     """Raise SettingsError if one photon pass cannot fit in memory; returns the estimate."""
     materials = getattr(scene, "materials", scene)
-    need, per = photon_pass_bytes(settings, materials)
+    need, per = photon_pass_bytes(settings, materials, getattr(scene, "media", None))
     avail = available_memory() if available is None else available
     if avail is not None and need > MEMORY_FRACTION * avail:
         n_global = int(settings.global_photons)

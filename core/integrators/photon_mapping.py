@@ -150,7 +150,7 @@ class PhotonMapper(Integrator):
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c), VolumeBatch.concat(parts_v)
 
     def pass_bytes(self) -> int:
-        return photon_pass_bytes(self.settings, self.scene.materials)[0]
+        return photon_pass_bytes(self.settings, self.scene.materials, self.scene.media)[0]
 
     def shared_state(self) -> dict:
         """The visibility cells pass 0 probed (the probe is seeded by the seed alone, and the

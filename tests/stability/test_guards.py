@@ -46,3 +46,20 @@ def test_photon_budget_refused_before_tracing_with_the_numbers():
     # Through the renderer: refused in the constructor, before any photon is traced.
     with pytest.raises(SettingsError, match="photon budget too large"):
         render(scene, s)
+
+
+def test_photon_budget_counts_the_volume_photons_of_a_white_fog():
+    """Black surfaces store one photon per emitted photon; in a white fog (albedo 1) pm
+    stores a volume photon at every scattering, about one per bounce: the budget says so."""
+    from kaustika.core.budget import photon_pass_bytes
+    from kaustika.core.scene import Materials, Media
+    from builders import cornell_scene
+    scene = cornell_scene(size=4)
+    scene.materials = Materials.from_rows([dict(name=name, base_color=(0, 0, 0), specular=0.0)
+                                           for name in ("white", "red", "green")])
+    s = RenderSettings().replace(algorithm="pm", global_photons=10 ** 6, passes=1)
+    clear, per_clear = photon_pass_bytes(s, scene.materials, scene.media)
+    scene.media = Media.from_rows([dict(sigma_s=(0.5, 0.5, 0.5), sigma_a=(0.0, 0.0, 0.0))])
+    scene.world_medium = 0
+    fog, per_fog = photon_pass_bytes(s, scene.materials, scene.media)
+    assert per_clear == 1.0 and per_fog == s.photon_max_depth + 1 and fog > 5 * clear
