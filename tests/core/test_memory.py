@@ -159,7 +159,7 @@ def test_film_figure_counts_the_lighting_passes():
     need = budget.check_render_memory(scene, available=10**12, light_passes=len(NAMES))
     assert need - budget.check_render_memory(scene, available=10**12) == 64 * 64 * len(NAMES) * \
         budget.FILM_BYTES_PER_LIGHT_PASS
-    with pytest.raises(budget.MemoryBudgetError, match="12 lighting passes"):
+    with pytest.raises(budget.MemoryBudgetError, match=f"{len(NAMES)} lighting passes"):
         budget.check_render_memory(scene, available=int(need * 0.9 / budget.MEMORY_FRACTION), light_passes=len(NAMES))
 
 ACCEL_PEAK = textwrap.dedent(r"""
