@@ -45,6 +45,8 @@ entering and leaving, and photons keep carrying flux.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from . import bsdf_kernels as K
@@ -71,6 +73,30 @@ LOBE_COAT = 5
 #    translucent), glossy reflections (specular, metal, coat, glass reflection) and any
 #    transmission (glass refraction, Refraction, translucent) -- ``by_bounce`` in eval.
 HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION = K.HIDE_DIFFUSE, K.HIDE_GLOSSY, K.HIDE_TRANSMISSION
+
+
+@dataclass(frozen=True)
+class BSDFContext:
+    """How a BSDF is evaluated or sampled (as Mitsuba 3's BSDFContext):
+
+    * ``importance``: the adjoint BSDF, for light transported from the emitters (photons,
+      light subpaths): the transpose, with Veach's shading-normal correction (module
+      docstring); radiance (camera paths) otherwise;
+    * ``hidden``: per row, the HIDE_* bits of the lobe categories a lamp is hidden from
+      (None: none); eval leaves them out of f only, the pdfs stay those of the whole BSDF;
+    * ``by_bounce``: the hidden lobes are classified by the bounce a sample of wi would be
+      (see HIDE_DIFFUSE), otherwise as Cycles' light sampling classifies closures."""
+    importance: bool = False
+    hidden: np.ndarray | None = None
+    by_bounce: bool = False
+
+    def hiding(self, hidden, by_bounce: bool = True) -> "BSDFContext":
+        """This context with the lamp bits ``hidden`` (one per row, or None)."""
+        return BSDFContext(self.importance, hidden, by_bounce)
+
+
+RADIANCE = BSDFContext()
+IMPORTANCE = BSDFContext(importance=True)
 COS_EPS = K.COS_EPS
 DENSITY_GRAZING_COS = 1.0e-3
 
@@ -408,16 +434,12 @@ class BSDF:
         return ~self.glass_delta & (self.w_glass > 0) & (self.p[:, 3] >= 1.0 - 1e-12)
 
     # -- evaluation and sampling (core.bsdf_kernels) --------------------------------------------
-    def eval(self, wi: np.ndarray, adjoint: bool = False, reverse: bool = False, hidden=None,
-             by_bounce: bool = False, with_cos: bool = False):
-        """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi.
-
-        ``hidden`` (an int per row of HIDE_* bits, or None) leaves the lobes of those
-        categories out of f only; the pdfs stay those of the whole BSDF, as Cycles' light
-        sampling does for a lamp hidden from some ray types (surface_shader_bsdf_eval:
-        excluded closures add their pdf but not their eval).  The lobes are classified as
-        Cycles' light sampling classifies closures, or with ``by_bounce`` as the bounce a
-        sample of wi would be (see HIDE_DIFFUSE).
+    def eval(self, wi: np.ndarray, context: BSDFContext = RADIANCE, reverse: bool = False, with_cos: bool = False):
+        """f(wo, wi) of the non-delta lobes (no cosine) and their combined sampling pdf of wi,
+        in the ``context`` (radiance or importance; a lamp's hidden lobes are left out of f
+        only, the pdfs stay those of the whole BSDF, as Cycles' light sampling does for a lamp
+        hidden from some ray types: surface_shader_bsdf_eval's excluded closures add their
+        pdf but not their eval).
 
         With ``reverse`` also the reverse pdf: the density with which this surface, reached
         from wi, would sample wo (Veach's p<-, SmallVCM's reverse pdf; VCM's MIS needs it at
@@ -434,21 +456,22 @@ class BSDF:
         pdf = np.empty(n)
         pdf_rev = np.empty(n)
         cos = np.empty(n)
-        hidden = np.zeros(n, np.int64) if hidden is None else np.ascontiguousarray(hidden, np.int64)
-        K.bsdf_eval(self._params, self._row_index(), np.ascontiguousarray(wi, np.float64), hidden, bool(adjoint),
-                    bool(reverse), bool(by_bounce), *_tables(), f, pdf, pdf_rev, cos)
+        hidden = np.zeros(n, np.int64) if context.hidden is None else np.ascontiguousarray(context.hidden, np.int64)
+        K.bsdf_eval(self._params, self._row_index(), np.ascontiguousarray(wi, np.float64), hidden,
+                    bool(context.importance), bool(reverse), bool(context.by_bounce), *_tables(), f, pdf, pdf_rev, cos)
         out = (f, pdf, pdf_rev) if reverse else (f, pdf)
         return out + (cos,) if with_cos else out
 
-    def sample(self, u: np.ndarray, adjoint: bool = False):
-        """Sample wi with u (N,3).  Returns wi, weight = f |cos| / pdf, pdf (0 for delta
-        samples) and a delta flag.  Samples that fail have weight 0."""
+    def sample(self, u: np.ndarray, context: BSDFContext = RADIANCE):
+        """Sample wi with u (N,3) in the ``context`` (radiance or importance; sampling sees
+        every lobe).  Returns wi, weight = f |cos| / pdf, pdf (0 for delta samples) and a
+        delta flag.  Samples that fail have weight 0."""
         n = self.n
         wi = np.empty((n, 3))
         weight = np.empty((n, 3))
         pdf = np.empty(n)
         delta = np.empty(n, np.bool_)
-        K.bsdf_sample(self._params, self._row_index(), np.ascontiguousarray(u, np.float64), bool(adjoint),
+        K.bsdf_sample(self._params, self._row_index(), np.ascontiguousarray(u, np.float64), bool(context.importance),
                       *_tables(), wi, weight, pdf, delta)
         return wi, weight, pdf, delta
 
@@ -458,18 +481,18 @@ def warm_up() -> None:
     disk cache (core.jit), before a render's first pass."""
     z = np.tile([0.0, 0.0, 1.0], (2, 1))
     b = BSDF(Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5))]), np.zeros(2, np.int64), z, z, z)
-    b.eval(z, reverse=True, hidden=np.ones(2, np.int64), by_bounce=True)
+    b.eval(z, RADIANCE.hiding(np.ones(2, np.int64)), reverse=True)
     b.sample(np.full((2, 3), 0.5))
     fresnel_average(np.ones(1))
 
 
 def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarray,
-                  adjoint: bool = False) -> np.ndarray:
+                  context: BSDFContext = RADIANCE) -> np.ndarray:
     """(N,3): what of a scattering into ``w`` (sampled by ``bsdf``; ``delta`` its flag)
     a lamp hiding the HIDE_* categories ``hidden`` may still light, per channel: f of the
     lobes whose bounce is not of a hidden type over the whole f at w (0 where f is 0), in
-    the radiance direction (a camera path's bounce before it hits the lamp) or, with
-    ``adjoint``, the importance one (the first bounce of a photon or light subpath, which
+    the radiance direction (a camera path's bounce before it hits the lamp) or, in the
+    IMPORTANCE context, the importance one (the first bounce of a photon or light subpath, which
     keeps its visible share).  Cycles drops the sample when its bounce is of a hidden type
     (light/common.h, is_light_shader_visible_to_path); this is the expected value of that
     when the lobe choice goes with f, exact where the side decides the bounce (glass), and
@@ -480,8 +503,8 @@ def visible_share(bsdf: BSDF, w: np.ndarray, delta: np.ndarray, hidden: np.ndarr
     nd = np.nonzero(~delta)[0]
     if len(nd):
         sub = bsdf.view(nd)
-        f_all, _ = sub.eval(w[nd], adjoint=adjoint)
-        f_seen, _ = sub.eval(w[nd], adjoint=adjoint, hidden=hidden[nd], by_bounce=True)
+        f_all, _ = sub.eval(w[nd], BSDFContext(context.importance))
+        f_seen, _ = sub.eval(w[nd], BSDFContext(context.importance).hiding(hidden[nd]))
         share[nd] = np.divide(f_seen, f_all, out=np.zeros_like(f_all), where=f_all > 0.0)
     dl = np.nonzero(delta)[0]
     if len(dl):

@@ -61,8 +61,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import path_kernels as PK
-from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, lobe_color, visible_share
+from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, IMPORTANCE, RADIANCE, lobe_color, visible_share
 from .jit import kernel
+from . import media_kernels as MK
 from .media_kernels import hg_pdf
 from .path_categories import lobe_split
 from .lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD, LightSet, spot_mask
@@ -527,7 +528,6 @@ def _scatter_in_medium(media, scat, o, d, t, flux, flux_out, phase_g, stack, bou
     (module docstring), then Russian roulette by the photon rule against the flux that left
     the last vertex, and a Henyey-Greenstein direction (f / pdf = 1, flux unchanged).  Returns
     the survivors (origin, direction, flux, specular so far, stack, bounces), or None."""
-    from . import media_kernels as MK
     x = o[scat] + d[scat] * t[scat, None]
     store = specular_so_far[scat] if caustic_only else np.ones(len(scat), bool)
     if skip_direct and depth == 0:
@@ -598,11 +598,11 @@ def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, 
             caustic_parts.append(batch.subset(c))
     if depth == max_depth:
         return None
-    wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+    wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), IMPORTANCE)
     if first_hidden is not None:
         # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
         r = np.nonzero(first_hidden)[0]
-        weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], adjoint=True)
+        weight[r] = weight[r] * visible_share(bsdf.view(r), wi[r], delta[r], first_hidden[r], IMPORTANCE)
     flux_in = flux
     if medium is not None:
         # flux_in leaving the last vertex and weight times the attenuation since: the same
@@ -731,7 +731,7 @@ class PhotonMap:
             else:
                 # A direct photon from a lamp hiding some ray types lights through the other
                 # lobes only, classified by the bounce it makes here towards wo.
-                f, _ = sub.eval(w_in, hidden=self.hidden[safe_idx].reshape(-1), by_bounce=True)
+                f, _ = sub.eval(w_in, RADIANCE.hiding(self.hidden[safe_idx].reshape(-1)))
             split = lobe_split(sub, w_in) if lobes else None
             f = f * sub.density_cos_ratio(w_in)[:, None]
             # Photons from behind the surface count only where light passes through it

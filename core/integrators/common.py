@@ -11,7 +11,7 @@ from ..accel import Accelerator
 from ..camera import CameraRays
 from ..lights import LightSet
 from ..progress import Cancelled
-from ..bsdf import visible_share
+from ..bsdf import RADIANCE, visible_share
 from ..path_categories import lobe_split
 from .. import media_kernels as MK
 from .. import path_kernels as PK
@@ -323,7 +323,7 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     # carries the lamp, by the bounce rule: the closure rule keeps a Glass closure whole for
     # light sampling, which only Cycles' dropped refracted hits make up for (measured on
     # light_hidden_transmission: by closure alone +10.9 %, by bounce -2.4 %).
-    f, pdf_b, cos = sub.eval(ls.wi, hidden=hidden, by_bounce=not visibility_corrected, with_cos=True)
+    f, pdf_b, cos = sub.eval(ls.wi, RADIANCE.hiding(hidden, by_bounce=not visibility_corrected), with_cos=True)
     useful = np.nonzero(PK.useful_light_samples(ls.pdf, f, ls.radiance))[0]
     if len(useful) == 0:
         return

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import path_kernels as PK
-from ..bsdf import BSDF, visible_share
+from ..bsdf import BSDF, IMPORTANCE, RADIANCE, visible_share
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..path_categories import NO_VERTEX, SLOTS, PathCategories, light_state_after, lobe_split
 from ..photons import emit
@@ -179,14 +179,14 @@ class VertexMerging(Integrator):
         return x * x if self.power else x
 
     @staticmethod
-    def _hiding(hidden):
-        """BSDF.eval keywords that leave out the lobes lamps hide (HIDE_* bits per row), by
-        the bounce rule for every technique (camera BSDF-sampled hits use the same rule, see
-        core.bsdf.visible_share), so all techniques of a path agree on its value;
-        the pdfs, and so the MIS weights, stay those of the whole BSDF."""
+    def _hiding(hidden, context=RADIANCE):
+        """``context`` leaving out the lobes lamps hide (HIDE_* bits per row), by the bounce
+        rule for every technique (camera BSDF-sampled hits use the same rule, see
+        core.bsdf.visible_share), so all techniques of a path agree on its value; the pdfs,
+        and so the MIS weights, stay those of the whole BSDF."""
         if hidden is None or not np.any(hidden):
-            return {}
-        return {"hidden": hidden, "by_bounce": True}
+            return context
+        return context.hiding(hidden)
 
     # -- emitter pdfs ---------------------------------------------------------------------------
     def emitter_pdfs(self, emitter, y, w_out, x_from):
@@ -464,7 +464,7 @@ class VertexMerging(Integrator):
                         self.connect_to_camera(rec_v, bsdf.view(s), splat, rng, splat_categories)
                 if length + 2 > self.max_len:
                     break
-                wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), adjoint=True)
+                wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(h), 3)), IMPORTANCE)
                 dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
                 light_state = light_state_after(light_state, delta | bsdf.rough_glass_only)
                 previous = beta
@@ -473,7 +473,7 @@ class VertexMerging(Integrator):
                     # The lamp-to-here segment is of the type of the bounce taken here
                     # (Cycles' rule), as for a photon's first scattering.
                     hv = np.nonzero(hidden)[0]
-                    beta[hv] *= visible_share(bsdf.view(hv), wi[hv], delta[hv], hidden[hv], adjoint=True)
+                    beta[hv] *= visible_share(bsdf.view(hv), wi[hv], delta[hv], hidden[hv], IMPORTANCE)
                 alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
                 if length >= int(self.settings.rr_depth):
                     # The photon rule (SPEC): a light path's throughput is a flux.  Survival
@@ -516,8 +516,8 @@ class VertexMerging(Integrator):
             return
         i = np.nonzero(ok)[0]
         sub = bsdf.view(i)
-        f, _, pdf_rev, cos_to_cam = sub.eval(w[i], adjoint=True, reverse=True, with_cos=True,
-                                             **self._hiding(v["hidden"][i]))
+        f, _, pdf_rev, cos_to_cam = sub.eval(w[i], self._hiding(v["hidden"][i], IMPORTANCE), reverse=True,
+                                             with_cos=True)
         image_to_surface = cam.pdf_solid_angle(cos_cam[i]) * cos_to_cam / np.maximum(dist[i] ** 2, 1e-300)
         weight = self.camera_connection_weight(image_to_surface, v["dvcm"][i], v["dvc"][i], pdf_rev)
         contrib = v["beta"][i] * f * (weight * image_to_surface / self.n_light)[:, None]
@@ -681,7 +681,7 @@ class VertexMerging(Integrator):
         ls = L.sample(p[rows], rng.random((len(rows), 3)))
         sub = bsdf.view(rows)
         hidden = L.emitter_hidden(ls.emitter) if L.hides_any else None
-        f, pdf_dir, pdf_rev, cos_x = sub.eval(ls.wi, reverse=True, with_cos=True, **self._hiding(hidden))
+        f, pdf_dir, pdf_rev, cos_x = sub.eval(ls.wi, self._hiding(hidden), reverse=True, with_cos=True)
         ok = (ls.pdf > 0) & np.any(f > 0, axis=1) & np.any(ls.radiance > 0, axis=1)
         i = np.nonzero(ok)[0]
         if len(i) == 0:
@@ -728,7 +728,7 @@ class VertexMerging(Integrator):
             pdf_l, pdf_l_rev, cos_l = np.zeros(len(lj)), np.zeros(len(lj)), np.zeros(len(lj))
             for sel, lb in lv.bsdf_views(mats, lj, self.poll):
                 f_l[sel], pdf_l[sel], pdf_l_rev[sel], cos_l[sel] = lb.eval(
-                    -w[sel], adjoint=True, reverse=True, with_cos=True, **self._hiding(lv.hidden[lj[sel]]))
+                    -w[sel], self._hiding(lv.hidden[lj[sel]], IMPORTANCE), reverse=True, with_cos=True)
             contrib, ok = np.empty((len(lj), 3)), np.empty(len(lj), bool)
             PK.connection_terms(r, lj, beta, lv.beta, f_c, f_l, pdf_c, pdf_l, pdf_c_rev, pdf_l_rev, cos_c, cos_l,
                                 dist2, lv.dvcm, lv.dvc, dvcm, dvc, self.power, self.mis_vm, contrib, ok)
@@ -757,7 +757,7 @@ class VertexMerging(Integrator):
         r = rows[qi]
         cam = bsdf.view(r)
         w_in = lv.wo[lj]
-        f_c, pdf_c, pdf_c_rev = cam.eval(w_in, reverse=True, **self._hiding(lv.hidden[lj]))
+        f_c, pdf_c, pdf_c_rev = cam.eval(w_in, self._hiding(lv.hidden[lj]), reverse=True)
         cos_ratio = cam.density_cos_ratio(w_in)
         if categories is None:
             PK.add_merges(radiance, path, r, lj, beta, lv.beta, f_c, pdf_c, pdf_c_rev, cos_ratio, lv.dvcm, lv.dvm,

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from kaustika.core import bsdf_kernels as K
-from kaustika.core.bsdf import BSDF
+from kaustika.core.bsdf import BSDF, IMPORTANCE, RADIANCE
 from kaustika.core.sampling import normalize
 from kaustika.core.scene import Materials
 
@@ -89,8 +89,8 @@ def test_chi2_detects_a_wrong_pdf(monkeypatch):
     import kaustika.core.bsdf as mod
     orig = mod.BSDF.eval
 
-    def skewed(self, wi, adjoint=False):
-        f, p = orig(self, wi, adjoint)
+    def skewed(self, wi, context=RADIANCE):
+        f, p = orig(self, wi, context)
         return f, p * (1.0 / 3.0 + self.cos_shading(wi))   # still integrates to 1
     monkeypatch.setattr(mod.BSDF, "eval", skewed)
     assert chi2_test(CASES["diffuse"], WO["normal"]) < 1e-6
@@ -103,8 +103,8 @@ def test_sample_weight_is_f_cos_over_pdf(case, adjoint):
     rng = np.random.default_rng(3)
     n = 4000
     bsdf = make_bsdf(CASES[case], WO["normal"], n)
-    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), adjoint=adjoint)
-    f, p = bsdf.eval(wi, adjoint=adjoint)
+    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), IMPORTANCE if adjoint else RADIANCE)
+    f, p = bsdf.eval(wi, IMPORTANCE if adjoint else RADIANCE)
     ok = ~delta & (pdf > 0)
     expect = f[ok] * (np.abs(wi[ok, 2]) / p[ok])[:, None]
     np.testing.assert_allclose(weight[ok], expect, rtol=1e-9, atol=1e-12)
@@ -180,11 +180,11 @@ def test_rough_glass_weight_is_f_cos_over_pdf(wo, adjoint):
     rng = np.random.default_rng(4)
     n = 4000
     bsdf = make_bsdf(GLASS["glass_r03"], GLASS_WO[wo], n)
-    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), adjoint=adjoint)
+    wi, weight, pdf, delta = bsdf.sample(rng.random((n, 3)), IMPORTANCE if adjoint else RADIANCE)
     assert not np.any(delta)
     below = wi[:, 2] * np.sign(GLASS_WO[wo][2]) < 0
     assert 0.2 < below.mean() < 1.0 if wo != "inside" else below.mean() > 0.1   # refraction happens
-    f, p = bsdf.eval(wi, adjoint=adjoint)
+    f, p = bsdf.eval(wi, IMPORTANCE if adjoint else RADIANCE)
     ok = pdf > 0
     np.testing.assert_allclose(weight[ok], f[ok] * (np.abs(wi[ok, 2]) / p[ok])[:, None], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(pdf[ok], p[ok], rtol=1e-9)
@@ -201,7 +201,7 @@ def test_rough_glass_adjoint_is_the_transpose(case):
         b = make_bsdf(params, wo, n)
         wi, weight, _, _ = b.sample(rng.random((n, 3)))
         ok = np.any(weight > 0, axis=1)
-        f_adj, _ = b.eval(wi, adjoint=True)
+        f_adj, _ = b.eval(wi, IMPORTANCE)
         mats = Materials.from_rows([params])
         z = np.tile([0.0, 0.0, 1.0], (n, 1))
         back = BSDF(mats, np.zeros(n, np.int64), wi, z, z)
@@ -260,8 +260,8 @@ def test_rough_glass_rebuilt_from_a_stored_vertex_keeps_its_side():
         stored = BSDF(scene.materials, np.zeros(n, np.int64), w, b.ng, b.ns, a)
         assert np.allclose(stored.eta, b.eta)
         wi = normalize(rng.normal(size=(n, 3)))
-        for adjoint in (False, True):
-            np.testing.assert_allclose(stored.eval(wi, adjoint)[0], b.eval(wi, adjoint)[0], rtol=1e-9, atol=1e-12)
+        for context in (RADIANCE, IMPORTANCE):
+            np.testing.assert_allclose(stored.eval(wi, context)[0], b.eval(wi, context)[0], rtol=1e-9, atol=1e-12)
         assert np.allclose(b.eta, 1.5 if wo[2] > 0 else 1 / 1.5)
 
 
@@ -275,7 +275,7 @@ def test_smooth_glass_adjoint_refraction_is_the_transpose(wo):
     u = np.random.default_rng(10).random((n, 3))
     b = make_bsdf(params, GLASS_WO[wo], n)
     wi, w_rad, _, delta = b.sample(u)
-    wi_adj, w_adj, _, _ = b.sample(u, adjoint=True)
+    wi_adj, w_adj, _, _ = b.sample(u, IMPORTANCE)
     assert np.all(delta) and np.allclose(wi, wi_adj)
     refracted = np.sign(wi[:, 2]) != np.sign(GLASS_WO[wo][2])
     eta = 1.5 if GLASS_WO[wo][2] > 0 else 1 / 1.5
@@ -298,7 +298,7 @@ def test_translucent_albedo_and_side(wo):
     assert np.all(np.sign(wi[:, 2]) != np.sign(GLASS_WO[wo][2]))
     np.testing.assert_allclose(weight, np.tile(color, (n, 1)), rtol=1e-9)
     f, p = b.eval(wi)
-    f_adj, _ = b.eval(wi, adjoint=True)
+    f_adj, _ = b.eval(wi, IMPORTANCE)
     np.testing.assert_allclose(f, np.tile(color / np.pi, (n, 1)), rtol=1e-9)
     np.testing.assert_allclose(f_adj, f, rtol=1e-9)
     np.testing.assert_allclose(p, np.abs(wi[:, 2]) / np.pi, rtol=1e-9)
@@ -446,7 +446,7 @@ def test_layered_adjoint_is_the_transpose(case):
     z = np.tile([0.0, 0.0, 1.0], (n, 1))
     wo = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
     wi = normalize(rng.normal(size=(n, 3)) * [1, 1, 0.3] + [0, 0, 0.5])
-    f_adj, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, adjoint=True)
+    f_adj, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi, IMPORTANCE)
     f_rad, _ = BSDF(mats, np.zeros(n, np.int64), wi, z, z).eval(wo)
     np.testing.assert_allclose(f_adj, f_rad, rtol=1e-9, atol=1e-12)
     f_fwd, _ = BSDF(mats, np.zeros(n, np.int64), wo, z, z).eval(wi)
@@ -469,7 +469,7 @@ def test_layered_diffuse_as_cycles(wo):
     f, _ = b.eval(wi)
     expect = base / np.pi * (1.0 - fresnel_dielectric(np.array([cos_o]), np.array([1.5])))[0]
     np.testing.assert_allclose(f, np.tile(expect, (n, 1)), rtol=1e-9)
-    f_adj, _ = b.eval(wi, adjoint=True)
+    f_adj, _ = b.eval(wi, IMPORTANCE)
     expect_adj = base[None] / np.pi * (1.0 - fresnel_dielectric(wi[:, 2], np.full(n, 1.5)))[:, None]
     np.testing.assert_allclose(f_adj, expect_adj, rtol=1e-9)
 

@@ -5,7 +5,7 @@ that hit it (Cycles' light_visibility_correction)."""
 import numpy as np
 import pytest
 
-from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION
+from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION, RADIANCE
 from kaustika.core.integrators.common import RenderContext, collect_emission, next_event
 from kaustika.core.render import RenderStats, render
 from kaustika.core.sampling import normalize
@@ -74,14 +74,14 @@ def test_eval_by_bounce_splits_the_bsdf():
     f_all, pdf_all = bsdf.eval(wi)
     parts = {}
     for bit in (HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION):
-        parts[bit], pdf = bsdf.eval(wi, hidden=np.full(n, EVERYTHING & ~bit), by_bounce=True)
+        parts[bit], pdf = bsdf.eval(wi, RADIANCE.hiding(np.full(n, EVERYTHING & ~bit)))
         np.testing.assert_array_equal(pdf, pdf_all)
     translucent = mat == 3
     np.testing.assert_allclose(sum(parts.values())[~translucent], f_all[~translucent], rtol=1e-12, atol=1e-15)
     assert np.all(sum(parts.values())[translucent] == 0) and np.any(f_all[translucent] > 0)
-    translucent_seen, _ = bsdf.eval(wi, hidden=np.full(n, HIDE_GLOSSY), by_bounce=True)
+    translucent_seen, _ = bsdf.eval(wi, RADIANCE.hiding(np.full(n, HIDE_GLOSSY)))
     np.testing.assert_array_equal(translucent_seen[translucent], f_all[translucent])
-    assert np.all(bsdf.eval(wi, hidden=np.full(n, EVERYTHING), by_bounce=True)[0] == 0.0)
+    assert np.all(bsdf.eval(wi, RADIANCE.hiding(np.full(n, EVERYTHING)))[0] == 0.0)
     below = wi[:, 2] < 0
     glass = (mat == 1) | (mat == 4)
     assert np.all(parts[HIDE_TRANSMISSION][~below] == 0) and np.any(parts[HIDE_TRANSMISSION][glass & below] > 0)
@@ -97,7 +97,7 @@ def test_eval_by_closure_keeps_glass_unless_glossy_and_transmission_are_hidden()
     f_all, _ = bsdf.eval(wi)
 
     def seen(bits):
-        return bsdf.eval(wi, hidden=np.full(n, bits))[0]
+        return bsdf.eval(wi, RADIANCE.hiding(np.full(n, bits), by_bounce=False))[0]
 
     glass, refraction, translucent, metal = mat == 1, mat == 4, mat == 3, mat == 2
     for bits in (HIDE_GLOSSY, HIDE_TRANSMISSION, HIDE_DIFFUSE):

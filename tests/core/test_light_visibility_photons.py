@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from kaustika.core import photons as kp
-from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION, visible_share
+from kaustika.core.bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, HIDE_TRANSMISSION, IMPORTANCE, visible_share
 from kaustika.core.integrators import photon_mapping, progressive
 from kaustika.core.integrators.common import RenderContext
 from kaustika.core.render import RenderStats, render
@@ -213,7 +213,7 @@ def test_first_scatter_classifies_delta_bounces_by_side():
     z = np.tile([0.0, 0.0, 1.0], (n, 1))
     wo = np.tile([0.6, 0.0, 0.8], (n, 1))
     bsdf = BSDF(Materials.from_rows([GLASS]), np.zeros(n, np.int64), wo, z, z)
-    wi, weight, _, delta = bsdf.sample(rng.random((n, 3)), adjoint=True)
+    wi, weight, _, delta = bsdf.sample(rng.random((n, 3)), IMPORTANCE)
     assert np.all(delta)
     reflected = wi[:, 2] > 0
     assert 0 < reflected.sum() < n

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from kaustika.core.bsdf import BSDF
+from kaustika.core.bsdf import BSDF, IMPORTANCE
 from kaustika.core.scene import Materials
 from kaustika.core.textures import Texture, apply_textures, srgb_to_linear
 
@@ -343,7 +343,7 @@ def test_bump_shadowing_matches_cycles(tilt, light, cycles):
     b = BSDF(scene.materials, np.zeros(1, np.int64), wo, z, z, a)
     f, _ = b.eval(l)
     assert abs(f[0, 0] * np.pi - cycles) < 2e-3, f[0, 0] * np.pi
-    fa, _ = BSDF(scene.materials, np.zeros(1, np.int64), l, z, z, a).eval(wo, adjoint=True)
+    fa, _ = BSDF(scene.materials, np.zeros(1, np.int64), l, z, z, a).eval(wo, IMPORTANCE)
     # the adjoint's shading-normal factor |wo.ns||wi.ng| / (|wo.ng||wi.ns|) with wo = l, wi = view
     adj = abs(dot(l, b.ns)[0]) * abs(wo[0, 2]) / (abs(l[0, 2]) * abs(dot(wo, b.ns)[0]))
     assert abs(fa[0, 0] * np.pi / adj - cycles) < 2e-3
