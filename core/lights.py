@@ -102,6 +102,24 @@ def warm_up() -> None:
     env.pdf(d)
 
 
+def world_selection_power(radiance_integral: float, scene_radius: float, box_area: float) -> float:
+    """The world's share of the emitters' power, as light selection (and photon emission)
+    weighs it: the flux the world sends into the scene sphere, pi R^2 int L dw (SmallVCM's
+    and pbrt's: pi L-bar times the sphere's area, L-bar = int L dw / 4 pi the mean
+    radiance), but no more than what crosses the geometry's bounding box, whose surface all
+    of the world's light that reaches a triangle passes: pi L-bar times the box's area.  The
+    sphere holds the camera and the lamps too, so an open scene's is much larger than its
+    geometry: the world took 41-43 % of the light samples in conformance scenes lit by
+    lamps under a dim world, and a sample that reaches no surface is wasted.  Any positive
+    value leaves the estimators unbiased (each sample is divided by its selection
+    probability).  The box, not the triangles' area: an instanced scene and its flattened
+    copy must weigh the world alike, to the bit."""
+    sphere = np.pi * scene_radius ** 2 * radiance_integral
+    if box_area > 0.0:
+        return float(min(sphere, 0.25 * box_area * radiance_integral))
+    return float(sphere)
+
+
 class LightSet:
     def __init__(self, scene: Scene, accel, sphere: tuple | None = None):
         """``sphere``: the scene's bounding sphere (centre, radius) if already known
@@ -161,13 +179,16 @@ class LightSet:
         else:
             self.tri_ids, tri_power = np.zeros(0, np.int64), np.zeros(0)
         world = np.asarray(scene.world_radiance, np.float64)
-        world_power = 4.0 * np.pi ** 2 * radius ** 2 * float(luminance(world[None])[0])
         self.world = world
-        # An HDR environment (lat-long): importance-sampled by its luminance, Phi = pi R^2 int L dw.
+        # An HDR environment (lat-long): importance-sampled by its luminance.
         tex = getattr(scene, "world_texture", None)
         self.env = EnvironmentMap(tex) if tex is not None else None
-        if self.env is not None:
-            world_power = np.pi * radius ** 2 * self.env.luminance_integral
+        radiance_integral = (self.env.luminance_integral if self.env is not None
+                             else 4.0 * np.pi * float(luminance(world[None])[0]))     # int L dw
+        extremes = geo.corner_bounds() if geo.count else None
+        box = np.maximum(extremes[1] - extremes[0], 0.0) if extremes is not None else np.zeros(3)
+        world_power = world_selection_power(radiance_integral, radius,
+                                            2.0 * float(box[0] * box[1] + box[1] * box[2] + box[2] * box[0]))
 
         powers = np.concatenate([np.where(self.lamp_area_ok, power, 0.0), tri_power, [world_power]])
         powers = np.where(np.isfinite(powers) & (powers > 0.0), powers, 0.0)
