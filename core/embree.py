@@ -127,7 +127,65 @@ class EmbreeError(RuntimeError):
     pass
 
 
-class InstancedScene:
+class _DeviceScenes:
+    """Embree scenes on one device (made here, or retained from another): made, filled and
+    committed here, released together with the device by close() (or when collected)."""
+
+    def _new_scene(self):
+        scene = self.lib.new_scene(self.device)
+        self.lib.set_scene_flags(scene, SCENE_FLAG_ROBUST)
+        return scene
+
+    def _add_triangles(self, scene, corners: np.ndarray, geom_id: int) -> None:
+        """A triangle geometry of (T,3,3) corners, unshared (as embreex's TriangleMesh); the
+        vertex buffer has one spare vertex (Embree reads vertices 16 bytes at a time)."""
+        lib, n = self.lib, len(corners)
+        g = lib.new_geometry(self.device, GEOMETRY_TRIANGLE)
+        vertices = lib.new_buffer(g, BUFFER_VERTEX, 0, FORMAT_FLOAT3, 12, 3 * n + 1)
+        indices = lib.new_buffer(g, BUFFER_INDEX, 0, FORMAT_UINT3, 12, n)
+        if not vertices or not indices:
+            lib.release_geometry(g)
+            raise EmbreeError(f"Embree could not allocate the buffers of {n:,} triangles")
+        # Both sources held by a name while they are copied: the address of a temporary
+        # (np.arange(...).ctypes.data) outlives the array, whose freed memory the allocator
+        # reuses at once (it corrupted the first triangles' indices).
+        points = np.ascontiguousarray(corners, np.float32)
+        corner_ids = np.arange(3 * n, dtype=np.uint32)
+        ctypes.memmove(vertices, points.ctypes.data, 36 * n)
+        ctypes.memmove(indices, corner_ids.ctypes.data, 12 * n)
+        lib.commit_geometry(g)
+        lib.attach_geometry_by_id(scene, g, geom_id)
+        lib.release_geometry(g)
+
+    def _commit(self, scene) -> None:
+        self.lib.commit_scene(scene)
+        error = self.lib.device_error(self.device)
+        if error:
+            raise EmbreeError(f"Embree error {error} while building the scene")
+
+    def _held_scenes(self) -> list:
+        """The scene handles this object holds a reference to (released by close)."""
+        raise NotImplementedError
+
+    def _forget_scenes(self) -> None:
+        raise NotImplementedError
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:      # interpreter shutdown: the library may be gone already
+            pass
+
+    def close(self) -> None:
+        for scene in self._held_scenes():
+            self.lib.release_scene(scene)
+        self._forget_scenes()
+        if self.device:
+            self.lib.release_device(self.device)
+            self.device = None
+
+
+class InstancedScene(_DeviceScenes):
     """The Embree scene of a Geometry with ``instances`` (core.scene.Instances).
 
     ``reuse``: an earlier InstancedScene whose mesh BVHs are taken over (retained: Embree
@@ -191,38 +249,6 @@ class InstancedScene:
         self.first_row = np.ascontiguousarray(inst.first_row, np.int64)
         self.mirrored = np.ascontiguousarray(inst.mirrored, np.bool_)
 
-    def _new_scene(self):
-        scene = self.lib.new_scene(self.device)
-        self.lib.set_scene_flags(scene, SCENE_FLAG_ROBUST)
-        return scene
-
-    def _add_triangles(self, scene, corners: np.ndarray, geom_id: int) -> None:
-        """A triangle geometry of (T,3,3) corners, unshared (as embreex's TriangleMesh); the
-        vertex buffer has one spare vertex (Embree reads vertices 16 bytes at a time)."""
-        lib, n = self.lib, len(corners)
-        g = lib.new_geometry(self.device, GEOMETRY_TRIANGLE)
-        vertices = lib.new_buffer(g, BUFFER_VERTEX, 0, FORMAT_FLOAT3, 12, 3 * n + 1)
-        indices = lib.new_buffer(g, BUFFER_INDEX, 0, FORMAT_UINT3, 12, n)
-        if not vertices or not indices:
-            lib.release_geometry(g)
-            raise EmbreeError(f"Embree could not allocate the buffers of {n:,} triangles")
-        # Both sources held by a name while they are copied: the address of a temporary
-        # (np.arange(...).ctypes.data) outlives the array, whose freed memory the allocator
-        # reuses at once (it corrupted the first triangles' indices).
-        points = np.ascontiguousarray(corners, np.float32)
-        corner_ids = np.arange(3 * n, dtype=np.uint32)
-        ctypes.memmove(vertices, points.ctypes.data, 36 * n)
-        ctypes.memmove(indices, corner_ids.ctypes.data, 12 * n)
-        lib.commit_geometry(g)
-        lib.attach_geometry_by_id(scene, g, geom_id)
-        lib.release_geometry(g)
-
-    def _commit(self, scene) -> None:
-        self.lib.commit_scene(scene)
-        error = self.lib.device_error(self.device)
-        if error:
-            raise EmbreeError(f"Embree error {error} while building the scene")
-
     def intersect(self, origins, dirs, tfar, prim, t, u, v) -> None:
         intersect_rays(self.lib.intersect1, self.scene, origins, dirs, tfar, self.first_row, self.mirrored,
                        prim, t, u, v)
@@ -230,35 +256,18 @@ class InstancedScene:
     def occluded(self, origins, dirs, tfar, blocked) -> None:
         occluded_rays(self.lib.occluded1, self.scene, origins, dirs, tfar, blocked)
 
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:      # interpreter shutdown: the library may be gone already
-            pass
+    def _held_scenes(self) -> list:
+        return self.meshes + ([self.scene] if self.scene else [])
 
-    def close(self) -> None:
-        lib = self.lib
-        for scene in self.meshes:
-            lib.release_scene(scene)
-        self.meshes = []
-        self.by_token = {}
-        if self.scene:
-            lib.release_scene(self.scene)
-            self.scene = None
-        if self.device:
-            lib.release_device(self.device)
-            self.device = None
+    def _forget_scenes(self) -> None:
+        self.meshes, self.by_token, self.scene = [], {}, None
 
 
-class TriangleScenes:
+class TriangleScenes(_DeviceScenes):
     """Separate Embree scenes of world-space triangles, one per corner set (None or an empty
     set gives no scene, handle 0): for queries that must see some triangles alone
     (core.subsurface's walks see only the surfaces of their own material).  ``handles`` are
     the scenes as uint64, for kernels that call rtcIntersect1 themselves."""
-
-    _new_scene = InstancedScene._new_scene
-    _add_triangles = InstancedScene._add_triangles
-    _commit = InstancedScene._commit
 
     def __init__(self, corner_sets, lib: _Library):
         self.lib = lib
@@ -280,20 +289,12 @@ class TriangleScenes:
             self.close()
             raise
 
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:      # interpreter shutdown: the library may be gone already
-            pass
+    def _held_scenes(self) -> list:
+        return list(self.scenes)
 
-    def close(self) -> None:
-        for scene in self.scenes:
-            self.lib.release_scene(scene)
+    def _forget_scenes(self) -> None:
         self.scenes = []
         self.handles[:] = 0
-        if self.device:
-            self.lib.release_device(self.device)
-            self.device = None
 
 
 def warm_up() -> None:

@@ -242,6 +242,19 @@ def test_parts_and_worker_processes_carry_the_passes_exactly(tmp_path, monkeypat
                                    err_msg=name)
 
 
+def split_as_combined(scene, **values):
+    """(film, stats, pass images) of ``scene`` rendered with every lighting pass, after
+    checking that Combined is the image without the passes (the same random numbers) and
+    that the passes add up to it."""
+    plain, _ = render_film(scene, settings(**values))
+    split, stats = render_film(scene, settings(**values), light_passes=NAMES)
+    combined = split.image()[..., :3]
+    np.testing.assert_allclose(combined, plain.image()[..., :3], rtol=1e-6, atol=1e-7)
+    images = split.light_pass_images()
+    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
+    return split, stats, images
+
+
 def wax_block_box(size=16, weight=1.0):
     """The Cornell box, its surfaces without a specular layer, its block of wax (Principled
     subsurface, mean free paths a fifth to a twentieth of the block): every lobe is
@@ -263,14 +276,8 @@ def test_subsurface_walks_are_diffuse_bounces_in_the_passes():
     Combined as without the passes; every walk is filed as a Diffuse bounce (Cycles), so the
     passes add up with Glossy and Transmission empty, and the exits' light samples at the
     first hit are Diffuse Direct: the wax's Direct differs from the same block drawn diffuse."""
-    wax = wax_block_box()
-    plain, _ = render_film(wax, settings(passes=8))
-    split, stats = render_film(wax, settings(passes=8), light_passes=NAMES)
+    split, stats, images = split_as_combined(wax_block_box(), passes=8)
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
-    combined = split.image()[..., :3]
-    np.testing.assert_allclose(combined, plain.image()[..., :3], rtol=1e-6, atol=1e-7)
-    images = split.light_pass_images()
-    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
     for lobe in ("Glossy", "Transmission"):
         for part in ("Direct", "Indirect"):
             assert np.all(images[f"{lobe} {part}"] == 0.0), lobe
@@ -286,14 +293,9 @@ def test_media_split_into_the_volume_passes_in_pt():
     surface lobes; with the fog alone scattering (lamps in fog before a black backdrop) every
     light is Volume light."""
     from test_media import fog_cornell, lamps_in_fog
-    fog = fog_cornell(1.0, size=12)
-    plain, _ = render_film(fog, settings(passes=8))
-    split, stats = render_film(fog, settings(passes=8), light_passes=NAMES)
+    split, stats, images = split_as_combined(fog_cornell(1.0, size=12), passes=8)
     assert not any("render passes" in w for w in stats.warnings), stats.warnings
     combined = split.image()[..., :3]
-    np.testing.assert_allclose(combined, plain.image()[..., :3], rtol=1e-6, atol=1e-7)
-    images = split.light_pass_images()
-    assert np.max(np.abs(composited(images) - combined)) <= FLOAT32_SUM * combined.max()
     share = {name: float(images[name].sum() / combined.sum()) for name in ("Volume Direct", "Volume Indirect")}
     share["Diffuse"] = float(((images["Diffuse Direct"] + images["Diffuse Indirect"]) * images["Diffuse Color"]).sum()
                              / combined.sum())
