@@ -121,9 +121,10 @@ def world_selection_power(radiance_integral: float, scene_radius: float, box_are
 
 
 class LightSet:
-    def __init__(self, scene: Scene, accel, sphere: tuple | None = None):
-        """``sphere``: the scene's bounding sphere (centre, radius) if already known
-        (Scene.bounding_sphere reduces every corner of the geometry)."""
+    def __init__(self, scene: Scene, accel, sphere: tuple | None = None, geometry_bounds=False):
+        """``sphere``: the scene's bounding sphere (centre, radius), ``geometry_bounds`` the
+        geometry's extremes (Geometry.corner_bounds), if already known: both reduce every
+        corner of the geometry."""
         self.scene = scene
         self.accel = accel
         self.lights = scene.lights
@@ -185,7 +186,7 @@ class LightSet:
         self.env = EnvironmentMap(tex) if tex is not None else None
         radiance_integral = (self.env.luminance_integral if self.env is not None
                              else 4.0 * np.pi * float(luminance(world[None])[0]))     # int L dw
-        extremes = geo.corner_bounds() if geo.count else None
+        extremes = geo.corner_bounds() if geometry_bounds is False else geometry_bounds
         box = np.maximum(extremes[1] - extremes[0], 0.0) if extremes is not None else np.zeros(3)
         world_power = world_selection_power(radiance_integral, radius,
                                             2.0 * float(box[0] * box[1] + box[1] * box[2] + box[2] * box[0]))

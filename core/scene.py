@@ -765,10 +765,12 @@ class Scene:
         return bool(np.any(active[used])) or bool(np.any(mats.null_surface[materials])
                                                   if len(mats.null_surface) == mats.count else False)
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned bounds of geometry (:meth:`Geometry.corner_bounds`), lamps and camera
-        (never empty); points with a non-finite coordinate are left out."""
-        extremes = self.geometry.corner_bounds()
+    def bounds(self, extremes=False) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds of geometry (:meth:`Geometry.corner_bounds`, or ``extremes``
+        if the caller has them already), lamps and camera (never empty); points with a
+        non-finite coordinate are left out."""
+        if extremes is False:
+            extremes = self.geometry.corner_bounds()
         pts = [np.asarray(extremes, np.float64).reshape(-1, 3)] if extremes is not None else []
         if self.lights.count:
             pts.append(self.lights.position[self.lights.kind != LIGHT_SUN])
@@ -779,9 +781,10 @@ class Scene:
             return np.zeros(3), np.ones(3)
         return allp.min(axis=0), allp.max(axis=0)
 
-    def bounding_sphere(self) -> tuple[np.ndarray, float]:
-        """Centre and radius of the sphere around the bounds (SmallVCM's scene sphere)."""
-        lo, hi = self.bounds()
+    def bounding_sphere(self, extremes=False) -> tuple[np.ndarray, float]:
+        """Centre and radius of the sphere around the bounds (SmallVCM's scene sphere);
+        ``extremes`` as for :meth:`bounds`."""
+        lo, hi = self.bounds(extremes)
         centre = 0.5 * (lo + hi)
         radius = float(0.5 * np.linalg.norm(hi - lo))
         return centre, max(radius, 1e-30)

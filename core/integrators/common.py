@@ -136,10 +136,13 @@ class RenderContext:
         it holds this scene's Geometry (the rendered viewport's restarts)."""
         t0 = time.perf_counter()
         self.scene = scene
-        self.centre, self.radius = scene.bounding_sphere()
+        # The geometry's extremes once (every corner of it: instances placed by a kernel),
+        # for the scene sphere, the world's light-selection weight and VCM's merge radius.
+        self.geometry_bounds = scene.geometry.corner_bounds()
+        self.centre, self.radius = scene.bounding_sphere(self.geometry_bounds)
         self.accel = (accelerators.get(scene.geometry, self.radius) if accelerators is not None
                       else Accelerator(scene.geometry, self.radius))
-        self.lights = LightSet(scene, self.accel, (self.centre, self.radius))
+        self.lights = LightSet(scene, self.accel, (self.centre, self.radius), self.geometry_bounds)
         self.camera = CameraRays(scene.camera, scene.camera.filter_width)
         # Participating media (core.media); None in a scene without any, which then takes
         # none of the media code's paths.

@@ -116,11 +116,13 @@ class LightVertices:
             yield sel, self._bsdf[b].view(rows[sel] - b * self.BSDF_ROWS)
 
 
-def geometry_radius(scene, fallback: float) -> float:
+def geometry_radius(scene, fallback: float, extremes=False) -> float:
     """Radius of the sphere around the scene's geometry: SmallVCM's scene sphere, which the
     merge radius is a fraction of.  The camera and lamps stay out (core.scene.bounds has
-    them): the merge radius must not grow when the camera steps back."""
-    extremes = scene.geometry.corner_bounds()
+    them): the merge radius must not grow when the camera steps back.  ``extremes``: the
+    geometry's (Geometry.corner_bounds), if already known."""
+    if extremes is False:
+        extremes = scene.geometry.corner_bounds()
     if extremes is None:
         return fallback
     r = 0.5 * float(np.linalg.norm(extremes[1] - extremes[0]))
@@ -152,7 +154,7 @@ class VertexMerging(Integrator):
         self.use_vc, self.use_vm, self.lt_only = MODES[mode]
         self.n_light = int(settings.light_paths) or self.npix
         self.alpha = float(settings.vcm_alpha)
-        self.geometry_radius = geometry_radius(scene, self.ctx.radius)
+        self.geometry_radius = geometry_radius(scene, self.ctx.radius, self.ctx.geometry_bounds)
         factor = float(settings.radius_factor)
         self.r0 = factor * self.geometry_radius if factor > 0 else None     # None: probed in pass 0
         self.max_len = int(settings.max_depth) + 2          # segments, as SmallVCM counts them
