@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .sampling import concentric_disk, normalize
+from . import camera_kernels as CK
 from .scene import Camera
 
 
@@ -33,11 +33,18 @@ def blackman_harris(x: np.ndarray, width: float) -> np.ndarray:
 
 
 class PixelFilter:
-    """Inverse-CDF table of a 1-D filter, sampled independently along x and y."""
+    """A 1-D filter's inverse CDF (sampled independently along x and y): the window
+    tabulated at ``table_size`` + 1 points, its CDF linear between them, and that CDF's
+    inverse tabulated again at 16 times as many evenly spaced uniform numbers, so that a
+    sample is one linear lookup (core.camera_kernels.filter_offset; the few steps at the ends
+    invert the CDF exactly).  Elsewhere the lookup differs from the exact inverse by under
+    1e-5 px."""
 
     def __init__(self, width: float, table_size: int = 1024):
         self.width = float(width)
-        if self.width <= 0.01:
+        self.box = self.width <= 0.01
+        if self.box:
+            self.cdf = self.x = self.inverse_cdf = np.array([0.0, 1.0])
             return
         span = 2.0 * self.width
         x = np.linspace(-0.5 * span, 0.5 * span, table_size + 1)
@@ -45,35 +52,17 @@ class PixelFilter:
         cdf = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]))])
         self.cdf = cdf / cdf[-1]
         self.x = x
-
-    def sample(self, u: np.ndarray) -> np.ndarray:
-        """Offsets from the pixel centre, in pixels."""
-        if self.width <= 0.01:
-            return u - 0.5
-        return np.interp(u, self.cdf, self.x)
+        self.inverse_cdf = np.interp(np.linspace(0.0, 1.0, 16 * table_size + 1), self.cdf, x)
 
 
 def aperture_points(u: np.ndarray, blades: int, rotation: float, ratio: float) -> np.ndarray:
-    """Points on the unit aperture for (N,2) uniform numbers, uniform in area: the disk, or
-    with 3 or more blades the regular polygon inscribed in it, the middle of one side in the
-    direction ``rotation`` (Cycles' regular_polygon_sample: a side's triangle with the centre
-    picked by u, then a uniform point in it); x divided by the anamorphic ``ratio`` (Cycles'
-    inv_aperture_ratio)."""
-    if blades < 3:
-        xy = concentric_disk(u)
-    else:
-        scaled = u[:, 0] * blades
-        corner = np.minimum(np.floor(scaled), blades - 1)
-        root = np.sqrt(scaled - corner)
-        a = 1.0 - root                 # barycentrics of the triangle (centre, two corners)
-        b = u[:, 1] * root
-        half = np.pi / blades
-        px, py = (a + b) * np.cos(half), (a - b) * np.sin(half)
-        angle = rotation + corner * 2.0 * half
-        c, s = np.cos(angle), np.sin(angle)
-        xy = np.stack([c * px - s * py, s * px + c * py], axis=1)
-    ratio = ratio if ratio > 0 else 1.0
-    return xy * np.array([1.0 / ratio, 1.0])
+    """Points on the unit aperture for (N,2) uniform numbers, uniform in area
+    (core.camera_kernels.aperture_point: the disk, or the regular polygon of ``blades``
+    corners, x divided by the anamorphic ``ratio``)."""
+    u = np.ascontiguousarray(u, np.float64)
+    out = np.empty((len(u), 2))
+    CK.aperture_points(u, int(blades), float(rotation), float(ratio), out)
+    return out
 
 
 class CameraRays:
@@ -81,8 +70,8 @@ class CameraRays:
         self.camera = camera
         self.filter = PixelFilter(filter_width)
         m = np.asarray(camera.to_world, np.float64)
-        self.rotation = m[:3, :3]
-        self.position = m[:3, 3]
+        self.rotation = np.ascontiguousarray(m[:3, :3])
+        self.position = np.ascontiguousarray(m[:3, 3])
         x0, y0, x1, y1 = camera.render_region
         self.region = (x0, y0, x1, y1)
         self.region_width = x1 - x0
@@ -90,6 +79,13 @@ class CameraRays:
         self.forward = -self.rotation[:, 2]
         self.has_lens = float(camera.lens_radius) > 0.0
         self.focus_distance = max(float(camera.focus_distance), 1e-5)   # as Cycles clamps it
+        # The kernel's arguments (core.camera_kernels.camera_rays).
+        self._region = np.array([x0, y0, self.region_width], np.int64)
+        self._frame = np.array(camera.frame, np.float64)
+        self._size = np.array([camera.width, camera.height], np.float64)
+        self._lens = np.array([float(camera.lens_radius), int(camera.aperture_blades),
+                               float(camera.aperture_rotation), float(camera.aperture_ratio), self.focus_distance])
+        self._clip = np.array([camera.clip_start, camera.clip_end], np.float64)
 
     @property
     def sample_dimensions(self) -> int:
@@ -109,40 +105,13 @@ class CameraRays:
         sample_dimensions; with a lens and two columns the rays start at the lens centre).
         Returns origins, unit directions, tmin, tmax (distances)."""
         cam = self.camera
-        x0, y0, _, _ = self.region
-        px = pixel % self.region_width + x0 + 0.5 + self.filter.sample(u[:, 0])
-        py = pixel // self.region_width + y0 + 0.5 + self.filter.sample(u[:, 1])
-        fx0, fy0, fx1, fy1 = cam.frame
-        sx = fx0 + (px / cam.width) * (fx1 - fx0)
-        sy = fy1 - (py / cam.height) * (fy1 - fy0)
         n = len(pixel)
-        lens = self.has_lens and u.shape[1] >= 4
-        if cam.kind == "ORTHO":
-            local_o = np.stack([sx, sy, np.zeros(n)], axis=1)
-            local_d = np.tile([0.0, 0.0, -1.0], (n, 1))
-            if lens:
-                # Cycles: from the film point moved by the lens offset towards the film
-                # point's image on the plane in focus, straight ahead of it.
-                offset = self.lens_points(u[:, 2:4])
-                local_o = local_o + offset
-                local_d = normalize(local_d * self.focus_distance - offset)
-        else:
-            local_o = np.zeros((n, 3))
-            local_d = np.stack([sx, sy, -np.ones(n)], axis=1)
-            if lens:
-                # The film point's image on the plane in focus (z = -focus_distance), seen
-                # from the lens point.
-                local_o = self.lens_points(u[:, 2:4])
-                local_d = local_d * self.focus_distance - local_o
-            local_d = normalize(local_d)
-        cos_axis = -local_d[:, 2]
-        # einsum, not @: numpy's matmul hands (N,3) products to multithreaded OpenBLAS,
-        # whose idle threads then spin (measured: +50 % process CPU time on a VCM pass).
-        origins = np.einsum("ij,kj->ik", local_o, self.rotation) + self.position
-        dirs = normalize(np.einsum("ij,kj->ik", local_d, self.rotation))
-        # Clipping distances are along the view axis (as Blender's clip planes).
-        tmin = cam.clip_start / cos_axis
-        tmax = cam.clip_end / cos_axis
+        origins, dirs = np.empty((n, 3)), np.empty((n, 3))
+        tmin, tmax = np.empty(n), np.empty(n)
+        CK.camera_rays(np.ascontiguousarray(pixel, np.int64), np.ascontiguousarray(u, np.float64),
+                       self.filter.inverse_cdf, self.filter.cdf, self.filter.x, self.filter.box, self._region, self._frame, self._size,
+                       cam.kind == "ORTHO", self._lens, self.rotation, self.position, self._clip,
+                       origins, dirs, tmin, tmax)
         return origins, dirs, tmin, tmax
 
     def primary(self, pixel: np.ndarray, u: np.ndarray):

@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from . import (accel, aovs, bsdf, jit, lights, media_kernels, path_categories, path_kernels, photons, subsurface,
-               textures, warp_kernels)
+from . import (accel, aovs, bsdf, camera_kernels, jit, lights, media_kernels, path_categories, path_kernels, photons,
+               subsurface, textures, warp_kernels)
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import make_integrator
@@ -51,7 +51,7 @@ def load_kernels(with_passes: bool = False) -> tuple[float, bool]:
                                                  path_kernels.warm_up(), warp_kernels.warm_up(),
                                                  path_categories.warm_up() if with_passes else None,
                                                  media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
-                                                 textures.warm_up(), subsurface.warm_up()))
+                                                 textures.warm_up(), subsurface.warm_up(), camera_kernels.warm_up()))
     return time.perf_counter() - t0, compiled
 
 
