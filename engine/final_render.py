@@ -16,6 +16,7 @@ import numpy as np
 
 from ..core.settings import SettingsError
 from . import export as export_mod
+from . import preload
 from .camera import render_size
 from .properties import read_settings
 from .status import TimeLeft, remember_auto_choice, stop_reason
@@ -81,6 +82,10 @@ class FinalRender:
         self.result = None
 
     def run(self) -> None:
+        with preload.render_running():
+            self._run()
+
+    def _run(self) -> None:
         engine = self.engine
         width, height = render_size(self.scene.render)
         try:

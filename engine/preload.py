@@ -15,10 +15,14 @@ add-on unregisters.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import threading
+import time
 
 _thread: threading.Thread | None = None
 _outcome: dict = {}
+_rendering: list = []     # one entry per final render under way (engine.final_render)
 
 
 def start() -> threading.Thread:
@@ -38,8 +42,27 @@ def _load() -> None:
             return
         seconds, compiled = render.load_kernels()
         _outcome.update(state="loaded", seconds=seconds, compiled=compiled)
+        # Importing numba, scipy and the kernels leaves ~150k new objects in the garbage
+        # collector's young generations; the full collection they lead to (~0.15 s here,
+        # the whole heap traversed with the GIL held) otherwise falls into the first
+        # render.  Collected here, while the user looks at the file, unless a render has
+        # begun meanwhile (it would wait for the GIL).
+        if not _rendering:
+            t0 = time.perf_counter()
+            gc.collect()
+            _outcome["gc_seconds"] = time.perf_counter() - t0
     except Exception as ex:       # the render reports it again, on the main thread
         _outcome["state"] = f"failed: {type(ex).__name__}: {ex}"
+
+
+@contextlib.contextmanager
+def render_running():
+    """Marks a final render under way, for the background load to stay out of its way."""
+    _rendering.append(None)
+    try:
+        yield
+    finally:
+        _rendering.pop()
 
 
 def started() -> bool:
