@@ -45,11 +45,13 @@ entering and leaving, and photons keep carrying flux.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import bsdf_kernels as K
+from . import jit
 from .sampling import dot
 from .scene import ATTR_NORMAL, SURFACE_ATTRS, Materials
 from .textures import apply_textures, perturb_normals
@@ -132,18 +134,26 @@ def lobe_color(materials, name, mat, base):
 
 
 _GGX_ALBEDO = None
+# The albedo tables (computed once per machine by the kernels of these files, ~0.15 s, and
+# kept in the kernels' disk cache, core.jit.cached_array).
+_TABLE_SOURCES = tuple(os.path.join(os.path.dirname(os.path.abspath(__file__)), name)
+                       for name in ("bsdf.py", "bsdf_kernels.py", "warp_kernels.py", "jit.py"))
 
 
 def ggx_albedo_table(n_mu: int = 32, n_alpha: int = 32, samples: int = 256) -> np.ndarray:
     """E(mu_o, alpha): directional albedo of single-scatter GGX with F = 1, on a grid
     mu = (i + 0.5) / n, alpha = (j + 0.5) / n, estimated with stratified visible-normal
-    samples (weight G2 / G1).  Computed once per process, on first use."""
+    samples (weight G2 / G1).  Computed once per machine (kept in the disk cache), read once
+    per process, on first use."""
     global _GGX_ALBEDO
     if _GGX_ALBEDO is None:
-        table = np.empty((n_mu, n_alpha))
-        K.ggx_albedo_grid((np.arange(n_mu) + 0.5) / n_mu, (np.arange(n_alpha) + 0.5) / n_alpha,
-                          int(np.sqrt(samples)), DELTA_ALPHA, table)
-        _GGX_ALBEDO = table
+        def compute():
+            table = np.empty((n_mu, n_alpha))
+            K.ggx_albedo_grid((np.arange(n_mu) + 0.5) / n_mu, (np.arange(n_alpha) + 0.5) / n_alpha,
+                              int(np.sqrt(samples)), DELTA_ALPHA, table)
+            return table
+        _GGX_ALBEDO = jit.cached_array(K.ggx_albedo_grid, f"ggx_albedo-{n_mu}-{n_alpha}-{samples}",
+                                       _TABLE_SOURCES, compute)
     return _GGX_ALBEDO
 
 
@@ -160,10 +170,16 @@ def layer_albedo_table(beckmann: bool = False, samples: int = 1024) -> np.ndarra
     1), which is what Cycles' bsdf_microfacet_estimate_albedo tabulates for the layering of
     an energy-preserving (multiscatter) lobe; it is never below the single-scatter lobe's
     own albedo, so the base (1 - s R) under it never adds energy.  Stratified samples of the
-    lobe's own sampling, computed once per process."""
+    lobe's own sampling, computed once per machine (kept in the disk cache)."""
     key = bool(beckmann)
-    if key in _LAYER_TABLES:
-        return _LAYER_TABLES[key]
+    if key not in _LAYER_TABLES:
+        _LAYER_TABLES[key] = jit.cached_array(
+            K.layer_albedo_grid, f"layer_albedo-{'beckmann' if key else 'ggx'}-{samples}", _TABLE_SOURCES,
+            lambda: _layer_albedo_table(key, samples))
+    return _LAYER_TABLES[key]
+
+
+def _layer_albedo_table(key: bool, samples: int) -> np.ndarray:
     nr, nm, nz = LAYER_TABLE_SHAPE
     r = np.arange(nr) / (nr - 1.0)
     mu = np.clip(np.arange(nm) / (nm - 1.0), 1e-3, 1.0)
@@ -179,7 +195,6 @@ def layer_albedo_table(beckmann: bool = False, samples: int = 1024) -> np.ndarra
     table = np.empty((nr, nm, nz))
     K.layer_albedo_grid(r, mu, eta_z, u, key, table)
     table[0] = 1.0                          # roughness 0: the mirror's F(mu) itself
-    _LAYER_TABLES[key] = table
     return table
 
 

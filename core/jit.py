@@ -10,8 +10,12 @@ raising.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import platform
 import time
 
+import numpy as np
 import numba
 from numba.core import cgutils, types
 from numba.extending import intrinsic
@@ -107,6 +111,41 @@ def cache_is_warm(skip_modules=()) -> bool:
                    if k.py_func.__module__ not in skip_modules)
     except Exception:     # numba's cache layout is not public API
         return False
+
+
+def cached_array(kernel, name: str, sources, compute) -> np.ndarray:
+    """``compute()`` (an array that ``kernel`` computes, the same in every process: a
+    table of fixed seed), kept in ``kernel``'s disk-cache folder next to its compiled code,
+    under a key of the ``sources`` (paths of the files whose code decides the result) and
+    the numpy / numba versions and machine.  Read back only while ``kernel`` itself is in
+    the disk cache, so that a cold cache still compiles it (the status line's "Compiling
+    kernels" goes by every kernel's cache index); computed without keeping it when the
+    cache's layout is not as expected or its folder cannot be written."""
+    try:
+        folder = str(kernel._cache._cache_path)
+        warm = bool(kernel._cache._cache_file._load_index())
+    except Exception:        # numba's cache layout is not public API
+        return compute()
+    digest = hashlib.sha256(f"{name} {np.__version__} {numba.__version__} {platform.machine()}".encode())
+    for source in sources:
+        with open(source, "rb") as f:
+            digest.update(f.read())
+    path = os.path.join(folder, f"{name}-{digest.hexdigest()[:20]}.npy")
+    if warm:
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError):
+            pass
+    table = compute()
+    try:
+        os.makedirs(folder, exist_ok=True)
+        partial = f"{path}.{os.getpid()}.tmp"
+        with open(partial, "wb") as f:
+            np.save(f, table, allow_pickle=False)
+        os.replace(partial, path)     # whole or not at all, whoever writes it at the same time
+    except OSError:
+        pass
+    return table
 
 
 def timed_warm_up(warm) -> tuple[float, bool]:

@@ -38,3 +38,32 @@ def test_a_fresh_process_loads_the_kernels_from_the_cache():
     assert line, out.stderr[-2000:]
     r = json.loads(line[-1][len("RESULT "):])
     assert r["compiled"] == 0 and r["status"] == [], r
+
+
+TABLES = r"""
+import json
+import numpy as np
+from kaustika.core import bsdf, bsdf_kernels as K
+tables = [bsdf.ggx_albedo_table(), bsdf.layer_albedo_table(False), bsdf.layer_albedo_table(True)]
+print("RESULT " + json.dumps({"tables": [t.tolist() for t in tables],
+                              "computed": [len(K.ggx_albedo_grid.signatures), len(K.layer_albedo_grid.signatures)]}))
+"""
+
+
+def test_the_albedo_tables_come_from_the_disk_cache_as_computed():
+    # This process computes them (or reads them); a fresh one reads them from the kernels'
+    # cache folder without running their kernels, and they equal the ones computed here.
+    from kaustika.core import bsdf
+    import numpy as np
+    bsdf.ggx_albedo_table(), bsdf.layer_albedo_table(False), bsdf.layer_albedo_table(True)
+    out = subprocess.run([sys.executable, "-c", TABLES], capture_output=True, text=True, timeout=600)
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert line, out.stderr[-2000:]
+    r = json.loads(line[-1][len("RESULT "):])
+    assert r["computed"] == [0, 0], r["computed"]
+    n = 32
+    ggx = np.empty((n, n))
+    bsdf.K.ggx_albedo_grid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n, 16, bsdf.DELTA_ALPHA, ggx)
+    computed = [ggx, bsdf._layer_albedo_table(False, 1024), bsdf._layer_albedo_table(True, 1024)]
+    for read, made in zip(r["tables"], computed):
+        assert np.array_equal(np.asarray(read), made)
