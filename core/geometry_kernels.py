@@ -137,6 +137,7 @@ def surface(prim, u, v, verts, corner_normals, material, corner_attrs, tables, p
     core.scene.Instances.kernel_tables), placed here from their prototype."""
     verts, corner_normals, corner_attrs = borrowed(verts), borrowed(corner_normals), borrowed(corner_attrs)
     tables = borrowed(tables)
+    p, ng, ns, attrs = borrowed(p), borrowed(ng), borrowed(ns), borrowed(attrs)
     width = attrs.shape[1]
     flat = verts.shape[0]
     placed_v = np.empty((1, 3, 3), np.float32)

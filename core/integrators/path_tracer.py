@@ -21,7 +21,9 @@ from .common import Integrator
 
 class PathTracer(Integrator):
     name = "pt"
-    CHUNK = 1 << 16
+    # Paths per wavefront: at 2^16 a bounce's BSDF rows alone (640 bytes each) outgrow the
+    # 32 MiB L3 cache (BENCHMARKS.md section 3).
+    CHUNK = 1 << 15
     independent_passes = True
     splits_light = True
 
