@@ -13,10 +13,13 @@ from .progressive import ProgressivePhotonMapper
 from .vcm import VertexMerging
 
 
-# The algorithms that carry light through participating media (core.media): pt, and pm with
-# volume photons (core.integrators.photon_mapping), except in media that emit light (pm emits
-# no photons from volume emission: those render with pt, with a warning).
-MEDIA_ALGORITHMS = ("pt", "pm")
+# The algorithms that carry light through participating media (core.media): pt, pm with
+# volume photons (core.integrators.photon_mapping) and the progressive photon mappers with
+# medium visible points (core.integrators.progressive), the photon methods except in media
+# that emit light (they emit no photons from volume emission: those render with pt, with a
+# warning).
+MEDIA_ALGORITHMS = ("pt", "pm", "ppm", "sppm", "pppm")
+PHOTON_MEDIA_ALGORITHMS = ("pm", "ppm", "sppm", "pppm")
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None, accelerators=None):
@@ -38,9 +41,10 @@ def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects
         stats.warnings.append(f"participating media are rendered by {', '.join(MEDIA_ALGORITHMS)} only so far: "
                               f"rendering with pt instead of {algorithm}")
         algorithm = "pt"
-    if ctx.media is not None and algorithm == "pm" and np.any(ctx.media.emission[ctx.media.used_media()] > 0.0):
-        stats.warnings.append("pm emits no photons from volume emission: media that emit light are rendered by pt "
-                              "only so far: rendering with pt instead of pm")
+    if ctx.media is not None and algorithm in PHOTON_MEDIA_ALGORITHMS \
+            and np.any(ctx.media.emission[ctx.media.used_media()] > 0.0):
+        stats.warnings.append(f"{algorithm} emits no photons from volume emission: media that emit light are rendered "
+                              f"by pt only so far: rendering with pt instead of {algorithm}")
         algorithm = "pt"
     # With the analysis switched off nothing is skipped (the analysis is still reported).
     kwargs = dict(ctx=ctx, effects=effects if settings.scene_analysis else None)

@@ -27,6 +27,29 @@ Lamps hidden from some ray types: direct light at the visible points is next_eve
 without the hidden lobes), and photons, never stored at their first hit here, go on from
 it only through the lobes their lamp lights (core.photons, module docstring).
 
+Participating media (core.media; Knaus & Zwicker 2011, pbrt-v4's SPPM visible
+points, SmallUPBP's point-point "PP3D" estimator).  A camera path ends at its first medium
+vertex as pm's does (camera_walk ``on_medium``: distance sampling; the vertex's light sample,
+transmittance-weighted and MIS-combined with the equiangular one, is the walk's), which
+becomes a *medium visible point* (MediumPoints) beside the surface ones.  Photons fly through
+the media and are stored where they scatter (core.photons volume photons, Phi' / sigma_s;
+their first scattering is not stored, as their first surface hit is not: direct light is the
+light samples'), and a medium visible point gathers the volume photons inside its sphere:
+    L_i(x, w) ~= sum_p p_HG(w . w_p) (Phi'_p / sigma_s) / (N_e (4/3) pi R^3),
+the phase function in place of the BSDF and the sphere's volume in place of the disc's
+area (the same estimate as pm's VolumeMap.radiance, by range search instead of k-NN).  ppm
+and sppm keep a second set of statistics per pixel for the medium points (N_v, tau_v, R_v;
+a pixel's surface and medium estimates are two terms of its sum: each pass's visible point
+feeds the one of its kind) and reduce the radius in 3D: with M photons found inside R the
+count of a sphere of the same density is N + alpha M in R'^3 = R^3 (N + alpha M) / (N + M),
+tau' = (tau + Phi_M) (R' / R)^3 (Hachisuka's derivation with the sphere's volume for the
+disc's area; Knaus & Zwicker 2011, extended to media: a d-dimensional kernel's variance goes as
+r^-d, so the schedule that makes each pass's variance grow by (i + 1) / (i + alpha) is
+r_{i+1}^d = r_i^d (i + alpha) / (i + 1), d = 3 for point queries in a volume).  pppm uses
+that global schedule in 3D: r_v,i^3 = r_v,1^3 Gamma(i + alpha) / (Gamma(1 + alpha) Gamma(i + 1)),
+as SmallUPBP's PP3D radius r_0 i^((alpha - 1) / 3).  The medium points' initial radius is
+probed as the surfaces' (the median distance to the 8th nearest volume photon), on its own.
+
 Lighting passes (core.light_passes; the bookkeeping is core.path_categories): the camera
 pass files the walk's own light into its slots; at each visible point the light samples
 and the photons are split by lobe (lobe_split at their directions), the photons also by
@@ -46,11 +69,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..bsdf import BSDF
-from ..photons import PhotonBatch, emit, trace_photons
+from ..photons import PhotonBatch, VolumeBatch, emit, trace_photons
 from ..rangesearch import pairs_within
 from ..sampling import dot, rng_for
 from ..path_categories import BEFORE_D, NOT_CAUSTIC, SLOTS, PathCategories, lobe_split, settled_passes
 from .camera_walk import walk
+from .. import media_kernels as MK
 from .. import path_kernels as PK
 from ..processes import process_count
 from .common import Integrator, next_event
@@ -77,11 +101,16 @@ class VisiblePoints:
     # first: the point is its path's first hit; first_d: its first D vertex (all bounces
     # before it specular; core.path_categories).  Both for the lighting passes.
     FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv", "first", "first_d")
+    # In scenes with media each point also keeps its medium stack (its light samples are
+    # attenuated through the media), ``stack``, else None.
+    OPTIONAL = ("stack",)
 
     def __init__(self, parts=None):
         parts = parts or []
         for f in self.FIELDS:
             setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else np.zeros((0,)))
+        for f in self.OPTIONAL:
+            setattr(self, f, np.concatenate([q[f] for q in parts]) if parts and f in parts[0] else None)
 
     def __len__(self):
         return len(self.pixel)
@@ -92,6 +121,27 @@ class VisiblePoints:
         return b.nondelta()[0]
 
 
+class MediumPoints:
+    """Medium visible points of one pass (module docstring): the camera paths' first medium
+    vertices, where they end: position, the propagation direction that reached it, the phase
+    function's anisotropy there and the throughput (sigma_s Tr / pdf included)."""
+
+    FIELDS = ("pixel", "p", "d", "g", "beta")
+
+    def __init__(self, parts=None):
+        parts = parts or []
+        for f in self.FIELDS:
+            setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else np.zeros((0,)))
+        self.p = self.p.reshape(-1, 3)
+
+    def __len__(self):
+        return len(self.pixel)
+
+
+def sphere_volume(r):
+    return 4.0 / 3.0 * np.pi * np.asarray(r, np.float64) ** 3
+
+
 class ProgressivePhotonMapper(Integrator):
     CHUNK = CAMERA_CHUNK
     splits_light = True
@@ -99,6 +149,12 @@ class ProgressivePhotonMapper(Integrator):
     def __init__(self, scene, settings, stats, should_stop, mode="sppm", ctx=None, effects=None):
         assert mode in ("ppm", "sppm", "pppm")
         super().__init__(scene, settings, stats, should_stop, ctx)
+        # Participating media: medium visible points and volume photons (module docstring).
+        self.media = self.ctx.media
+        if self.media is not None and effects is not None:
+            effects.enabled["volume_photons"] = ("photons stored where they scatter in media: gathered inside "
+                                                 "the spheres of the camera paths' medium visible points")
+            stats.effects = effects.as_dict()
         self.name = mode
         self.mode = mode
         # pppm's passes are estimates of their own (radius from the pass index, r_1 from a
@@ -116,6 +172,11 @@ class ProgressivePhotonMapper(Integrator):
         self.R = None
         self.emitted = 0
         self.r1 = None
+        # The medium visible points' statistics per pixel (module docstring), in media only.
+        self.Nv = np.zeros(self.npix)
+        self.tau_v = np.zeros((self.npix, 3))
+        self.Rv = None
+        self.r1_volume = None
         self.fixed = None          # ppm: the visible points and walk radiance of pass 0
         self.tau_light = None      # ppm, sppm: tau per lighting-pass slot (core.path_categories)
         # Radii never shrink below what float32 positions resolve (relative to the scene),
@@ -124,7 +185,9 @@ class ProgressivePhotonMapper(Integrator):
 
     def shared_state(self) -> dict:
         """pppm: the probed initial radius (a worker would probe the same, at a cost)."""
-        return {"r1": self.r1} if self.mode == "pppm" and self.r1 is not None else {}
+        if self.mode != "pppm" or self.r1 is None:
+            return {}
+        return {"r1": self.r1, "r1_volume": self.r1_volume}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _camera_pass(self, *stream, lobes=False):
@@ -132,7 +195,8 @@ class ProgressivePhotonMapper(Integrator):
         walk gathered on the way (emission, glossy vertices).  Chunks of pixels run on the
         integrator's threads, each with its own random stream rng_for(seed, *stream, chunk).
         With ``lobes`` (the lighting passes) the radiance is in core.path_categories' slots
-        and the image's PathCategories comes third (else None)."""
+        and the image's PathCategories comes third (else None).  Fourth come the medium
+        visible points (MediumPoints; none without media): the paths that ended in a medium."""
         slots = SLOTS if lobes else 1
         radiance = np.zeros((self.npix * slots, 3))
         image = PathCategories(self.npix) if lobes else None
@@ -142,20 +206,30 @@ class ProgressivePhotonMapper(Integrator):
             self.poll()
             lo = starts[index]
             pixels = np.arange(lo, min(lo + self.CHUNK, self.npix), dtype=np.int64)
-            parts = []
+            parts, medium_parts = [], []
             categories = PathCategories(len(pixels)) if lobes else None
 
-            def terminal(nd, p, ng, beta, rows, depth):
+            def terminal(nd, p, ng, beta, rows, depth, stack=None):
                 first_d = categories.state[rows] == BEFORE_D if lobes else np.zeros(len(rows), bool)
-                parts.append(dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta,
-                                  uv=nd.uv, first=np.full(len(rows), depth == 0), first_d=first_d))
+                part = dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta,
+                            uv=nd.uv, first=np.full(len(rows), depth == 0), first_d=first_d)
+                if stack is not None:
+                    part["stack"] = stack
+                parts.append(part)
+
+            def in_medium(d, g, x, beta, rows, stack):
+                medium_parts.append(dict(pixel=pixels[rows], p=x, d=d, g=g, beta=beta))
 
             rng = rng_for(self.settings.seed, *stream, index)
-            return parts, walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories), categories
+            walked = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
+                          on_medium=in_medium if self.media is not None else None)
+            return (parts, medium_parts), walked, categories
 
-        parts = []
-        for index, (chunk_parts, walked, categories) in enumerate(self.parallel_map(camera_chunk, range(len(starts)))):
+        parts, medium_parts = [], []
+        for index, ((chunk_parts, chunk_medium), walked, categories) in enumerate(
+                self.parallel_map(camera_chunk, range(len(starts)))):
             parts.extend(chunk_parts)
+            medium_parts.extend(chunk_medium)
             lo = starts[index]
             radiance[lo * slots:lo * slots + len(walked)] = walked
             if lobes:
@@ -165,7 +239,7 @@ class ProgressivePhotonMapper(Integrator):
         if lobes:
             image.state[:] = NOT_CAUSTIC
             image.state[vps.pixel] = np.where(vps.first_d, BEFORE_D, NOT_CAUSTIC)
-        return vps, radiance, image
+        return vps, radiance, image, MediumPoints(medium_parts)
 
     def _direct(self, vps, *stream, lobes=False):
         """Direct light at the visible points (light sampling, weight 1: photons skip it),
@@ -185,7 +259,8 @@ class ProgressivePhotonMapper(Integrator):
             beta = np.ones((len(rows), 3)) if lobes else vps.beta[rows]
             own = np.arange(len(rows))
             next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], beta, 3 * own if lobes else own, local,
-                       rng_for(self.settings.seed, *stream, index), mis=False, lobes=(0, 1, 2) if lobes else None)
+                       rng_for(self.settings.seed, *stream, index), mis=False, lobes=(0, 1, 2) if lobes else None,
+                       stack=vps.stack[rows] if vps.stack is not None else None)
             return rows, local
 
         for rows, local in self.parallel_map(direct_chunk, range(len(starts))):
@@ -198,8 +273,10 @@ class ProgressivePhotonMapper(Integrator):
     def _photon_batches(self, *stream, caustic=False):
         """The sizes of this pass's photon batches (as equal as may be, at most
         PHOTON_BATCH) and a function tracing batch b with rng_for(seed, *stream, b): its
-        stored photons (first hits not stored), flux Phi_e / p_e; with ``caustic`` (the
-        lighting passes) also a bool per photon, True for those that came L S+ D."""
+        stored photons (first hits not stored), flux Phi_e / p_e: (surface photons, with
+        ``caustic`` (the lighting passes) a bool per photon, True for those that came L S+ D,
+        else None, and in media the volume photons (VolumeBatch; their first scattering not
+        stored either), else None)."""
         n = self.photons_per_pass
         count = max(1, -(-n // PHOTON_BATCH))
         sizes = [n // count + (1 if b < n % count else 0) for b in range(count)]
@@ -207,10 +284,14 @@ class ProgressivePhotonMapper(Integrator):
         def photon_batch(b):
             self.poll()
             rng = rng_for(self.settings.seed, *stream, b)
-            o, d, flux, hidden = emit(self.ctx.lights, sizes[b], rng, n_total=1, with_hidden=True)
+            media = self.media is not None
+            emitted = emit(self.ctx.lights, sizes[b], rng, n_total=1, with_hidden=True, with_infinite=media)
+            o, d, flux, hidden = emitted[:4]
+            volume = [] if media else None
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True,
-                                 hidden=hidden, flag_caustic=caustic)
-            return (g, c) if caustic else g
+                                 hidden=hidden, flag_caustic=caustic, volume=volume,
+                                 infinite=emitted[4] if media else None)
+            return g, c if caustic else None, VolumeBatch.concat(volume) if media else None
 
         return sizes, photon_batch
 
@@ -261,68 +342,120 @@ class ProgressivePhotonMapper(Integrator):
             count[rows] += np.bincount(local, minlength=len(rows))
         return flux, count
 
+    def _gather_volume(self, mvps, radius_per_vp, photons: VolumeBatch):
+        """Per medium visible point (module docstring): sum over the volume photons inside
+        its sphere of p_HG(w . w_p) Phi'_p / sigma_s, and their count."""
+        flux = np.zeros((len(mvps), 3))
+        count = np.zeros(len(mvps))
+        if photons is None or len(photons) == 0 or len(mvps) == 0:
+            return flux, count
+        qi, pj, _ = pairs_within(mvps.p, radius_per_vp, photons.position.astype(np.float64), poll=self.poll)
+        if len(qi) == 0:
+            return flux, count
+        # The phase function between the query's propagation direction and the direction
+        # towards the photon's origin (core.media_kernels' convention, as VolumeMap's).
+        phase = np.empty(len(qi))
+        MK.eval_phase(np.ascontiguousarray(mvps.d, np.float64), np.ascontiguousarray(qi, np.int64),
+                      np.ascontiguousarray(photons.incoming[pj], np.float64),
+                      np.ascontiguousarray(mvps.g, np.float64), phase)
+        contrib = phase[:, None] * photons.flux[pj].astype(np.float64)
+        for c in range(3):
+            flux[:, c] = np.bincount(qi, weights=contrib[:, c], minlength=len(mvps))
+        count[:] = np.bincount(qi, minlength=len(mvps))
+        return flux, count
+
     def _initial_radius(self):
-        """Probe pass, seeded by the seed alone: median k-th-photon distance at visible points."""
+        """Probe pass, seeded by the seed alone: median k-th-photon distance at visible points,
+        for the surface points and (in media) for the medium points and volume photons."""
         if float(self.settings.initial_radius) > 0:
-            return float(self.settings.initial_radius)
+            return float(self.settings.initial_radius), float(self.settings.initial_radius)
         cap = 0.05 * self.ctx.radius
-        vps = self._camera_pass(2**20, 7)[0]
+        vps, _, _, mvps = self._camera_pass(2**20, 7)
         sizes, batch = self._photon_batches(2**20, 8)
-        photons = PhotonBatch.concat(self.parallel_map(batch, range(len(sizes))))
-        if len(vps) == 0 or len(photons) < PROBE_NEIGHBOURS:
-            return cap
-        tree = cKDTree(photons.position)
-        dist, _ = tree.query(vps.p, k=PROBE_NEIGHBOURS, distance_upper_bound=cap, workers=2)
-        kth = dist[:, -1]
-        kth = kth[np.isfinite(kth)]
-        return float(np.median(kth)) if len(kth) else cap
+        traced = self.parallel_map(batch, range(len(sizes)))
+        photons = PhotonBatch.concat([t[0] for t in traced])
+        volume = VolumeBatch.concat([t[2] for t in traced]) if self.media is not None else None
+
+        def median_kth(points, queries):
+            if len(queries) == 0 or len(points) < PROBE_NEIGHBOURS:
+                return cap
+            tree = cKDTree(points)
+            dist, _ = tree.query(queries, k=PROBE_NEIGHBOURS, distance_upper_bound=cap, workers=2)
+            kth = dist[:, -1]
+            kth = kth[np.isfinite(kth)]
+            return float(np.median(kth)) if len(kth) else cap
+
+        return median_kth(photons.position, vps.p), median_kth(volume.position, mvps.p) if volume is not None else cap
+
+    def _kept_counts(self, n_old, m):
+        """PPM's statistics after M new photons: N' = N + alpha M and the ratio
+        (N + alpha M) / (N + M) (1 where none came), R'^d / R^d for a d-dimensional estimate."""
+        has = m > 0
+        n_new = n_old + self.alpha * m
+        return n_new, np.where(has, n_new / np.where(has, n_old + m, 1.0), 1.0)
 
     # -- a pass -----------------------------------------------------------------------------------
     def render_pass(self, pass_index: int, film) -> None:
         st = self.stats
         if self.r1 is None:
             t0 = time.perf_counter()
-            self.r1 = max(self._initial_radius(), self.r_floor)
-            self.R = np.full(self.npix, self.r1)
-            st.counters["initial_radius"] = self.r1
+            r1, r1_volume = self._initial_radius()
+            self.r1, self.r1_volume = max(r1, self.r_floor), max(r1_volume, self.r_floor)
             st.add_time("radius_probe", time.perf_counter() - t0)
+        if self.R is None:
+            self.R = np.full(self.npix, self.r1)
+            self.Rv = np.full(self.npix, self.r1_volume)
+            st.counters["initial_radius"] = self.r1
+            if self.media is not None:
+                st.counters["initial_radius_volume"] = self.r1_volume
         t0 = time.perf_counter()
         # The lighting passes (core.path_categories): the walk's slots, per-lobe estimates.
         lobes = bool(film.light_passes)
         if self.mode == "ppm":
             if self.fixed is None:
                 self.fixed = self._camera_pass(0, 3, lobes=lobes)
-            vps, walk_radiance, image = self.fixed
+            vps, walk_radiance, image, mvps = self.fixed
         else:
-            vps, walk_radiance, image = self._camera_pass(pass_index, 0, lobes=lobes)
+            vps, walk_radiance, image, mvps = self._camera_pass(pass_index, 0, lobes=lobes)
         direct = self._direct(vps, pass_index, 2, lobes=lobes)
         st.add_time("visible_points", time.perf_counter() - t0)
 
         if self.mode == "pppm":
             i = pass_index + 1
-            r2 = self.r1 ** 2 * math.exp(math.lgamma(i + self.alpha) - math.lgamma(1 + self.alpha) - math.lgamma(i + 1))
-            radius = np.full(len(vps), max(math.sqrt(r2), self.r_floor))
+            # r_i^d = r_1^d Gamma(i + alpha) / (Gamma(1 + alpha) Gamma(i + 1)), d = 2 on surfaces
+            # and 3 for the medium points (module docstring).
+            shrink = math.exp(math.lgamma(i + self.alpha) - math.lgamma(1 + self.alpha) - math.lgamma(i + 1))
+            radius = np.full(len(vps), max(math.sqrt(self.r1 ** 2 * shrink), self.r_floor))
+            radius_v = np.full(len(mvps), max(self.r1_volume * shrink ** (1.0 / 3.0), self.r_floor))
         else:
             radius = self.R[vps.pixel] if len(vps) else np.zeros(0)
+            radius_v = self.Rv[mvps.pixel] if len(mvps) else np.zeros(0)
         flux = np.zeros((len(vps), LOBE_ROWS, 3) if lobes else (len(vps), 3))
         count = np.zeros(len(vps))
+        flux_v = np.zeros((len(mvps), 3))
+        count_v = np.zeros(len(mvps))
         sizes, batch = self._photon_batches(pass_index, 1, caustic=lobes)
 
         def traced_and_gathered(b):
-            photons, caustic = batch(b) if lobes else (batch(b), None)
+            photons, caustic, volume = batch(b)
             t1 = time.perf_counter()
             f, c = self._gather(vps, radius, photons, caustic)
-            return f, c, len(photons), time.perf_counter() - t1
+            fv, cv = self._gather_volume(mvps, radius_v, volume)
+            return f, c, fv, cv, len(photons), len(volume) if volume is not None else 0, time.perf_counter() - t1
 
         seconds = [0.0]
 
         def add(result):
-            nonlocal flux, count
-            f, c, stored, t = result
+            nonlocal flux, count, flux_v, count_v
+            f, c, fv, cv, stored, stored_volume, t = result
             flux += f
             count += c
+            flux_v += fv
+            count_v += cv
             seconds[0] += t
             st.count("photons_stored", stored)
+            if self.media is not None:
+                st.count("photons_stored_volume", stored_volume)
 
         # Batches are added up in order as they finish: one (len(vps), ...) array per batch
         # would otherwise be held for every batch of the pass.
@@ -339,6 +472,14 @@ class ProgressivePhotonMapper(Integrator):
             for c in range(3):
                 pix_flux[:, c] = np.bincount(vps.pixel, weights=weighted[:, c], minlength=self.npix)
             pix_count = np.bincount(vps.pixel, weights=count, minlength=self.npix)
+        # The medium points' (module docstring): their photons, weighted by their throughput.
+        pix_flux_v = np.zeros((self.npix, 3))
+        pix_count_v = np.zeros(self.npix)
+        if len(mvps):
+            weighted = mvps.beta * flux_v
+            for c in range(3):
+                pix_flux_v[:, c] = np.bincount(mvps.pixel, weights=weighted[:, c], minlength=self.npix)
+            pix_count_v = np.bincount(mvps.pixel, weights=count_v, minlength=self.npix)
 
         pixels = np.arange(self.npix)
         if self.mode == "pppm":
@@ -351,6 +492,8 @@ class ProgressivePhotonMapper(Integrator):
                 film.add_samples(pixels, *image.finish(slots, film.light_passes))
             else:
                 estimate = pix_flux / (self.photons_per_pass * area)
+                if len(mvps):
+                    estimate = estimate + pix_flux_v / (self.photons_per_pass * sphere_volume(radius_v[0]))
                 film.add_samples(pixels, walk_radiance + direct + estimate)
         else:
             if lobes:
@@ -359,15 +502,20 @@ class ProgressivePhotonMapper(Integrator):
                 film.add_samples(pixels, *image.finish(slots, film.light_passes))
             else:
                 film.add_samples(pixels, walk_radiance + direct)
-            n_old, m = self.N, pix_count
-            has = m > 0
-            n_new = n_old + self.alpha * m
-            ratio = np.where(has, n_new / np.where(has, n_old + m, 1.0), 1.0)
+            n_new, ratio = self._kept_counts(self.N, pix_count)
             r_new = np.maximum(self.R * np.sqrt(ratio), self.r_floor)
             self.tau = (self.tau + pix_flux) * ratio[:, None]
             self.N = n_new
             self.R = r_new
             film.progressive = self.tau / (self.emitted * np.pi * self.R ** 2)[:, None]
+            if self.media is not None:
+                # In 3D (module docstring): R'^3 = R^3 (N + alpha M) / (N + M), tau scaled by
+                # (R' / R)^3 -- the radius actually kept, floor included.
+                self.Nv, ratio_v = self._kept_counts(self.Nv, pix_count_v)
+                rv_new = np.maximum(self.Rv * np.cbrt(ratio_v), self.r_floor)
+                self.tau_v = (self.tau_v + pix_flux_v) * ((rv_new / self.Rv) ** 3)[:, None]
+                self.Rv = rv_new
+                film.progressive = film.progressive + self.tau_v / (self.emitted * sphere_volume(self.Rv))[:, None]
             if lobes:
                 # tau per lighting-pass slot, by the same rule (it is linear in the flux), the
                 # first bounce's split applied pass by pass (PathCategories.add_settled).
@@ -380,3 +528,6 @@ class ProgressivePhotonMapper(Integrator):
                     self.tau_light / (self.emitted * np.pi * self.R ** 2)[:, None, None], film.light_passes)
         st.counters["rays"] = self.ctx.accel.rays_traced
         st.counters["mean_radius"] = float(np.mean(radius)) if len(radius) else 0.0
+        if self.media is not None:
+            st.counters["medium_visible_points"] = len(mvps)
+            st.counters["mean_radius_volume"] = float(np.mean(radius_v)) if len(radius_v) else 0.0

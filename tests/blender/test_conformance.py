@@ -214,3 +214,29 @@ def test_conformance_pm_in_media(case, conformance_scenes, kaustika_render, cycl
     assert stats.get("algorithm") == "pm", msg
     assert abs(mean.relative) <= MEAN_TOL, msg
     assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
+
+
+# sppm and pppm with medium visible points and volume photons (core.integrators.progressive)
+# on the same cases, against the same Cycles references.  One camera sample per pixel per pass
+# (the visible points), so more passes than pm's; the two seeds' renders are independent, so
+# their spread covers the noise as pt's does (sppm's passes are not independent of each
+# other, but the seeds are).
+PROGRESSIVE_MEDIA_PASSES = 32
+PROGRESSIVE_MEDIA_PHOTONS = 100_000
+
+
+@pytest.mark.parametrize("algorithm", ["sppm", "pppm"])
+@pytest.mark.parametrize("case", PM_MEDIA_CASES)
+def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, kaustika_render, cycles_reference):
+    scene = f"{SUBDIR}/{case}"
+    runs = [kaustika_render(scene, seed=s, passes=PROGRESSIVE_MEDIA_PASSES, algorithm=algorithm,
+                            photons_per_pass=PROGRESSIVE_MEDIA_PHOTONS) for s in SEEDS]
+    refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
+    mean = S.mean_test(np.mean([r[0] for r in runs], axis=0), np.mean(refs, axis=0))
+    noise = S.relmse_noise_ratio([r[0] for r in runs], refs)
+    stats = runs[0][1]
+    msg = f"{case} ({algorithm}): {mean}; {noise}; warnings {stats.get('warnings', [])}"
+    print(msg)
+    assert stats.get("algorithm") == algorithm, msg
+    assert abs(mean.relative) <= MEAN_TOL, msg
+    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg

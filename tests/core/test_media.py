@@ -80,9 +80,9 @@ def test_absorbing_slab_transmits_beer_lambert():
     assert not stats.warnings, stats.warnings
 
 
-@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+@pytest.mark.parametrize("algorithm", ["pt", "pm", "sppm", "pppm"])
 def test_density_zero_is_the_scene_without_medium(algorithm):
-    kw = dict(passes=2, algorithm=algorithm, global_photons=20000)
+    kw = dict(passes=2, algorithm=algorithm, global_photons=20000, photons_per_pass=20000)
     plain, _ = run(cornell_scene(size=12), **kw)
     scene = with_medium(cornell_scene(size=12), 0, dict(sigma_s=(0.0,) * 3, sigma_a=(0.0,) * 3))
     scene.world_medium = 0            # the world's fog, of density 0
@@ -99,9 +99,10 @@ def fog_cornell(scale, size=12):
     return scene
 
 
-@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+@pytest.mark.parametrize("algorithm", ["pt", "pm", "sppm"])
 def test_medium_scaled_with_the_scene_gives_the_same_image(algorithm):
-    kw = dict(seed=3, algorithm=algorithm, passes=4 if algorithm == "pt" else 2, global_photons=20000)
+    kw = dict(seed=3, algorithm=algorithm, passes=4 if algorithm == "pt" else 2, global_photons=20000,
+              photons_per_pass=20000)
     ref, _ = run(fog_cornell(1.0), **kw)
     for scale in (1e-3, 1e4):
         img, _ = run(fog_cornell(scale), **kw)
@@ -109,7 +110,7 @@ def test_medium_scaled_with_the_scene_gives_the_same_image(algorithm):
         assert abs(mean - mean_ref) < 0.03 * mean_ref, (scale, mean, mean_ref)
 
 
-@pytest.mark.parametrize("algorithm", ["pt", "pm"])
+@pytest.mark.parametrize("algorithm", ["pt", "pm", "sppm"])
 @pytest.mark.parametrize("row", [dict(sigma_s=(1e4,) * 3, sigma_a=(1e2,) * 3, g=0.99),
                                  dict(sigma_s=(1e4, 1.0, 0.0), g=-0.99),
                                  dict(sigma_s=(2.0, 1.0, 0.5), g=0.99),
@@ -118,25 +119,31 @@ def test_extreme_media_stay_finite(row, algorithm):
     scene = cornell_scene(size=10)
     scene.media = Media.from_rows([row])
     scene.world_medium = 0
-    img, stats = run(scene, passes=1, max_depth=8, algorithm=algorithm, global_photons=20000)
+    img, stats = run(scene, passes=2 if algorithm == "sppm" else 1, max_depth=8, algorithm=algorithm,
+                     global_photons=20000, photons_per_pass=20000)
     assert np.all(np.isfinite(img)) and np.all(img >= 0.0)
     assert stats.dropped_samples == 0
 
 
 def test_photon_algorithms_fall_back_to_pt_with_a_warning():
-    """pm carries light through media (tests/core/test_media_photons.py); the other photon
-    algorithms, and pm in a medium that emits (no volume emission photons), render with pt."""
+    """pm and the progressive photon mappers carry light through media
+    (tests/core/test_media_photons.py); the bidirectional algorithms, and the photon methods in
+    a medium that emits (no volume emission photons), render with pt."""
     scene = fog_cornell(1.0, size=8)
-    img, stats = run(scene, passes=1, algorithm="sppm")
+    img, stats = run(scene, passes=1, algorithm="vcm")
     assert stats.algorithm == "pt"
-    assert any("participating media" in w and "sppm" in w for w in stats.warnings), stats.warnings
+    assert any("participating media" in w and "vcm" in w for w in stats.warnings), stats.warnings
     _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm="pm", global_photons=5000, caustic_photons=5000)
     assert stats.algorithm == "pm" and not stats.warnings, stats.warnings
-    glowing = fog_cornell(1.0, size=8)
-    glowing.media = Media.from_rows([dict(sigma_s=(0.5,) * 3, emission=(0.2, 0.1, 0.0))])
-    _, stats = run(glowing, passes=1, algorithm="pm")
-    assert stats.algorithm == "pt"
-    assert any("volume emission" in w for w in stats.warnings), stats.warnings
+    for algorithm in ("sppm", "pppm", "ppm"):
+        _, stats = run(fog_cornell(1.0, size=8), passes=1, algorithm=algorithm, photons_per_pass=5000)
+        assert stats.algorithm == algorithm and not stats.warnings, (algorithm, stats.warnings)
+    for algorithm in ("pm", "sppm"):
+        glowing = fog_cornell(1.0, size=8)
+        glowing.media = Media.from_rows([dict(sigma_s=(0.5,) * 3, emission=(0.2, 0.1, 0.0))])
+        _, stats = run(glowing, passes=1, algorithm=algorithm)
+        assert stats.algorithm == "pt"
+        assert any("volume emission" in w and algorithm in w for w in stats.warnings), stats.warnings
 
 
 def test_pm_leaves_the_lighting_passes_out_in_media_with_a_warning():

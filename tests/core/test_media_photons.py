@@ -9,6 +9,8 @@ Christensen 1998) against answers known exactly and against the path tracer.
   scattered before) and the photons' transport together.
 * A fog-filled Cornell box: pm's mean agrees with pt's; a glass box of fog lit from outside
   (all light in the medium arrives through the glass: L S+ V, the volume caustic map).
+* sppm and pppm (medium visible points gathering volume photons, core.integrators.progressive)
+  agree with pt in the fog-filled Cornell box, and keep the white medium's furnace at 1.
 
 pm's photon maps are shared by every pixel of a pass, so its noise is correlated across
 pixels: the spread of independent renders (seeds) gives its standard error, not the pixels.
@@ -29,9 +31,21 @@ def run(scene, **kw):
     return render(scene, RenderSettings().replace(**kw))
 
 
+_PT_MEANS = {}
+
+
 def pt_mean(make, passes):
     """pt's image mean (3,) and its standard error, from the pixel differences of two seeds
-    (pt's pixels are independent estimates; tests/stats.py)."""
+    (pt's pixels are independent estimates; tests/stats.py); kept per (make, passes) for the
+    tests that compare with the same one."""
+    key = (getattr(make, "__name__", None), passes)
+    if key[0] not in (None, "<lambda>") and key in _PT_MEANS:
+        return _PT_MEANS[key]
+    _PT_MEANS[key] = _pt_mean(make, passes)
+    return _PT_MEANS[key]
+
+
+def _pt_mean(make, passes):
     a, b = (run(make(), algorithm="pt", passes=passes, seed=seed)[0][..., :3].reshape(-1, 3) for seed in (1, 2))
     return (a + b).mean(axis=0) / 2, (a - b).std(axis=0) / (2 * np.sqrt(len(a)))
 
@@ -81,10 +95,14 @@ def test_white_medium_in_a_black_furnace_keeps_its_radiance_with_pm(sigma_s, g):
     assert np.all(se < 0.06), se
 
 
+def fog_cornell_12():
+    return fog_cornell(1.0, size=12)
+
+
 def test_pm_matches_pt_in_a_fog_box():
     """World fog (absorbing, chromatic, g 0.4) in the lamp-lit Cornell box: surface vertices
     (light samples through fog, final gather rays scattering in it), medium vertices."""
-    make = lambda: fog_cornell(1.0, size=12)
+    make = fog_cornell_12
     pt, pt_se = pt_mean(make, 512)
     means, stats = seed_means(make, range(4), algorithm="pm", passes=4, global_photons=40_000)
     assert stats.algorithm == "pm" and stats.counters["photons_stored_volume"] > 0
@@ -95,6 +113,39 @@ def test_pm_matches_pt_in_a_fog_box():
     # allowed 1.5 %; measured -0.6 % to -1.1 % at 16x16 against 2048-pass pt references (-1.3 %
     # to -2.2 % with volume estimates of k = 50 photons instead of pm's k / 3), -1.3 % here.
     assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.015 * pt), (pm_mean, pt, se)
+
+
+@pytest.mark.parametrize("algorithm", ["sppm", "pppm"])
+def test_progressive_photon_mapping_matches_pt_in_a_fog_box(algorithm):
+    """The same fog box with sppm and pppm: medium visible points (the camera paths' first
+    medium vertices, a light sample each) gathering the volume photons in their spheres, the
+    radius shrinking in 3D; surface visible points behind the fog."""
+    pt, pt_se = pt_mean(fog_cornell_12, 512)
+    means, stats = seed_means(fog_cornell_12, range(4), algorithm=algorithm, passes=8, photons_per_pass=50_000)
+    assert stats.algorithm == algorithm and not stats.warnings, stats.warnings
+    assert "volume_photons" in stats.effects["enabled"]
+    assert stats.counters["photons_stored_volume"] > 0 and stats.counters["medium_visible_points"] > 0
+    mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    se = np.sqrt(pt_se ** 2 + own_se ** 2)
+    print(algorithm, mean, "+-", own_se, "pt", pt, "+-", pt_se)
+    # Measured (4 seeds x 8 passes of 50k photons): sppm -0.1 / -0.8 / -0.6 %, pppm -0.3 / -0.9 /
+    # -0.7 % per channel (s.e. ~0.5-1 %); at 32 passes both -0.3 to -0.4 %: the spheres' blur
+    # (boundary bias at the walls) shrinking with the radius.  Allowed as pm's: 1.5 %.
+    assert np.all(np.abs(mean - pt) < 4 * se + 0.015 * pt), (mean, pt, se)
+
+
+def test_white_medium_in_a_black_furnace_keeps_its_radiance_with_sppm():
+    """Multiple scattering carried by the volume photons alone (every medium visible point's
+    light sample sees the black walls' emission 1 through the fog; the rest is photons)."""
+    means, stats = seed_means(lambda: black_furnace(dict(sigma_s=(2.0,) * 3, g=0.4), size=8), range(4),
+                              algorithm="sppm", passes=8, max_depth=256, photon_max_depth=256,
+                              photons_per_pass=40_000)
+    assert stats.algorithm == "sppm" and not stats.warnings, stats.warnings
+    mean, se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    print("mean", mean, "s.e.", se)
+    # Measured 0.974 +- 0.018.
+    assert np.all(np.abs(mean - 1.0) < 4 * se + 0.01), (mean, se)
+    assert np.all(se < 0.05), se
 
 
 def glass_box_of_fog(size=8):

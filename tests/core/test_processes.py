@@ -15,6 +15,7 @@ from kaustika.core.render import render
 from kaustika.core.settings import RenderSettings, SettingsError
 
 from builders import cornell_scene, mirror_sds_scene
+from test_media import fog_cornell
 
 
 @pytest.fixture
@@ -32,9 +33,12 @@ def _render(scene, **values):
     ("bpt", "cornell", {}),
     ("pm", "sds", {"global_photons": 4000, "caustic_photons": 4000, "final_gather_rays": 4}),
     ("pppm", "sds", {"photons_per_pass": 4000}),
+    ("pppm", "fog", {"photons_per_pass": 4000}),      # medium visible points, volume radius shared
 ])
 def test_shared_passes_give_the_single_process_image(start_workers_at_once, algorithm, scene, extra):
-    scene = cornell_scene(size=16) if scene == "cornell" else mirror_sds_scene(size=16)
+    name = scene
+    scene = {"cornell": lambda: cornell_scene(size=16), "sds": lambda: mirror_sds_scene(size=16),
+             "fog": lambda: fog_cornell(1.0, size=12)}[name]()
     one, st1 = _render(scene, algorithm=algorithm, passes=6, processes=1, **extra)
     two, st2 = _render(scene, algorithm=algorithm, passes=6, processes=2, **extra)
     assert "processes" not in st1.counters
@@ -45,7 +49,12 @@ def test_shared_passes_give_the_single_process_image(start_workers_at_once, algo
     assert np.all(np.isfinite(two))
     np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6 * float(np.max(one)))
     # Every ray and photon is counted, wherever it was traced.
-    assert st2.counters["rays"] == st1.counters["rays"]
+    if name == "fog":
+        # Each worker's core.media.MediumTracer probes the camera's medium stack again
+        # (stack_at: a ray per surface crossed, 4 here; pt's workers alike).
+        assert 0 <= st2.counters["rays"] - st1.counters["rays"] <= 64
+    else:
+        assert st2.counters["rays"] == st1.counters["rays"]
     # pm culls the same caustic photons in every process (core.visibility).
     for name in st1.summed:
         assert st2.counters[name] == st1.counters[name], name
