@@ -29,8 +29,8 @@ from .settings import MIN_NOISE_PASSES, RenderSettings, SettingsError
 __all__ = ["Cancelled", "Progress", "RenderStats", "kernels_cached", "load_kernels", "render", "render_film"]
 
 
-# One warm-up at a time: a render waits for one already running (engine.preload's, in the
-# background) instead of loading the same kernels beside it.
+# One warm-up at a time: a render waits for the group of kernels one already running is
+# loading (engine.preload's, in the background) instead of loading the same kernels beside it.
 _KERNELS_LOCK = threading.Lock()
 
 
@@ -41,17 +41,33 @@ def kernels_cached(with_passes: bool = False) -> bool:
     return jit.cache_is_warm(() if with_passes else (path_categories.__name__,))
 
 
-def load_kernels(with_passes: bool = False) -> tuple[float, bool]:
-    """Load (or compile, on a cold cache) every kernel a render may call, the media's too:
-    its seconds (waiting for a warm-up already under way included) and whether anything was
-    compiled (core.jit.timed_warm_up).  Later calls in the process find them loaded."""
+# The kernels every render calls: the BSDF, light sampling, surface interaction and Embree's
+# ray kernels, the paths' bookkeeping and the camera's rays.  A render from a warm cache
+# loads these before its first pass and the others at their first call (numba reads them
+# from the disk cache then; a pt render of scenes/instances_10k.blend calls 20 of the 70).
+_EVERY_RENDER = (bsdf.warm_up, lights.warm_up, accel.warm_up, path_kernels.warm_up, camera_kernels.warm_up)
+# Those some renders call: warps (photon emission, sampling), participating media, feature
+# passes, photon maps, textures, subsurface walks.
+_SOME_RENDERS = (warp_kernels.warm_up, media_kernels.warm_up, aovs.warm_up, photons.warm_up, textures.warm_up,
+                 subsurface.warm_up)
+
+
+def load_kernels(with_passes: bool = False, every: bool = True, between=None) -> tuple[float, bool]:
+    """Load (or compile, on a cold cache) every kernel a render may call, the media's too,
+    or with ``every`` False only those every render calls (the rest load at their first
+    call, from a warm cache): its seconds (waiting for a warm-up already under way
+    included) and whether anything was compiled (core.jit.timed_warm_up).  Later calls in
+    the process find them loaded.
+    ``between()`` is called before each group of kernels (engine.preload waits there while
+    a render runs)."""
     t0 = time.perf_counter()
-    with _KERNELS_LOCK:
-        _, compiled = jit.timed_warm_up(lambda: (bsdf.warm_up(), lights.warm_up(), accel.warm_up(),
-                                                 path_kernels.warm_up(), warp_kernels.warm_up(),
-                                                 path_categories.warm_up() if with_passes else None,
-                                                 media_kernels.warm_up(), aovs.warm_up(), photons.warm_up(),
-                                                 textures.warm_up(), subsurface.warm_up(), camera_kernels.warm_up()))
+    groups = _EVERY_RENDER + (_SOME_RENDERS if every else ()) + ((path_categories.warm_up,) if with_passes else ())
+    compiled = False
+    for warm in groups:
+        if between is not None:
+            between()
+        with _KERNELS_LOCK:
+            compiled |= jit.timed_warm_up(warm)[1]
     return time.perf_counter() - t0, compiled
 
 
@@ -90,10 +106,13 @@ def render_film(scene: Scene, settings: RenderSettings,
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
     # The lighting passes' kernels inline the whole BSDF (over a minute to compile): loaded
     # only for a render that asks for the passes, and only then asked about.
+    # From a warm cache only the kernels every render calls are loaded here, the others at
+    # their first call; a cold cache compiles them all now, as the status line says.
     with_passes = bool(wanted_light_passes(light_passes))
-    if on_status is not None and not kernels_cached(with_passes):
+    cached = kernels_cached(with_passes)
+    if on_status is not None and not cached:
         on_status("Compiling kernels (first render only)")
-    seconds, compiled = load_kernels(with_passes)
+    seconds, compiled = load_kernels(with_passes, every=not cached)
     stats.add_time("kernels", seconds)
     stats.counters["kernels_compiled"] = int(compiled)
     x0, y0, x1, y1 = scene.camera.render_region

@@ -5,8 +5,10 @@ A render's first second goes to importing numba (with llvmlite and the BLAS bind
 loads on first use) and to loading every kernel from the disk cache (core.render.
 load_kernels); Cycles, whose kernels are part of Blender, has nothing of the kind.  When a
 file is opened whose scenes render with Kaustika, one daemon thread does that work while the
-user looks at the file; a render that starts before it is done waits for it (core.render's
-lock) rather than loading the kernels beside it.
+user looks at the file.  A final render that starts before it is done waits only for the
+group of kernels being loaded (core.render's lock) and loads those it calls itself (core.
+render.load_kernels' every=False); the background load pauses until that render ends, so
+as not to share the GIL with it.
 
 Only a warm cache is loaded here: compiling (the first render after installing, minutes of
 every core) is left to the first render, which says so in the status line.  The thread never
@@ -40,7 +42,9 @@ def _load() -> None:
         if not render.kernels_cached():
             _outcome["state"] = "skipped: the kernel cache is cold (the first render compiles them)"
             return
-        seconds, compiled = render.load_kernels()
+        # A render that begins meanwhile loads the kernels it calls itself: the load waits
+        # for it to end before its next group of kernels, rather than share the GIL with it.
+        seconds, compiled = render.load_kernels(between=_while_rendering)
         _outcome.update(state="loaded", seconds=seconds, compiled=compiled)
         # Importing numba, scipy and the kernels leaves ~150k new objects in the garbage
         # collector's young generations; the full collection they lead to (~0.15 s here,
@@ -53,6 +57,11 @@ def _load() -> None:
             _outcome["gc_seconds"] = time.perf_counter() - t0
     except Exception as ex:       # the render reports it again, on the main thread
         _outcome["state"] = f"failed: {type(ex).__name__}: {ex}"
+
+
+def _while_rendering() -> None:
+    while _rendering:
+        time.sleep(0.05)
 
 
 @contextlib.contextmanager

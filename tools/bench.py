@@ -1184,8 +1184,9 @@ def section_kernels() -> list[str]:
             r = json.loads(line[-1][len("RESULT "):])
             rows.append(f"| {label} | {r['kernels']:.2f} | {'yes' if r['compiled'] else 'no'} | "
                         f"{'; '.join(r['status']) or '-'} | {r['process']:.2f} |")
-    return ["Every kernel (BSDF, light sampling, surface interaction, spawning) is compiled or loaded by "
-            "`core.render`'s warm-up before the first pass (phase `kernels`); each row is a fresh Python "
+    return ["Every kernel (BSDF, light sampling, surface interaction, spawning) is compiled by `core.render`'s "
+            "warm-up before the first pass on an empty cache; from the cache the warm-up loads those every render "
+            "calls (phase `kernels`) and the others load at their first call; each row is a fresh Python "
             "process rendering a 4x4 image, the process time including its imports.", "",
             "| render | kernels phase [s] | compiled | status line | process [s] |",
             "| --- | --- | --- | --- | --- |", *rows, "",
