@@ -27,7 +27,8 @@ records neither crowd into corners nor stretch over a whole room.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .kdtree import cKDTree
 
 NEIGHBOURS = 8
 

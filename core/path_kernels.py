@@ -321,17 +321,10 @@ def continue_photons(flux, weight, wi, delta, through, params, rows, p, ng, spec
 
 
 def warm_up() -> None:
-    """Compile (or load) these kernels on one-element calls."""
-    unit_directions(np.ones((1, 3)), np.zeros(1, np.int64), np.zeros((1, 3)), np.zeros(1, np.int64),
-                    np.zeros((1, 3)), np.zeros(1))
-    z1, z3, i1 = np.zeros(1), np.zeros((1, 3)), np.zeros(1, np.int64)
-    connection_terms(i1, i1, z3, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, z3.copy(),
-                     np.zeros(1, np.bool_))
-    add_merges(z3.copy(), i1, i1, i1, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, True, 0.0, 1.0)
-    connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
-    merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
-    add_to_film(i1, z3, z3.copy(), z3.copy(), True, z1.copy(), z1.copy(), True)
-    add_passes_to_film(i1, z3, np.zeros((1, 1, 3)), np.zeros((1, 1, 3)))
+    """Compile (or load) the camera paths' kernels on one-element calls (every render calls
+    them)."""
+    z3, i1 = np.zeros((1, 3)), np.zeros(1, np.int64)
+    add_to_film(i1, z3, z3.copy(), z3.copy(), True, np.zeros(1), np.zeros(1), True)
     one, three, rows = np.ones(1), np.ones((1, 3)), np.zeros(1, np.int64)
     yes = np.ones(1, np.bool_)
     power_heuristics(one, one, np.zeros(1))
@@ -342,6 +335,21 @@ def warm_up() -> None:
     russian_roulette(np.ones((1, 3)), np.zeros(1), three, False, yes.copy())
     continue_paths(rows, three, three, three, three, three, True, np.zeros(1), 1e-5, 1.0, rows.copy(),
                    np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+def warm_up_light_paths() -> None:
+    """Compile (or load) the kernels of light subpaths (connections and merges of bpt / vcm,
+    the photons' bounces) and of the lighting passes' film on one-element calls."""
+    unit_directions(np.ones((1, 3)), np.zeros(1, np.int64), np.zeros((1, 3)), np.zeros(1, np.int64),
+                    np.zeros((1, 3)), np.zeros(1))
+    z1, z3, i1 = np.zeros(1), np.zeros((1, 3)), np.zeros(1, np.int64)
+    connection_terms(i1, i1, z3, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, z3.copy(),
+                     np.zeros(1, np.bool_))
+    add_merges(z3.copy(), i1, i1, i1, z3, z3, z3, z1, z1, z1, z1, z1, z1, z1, True, 0.0, 1.0)
+    connection_weights(z1, z1, z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
+    merge_weights(z1, z1, z1, z1, z1, z1, True, 0.0, np.zeros(1))
+    add_passes_to_film(i1, z3, np.zeros((1, 1, 3)), np.zeros((1, 1, 3)))
+    three, rows = np.ones((1, 3)), np.zeros(1, np.int64)
     no = np.zeros(1, np.bool_)
     continue_photons(three, three, three, no, no, np.ones((1, WIDTH)), rows, three, three, no, True, False, np.zeros(1),
                      1e-5, 1.0, rows.copy(), np.zeros((1, 3)), np.zeros((1, 3)), no.copy())

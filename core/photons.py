@@ -58,11 +58,11 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from . import path_kernels as PK
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, IMPORTANCE, RADIANCE, lobe_color, visible_share
 from .jit import kernel
+from .kdtree import cKDTree
 from . import media_kernels as MK
 from .media_kernels import hg_pdf
 from .path_categories import lobe_split

@@ -26,8 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .bsdf import DELTA_ALPHA
 from .sampling import orthonormal_basis, to_world, uniform_cone
@@ -87,6 +85,9 @@ class SpecularTargets:
         """Spheres around the connected surfaces of world-space triangles (S,3,3) float64:
         triangles sharing a vertex position belong together; more than MAX_TARGETS share
         grid cells (unless ``merge`` is False)."""
+        # scipy.sparse here, not at the top: a render that targets no photons imports none of it.
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
         _, vid = np.unique(verts.reshape(-1, 3), axis=0, return_inverse=True)
         vid = vid.reshape(-1)
         tri = np.repeat(np.arange(len(verts)), 3)

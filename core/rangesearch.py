@@ -11,7 +11,8 @@ largest radius and each pair kept where it lies inside its own query's radius.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .kdtree import cKDTree
 
 
 # Queries whose radii lie within this factor of each other share one bounded k-nearest

@@ -46,10 +46,11 @@ def kernels_cached(with_passes: bool = False) -> bool:
 # loads these before its first pass and the others at their first call (numba reads them
 # from the disk cache then; a pt render of scenes/instances_10k.blend calls 20 of the 70).
 _EVERY_RENDER = (bsdf.warm_up, lights.warm_up, accel.warm_up, path_kernels.warm_up, camera_kernels.warm_up)
-# Those some renders call: warps (photon emission, sampling), participating media, feature
-# passes, photon maps, textures, subsurface walks.
-_SOME_RENDERS = (warp_kernels.warm_up, media_kernels.warm_up, aovs.warm_up, photons.warm_up, textures.warm_up,
-                 subsurface.warm_up)
+# Those some renders call: light subpaths (bpt / vcm connections and merges, photon
+# bounces), warps (photon emission, sampling), participating media, feature passes, photon
+# maps, textures, subsurface walks.
+_SOME_RENDERS = (path_kernels.warm_up_light_paths, warp_kernels.warm_up, media_kernels.warm_up, aovs.warm_up,
+                 photons.warm_up, textures.warm_up, subsurface.warm_up)
 
 
 def load_kernels(with_passes: bool = False, every: bool = True, between=None) -> tuple[float, bool]:

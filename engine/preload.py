@@ -7,8 +7,9 @@ load_kernels); Cycles, whose kernels are part of Blender, has nothing of the kin
 file is opened whose scenes render with Kaustika, one daemon thread does that work while the
 user looks at the file.  A final render that starts before it is done waits only for the
 group of kernels being loaded (core.render's lock) and loads those it calls itself (core.
-render.load_kernels' every=False); the background load pauses until that render ends, so
-as not to share the GIL with it.
+render.load_kernels' every=False); the background load pauses until that render has
+ended (and a second more, for a render that follows at once), so as not to share the GIL
+with it.
 
 Only a warm cache is loaded here: compiling (the first render after installing, minutes of
 every core) is left to the first render, which says so in the status line.  The thread never
@@ -43,24 +44,30 @@ def _load() -> None:
             _outcome["state"] = "skipped: the kernel cache is cold (the first render compiles them)"
             return
         # A render that begins meanwhile loads the kernels it calls itself: the load waits
-        # for it to end before its next group of kernels, rather than share the GIL with it.
-        seconds, compiled = render.load_kernels(between=_while_rendering)
+        # for it to end (and RESUME_AFTER more) before its next group of kernels, rather
+        # than share the GIL with it.
+        seconds, compiled = render.load_kernels(between=_wait_for_quiet)
         _outcome.update(state="loaded", seconds=seconds, compiled=compiled)
         # Importing numba, scipy and the kernels leaves ~150k new objects in the garbage
         # collector's young generations; the full collection they lead to (~0.15 s here,
         # the whole heap traversed with the GIL held) otherwise falls into the first
-        # render.  Collected here, while the user looks at the file, unless a render has
-        # begun meanwhile (it would wait for the GIL).
-        if not _rendering:
-            t0 = time.perf_counter()
-            gc.collect()
-            _outcome["gc_seconds"] = time.perf_counter() - t0
+        # render.  Collected here, while the user looks at the file, out of any render's way.
+        _wait_for_quiet()
+        t0 = time.perf_counter()
+        gc.collect()
+        _outcome["gc_seconds"] = time.perf_counter() - t0
     except Exception as ex:       # the render reports it again, on the main thread
         _outcome["state"] = f"failed: {type(ex).__name__}: {ex}"
 
 
-def _while_rendering() -> None:
-    while _rendering:
+# Seconds after a final render ends before the background load goes on: the next render
+# often follows at once (an animation's frames, F12 again), and would share the GIL with it.
+RESUME_AFTER = 1.0
+_last_render_end = [float("-inf")]
+
+
+def _wait_for_quiet() -> None:
+    while _rendering or time.monotonic() - _last_render_end[0] < RESUME_AFTER:
         time.sleep(0.05)
 
 
@@ -72,6 +79,7 @@ def render_running():
         yield
     finally:
         _rendering.pop()
+        _last_render_end[0] = time.monotonic()
 
 
 def started() -> bool:

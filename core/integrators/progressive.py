@@ -66,9 +66,9 @@ import math
 import time
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..bsdf import BSDF
+from ..kdtree import cKDTree
 from ..photons import PhotonBatch, VolumeBatch, emit, trace_photons
 from ..rangesearch import pairs_within
 from ..sampling import dot, rng_for

@@ -39,10 +39,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import path_kernels as PK
 from ..bsdf import BSDF, IMPORTANCE, RADIANCE, visible_share
+from ..kdtree import cKDTree
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..path_categories import NO_VERTEX, SLOTS, PathCategories, light_state_after, lobe_split
 from ..photons import emit
