@@ -50,6 +50,15 @@ independent of the query point's coefficients (overlapping or neighbouring media
 emitters at infinity (the world, the sun) does not cross infinite world fog (its transmittance
 is 0, as the path tracer's escaped rays and shadow rays find), so their photons are dropped
 when the world has a medium.
+
+Subsurface scattering (core.subsurface).  A photon stored on a material with subsurface is
+stored as on any other (it is the flux arriving there); its lobe choice then picks the
+subsurface lobe with the probability the path tracer's does, and such a photon random-walks
+inside the mesh (the path tracer's walk, entered along the adjoint's direction) and leaves
+from its exit in a cosine direction (the white Lambert exit), flux times the walk's
+throughput, Russian roulette by the photon rule over the whole step.  A camera walk that
+walks too (pm's) then finds, at its own walk's exit, the photons of the light that entered
+there.
 """
 from __future__ import annotations
 
@@ -60,6 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import path_kernels as PK
+from . import subsurface
 from .bsdf import BSDF, HIDE_DIFFUSE, HIDE_GLOSSY, IMPORTANCE, RADIANCE, lobe_color, visible_share
 from .jit import kernel
 from .kdtree import cKDTree
@@ -598,7 +608,15 @@ def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, 
             caustic_parts.append(batch.subset(c))
     if depth == max_depth:
         return None
-    wi, weight, _, delta = bsdf.sample(rng.random((len(h), 3)), IMPORTANCE)
+    # Photons whose lobe choice picks a subsurface lobe random-walk inside the mesh and leave
+    # from their exits (core.subsurface); caustic-only paths end at the first non-delta hit.
+    walks = not caustic_only and subsurface.has_subsurface(mats) and subsurface.available()
+    if walks:
+        bsdf, q_subsurface, entry_weight = subsurface.split(bsdf, mats)
+    u_bsdf = rng.random((len(h), 3))
+    wi, weight, _, delta = bsdf.sample(u_bsdf, IMPORTANCE)
+    entering = subsurface.entering(q_subsurface, u_bsdf[:, 0]) if walks else np.zeros(0, np.int64)
+    weight[entering] = 0.0          # they go on from their exits (below)
     if first_hidden is not None:
         # The first bounce's lobe decides whether a lamp hiding its ray type lights on.
         r = np.nonzero(first_hidden)[0]
@@ -621,11 +639,53 @@ def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, 
                                 accel.offset_floor, keep, flux, o, next_specular)
     k = keep[:alive]
     out = (o[:alive], wi[k], flux[:alive], next_specular[:alive])
-    if medium is None:
+    if medium is not None:
+        stack = medium[1][h][k]
+        ctx.media.cross_bounces(stack, np.arange(alive), mat[k], ng[k], wo[k], wi[k])
+        out = out + (stack, medium[2][h][k] + 1)
+    if len(entering) == 0:
         return out
-    stack = medium[1][h][k]
-    ctx.media.cross_bounces(stack, np.arange(alive), mat[k], ng[k], wo[k], wi[k])
-    return out + (stack, medium[2][h][k] + 1)
+    walked = _walk_out(ctx, bsdf.view(entering), p[entering], flux_arrived[entering] * entry_weight[entering],
+                       flux_in[entering], None if first_hidden is None else first_hidden[entering], rng)
+    if walked is None:
+        return out
+    x_rows, x_out = walked
+    if medium is not None:
+        # The exit's stack is the entry's: the photon is outside again.
+        x_out = x_out + (medium[1][h][entering[x_rows]], medium[2][h][entering[x_rows]] + 1)
+    return tuple(np.concatenate([a, b]) for a, b in zip(out, x_out))
+
+
+def _walk_out(ctx, bsdf, p, beta, flux_before, first_hidden, rng):
+    """Random walks of photons entering a subsurface material at p (``bsdf`` the entry's rows,
+    ``beta`` the flux times the entry's weight): each leaves from its exit along a cosine
+    direction (the white Lambert exit, core.subsurface.exit_bsdf, sampled as the adjoint),
+    with Russian roulette by the photon rule against ``flux_before``, the flux that left the
+    last vertex.  A first bounce from a lamp hidden from diffuse rays ends there (the walk
+    is a Diffuse bounce, as in Cycles).  Returns (the rows that go on, (origin, direction,
+    flux, specular so far)) or None."""
+    accel = ctx.accel
+    left, x_prim, x_u, x_v, x_dir, x_flux = subsurface.walk(accel, ctx.scene.geometry, ctx.scene.materials, bsdf, p,
+                                                            beta, rng)
+    if first_hidden is not None and len(left):
+        seen = (first_hidden[left] & HIDE_DIFFUSE) == 0
+        left, x_prim, x_u, x_v, x_dir, x_flux = (a[seen] for a in (left, x_prim, x_u, x_v, x_dir, x_flux))
+    if len(left) == 0:
+        return None
+    px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
+    exit_bsdf = subsurface.exit_bsdf(x_dir, ngx, nsx)
+    wi, weight, _, delta = exit_bsdf.sample(rng.random((len(left), 3)), IMPORTANCE)
+    before = np.ascontiguousarray(flux_before[left], np.float64)
+    ok = before > 0.0
+    weight = weight * np.where(ok, x_flux / np.where(ok, before, 1.0), 0.0)
+    m = len(left)
+    flux, keep, o = np.empty((m, 3)), np.empty(m, np.int64), np.empty((m, 3))
+    next_specular = np.empty(m, bool)
+    alive = PK.continue_photons(before, weight, wi, delta, np.zeros(m, bool), *exit_bsdf.parameter_rows(), px,
+                                exit_bsdf.ng, np.zeros(m, bool), False, False, rng.random(m), accel.rel_offset,
+                                accel.offset_floor, keep, flux, o, next_specular)
+    k = keep[:alive]
+    return left[k], (o[:alive], wi[k], flux[:alive], next_specular[:alive])
 
 
 # -- the map -----------------------------------------------------------------------------------

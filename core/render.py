@@ -18,7 +18,7 @@ from . import (accel, aovs, bsdf, camera_kernels, jit, lights, media_kernels, pa
                subsurface, textures, warp_kernels)
 from .budget import check_render_memory, worker_bytes
 from .film import Film
-from .integrators import make_integrator
+from .integrators import SUBSURFACE_ALGORITHMS, make_integrator
 from .light_passes import wanted as wanted_light_passes
 from .parts import PartSpec
 from .processes import MIN_REMAINING_SECONDS, PassWorkers, affordable_workers, process_count, worker_payload
@@ -147,11 +147,12 @@ def render_film(scene: Scene, settings: RenderSettings,
         stats.warnings.append(f"render passes {names} are not produced by {integrator.name} in scenes with "
                               "participating media yet (pt produces them): they are left out")
         light_passes = ()
-    if subsurface.has_subsurface(scene.materials, scene.geometry) and (integrator.name != "pt"
-                                                                        or not subsurface.available()):
-        why = f"{integrator.name} does not walk inside surfaces yet" if integrator.name != "pt" else \
+    if subsurface.has_subsurface(scene.materials, scene.geometry) and (
+            integrator.name not in SUBSURFACE_ALGORITHMS or not subsurface.available()):
+        why = f"{integrator.name}'s camera paths do not walk inside surfaces yet" if subsurface.available() else \
             f"the walks need embreex's Embree 4 library ({subsurface.unavailable()})"
-        stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only pt random-walks)")
+        stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only "
+                              f"{' and '.join(SUBSURFACE_ALGORITHMS)} random-walk)")
     film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(

@@ -63,6 +63,14 @@ def channel_weights(materials: Materials, mat: np.ndarray) -> np.ndarray:
     return w[:, None] * (walk_radius(materials, mat) >= SK.MIN_RADIUS)
 
 
+def walked_materials(materials: Materials) -> np.ndarray:
+    """Per material, whether :func:`split` takes a subsurface lobe out of its BSDF (some
+    channel's weight above 0, and the walks can run)."""
+    if not (has_subsurface(materials) and available()):
+        return np.zeros(materials.count, bool)
+    return np.any(channel_weights(materials, np.arange(materials.count)) > 0.0, axis=1)
+
+
 def walk_radius(materials: Materials, mat: np.ndarray) -> np.ndarray:
     """(N,3) the mean free path of the walk's medium: Radius * Scale / (4 pi) (Random Walk)."""
     radius = np.maximum(materials.subsurface_radius[mat].astype(np.float64), 0.0)

@@ -20,6 +20,10 @@ from .vcm import VertexMerging
 # warning).
 MEDIA_ALGORITHMS = ("pt", "pm", "ppm", "sppm", "pppm")
 PHOTON_MEDIA_ALGORITHMS = ("pm", "ppm", "sppm", "pppm")
+# The algorithms whose camera paths random-walk inside materials with subsurface
+# (core.subsurface); the others draw the subsurface share as diffuse where their camera
+# paths meet it.  Every photon method's photons walk (core.photons).
+SUBSURFACE_ALGORITHMS = ("pt", "pm")
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None, accelerators=None):

@@ -29,7 +29,7 @@ from .common import collect_emission, medium_next_event, next_event
 GLOSSY_ROUGHNESS = 0.3
 
 
-def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_medium=None):
+def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_medium=None, terminal_walks=False):
     """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
     depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
     ``beta`` already includes 1 / P_nd).  Without ``on_terminal`` no vertex is terminal:
@@ -40,7 +40,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     ``on_medium(d, g, x, beta, rows, stack)`` (with ``on_terminal``, in scenes with media)
     receives the medium vertices (x reached along d, anisotropy g, throughput beta, medium
     stacks), where the paths end; ``on_terminal`` then also gets ``stack=`` (the terminal
-    vertices' medium stacks)."""
+    vertices' medium stacks).  ``terminal_walks`` (with ``on_terminal``): rows whose lobe
+    choice picks a subsurface lobe random-walk as in the path tracer, and their exits are
+    terminal vertices (white Lambert BSDFs, core.subsurface.exit_bsdf)."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
@@ -63,11 +65,13 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     # first one makes the path the Volume passes' (core.path_categories).  pm's walks, which
     # end at medium vertices, do not split their light there (core.render).
     assert on_medium is None or categories is None, "pm's lighting passes are not split in media (core.render)"
-    # Subsurface random walks (core.subsurface) in the path tracer; the photon-based walks
-    # render the subsurface share as diffuse (core.render warns).  In the lighting passes a
-    # walk is a Diffuse bounce, as in Cycles: its exit's light samples are Diffuse Direct at
-    # the first hit, what follows Diffuse Indirect.
-    walks = on_terminal is None and subsurface.has_subsurface(mats) and subsurface.available()
+    # Subsurface random walks (core.subsurface) in the path tracer and, with terminal_walks,
+    # in a photon-based walk, whose walks end at their exits; the other walks render the
+    # subsurface share as diffuse (core.render warns).  In the lighting passes a walk is a
+    # Diffuse bounce, as in Cycles: its exit's light samples are Diffuse Direct at the first
+    # hit, what follows Diffuse Indirect.
+    walks = ((on_terminal is None or terminal_walks) and subsurface.has_subsurface(mats)
+             and subsurface.available())
     for k in range(max_depth + 2):
         if len(path) == 0:
             break
@@ -114,15 +118,20 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
         else:
-            # Diffuse-like share: the diffuse and the translucent lobe.
+            # Diffuse-like share: the diffuse and the translucent lobe.  The rows that walk
+            # (below) are neither glossy nor terminal here.
             diffuse_like = bsdf.p[:, 0] + bsdf.p[:, LOBE_TRANSLUCENT]
-            glossy = ~delta & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (diffuse_like < 0.5))
-                               | bsdf.rough_glass_only)
-            terminal = ~delta & ~glossy
+            scattered = ~delta
+            if walks:
+                scattered[entering] = False
+            glossy = scattered & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (diffuse_like < 0.5))
+                                  | bsdf.rough_glass_only)
+            terminal = scattered & ~glossy
             if np.any(glossy):
                 g = np.nonzero(glossy)[0]
-                next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], rows[g], radiance, rng, visibility_corrected=True,
-                           lobes=lobes, stack=stack[surf[g]] if media is not None else None)
+                next_event(ctx, bsdf.view(g), p[g], ng[g], b[g], rows[g], radiance, rng,
+                           visibility_corrected=corrected, lobes=lobes,
+                           stack=stack[surf[g]] if media is not None else None)
             if np.any(terminal):
                 t = np.nonzero(terminal)[0]
                 nd, p_nd = bsdf.view(t).nondelta()
@@ -171,7 +180,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 vertex_stack = np.concatenate([vertex_stack, stack[scat]])
         if walks and len(entering):
             # The walks' exits join as diffuse vertices: light sampling there, then the next
-            # bounce.  Their medium stack is the entry's (the path is outside again).
+            # bounce (in a photon-based walk: terminal vertices, white Lambert BSDFs whose
+            # lobes are all non-delta).  Their medium stack is the entry's (the path is
+            # outside again).
             left, x_prim, x_u, x_v, x_dir, x_beta = subsurface.walk(
                 ctx.accel, ctx.scene.geometry, mats, bsdf.view(entering), p[entering],
                 b[entering] * entry_weight[entering], rng)
@@ -181,6 +192,12 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 ngx = exit_bsdf.ng
                 pid_x = pid[entering[left]]
                 x_stack = entry_stack[left] if medium is not None else None
+            if len(left) and on_terminal is not None:
+                if medium is None:
+                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k)
+                else:
+                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k, stack=x_stack)
+            elif len(left):
                 rows_x, lobes_x = (pid_x, None) if categories is None else categories.light_rows(k, pid_x, exit_bsdf)
                 next_event(ctx, exit_bsdf, px, ngx, x_beta, rows_x, radiance, rng, visibility_corrected=corrected,
                            stack=x_stack, lobes=lobes_x)

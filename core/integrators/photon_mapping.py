@@ -43,6 +43,13 @@ reads the global map at its attenuated throughput.  The throughput at x (or y) c
 sigma_s Tr / pdf and the map estimates int p L dw' (core.photons VolumeMap), so their product
 is the vertex's in-scattered share of the pixel.  Volume emission is not emitted as photons:
 pm refuses media that emit (core.integrators.make_integrator renders them with pt).
+
+Subsurface scattering (core.subsurface, the path tracer's random walk).  A camera path whose
+lobe choice picks a subsurface lobe walks inside the mesh, and its exit x is a terminal
+vertex with a white Lambert BSDF (camera_walk ``terminal_walks``): direct light, caustics
+and final gathering there read the light that enters the surface at x.  A gather ray that
+reaches such a surface walks the same way and reads the global map at its exit, and photons
+walk too (core.photons), so the light a glowing surface sends on is in the maps.
 """
 from __future__ import annotations
 
@@ -61,6 +68,7 @@ from .camera_walk import walk
 from ..budget import check_photon_budget, photon_pass_bytes
 from .common import Integrator, next_event
 from .. import media_kernels as MK
+from .. import subsurface
 
 GATHER_SPECULAR_DEPTH = 8
 PHOTON_BATCH = 1 << 16     # photons traced between two stop polls (~1 s on 2 cores)
@@ -178,7 +186,7 @@ class PhotonMapper(Integrator):
 
         for lo in range(0, len(pixels), self.CHUNK):
             self.poll()
-            walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal)
+            walk(self.ctx, self.settings, pixels[lo:lo + self.CHUNK], rng, on_terminal, terminal_walks=True)
         self.stats.add_time("visibility_probe", time.perf_counter() - t0)
 
     def build_maps(self, pass_index):
@@ -324,7 +332,7 @@ class PhotonMapper(Integrator):
 
         out[0] = np.zeros((len(pixels) * (1 if categories is None else SLOTS), 3))
         radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
-                        on_medium=in_medium if volume is not None else None)
+                        on_medium=in_medium if volume is not None else None, terminal_walks=True)
         return radiance + out[0]
 
     def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None):
@@ -334,10 +342,13 @@ class PhotonMapper(Integrator):
         f cos / pdf, position and BSDF there, and with ``lobes`` the lobe split of each one's
         first direction, core.path_categories.lobe_split, else None; last, in media, the
         rays that scattered in a medium: (owner, throughput, position, direction, anisotropy),
-        else None).  ``stack``: the points' medium stacks, in scenes with media."""
+        else None; and whether the stopping rays are subsurface walks' exits, yielded after
+        their bounce with no hits of their own).  ``stack``: the points' medium stacks, in
+        scenes with media."""
         ctx = self.ctx
         media = ctx.media if stack is not None else None
         mats = self.scene.materials
+        walks = subsurface.has_subsurface(mats) and subsurface.available()
         rows = np.repeat(np.arange(len(p)), rays)
         sub = bsdf.view(rows)
         wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
@@ -372,13 +383,30 @@ class PhotonMapper(Integrator):
             split = split[h] if lobes else None
             y, ny, nsy, maty, uvy = ctx.surface(hits.prim[h], hits.u[h], hits.v[h], with_uv=True)
             by = BSDF(mats, maty, -d, ny, nsy, uvy)
-            wi, weight, _, delta = by.sample(rng.random((len(h), 3)))
+            if walks:
+                by, q_subsurface, entry_weight = subsurface.split(by, mats)
+            u = rng.random((len(h), 3))
+            wi, weight, _, delta = by.sample(u)
             # Gather rays reaching a non-delta surface read the global map there; through a
             # delta lobe, or rough glass, they continue (a specular chain inside the gather).
+            # Those whose lobe choice picks a subsurface lobe walk and read the map at their
+            # exits (white Lambert BSDFs: the map itself, not the precomputed diffuse values).
             stop = ~delta & ~by.rough_glass_only
+            entering = subsurface.entering(q_subsurface, u[:, 0]) if walks else np.zeros(0, np.int64)
+            stop[entering] = False
+            weight[entering] = 0.0
             s = np.nonzero(stop)[0]
             yield (hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s),
-                   split[s] if lobes else None, scattered)
+                   split[s] if lobes else None, scattered, False)
+            if len(entering):
+                left, x_prim, x_u, x_v, x_dir, x_beta = subsurface.walk(
+                    ctx.accel, ctx.scene.geometry, mats, by.view(entering), y[entering],
+                    beta[entering] * entry_weight[entering], rng)
+                if len(left):
+                    px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
+                    rows_x = entering[left]
+                    yield (rows_x[:0], hits.t[:0], owner[rows_x], x_beta, px, subsurface.exit_bsdf(x_dir, ngx, nsx),
+                           split[rows_x] if lobes else None, None, True)
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             if media is not None:
                 ray_stack = ray_stack[c]
@@ -396,8 +424,9 @@ class PhotonMapper(Integrator):
         read the global volume map there (module docstring)."""
         rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
         out = np.zeros((len(p), 3, 3) if lobes else (len(p), 3))
+        walkers = subsurface.walked_materials(self.scene.materials)
         inverse_distance = np.zeros(len(p))
-        for bounce, (hit_owner, hit_t, owner, beta, y, by, split, scattered) in enumerate(
+        for bounce, (hit_owner, hit_t, owner, beta, y, by, split, scattered, exits) in enumerate(
                 self.gather_paths(bsdf, p, ng, rng, rays, lobes, stack=stack if volume is not None else None)):
             if bounce == 0:
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
@@ -407,11 +436,12 @@ class PhotonMapper(Integrator):
                 np.add.at(out, m_owner, m_beta * L)     # lighting passes are not split in media
             if len(owner) == 0 or gmap.count == 0:
                 continue
-            if pre is not None:
-                # Precomputed values are diffuse reflection only: translucent surfaces, and
+            if pre is not None and not exits:
+                # Precomputed values are diffuse reflection only, of the whole diffuse base:
+                # translucent surfaces, those whose subsurface share walks (gather_paths), and
                 # points no precomputed disc reaches, read the photon map itself.
                 L, ok = pre.lookup(y, by.ng, self.r_global)
-                miss = np.nonzero(~ok | (by.w_translucent > 0.0))[0]
+                miss = np.nonzero(~ok | (by.w_translucent > 0.0) | walkers[by.mat])[0]
                 if len(miss):
                     L[miss] = gmap.radiance(by.view(miss), y[miss], self.k, self.r_global, min_photons=4)
             else:

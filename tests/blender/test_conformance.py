@@ -240,3 +240,21 @@ def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, k
     assert stats.get("algorithm") == algorithm, msg
     assert abs(mean.relative) <= MEAN_TOL, msg
     assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
+
+
+# pm's camera paths random-walk inside materials with subsurface as pt's, and its photons
+# walk too (core.integrators.camera_walk terminal_walks, core.photons): the wax cases
+# against the same Cycles references.
+PM_SUBSURFACE_CASES = ("principled_subsurface", "subsurface_slab")
+
+
+@pytest.mark.parametrize("case", PM_SUBSURFACE_CASES)
+def test_conformance_pm_subsurface(case, conformance_scenes, kaustika_render, cycles_reference):
+    mean, noise, stats = measure(case, kaustika_render, cycles_reference, algorithm="pm", passes=PM_PASSES,
+                                 samples_per_pass=PM_SAMPLES_PER_PASS)
+    msg = f"{case} (pm): {mean}; {noise}; warnings {stats.get('warnings', [])}"
+    print(msg)
+    assert stats.get("algorithm") == "pm", msg
+    assert not [w for w in stats.get("warnings", []) if "subsurface" in w], msg
+    assert abs(mean.relative) <= MEAN_TOL, msg
+    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg

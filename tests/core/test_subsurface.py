@@ -102,8 +102,18 @@ def test_extreme_radii_stay_finite_without_gain(radius):
 
 
 def test_other_algorithms_render_subsurface_as_diffuse_with_a_warning():
-    _, stats = run(sss_furnace(size=8), algorithm="pm", passes=1, global_photons=2000, caustic_photons=2000)
-    assert any("subsurface scattering is rendered as diffuse: pm" in w for w in stats.warnings), stats.warnings
+    _, stats = run(sss_furnace(size=8), algorithm="sppm", passes=1, photons_per_pass=2000)
+    assert any("subsurface scattering is rendered as diffuse: sppm" in w for w in stats.warnings), stats.warnings
+
+
+def test_pm_walks_and_keeps_the_furnace_radiance():
+    """pm's camera paths walk as pt's, their exits are terminal vertices (direct light and
+    final gathering there): the white sphere in the furnace shows radiance 1."""
+    img, stats = run(sss_furnace(), algorithm="pm", passes=8, seed=3, global_photons=20000, caustic_photons=20000)
+    assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+    rgb = sphere_pixels(img)
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
 
 
 def test_walk_scenes_see_their_material_alone_with_the_accelerators_rows():
@@ -188,3 +198,36 @@ def test_walk_scenes_are_kept_per_geometry_and_rebuilt_for_other_subsurface_mate
     both = Materials.from_rows([dict(name="furnace", subsurface=1.0), dict(name="wax", subsurface=1.0)])
     b = subsurface.walk_scenes(geo, both)
     assert b is not a and b.handles[0] != 0 and b.handles[1] != 0
+
+
+def backlit_slab(size=12):
+    """A 10 cm wax slab lit from above by a sphere lamp, seen from below against a grey
+    floor's bounce light: what the camera sees of the slab is mostly light that crossed it."""
+    from kaustika.core.scene import Lights
+    geo = geometry([(box((-0.6, -0.6, -0.05), (0.6, 0.6, 0.05)), 1), (box((-3, -3, -1.0), (3, 3, -0.9)), 0)])
+    mats = Materials.from_rows([dict(name="floor", base_color=(0.5, 0.5, 0.5), specular=0.0),
+                                dict(name="wax", base_color=(0.9, 0.8, 0.6), specular=0.0, roughness=0.5,
+                                     subsurface=1.0, subsurface_radius=(0.3, 0.2, 0.1), subsurface_scale=1.0)])
+    lights = Lights.from_rows([dict(kind=0, position=(0.0, 0.0, 1.2), radius=0.1, intensity=(30.0,) * 3)])
+    cam = Camera(to_world=look_at((0, -0.05, -0.85), (0, 0, 0), up=(0, 1, 0)), width=size, height=size,
+                 frame=(-0.4, -0.4, 0.4, 0.4), clip_start=1e-3)
+    return Scene(geometry=geo, materials=mats, lights=lights, camera=cam)
+
+
+def test_pm_matches_pt_on_a_backlit_wax_slab():
+    """pm's walking camera paths reach the slab's lit top (direct light and gathering at
+    their exits), so pm agrees with pt where the slab drawn diffuse shows almost nothing.
+    Compared in the channels' sum: blue, little of which crosses the slab, is mostly the
+    floor's bounce light, where pm's density estimate blurs the slab's shadow (+12 % of a
+    small share, 3.4 sigma, at 64 pm passes against 512 pt passes; red +1.3 %, green +0.6 %)."""
+    scene = backlit_slab()
+    totals = {}
+    for alg, extra in (("pt", dict(passes=128)), ("pm", dict(passes=16, global_photons=20000, caustic_photons=0))):
+        img, stats = run(scene, algorithm=alg, seed=5, max_depth=16, **extra)
+        assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+        totals[alg] = img[..., :3].sum(axis=2).reshape(-1)
+    pt, pm = totals["pt"], totals["pm"]
+    err = np.sqrt(pt.var() / len(pt) + pm.var() / len(pm))
+    assert abs(pm.mean() - pt.mean()) < 4 * err + 0.04 * pt.mean(), (pm.mean(), pt.mean(), err)
+    diffuse, _ = run(scene, algorithm="sppm", seed=5, passes=4, photons_per_pass=20000)
+    assert diffuse[..., :3].sum(axis=2).mean() < 0.25 * pt.mean()
