@@ -1197,17 +1197,19 @@ def section_kernels() -> list[str]:
 
 def section_media(budget: float, quick: bool) -> list[str]:
     """Issue 19's volumetric caustic: scenes/fog_caustic.blend at equal time beside Cycles,
-    both scattering up to 12 times in volumes; pt and pm (volume photons) with their default
-    settings."""
+    both scattering up to 12 times in volumes; pt, pm (volume photons) and sppm (medium visible
+    points) with their default settings."""
     overrides = {"volume_bounces": 12}
-    algorithms = ("pt", "pm")
+    algorithms = ("pt", "pm", "sppm")
     lines = ["`scenes/fog_caustic.blend` (scenes/params.py FOG_CAUSTIC): the glass caustic scene in world "
              "fog (Volume Scatter, density 0.12, anisotropy 0.3), lit by a spot lamp of radius 5 cm whose cone "
              "the ball focuses: a volumetric caustic (L S S V E) below the ball, the surface caustic on the "
              "floor, the lamp's shaft. Cycles renders with volume bounces 12 (the recipe's 0 otherwise). "
              "`pt` and `pm` (volume photons: the camera path's first medium vertex takes direct light by light "
-             "sampling, L S+ V from the caustic photons' volume map, the rest from the global volume map) carry "
-             "light through media; the other algorithms render `pt` there.", ""]
+             "sampling, L S+ V from the caustic photons' volume map, the rest from the global volume map) and "
+             "`sppm` (medium visible points: the camera path's first medium vertex takes direct light by light "
+             "sampling and gathers the volume photons inside its own sphere, whose radius shrinks in 3D) carry "
+             "light through media, as do ppm and pppm; the bidirectional algorithms render `pt` there.", ""]
     table, out = equal_time("fog_caustic", algorithms, budget, 1024 if quick else 4096, overrides=overrides)
     lines += table
     best = min(algorithms, key=lambda a: out[a])
