@@ -180,6 +180,22 @@ def test_pm_matches_pt_in_a_glass_box_of_fog():
     assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.10 * pt), (pm_mean, pt, se)
 
 
+def test_sppm_matches_pt_in_a_glass_box_of_fog():
+    """All light in the medium came through the glass (L S+ V): the medium visible points' light
+    samples are blocked by it, so the volume photons carry it all."""
+    pt, pt_se = pt_mean(glass_box_of_fog, 1024)
+    means, stats = seed_means(glass_box_of_fog, range(4), algorithm="sppm", passes=16, photons_per_pass=50_000)
+    assert stats.algorithm == "sppm" and stats.counters["medium_visible_points"] > 0
+    mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    se = np.sqrt(pt_se ** 2 + own_se ** 2)
+    print("sppm", mean, "+-", own_se, "pt", pt, "+-", pt_se)
+    # Boundary bias as pm's (the spheres, ~0.1 at first in a box 1 wide, reach out of the
+    # medium near the glass), shrinking slowly with the radius (R^3 ~ i^(alpha - 1) in 3D):
+    # measured -7.7 % at 16 passes, -5.7 % at 64 (pppm -7.9 % at 16); allowed 10 % as pm's.
+    # Without the photons the medium would be dark.
+    assert np.all(np.abs(mean - pt) < 4 * se + 0.10 * pt), (mean, pt, se)
+
+
 def glass_ball_in_fog(size=8):
     """A glass ball under a point lamp in world fog: light focused into open fog (the
     volumetric caustic of scenes/fog_caustic.blend, issue 19)."""
