@@ -220,13 +220,18 @@ def test_conformance_pm_in_media(case, conformance_scenes, kaustika_render, cycl
 # on the same cases, against the same Cycles references.  One camera sample per pixel per pass
 # (the visible points), so more passes than pm's; the two seeds' renders are independent, so
 # their spread covers the noise as pt's does (sppm's passes are not independent of each
-# other, but the seeds are).
-PROGRESSIVE_MEDIA_PASSES = 32
+# other, but the seeds are).  Measured (16 passes of 100k photons, seeds 31 / 32): sppm fog_world
+# -0.51 % (relMSE 1.04x noise), fog_box -0.63 % (0.85x), murky_glass -0.42 % (1.06x), absorber
+# -0.26 % (0.96x); pppm fog_box -0.60 % (0.85x), murky_glass -0.44 % (1.09x).  At 32 passes
+# every one read within 0.5 % (fog_box -0.50 / -0.44 %: the spheres' boundary bias shrinking).
+PROGRESSIVE_MEDIA_PASSES = 16
 PROGRESSIVE_MEDIA_PHOTONS = 100_000
+# pppm differs from sppm by its radius schedule alone: the fog box (issue 19's row) and the
+# glass of murky water.
+PROGRESSIVE_MEDIA_PARAMS = [(c, "sppm") for c in PM_MEDIA_CASES] + [("fog_box", "pppm"), ("murky_glass", "pppm")]
 
 
-@pytest.mark.parametrize("algorithm", ["sppm", "pppm"])
-@pytest.mark.parametrize("case", PM_MEDIA_CASES)
+@pytest.mark.parametrize("case,algorithm", PROGRESSIVE_MEDIA_PARAMS)
 def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, kaustika_render, cycles_reference):
     scene = f"{SUBDIR}/{case}"
     runs = [kaustika_render(scene, seed=s, passes=PROGRESSIVE_MEDIA_PASSES, algorithm=algorithm,
