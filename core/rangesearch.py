@@ -28,7 +28,10 @@ def pairs_within(queries: np.ndarray, radius: np.ndarray, points: np.ndarray, po
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(queries) == 0 or len(points) == 0:
         return empty
-    tree = points_tree if points_tree is not None else cKDTree(points)
+    # A tree made for this one call: sliding-midpoint splits, nodes not compacted, which build
+    # ~2.5x faster than the balanced, compacted default (600k points: 0.13 against 0.33 s) and
+    # answer these bounded queries as fast; sppm builds one per photon batch (two in media).
+    tree = points_tree if points_tree is not None else cKDTree(points, balanced_tree=False, compact_nodes=False)
     if np.ndim(radius) == 0:
         return _pairs_within_one_radius(queries, np.arange(len(queries)), float(radius), tree, poll)
     radius = np.asarray(radius, np.float64)
