@@ -146,13 +146,15 @@ def test_photon_algorithms_fall_back_to_pt_with_a_warning():
         assert any("volume emission" in w and algorithm in w for w in stats.warnings), stats.warnings
 
 
-def test_pm_leaves_the_lighting_passes_out_in_media_with_a_warning():
-    """pt splits its light in media (test_light_passes); pm's walks, which end at medium
-    vertices, do not yet."""
+@pytest.mark.parametrize("algorithm", ["pm", "sppm"])
+def test_photon_methods_leave_the_lighting_passes_out_in_media_with_a_warning(algorithm):
+    """pt splits its light in media (test_light_passes); pm's and sppm's walks, which end at
+    medium vertices, do not yet."""
     img, stats = render(fog_cornell(1.0, size=8), RenderSettings().replace(
-        algorithm="pm", passes=1, global_photons=2000, caustic_photons=2000), light_passes=("Diffuse Direct",))
-    assert np.all(np.isfinite(img))
-    assert any("participating media" in w and "Diffuse Direct" in w and "pm" in w for w in stats.warnings), \
+        algorithm=algorithm, passes=1, global_photons=2000, caustic_photons=2000, photons_per_pass=2000),
+        light_passes=("Diffuse Direct",))
+    assert stats.algorithm == algorithm and np.all(np.isfinite(img))
+    assert any("participating media" in w and "Diffuse Direct" in w and algorithm in w for w in stats.warnings), \
         stats.warnings
 
 
