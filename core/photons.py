@@ -390,7 +390,7 @@ def warm_up() -> None:
     decode_direction(records["direction"])
     decode_rgbe(records["flux"])
     volume_estimates(np.zeros((1, 1)), np.zeros((1, 1), np.int64), np.ones(1), records["direction"],
-                     records["flux"], *DIRECTION_TABLES, np.ones((1, 3)), np.zeros(1), 1, np.zeros((1, 3)))
+                     records["flux"], *DIRECTION_TABLES, np.ones((1, 3)), np.zeros(1), 1, np.zeros((1, 3)), np.zeros(1))
 
 
 # The position is the kd-tree's (PhotonMap).
@@ -817,17 +817,18 @@ class PhotonMap:
 
 @kernel
 def volume_estimates(dist, idx, r, direction_code, flux_code, sin_theta, cos_theta, sin_phi, cos_phi, d, g,
-                     min_photons, out):
+                     min_photons, out, radius_out):
     """Jensen and Christensen's volume radiance estimate (module docstring) at query q from
     its k nearest photons (dist ascending, inf: none; idx their records): r[q] is the
     search radius, replaced by the k-th distance when all k were found (that photon, on the
     sphere's rim, is then left out, as in PhotonMap.radiance); out[q] = sum of
     p_HG(g[q], mu) Phi'_p / ((4/3) pi r^3), mu the cosine between the direction towards the
     photon's origin and the query ray's propagation direction d[q] (core.media_kernels'
-    convention), 0 with fewer than min_photons."""
+    convention), 0 with fewer than min_photons; radius_out[q] the radius used (0: none)."""
     k = dist.shape[1]
     for q in range(dist.shape[0]):
         out[q, 0] = out[q, 1] = out[q, 2] = 0.0
+        radius_out[q] = 0.0
         found = 0
         for j in range(k):
             if math.isfinite(dist[q, j]):
@@ -853,6 +854,41 @@ def volume_estimates(dist, idx, r, direction_code, flux_code, sin_theta, cos_the
         volume = 4.0 / 3.0 * math.pi * radius * radius * radius
         if volume > 0.0 and math.isfinite(volume):
             out[q, 0], out[q, 1], out[q, 2] = s0 / volume, s1 / volume, s2 / volume
+            radius_out[q] = radius
+
+
+# Rays per volume estimate that measure the share of its sphere open around the query point
+# (open_sphere_fraction): a spherical Fibonacci set, turned at random per point.
+OPEN_SPHERE_RAYS = 16
+_FIBONACCI = np.array([(math.sqrt(1.0 - z * z) * math.cos(2.399963229728653 * i),
+                        math.sqrt(1.0 - z * z) * math.sin(2.399963229728653 * i), z)
+                       for i, z in enumerate(1.0 - (2.0 * np.arange(OPEN_SPHERE_RAYS) + 1.0) / OPEN_SPHERE_RAYS)])
+# The smallest share a point in a medium keeps of its sphere (a cube's corner keeps 1/8).
+MIN_OPEN_FRACTION = 1.0 / 16.0
+
+
+def open_sphere_fraction(accel, x, radius, rng) -> np.ndarray:
+    """The share of the spheres (centres x in a medium, radii ``radius``) that no surface
+    cuts off from the centre: mean over OPEN_SPHERE_RAYS directions (a Fibonacci set in a
+    random orientation per point) of (t / r)^3, t the distance to the first surface within r.
+    A volume estimate divides by this share of (4/3) pi r^3: near a wall, the floor or a
+    medium's boundary the photons fill only the part of the sphere on the medium's side
+    (the boundary bias of Jensen and Christensen's estimate)."""
+    n = len(x)
+    if n == 0:
+        return np.ones(0)
+    # Uniformly random rotations from unit quaternions (Shoemake 1992).
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    a, b, c, e = q.T
+    rot = np.stack([np.stack([1 - 2 * (c * c + e * e), 2 * (b * c - a * e), 2 * (b * e + a * c)], axis=1),
+                    np.stack([2 * (b * c + a * e), 1 - 2 * (b * b + e * e), 2 * (c * e - a * b)], axis=1),
+                    np.stack([2 * (b * e - a * c), 2 * (c * e + a * b), 1 - 2 * (b * b + c * c)], axis=1)], axis=1)
+    dirs = np.einsum("nij,mj->nmi", rot, _FIBONACCI).reshape(-1, 3)
+    r = np.repeat(np.asarray(radius, np.float64), OPEN_SPHERE_RAYS)
+    hits = accel.intersect(np.repeat(np.asarray(x, np.float64), OPEN_SPHERE_RAYS, axis=0), dirs, r)
+    t = np.minimum(np.where(hits.hit, hits.t, r), r) / np.where(r > 0, r, 1.0)
+    return np.maximum((t ** 3).reshape(n, OPEN_SPHERE_RAYS).mean(axis=1), MIN_OPEN_FRACTION)
 
 
 class VolumeMap:
@@ -873,10 +909,12 @@ class VolumeMap:
             held += self.tree.data.nbytes + self.tree.indices.nbytes
         return held / max(self.count, 1)
 
-    def radiance(self, x, d, g, k: int, r_max: float, min_photons: int = 4, chunk: int = 1 << 14) -> np.ndarray:
+    def radiance(self, x, d, g, k: int, r_max: float, min_photons: int = 4, chunk: int = 1 << 14,
+                 open_fraction=None) -> np.ndarray:
         """L_i(x, -d) = int p(d, w') L(x, w') dw' (module docstring) at points x in a medium
         reached along propagation directions d, phase anisotropy g: the k nearest volume
-        photons within r_max."""
+        photons within r_max.  ``open_fraction(x, r)``: the share of each sphere the medium
+        fills (open_sphere_fraction), which the estimate's volume is scaled by."""
         q = len(x)
         out = np.zeros((q, 3))
         if self.count == 0 or q == 0:
@@ -895,9 +933,13 @@ class VolumeMap:
             r = np.full(hi - lo, float(r_max))
             floor = np.finfo(np.float32).eps * np.abs(x[lo:hi]).max(axis=1) + 1e-100
             dist = np.where(np.isfinite(dist), np.maximum(dist, floor[:, None]), np.inf)
+            used = np.empty(hi - lo)
             volume_estimates(np.ascontiguousarray(dist), idx, r, self.records["direction"], self.records["flux"],
                              *DIRECTION_TABLES, d[lo:hi], g[lo:hi], 4 if min_photons is None else int(min_photons),
-                             out[lo:hi])
+                             out[lo:hi], used)
+            rows = np.nonzero(used > 0.0)[0]
+            if open_fraction is not None and len(rows):
+                out[lo + rows] /= open_fraction(x[lo + rows], used[rows])[:, None]
         return out
 
 

@@ -58,7 +58,8 @@ import time
 import numpy as np
 
 from ..bsdf import BSDF
-from ..photons import PhotonBatch, PhotonMap, PrecomputedRadiance, VolumeBatch, VolumeMap, emit, trace_photons
+from ..photons import (PhotonBatch, PhotonMap, PrecomputedRadiance, VolumeBatch, VolumeMap, emit, open_sphere_fraction,
+                       trace_photons)
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..visibility import CulledPhotonMap, VisibleCells
@@ -91,9 +92,10 @@ class PhotonMapper(Integrator):
         self.r_caustic = 0.05 * R if auto else float(settings.max_radius)
         self.k = int(settings.photons_per_estimate)
         # Volume estimates use a third of the photons (at least 8): a sphere's radius grows as
-        # k^(1/3), and spheres cut by a medium's boundary (a wall, the floor, a null surface)
-        # read low there.  Measured on the fog-filled Cornell box (tests/core/test_media_photons):
-        # -1.5 % against pt with k = 50, -0.7 % with the radius shrunk to ~0.5x.
+        # k^(1/3), and the blur with it.  Spheres cut by a medium's boundary (a wall, the floor,
+        # a null surface) count the open part of their volume only (volume_radiance); measured
+        # on the fog-filled Cornell box (tests/core/test_media_photons) before that: -1.5 %
+        # against pt with k = 50, -0.7 % with the radius shrunk to ~0.5x.
         self.k_volume = max(8, self.k // 3)
         possible = effects.on("caustics") if effects is not None else True   # analysis off: nothing skipped
         self.caustics = possible and int(settings.caustic_photons) > 0
@@ -251,12 +253,17 @@ class PhotonMapper(Integrator):
             camera.append((VolumeMap(caustic_volume, poll=self.poll), self.r_caustic))
         return {"camera": camera, "gather": [other_map, rest_map]}
 
-    def volume_radiance(self, pairs, x, d, g) -> np.ndarray:
-        """Sum of the volume estimates of (map, radius) pairs at medium points x."""
+    def volume_radiance(self, pairs, x, d, g, rng) -> np.ndarray:
+        """Sum of the volume estimates of (map, radius) pairs at medium points x, each over the
+        share of its sphere the medium fills (core.photons.open_sphere_fraction)."""
         out = np.zeros((len(x), 3))
+
+        def open_fraction(points, radius):
+            return open_sphere_fraction(self.ctx.accel, points, radius, rng)
+
         for vmap, radius in pairs:
             if vmap.count:
-                out += vmap.radiance(x, d, g, self.k_volume, radius, min_photons=4)
+                out += vmap.radiance(x, d, g, self.k_volume, radius, min_photons=4, open_fraction=open_fraction)
         return out
 
     # -- camera pass -----------------------------------------------------------------------
@@ -328,7 +335,7 @@ class PhotonMapper(Integrator):
         def in_medium(d, g, x, beta, rows, stack):
             # The medium vertex's direct light was the walk's light sample; the rest is the
             # volume maps' (module docstring).
-            np.add.at(out[0], rows, beta * self.volume_radiance(volume["camera"], x, d, g))
+            np.add.at(out[0], rows, beta * self.volume_radiance(volume["camera"], x, d, g, rng))
 
         out[0] = np.zeros((len(pixels) * (1 if categories is None else SLOTS), 3))
         radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
@@ -432,7 +439,7 @@ class PhotonMapper(Integrator):
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if scattered is not None:
                 m_owner, m_beta, m_y, m_d, m_g = scattered
-                L = self.volume_radiance(volume["gather"], m_y, m_d, m_g)
+                L = self.volume_radiance(volume["gather"], m_y, m_d, m_g, rng)
                 np.add.at(out, m_owner, m_beta * L)     # lighting passes are not split in media
             if len(owner) == 0 or gmap.count == 0:
                 continue

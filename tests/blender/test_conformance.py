@@ -197,9 +197,11 @@ def test_bump_is_exported(conformance_scenes, bpy_session):
 # pm with volume photons (core.integrators.photon_mapping) on the fog cases, against the same
 # Cycles references.  pm's photon maps are fresh every pass, so its noise is independent from
 # pass to pass and the two seeds' spread covers it as pt's does.
-# Measured (8 passes x 8 samples, seeds 31 / 32): fog_world -0.89 % (relMSE 1.08x noise),
-# fog_box -1.37 % (1.16x; the fog's box is a boundary the volume estimate's spheres cross),
-# murky_glass -0.56 % (1.08x), absorber -0.02 % (0.98x).
+# Measured (8 passes x 8 samples, seeds 31 / 32) with each volume estimate over the open part
+# of its sphere (core.photons.open_sphere_fraction): fog_world +0.01 % (relMSE 1.08x noise),
+# fog_box +0.42 % (1.01x), murky_glass +0.42 % (1.16x), absorber +0.05 % (1.06x); over the
+# whole sphere they read -0.89, -1.37 (the fog's box is a boundary the spheres cross), -0.56
+# and -0.02 %.
 PM_MEDIA_CASES = ("fog_world", "fog_box", "murky_glass", "absorber")
 PM_PASSES = 8
 PM_SAMPLES_PER_PASS = 8

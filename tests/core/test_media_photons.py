@@ -109,9 +109,10 @@ def test_pm_matches_pt_in_a_fog_box():
     pm_mean, pm_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
     se = np.sqrt(pt_se ** 2 + pm_se ** 2)
     print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
-    # Density estimation's blur (spheres cut by the walls read low there: boundary bias) is
-    # allowed 1.5 %; measured -0.6 % to -1.1 % at 16x16 against 2048-pass pt references (-1.3 %
-    # to -2.2 % with volume estimates of k = 50 photons instead of pm's k / 3), -1.3 % here.
+    # Density estimation's blur is allowed 1.5 %.  Spheres cut by the walls read low there
+    # (boundary bias) unless the estimate's volume is the open part of its sphere
+    # (core.photons.open_sphere_fraction): measured here -1.5 / -1.3 / -1.2 % per channel with
+    # the whole sphere, -0.65 / -0.40 / -0.36 % with the open part.
     assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.015 * pt), (pm_mean, pt, se)
 
 
@@ -172,12 +173,12 @@ def test_pm_matches_pt_in_a_glass_box_of_fog():
     se = np.sqrt(pt_se ** 2 + pm_se ** 2)
     print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
     # The box is small beside the volume estimate's spheres (k-th photon at ~0.1 here): near the
-    # glass they reach out of the medium, where no photon is, and read low (boundary bias,
-    # shrinking with the radius).  Measured (volume estimates with k = 50 photons): -14 % at
-    # 40k caustic photons, -7 % at 400k and k = 15; here (100k, photons_per_estimate 20, so
-    # 8 per volume estimate) -6.4 %; allowed 10 %.  Without the L S+ V photons the medium
-    # would be dark.
-    assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.10 * pt), (pm_mean, pt, se)
+    # glass they reach out of the medium, where no photon is.  Over the whole sphere the
+    # estimate read low (boundary bias, shrinking with the radius; with k = 50 photons -14 % at
+    # 40k caustic photons, -7 % at 400k and k = 15; here, 100k and 8 per volume estimate,
+    # -6.5 %); over the open part of each sphere (core.photons.open_sphere_fraction) -4.0 %
+    # (s.e. 3.2 %); allowed 7 %.  Without the L S+ V photons the medium would be dark.
+    assert np.all(np.abs(pm_mean - pt) < 4 * se + 0.07 * pt), (pm_mean, pt, se)
 
 
 def test_sppm_matches_pt_in_a_glass_box_of_fog():
