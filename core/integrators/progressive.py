@@ -69,7 +69,7 @@ import numpy as np
 
 from ..bsdf import BSDF
 from ..kdtree import cKDTree
-from ..photons import PhotonBatch, VolumeBatch, emit, trace_photons
+from ..photons import PhotonBatch, VolumeBatch, emit, open_sphere_fraction, trace_photons
 from ..rangesearch import pairs_within
 from ..sampling import dot, rng_for
 from ..path_categories import BEFORE_D, NOT_CAUSTIC, SLOTS, PathCategories, lobe_split, settled_passes
@@ -460,6 +460,14 @@ class ProgressivePhotonMapper(Integrator):
         # Batches are added up in order as they finish: one (len(vps), ...) array per batch
         # would otherwise be held for every batch of the pass.
         self.parallel_map(traced_and_gathered, range(len(sizes)), fold=add)
+        if len(mvps):
+            # Near a medium's boundary the photons fill only the open part of a medium point's
+            # sphere (core.photons.open_sphere_fraction, as pm's estimates): its flux and count
+            # are scaled to the whole sphere's, which the estimate and the radius update assume.
+            open_part = open_sphere_fraction(self.ctx.accel, mvps.p, radius_v,
+                                             rng_for(self.settings.seed, pass_index, 4))
+            flux_v /= open_part[:, None]
+            count_v /= open_part
         st.count("photons_emitted", self.photons_per_pass)
         st.add_time("gathering", seconds[0])
         self.emitted += self.photons_per_pass

@@ -129,9 +129,10 @@ def test_progressive_photon_mapping_matches_pt_in_a_fog_box(algorithm):
     mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
     se = np.sqrt(pt_se ** 2 + own_se ** 2)
     print(algorithm, mean, "+-", own_se, "pt", pt, "+-", pt_se)
-    # Measured (4 seeds x 8 passes of 50k photons): sppm -0.1 / -0.8 / -0.6 %, pppm -0.3 / -0.9 /
-    # -0.7 % per channel (s.e. ~0.5-1 %); at 32 passes both -0.3 to -0.4 %: the spheres' blur
-    # (boundary bias at the walls) shrinking with the radius.  Allowed as pm's: 1.5 %.
+    # Measured (4 seeds x 8 passes of 50k photons): sppm +0.1 / -0.6 / -0.4 %, pppm -0.1 / -0.7 /
+    # -0.5 % per channel (s.e. ~0.5-1 %) with each sphere's open part (core.photons
+    # open_sphere_fraction); over the whole sphere (boundary bias at the walls) sppm -0.1 / -0.8
+    # / -0.6 %, pppm -0.3 / -0.9 / -0.7 %.  Allowed as pm's: 1.5 %.
     assert np.all(np.abs(mean - pt) < 4 * se + 0.015 * pt), (mean, pt, se)
 
 
@@ -190,11 +191,12 @@ def test_sppm_matches_pt_in_a_glass_box_of_fog():
     mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
     se = np.sqrt(pt_se ** 2 + own_se ** 2)
     print("sppm", mean, "+-", own_se, "pt", pt, "+-", pt_se)
-    # Boundary bias as pm's (the spheres, ~0.1 at first in a box 1 wide, reach out of the
-    # medium near the glass), shrinking slowly with the radius (R^3 ~ i^(alpha - 1) in 3D):
-    # measured -7.7 % at 16 passes, -5.7 % at 64 (pppm -7.9 % at 16); allowed 10 % as pm's.
-    # Without the photons the medium would be dark.
-    assert np.all(np.abs(mean - pt) < 4 * se + 0.10 * pt), (mean, pt, se)
+    # The spheres (~0.1 at first in a box 1 wide) reach out of the medium near the glass: over
+    # the whole sphere the estimate read -7.7 % at 16 passes, -5.7 % at 64 (pppm -7.9 % at 16),
+    # shrinking slowly with the radius (R^3 ~ i^(alpha - 1) in 3D); over its open part
+    # (core.photons.open_sphere_fraction) -0.1 % at 16 (s.e. 1.2 %); allowed 3 %.  Without the
+    # photons the medium would be dark.
+    assert np.all(np.abs(mean - pt) < 4 * se + 0.03 * pt), (mean, pt, se)
 
 
 def glass_ball_in_fog(size=8):
