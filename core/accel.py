@@ -76,6 +76,7 @@ def warm_up() -> None:
 
 class Accelerator:
     CHUNK = 1 << 15
+    SPLIT = 1 << 13
 
     def __init__(self, geometry: Geometry, scene_radius: float, threads: int | None = None,
                  reuse: "Accelerator | None" = None):
@@ -91,6 +92,8 @@ class Accelerator:
         self._shared = False        # with_scene_radius's views leave the Embree scene to its owner
         self.threads = threads or min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        # Threads a batch of SPLIT rays or more is split over (share_cores).
+        self.split_threads = self.threads
         # The float32 corners themselves (the kernels read them as float64): no float64 copy.
         # Triangles' normals and areas are computed where they are read (frames_of, and the
         # surface kernel), not held per row (32 B a row: 299 MiB for 9.8 M rows).
@@ -183,13 +186,23 @@ class Accelerator:
                 for key in out:
                     out[key][lo:hi] = r[key]
 
-        bounds = [(lo, min(lo + self.CHUNK, n)) for lo in range(0, n, self.CHUNK)]
+        # At most CHUNK rays a call, and a batch of SPLIT rays or more over split_threads.
+        pieces = max(-(-n // self.CHUNK), self.split_threads if n >= self.SPLIT else 1)
+        step = -(-n // pieces) if n else 1
+        bounds = [(lo, min(lo + step, n)) for lo in range(0, n, step)]
         if self._pool is not None and len(bounds) > 1:
             list(self._pool.map(lambda b: work(*b), bounds))
         else:
             for b in bounds:
                 work(*b)
         return out
+
+    def share_cores(self, processes: int) -> None:
+        """Render processes tracing side by side (core.processes' workers): a batch below
+        CHUNK rays stays on one thread when every core has a process of its own, so threads
+        are not handed work the other processes' threads compete for (measured: pt at 128^2
+        on 2 processes, 8 % fewer passes with the batches split over 2 threads each)."""
+        self.split_threads = max(1, self.threads // max(1, int(processes)))
 
     def count_rays(self, n: int) -> None:
         """Adds n rays traced outside these queries (core.subsurface's walks call Embree

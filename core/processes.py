@@ -332,6 +332,7 @@ def serve() -> None:
         stats = RenderStats()
         integrator = make_integrator(scene, settings, stats, stop.is_set, effects=payload["effects"])
         integrator.adopt_shared_state(payload["state"])
+        integrator.ctx.accel.share_cores(payload.get("processes", 2))
         threading.Thread(target=read, daemon=True).start()
         _send(out, ("ready",))
         x0, y0, x1, y1 = scene.camera.render_region

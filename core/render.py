@@ -275,7 +275,10 @@ def render_film(scene: Scene, settings: RenderSettings,
                             f"beside {own / 1e9:.2f} GB for its copy of the scene, its Embree scene and films")
                     spare = 0
                     if count > 0:
-                        workers = PassWorkers(count, worker_payload(scene, settings, integrator, light_passes))
+                        integrator.ctx.accel.share_cores(1 + count)
+                        payload = worker_payload(scene, settings, integrator, light_passes)
+                        payload["processes"] = 1 + count
+                        workers = PassWorkers(count, payload)
             if workers is not None:
                 merge(workers.collect(film))
                 feed()
@@ -289,6 +292,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                 break
     finally:
         if workers is not None:
+            integrator.ctx.accel.share_cores(1)     # a kept accelerator (the viewport's) has its cores back
             merge(workers.close(film, wait=not stats.cancelled))
             stats.counters["processes"] = 1 + len(workers.workers)
             for name, value in workers.counters.items():    # rays, photons, ... of every process
