@@ -15,9 +15,7 @@ import numpy as np
 
 from ..core.settings import SETTINGS_BY_NAME, SettingsError
 from .inputs import InputError, check_output, check_scene_path, parse_resolution, parse_set
-from .properties import read_settings, set_setting
-
-ENGINE_ID = "KAUSTIKA"
+from .properties import ENGINE_ID, read_settings, set_setting
 OUTPUT_FORMATS = {".exr": "OPEN_EXR", ".png": "PNG"}
 
 

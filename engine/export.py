@@ -76,16 +76,18 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None, meshes
     instance_keys: dict = {}   # (object, original, data) pointers -> mesh_key's answer
 
     def mesh_key(ob, data):
-        """The meshes table's key of an instance's object (its data and material slots), or
-        False for an object that exports no geometry.  As Cycles: geometry is what evaluates
-        to a Mesh.  Curves, text and the like appear once as their own type and once more as
-        an instance holding the evaluated Mesh (geometry sets); only the latter is exported."""
+        """The meshes table's key of an instance's object (its data and material slots) and
+        the materials its faces index (the slots', or the mesh's own without slots), or False
+        for an object that exports no geometry.  As Cycles: geometry is what evaluates to a
+        Mesh.  Curves, text and the like appear once as their own type and once more as an
+        instance holding the evaluated Mesh (geometry sets); only the latter is exported."""
         if not isinstance(data, bpy.types.Mesh):
             dropped.check(ob)
             return False
         slots = [slot.material for slot in ob.material_slots]
         dropped.check(ob, slots, geometry=True)
-        return (data.as_pointer(), tuple(None if m is None else m.as_pointer() for m in slots))
+        key = (data.as_pointer(), tuple(None if m is None else m.as_pointer() for m in slots))
+        return key, slots or list(data.materials)
 
     for i, inst in enumerate(depsgraph.object_instances):
         if i % TEST_BREAK_EVERY == 0:
@@ -105,14 +107,14 @@ def export(depsgraph, engine=None, camera=None, info: dict | None = None, meshes
         # (a dupli's temporary object is reused for every source object) and its data.
         data = ob.data
         seen_as = (ob.as_pointer(), (ob.original or ob).as_pointer(), 0 if data is None else data.as_pointer())
-        key = instance_keys.get(seen_as)
-        if key is None:
-            key = instance_keys[seen_as] = mesh_key(ob, data)
-        if key is False:
+        found = instance_keys.get(seen_as)
+        if found is None:
+            found = instance_keys[seen_as] = mesh_key(ob, data)
+        if found is False:
             continue
+        key, slots = found
         M = np.array(inst.matrix_world, np.float64)
         if key not in meshes:
-            slots = [slot.material for slot in ob.material_slots] or list(data.materials)
 
             def read(ob=ob):
                 me = None

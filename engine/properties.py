@@ -11,6 +11,10 @@ import bpy
 
 from ..core.settings import SETTINGS, SETTINGS_BY_NAME, RenderSettings
 
+# The render engine's bl_idname: what a scene's render.engine names when it renders with
+# Kaustika (the engine, batch rendering and the panels' COMPAT_ENGINES).
+ENGINE_ID = "KAUSTIKA"
+
 INT32_MAX = 2**31 - 1
 INT32_MIN = -(2**31)
 

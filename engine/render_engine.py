@@ -23,9 +23,8 @@ import bpy
 # PREVIEW_SETTINGS and the status line's summaries are named here by their callers too.
 from .final_render import PREVIEW_SETTINGS, FinalRender, effects_summary, phase_summary, write_black  # noqa: F401
 from . import preload
+from .properties import ENGINE_ID
 from .status import forget_auto_choices
-
-ENGINE_ID = "KAUSTIKA"
 
 # How often the viewport's timer looks for a new frame (seconds).
 VIEWPORT_POLL = 0.1

@@ -16,8 +16,8 @@ from __future__ import annotations
 import bpy
 
 from ..core.settings import SETTINGS
+from ..engine.properties import ENGINE_ID
 
-ENGINE_ID = "KAUSTIKA"
 MAIN_GROUP = "sampling"
 # Settings drawn in the view layer's Passes panel (VIEWLAYER_PT_kaustika_passes), not in a
 # Render Properties sub-panel.

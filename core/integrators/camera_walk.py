@@ -113,8 +113,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                        stack=stack[surf] if media is not None else None)
         u_bsdf = rng.random((len(surf), 3))
         wi, weight, pdf, delta = bsdf.sample(u_bsdf)
-        if walks:
-            entering = subsurface.entering(q_subsurface, u_bsdf[:, 0])
+        # The rows that walk (none without subsurface).
+        entering = subsurface.entering(q_subsurface, u_bsdf[:, 0]) if walks else np.zeros(0, np.int64)
+        walked = len(entering) > 0
         if on_terminal is None:
             terminal = np.zeros(len(surf), bool)
         else:
@@ -122,8 +123,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
             # (below) are neither glossy nor terminal here.
             diffuse_like = bsdf.p[:, 0] + bsdf.p[:, LOBE_TRANSLUCENT]
             scattered = ~delta
-            if walks:
-                scattered[entering] = False
+            scattered[entering] = False
             glossy = scattered & (((mats.roughness[mat] < GLOSSY_ROUGHNESS) & (diffuse_like < 0.5))
                                   | bsdf.rough_glass_only)
             terminal = scattered & ~glossy
@@ -142,16 +142,15 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                     on_terminal(nd, p[t], ng[t], scale, pid[t], k, stack=stack[surf[t]])
         if categories is not None:
             # The rows that walk bounce at their exits (below), not by the sampled wi.
-            bounced = np.setdiff1d(np.arange(len(surf)), entering) if walks and len(entering) else slice(None)
-            categories.bounce(k, pid[bounced], bsdf.view(bounced) if walks and len(entering) else bsdf,
+            bounced = np.setdiff1d(np.arange(len(surf)), entering) if walked else slice(None)
+            categories.bounce(k, pid[bounced], bsdf.view(bounced) if walked else bsdf,
                               wi[bounced], delta[bounced])
-        if walks and len(entering):
-            terminal[entering] = True
+        terminal[entering] = True
         cont = np.nonzero(~terminal)[0]
         if medium is not None:
             # Surface rows first, then the medium vertices (ng 0: no ray offset there).
             vertex_stack = stack[surf]
-            entry_stack = vertex_stack[entering] if walks and len(entering) else None
+            entry_stack = vertex_stack[entering] if walked else None
             media.cross_bounces(vertex_stack, np.arange(len(surf)), mat, ng, -d[surf], wi)
             scat = np.nonzero(medium.scattered)[0]
             if len(scat):
@@ -178,7 +177,7 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 pdf = np.concatenate([pdf, pdf_m])
                 delta = np.concatenate([delta, np.zeros(len(scat), bool)])
                 vertex_stack = np.concatenate([vertex_stack, stack[scat]])
-        if walks and len(entering):
+        if walked:
             # The walks' exits join as diffuse vertices: light sampling there, then the next
             # bounce (in a photon-based walk: terminal vertices, white Lambert BSDFs whose
             # lobes are all non-delta).  Their medium stack is the entry's (the path is
