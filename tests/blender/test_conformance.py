@@ -207,25 +207,15 @@ PM_PASSES = 8
 PM_SAMPLES_PER_PASS = 8
 
 
-@pytest.mark.parametrize("case", PM_MEDIA_CASES)
-def test_conformance_pm_in_media(case, conformance_scenes, kaustika_render, cycles_reference):
-    mean, noise, stats = measure(case, kaustika_render, cycles_reference, algorithm="pm", passes=PM_PASSES,
-                                 samples_per_pass=PM_SAMPLES_PER_PASS)
-    msg = f"{case} (pm): {mean}; {noise}; warnings {stats.get('warnings', [])}"
-    print(msg)
-    assert stats.get("algorithm") == "pm", msg
-    assert abs(mean.relative) <= MEAN_TOL, msg
-    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
-
-
 # sppm and pppm with medium visible points and volume photons (core.integrators.progressive)
 # on the same cases, against the same Cycles references.  One camera sample per pixel per pass
 # (the visible points), so more passes than pm's; the two seeds' renders are independent, so
 # their spread covers the noise as pt's does (sppm's passes are not independent of each
-# other, but the seeds are).  Measured (16 passes of 100k photons, seeds 31 / 32): sppm fog_world
-# -0.51 % (relMSE 1.04x noise), fog_box -0.63 % (0.85x), murky_glass -0.42 % (1.06x), absorber
-# -0.26 % (0.96x); pppm fog_box -0.60 % (0.85x), murky_glass -0.44 % (1.09x).  At 32 passes
-# every one read within 0.5 % (fog_box -0.50 / -0.44 %: the spheres' boundary bias shrinking).
+# other, but the seeds are).  Measured (16 passes of 100k photons, seeds 31 / 32) with the
+# medium points' spheres counted by their open part (core.photons.open_sphere_fraction): sppm
+# fog_world -0.16 % (relMSE 1.04x noise), fog_box +0.20 % (0.84x), murky_glass -0.08 % (1.07x),
+# absorber -0.26 % (0.96x); pppm fog_box +0.26 % (0.85x), murky_glass -0.07 % (1.10x).  Over
+# the whole sphere sppm read -0.51, -0.63, -0.42 and -0.26 %, pppm -0.60 and -0.44 %.
 PROGRESSIVE_MEDIA_PASSES = 16
 PROGRESSIVE_MEDIA_PHOTONS = 100_000
 # pppm differs from sppm by its radius schedule alone: the fog box (issue 19's row) and the
@@ -251,12 +241,13 @@ def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, k
 
 # pm's camera paths random-walk inside materials with subsurface as pt's, and its photons
 # walk too (core.integrators.camera_walk terminal_walks, core.photons): the wax cases
-# against the same Cycles references.
+# against the same Cycles references.  Measured (8 passes x 8 samples): principled_subsurface
+# -0.04 % (relMSE 1.06x noise), subsurface_slab +0.43 % (1.03x).
 PM_SUBSURFACE_CASES = ("principled_subsurface", "subsurface_slab")
 
 
-@pytest.mark.parametrize("case", PM_SUBSURFACE_CASES)
-def test_conformance_pm_subsurface(case, conformance_scenes, kaustika_render, cycles_reference):
+@pytest.mark.parametrize("case", PM_MEDIA_CASES + PM_SUBSURFACE_CASES)
+def test_conformance_pm(case, conformance_scenes, kaustika_render, cycles_reference):
     mean, noise, stats = measure(case, kaustika_render, cycles_reference, algorithm="pm", passes=PM_PASSES,
                                  samples_per_pass=PM_SAMPLES_PER_PASS)
     msg = f"{case} (pm): {mean}; {noise}; warnings {stats.get('warnings', [])}"

@@ -60,6 +60,16 @@ def seed_means(make, seeds, **kw):
     return np.array(out), stats
 
 
+def against_pt(make, pt_passes, **kw):
+    """(mean over 4 seeds of the render ``kw`` asks for, pt's mean, the standard error of
+    their difference, the last stats), printed."""
+    pt, pt_se = pt_mean(make, pt_passes)
+    means, stats = seed_means(make, range(4), **kw)
+    mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
+    print(kw.get("algorithm"), mean, "+-", own_se, "pt", pt, "+-", pt_se)
+    return mean, pt, np.sqrt(pt_se ** 2 + own_se ** 2), stats
+
+
 @pytest.mark.parametrize("g", [0.0, 0.5, -0.5])
 def test_volume_estimate_of_a_uniform_cloud(g):
     rng = np.random.default_rng(1)
@@ -102,13 +112,8 @@ def fog_cornell_12():
 def test_pm_matches_pt_in_a_fog_box():
     """World fog (absorbing, chromatic, g 0.4) in the lamp-lit Cornell box: surface vertices
     (light samples through fog, final gather rays scattering in it), medium vertices."""
-    make = fog_cornell_12
-    pt, pt_se = pt_mean(make, 512)
-    means, stats = seed_means(make, range(4), algorithm="pm", passes=4, global_photons=40_000)
+    pm_mean, pt, se, stats = against_pt(fog_cornell_12, 512, algorithm="pm", passes=4, global_photons=40_000)
     assert stats.algorithm == "pm" and stats.counters["photons_stored_volume"] > 0
-    pm_mean, pm_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
-    se = np.sqrt(pt_se ** 2 + pm_se ** 2)
-    print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
     # Density estimation's blur is allowed 1.5 %.  Spheres cut by the walls read low there
     # (boundary bias) unless the estimate's volume is the open part of its sphere
     # (core.photons.open_sphere_fraction): measured here -1.5 / -1.3 / -1.2 % per channel with
@@ -121,14 +126,10 @@ def test_progressive_photon_mapping_matches_pt_in_a_fog_box(algorithm):
     """The same fog box with sppm and pppm: medium visible points (the camera paths' first
     medium vertices, a light sample each) gathering the volume photons in their spheres, the
     radius shrinking in 3D; surface visible points behind the fog."""
-    pt, pt_se = pt_mean(fog_cornell_12, 512)
-    means, stats = seed_means(fog_cornell_12, range(4), algorithm=algorithm, passes=8, photons_per_pass=50_000)
+    mean, pt, se, stats = against_pt(fog_cornell_12, 512, algorithm=algorithm, passes=8, photons_per_pass=50_000)
     assert stats.algorithm == algorithm and not stats.warnings, stats.warnings
     assert "volume_photons" in stats.effects["enabled"]
     assert stats.counters["photons_stored_volume"] > 0 and stats.counters["medium_visible_points"] > 0
-    mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
-    se = np.sqrt(pt_se ** 2 + own_se ** 2)
-    print(algorithm, mean, "+-", own_se, "pt", pt, "+-", pt_se)
     # Measured (4 seeds x 8 passes of 50k photons): sppm +0.1 / -0.6 / -0.4 %, pppm -0.1 / -0.7 /
     # -0.5 % per channel (s.e. ~0.5-1 %) with each sphere's open part (core.photons
     # open_sphere_fraction); over the whole sphere (boundary bias at the walls) sppm -0.1 / -0.8
@@ -166,13 +167,9 @@ def glass_box_of_fog(size=8):
 
 
 def test_pm_matches_pt_in_a_glass_box_of_fog():
-    pt, pt_se = pt_mean(glass_box_of_fog, 1024)
-    means, stats = seed_means(glass_box_of_fog, range(4), algorithm="pm", passes=2, global_photons=50_000,
-                              caustic_photons=100_000, photons_per_estimate=20)
+    pm_mean, pt, se, stats = against_pt(glass_box_of_fog, 1024, algorithm="pm", passes=2, global_photons=50_000,
+                                        caustic_photons=100_000, photons_per_estimate=20)
     assert stats.counters["photons_stored_volume_caustic"] > 0
-    pm_mean, pm_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
-    se = np.sqrt(pt_se ** 2 + pm_se ** 2)
-    print("pm", pm_mean, "+-", pm_se, "pt", pt, "+-", pt_se)
     # The box is small beside the volume estimate's spheres (k-th photon at ~0.1 here): near the
     # glass they reach out of the medium, where no photon is.  Over the whole sphere the
     # estimate read low (boundary bias, shrinking with the radius; with k = 50 photons -14 % at
@@ -185,12 +182,8 @@ def test_pm_matches_pt_in_a_glass_box_of_fog():
 def test_sppm_matches_pt_in_a_glass_box_of_fog():
     """All light in the medium came through the glass (L S+ V): the medium visible points' light
     samples are blocked by it, so the volume photons carry it all."""
-    pt, pt_se = pt_mean(glass_box_of_fog, 1024)
-    means, stats = seed_means(glass_box_of_fog, range(4), algorithm="sppm", passes=16, photons_per_pass=50_000)
+    mean, pt, se, stats = against_pt(glass_box_of_fog, 1024, algorithm="sppm", passes=16, photons_per_pass=50_000)
     assert stats.algorithm == "sppm" and stats.counters["medium_visible_points"] > 0
-    mean, own_se = means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(len(means))
-    se = np.sqrt(pt_se ** 2 + own_se ** 2)
-    print("sppm", mean, "+-", own_se, "pt", pt, "+-", pt_se)
     # The spheres (~0.1 at first in a box 1 wide) reach out of the medium near the glass: over
     # the whole sphere the estimate read -7.7 % at 16 passes, -5.7 % at 64 (pppm -7.9 % at 16),
     # shrinking slowly with the radius (R^3 ~ i^(alpha - 1) in 3D); over its open part
