@@ -106,7 +106,8 @@ def analyse(ctx, settings) -> SceneEffects:
     walkers = [mats.names[m] for m in used if len(mats.subsurface) == mats.count and mats.subsurface[m] > 0]
     if walkers:
         fx.enabled["subsurface"] = ("subsurface scattering in " + ", ".join(f"'{n}'" for n in walkers)
-                                    + " (pt random-walks inside; the other algorithms draw it diffuse)")
+                                    + " (pt and the photon mappers random-walk inside; lt, bpt, bpm and vcm draw it "
+                                    "diffuse)")
     else:
         fx.skipped["subsurface"] = "no subsurface material"
 

@@ -390,6 +390,28 @@ class BSDF:
         out._mat, out._uv = self.mat, self.uv
         return out
 
+    @staticmethod
+    def merged(parts, where) -> "BSDF":
+        """One BSDF whose rows ``where[k]`` (indices) are copies of ``parts[k]``'s rows: e.g.
+        surface points and subsurface walks' exits among progressive photon mapping's
+        visible points.  Its ``mat`` keeps each part's own material indices (an exit's are
+        its white Lambert material's, core.subsurface.exit_bsdf): a scene's materials are
+        not to be indexed by it.  Texture coordinates narrower than the widest part's are
+        padded with zeros."""
+        n = sum(len(rows) for rows in where)
+        params = np.empty((n, parts[0]._params.shape[1]))
+        mat = np.empty(n, np.int64)
+        uv = np.zeros((n, max(part.uv.shape[1] for part in parts)))
+        for part, rows in zip(parts, where):
+            own_params, own_rows = part.parameter_rows()
+            params[rows] = own_params[own_rows]
+            mat[rows] = part.mat
+            uv[rows, :part.uv.shape[1]] = part.uv
+        out = object.__new__(BSDF)
+        out._params, out._rows, out.n = params, None, n
+        out._mat, out._uv = mat, uv
+        return out
+
     def nondelta(self) -> tuple["BSDF", np.ndarray]:
         """A copy whose lobe choice is restricted to the non-delta lobes, and the
         probability P_nd the full BSDF gives them (final gathering samples only those)."""

@@ -152,7 +152,7 @@ def render_film(scene: Scene, settings: RenderSettings,
         why = f"{integrator.name}'s camera paths do not walk inside surfaces yet" if subsurface.available() else \
             f"the walks need embreex's Embree 4 library ({subsurface.unavailable()})"
         stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only "
-                              f"{' and '.join(SUBSURFACE_ALGORITHMS)} random-walk)")
+                              f"{', '.join(SUBSURFACE_ALGORITHMS)} random-walk)")
     film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(

@@ -13,9 +13,13 @@ The walk ends at the first surface of the entry's material it reaches; surfaces 
 materials inside the mesh are passed through (Cycles intersects the entry's object alone;
 the core has no object identity, and one material per closed mesh gives the same).
 
-Only the path tracer walks, and only where embreex's Embree 4 library is at hand (the walk's
-kernel calls it, core.embree); otherwise, and in the other algorithms, the subsurface share
-renders as diffuse (the BSDF kernels ignore the subsurface columns) and core.render says so.
+The path tracer and the photon mappers walk (core.integrators.SUBSURFACE_ALGORITHMS: pt's
+camera paths go on from the exit; the camera paths of pm, ppm, sppm and pppm end there, a
+terminal vertex or visible point with the exit's BSDF, and pm's final-gather rays walk too;
+every photon method's photons walk, core.photons), where embreex's Embree 4 library is at
+hand (the walk's kernel calls it, core.embree); otherwise, and in lt, bpt, bpm and vcm, the
+subsurface share renders as diffuse (the BSDF kernels ignore the subsurface columns) and
+core.render says so.
 """
 from __future__ import annotations
 

@@ -21,9 +21,11 @@ from .vcm import VertexMerging
 MEDIA_ALGORITHMS = ("pt", "pm", "ppm", "sppm", "pppm")
 PHOTON_MEDIA_ALGORITHMS = ("pm", "ppm", "sppm", "pppm")
 # The algorithms whose camera paths random-walk inside materials with subsurface
-# (core.subsurface); the others draw the subsurface share as diffuse where their camera
-# paths meet it.  Every photon method's photons walk (core.photons).
-SUBSURFACE_ALGORITHMS = ("pt", "pm")
+# (core.subsurface): pt's go on from the walk's exit, pm's and the progressive photon
+# mappers' end there (a terminal vertex, a visible point).  lt, bpt, bpm and vcm draw the
+# subsurface share as diffuse where their camera paths meet it.  Every photon method's
+# photons walk (core.photons).
+SUBSURFACE_ALGORITHMS = ("pt", "pm", "ppm", "sppm", "pppm")
 
 
 def make_integrator(scene, settings: RenderSettings, stats, should_stop, effects=None, accelerators=None):

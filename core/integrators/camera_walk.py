@@ -42,7 +42,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     stacks), where the paths end; ``on_terminal`` then also gets ``stack=`` (the terminal
     vertices' medium stacks).  ``terminal_walks`` (with ``on_terminal``): rows whose lobe
     choice picks a subsurface lobe random-walk as in the path tracer, and their exits are
-    terminal vertices (white Lambert BSDFs, core.subsurface.exit_bsdf)."""
+    terminal vertices (white Lambert BSDFs, core.subsurface.exit_bsdf), handed to
+    ``on_terminal`` with ``walk_exit=True`` (a caller that keeps the vertices and rebuilds
+    their BSDFs later needs to tell them apart: ppm's visible points)."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
@@ -193,9 +195,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 x_stack = entry_stack[left] if medium is not None else None
             if len(left) and on_terminal is not None:
                 if medium is None:
-                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k)
+                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k, walk_exit=True)
                 else:
-                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k, stack=x_stack)
+                    on_terminal(exit_bsdf, px, ngx, x_beta, pid_x, k, stack=x_stack, walk_exit=True)
             elif len(left):
                 rows_x, lobes_x = (pid_x, None) if categories is None else categories.light_rows(k, pid_x, exit_bsdf)
                 next_event(ctx, exit_bsdf, px, ngx, x_beta, rows_x, radiance, rng, visibility_corrected=corrected,

@@ -183,7 +183,7 @@ class PhotonMapper(Integrator):
         if self.caustic_cells is None:
             return
 
-        def on_terminal(nd, p, ng, scale, rows, depth, stack=None):
+        def on_terminal(nd, p, ng, scale, rows, depth, stack=None, walk_exit=False):
             self.caustic_cells.add(p)
 
         for lo in range(0, len(pixels), self.CHUNK):
@@ -307,7 +307,8 @@ class PhotonMapper(Integrator):
         volume maps (volume_maps), in scenes with media."""
         out = [None]
 
-        def terminal(nd, p, ng, scale, rows, depth, stack=None):
+        def terminal(nd, p, ng, scale, rows, depth, stack=None, walk_exit=False):
+            # A walk's exit (walk_exit) needs nothing of its own here: nd is its BSDF.
             m = len(p)
             lobes = categories is not None and depth == 0
             shape = (m, 3, 3) if lobes else (m, 3)

@@ -50,6 +50,14 @@ that global schedule in 3D: r_v,i^3 = r_v,1^3 Gamma(i + alpha) / (Gamma(1 + alph
 as SmallUPBP's PP3D radius r_0 i^((alpha - 1) / 3).  The medium points' initial radius is
 probed as the surfaces' (the median distance to the 8th nearest volume photon), on its own.
 
+Subsurface scattering (core.subsurface), as in pm: a camera path whose lobe choice picks a
+subsurface lobe random-walks inside the mesh (camera_walk ``terminal_walks``), and where it
+leaves the surface is its visible point (``walk_exit``), with a white Lambert BSDF there:
+its light samples and the photons it gathers are the light that enters the surface at the
+exit.  The other visible points on such a material keep the BSDF without the subsurface lobe
+(core.subsurface.split: the diffuse base keeps 1 - weight, the walks carry the rest), and the
+photons walk too (core.photons), so the light the surface sends on is in every pass's photons.
+
 Lighting passes (core.light_passes; the bookkeeping is core.path_categories): the camera
 pass files the walk's own light into its slots; at each visible point the light samples
 and the photons are split by lobe (lobe_split at their directions), the photons also by
@@ -76,6 +84,7 @@ from ..path_categories import BEFORE_D, NOT_CAUSTIC, SLOTS, PathCategories, lobe
 from .camera_walk import walk
 from .. import media_kernels as MK
 from .. import path_kernels as PK
+from .. import subsurface
 from ..processes import process_count
 from .common import Integrator, next_event
 
@@ -99,8 +108,10 @@ class VisiblePoints:
     """Terminal camera vertices of one pass: enough to rebuild their (non-delta) BSDFs."""
 
     # first: the point is its path's first hit; first_d: its first D vertex (all bounces
-    # before it specular; core.path_categories).  Both for the lighting passes.
-    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv", "first", "first_d")
+    # before it specular; core.path_categories).  Both for the lighting passes.  walk_exit:
+    # the point is where a subsurface walk left the surface (module docstring); its BSDF is
+    # white Lambert, its mat and uv are not the surface's.
+    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv", "first", "first_d", "walk_exit")
     # In scenes with media each point also keeps its medium stack (its light samples are
     # attenuated through the media), ``stack``, else None.
     OPTIONAL = ("stack",)
@@ -108,7 +119,7 @@ class VisiblePoints:
     def __init__(self, parts=None):
         parts = parts or []
         for f in self.FIELDS:
-            setattr(self, f, np.concatenate([q[f] for q in parts]) if parts else np.zeros((0,)))
+            setattr(self, f, _joined([q[f] for q in parts]) if parts else np.zeros((0,)))
         for f in self.OPTIONAL:
             setattr(self, f, np.concatenate([q[f] for q in parts]) if parts and f in parts[0] else None)
 
@@ -116,9 +127,37 @@ class VisiblePoints:
         return len(self.pixel)
 
     def bsdf(self, materials, rows=None):
+        """The BSDFs the camera walk handed over at these points (their non-delta lobes): a
+        walk's exit's white Lambert one (core.subsurface.exit_bsdf, its wo the direction the
+        walk left along), elsewhere the surface's."""
         rows = np.arange(len(self)) if rows is None else rows
-        b = BSDF(materials, self.mat[rows], self.wo[rows], self.ng[rows], self.ns[rows], self.uv[rows])
+        exits = self.walk_exit[rows]
+        if not np.any(exits):
+            return self._surface_bsdf(materials, rows)
+        on_surface, exit_rows = np.nonzero(~exits)[0], np.nonzero(exits)[0]
+        e = rows[exit_rows]
+        return BSDF.merged([self._surface_bsdf(materials, rows[on_surface]),
+                            subsurface.exit_bsdf(self.wo[e], self.ng[e], self.ns[e])], [on_surface, exit_rows])
+
+    def _surface_bsdf(self, materials, rows):
+        """The surface's BSDF at points that are no walk's exit, without the subsurface lobe
+        where the material walks (core.subsurface.split, as the camera walk's lobe choice
+        had it: the walks carry that share, the diffuse base keeps 1 - weight)."""
+        mat = self.mat[rows]
+        b = BSDF(materials, mat, self.wo[rows], self.ng[rows], self.ns[rows], self.uv[rows])
+        if np.any(subsurface.walked_materials(materials)[mat]):
+            b = subsurface.split(b, materials)[0]
         return b.nondelta()[0]
+
+
+def _joined(arrays):
+    """The arrays one after another; 2-D ones narrower than the widest padded with zero
+    columns (the texture coordinates of a walk's exit, (N,2), among surface points whose
+    surface attributes may be wider: the exit's BSDF reads none)."""
+    if arrays[0].ndim == 2:
+        width = max(a.shape[1] for a in arrays)
+        arrays = [a if a.shape[1] == width else np.pad(a, ((0, 0), (0, width - a.shape[1]))) for a in arrays]
+    return np.concatenate(arrays)
 
 
 class MediumPoints:
@@ -209,10 +248,11 @@ class ProgressivePhotonMapper(Integrator):
             parts, medium_parts = [], []
             categories = PathCategories(len(pixels)) if lobes else None
 
-            def terminal(nd, p, ng, beta, rows, depth, stack=None):
+            def terminal(nd, p, ng, beta, rows, depth, stack=None, walk_exit=False):
                 first_d = categories.state[rows] == BEFORE_D if lobes else np.zeros(len(rows), bool)
                 part = dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta,
-                            uv=nd.uv, first=np.full(len(rows), depth == 0), first_d=first_d)
+                            uv=nd.uv, first=np.full(len(rows), depth == 0), first_d=first_d,
+                            walk_exit=np.full(len(rows), walk_exit))
                 if stack is not None:
                     part["stack"] = stack
                 parts.append(part)
@@ -222,7 +262,7 @@ class ProgressivePhotonMapper(Integrator):
 
             rng = rng_for(self.settings.seed, *stream, index)
             walked = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
-                          on_medium=in_medium if self.media is not None else None)
+                          on_medium=in_medium if self.media is not None else None, terminal_walks=True)
             return (parts, medium_parts), walked, categories
 
         parts, medium_parts = [], []
@@ -313,8 +353,10 @@ class ProgressivePhotonMapper(Integrator):
         if len(qi) == 0:
             return flux, count
         w_in = photons.incoming[pj].astype(np.float64)
-        # Photons from behind count only where the surface lets light through diffusely.
-        front = (dot(w_in, vps.ng[qi]) > 0.0) | translucent_rows(self.scene.materials, vps.mat[qi])
+        # Photons from behind count only where the surface lets light through diffusely (a
+        # walk's exit reflects only: its mat is not the surface's).
+        front = (dot(w_in, vps.ng[qi]) > 0.0) | (translucent_rows(self.scene.materials, vps.mat[qi])
+                                                 & ~vps.walk_exit[qi])
         qi, pj, w_in = qi[front], pj[front], w_in[front]
         # The pairs come grouped by visible point (pairs_within answers queries in order):
         # each chunk of visible points builds its BSDF once for all of its pairs.

@@ -216,27 +216,11 @@ PM_SAMPLES_PER_PASS = 8
 # fog_world -0.16 % (relMSE 1.04x noise), fog_box +0.20 % (0.84x), murky_glass -0.08 % (1.07x),
 # absorber -0.26 % (0.96x); pppm fog_box +0.26 % (0.85x), murky_glass -0.07 % (1.10x).  Over
 # the whole sphere sppm read -0.51, -0.63, -0.42 and -0.26 %, pppm -0.60 and -0.44 %.
-PROGRESSIVE_MEDIA_PASSES = 16
-PROGRESSIVE_MEDIA_PHOTONS = 100_000
+PROGRESSIVE_PASSES = 16
+PROGRESSIVE_PHOTONS = 100_000
 # pppm differs from sppm by its radius schedule alone: the fog box (issue 19's row) and the
 # glass of murky water.
 PROGRESSIVE_MEDIA_PARAMS = [(c, "sppm") for c in PM_MEDIA_CASES] + [("fog_box", "pppm"), ("murky_glass", "pppm")]
-
-
-@pytest.mark.parametrize("case,algorithm", PROGRESSIVE_MEDIA_PARAMS)
-def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, kaustika_render, cycles_reference):
-    scene = f"{SUBDIR}/{case}"
-    runs = [kaustika_render(scene, seed=s, passes=PROGRESSIVE_MEDIA_PASSES, algorithm=algorithm,
-                            photons_per_pass=PROGRESSIVE_MEDIA_PHOTONS) for s in SEEDS]
-    refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
-    mean = S.mean_test(np.mean([r[0] for r in runs], axis=0), np.mean(refs, axis=0))
-    noise = S.relmse_noise_ratio([r[0] for r in runs], refs)
-    stats = runs[0][1]
-    msg = f"{case} ({algorithm}): {mean}; {noise}; warnings {stats.get('warnings', [])}"
-    print(msg)
-    assert stats.get("algorithm") == algorithm, msg
-    assert abs(mean.relative) <= MEAN_TOL, msg
-    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
 
 
 # pm's camera paths random-walk inside materials with subsurface as pt's, and its photons
@@ -244,6 +228,32 @@ def test_conformance_progressive_in_media(case, algorithm, conformance_scenes, k
 # against the same Cycles references.  Measured (8 passes x 8 samples): principled_subsurface
 # -0.04 % (relMSE 1.06x noise), subsurface_slab +0.43 % (1.03x).
 PM_SUBSURFACE_CASES = ("principled_subsurface", "subsurface_slab")
+# The progressive photon mappers' camera paths walk as pm's, their visible points at the
+# walks' exits (core.integrators.progressive): sppm on both wax cases, pppm on the slab.
+# Measured (16 passes of 100k photons, seeds 31 / 32): sppm principled_subsurface -0.79 %
+# (z = -1.8, relMSE 1.17x noise; pt reads -0.62 % at 32 passes, -0.5 % of it the floor and
+# world), subsurface_slab +1.16 % (z = +1.3, 1.00x); pppm subsurface_slab +1.16 % (z = +1.3,
+# 0.99x).  ppm is not among them: its visible points, and so its walks, are those of its
+# first pass, one per pixel for good, and the mean's standard error on the slab is 2.4 %
+# (measured +3.2 %, z = +1.3), beyond the 2 % tolerance's reach.
+PROGRESSIVE_SUBSURFACE_PARAMS = [(c, "sppm") for c in PM_SUBSURFACE_CASES] + [("subsurface_slab", "pppm")]
+
+
+@pytest.mark.parametrize("case,algorithm", PROGRESSIVE_MEDIA_PARAMS + PROGRESSIVE_SUBSURFACE_PARAMS)
+def test_conformance_progressive(case, algorithm, conformance_scenes, kaustika_render, cycles_reference):
+    scene = f"{SUBDIR}/{case}"
+    runs = [kaustika_render(scene, seed=s, passes=PROGRESSIVE_PASSES, algorithm=algorithm,
+                            photons_per_pass=PROGRESSIVE_PHOTONS) for s in SEEDS]
+    refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
+    mean = S.mean_test(np.mean([r[0] for r in runs], axis=0), np.mean(refs, axis=0))
+    noise = S.relmse_noise_ratio([r[0] for r in runs], refs)
+    stats = runs[0][1]
+    msg = f"{case} ({algorithm}): {mean}; {noise}; warnings {stats.get('warnings', [])}"
+    print(msg)
+    assert stats.get("algorithm") == algorithm, msg
+    assert not [w for w in stats.get("warnings", []) if "subsurface" in w], msg
+    assert abs(mean.relative) <= MEAN_TOL, msg
+    assert noise.observed <= NOISE_RATIO * noise.expected + NOISE_FLOOR, msg
 
 
 @pytest.mark.parametrize("case", PM_MEDIA_CASES + PM_SUBSURFACE_CASES)

@@ -271,17 +271,20 @@ def wax_block_box(size=16, weight=1.0):
                                materials=Materials.from_rows(rows))
 
 
-def test_subsurface_walks_are_diffuse_bounces_in_the_passes():
-    """pt with the passes random-walks inside the wax (no 'rendered as diffuse' warning), with
-    Combined as without the passes; every walk is filed as a Diffuse bounce (Cycles), so the
-    passes add up with Glossy and Transmission empty, and the exits' light samples at the
-    first hit are Diffuse Direct: the wax's Direct differs from the same block drawn diffuse."""
-    split, stats, images = split_as_combined(wax_block_box(), passes=8)
+@pytest.mark.parametrize("algorithm,extra", [("pt", {}), ("sppm", {"photons_per_pass": 3000})])
+def test_subsurface_walks_are_diffuse_bounces_in_the_passes(algorithm, extra):
+    """pt (and sppm, whose visible points are the walks' exits) with the passes random-walks
+    inside the wax (no 'rendered as diffuse' warning), with Combined as without the passes;
+    every walk is filed as a Diffuse bounce (Cycles), so the passes add up with Glossy and
+    Transmission empty, and the exits' light samples at the first hit are Diffuse Direct: the
+    wax's Direct differs from the same block drawn diffuse."""
+    split, stats, images = split_as_combined(wax_block_box(), passes=8, algorithm=algorithm, **extra)
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
     for lobe in ("Glossy", "Transmission"):
         for part in ("Direct", "Indirect"):
             assert np.all(images[f"{lobe} {part}"] == 0.0), lobe
-    drawn_diffuse, _ = render_film(wax_block_box(weight=0.0), settings(passes=8), light_passes=NAMES)
+    drawn_diffuse, _ = render_film(wax_block_box(weight=0.0), settings(passes=8, algorithm=algorithm, **extra),
+                                   light_passes=NAMES)
     direct, direct_diffuse = images["Diffuse Direct"], drawn_diffuse.light_pass_images()["Diffuse Direct"]
     assert np.abs(direct - direct_diffuse).max() > 0.05 * direct.max()
 

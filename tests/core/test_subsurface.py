@@ -9,7 +9,9 @@
 * Weight 0 leaves the plain diffuse image exactly, with the walk machinery switched on.
 * Radii of 1e-4 and 1e4 (mean free paths 1e-5 and 1e3 times the sphere) stay finite and
   never gain energy.
-* The other algorithms render the subsurface share as diffuse and say so.
+* pm and the progressive photon mappers walk too (their camera paths end at the exits) and
+  keep the furnace's radiance; on a wax slab lit from behind they agree with pt.
+* lt, bpt, bpm and vcm render the subsurface share as diffuse and say so.
 * The walks' Embree scenes hold their material's triangles alone, as the accelerator's rows
   (instanced and mirrored rows too).
 """
@@ -102,14 +104,28 @@ def test_extreme_radii_stay_finite_without_gain(radius):
 
 
 def test_other_algorithms_render_subsurface_as_diffuse_with_a_warning():
-    _, stats = run(sss_furnace(size=8), algorithm="sppm", passes=1, photons_per_pass=2000)
-    assert any("subsurface scattering is rendered as diffuse: sppm" in w for w in stats.warnings), stats.warnings
+    _, stats = run(sss_furnace(size=8), algorithm="bpt", passes=1)
+    assert any("subsurface scattering is rendered as diffuse: bpt" in w for w in stats.warnings), stats.warnings
 
 
 def test_pm_walks_and_keeps_the_furnace_radiance():
     """pm's camera paths walk as pt's, their exits are terminal vertices (direct light and
     final gathering there): the white sphere in the furnace shows radiance 1."""
     img, stats = run(sss_furnace(), algorithm="pm", passes=8, seed=3, global_photons=20000, caustic_photons=20000)
+    assert not any("subsurface" in w for w in stats.warnings), stats.warnings
+    rgb = sphere_pixels(img)
+    err = rgb.std(axis=0) / np.sqrt(len(rgb))
+    assert np.all(np.abs(rgb.mean(axis=0) - 1.0) < 5 * err + 2e-3), (rgb.mean(axis=0), err)
+
+
+@pytest.mark.parametrize("algorithm", ["ppm", "sppm", "pppm"])
+def test_progressive_photon_mappers_walk_and_keep_the_furnace_radiance(algorithm):
+    """The progressive photon mappers' camera paths walk as pm's: at weight 0.5 half of the
+    white sphere's visible points are the walks' exits (white Lambert BSDFs: direct light and
+    the photons gathered there), the others keep the diffuse base without the walks' share
+    (core.subsurface.split; with the whole base the sphere reads 1.48-1.52), and the sphere
+    in the furnace shows radiance 1 (the photons add nothing here: the walls are black)."""
+    img, stats = run(sss_furnace(weight=0.5), algorithm=algorithm, passes=64, seed=3, photons_per_pass=2000)
     assert not any("subsurface" in w for w in stats.warnings), stats.warnings
     rgb = sphere_pixels(img)
     err = rgb.std(axis=0) / np.sqrt(len(rgb))
@@ -214,20 +230,24 @@ def backlit_slab(size=12):
     return Scene(geometry=geo, materials=mats, lights=lights, camera=cam)
 
 
-def test_pm_matches_pt_on_a_backlit_wax_slab():
-    """pm's walking camera paths reach the slab's lit top (direct light and gathering at
-    their exits), so pm agrees with pt where the slab drawn diffuse shows almost nothing.
-    Compared in the channels' sum: blue, little of which crosses the slab, is mostly the
-    floor's bounce light, where pm's density estimate blurs the slab's shadow (+12 % of a
-    small share, 3.4 sigma, at 64 pm passes against 512 pt passes; red +1.3 %, green +0.6 %)."""
+def test_photon_mappers_match_pt_on_a_backlit_wax_slab():
+    """pm's and sppm's walking camera paths reach the slab's lit top (direct light and
+    gathering, or the visible point's photons, at their exits), so they agree with pt where
+    the slab drawn diffuse (bpt) shows almost nothing.  Compared in the channels' sum: blue,
+    little of which crosses the slab, is mostly the floor's bounce light, where pm's density
+    estimate blurs the slab's shadow (+12 % of a small share, 3.4 sigma, at 64 pm passes
+    against 512 pt passes; red +1.3 %, green +0.6 %)."""
     scene = backlit_slab()
     totals = {}
-    for alg, extra in (("pt", dict(passes=128)), ("pm", dict(passes=16, global_photons=20000, caustic_photons=0))):
+    for alg, extra in (("pt", dict(passes=128)), ("pm", dict(passes=16, global_photons=20000, caustic_photons=0)),
+                       ("sppm", dict(passes=32, photons_per_pass=20000))):
         img, stats = run(scene, algorithm=alg, seed=5, max_depth=16, **extra)
         assert not any("subsurface" in w for w in stats.warnings), stats.warnings
         totals[alg] = img[..., :3].sum(axis=2).reshape(-1)
-    pt, pm = totals["pt"], totals["pm"]
-    err = np.sqrt(pt.var() / len(pt) + pm.var() / len(pm))
-    assert abs(pm.mean() - pt.mean()) < 4 * err + 0.04 * pt.mean(), (pm.mean(), pt.mean(), err)
-    diffuse, _ = run(scene, algorithm="sppm", seed=5, passes=4, photons_per_pass=20000)
+    pt = totals["pt"]
+    for alg in ("pm", "sppm"):
+        x = totals[alg]
+        err = np.sqrt(pt.var() / len(pt) + x.var() / len(x))
+        assert abs(x.mean() - pt.mean()) < 4 * err + 0.04 * pt.mean(), (alg, x.mean(), pt.mean(), err)
+    diffuse, _ = run(scene, algorithm="bpt", seed=5, passes=4)
     assert diffuse[..., :3].sum(axis=2).mean() < 0.25 * pt.mean()
