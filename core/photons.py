@@ -665,15 +665,13 @@ def _walk_out(ctx, bsdf, p, beta, flux_before, first_hidden, rng):
     is a Diffuse bounce, as in Cycles).  Returns (the rows that go on, (origin, direction,
     flux, specular so far)) or None."""
     accel = ctx.accel
-    left, x_prim, x_u, x_v, x_dir, x_flux = subsurface.walk(accel, ctx.scene.geometry, ctx.scene.materials, bsdf, p,
-                                                            beta, rng)
+    exits = subsurface.walk(accel, ctx.scene.materials, bsdf, p, beta, rng)
+    left, px, exit_bsdf, x_flux = exits
     if first_hidden is not None and len(left):
-        seen = (first_hidden[left] & HIDE_DIFFUSE) == 0
-        left, x_prim, x_u, x_v, x_dir, x_flux = (a[seen] for a in (left, x_prim, x_u, x_v, x_dir, x_flux))
+        seen = np.nonzero((first_hidden[left] & HIDE_DIFFUSE) == 0)[0]
+        left, px, exit_bsdf, x_flux = left[seen], px[seen], exit_bsdf.view(seen), x_flux[seen]
     if len(left) == 0:
         return None
-    px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
-    exit_bsdf = subsurface.exit_bsdf(x_dir, ngx, nsx)
     wi, weight, _, delta = exit_bsdf.sample(rng.random((len(left), 3)), IMPORTANCE)
     before = np.ascontiguousarray(flux_before[left], np.float64)
     ok = before > 0.0

@@ -26,6 +26,7 @@ from __future__ import annotations
 import ctypes
 import threading
 import weakref
+from typing import NamedTuple
 
 import numpy as np
 
@@ -103,16 +104,27 @@ def entering(q: np.ndarray, u_choice: np.ndarray) -> np.ndarray:
     return np.nonzero((q > 0.0) & (u_choice >= 1.0 - q))[0]
 
 
-def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
+class Exits(NamedTuple):
+    """Where walks left the surface: ``rows`` of the walked BSDF, exit points ``p``, the exit
+    vertices' BSDF (:func:`exit_bsdf`; its ``ng`` faces the way the walk left) and the
+    walks' ``throughput`` (the entry's beta times the walk's weight)."""
+    rows: np.ndarray
+    p: np.ndarray
+    bsdf: BSDF
+    throughput: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def walk(accel, materials: Materials, bsdf, p, beta, rng) -> Exits:
     """Random walks of the rows of ``bsdf`` (surface points p, throughput beta including the
-    entry's weight): entry, walk, exit.  Returns (the rows that left the surface, their exit
-    hits (prim, u, v), the direction they left along, their throughput)."""
+    entry's weight) in the scene ``accel`` traces: entry, walk, exit.  Returns the Exits of
+    those that left the surface."""
     n = bsdf.n
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
-             np.zeros((0, 3)))
     if n == 0:
-        return empty
-    scenes = walk_scenes(geometry, materials)
+        return _no_exits()
+    scenes = walk_scenes(accel.geometry, materials)
     params, prow = bsdf.parameter_rows()
     direction = np.empty((n, 3))
     ok = np.empty(n, np.bool_)
@@ -140,8 +152,14 @@ def walk(accel, geometry, materials: Materials, bsdf, p, beta, rng):
     accel.count_rays(rays)
     left = np.nonzero(exit_prim >= 0)[0]
     if len(left) == 0:
-        return empty
-    return left, exit_prim[left], exit_u[left], exit_v[left], direction[left], throughput[left]
+        return _no_exits()
+    px, ngx, nsx, _, _ = accel.surface(exit_prim[left], exit_u[left], exit_v[left])
+    return Exits(left, px, exit_bsdf(direction[left], ngx, nsx), throughput[left])
+
+
+def _no_exits() -> Exits:
+    z = np.zeros((0, 3))
+    return Exits(np.zeros(0, np.int64), z, exit_bsdf(z, z, z), z)
 
 
 class WalkScenes:

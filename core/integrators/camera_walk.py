@@ -184,12 +184,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
             # bounce (in a photon-based walk: terminal vertices, white Lambert BSDFs whose
             # lobes are all non-delta).  Their medium stack is the entry's (the path is
             # outside again).
-            left, x_prim, x_u, x_v, x_dir, x_beta = subsurface.walk(
-                ctx.accel, ctx.scene.geometry, mats, bsdf.view(entering), p[entering],
-                b[entering] * entry_weight[entering], rng)
+            left, px, exit_bsdf, x_beta = subsurface.walk(ctx.accel, mats, bsdf.view(entering), p[entering],
+                                                          b[entering] * entry_weight[entering], rng)
             if len(left):
-                px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
-                exit_bsdf = subsurface.exit_bsdf(x_dir, ngx, nsx)
                 ngx = exit_bsdf.ng
                 pid_x = pid[entering[left]]
                 x_stack = entry_stack[left] if medium is not None else None

@@ -407,13 +407,11 @@ class PhotonMapper(Integrator):
             yield (hit_owner, hit_t, owner[s], beta[s], y[s], by if len(s) == len(h) else by.view(s),
                    split[s] if lobes else None, scattered, False)
             if len(entering):
-                left, x_prim, x_u, x_v, x_dir, x_beta = subsurface.walk(
-                    ctx.accel, ctx.scene.geometry, mats, by.view(entering), y[entering],
-                    beta[entering] * entry_weight[entering], rng)
-                if len(left):
-                    px, ngx, nsx, _ = ctx.surface(x_prim, x_u, x_v)
-                    rows_x = entering[left]
-                    yield (rows_x[:0], hits.t[:0], owner[rows_x], x_beta, px, subsurface.exit_bsdf(x_dir, ngx, nsx),
+                exits = subsurface.walk(ctx.accel, mats, by.view(entering), y[entering],
+                                        beta[entering] * entry_weight[entering], rng)
+                if len(exits):
+                    rows_x = entering[exits.rows]
+                    yield (rows_x[:0], hits.t[:0], owner[rows_x], exits.throughput, exits.p, exits.bsdf,
                            split[rows_x] if lobes else None, None, True)
             c = np.nonzero(~stop & np.any(weight > 0, axis=1))[0]
             if media is not None:
