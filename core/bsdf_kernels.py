@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .jit import borrowed, device, kernel, row_layout
+from .jit import borrowed, called, device, kernel, plain, row_layout
 from .warp_kernels import cosine_hemisphere, orthonormal_basis
 
 COS_EPS = 1.0e-7
@@ -394,7 +394,13 @@ def coat_lobe(r, wo, wi):
 @device
 def eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckmann):
     """f (no cosine), pdf of wi and (with ``reverse``) pdf of wo from wi, for one row: the
-    non-delta lobes (core.bsdf.BSDF.eval)."""
+    non-delta lobes (core.bsdf.BSDF.eval).  One compiled function for every caller."""
+    return _eval_row(r, wi, plain(adjoint), plain(reverse), plain(hidden), plain(by_bounce), table_ggx,
+                     table_beckmann)
+
+
+@called
+def _eval_row(r, wi, adjoint, reverse, hidden, by_bounce, table_ggx, table_beckmann):
     wil = to_local(r, wi)
     wol = vec(r, WOL)
     ng = vec(r, NG)

@@ -37,6 +37,26 @@ def device(fn):
     return numba.njit(inline="always", nogil=True, error_model="numpy")(fn)
 
 
+def called(fn):
+    """A large function of one element that several kernels call: compiled once and called,
+    not inlined (an inlined copy is typed and compiled again in every kernel that calls it:
+    core.bsdf_kernels' eval_row took ~20 s a copy on a cold cache).  Numba compiles it again
+    for every signature, a literal argument's too: pass constants through :func:`plain`.
+    Pass it borrowed arrays (:func:`borrowed`; the call's reference counting of others
+    costs as :func:`device` says)."""
+    return numba.njit(nogil=True, error_model="numpy")(fn)
+
+
+@intrinsic
+def plain(typingctx, value):
+    """``value`` typed as its plain type: a literal (the constant False, 0) as bool, int64."""
+    plain_type = types.unliteral(value)
+
+    def codegen(context, builder, signature, args):
+        return context.cast(builder, args[0], value, plain_type)
+    return plain_type(value), codegen
+
+
 def _borrowed_array(context, builder, array_type, value):
     src = context.make_array(array_type)(context, builder, value=value)
     out = context.make_array(array_type)(context, builder)

@@ -36,8 +36,8 @@ _KERNELS_LOCK = threading.Lock()
 
 def kernels_cached(with_passes: bool = False) -> bool:
     """Whether the kernels a render loads are all in the disk cache (core.jit.cache_is_warm);
-    ``with_passes``: the lighting passes' kernels too (over a minute to compile, loaded only
-    for a render that asks for the passes)."""
+    ``with_passes``: the lighting passes' kernels too (loaded only for a render that asks
+    for the passes)."""
     return jit.cache_is_warm(() if with_passes else (path_categories.__name__,))
 
 
@@ -105,8 +105,8 @@ def render_film(scene: Scene, settings: RenderSettings,
     # Film (with the lighting passes asked for) + Embree scene: refused before either is made.
     check_render_memory(scene, light_passes=len(wanted_light_passes(light_passes)))
     # The compiled kernels: loaded from the disk cache, or compiled once per machine.
-    # The lighting passes' kernels inline the whole BSDF (over a minute to compile): loaded
-    # only for a render that asks for the passes, and only then asked about.
+    # The lighting passes' kernels: loaded only for a render that asks for the passes, and
+    # only then asked about.
     # From a warm cache only the kernels every render calls are loaded here, the others at
     # their first call; a cold cache compiles them all now, as the status line says.
     with_passes = bool(wanted_light_passes(light_passes))
