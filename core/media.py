@@ -22,6 +22,7 @@ import numpy as np
 from . import media_kernels as MK
 from .accel import Hits
 from .lights import KIND_LAMP
+from .sampling import luminance, uniform_sphere
 from .scene import LIGHT_SUN
 
 # Null surfaces one propagation may cross before the path is ended (a ray grazing a
@@ -354,3 +355,88 @@ class MediumTracer:
             end = p[a[s]] + wi[s] * dist[s, None]
             dist[s] -= self.accel.offset_scale(end) + self.accel.offset_scale(p[a[s]])
         return self.transmittance(origin, wi, dist, stack[a])
+
+
+# Rounds of rejection sampling per emission batch (VolumeEmitters.sample): a medium filling
+# 1/8 of its bounding box leaves a photon unplaced after 64 rounds with probability
+# (7/8)^64 = 2e-4; such a photon is dropped (flux 0).
+REJECTION_ROUNDS = 64
+
+
+class VolumeEmitters:
+    """Emitting media inside closed meshes as photon emitters (issue 19; the world's medium is
+    not one: infinite glowing fog has no finite volume to start photons in).  Cycles' volume
+    emission is radiance added per unit length, L_e (the path tracer's closed-form segment
+    integral, core.media_kernels), isotropic, so a medium of volume V emits the power
+    Phi = 4 pi L_e V (before absorption, which the photon's own flight applies).  A photon
+    starts at a point uniform in the medium's volume (rejection sampling in the bounding box
+    of the meshes bounding it, inside where the point's medium stack holds the medium:
+    MediumTracer.stacks_at), in a uniform direction on the sphere, with flux
+    4 pi L_e V / (p_e N).  Light sampling has no such emitters: the camera side meets their
+    light as emission along its rays (core.media.MediumTracer.propagate) and through photons."""
+
+    def __init__(self, media: MediumTracer, scene):
+        geo = scene.geometry
+        self.tracer = media
+        emitting = self.emitting_media(media)
+        medium_of_row = media.tri_medium(np.arange(geo.count)) if emitting else np.zeros(0, np.int32)
+        lo, hi, volume, medium = [], [], [], []
+        for m in emitting:
+            corners = geo.world_corners(np.nonzero(medium_of_row == m)[0]).astype(np.float64)
+            # The divergence theorem over the closed boundary: V = |sum v0 . (v1 x v2)| / 6.
+            v = abs(float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])))) / 6.0
+            if v > 0.0:
+                lo.append(corners.reshape(-1, 3).min(axis=0))
+                hi.append(corners.reshape(-1, 3).max(axis=0))
+                volume.append(v)
+                medium.append(m)
+        self.medium = np.asarray(medium, np.int64)
+        self.lo = np.asarray(lo, np.float64).reshape(-1, 3)
+        self.size = np.asarray(hi, np.float64).reshape(-1, 3) - self.lo
+        self.volume = np.asarray(volume, np.float64)
+        self.emission = media.emission[self.medium].reshape(-1, 3)
+        # Light selection weighs by luminance, as core.lights does for the other emitters.
+        self.power = 4.0 * np.pi * luminance(self.emission) * self.volume if len(medium) else np.zeros(0)
+        self.total_power = float(self.power.sum())
+        self.cdf = np.cumsum(self.power / self.total_power) if self.total_power > 0.0 else np.zeros(0)
+        if len(self.cdf):
+            self.cdf[-1] = 1.0
+
+    @staticmethod
+    def emitting_media(media: MediumTracer) -> list:
+        """The media inside meshes that emit light."""
+        return [int(m) for m in np.unique(media.media_used) if m >= 0 and np.any(media.emission[m] > 0.0)]
+
+    @classmethod
+    def of(cls, media, scene):
+        """The scene's volume emitters, or None where no medium inside a mesh emits."""
+        if media is None or not cls.emitting_media(media):
+            return None
+        emitters = cls(media, scene)
+        return emitters if emitters.total_power > 0.0 else None
+
+    @property
+    def count(self) -> int:
+        return len(self.medium)
+
+    def sample(self, n: int, rng, share: float, n_total: int):
+        """n photons from the emitting media, chosen by power: origins, unit directions and
+        flux 4 pi L_e V / (share p_e n_total) (share: the probability that emission picked the
+        media rather than the light set)."""
+        emitter = np.minimum(np.searchsorted(self.cdf, rng.random(n), side="right"), self.count - 1).astype(np.int64)
+        origin = np.zeros((n, 3))
+        placed = np.zeros(n, np.bool_)
+        pending = np.arange(n, dtype=np.int64)
+        for _ in range(REJECTION_ROUNDS):
+            if len(pending) == 0:
+                break
+            candidates = np.empty((len(pending), 3))
+            MK.box_candidates(emitter[pending], self.lo, self.size, rng.random((len(pending), 3)), candidates)
+            MK.accept_inside(pending, emitter, self.medium, candidates, self.tracer.stacks_at(candidates), origin,
+                             placed)
+            pending = pending[~placed[pending]]
+        direction = uniform_sphere(rng.random((n, 2)))
+        prob = self.power[emitter] / self.total_power
+        flux = (4.0 * np.pi * self.volume[emitter] / (share * prob * n_total))[:, None] * self.emission[emitter]
+        flux[~placed] = 0.0
+        return origin, direction, flux

@@ -320,6 +320,34 @@ def stacks_from_balance(balance, world, stack):
                     e += 1
 
 
+@kernel
+def box_candidates(emitter, lo, size, u, out):
+    """Points uniform in the bounding boxes of emitting media (core.media.VolumeEmitters):
+    out[i] = lo[e] + u[i] size[e], e = emitter[i]."""
+    for i in range(len(emitter)):
+        e = emitter[i]
+        for c in range(3):
+            out[i, c] = lo[e, c] + u[i, c] * size[e, c]
+
+
+@kernel
+def accept_inside(pending, emitter, emitter_medium, candidates, stack, origin, placed):
+    """Rejection sampling's test (core.media.VolumeEmitters.sample): photon pending[i] takes
+    candidate i as its origin where the candidate's medium stack holds its emitter's medium.
+    Returns how many were placed."""
+    count = 0
+    for i in range(len(pending)):
+        m = emitter_medium[emitter[pending[i]]]
+        for j in range(stack.shape[1]):
+            if stack[i, j] == m:
+                p = pending[i]
+                origin[p, 0], origin[p, 1], origin[p, 2] = candidates[i, 0], candidates[i, 1], candidates[i, 2]
+                placed[p] = True
+                count += 1
+                break
+    return count
+
+
 def warm_up() -> None:
     """Compile (or load) every media kernel on one-element inputs."""
     rows = np.zeros(1, np.int64)
@@ -343,3 +371,5 @@ def warm_up() -> None:
     eval_phase(d, rows, d, np.full(1, 0.5), np.zeros(1))
     fluence_flux(rows, stack, table3, table3, table1, table3, one3, np.zeros((1, 3)))
     stacks_from_balance(np.zeros((1, 1), np.int32), 0, stack.copy())
+    box_candidates(rows, np.zeros((1, 3)), one3, np.full((1, 3), 0.5), np.zeros((1, 3)))
+    accept_inside(rows, rows, np.zeros(1, np.int64), np.zeros((1, 3)), stack, np.zeros((1, 3)), np.zeros(1, np.bool_))

@@ -49,7 +49,11 @@ sigma_s Tr / pdf, as the photon's does.  Keeping 1/sigma_s with the photon makes
 independent of the query point's coefficients (overlapping or neighbouring media).  Light from
 emitters at infinity (the world, the sun) does not cross infinite world fog (its transmittance
 is 0, as the path tracer's escaped rays and shadow rays find), so their photons are dropped
-when the world has a medium.
+when the world has a medium.  Emitting media inside meshes are emitters too (core.media.
+VolumeEmitters, emit ``volumes``): a photon starts uniform in the medium's volume with a
+uniform direction and flux 4 pi L_e V / (p_e N), its stack the medium it starts in, and flies
+as any other; light sampling has no such emitter, so its first interaction counts as a
+scattering already made (trace_photons ``emitted_in_volume``).
 
 Subsurface scattering (core.subsurface).  A photon stored on a material with subsurface is
 stored as on any other (it is the flux arriving there); its lobe choice then picks the
@@ -99,7 +103,7 @@ class EmissionPdfs:
 
 
 def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None = None, with_pdfs: bool = False,
-         aim=None, with_hidden: bool = False, with_infinite: bool = False):
+         aim=None, with_hidden: bool = False, with_infinite: bool = False, volumes=None):
     """n photons from the scene's emitters: origins, unit directions and flux (N,3).
     ``n_total`` is the number of emitted photons the flux is shared over (defaults to n).
     With ``with_pdfs`` an EmissionPdfs record comes fourth.  With ``with_hidden`` the
@@ -109,10 +113,17 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     emitters at infinity, are drawn towards the targets instead, and the flux carries
     p_emission / p_aimed (see core.projection).  With ``with_infinite`` a bool per photon
     comes after everything else: True for photons of emitters at infinity (the world and
-    sun lamps; trace_photons drops them in world fog)."""
+    sun lamps; trace_photons drops them in world fog).  With ``volumes`` (core.media.
+    VolumeEmitters, or None) the emitting media join the light set's emitters, chosen by
+    power as they are, and a bool per photon comes last: True for photons that start in a
+    medium (trace_photons' ``emitted_in_volume``)."""
     if aim is not None and with_pdfs:
         raise ValueError("aimed photons have no bidirectional emission pdfs")
     n_total = n if n_total is None else n_total
+    if volumes is not None:
+        if with_pdfs:
+            raise ValueError("photons from volume emission have no bidirectional emission pdfs")
+        return _emit_with_volumes(lights, volumes, n, rng, n_total, aim, with_hidden, with_infinite)
     o = np.zeros((n, 3))
     d = np.zeros((n, 3))
     flux = np.zeros((n, 3))
@@ -302,6 +313,28 @@ def emit(lights: LightSet, n: int, rng: np.random.Generator, n_total: int | None
     return (o, d, flux, EmissionPdfs(epdf * sel, ecos, delta, finite, emitter)) + hidden
 
 
+def _emit_with_volumes(lights, volumes, n, rng, n_total, aim, with_hidden, with_infinite):
+    """emit over the light set and the emitting media: each photon picks the media with
+    probability share = Phi_media / (Phi_lights + Phi_media), so a light-set photon's flux is
+    emit's divided by 1 - share and a medium photon's is VolumeEmitters.sample's (aimed
+    caustic photons: the media's are not aimed, their uniform directions keep their flux)."""
+    share = volumes.total_power / (lights.total_power + volumes.total_power)
+    n_volume = int(np.count_nonzero(rng.random(n) < share))
+    lit = emit(lights, n - n_volume, rng, n_total=n_total, aim=aim, with_hidden=with_hidden,
+               with_infinite=with_infinite)
+    o, d, flux = volumes.sample(n_volume, rng, share, n_total)
+    parts = [np.concatenate([lit[0], o]), np.concatenate([lit[1], d]),
+             np.concatenate([lit[2] / max(1.0 - share, 1e-300), flux])]
+    extra = lit[3:]
+    if with_hidden:
+        hidden = extra[0]
+        parts.append(None if hidden is None else np.concatenate([hidden, np.zeros(n_volume, np.uint8)]))
+    if with_infinite:
+        parts.append(np.concatenate([extra[-1], np.zeros(n_volume, bool)]))
+    parts.append(np.arange(n) >= n - n_volume)       # the media's photons come last
+    return tuple(parts)
+
+
 def _ratio(p_own, p_aim):
     """Importance weight p_emission / p_aimed of an aimed photon (0 where p_aimed is 0)."""
     return np.where(p_aim > 0.0, p_own / np.where(p_aim > 0.0, p_aim, 1.0), 0.0)
@@ -462,7 +495,8 @@ class VolumeBatch:
 
 
 def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = False, on_bounce=None,
-                  skip_direct: bool = False, hidden=None, flag_caustic: bool = False, volume=None, infinite=None):
+                  skip_direct: bool = False, hidden=None, flag_caustic: bool = False, volume=None, infinite=None,
+                  emitted_in_volume=None):
     """Trace a batch of photons.  Returns (global photons, caustic photons) as PhotonBatch;
     with ``flag_caustic`` the second is instead a bool per global photon, True for the L S+ D
     ones (those the caustic batch would copy apart: the lighting passes' Caustics).
@@ -474,7 +508,11 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
     In scenes with media (module docstring) photons fly through them; ``volume`` (a list)
     receives the VolumeBatch of the photons that scattered in a medium (with
     ``caustic_only``: the L S+ V ones, whose paths end there), and ``infinite`` (emit's
-    ``with_infinite``) marks the photons of emitters at infinity, dropped in world fog."""
+    ``with_infinite``) marks the photons of emitters at infinity, dropped in world fog.
+    ``emitted_in_volume`` (emit's last output with ``volumes``) marks photons that start in
+    an emitting medium: no light sample reaches such an emitter, so their first interaction
+    is stored even with ``skip_direct`` and counts as having scattered once (the volume
+    maps' "direct" photons are those light sampling stands in for)."""
     assert not (flag_caustic and caustic_only)
     mats = ctx.scene.materials
     accel = ctx.accel
@@ -488,8 +526,11 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             keep = np.nonzero(~np.asarray(infinite, bool))[0]
             o, d, flux, specular_so_far, tmax = o[keep], d[keep], flux[keep], specular_so_far[keep], tmax[keep]
             hidden = None if hidden is None else np.asarray(hidden)[keep]
+            emitted_in_volume = None if emitted_in_volume is None else np.asarray(emitted_in_volume)[keep]
         stack = media.stacks_at(o)
         bounces = np.zeros(len(o), np.int64)     # scatterings so far, surface or medium
+        if emitted_in_volume is not None:
+            bounces[emitted_in_volume] = 1
         no_emission = np.zeros((1, 3))           # photons gather no volume emission
     for depth in range(max_depth + 1):
         if len(o) == 0:
@@ -508,7 +549,7 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             if len(scat):
                 medium_next = _scatter_in_medium(media, scat, o, d, hits.t, flux, flux_out, prop.phase_g, stack,
                                                  bounces, specular_so_far, rng, depth, max_depth, caustic_only,
-                                                 skip_direct, volume)
+                                                 skip_direct, volume, emitted_in_volume)
         h = np.nonzero(hits.hit)[0]
         if len(h) == 0 and medium_next is None:
             break
@@ -516,7 +557,8 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
             surface_next = _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, depth,
                                                max_depth, hidden, caustic_only, skip_direct, flag_caustic,
                                                global_parts, caustic_parts, rng,
-                                               None if media is None else (flux_out, stack, bounces))
+                                               None if media is None else (flux_out, stack, bounces),
+                                               emitted_in_volume)
         else:
             surface_next = None
         parts = [x for x in (surface_next, medium_next) if x is not None and len(x[0])]
@@ -533,7 +575,7 @@ def trace_photons(ctx, o, d, flux, rng, max_depth: int, caustic_only: bool = Fal
 
 
 def _scatter_in_medium(media, scat, o, d, t, flux, flux_out, phase_g, stack, bounces, specular_so_far, rng, depth,
-                       max_depth, caustic_only, skip_direct, volume):
+                       max_depth, caustic_only, skip_direct, volume, emitted_in_volume=None):
     """Photons ``scat`` scattered in a medium at distance t: store them as volume photons
     (module docstring), then Russian roulette by the photon rule against the flux that left
     the last vertex, and a Henyey-Greenstein direction (f / pdf = 1, flux unchanged).  Returns
@@ -541,7 +583,7 @@ def _scatter_in_medium(media, scat, o, d, t, flux, flux_out, phase_g, stack, bou
     x = o[scat] + d[scat] * t[scat, None]
     store = specular_so_far[scat] if caustic_only else np.ones(len(scat), bool)
     if skip_direct and depth == 0:
-        store = np.zeros(len(scat), bool)
+        store = np.zeros(len(scat), bool) if emitted_in_volume is None else store & emitted_in_volume[scat]
     if volume is not None and np.any(store):
         rows = scat[store].astype(np.int64)
         stored = np.empty((len(rows), 3))
@@ -565,7 +607,8 @@ def _scatter_in_medium(media, scat, o, d, t, flux, flux_out, phase_g, stack, bou
 
 
 def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, depth, max_depth, hidden,
-                        caustic_only, skip_direct, flag_caustic, global_parts, caustic_parts, rng, medium):
+                        caustic_only, skip_direct, flag_caustic, global_parts, caustic_parts, rng, medium,
+                        emitted_in_volume=None):
     """Photons ``h`` reached a surface: store them where the BSDF is not delta, then the
     adjoint BSDF bounce with Russian roulette (core.path_kernels.continue_photons).  With
     ``medium`` (flux leaving the last vertex, stacks, bounces; scenes with media) the
@@ -590,7 +633,9 @@ def _scatter_on_surface(ctx, mats, accel, h, hits, o, d, flux, specular_so_far, 
     through = bsdf.rough_glass_only
     store = ~bsdf.delta_only & ~through
     if skip_direct and depth == 0:
-        store = np.zeros_like(store)
+        # Light sampling at the visible points stands in for the first hits, except those of
+        # photons from emitting media, which no light sample reaches.
+        store = np.zeros_like(store) if emitted_in_volume is None else store & emitted_in_volume[h]
     if np.any(store):
         # The normal is kept facing the side the photon arrived from, so the two sides
         # of a thin surface keep separate radiance.

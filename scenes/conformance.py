@@ -773,6 +773,18 @@ def fog_box(name):
 
 
 @case
+def fog_glowing(name):
+    # A box of glowing fog (Principled Volume emission, issue 19) beside the grey ball under
+    # the area lamp: the photon methods emit photons from it; lifted off the floor (no
+    # coplanar faces).
+    stage(name, grey_ball(name))
+    glow = volume_material("GlowingFog", "ShaderNodeVolumePrincipled", Color=(0.8, 0.8, 0.8), Density=0.6,
+                           Anisotropy=0.2, Absorption_Color=(0.7, 0.7, 0.7), Emission_Strength=4.0,
+                           Emission_Color=(1.0, 0.5, 0.2))
+    cube("GlowBox", (-0.8, -0.75, 0.02), (-0.3, -0.25, 0.52), glow)
+
+
+@case
 def murky_glass(name):
     water = volume_material("MurkyWater", "ShaderNodeVolumePrincipled", surface="ShaderNodeBsdfGlass",
                             Color=(0.7, 0.8, 0.9), Density=2.0, Anisotropy=0.5, Absorption_Color=(0.3, 0.6, 0.8))

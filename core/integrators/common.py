@@ -15,7 +15,7 @@ from ..bsdf import RADIANCE, visible_share
 from ..path_categories import lobe_split
 from .. import media_kernels as MK
 from .. import path_kernels as PK
-from ..media import MediumTracer
+from ..media import MediumTracer, VolumeEmitters
 from ..sampling import power_heuristic
 
 
@@ -154,10 +154,18 @@ class RenderContext:
         stats.warnings.extend(w for w in self.accel.warnings if w not in stats.warnings)
         # How many instances Embree traces as instances (0: every triangle flat, core.accel).
         stats.counters["embree_instances"] = self.accel.instances_traced
-        if self.lights.empty:
+        if self.lights.empty and not (self.media is not None and VolumeEmitters.emitting_media(self.media)):
             msg = "the scene has no lights (no lamps, emissive materials or world light): it renders black"
             if msg not in stats.warnings:
                 stats.warnings.append(msg)
+
+    @property
+    def volume_emitters(self):
+        """The emitting media inside meshes as photon emitters (core.media.VolumeEmitters),
+        or None; made at the first use (the photon methods')."""
+        if not hasattr(self, "_volume_emitters"):
+            self._volume_emitters = VolumeEmitters.of(self.media, self.scene)
+        return self._volume_emitters
 
     def surface(self, prim: np.ndarray, u: np.ndarray, v: np.ndarray, with_uv: bool = False):
         """Hit point, geometric normal, interpolated shading normal and material (and, with

@@ -15,7 +15,8 @@ continuation up to the first terminal (diffuse-like) vertex x, where the radianc
        + L_caustic (caustic map, cone filter)
        + L_indirect (final gathering: N BSDF-sampled rays; each follows specular bounces
          to its first non-delta hit y and reads the global map there -- L at y already
-         contains y's direct light, so gather rays collect no emission).
+         contains y's direct light, so gather rays collect no emission of surfaces or lamps;
+         emitting media: see below).
 
 Lamps hidden from some ray types (core.photons, module docstring): photons carry their
 lamp's bits to the first hit, where the global map keeps them for the direct photons (the
@@ -41,8 +42,18 @@ at y reads the whole global volume map there (direct photons included: at y the 
 y's direct light, as the surface global map does at a surface), one that reaches a surface
 reads the global map at its attenuated throughput.  The throughput at x (or y) carries
 sigma_s Tr / pdf and the map estimates int p L dw' (core.photons VolumeMap), so their product
-is the vertex's in-scattered share of the pixel.  Volume emission is not emitted as photons:
-pm refuses media that emit (core.integrators.make_integrator renders them with pt).
+is the vertex's in-scattered share of the pixel.
+Emitting media inside meshes emit photons (core.media.VolumeEmitters: uniform in the volume
+and on the sphere, by power with the lamps); light sampling has no such emitter, so their
+light is split as follows.  Along camera rays the medium's emission is added as pt adds it
+(core.media.MediumTracer.propagate).  At a surface vertex x the light that comes straight
+from the medium is the emission along the gather rays' first segments (x's direct light of
+the medium, in place of a light sample); after a delta bounce on a gather ray it is the
+caustic map's (L_V S+ D photons), and the global map at y carries the medium's light at y.
+At a medium vertex the photons of the emitting medium count as having scattered once (core.
+photons.trace_photons ``emitted_in_volume``), so the camera's volume map holds their first
+scattering, which no light sample stands in for.  The world's volume emission emits no
+photons (core.integrators.make_integrator renders it with pt), nor pm without final gathering.
 
 Subsurface scattering (core.subsurface, the path tracer's random walk).  A camera path whose
 lobe choice picks a subsurface lobe walks inside the mesh, and its exit x is a terminal
@@ -124,6 +135,15 @@ class PhotonMapper(Integrator):
         if self.media is not None and effects is not None:
             effects.enabled["volume_photons"] = ("photons stored where they scatter in media: volume radiance "
                                                  "estimate at the camera's medium vertices and the gather rays'")
+        # Emitting media inside meshes emit photons (core.media.VolumeEmitters); their light
+        # reaches the surfaces through the gather rays (their first segments' emission, then
+        # the global map), which light sampling does not stand in for.
+        self.volume_emitters = self.ctx.volume_emitters
+        if self.volume_emitters is not None:
+            self.indirect = True
+            if effects is not None:
+                effects.enabled["volume_emission_photons"] = ("photons emitted from the emitting media inside "
+                                                              "meshes, by power with the other emitters")
         if effects is not None:
             if possible and not self.caustics:
                 effects.enabled.pop("caustics", None)
@@ -150,11 +170,12 @@ class PhotonMapper(Integrator):
             self.poll()
             n = min(PHOTON_BATCH, count - lo)
             emitted = emit(self.ctx.lights, n, rng, n_total=count, aim=self.aim if caustic_only else None,
-                           with_hidden=True, with_infinite=media)
+                           with_hidden=True, with_infinite=media, volumes=self.volume_emitters)
             o, d, flux, hidden = emitted[:4]
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth),
                                  caustic_only=caustic_only, hidden=hidden, volume=parts_v if media else None,
-                                 infinite=emitted[4] if media else None)
+                                 infinite=emitted[4] if media else None,
+                                 emitted_in_volume=emitted[5] if self.volume_emitters is not None else None)
             parts_g.append(g)
             parts_c.append(c)
         return PhotonBatch.concat(parts_g), PhotonBatch.concat(parts_c), VolumeBatch.concat(parts_v)
@@ -343,7 +364,7 @@ class PhotonMapper(Integrator):
                         on_medium=in_medium if volume is not None else None, terminal_walks=True)
         return radiance + out[0]
 
-    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None):
+    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None, emission_out=None):
         """Gather rays (``rays`` per point) sampled from ``bsdf``, followed through delta
         bounces to their first non-delta hit.  Yields per bounce (owner and distance of the
         rays that hit, then for those stopping at a non-delta surface: owner, throughput
@@ -352,7 +373,8 @@ class PhotonMapper(Integrator):
         rays that scattered in a medium: (owner, throughput, position, direction, anisotropy),
         else None; and whether the stopping rays are subsurface walks' exits, yielded after
         their bounce with no hits of their own).  ``stack``: the points' medium stacks, in
-        scenes with media."""
+        scenes with media; ``emission_out`` (per point, as final_gather's sum; scenes with
+        emitting media) receives the volume emission along the rays' first segments."""
         ctx = self.ctx
         media = ctx.media if stack is not None else None
         mats = self.scene.materials
@@ -368,15 +390,24 @@ class PhotonMapper(Integrator):
             ray_stack = stack[owner]
             kept = np.nonzero(ok)[0]
             media.cross_bounces(ray_stack, np.arange(len(owner)), sub.mat[kept], ng[owner], sub.wo[kept], d)
-            no_emission = np.zeros((1, 3))      # gather rays collect no emission (module docstring)
-        for _ in range(GATHER_SPECULAR_DEPTH):
+            no_emission = np.zeros((1, 3))      # gather rays collect no surface emission (module docstring)
+        for bounce in range(GATHER_SPECULAR_DEPTH):
             if len(owner) == 0:
                 break
             hits = ctx.accel.intersect(o, d)
             scattered = None
             if media is not None:
-                prop = media.propagate(o, d, np.inf, hits, ray_stack, beta, np.zeros(len(o), np.int64), no_emission,
-                                       rng)
+                if bounce == 0 and emission_out is not None:
+                    # The volume emission along the first segment is the light x receives
+                    # from emitting media directly (module docstring); after a delta bounce
+                    # it is the caustic map's.
+                    emitted = np.zeros((len(o), 3))
+                    prop = media.propagate(o, d, np.inf, hits, ray_stack, beta, np.arange(len(o), dtype=np.int64),
+                                           emitted, rng)
+                    np.add.at(emission_out, owner, split * emitted[:, None, :] if lobes else emitted)
+                else:
+                    prop = media.propagate(o, d, np.inf, hits, ray_stack, beta, np.zeros(len(o), np.int64),
+                                           no_emission, rng)
                 hits, beta = prop.hits, prop.beta
                 m = np.nonzero(prop.scattered)[0]
                 if len(m):
@@ -433,7 +464,9 @@ class PhotonMapper(Integrator):
         walkers = subsurface.walked_materials(self.scene.materials)
         inverse_distance = np.zeros(len(p))
         for bounce, (hit_owner, hit_t, owner, beta, y, by, split, scattered, exits) in enumerate(
-                self.gather_paths(bsdf, p, ng, rng, rays, lobes, stack=stack if volume is not None else None)):
+                self.gather_paths(bsdf, p, ng, rng, rays, lobes, stack=stack if volume is not None else None,
+                                  emission_out=out if volume is not None and self.volume_emitters is not None
+                                  else None)):
             if bounce == 0:
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if scattered is not None:

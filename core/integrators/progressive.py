@@ -49,6 +49,12 @@ r_{i+1}^d = r_i^d (i + alpha) / (i + 1), d = 3 for point queries in a volume).  
 that global schedule in 3D: r_v,i^3 = r_v,1^3 Gamma(i + alpha) / (Gamma(1 + alpha) Gamma(i + 1)),
 as SmallUPBP's PP3D radius r_0 i^((alpha - 1) / 3).  The medium points' initial radius is
 probed as the surfaces' (the median distance to the 8th nearest volume photon), on its own.
+Emitting media inside meshes emit photons (core.media.VolumeEmitters: uniform in the volume
+and on the sphere, chosen by power with the lamps).  No light sample reaches such an emitter,
+so those photons are stored from their first interaction on, surface or medium
+(core.photons.trace_photons ``emitted_in_volume``), and the visible points' light samples keep
+the other emitters' direct light; the volume emission a camera ray passes through is added
+along it (core.media.MediumTracer.propagate) and is no photon's.
 
 Subsurface scattering (core.subsurface), as in pm: a camera path whose lobe choice picks a
 subsurface lobe random-walks inside the mesh (camera_walk ``terminal_walks``), and where it
@@ -193,7 +199,13 @@ class ProgressivePhotonMapper(Integrator):
         if self.media is not None and effects is not None:
             effects.enabled["volume_photons"] = ("photons stored where they scatter in media: gathered inside "
                                                  "the spheres of the camera paths' medium visible points")
+            # Emitting media inside meshes emit photons (core.media.VolumeEmitters), stored
+            # from their first interaction on (module docstring).
+            if self.ctx.volume_emitters is not None:
+                effects.enabled["volume_emission_photons"] = ("photons emitted from the emitting media inside "
+                                                              "meshes, by power with the other emitters")
             stats.effects = effects.as_dict()
+        self.volume_emitters = self.ctx.volume_emitters
         self.name = mode
         self.mode = mode
         # pppm's passes are estimates of their own (radius from the pass index, r_1 from a
@@ -325,12 +337,15 @@ class ProgressivePhotonMapper(Integrator):
             self.poll()
             rng = rng_for(self.settings.seed, *stream, b)
             media = self.media is not None
-            emitted = emit(self.ctx.lights, sizes[b], rng, n_total=1, with_hidden=True, with_infinite=media)
+            volumes = self.volume_emitters
+            emitted = emit(self.ctx.lights, sizes[b], rng, n_total=1, with_hidden=True, with_infinite=media,
+                           volumes=volumes)
             o, d, flux, hidden = emitted[:4]
             volume = [] if media else None
             g, c = trace_photons(self.ctx, o, d, flux, rng, int(self.settings.photon_max_depth), skip_direct=True,
                                  hidden=hidden, flag_caustic=caustic, volume=volume,
-                                 infinite=emitted[4] if media else None)
+                                 infinite=emitted[4] if media else None,
+                                 emitted_in_volume=emitted[5] if volumes is not None else None)
             return g, c if caustic else None, VolumeBatch.concat(volume) if media else None
 
         return sizes, photon_batch

@@ -86,11 +86,11 @@ CASES = [
     "image_missing", "normal_map", "normal_map_glossy", "normal_map_principled", "bump", "light_point_radius", "light_point_sphere", "light_point_soft_10cm", "light_point_soft_30cm", "light_spot_soft", "light_spot_blend", "light_sun_angle", "light_area_disk",
     "light_area_ellipse", "light_area_rectangle", "light_hidden_diffuse", "light_hidden_glossy", "light_hidden_transmission", "light_emissive_mesh", "world_color", "world_hdri",
     "user_scene",
-    "fog_world", "fog_box", "murky_glass", "absorber",
+    "fog_world", "fog_box", "fog_glowing", "murky_glass", "absorber",
 ]
 # Cycles' recipe keeps single scattering in volumes (volume_bounces 0, tests/references.py);
 # Kaustika's max_depth counts scattering in media as bounces, as Cycles' max_bounces does.
-MEDIA_CASES = {"fog_world", "fog_box", "murky_glass", "absorber"}
+MEDIA_CASES = {"fog_world", "fog_box", "fog_glowing", "murky_glass", "absorber"}
 CASE_OVERRIDES = {c: {"volume_bounces": 12} for c in MEDIA_CASES}
 
 
@@ -201,8 +201,10 @@ def test_bump_is_exported(conformance_scenes, bpy_session):
 # of its sphere (core.photons.open_sphere_fraction): fog_world +0.01 % (relMSE 1.08x noise),
 # fog_box +0.42 % (1.01x), murky_glass +0.42 % (1.16x), absorber +0.05 % (1.06x); over the
 # whole sphere they read -0.89, -1.37 (the fog's box is a boundary the spheres cross), -0.56
-# and -0.02 %.
-PM_MEDIA_CASES = ("fog_world", "fog_box", "murky_glass", "absorber")
+# and -0.02 %.  fog_glowing (a box of glowing fog: photons from volume emission, issue 19)
+# +0.15 % (z = +2.5, relMSE 1.85x noise: the volume estimates' blur at the box's bright
+# edges); pt reads +0.00 % (1.04x), sppm +0.22 % (0.99x).
+PM_MEDIA_CASES = ("fog_world", "fog_box", "fog_glowing", "murky_glass", "absorber")
 PM_PASSES = 8
 PM_SAMPLES_PER_PASS = 8
 

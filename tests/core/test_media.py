@@ -127,8 +127,9 @@ def test_extreme_media_stay_finite(row, algorithm):
 
 def test_photon_algorithms_fall_back_to_pt_with_a_warning():
     """pm and the progressive photon mappers carry light through media
-    (tests/core/test_media_photons.py); the bidirectional algorithms, and the photon methods in
-    a medium that emits (no volume emission photons), render with pt."""
+    (tests/core/test_media_photons.py), also media inside meshes that emit; the bidirectional
+    algorithms, the photon methods in world fog that emits (no photons from the world's volume
+    emission) and pm without final gathering beside an emitting medium render with pt."""
     scene = fog_cornell(1.0, size=8)
     img, stats = run(scene, passes=1, algorithm="vcm")
     assert stats.algorithm == "pt"
@@ -143,7 +144,14 @@ def test_photon_algorithms_fall_back_to_pt_with_a_warning():
         glowing.media = Media.from_rows([dict(sigma_s=(0.5,) * 3, emission=(0.2, 0.1, 0.0))])
         _, stats = run(glowing, passes=1, algorithm=algorithm)
         assert stats.algorithm == "pt"
-        assert any("volume emission" in w and algorithm in w for w in stats.warnings), stats.warnings
+        assert any("world's volume emission" in w and algorithm in w for w in stats.warnings), stats.warnings
+    from test_media_photons import glowing_fog_box
+    for algorithm in ("pm", "ppm", "sppm", "pppm"):
+        _, stats = run(glowing_fog_box(size=8), passes=1, algorithm=algorithm, global_photons=5000,
+                       caustic_photons=5000, photons_per_pass=5000)
+        assert stats.algorithm == algorithm and not stats.warnings, (algorithm, stats.warnings)
+    _, stats = run(glowing_fog_box(size=8), passes=1, algorithm="pm", final_gather_rays=0)
+    assert stats.algorithm == "pt" and any("final_gather_rays = 0" in w for w in stats.warnings), stats.warnings
 
 
 @pytest.mark.parametrize("algorithm", ["pm", "sppm"])

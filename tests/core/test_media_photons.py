@@ -11,6 +11,9 @@ Christensen 1998) against answers known exactly and against the path tracer.
   (all light in the medium arrives through the glass: L S+ V, the volume caustic map).
 * sppm and pppm (medium visible points gathering volume photons, core.integrators.progressive)
   agree with pt in the fog-filled Cornell box, and keep the white medium's furnace at 1.
+* Volume emission (issue 19): a box of glowing fog emits photons (core.media.VolumeEmitters,
+  uniform in the volume, 4 pi L_e V in all); pm and sppm agree with pt over the image, the
+  fog seen directly and the walls it lights, beside the lamp and with the fog alone.
 
 pm's photon maps are shared by every pixel of a pass, so its noise is correlated across
 pixels: the spread of independent renders (seeds) gives its standard error, not the pixels.
@@ -18,12 +21,13 @@ pixels: the spread of independent renders (seeds) gives its standard error, not 
 import numpy as np
 import pytest
 
+from kaustika.core.integrators.common import RenderContext
 from kaustika.core.photons import VolumeBatch, VolumeMap
-from kaustika.core.render import render
-from kaustika.core.scene import LIGHT_POINT, Camera, Lights, Materials, Scene
+from kaustika.core.render import RenderStats, render
+from kaustika.core.scene import LIGHT_POINT, Camera, Geometry, Lights, Materials, Scene
 from kaustika.core.settings import RenderSettings
 
-from builders import box, geometry, look_at, quad
+from builders import box, cornell_scene, geometry, look_at, quad, sphere
 from test_media import black_furnace, fog_cornell, with_medium
 
 
@@ -195,7 +199,6 @@ def test_sppm_matches_pt_in_a_glass_box_of_fog():
 def glass_ball_in_fog(size=8):
     """A glass ball under a point lamp in world fog: light focused into open fog (the
     volumetric caustic of scenes/fog_caustic.blend, issue 19)."""
-    from builders import sphere
     parts = [(quad((-4, -4, 0), (8, 0, 0), (0, 8, 0)), 0), (sphere((0, 0, 1.0), 0.5), 1)]
     mats = Materials.from_rows([dict(name="floor"), dict(name="glass", transmission=1.0, ior=1.5, roughness=0.0)])
     lights = Lights.from_rows([dict(kind=LIGHT_POINT, position=(0.0, 0.0, 3.0), intensity=(50.0,) * 3)])
@@ -219,3 +222,108 @@ def test_auto_picks_pm_for_light_focused_into_the_worlds_fog():
     assert stats.algorithm == "pt" and "volume_caustics" in stats.effects["skipped"], stats.effects
     _, stats = run(fog_cornell(1.0, size=8), algorithm="auto", passes=1)
     assert stats.algorithm == "pt"
+
+
+# -- volume emission (issue 19) -------------------------------------------------------------------
+
+GLOWING_FOG = dict(sigma_s=(1.0, 1.5, 2.0), sigma_a=(0.5,) * 3, g=0.3, emission=(6.0, 3.0, 1.5))
+
+
+def glowing_fog_box(lamp=0.25, size=12, shape=None, walls=None):
+    """The Cornell box with a box of glowing fog (Principled Volume emission, a boundary-only
+    material) standing on the floor beside the tall box, its lamp at ``lamp`` times its power
+    (0: none, the fog its only light).  ``shape``: other closed triangles for the fog;
+    ``walls``: a base colour for the walls and boxes."""
+    scene = cornell_scene(size=size)
+    fog = geometry([(shape if shape is not None else box((0.12, 0.3, 0.0), (0.45, 0.6, 0.5)), 3)])
+    g = scene.geometry
+    scene.geometry = Geometry(vertices=np.concatenate([g.vertices, fog.vertices]),
+                              normals=np.concatenate([g.normals, fog.normals]),
+                              uvs=np.concatenate([g.uvs, fog.uvs]), material=np.concatenate([g.material, fog.material]))
+    colours = [(0.73, 0.73, 0.73), (0.65, 0.05, 0.05), (0.12, 0.45, 0.15)] if walls is None else [walls] * 3
+    scene.materials = Materials.from_rows([dict(name=n, base_color=c, specular=0.0)
+                                           for n, c in zip(("white", "red", "green"), colours)]
+                                          + [dict(name="glowing fog")])
+    scene.lights = Lights.from_rows([]) if lamp == 0 else scene.lights
+    scene.lights.intensity = scene.lights.intensity * lamp
+    return with_medium(scene, 3, GLOWING_FOG, null=True)
+
+
+def test_volume_emitters_start_photons_inside_with_the_mediums_power():
+    """A ball of glowing fog: photons start inside it (rejection sampling in its bounding box),
+    each with flux 4 pi L_e V / N, V the mesh's volume (the divergence theorem)."""
+    centre, radius = np.array([0.3, 0.45, 0.25]), 0.2
+    scene = glowing_fog_box(shape=sphere(centre, radius))
+    ctx = RenderContext(scene, RenderStats())
+    emitters = ctx.volume_emitters
+    assert emitters is not None and emitters.count == 1
+    v = emitters.volume[0]
+    assert 0.97 * (4 / 3) * np.pi * radius ** 3 < v < (4 / 3) * np.pi * radius ** 3     # the inscribed polyhedron
+    n = 20_000
+    o, d, flux = emitters.sample(n, np.random.default_rng(3), share=1.0, n_total=n)
+    assert np.all(np.linalg.norm(o - centre, axis=1) < radius)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0) and np.all(np.abs(d.mean(axis=0)) < 0.03)
+    assert np.allclose(flux.sum(axis=0), 4 * np.pi * v * np.array(GLOWING_FOG["emission"]))
+    # Uniform in the volume: the mean squared distance from the centre is 3/5 r^2 (s.e. 0.6 %).
+    assert abs(np.mean(np.sum((o - centre) ** 2, axis=1)) / (0.6 * radius ** 2) - 1.0) < 0.03
+
+
+def fog_seen_directly():
+    """The pixels whose camera ray passes through the glowing fog (its emission alone, the
+    walls black, no bounce)."""
+    img, _ = run(glowing_fog_box(lamp=0, walls=(0.0, 0.0, 0.0)), algorithm="pt", passes=1, max_depth=0)
+    return img[..., :3].reshape(-1, 3).sum(axis=1) > 0.0
+
+
+def lit_glowing_fog_box():
+    return glowing_fog_box(lamp=0.25)
+
+
+def dark_glowing_fog_box():
+    return glowing_fog_box(lamp=0.0)
+
+
+_PT_IMAGES = {}
+
+
+def pt_images(make):
+    """pt's pixels (two seeds of 512 passes) of scene ``make``, kept for the next test."""
+    if make.__name__ not in _PT_IMAGES:
+        _PT_IMAGES[make.__name__] = [run(make(), algorithm="pt", passes=512, seed=s)[0][..., :3].reshape(-1, 3)
+                                     for s in (1, 2)]
+    return _PT_IMAGES[make.__name__]
+
+
+@pytest.mark.parametrize("make,algorithm,kw", [
+    (lit_glowing_fog_box, "pm", dict(passes=4, global_photons=40_000)),
+    (lit_glowing_fog_box, "sppm", dict(passes=8, photons_per_pass=50_000)),
+    (dark_glowing_fog_box, "pm", dict(passes=2, global_photons=40_000))])
+def test_photon_methods_match_pt_with_a_box_of_glowing_fog(make, algorithm, kw):
+    """Photons emitted from the glowing fog (core.media.VolumeEmitters), chosen by power with
+    the lamp (or alone, the lamp off), against pt over the image, the fog seen directly (its
+    emission along the camera rays plus its in-scattered light) and the walls it lights (pm:
+    the gather rays' first segments and the global map; sppm: photons from their first hit)."""
+    seen = fog_seen_directly()
+    assert 10 < seen.sum() < len(seen) - 10
+    regions = dict(image=np.ones(len(seen), bool), fog=seen, walls=~seen)
+    pt = pt_images(make)
+    own, stats = [], None
+    for seed in range(4):
+        img, stats = run(make(), algorithm=algorithm, seed=seed, **kw)
+        own.append(img[..., :3].reshape(-1, 3))
+    assert stats.algorithm == algorithm and not stats.warnings, stats.warnings
+    assert "volume_emission_photons" in stats.effects["enabled"]
+    for name, r in regions.items():
+        pt_mean = (pt[0][r] + pt[1][r]).mean(axis=0) / 2
+        pt_se = (pt[0][r] - pt[1][r]).std(axis=0) / (2 * np.sqrt(r.sum()))
+        means = np.array([o[r].mean(axis=0) for o in own])
+        mean, se = means.mean(axis=0), np.sqrt(means.var(axis=0, ddof=1) / len(means) + pt_se ** 2)
+        print(algorithm, name, mean, "pt", pt_mean, "rel", (mean - pt_mean) / pt_mean, "z", (mean - pt_mean) / se)
+        # Measured (4 seeds, per channel, image / fog / walls): lit, pm +0.2 -0.2 -0.2 / +0.4 +0.2
+        # +0.6 / +0.0 -0.3 -0.5 %, sppm -0.1 -0.6 -1.0 / +1.0 -0.3 -1.7 (z -2.2) / -0.8 -0.7 -0.7 %;
+        # dark (pm, 2 passes), fog -1.3 -1.4 -1.3 / walls +2.1 +2.0 +1.9 % (z < 1.1; at 4 passes
+        # image -0.3 -0.8 -0.8 / -0.8 -1.1 -1.0 / +0.5 -0.2 -0.4 %); |z| < 1.4 elsewhere.  With
+        # the emission left out of the gather rays the walls of the dark box read -23 -29 -30 %
+        # (pm, one seed).
+        # Allowed as the fog box's: 1.5 %.
+        assert np.all(np.abs(mean - pt_mean) < 4 * se + 0.015 * pt_mean), (name, mean, pt_mean, se)
