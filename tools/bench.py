@@ -1220,15 +1220,17 @@ def section_media(budget: float, quick: bool) -> list[str]:
 
 
 def section_subsurface(budget: float, quick: bool) -> list[str]:
-    """Issue 19's subsurface rows: Kaustika pt's random walk (core.subsurface) beside Cycles'
-    Random Walk at equal time, on the conformance suite's wax scenes at RES (built by the
-    suite: scenes/conformance.py)."""
+    """Issue 19's subsurface rows: Kaustika's random walks (core.subsurface) in pt, pm and sppm
+    beside Cycles' Random Walk at equal time, on the conformance suite's wax scenes at RES
+    (built by the suite: scenes/conformance.py)."""
+    algorithms = ("pt", "pm", "sppm")
     lines = ["The conformance suite's `principled_subsurface` (a translucent wax Principled ball: Random Walk, "
              "Radius (1, 0.6, 0.3), Scale 1, roughness 0.4) and `subsurface_slab` (a 4 cm wax slab, Scale 0.5, "
              "lit from behind only, so its camera side shows what the walks carry through), rendered at "
              f"{RES[0]}x{RES[1]}. Issue 19's goal: within 3 % of Cycles' Random Walk in the mean and within "
-             "2x Cycles' relMSE at equal time. Only `pt` walks; the other algorithms render subsurface as "
-             "diffuse.", ""]
+             "2x Cycles' relMSE at equal time. pt and the photon mappers walk (pm and sppm shown: their "
+             "camera paths end at the walk's exit, photons walk too); lt, bpt, bpm and vcm render subsurface "
+             "as diffuse.", ""]
     import subprocess
     import references as R
     # The suite's scenes, built as its conftest builds them (skipped when up to date).
@@ -1236,11 +1238,12 @@ def section_subsurface(budget: float, quick: bool) -> list[str]:
                     os.path.join(R.scenes_dir(), "conformance")], check=True, stdout=subprocess.DEVNULL)
     for scene in ("principled_subsurface", "subsurface_slab"):
         lines += [f"### `{scene}`", ""]
-        table, out = equal_time(f"conformance/{scene}", ("pt",), budget, 1024 if quick else 4096)
+        table, out = equal_time(f"conformance/{scene}", algorithms, budget, 1024 if quick else 4096)
         lines += table
-        ratio = out["pt"]
-        lines.append(f"- **pt / Cycles relMSE at equal time: {ratio:.3g}** (goal <= 2: "
-                     f"**{'met' if ratio <= 2.0 else 'NOT met'}**)")
+        best = min(algorithms, key=lambda a: out[a])
+        lines.append("- relMSE / Cycles at equal time: " + ", ".join(f"{a} {out[a]:.3g}" for a in algorithms))
+        lines.append(f"- **best ({best}) / Cycles relMSE at equal time: {out[best]:.3g}** (goal <= 2: "
+                     f"**{'met' if out[best] <= 2.0 else 'NOT met'}**)")
         lines.append("")
     return lines
 
