@@ -88,7 +88,8 @@ SETTINGS: tuple[Setting, ...] = (
             "applied by sppm and ppm, whose photon estimate cannot be split", 0.0, 1e6, 0.1),
     Setting("seed", int, 0, "Seed", "Random seed; the same seed gives the same image", 0, 2**31 - 1),
     Setting("samples_per_pass", int, 1, "Samples per Pass",
-            "Camera samples per pixel in each pass", 1, 4096, 64),
+            "Camera samples per pixel in each pass (ppm: its visible points per pixel, from its one "
+            "camera pass)", 1, 4096, 64),
     Setting("max_depth", int, 12, "Max Bounces",
             "Maximum number of bounces of a path (as Cycles' Total bounces)", 0, 1024, 64),
     Setting("processes", int, 0, "Processes",

@@ -36,7 +36,7 @@ _MERGING = _CONNECTING + ("radius_factor", "vcm_alpha")
 ALGORITHM_SETTINGS = {
     "pt": ("samples_per_pass",),
     "pm": ("samples_per_pass",) + _PHOTON_MAPPING,
-    "sppm": _PROGRESSIVE, "ppm": _PROGRESSIVE, "pppm": _PROGRESSIVE,
+    "sppm": _PROGRESSIVE, "ppm": ("samples_per_pass",) + _PROGRESSIVE, "pppm": _PROGRESSIVE,
     "bpt": _CONNECTING, "lt": _CONNECTING,
     "vcm": _MERGING, "bpm": _MERGING,
 }

@@ -9,7 +9,11 @@ ppm  (Hachisuka, Ogaki, Jensen 2008): visible points from one camera pass, kept 
      each keeps radius R, photon count N and flux tau; after a photon pass that put M
      photons (flux Phi_M, weighted by f at the point) inside R:
          N' = N + alpha M,   R' = R sqrt((N + alpha M) / (N + M)),   tau' = (tau + Phi_M) R'^2 / R^2
-     and the pixel reads L = tau / (N_e pi R^2) (plus its sampled direct light).
+     and the point reads L = tau / (N_e pi R^2) (plus its sampled direct light).  That camera
+     pass traces ``samples_per_pass`` paths per pixel (the paper's hit points, several per
+     pixel): each visible point keeps its own statistics, and the pixel reads their average
+     (its camera paths', e.g. its subsurface walks', noise falls with their number, never with
+     the passes).
 sppm (Hachisuka & Jensen 2009): the same statistics per pixel, but new visible points every
      pass (anti-aliasing, glossy surfaces and depth of field converge too).
 pppm (Knaus & Zwicker 2011, "Progressive photon mapping: a probabilistic approach"): one
@@ -218,14 +222,20 @@ class ProgressivePhotonMapper(Integrator):
             self.threads = process_count(settings.processes)
         self.alpha = float(settings.alpha)
         self.photons_per_pass = int(settings.photons_per_pass)
-        self.N = np.zeros(self.npix)
-        self.tau = np.zeros((self.npix, 3))
+        # ppm's visible points per pixel (module docstring); sppm and pppm trace one camera
+        # path per pixel and pass.  Their statistics are kept per point: row r of the
+        # per-point arrays is pixel r // per_pixel's.
+        self.per_pixel = max(1, int(settings.samples_per_pass)) if mode == "ppm" else 1
+        self.npoints = self.npix * self.per_pixel
+        self.point_pixel = np.arange(self.npoints, dtype=np.int64) // self.per_pixel
+        self.N = np.zeros(self.npoints)
+        self.tau = np.zeros((self.npoints, 3))
         self.R = None
         self.emitted = 0
         self.r1 = None
-        # The medium visible points' statistics per pixel (module docstring), in media only.
-        self.Nv = np.zeros(self.npix)
-        self.tau_v = np.zeros((self.npix, 3))
+        # The medium visible points' statistics per pixel (ppm: per point; module docstring), in media only.
+        self.Nv = np.zeros(self.npoints)
+        self.tau_v = np.zeros((self.npoints, 3))
         self.Rv = None
         self.r1_volume = None
         self.fixed = None          # ppm: the visible points and walk radiance of pass 0
@@ -242,21 +252,23 @@ class ProgressivePhotonMapper(Integrator):
 
     # -- pieces ---------------------------------------------------------------------------------
     def _camera_pass(self, *stream, lobes=False):
-        """Visible points for every pixel (one camera sample each) and the radiance the
-        walk gathered on the way (emission, glossy vertices).  Chunks of pixels run on the
-        integrator's threads, each with its own random stream rng_for(seed, *stream, chunk).
+        """Visible points for every pixel (one camera sample each; ppm: ``per_pixel``, the
+        points' ``pixel`` the row of the per-point statistics, point_pixel maps it to the
+        film's) and the radiance the walk gathered on the way (emission, glossy vertices),
+        per point.  Chunks of points run on the integrator's threads, each with its own
+        random stream rng_for(seed, *stream, chunk).
         With ``lobes`` (the lighting passes) the radiance is in core.path_categories' slots
         and the image's PathCategories comes third (else None).  Fourth come the medium
         visible points (MediumPoints; none without media): the paths that ended in a medium."""
         slots = SLOTS if lobes else 1
-        radiance = np.zeros((self.npix * slots, 3))
-        image = PathCategories(self.npix) if lobes else None
-        starts = range(0, self.npix, self.CHUNK)
+        radiance = np.zeros((self.npoints * slots, 3))
+        image = PathCategories(self.npoints) if lobes else None
+        starts = range(0, self.npoints, self.CHUNK)
 
         def camera_chunk(index):
             self.poll()
             lo = starts[index]
-            pixels = np.arange(lo, min(lo + self.CHUNK, self.npix), dtype=np.int64)
+            pixels = np.arange(lo, min(lo + self.CHUNK, self.npoints), dtype=np.int64)
             parts, medium_parts = [], []
             categories = PathCategories(len(pixels)) if lobes else None
 
@@ -273,7 +285,7 @@ class ProgressivePhotonMapper(Integrator):
                 medium_parts.append(dict(pixel=pixels[rows], p=x, d=d, g=g, beta=beta))
 
             rng = rng_for(self.settings.seed, *stream, index)
-            walked = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
+            walked = walk(self.ctx, self.settings, self.point_pixel[pixels], rng, terminal, categories=categories,
                           on_medium=in_medium if self.media is not None else None, terminal_walks=True)
             return (parts, medium_parts), walked, categories
 
@@ -296,9 +308,9 @@ class ProgressivePhotonMapper(Integrator):
     def _direct(self, vps, *stream, lobes=False):
         """Direct light at the visible points (light sampling, weight 1: photons skip it),
         chunks of them on the integrator's threads, each with rng_for(seed, *stream, chunk).
-        Per pixel (npix, 3); with ``lobes`` per visible point and lobe, without its
+        Per point row (npoints, 3); with ``lobes`` per visible point and lobe, without its
         throughput (len(vps), 3 lobes, 3), for PathCategories.add_terminal."""
-        out = np.zeros((len(vps), 3, 3) if lobes else (self.npix, 3))
+        out = np.zeros((len(vps), 3, 3) if lobes else (self.npoints, 3))
         if len(vps) == 0:
             return out
         starts = range(0, len(vps), self.CHUNK)
@@ -444,6 +456,12 @@ class ProgressivePhotonMapper(Integrator):
 
         return median_kth(photons.position, vps.p), median_kth(volume.position, mvps.p) if volume is not None else cap
 
+    def _per_pixel_mean(self, rows):
+        """Per-point-row values (npoints, ...) averaged to their pixels' (npix, ...)."""
+        if self.per_pixel == 1:
+            return rows
+        return rows.reshape((self.npix, self.per_pixel) + rows.shape[1:]).mean(axis=1)
+
     def _kept_counts(self, n_old, m):
         """PPM's statistics after M new photons: N' = N + alpha M and the ratio
         (N + alpha M) / (N + M) (1 where none came), R'^d / R^d for a d-dimensional estimate."""
@@ -460,8 +478,8 @@ class ProgressivePhotonMapper(Integrator):
             self.r1, self.r1_volume = max(r1, self.r_floor), max(r1_volume, self.r_floor)
             st.add_time("radius_probe", time.perf_counter() - t0)
         if self.R is None:
-            self.R = np.full(self.npix, self.r1)
-            self.Rv = np.full(self.npix, self.r1_volume)
+            self.R = np.full(self.npoints, self.r1)
+            self.Rv = np.full(self.npoints, self.r1_volume)
             st.counters["initial_radius"] = self.r1
             if self.media is not None:
                 st.counters["initial_radius_volume"] = self.r1_volume
@@ -529,24 +547,27 @@ class ProgressivePhotonMapper(Integrator):
         st.add_time("gathering", seconds[0])
         self.emitted += self.photons_per_pass
 
-        # Per-pixel flux of this pass (one visible point per pixel at most).
-        pix_flux = np.zeros((self.npix, 3))
-        pix_count = np.zeros(self.npix)
+        # Per-point-row flux of this pass (one visible point per row at most: per pixel, ppm's
+        # per_pixel rows a pixel).
+        n = self.npoints
+        pix_flux = np.zeros((n, 3))
+        pix_count = np.zeros(n)
         if len(vps):
             weighted = vps.beta * (flux.sum(axis=1) if lobes else flux)
             for c in range(3):
-                pix_flux[:, c] = np.bincount(vps.pixel, weights=weighted[:, c], minlength=self.npix)
-            pix_count = np.bincount(vps.pixel, weights=count, minlength=self.npix)
+                pix_flux[:, c] = np.bincount(vps.pixel, weights=weighted[:, c], minlength=n)
+            pix_count = np.bincount(vps.pixel, weights=count, minlength=n)
         # The medium points' (module docstring): their photons, weighted by their throughput.
-        pix_flux_v = np.zeros((self.npix, 3))
-        pix_count_v = np.zeros(self.npix)
+        pix_flux_v = np.zeros((n, 3))
+        pix_count_v = np.zeros(n)
         if len(mvps):
             weighted = mvps.beta * flux_v
             for c in range(3):
-                pix_flux_v[:, c] = np.bincount(mvps.pixel, weights=weighted[:, c], minlength=self.npix)
-            pix_count_v = np.bincount(mvps.pixel, weights=count_v, minlength=self.npix)
+                pix_flux_v[:, c] = np.bincount(mvps.pixel, weights=weighted[:, c], minlength=n)
+            pix_count_v = np.bincount(mvps.pixel, weights=count_v, minlength=n)
 
-        pixels = np.arange(self.npix)
+        # Each row's walk and direct light is one sample of its pixel's.
+        pixels = self.point_pixel
         if self.mode == "pppm":
             area = np.pi * radius[0] ** 2 if len(vps) else 1.0
             if lobes:
@@ -572,7 +593,7 @@ class ProgressivePhotonMapper(Integrator):
             self.tau = (self.tau + pix_flux) * ratio[:, None]
             self.N = n_new
             self.R = r_new
-            film.progressive = self.tau / (self.emitted * np.pi * self.R ** 2)[:, None]
+            progressive = self.tau / (self.emitted * np.pi * self.R ** 2)[:, None]
             if self.media is not None:
                 # In 3D (module docstring): R'^3 = R^3 (N + alpha M) / (N + M), tau scaled by
                 # (R' / R)^3 -- the radius actually kept, floor included.
@@ -580,17 +601,19 @@ class ProgressivePhotonMapper(Integrator):
                 rv_new = np.maximum(self.Rv * np.cbrt(ratio_v), self.r_floor)
                 self.tau_v = (self.tau_v + pix_flux_v) * ((rv_new / self.Rv) ** 3)[:, None]
                 self.Rv = rv_new
-                film.progressive = film.progressive + self.tau_v / (self.emitted * sphere_volume(self.Rv))[:, None]
+                progressive = progressive + self.tau_v / (self.emitted * sphere_volume(self.Rv))[:, None]
+            # A pixel reads the average of its points' estimates.
+            film.progressive = self._per_pixel_mean(progressive)
             if lobes:
                 # tau per lighting-pass slot, by the same rule (it is linear in the flux), the
                 # first bounce's split applied pass by pass (PathCategories.add_settled).
                 if self.tau_light is None:
-                    self.tau_light = np.zeros((self.npix, LOBE_ROWS, 3))
+                    self.tau_light = np.zeros((self.npoints, LOBE_ROWS, 3))
                 image.add_settled(self.tau_light, vps.pixel, vps.first, vps.beta, flux[:, :3],
                                   flux[:, 3:])
                 self.tau_light *= ratio[:, None, None]
-                film.progressive_light = settled_passes(
-                    self.tau_light / (self.emitted * np.pi * self.R ** 2)[:, None, None], film.light_passes)
+                film.progressive_light = settled_passes(self._per_pixel_mean(
+                    self.tau_light / (self.emitted * np.pi * self.R ** 2)[:, None, None]), film.light_passes)
         st.counters["rays"] = self.ctx.accel.rays_traced
         st.counters["mean_radius"] = float(np.mean(radius)) if len(radius) else 0.0
         if self.media is not None:

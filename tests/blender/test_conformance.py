@@ -220,9 +220,13 @@ PM_SAMPLES_PER_PASS = 8
 # the whole sphere sppm read -0.51, -0.63, -0.42 and -0.26 %, pppm -0.60 and -0.44 %.
 PROGRESSIVE_PASSES = 16
 PROGRESSIVE_PHOTONS = 100_000
-# pppm differs from sppm by its radius schedule alone: the fog box (issue 19's row) and the
-# glass of murky water.
-PROGRESSIVE_MEDIA_PARAMS = [(c, "sppm") for c in PM_MEDIA_CASES] + [("fog_box", "pppm"), ("murky_glass", "pppm")]
+# pppm differs from sppm by its radius schedule alone: the fog box (issue 19's row), the
+# glass of murky water and the glowing fog (photons from volume emission): pppm fog_glowing
+# +0.19 % (z = +0.69, relMSE 0.99x noise).  ppm, whose visible points are those of its one
+# camera pass, on the glowing fog with PPM_POINTS_PER_PIXEL of them a pixel: +0.15 % (z = +1.35,
+# 0.87x; one a pixel: +0.00 %, z = +0.01, 1.05x).
+PROGRESSIVE_MEDIA_PARAMS = [(c, "sppm") for c in PM_MEDIA_CASES] + [
+    ("fog_box", "pppm"), ("murky_glass", "pppm"), ("fog_glowing", "pppm"), ("fog_glowing", "ppm")]
 
 
 # pm's camera paths random-walk inside materials with subsurface as pt's, and its photons
@@ -235,17 +239,30 @@ PM_SUBSURFACE_CASES = ("principled_subsurface", "subsurface_slab")
 # Measured (16 passes of 100k photons, seeds 31 / 32): sppm principled_subsurface -0.79 %
 # (z = -1.8, relMSE 1.17x noise; pt reads -0.62 % at 32 passes, -0.5 % of it the floor and
 # world), subsurface_slab +1.16 % (z = +1.3, 1.00x); pppm subsurface_slab +1.16 % (z = +1.3,
-# 0.99x).  ppm is not among them: its visible points, and so its walks, are those of its
-# first pass, one per pixel for good, and the mean's standard error on the slab is 2.4 %
-# (measured +3.2 %, z = +1.3), beyond the 2 % tolerance's reach.
-PROGRESSIVE_SUBSURFACE_PARAMS = [(c, "sppm") for c in PM_SUBSURFACE_CASES] + [("subsurface_slab", "pppm")]
+# 0.99x).  ppm's visible points, and so its walks, are those of its one camera pass, kept for
+# good: with one a pixel the slab's image mean has a standard error of 4.1 % a render (the
+# spread of 24 seeds' means), 2.9 % for the two seeds (measured +3.2 %, z = +1.3; the mean
+# test's 2.4 % counts the pixels independent, which the photons they share are not), beyond
+# the 2 % tolerance's reach; over the 24 seeds it reads +0.92 % +- 0.83 %: noise, no bias.
+# ppm traces samples_per_pass camera paths a pixel in that pass, each a visible point with
+# statistics of its own (core.integrators.progressive): PPM_POINTS_PER_PIXEL = 16, the walks
+# sppm makes in its 16 passes, bring the standard error to 0.78 % a render (12 seeds' spread;
+# they read +0.17 %, z = +0.65).  Measured (16 passes of 100k photons, seeds 31 / 32):
+# principled_subsurface -0.38 % (z = -1.31, relMSE 1.01x noise; one point a pixel -0.06 %,
+# z = -0.06, 0.98x), subsurface_slab -0.90 % (z = -1.50, 1.03x).
+PROGRESSIVE_SUBSURFACE_PARAMS = [(c, "sppm") for c in PM_SUBSURFACE_CASES] + [("subsurface_slab", "pppm")] + [
+    (c, "ppm") for c in PM_SUBSURFACE_CASES]
+# ppm's visible points per pixel (its samples_per_pass; sppm and pppm trace one camera path a
+# pixel and pass).
+PPM_POINTS_PER_PIXEL = 16
 
 
 @pytest.mark.parametrize("case,algorithm", PROGRESSIVE_MEDIA_PARAMS + PROGRESSIVE_SUBSURFACE_PARAMS)
 def test_conformance_progressive(case, algorithm, conformance_scenes, kaustika_render, cycles_reference):
     scene = f"{SUBDIR}/{case}"
     runs = [kaustika_render(scene, seed=s, passes=PROGRESSIVE_PASSES, algorithm=algorithm,
-                            photons_per_pass=PROGRESSIVE_PHOTONS) for s in SEEDS]
+                            photons_per_pass=PROGRESSIVE_PHOTONS,
+                            samples_per_pass=PPM_POINTS_PER_PIXEL if algorithm == "ppm" else 1) for s in SEEDS]
     refs = [cycles_reference(scene, REF_SPP, s, CASE_OVERRIDES.get(case)) for s in REF_SEEDS]
     mean = S.mean_test(np.mean([r[0] for r in runs], axis=0), np.mean(refs, axis=0))
     noise = S.relmse_noise_ratio([r[0] for r in runs], refs)

@@ -76,6 +76,7 @@ def settings(**values):
 @pytest.mark.parametrize("algorithm,extra", [
     ("pt", {}), ("pm", PHOTONS), ("pm", {**PHOTONS, "irradiance_cache": False}),
     ("sppm", {"photons_per_pass": 3000}), ("ppm", {"photons_per_pass": 3000}), ("pppm", {"photons_per_pass": 3000}),
+    ("ppm", {"photons_per_pass": 3000, "samples_per_pass": 2}),    # two visible points per pixel
     ("lt", LIGHT_PATHS), ("bpt", LIGHT_PATHS), ("bpm", LIGHT_PATHS),
 ])
 def test_passes_leave_combined_unchanged_and_add_up_to_it(algorithm, extra):

@@ -51,6 +51,38 @@ def test_ppm_converges_at_its_fixed_visible_points():
     assert errors[64] * 4 <= errors[4], errors
 
 
+def test_ppm_keeps_samples_per_pass_visible_points_per_pixel():
+    """ppm's one camera pass traces samples_per_pass paths per pixel (the paper's hit points),
+    each point with its own statistics, and a pixel reads their average: with 4 per pixel
+    its pixels converge to the mean of the exact radiance at their 4 points (16x the passes,
+    at least 4x lower relMSE; measured 7.8x), and with 16 per pixel the image is nearer the
+    exact pixel-filtered one than with 1 (16 passes, seeds 1 and 2: relMSE 0.00042 / 0.00048
+    against 0.0024 / 0.0022)."""
+    from kaustika.core.film import Film
+    from kaustika.core.integrators.progressive import ProgressivePhotonMapper
+    scene = mirror_caustic_scene(24)
+    k = 4
+    settings = RenderSettings().replace(algorithm="ppm", photons_per_pass=PHOTONS, seed=1, samples_per_pass=k)
+    ppm = ProgressivePhotonMapper(scene, settings, RenderStats(), lambda: False, mode="ppm")
+    film = Film(scene.camera.width, scene.camera.height)
+    errors = {}
+    for i in range(64):
+        ppm.render_pass(i, film)
+        if i + 1 in (4, 64):
+            vps = ppm.fixed[0]
+            pixel = ppm.point_pixel[vps.pixel]
+            assert np.all(np.bincount(pixel, minlength=ppm.npix) == k)
+            at_points = np.bincount(pixel, weights=mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1]),
+                                    minlength=ppm.npix) / k
+            errors[i + 1] = relmse(film.image()[..., 0].ravel(), at_points)
+    assert errors[64] * 4 <= errors[4], errors
+
+    exact = mirror_caustic_exact(scene)
+    one, many = (relmse(run(scene, algorithm="ppm", passes=16, seed=1, samples_per_pass=n)[0][..., 0], exact)
+                 for n in (1, 16))
+    assert many * 2 <= one, (one, many)
+
+
 def test_bias_vanishes():
     """Averaging seeds removes most of the noise and leaves the bias: for sppm it falls as
     the radii shrink."""
