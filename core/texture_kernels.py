@@ -72,9 +72,21 @@ def texture_rgb(pixels, u, v, wrap, closest):
             t00[2] + t10[2] + t01[2] + t11[2])
 
 
+@device
+def srgb_decode(c):
+    """sRGB's decoding (core.textures.srgb_to_linear) of one channel."""
+    if c <= 0.04045:
+        return c / 12.92
+    return ((c + 0.055) / 1.055) ** 2.4
+
+
 @kernel
-def lookup(pixels, wrap, closest, uv, out):
-    """out[i] = RGB of the texture at uv[i] (N,2) (filled, float64)."""
+def lookup(pixels, wrap, closest, srgb, uv, out):
+    """out[i] = RGB of the texture at uv[i] (N,2) (filled, float64); with ``srgb`` the
+    pixels are sRGB-encoded and the filtered value is decoded (core.textures)."""
     pixels = borrowed(pixels)
     for i in range(len(uv)):
-        out[i, 0], out[i, 1], out[i, 2] = texture_rgb(pixels, uv[i, 0], uv[i, 1], wrap, closest)
+        r, g, b = texture_rgb(pixels, uv[i, 0], uv[i, 1], wrap, closest)
+        if srgb:
+            r, g, b = srgb_decode(r), srgb_decode(g), srgb_decode(b)
+        out[i, 0], out[i, 1], out[i, 2] = r, g, b

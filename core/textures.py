@@ -6,14 +6,18 @@ bilinear (or nearest) lookup at UV coordinates, Blender / Cycles conventions.
 * Texel centres are at ((i + 0.5) / W, (j + 0.5) / H), as in Cycles' bilinear filter.
 * Wrap modes: ``REPEAT``, ``EXTEND`` (clamp to the edge), ``CLIP`` (black outside [0, 1]),
   ``MIRROR``.  Pixels are linear RGB: colour-space conversion (sRGB -> linear) happens
-  once when a texture is made (:func:`srgb_to_linear`).
+  once when a texture is made (:func:`srgb_to_linear`).  An 8-bit sRGB image (``srgb``) is
+  looked up as Cycles does (it keeps such images encoded, ImageMetaData's
+  is_compressible_as_srgb, and decodes after filtering, svm_image_texture): the bilinear
+  filter blends the encoded values and the blend is decoded (decoding first would make a
+  texel edge brighter: the decoding is convex).
 
 ``Materials`` refer to textures by index (``base_color_tex`` etc., -1 = none);
 :func:`apply_textures` replaces the per-hit parameters where a texture is set.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,15 +34,24 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`srgb_to_linear`."""
+    c = np.asarray(c, np.float64)
+    out = np.where(c <= 0.0031308, c * 12.92, 1.055 * np.maximum(c, 0.0031308) ** (1.0 / 2.4) - 0.055)
+    return out.astype(np.float32)
+
+
 @dataclass
 class Texture:
     pixels: np.ndarray          # (H, W, 3) float32, linear, row 0 = bottom (v = 0)
     wrap: str = "REPEAT"
     interpolation: str = "Linear"   # or "Closest"
     name: str = ""
+    srgb: bool = False          # an 8-bit sRGB image: filtered encoded (module docstring)
+    _encoded: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
-    def from_top_down(cls, pixels, wrap="REPEAT", interpolation="Linear", name=""):
+    def from_top_down(cls, pixels, wrap="REPEAT", interpolation="Linear", name="", srgb=False):
         a = np.asarray(pixels, np.float32)
         if a.ndim == 2:
             a = a[..., None]
@@ -47,7 +60,7 @@ class Texture:
         elif a.shape[-1] == 2:          # grey + alpha
             a = np.repeat(a[..., :1], 3, axis=-1)
         a = np.ascontiguousarray(a[::-1, :, :3])
-        return cls(a, wrap if wrap in WRAP_MODES else "REPEAT", interpolation, name)
+        return cls(a, wrap if wrap in WRAP_MODES else "REPEAT", interpolation, name, srgb)
 
     @classmethod
     def constant(cls, rgb, name=""):
@@ -67,10 +80,15 @@ class Texture:
         return WRAP_MODES.index(self.wrap) if self.wrap in WRAP_MODES else TK.WRAP_EXTEND
 
     def lookup(self, uv: np.ndarray) -> np.ndarray:
-        """RGB at UVs (N, 2) -> (N, 3) float64 (core.texture_kernels)."""
+        """Linear RGB at UVs (N, 2) -> (N, 3) float64 (core.texture_kernels)."""
         uv = np.ascontiguousarray(uv, np.float64)
         out = np.empty((len(uv), 3))
-        TK.lookup(self.texels, self.wrap_code, self.interpolation == "Closest", uv, out)
+        if self.srgb:
+            if self._encoded is None or self._encoded.shape != self.pixels.shape:
+                self._encoded = np.ascontiguousarray(linear_to_srgb(self.pixels))
+            TK.lookup(self._encoded, self.wrap_code, self.interpolation == "Closest", True, uv, out)
+        else:
+            TK.lookup(self.texels, self.wrap_code, self.interpolation == "Closest", False, uv, out)
         return out
 
 
@@ -243,3 +261,4 @@ def perturb_normals(materials, mat: np.ndarray, attrs, ns: np.ndarray):
 def warm_up() -> None:
     """Compile (or load) the texture lookup kernel on a one-texel image."""
     Texture(np.ones((1, 1, 3), np.float32)).lookup(np.zeros((1, 2)))
+    Texture(np.ones((1, 1, 3), np.float32), srgb=True).lookup(np.zeros((1, 2)))

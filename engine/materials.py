@@ -139,10 +139,12 @@ class TextureTable:
             self.warnings.append(f"image '{image.name}' ({image.filepath}) cannot be loaded; "
                                  "rendering magenta")
             return Texture.constant(MAGENTA, image.name)
-        pixels, warning = to_scene_linear(pixels, image.colorspace_settings.name, encoded, image.name)
+        space = image.colorspace_settings.name
+        pixels, warning = to_scene_linear(pixels, space, encoded, image.name)
         if warning is not None:
             self.warnings.append(warning)
-        return Texture.from_top_down(pixels, wrap, interp, image.name)
+        # An 8-bit sRGB image is filtered encoded, as Cycles does (core.textures).
+        return Texture.from_top_down(pixels, wrap, interp, image.name, srgb=space == "sRGB" and encoded)
 
 
 def load_image_pixels(image):

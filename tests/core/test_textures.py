@@ -39,6 +39,22 @@ def test_srgb_decode():
     assert np.allclose(srgb_to_linear(np.array([0.0, 0.5, 1.0])), [0.0, 0.21404, 1.0], atol=1e-4)
 
 
+def test_srgb_texture_is_filtered_encoded_as_cycles():
+    """An 8-bit sRGB texture (``srgb``) blends encoded texels and decodes the blend, as
+    Cycles' compress_as_srgb images: half-way between black and white is decode(0.5) =
+    0.214, not the linear blend 0.5; at texel centres the two agree."""
+    from kaustika.core.textures import linear_to_srgb
+    encoded = np.array([[[0.0] * 3, [1.0] * 3]], np.float32)
+    tex = Texture(srgb_to_linear(encoded), "EXTEND", srgb=True)
+    mid, centre = tex.lookup(np.array([[0.5, 0.5], [0.25, 0.5]]))
+    np.testing.assert_allclose(mid, srgb_to_linear(np.full(3, 0.5)), rtol=1e-5)
+    np.testing.assert_allclose(centre, 0.0, atol=1e-7)
+    plain = Texture(srgb_to_linear(encoded), "EXTEND")
+    np.testing.assert_allclose(plain.lookup(np.array([[0.5, 0.5]]))[0], 0.5, rtol=1e-6)
+    grey = np.linspace(0.0, 1.0, 11, dtype=np.float32)
+    np.testing.assert_allclose(linear_to_srgb(srgb_to_linear(grey)), grey, atol=2e-6)
+
+
 def test_bsdf_uses_texture_only_with_uv():
     mats = Materials.from_rows([dict(base_color=(0.5, 0.5, 0.5), specular=0.0, base_color_tex=0),
                                 dict(base_color=(0.3, 0.3, 0.3), specular=0.0)], textures=[checker()])
