@@ -6,10 +6,12 @@ are counted and dropped (and the count is reported in the render stats), so a re
 discarded samples says so instead of hiding it.
 
 **The film's own noise estimate** (the noise target, core.render).  Whole passes are dealt
-alternately to two halves, A and B (each pass to the half with fewer passes); the film keeps
-B's sums beside the totals, so A = total - B.  Passes are independent estimates of the same
-image, so the halves are too, and for a pixel (one channel) with per-pass variance s^2 and
-k_A, k_B passes in the halves (k = k_A + k_B):
+alternately to two halves, A and B (by core.qmc.pass_sequence: the halves are the two
+sequences whose scrambled Sobol points the path tracer and pm sample, so that within a half
+the passes stratify each other and the halves stay independent); the film keeps B's sums
+beside the totals, so A = total - B.  The halves are independent estimates of the same
+image, and for a pixel (one channel) with per-pass variance s^2 and k_A, k_B passes in the
+halves (k = k_A + k_B; with stratified passes s^2 / k_A stands for half A's variance):
 
     E[(A - B)^2] = s^2 / k_A + s^2 / k_B = s^2 k / (k_A k_B),   Var(I) = s^2 / k,
     so  Var(I) = E[(A - B)^2] k_A k_B / k^2      (= E[(A - B)^2] / 4 for equal halves).
@@ -107,10 +109,12 @@ class Film:
             self._b().splat_passes += self.splat_passes - self._splat_mark
         self._splat_mark = self.splat_passes
 
-    def begin_pass(self) -> None:
-        """What is added from now on is one pass: it goes to the half with fewer passes."""
+    def begin_pass(self, half: int | None = None) -> None:
+        """What is added from now on is one pass: it goes to ``half`` (core.qmc.pass_sequence
+        of its index), or to the half with fewer passes."""
         self.end_pass()
-        half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+        if half is None:
+            half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
         self.half_passes[half] += 1
         self._open_half = half
         self._splat_mark = self.splat_passes
@@ -179,9 +183,10 @@ class Film:
                        b_samples=b.samples, b_splat_passes=b.splat_passes)
         return out
 
-    def add_sums(self, sums: dict) -> None:
+    def add_sums(self, sums: dict, half: int | None = None) -> None:
         """Add another film's ``sums()`` to this one.  A film without halves (a worker's
-        one-pass film) is one pass, dealt to the half with fewer passes; halves add up."""
+        one-pass film) is one pass, dealt to ``half`` or else to the half with fewer passes;
+        halves add up."""
         self._settle_splat_passes()
         self.sum += sums["sum"]
         self.splat += sums["splat"]
@@ -202,7 +207,8 @@ class Film:
             b.samples += sums["b_samples"]
             b.splat_passes += int(sums["b_splat_passes"])
         else:
-            half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+            if half is None:
+                half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
             self.half_passes[half] += 1
             if half == 1:
                 b = self._b()

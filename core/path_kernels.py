@@ -262,7 +262,9 @@ def continue_paths(cont, beta, weight, wi, p, ng, use_roulette, u, rel_offset, f
     """The bounce from the scattering vertices cont (indices of this bounce's hits) to the
     next rays: throughput beta weight (f cos / pdf), paths with a zero or non-finite one
     end, then, with ``use_roulette``, Russian roulette with survival
-    q = min(1, max_rgb(throughput)) against u[j] (survivors divided by q).  The survivors
+    q = min(1, sqrt(max_rgb(throughput))) against u[j] (survivors divided by q): Cycles'
+    path_state_continuation_probability, whose square root ends paths later than
+    max_rgb alone (less variance a sample for a little more time).  The survivors
     are packed: keep[n] is the hit the n-th one continues from, next_beta its throughput,
     origin its spawned origin along wi.  Returns their number."""
     n = 0
@@ -275,7 +277,7 @@ def continue_paths(cont, beta, weight, wi, p, ng, use_roulette, u, rel_offset, f
                 and math.isfinite(b0) and math.isfinite(b1) and math.isfinite(b2)):
             continue
         if use_roulette:
-            q = min(1.0, max(b0, b1, b2))
+            q = min(1.0, math.sqrt(max(b0, b1, b2)))
             if not u[j] < q:
                 continue
             s = max(q, 1e-300)

@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from . import (accel, aovs, bsdf, camera_kernels, jit, lights, media_kernels, path_categories, path_kernels, photons,
-               subsurface, textures, warp_kernels)
+               qmc, subsurface, textures, warp_kernels)
 from .budget import check_render_memory, worker_bytes
 from .film import Film
 from .integrators import SUBSURFACE_ALGORITHMS, make_integrator
@@ -45,7 +45,8 @@ def kernels_cached(with_passes: bool = False) -> bool:
 # ray kernels, the paths' bookkeeping and the camera's rays.  A render from a warm cache
 # loads these before its first pass and the others at their first call (numba reads them
 # from the disk cache then; a pt render of scenes/instances_10k.blend calls 20 of the 70).
-_EVERY_RENDER = (bsdf.warm_up, lights.warm_up, accel.warm_up, path_kernels.warm_up, camera_kernels.warm_up)
+_EVERY_RENDER = (bsdf.warm_up, lights.warm_up, accel.warm_up, path_kernels.warm_up, camera_kernels.warm_up,
+                 qmc.warm_up)
 # Those some renders call: light subpaths (bpt / vcm connections and merges, photon
 # bounces), warps (photon emission, sampling), participating media, feature passes, photon
 # maps, textures, subsurface walks.
@@ -184,6 +185,14 @@ def render_film(scene: Scene, settings: RenderSettings,
         queue["next"] += 1
         return part.pass_index(queue["next"] - 1)
 
+    def half_of(pass_index):
+        # The pass's sequence (core.qmc).  A part of an even count renders one sequence only:
+        # its halves are then the parity of its own passes, two interleaved sets of it (an
+        # estimate of the noise on the safe side).
+        if part.count % 2:
+            return qmc.pass_sequence(pass_index)[0]
+        return (pass_index // part.count) % 2
+
     def feed():
         for worker in workers.wanting():
             index = take()
@@ -238,13 +247,13 @@ def render_film(scene: Scene, settings: RenderSettings,
                 # Every pass is handed out: wait for the workers' last ones.
                 if workers is None or workers.outstanding == 0:
                     break
-                if merge(workers.collect(film, timeout=0.05)):
+                if merge(workers.collect(film, timeout=0.05, half_of=half_of)):
                     report(time.perf_counter() - start, noise_now())
                 if time_limit and time.perf_counter() - start >= time_limit:
                     break
                 continue
             t0 = time.perf_counter()
-            film.begin_pass()     # the pass goes to one of the film's halves (its noise estimate)
+            film.begin_pass(half_of(pass_index))     # one of the film's halves (its noise estimate)
             try:
                 integrator.render_pass(pass_index, film)
             except Cancelled:
@@ -280,7 +289,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                         payload["processes"] = 1 + count
                         workers = PassWorkers(count, payload)
             if workers is not None:
-                merge(workers.collect(film))
+                merge(workers.collect(film, half_of=half_of))
                 feed()
             stats.passes = done_passes
             noise = noise_now()
@@ -293,7 +302,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     finally:
         if workers is not None:
             integrator.ctx.accel.share_cores(1)     # a kept accelerator (the viewport's) has its cores back
-            merge(workers.close(film, wait=not stats.cancelled))
+            merge(workers.close(film, wait=not stats.cancelled, half_of=half_of))
             stats.counters["processes"] = 1 + len(workers.workers)
             for name, value in workers.counters.items():    # rays, photons, ... of every process
                 stats.counters[name] = stats.counters.get(name, 0) + value

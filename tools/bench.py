@@ -576,10 +576,42 @@ def section_rays(quick: bool) -> list[str]:
     return lines
 
 
+def sample_variance(scene_name: str, algorithm: str, spp: int, seeds: int = 4, resolution=RES) -> str:
+    """A markdown line: the variance of one sample of ``algorithm`` beside one of Cycles',
+    at ``spp`` samples per pixel: the mean over pixels of each renderer's per-pixel variance
+    across ``seeds`` renders, over (ref^2 + 0.01) (relMSE's weights), times spp.  Unlike
+    equal time it does not depend on the machine's speed: the sampling alone."""
+    import numpy as np
+    import references as R
+    batch = _bpy_with_kaustika()
+    ref, _, _ = reference(scene_name, 1024)
+    den = ref * ref + 0.01
+    tmp = tempfile.mkdtemp(prefix="kaustika-bench-")
+    ks, cs = [], []
+    for s in range(seeds):
+        out = os.path.join(tmp, f"k{s}.exr")
+        batch.render_file(_scene_path(scene_name), out, algorithm=algorithm, passes=spp, seed=11 + s,
+                          resolution=resolution)
+        ks.append(batch.read_image(out)[..., :3].astype(np.float64))
+        cs.append(R.render_cycles_local(scene_name, os.path.join(tmp, f"c{s}.exr"), spp, 100 + s, None,
+                                        tuple(resolution))[..., :3].astype(np.float64))
+
+    def per_sample(imgs):
+        return float(np.mean(np.var(np.array(imgs), axis=0, ddof=1) / den)) * spp
+
+    k, c = per_sample(ks), per_sample(cs)
+    return (f"- Variance of one sample at {spp} samples per pixel ({seeds} seeds each; per-pixel variance "
+            f"over (ref^2 + 0.01), times {spp}): `{algorithm}` {k:.3g}, Cycles {c:.3g}: **ratio {k / c:.2f}** "
+            f"(machine-independent: equal time is this ratio times the ratio of the time a sample takes).")
+
+
 def section_equal_time_pt(budget: float, quick: bool, cache: dict) -> list[str]:
-    lines, out = equal_time("cornell", ("pt", "pm"), budget, 512 if quick else 1024)
+    # A reference of 4096 samples: at 1024 its own noise (relMSE 5.7e-4) exceeded what both
+    # renderers reach in 30 s, and subtracting it left their figures to its luck.
+    lines, out = equal_time("cornell", ("pt", "pm"), budget, 1024 if quick else 4096)
     cache["cornell"] = (lines, out)
-    return [l for l in lines if "`pm`" not in l and "pm phases" not in l and "ratio pm" not in l]
+    lines = [l for l in lines if "`pm`" not in l and "pm phases" not in l and "ratio pm" not in l]
+    return lines + [sample_variance("cornell", "pt", 16 if quick else 64)]
 
 
 def _surface_points(tris, count: int, seed: int):
@@ -689,7 +721,7 @@ def section_photons(budget: float, quick: bool, cache: dict) -> list[str]:
         lines += ["### Equal time, Cornell box (same run as the `pt` section above)", ""]
         lines += [l for l in c_lines if "`pt`" not in l and "pt phases" not in l and "ratio pt" not in l]
     else:
-        c_lines, _ = equal_time("cornell", ("pm",), budget, 512 if quick else 1024)
+        c_lines, _ = equal_time("cornell", ("pm",), budget, 1024 if quick else 4096)
         lines += ["### Equal time, Cornell box", ""] + c_lines
     lines += ["", "### Equal time, glass caustic (goal: `pm` beats Cycles)", "",
               "Glass ball (IOR 1.5, roughness 0) floating over a diffuse floor, lit by a sphere light "

@@ -22,6 +22,7 @@ import numpy as np
 from ..bsdf import BSDF, LOBE_TRANSLUCENT
 from .. import media_kernels as MK
 from .. import path_kernels as PK
+from .. import qmc
 from ..path_categories import SLOTS
 from .. import subsurface
 from .common import collect_emission, medium_next_event, next_event
@@ -29,12 +30,14 @@ from .common import collect_emission, medium_next_event, next_event
 GLOSSY_ROUGHNESS = 0.3
 
 
-def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_medium=None, terminal_walks=False):
+def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_medium=None, terminal_walks=False,
+         sampler=None):
     """Trace one camera path per entry of ``pixels``.  ``on_terminal(bsdf, p, ng, beta, rows,
     depth)`` receives the terminal vertices (``rows`` index the returned radiance array,
     ``beta`` already includes 1 / P_nd).  Without ``on_terminal`` no vertex is terminal:
     every non-delta vertex samples a light and the path goes on, which is the path tracer.
-    Russian roulette from rr_depth on (survival min(1, max_rgb(throughput))).  Returns the
+    Russian roulette from rr_depth on (survival min(1, sqrt(max_rgb(throughput))),
+    core.path_kernels.continue_paths).  Returns the
     radiance the walk itself gathered; with ``categories`` (core.light_passes.PathCategories,
     the lighting passes) its rows are those of the categories' slots, SLOTS per path.
     ``on_medium(d, g, x, beta, rows, stack)`` (with ``on_terminal``, in scenes with media)
@@ -44,12 +47,16 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     choice picks a subsurface lobe random-walk as in the path tracer, and their exits are
     terminal vertices (white Lambert BSDFs, core.subsurface.exit_bsdf), handed to
     ``on_terminal`` with ``walk_exit=True`` (a caller that keeps the vertices and rebuilds
-    their BSDFs later needs to tell them apart: ppm's visible points)."""
+    their BSDFs later needs to tell them apart: ppm's visible points).  ``sampler`` (core.
+    qmc.PathSampler of these paths) gives the camera sample and every surface vertex's light,
+    BSDF and roulette numbers; the rest (media, subsurface walks) and a walk without one
+    draw from ``rng``."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
     n = len(pixels)
-    o, d, tmax = ctx.camera.primary(pixels, rng.random((n, ctx.camera.sample_dimensions)))
+    dims = ctx.camera.sample_dimensions
+    o, d, tmax = ctx.camera.primary(pixels, sampler.camera(dims) if sampler is not None else rng.random((n, dims)))
     radiance = np.zeros((n if categories is None else n * SLOTS, 3))
     beta = np.ones((n, 3))
     path = np.arange(n)
@@ -112,8 +119,9 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
             corrected = corrected and not (ctx.lights.hides_any and np.any(q_subsurface > 0.0))
         if on_terminal is None:
             next_event(ctx, bsdf, p, ng, b, rows, radiance, rng, visibility_corrected=corrected, lobes=lobes,
-                       stack=stack[surf] if media is not None else None)
-        u_bsdf = rng.random((len(surf), 3))
+                       stack=stack[surf] if media is not None else None,
+                       u_light=sampler.bounce(k, qmc.LIGHT, pid, 3) if sampler is not None else None)
+        u_bsdf = sampler.bounce(k, qmc.BSDF, pid, 3) if sampler is not None else rng.random((len(surf), 3))
         wi, weight, pdf, delta = bsdf.sample(u_bsdf)
         # The rows that walk (none without subsurface).
         entering = subsurface.entering(q_subsurface, u_bsdf[:, 0]) if walks else np.zeros(0, np.int64)
@@ -215,7 +223,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
                 if medium is not None:
                     vertex_stack = np.concatenate([vertex_stack, x_stack])
         roulette = k + 1 >= rr_depth
-        u_rr = rng.random(len(cont)) if roulette else np.zeros(0)
+        if not roulette:
+            u_rr = np.zeros(0)
+        else:
+            u_rr = sampler.bounce(k, qmc.ROULETTE, pid[cont], 1)[:, 0] if sampler is not None else rng.random(len(cont))
         idx = np.empty(len(cont), np.int64)
         beta = np.empty((len(cont), 3))
         o = np.empty((len(cont), 3))

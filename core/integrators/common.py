@@ -304,7 +304,7 @@ def latin_hypercube(points: int, samples: int, rng) -> np.ndarray:
 
 
 def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1, visibility_corrected=False,
-               lobes=None, stack=None):
+               lobes=None, stack=None, u_light=None):
     """``samples`` light samples per shading point (rows of ``bsdf``; stratified when more
     than one), shadow-tested, averaged into ``radiance`` with the power heuristic against
     the BSDF pdf (or weight 1 when the caller's BSDF-sampled rays do not collect emission,
@@ -316,12 +316,16 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     collect_emission corrects BSDF-sampled hits of such lamps (``visibility_corrected``: it
     hands over prev_bsdf); otherwise they get weight 1, as collect_emission then leaves those
     hits out.  In scenes with media, ``stack`` (the paths' medium stacks, rows as p) gives the
-    shadow rays' transmittance (core.media)."""
+    shadow rays' transmittance (core.media).  ``u_light`` (rows as bsdf, 3; one sample each):
+    the light samples' numbers, instead of drawing them from ``rng``."""
     lights = ctx.lights
     rows = np.nonzero(~bsdf.delta_only)[0]
     if len(rows) == 0 or lights.empty:
         return
-    if samples > 1:
+    if u_light is not None:
+        assert samples == 1, "given numbers are one light sample per row"
+        u_light = u_light[rows]
+    elif samples > 1:
         u_light = latin_hypercube(len(rows), samples, rng)
         rows = np.repeat(rows, samples)
     else:

@@ -192,19 +192,21 @@ def test_splat_passes_count_in_their_half():
 
 def test_render_stops_at_the_target():
     scene = cornell_scene(size=16)
+    # Reached after the minimum passes, so that one pass fewer tells (16 passes at seed 2).
+    TARGET = 0.01
     reports = []
-    image, st = render(scene, _settings("pt", passes=4096, noise_target=0.03, seed=2),
+    image, st = render(scene, _settings("pt", passes=4096, noise_target=TARGET, seed=2),
                        on_pass=lambda image, progress: reports.append(progress))
     print(f"stopped after {st.passes} passes at relMSE {st.noise_estimate:.4f}; status '{reports[-1].message}'")
     assert st.stopped_by == "noise_target"
-    assert st.noise_estimate <= 0.03
-    assert MIN_NOISE_PASSES <= st.passes < 4096
+    assert st.noise_estimate <= TARGET
+    assert MIN_NOISE_PASSES < st.passes < 4096
     # The status line has the estimate after every pass that has one (both halves filled).
     assert reports[0].noise_estimate is None and reports[-1].noise_estimate == pytest.approx(st.noise_estimate)
-    assert f"relMSE {st.noise_estimate:.3g} (target 0.03)" in reports[-1].message
+    assert f"relMSE {st.noise_estimate:.3g} (target {TARGET:.3g})" in reports[-1].message
     # One pass fewer is above the target: it stopped at the first pass that reached it.
     _, fewer = render(scene, _settings("pt", passes=st.passes - 1, seed=2))
-    assert fewer.noise_estimate > 0.03
+    assert fewer.noise_estimate > TARGET
     assert fewer.stopped_by == "passes"
     assert fewer.as_dict()["stopped_by"] == "passes" and "noise_estimate" in fewer.as_dict()
 

@@ -393,7 +393,9 @@ def test_modes_honour_lamp_ray_visibility_as_the_path_tracer(algorithm, toggle, 
                      RenderSettings().replace(algorithm=algorithm, passes=16, seed=2, light_paths=4096))
     ratio = img[..., :3].mean() / ref
     assert abs(ratio - 1) < tol, ratio
-    assert abs(pt_lamp_toggle_mean(None, 16, 3) / ref - 1) > 2 * tol
+    # The toggle's own effect, by pt with the same seed (its samples in common: 3.85-3.92 %
+    # for the glossy toggle over seeds 1-3, where two seeds' renders differ by up to 1 %).
+    assert abs(pt_lamp_toggle_mean(None, 64, 1) / ref - 1) > 2 * tol
     assert not any("ray visibility" in w for w in st.warnings), st.warnings
 
 
