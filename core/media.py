@@ -430,8 +430,8 @@ class VolumeEmitters:
         for _ in range(REJECTION_ROUNDS):
             if len(pending) == 0:
                 break
-            candidates = np.empty((len(pending), 3))
-            MK.box_candidates(emitter[pending], self.lo, self.size, rng.random((len(pending), 3)), candidates)
+            e = emitter[pending]
+            candidates = self.lo[e] + rng.random((len(pending), 3)) * self.size[e]
             MK.accept_inside(pending, emitter, self.medium, candidates, self.tracer.stacks_at(candidates), origin,
                              placed)
             pending = pending[~placed[pending]]

@@ -321,16 +321,6 @@ def stacks_from_balance(balance, world, stack):
 
 
 @kernel
-def box_candidates(emitter, lo, size, u, out):
-    """Points uniform in the bounding boxes of emitting media (core.media.VolumeEmitters):
-    out[i] = lo[e] + u[i] size[e], e = emitter[i]."""
-    for i in range(len(emitter)):
-        e = emitter[i]
-        for c in range(3):
-            out[i, c] = lo[e, c] + u[i, c] * size[e, c]
-
-
-@kernel
 def accept_inside(pending, emitter, emitter_medium, candidates, stack, origin, placed):
     """Rejection sampling's test (core.media.VolumeEmitters.sample): photon pending[i] takes
     candidate i as its origin where the candidate's medium stack holds its emitter's medium.
@@ -371,5 +361,4 @@ def warm_up() -> None:
     eval_phase(d, rows, d, np.full(1, 0.5), np.zeros(1))
     fluence_flux(rows, stack, table3, table3, table1, table3, one3, np.zeros((1, 3)))
     stacks_from_balance(np.zeros((1, 1), np.int32), 0, stack.copy())
-    box_candidates(rows, np.zeros((1, 3)), one3, np.full((1, 3), 0.5), np.zeros((1, 3)))
     accept_inside(rows, rows, np.zeros(1, np.int64), np.zeros((1, 3)), stack, np.zeros((1, 3)), np.zeros(1, np.bool_))
