@@ -141,9 +141,8 @@ def pixel_seeds(pixels, seed, out):
         out[i] = hash_u32(hash_combine(hash_u32(seed & MASK), pixels[i] & MASK))
 
 
-# Queries per vertex of a camera path, after the camera's own (query 0); the fourth is kept
-# for a vertex's final-gather rays (pm).
-LIGHT, BSDF, ROULETTE = 0, 1, 2
+# Queries per vertex of a camera path, after the camera's own (query 0).
+LIGHT, BSDF, ROULETTE, GATHER = 0, 1, 2, 3
 PER_BOUNCE = 4
 
 
@@ -195,6 +194,16 @@ class PathSampler:
         first column chooses (a light, a lobe), the next two warp."""
         paths = np.asarray(paths, np.int64)
         return self._points(1 + k * PER_BOUNCE + purpose, self.pixel_seed[paths], self.index[paths], count, True)
+
+    def many(self, k: int, purpose: int, paths: np.ndarray, per_path: int) -> np.ndarray:
+        """``per_path`` samples of the vertex-k query ``purpose`` for each of the paths,
+        (len(paths) * per_path, 3), each path's consecutive: a pixel's samples of it over
+        all its camera samples are one Sobol set (camera sample s's j-th is its point
+        s per_path + j).  pm's final-gather rays (GATHER) and light samples (LIGHT)."""
+        paths = np.asarray(paths, np.int64)
+        index = (self.index[paths] * per_path)[:, None] + np.arange(per_path)
+        seeds = np.repeat(self.pixel_seed[paths], per_path)
+        return self._points(1 + k * PER_BOUNCE + purpose, seeds, index.reshape(-1), 3, True)
 
 
 def warm_up() -> None:

@@ -316,15 +316,16 @@ def next_event(ctx, bsdf, p, ng, beta, path, radiance, rng, mis=True, samples=1,
     collect_emission corrects BSDF-sampled hits of such lamps (``visibility_corrected``: it
     hands over prev_bsdf); otherwise they get weight 1, as collect_emission then leaves those
     hits out.  In scenes with media, ``stack`` (the paths' medium stacks, rows as p) gives the
-    shadow rays' transmittance (core.media).  ``u_light`` (rows as bsdf, 3; one sample each):
-    the light samples' numbers, instead of drawing them from ``rng``."""
+    shadow rays' transmittance (core.media).  ``u_light`` (rows of bsdf x samples, 3; each
+    row's samples consecutive): the light samples' numbers, instead of drawing them from
+    ``rng`` (core.qmc)."""
     lights = ctx.lights
     rows = np.nonzero(~bsdf.delta_only)[0]
     if len(rows) == 0 or lights.empty:
         return
     if u_light is not None:
-        assert samples == 1, "given numbers are one light sample per row"
-        u_light = u_light[rows]
+        u_light = u_light.reshape(len(bsdf.delta_only), samples, 3)[rows].reshape(-1, 3)
+        rows = np.repeat(rows, samples)
     elif samples > 1:
         u_light = latin_hypercube(len(rows), samples, rng)
         rows = np.repeat(rows, samples)

@@ -74,6 +74,8 @@ from ..photons import (PhotonBatch, PhotonMap, PrecomputedRadiance, VolumeBatch,
 from ..irradiance_cache import IrradianceCache, place_records
 from ..projection import SpecularTargets
 from ..visibility import CulledPhotonMap, VisibleCells
+from .. import qmc
+from ..qmc import PathSampler
 from ..sampling import rng_for
 from ..path_categories import SLOTS, PathCategories, lobe_split
 from .camera_walk import walk
@@ -292,7 +294,9 @@ class PhotonMapper(Integrator):
         maps = self.build_maps(pass_index)
         t0 = time.perf_counter()
         rng = rng_for(self.settings.seed, pass_index, 0)
-        pixels = np.repeat(np.arange(self.npix, dtype=np.int64), int(self.settings.samples_per_pass))
+        spp = int(self.settings.samples_per_pass)
+        pixels = np.repeat(np.arange(self.npix, dtype=np.int64), spp)
+        sample = np.arange(len(pixels), dtype=np.int64) % spp
         # One cache per pass: fresh records every pass, so its interpolation error is
         # averaged over the passes like the rest of the noise.
         cache = IrradianceCache(self.settings.cache_accuracy, self.cache_r_min, self.cache_r_max) \
@@ -301,16 +305,19 @@ class PhotonMapper(Integrator):
             # Chunks of pixels in scanline order would each place their own records, and the
             # interpolation error would change from chunk to chunk: bands 32 rows high.  In a
             # random order the first chunk's records spread over the whole image.
-            pixels = pixels[np.random.default_rng([int(self.settings.seed), pass_index, 5]).permutation(len(pixels))]
+            order = np.random.default_rng([int(self.settings.seed), pass_index, 5]).permutation(len(pixels))
+            pixels, sample = pixels[order], sample[order]
         for lo in range(0, len(pixels), self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
+            sampler = PathSampler.for_pass(chunk, sample[lo:lo + self.CHUNK], pass_index, spp, self.settings)
             if film.light_passes:
                 categories = PathCategories(len(chunk))
                 film.add_samples(chunk, *categories.finish(self.trace(chunk, rng, *maps, cache=cache,
-                                                                      categories=categories), film.light_passes))
+                                                                      categories=categories, sampler=sampler),
+                                                           film.light_passes))
             else:
-                film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache))
+                film.add_samples(chunk, self.trace(chunk, rng, *maps, cache=cache, sampler=sampler))
         self.stats.add_time("gathering", time.perf_counter() - t0)
         if cache is not None:
             self.stats.count("irradiance_cache_records", cache.count)
@@ -321,11 +328,14 @@ class PhotonMapper(Integrator):
                 self.stats.count("visibility_non_finite_points", cmap.non_finite)
         self.stats.counters["rays"] = self.ctx.accel.rays_traced
 
-    def trace(self, pixels, rng, gmap, cmap, pre, volume=None, cache=None, categories=None):
+    def trace(self, pixels, rng, gmap, cmap, pre, volume=None, cache=None, categories=None, sampler=None):
         """The radiance of one camera path per pixel entry; with ``categories``
         (core.path_categories, the lighting passes) its rows are the categories' slots,
         and the terminal vertices at the first hit estimate per lobe.  ``volume``: the
-        volume maps (volume_maps), in scenes with media."""
+        volume maps (volume_maps), in scenes with media.  ``sampler`` (core.qmc.PathSampler
+        of these paths): the camera walk's numbers, the terminal vertices' light sample (one
+        per vertex) and the final-gather rays' first directions (without the irradiance
+        cache) are its scrambled Sobol points."""
         out = [None]
 
         def terminal(nd, p, ng, scale, rows, depth, stack=None, walk_exit=False):
@@ -335,8 +345,10 @@ class PhotonMapper(Integrator):
             shape = (m, 3, 3) if lobes else (m, 3)
             direct = np.zeros((3 * m, 3) if lobes else (m, 3))
             idx = np.arange(m)
+            samples = int(self.settings.light_samples)
+            u_light = sampler.many(depth, qmc.LIGHT, rows, samples) if sampler is not None else None
             next_event(self.ctx, nd, p, ng, np.ones((m, 3)), 3 * idx if lobes else idx, direct, rng, mis=False,
-                       samples=int(self.settings.light_samples), lobes=(0, 1, 2) if lobes else None, stack=stack)
+                       samples=samples, lobes=(0, 1, 2) if lobes else None, stack=stack, u_light=u_light)
             direct = direct.reshape(shape)
             caustic = np.zeros(shape)
             if self.caustics and cmap.count:
@@ -347,8 +359,9 @@ class PhotonMapper(Integrator):
                     gathered = self.cached_gather(nd, p, ng, rng, gmap, pre, cache, lobes=lobes, volume=volume,
                                                   stack=stack)
                 else:
+                    u_first = sampler.many(depth, qmc.GATHER, rows, self.gather_rays) if sampler is not None else None
                     gathered = self.final_gather(nd, p, ng, rng, gmap, pre, lobes=lobes, volume=volume,
-                                                 stack=stack)[0]
+                                                 stack=stack, u_first=u_first)[0]
             if categories is not None:
                 categories.add_terminal(out[0], rows, depth == 0, scale, direct, gathered, caustic)
             else:
@@ -361,10 +374,10 @@ class PhotonMapper(Integrator):
 
         out[0] = np.zeros((len(pixels) * (1 if categories is None else SLOTS), 3))
         radiance = walk(self.ctx, self.settings, pixels, rng, terminal, categories=categories,
-                        on_medium=in_medium if volume is not None else None, terminal_walks=True)
+                        on_medium=in_medium if volume is not None else None, terminal_walks=True, sampler=sampler)
         return radiance + out[0]
 
-    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None, emission_out=None):
+    def gather_paths(self, bsdf, p, ng, rng, rays, lobes=False, stack=None, emission_out=None, u_first=None):
         """Gather rays (``rays`` per point) sampled from ``bsdf``, followed through delta
         bounces to their first non-delta hit.  Yields per bounce (owner and distance of the
         rays that hit, then for those stopping at a non-delta surface: owner, throughput
@@ -374,14 +387,16 @@ class PhotonMapper(Integrator):
         else None; and whether the stopping rays are subsurface walks' exits, yielded after
         their bounce with no hits of their own).  ``stack``: the points' medium stacks, in
         scenes with media; ``emission_out`` (per point, as final_gather's sum; scenes with
-        emitting media) receives the volume emission along the rays' first segments."""
+        emitting media) receives the volume emission along the rays' first segments.
+        ``u_first`` (one row per ray, each point's rays consecutive): the numbers of the rays'
+        first directions, instead of drawing them from ``rng``."""
         ctx = self.ctx
         media = ctx.media if stack is not None else None
         mats = self.scene.materials
         walks = subsurface.has_subsurface(mats) and subsurface.available()
         rows = np.repeat(np.arange(len(p)), rays)
         sub = bsdf.view(rows)
-        wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)))
+        wi, weight, _, _ = sub.sample(rng.random((len(rows), 3)) if u_first is None else u_first)
         ok = np.any(weight > 0, axis=1)
         owner, beta, d = rows[ok], weight[ok], wi[ok]
         split = lobe_split(sub.view(ok), d) if lobes else None
@@ -452,13 +467,15 @@ class PhotonMapper(Integrator):
             split = split[c] if lobes else None
             o = ctx.accel.spawn(y[c], ny[c], d)
 
-    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None, lobes=False, volume=None, stack=None):
+    def final_gather(self, bsdf, p, ng, rng, gmap, pre, rays=None, lobes=False, volume=None, stack=None,
+                     u_first=None):
         """Mean over the gather rays (``rays`` per point, default final_gather_rays) of
         f cos / pdf * L_global(y) ((m, 3 lobes, 3) with ``lobes``: split by the lobes of each
         ray's direction), and the harmonic mean distance of the rays' first hits (inf where
         none hit; the irradiance cache's record radius).  In media (``volume``, the volume
         maps, and ``stack``, the points' medium stacks) rays that scatter in a medium at y
-        read the global volume map there (module docstring)."""
+        read the global volume map there (module docstring).  ``u_first``: the rays' first
+        numbers (gather_paths)."""
         rays = np.broadcast_to(np.asarray(self.gather_rays if rays is None else rays, np.int64), (len(p),))
         out = np.zeros((len(p), 3, 3) if lobes else (len(p), 3))
         walkers = subsurface.walked_materials(self.scene.materials)
@@ -466,7 +483,7 @@ class PhotonMapper(Integrator):
         for bounce, (hit_owner, hit_t, owner, beta, y, by, split, scattered, exits) in enumerate(
                 self.gather_paths(bsdf, p, ng, rng, rays, lobes, stack=stack if volume is not None else None,
                                   emission_out=out if volume is not None and self.volume_emitters is not None
-                                  else None)):
+                                  else None, u_first=u_first)):
             if bounce == 0:
                 np.add.at(inverse_distance, hit_owner, 1.0 / np.maximum(hit_t, 1e-300))
             if scattered is not None:

@@ -97,7 +97,10 @@ def test_volume_estimate_of_a_uniform_cloud(g):
 
 @pytest.mark.parametrize("sigma_s,g", [((2.0,) * 3, 0.0), ((2.0,) * 3, 0.4), ((1.0, 2.0, 3.0), 0.3)])
 def test_white_medium_in_a_black_furnace_keeps_its_radiance_with_pm(sigma_s, g):
-    means, stats = seed_means(lambda: black_furnace(dict(sigma_s=sigma_s, g=g), size=8), range(6),
+    # 12 seeds: the seeds' spread is heavy-tailed (a photon weighted up in one image), and
+    # 6 seeds' standard error of the grey g = 0.4 case read 0.030 / 0.075 / 0.033 over seed
+    # sets 0-5 / 6-11 / 12-17 (0.065 / 0.048 / 0.032 with pm's camera numbers from core.qmc).
+    means, stats = seed_means(lambda: black_furnace(dict(sigma_s=sigma_s, g=g), size=8), range(12),
                               algorithm="pm", passes=2, max_depth=256, photon_max_depth=256, global_photons=40_000)
     assert stats.algorithm == "pm" and not stats.warnings, stats.warnings
     assert "volume_photons" in stats.effects["enabled"]

@@ -87,3 +87,13 @@ def test_stratification_lowers_the_error_of_a_smooth_integral():
     assert abs(est.mean() - 0.25) < 4 * est.std() / np.sqrt(pixels) + 1e-12
     assert np.mean((est - 0.25) ** 2) * 20 < np.mean((est_mc - 0.25) ** 2)
 
+
+def test_many_samples_of_a_pixel_are_one_set():
+    """A pixel's final-gather rays over its samples (sample s's ray r: point s R + r) are one
+    Sobol set: 16 samples of 16 rays make a (0, 8, 2)-net in the warp columns."""
+    samples, rays = 16, 16
+    s = qmc.PathSampler(np.full(samples, 42), np.arange(samples), 9)
+    u = s.many(1, qmc.GATHER, np.arange(samples), rays)
+    assert u.shape == (samples * rays, 3)
+    assert _is_net(u[:, 1:], 8)
+    np.testing.assert_array_equal(s.many(1, qmc.GATHER, np.array([3]), rays), u[3 * rays:4 * rays])
