@@ -32,22 +32,30 @@ def test_relmse_falls_with_passes(algorithm):
     assert stats.dropped_samples == 0
 
 
-def test_ppm_converges_at_its_fixed_visible_points():
-    """ppm keeps the visible points of its first pass (no anti-aliasing), so it converges
-    to the exact radiance at those points: 16x the passes, at least 4x lower relMSE."""
+def _ppm_errors(scene, error_of, **settings):
+    """{4: e, 64: e}: error_of(ppm, film) after 4 and 64 passes of ppm on ``scene``."""
     from kaustika.core.film import Film
     from kaustika.core.integrators.progressive import ProgressivePhotonMapper
-    scene = mirror_caustic_scene(24)
-    settings = RenderSettings().replace(algorithm="ppm", photons_per_pass=PHOTONS, seed=1)
+    settings = RenderSettings().replace(algorithm="ppm", photons_per_pass=PHOTONS, seed=1, **settings)
     ppm = ProgressivePhotonMapper(scene, settings, RenderStats(), lambda: False, mode="ppm")
     film = Film(scene.camera.width, scene.camera.height)
     errors = {}
     for i in range(64):
         ppm.render_pass(i, film)
         if i + 1 in (4, 64):
-            vps = ppm.fixed[0]
-            exact = mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1])
-            errors[i + 1] = relmse(film.image()[..., 0].ravel()[vps.pixel], exact)
+            errors[i + 1] = error_of(ppm, film)
+    return errors
+
+
+def test_ppm_converges_at_its_fixed_visible_points():
+    """ppm keeps the visible points of its first pass (no anti-aliasing), so it converges
+    to the exact radiance at those points: 16x the passes, at least 4x lower relMSE."""
+    def error_of(ppm, film):
+        vps = ppm.fixed[0]
+        exact = mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1])
+        return relmse(film.image()[..., 0].ravel()[vps.pixel], exact)
+
+    errors = _ppm_errors(mirror_caustic_scene(24), error_of)
     assert errors[64] * 4 <= errors[4], errors
 
 
@@ -58,23 +66,18 @@ def test_ppm_keeps_samples_per_pass_visible_points_per_pixel():
     at least 4x lower relMSE; measured 7.8x), and with 16 per pixel the image is nearer the
     exact pixel-filtered one than with 1 (16 passes, seeds 1 and 2: relMSE 0.00042 / 0.00048
     against 0.0024 / 0.0022)."""
-    from kaustika.core.film import Film
-    from kaustika.core.integrators.progressive import ProgressivePhotonMapper
     scene = mirror_caustic_scene(24)
     k = 4
-    settings = RenderSettings().replace(algorithm="ppm", photons_per_pass=PHOTONS, seed=1, samples_per_pass=k)
-    ppm = ProgressivePhotonMapper(scene, settings, RenderStats(), lambda: False, mode="ppm")
-    film = Film(scene.camera.width, scene.camera.height)
-    errors = {}
-    for i in range(64):
-        ppm.render_pass(i, film)
-        if i + 1 in (4, 64):
-            vps = ppm.fixed[0]
-            pixel = ppm.point_pixel[vps.pixel]
-            assert np.all(np.bincount(pixel, minlength=ppm.npix) == k)
-            at_points = np.bincount(pixel, weights=mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1]),
-                                    minlength=ppm.npix) / k
-            errors[i + 1] = relmse(film.image()[..., 0].ravel(), at_points)
+
+    def error_of(ppm, film):
+        vps = ppm.fixed[0]
+        pixel = ppm.point_pixel[vps.pixel]
+        assert np.all(np.bincount(pixel, minlength=ppm.npix) == k)
+        at_points = np.bincount(pixel, weights=mirror_floor_radiance(vps.p[:, 0], vps.p[:, 1]),
+                                minlength=ppm.npix) / k
+        return relmse(film.image()[..., 0].ravel(), at_points)
+
+    errors = _ppm_errors(scene, error_of, samples_per_pass=k)
     assert errors[64] * 4 <= errors[4], errors
 
     exact = mirror_caustic_exact(scene)
