@@ -333,9 +333,9 @@ class PhotonMapper(Integrator):
         (core.path_categories, the lighting passes) its rows are the categories' slots,
         and the terminal vertices at the first hit estimate per lobe.  ``volume``: the
         volume maps (volume_maps), in scenes with media.  ``sampler`` (core.qmc.PathSampler
-        of these paths): the camera walk's numbers, the terminal vertices' light sample (one
-        per vertex) and the final-gather rays' first directions (without the irradiance
-        cache) are its scrambled Sobol points."""
+        of these paths): the camera walk's numbers, the terminal vertices' light samples
+        (light_samples each) and the final-gather rays' first directions (without the
+        irradiance cache) are its scrambled Sobol points."""
         out = [None]
 
         def terminal(nd, p, ng, scale, rows, depth, stack=None, walk_exit=False):
