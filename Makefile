@@ -3,6 +3,11 @@ PYTHON ?= python3.11
 VENV   := .venv
 VPY    := $(VENV)/bin/python
 PYTEST_ARGS ?=
+# Test processes (pytest-xdist; --dist loadscope keeps a module's tests, and its fixtures, in
+# one process).  Most tests keep one core busy, so two processes halve the suite's wall time
+# on 2 cores (measured: 944 s -> 495 s); 1 runs the suite in one process.
+PYTEST_WORKERS ?= 2
+PYTEST_PARALLEL = $(if $(filter-out 1,$(PYTEST_WORKERS)),-n $(PYTEST_WORKERS) --dist loadscope)
 BENCH_ARGS  ?=
 
 .PHONY: venv scenes demo test test-core test-blender test-farm package bench test-compat clean
@@ -20,13 +25,13 @@ demo: scenes
 	@echo "demo: wrote out/demo.exr and out/demo.png"
 
 test: scenes
-	$(VPY) -m pytest tests $(PYTEST_ARGS)
+	$(VPY) -m pytest tests $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 test-core: venv
-	$(VPY) -m pytest tests/core $(PYTEST_ARGS)
+	$(VPY) -m pytest tests/core $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 test-blender: scenes
-	$(VPY) -m pytest tests/blender $(PYTEST_ARGS)
+	$(VPY) -m pytest tests/blender $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 # The Flamenco job type on a real Manager and two Workers on loopback, submitted through the
 # Manager's REST API (tests/blender/test_farm.py).  Not part of `make test`: give the binaries,

@@ -22,6 +22,8 @@ import os
 
 import numpy as np
 
+from file_lock import file_lock
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.environ.get("KAUSTIKA_REFERENCE_CACHE", os.path.join(REPO, ".cache", "references"))
 
@@ -147,7 +149,11 @@ def cycles_reference(scene: str, samples: int, seed: int = 0,
     key = recipe_key(scene, samples, seed, overrides)
     path = os.path.join(CACHE, f"{scene}-{key}.exr")
     if not os.path.exists(path):
-        tmp = path + ".tmp.exr"
-        render_cycles_local(scene, tmp, samples, seed, overrides)
-        os.replace(tmp, path)
+        # Test processes of one run that want the same reference wait for the first to make
+        # it (tests/file_lock.py); the image appears whole, under its name, or not at all.
+        with file_lock(path + ".lock"):
+            if not os.path.exists(path):
+                tmp = f"{path}.{os.getpid()}.tmp.exr"
+                render_cycles_local(scene, tmp, samples, seed, overrides)
+                os.replace(tmp, path)
     return read_exr(path)

@@ -20,6 +20,7 @@ import sys
 import pytest
 
 import references
+from file_lock import file_lock
 
 REPO = references.REPO
 
@@ -28,10 +29,11 @@ def _ensure_scenes(directory: str) -> None:
     stamp = os.path.join(directory, ".build-stamp")
     build = os.path.join(REPO, "scenes", "build.py")
     # build.py itself decides whether anything changed; it is cheap when up to date.
-    if not os.path.exists(stamp) or os.path.getmtime(stamp) < max(
-            os.path.getmtime(build), os.path.getmtime(os.path.join(REPO, "scenes", "params.py"))):
-        subprocess.run([sys.executable, build, "--out", directory], check=True,
-                       stdout=subprocess.DEVNULL)
+    with file_lock(os.path.join(directory, ".build-lock")):     # one test process builds
+        if not os.path.exists(stamp) or os.path.getmtime(stamp) < max(
+                os.path.getmtime(build), os.path.getmtime(os.path.join(REPO, "scenes", "params.py"))):
+            subprocess.run([sys.executable, build, "--out", directory], check=True,
+                           stdout=subprocess.DEVNULL)
 
 
 @pytest.fixture(scope="session")
@@ -58,8 +60,9 @@ def conformance_scenes(scenes):
     """scenes/conformance/*.blend, built by scenes/conformance.py (which skips an
     up-to-date build): the conformance cases and the tests that render one of them."""
     out = os.path.join(references.scenes_dir(), "conformance")
-    subprocess.run([sys.executable, os.path.join(REPO, "scenes", "conformance.py"), "--out", out],
-                   check=True, stdout=subprocess.DEVNULL)
+    with file_lock(out + ".build-lock"):
+        subprocess.run([sys.executable, os.path.join(REPO, "scenes", "conformance.py"), "--out", out],
+                       check=True, stdout=subprocess.DEVNULL)
     return out
 
 
