@@ -401,14 +401,15 @@ def medium_next_event(ctx, d, g, p, beta, path, stack, radiance, rng, choice=Non
                          no_partner, visible, 1.0)
 
 
-def russian_roulette(beta, rng, active, previous=None):
+def russian_roulette(beta, rng, active, previous=None, u=None):
     """Survival q = min(1, max_rgb(beta)), or with ``previous`` (the throughput before this
     bounce) the photon rule q = min(1, max_rgb(beta) / max_rgb(previous)), whose survival
     does not depend on the units of a light path's flux.  Survivors are divided by q
-    (core.path_kernels.russian_roulette)."""
+    (core.path_kernels.russian_roulette).  ``u``: the paths' uniform numbers (a sampler's),
+    else drawn from ``rng``."""
     beta = np.array(beta, np.float64, order="C")
     alive = np.array(active, np.bool_)
-    u = rng.random(len(beta))
+    u = rng.random(len(beta)) if u is None else np.ascontiguousarray(u, np.float64)
     prev = beta if previous is None else np.ascontiguousarray(previous, np.float64)
     PK.russian_roulette(beta, u, prev, previous is not None, alive)
     return beta, alive

@@ -45,7 +45,9 @@ from ..bsdf import BSDF, IMPORTANCE, RADIANCE, visible_share
 from ..kdtree import cKDTree
 from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..path_categories import NO_VERTEX, SLOTS, PathCategories, light_state_after, lobe_split
+from .. import qmc
 from ..photons import emit
+from ..qmc import PathSampler
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
@@ -399,10 +401,11 @@ class VertexMerging(Integrator):
         for lo in range(0, self.npix, self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
+            sampler = PathSampler.for_pass(chunk, np.zeros(len(chunk), np.int64), pass_index, 1, self.settings)
             if names:
-                film.add_samples(chunk, *self.trace_camera(chunk, rng, lv, names))
+                film.add_samples(chunk, *self.trace_camera(chunk, rng, lv, names, sampler))
             else:
-                film.add_samples(chunk, self.trace_camera(chunk, rng, lv))
+                film.add_samples(chunk, self.trace_camera(chunk, rng, lv, sampler=sampler))
         st.add_time("camera_paths", time.perf_counter() - t0)
         st.counters["rays"] = self.ctx.accel.rays_traced
         st.counters["light_vertices"] = len(lv)
@@ -554,16 +557,19 @@ class VertexMerging(Integrator):
         w_cam = self.mis(direct) * dvcm_hit + self.mis(epdf) * dvc_hit
         return np.where(length == 1, 1.0, 1.0 / (1.0 + w_cam))
 
-    def trace_camera(self, pixels, rng, lv, names=()):
+    def trace_camera(self, pixels, rng, lv, names=(), sampler=None):
         """One camera subpath per entry of ``pixels``: its radiance, or with lighting passes
         ``names`` (Combined, the passes), each contribution filed by its camera-side end
-        (core.path_categories)."""
+        (core.path_categories).  ``sampler`` (core.qmc.PathSampler, row i the pass's sample
+        of ``pixels[i]``): the camera, light, BSDF and roulette numbers of the subpath's
+        vertices, as the path tracer's; without it they come from ``rng``."""
         ctx = self.ctx
         L = ctx.lights
         lt = L.lights
         mats = self.scene.materials
         n = len(pixels)
-        o, d, tmax = ctx.camera.primary(pixels, rng.random((n, ctx.camera.sample_dimensions)))
+        dims = ctx.camera.sample_dimensions
+        o, d, tmax = ctx.camera.primary(pixels, sampler.camera(dims) if sampler is not None else rng.random((n, dims)))
         categories = PathCategories(n) if names else None
         radiance = np.zeros((n if categories is None else n * SLOTS, 3))
         beta = np.ones((n, 3))
@@ -650,19 +656,23 @@ class VertexMerging(Integrator):
             nd = np.nonzero(~bsdf.delta_only)[0]
             if len(nd):
                 if self.use_vc:
-                    self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, rng, length, categories)
+                    u_light = (sampler.bounce(length - 1, qmc.LIGHT, path[nd], 3) if sampler is not None
+                               else rng.random((len(nd), 3)))
+                    self.next_event(bsdf, nd, p, ng, beta, path, dvcm, dvc, radiance, u_light, length, categories)
                     self.connect(bsdf, nd, p, ng, beta, path, light_path, dvcm, dvc, length, lv,
                                  radiance, categories)
                 if self.use_vm and len(lv):
                     self.merge(bsdf, nd, p, beta, path, dvcm, dvm, length, lv, radiance, categories)
-            wi, weight, pdf_dir, delta = bsdf.sample(rng.random((len(s), 3)))
+            u_bsdf = sampler.bounce(length - 1, qmc.BSDF, path, 3) if sampler is not None else rng.random((len(s), 3))
+            wi, weight, pdf_dir, delta = bsdf.sample(u_bsdf)
             if categories is not None:
                 categories.bounce(length - 1, path, bsdf, wi, delta)
             dvcm, dvc, dvm = self.scatter_update(bsdf, wi, pdf_dir, delta, dvcm, dvc, dvm)
             beta = beta * weight
             alive = np.any(beta > 0, axis=1) & np.all(np.isfinite(beta), axis=1)
             if length >= int(self.settings.rr_depth):
-                beta, alive = russian_roulette(beta, rng, alive)
+                u_rr = sampler.bounce(length - 1, qmc.ROULETTE, path, 1)[:, 0] if sampler is not None else None
+                beta, alive = russian_roulette(beta, rng, alive, u=u_rr)
             a = np.nonzero(alive)[0]
             o = ctx.accel.spawn(p[a], ng[a], wi[a])
             d, beta, path, light_path = wi[a], beta[a], path[a], light_path[a]
@@ -672,15 +682,16 @@ class VertexMerging(Integrator):
             length += 1
         return radiance if categories is None else categories.finish(radiance, names)
 
-    def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, rng, length=1, categories=None):
+    def next_event(self, bsdf, rows, p, ng, beta, path, dvcm, dvc, radiance, u_light, length=1, categories=None):
         """eq. 44: light sampling at a camera vertex, weighted against BSDF sampling (w_light)
-        and against all techniques that end the light subpath here (w_camera).  ``length``:
+        and against all techniques that end the light subpath here (w_camera); ``u_light``:
+        the rows' light-sample numbers (len(rows), 3).  ``length``:
         the camera vertices' index (1: the first hit), for ``categories`` (the lighting
         passes, core.path_categories)."""
         L = self.ctx.lights
         if L.empty or self.max_len < 2:
             return
-        ls = L.sample(p[rows], rng.random((len(rows), 3)))
+        ls = L.sample(p[rows], u_light)
         sub = bsdf.view(rows)
         hidden = L.emitter_hidden(ls.emitter) if L.hides_any else None
         f, pdf_dir, pdf_rev, cos_x = sub.eval(ls.wi, self._hiding(hidden), reverse=True, with_cos=True)
