@@ -87,6 +87,7 @@ import numpy as np
 
 from ..bsdf import BSDF
 from ..kdtree import cKDTree
+from .. import qmc
 from ..photons import PhotonBatch, VolumeBatch, emit, open_sphere_fraction, trace_photons
 from ..rangesearch import pairs_within
 from ..sampling import dot, rng_for
@@ -121,7 +122,8 @@ class VisiblePoints:
     # before it specular; core.path_categories).  Both for the lighting passes.  walk_exit:
     # the point is where a subsurface walk left the surface (module docstring); its BSDF is
     # white Lambert, its mat and uv are not the surface's.
-    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv", "first", "first_d", "walk_exit")
+    # depth: the camera vertex's index on its path (0: the first hit), its sampler queries'.
+    FIELDS = ("pixel", "p", "wo", "ng", "ns", "mat", "beta", "uv", "first", "first_d", "walk_exit", "depth")
     # In scenes with media each point also keeps its medium stack (its light samples are
     # attenuated through the media), ``stack``, else None.
     OPTIONAL = ("stack",)
@@ -251,7 +253,13 @@ class ProgressivePhotonMapper(Integrator):
         return {"r1": self.r1, "r1_volume": self.r1_volume}
 
     # -- pieces ---------------------------------------------------------------------------------
-    def _camera_pass(self, *stream, lobes=False):
+    def _sampler(self, points: np.ndarray, pass_index: int) -> qmc.PathSampler:
+        """The sample vectors of these point rows' camera paths in pass ``pass_index``: a
+        pixel's per_pixel points are consecutive samples of its Sobol set (core.qmc)."""
+        return qmc.PathSampler.for_pass(self.point_pixel[points], points % self.per_pixel, pass_index,
+                                        self.per_pixel, self.settings)
+
+    def _camera_pass(self, *stream, lobes=False, pass_index=None):
         """Visible points for every pixel (one camera sample each; ppm: ``per_pixel``, the
         points' ``pixel`` the row of the per-point statistics, point_pixel maps it to the
         film's) and the radiance the walk gathered on the way (emission, glossy vertices),
@@ -259,7 +267,9 @@ class ProgressivePhotonMapper(Integrator):
         random stream rng_for(seed, *stream, chunk).
         With ``lobes`` (the lighting passes) the radiance is in core.path_categories' slots
         and the image's PathCategories comes third (else None).  Fourth come the medium
-        visible points (MediumPoints; none without media): the paths that ended in a medium."""
+        visible points (MediumPoints; none without media): the paths that ended in a medium.
+        With ``pass_index`` the paths take that pass's sample vectors (core.qmc, as the path
+        tracer's); without (the radius probe) every number comes from the stream."""
         slots = SLOTS if lobes else 1
         radiance = np.zeros((self.npoints * slots, 3))
         image = PathCategories(self.npoints) if lobes else None
@@ -276,7 +286,7 @@ class ProgressivePhotonMapper(Integrator):
                 first_d = categories.state[rows] == BEFORE_D if lobes else np.zeros(len(rows), bool)
                 part = dict(pixel=pixels[rows], p=p, wo=nd.wo, ng=nd.ng, ns=nd.ns, mat=nd.mat, beta=beta,
                             uv=nd.uv, first=np.full(len(rows), depth == 0), first_d=first_d,
-                            walk_exit=np.full(len(rows), walk_exit))
+                            walk_exit=np.full(len(rows), walk_exit), depth=np.full(len(rows), depth, np.int64))
                 if stack is not None:
                     part["stack"] = stack
                 parts.append(part)
@@ -285,8 +295,10 @@ class ProgressivePhotonMapper(Integrator):
                 medium_parts.append(dict(pixel=pixels[rows], p=x, d=d, g=g, beta=beta))
 
             rng = rng_for(self.settings.seed, *stream, index)
+            sampler = self._sampler(pixels, pass_index) if pass_index is not None else None
             walked = walk(self.ctx, self.settings, self.point_pixel[pixels], rng, terminal, categories=categories,
-                          on_medium=in_medium if self.media is not None else None, terminal_walks=True)
+                          on_medium=in_medium if self.media is not None else None, terminal_walks=True,
+                          sampler=sampler)
             return (parts, medium_parts), walked, categories
 
         parts, medium_parts = [], []
@@ -305,9 +317,11 @@ class ProgressivePhotonMapper(Integrator):
             image.state[vps.pixel] = np.where(vps.first_d, BEFORE_D, NOT_CAUSTIC)
         return vps, radiance, image, MediumPoints(medium_parts)
 
-    def _direct(self, vps, *stream, lobes=False):
+    def _direct(self, vps, pass_index, *stream, lobes=False):
         """Direct light at the visible points (light sampling, weight 1: photons skip it),
-        chunks of them on the integrator's threads, each with rng_for(seed, *stream, chunk).
+        chunks of them on the integrator's threads.  The light samples are each point's
+        light query of pass ``pass_index`` at its depth (core.qmc; ppm's fixed points take a
+        new sample of it every pass), the rest draws from rng_for(seed, *stream, chunk).
         Per point row (npoints, 3); with ``lobes`` per visible point and lobe, without its
         throughput (len(vps), 3 lobes, 3), for PathCategories.add_terminal."""
         out = np.zeros((len(vps), 3, 3) if lobes else (self.npoints, 3))
@@ -322,9 +336,14 @@ class ProgressivePhotonMapper(Integrator):
             local = np.zeros((len(rows) * (3 if lobes else 1), 3))
             beta = np.ones((len(rows), 3)) if lobes else vps.beta[rows]
             own = np.arange(len(rows))
+            sampler = self._sampler(vps.pixel[rows], pass_index)
+            u_light = np.empty((len(rows), 3))
+            for depth in np.unique(vps.depth[rows]):
+                at = np.nonzero(vps.depth[rows] == depth)[0]
+                u_light[at] = sampler.bounce(int(depth), qmc.LIGHT, at, 3)
             next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], beta, 3 * own if lobes else own, local,
                        rng_for(self.settings.seed, *stream, index), mis=False, lobes=(0, 1, 2) if lobes else None,
-                       stack=vps.stack[rows] if vps.stack is not None else None)
+                       stack=vps.stack[rows] if vps.stack is not None else None, u_light=u_light)
             return rows, local
 
         for rows, local in self.parallel_map(direct_chunk, range(len(starts))):
@@ -488,11 +507,11 @@ class ProgressivePhotonMapper(Integrator):
         lobes = bool(film.light_passes)
         if self.mode == "ppm":
             if self.fixed is None:
-                self.fixed = self._camera_pass(0, 3, lobes=lobes)
+                self.fixed = self._camera_pass(0, 3, lobes=lobes, pass_index=0)
             vps, walk_radiance, image, mvps = self.fixed
         else:
-            vps, walk_radiance, image, mvps = self._camera_pass(pass_index, 0, lobes=lobes)
-        direct = self._direct(vps, pass_index, 2, lobes=lobes)
+            vps, walk_radiance, image, mvps = self._camera_pass(pass_index, 0, lobes=lobes, pass_index=pass_index)
+        direct = self._direct(vps, pass_index, pass_index, 2, lobes=lobes)
         st.add_time("visible_points", time.perf_counter() - t0)
 
         if self.mode == "pppm":

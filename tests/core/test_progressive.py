@@ -103,13 +103,18 @@ def test_bias_vanishes():
 def test_sds_caustic_seen_through_water():
     """Floor under a glass slab, lit and seen only through it: sppm resolves it, pt sees black."""
     scene = pool_scene(16)
-    ref, _ = run(scene, algorithm="sppm", passes=32, seed=7)
-    img, st = run(scene, algorithm="sppm", passes=12, seed=3)
-    region = np.zeros(ref.shape[:2], bool)
+    region = np.zeros((16, 16), bool)
     region[4:12, 4:12] = True                       # floor seen through the slab
-    ref_mean = ref[..., 0][region].mean()
+
+    def region_mean(passes, seeds):
+        return np.mean([run(scene, algorithm="sppm", passes=passes, seed=s)[0][..., 0][region].mean()
+                        for s in seeds])
+
+    ref_mean = region_mean(32, (7, 8))
     assert ref_mean > 0.05
-    assert abs(img[..., 0][region].mean() / ref_mean - 1) < 0.03
+    # The region's mean of one render varies by 2.4 % (12 passes; 8 seeds) and ~1.5 % (32
+    # passes): the two means below differ by 1.6 % (one standard deviation) from noise alone.
+    assert abs(region_mean(12, (3, 4, 5, 6)) / ref_mean - 1) < 0.05
     pt, _ = run(scene, algorithm="pt", passes=32, seed=3)
     assert pt[..., 0][region].mean() < 0.1 * ref_mean
 
