@@ -317,11 +317,11 @@ class ProgressivePhotonMapper(Integrator):
             image.state[vps.pixel] = np.where(vps.first_d, BEFORE_D, NOT_CAUSTIC)
         return vps, radiance, image, MediumPoints(medium_parts)
 
-    def _direct(self, vps, pass_index, *stream, lobes=False):
+    def _direct(self, vps, pass_index, lobes=False):
         """Direct light at the visible points (light sampling, weight 1: photons skip it),
         chunks of them on the integrator's threads.  The light samples are each point's
         light query of pass ``pass_index`` at its depth (core.qmc; ppm's fixed points take a
-        new sample of it every pass), the rest draws from rng_for(seed, *stream, chunk).
+        new sample of it every pass), the rest draws from rng_for(seed, pass_index, 2, chunk).
         Per point row (npoints, 3); with ``lobes`` per visible point and lobe, without its
         throughput (len(vps), 3 lobes, 3), for PathCategories.add_terminal."""
         out = np.zeros((len(vps), 3, 3) if lobes else (self.npoints, 3))
@@ -342,7 +342,7 @@ class ProgressivePhotonMapper(Integrator):
                 at = np.nonzero(vps.depth[rows] == depth)[0]
                 u_light[at] = sampler.bounce(int(depth), qmc.LIGHT, at, 3)
             next_event(self.ctx, nd, vps.p[rows], vps.ng[rows], beta, 3 * own if lobes else own, local,
-                       rng_for(self.settings.seed, *stream, index), mis=False, lobes=(0, 1, 2) if lobes else None,
+                       rng_for(self.settings.seed, pass_index, 2, index), mis=False, lobes=(0, 1, 2) if lobes else None,
                        stack=vps.stack[rows] if vps.stack is not None else None, u_light=u_light)
             return rows, local
 
@@ -511,7 +511,7 @@ class ProgressivePhotonMapper(Integrator):
             vps, walk_radiance, image, mvps = self.fixed
         else:
             vps, walk_radiance, image, mvps = self._camera_pass(pass_index, 0, lobes=lobes, pass_index=pass_index)
-        direct = self._direct(vps, pass_index, pass_index, 2, lobes=lobes)
+        direct = self._direct(vps, pass_index, lobes=lobes)
         st.add_time("visible_points", time.perf_counter() - t0)
 
         if self.mode == "pppm":

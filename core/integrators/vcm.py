@@ -47,7 +47,6 @@ from ..lights import KIND_LAMP, KIND_TRIANGLE, KIND_WORLD
 from ..path_categories import NO_VERTEX, SLOTS, PathCategories, light_state_after, lobe_split
 from .. import qmc
 from ..photons import emit
-from ..qmc import PathSampler
 from ..rangesearch import pairs_within
 from ..sampling import dot, normalize, rng_for
 from ..scene import LIGHT_AREA, LIGHT_SUN
@@ -401,7 +400,7 @@ class VertexMerging(Integrator):
         for lo in range(0, self.npix, self.CHUNK):
             self.poll()
             chunk = pixels[lo:lo + self.CHUNK]
-            sampler = PathSampler.for_pass(chunk, np.zeros(len(chunk), np.int64), pass_index, 1, self.settings)
+            sampler = qmc.PathSampler.for_pass(chunk, np.zeros(len(chunk), np.int64), pass_index, 1, self.settings)
             if names:
                 film.add_samples(chunk, *self.trace_camera(chunk, rng, lv, names, sampler))
             else:
