@@ -48,9 +48,10 @@ def walk(ctx, settings, pixels, rng, on_terminal=None, categories=None, on_mediu
     terminal vertices (white Lambert BSDFs, core.subsurface.exit_bsdf), handed to
     ``on_terminal`` with ``walk_exit=True`` (a caller that keeps the vertices and rebuilds
     their BSDFs later needs to tell them apart: ppm's visible points).  ``sampler`` (core.
-    qmc.PathSampler of these paths) gives the camera sample and every surface vertex's light,
-    BSDF and roulette numbers; the rest (media, subsurface walks) and a walk without one
-    draw from ``rng``."""
+    qmc.PathSampler of these paths) gives the camera sample, every surface vertex's light
+    and BSDF numbers and every vertex's roulette number (medium vertices' and walk exits'
+    too); the rest (media's distances, phase and light samples, subsurface walks) and a walk
+    without one draw from ``rng``."""
     mats = ctx.scene.materials
     max_depth = int(settings.max_depth)
     rr_depth = int(settings.rr_depth)
