@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import light_passes, path_kernels as PK
+from . import light_passes, path_kernels as PK, qmc
 
 # relMSE's epsilon, as engine/metrics.py (what ``kaustika report`` measures) and tests/stats.py:
 # mean((x - r)^2 / (r^2 + RELMSE_EPS)).  tests/core/test_noise_target.py checks they agree.
@@ -64,11 +64,14 @@ class _Half:
 
 
 class Film:
-    def __init__(self, width: int, height: int, lighting=()):
+    def __init__(self, width: int, height: int, lighting=(), part_count: int = 1):
         """``lighting``: names of core.light_passes' passes to keep beside Combined (their
-        per-sample values in ``light_sum``, averaged by the camera sample counts)."""
+        per-sample values in ``light_sum``, averaged by the camera sample counts).
+        ``part_count``: the farm parts the render's passes are dealt to (core.parts), for
+        the halves a pass goes to (half_of)."""
         self.width = int(width)
         self.height = int(height)
+        self.part_count = int(part_count)
         n = self.width * self.height
         self.sum = np.zeros((n, 3), np.float64)
         self.light_passes = tuple(lighting)
@@ -109,12 +112,22 @@ class Film:
             self._b().splat_passes += self.splat_passes - self._splat_mark
         self._splat_mark = self.splat_passes
 
-    def begin_pass(self, half: int | None = None) -> None:
-        """What is added from now on is one pass: it goes to ``half`` (core.qmc.pass_sequence
-        of its index), or to the half with fewer passes."""
+    def half_of(self, pass_index: int | None) -> int:
+        """The half pass ``pass_index`` goes to: its sequence (core.qmc.pass_sequence), whose
+        scramble the two halves must not share.  A part of an even count renders one sequence
+        only: its halves are then the parity of its own passes, two interleaved sets of it (an
+        estimate of the noise on the safe side).  Without an index (the viewport's passes, a
+        test's) the half with fewer passes."""
+        if pass_index is None:
+            return 0 if self.half_passes[0] <= self.half_passes[1] else 1
+        if self.part_count % 2:
+            return qmc.pass_sequence(pass_index)[0]
+        return (int(pass_index) // self.part_count) % 2
+
+    def begin_pass(self, pass_index: int | None = None) -> None:
+        """What is added from now on is pass ``pass_index``, dealt to its half (half_of)."""
         self.end_pass()
-        if half is None:
-            half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+        half = self.half_of(pass_index)
         self.half_passes[half] += 1
         self._open_half = half
         self._splat_mark = self.splat_passes
@@ -183,10 +196,9 @@ class Film:
                        b_samples=b.samples, b_splat_passes=b.splat_passes)
         return out
 
-    def add_sums(self, sums: dict, half: int | None = None) -> None:
+    def add_sums(self, sums: dict, pass_index: int | None = None) -> None:
         """Add another film's ``sums()`` to this one.  A film without halves (a worker's
-        one-pass film) is one pass, dealt to ``half`` or else to the half with fewer passes;
-        halves add up."""
+        one-pass film) is pass ``pass_index``, dealt to its half (half_of); halves add up."""
         self._settle_splat_passes()
         self.sum += sums["sum"]
         self.splat += sums["splat"]
@@ -207,8 +219,7 @@ class Film:
             b.samples += sums["b_samples"]
             b.splat_passes += int(sums["b_splat_passes"])
         else:
-            if half is None:
-                half = 0 if self.half_passes[0] <= self.half_passes[1] else 1
+            half = self.half_of(pass_index)
             self.half_passes[half] += 1
             if half == 1:
                 b = self._b()

@@ -228,9 +228,9 @@ class PassWorkers:
         """Workers with room in their queue of pass indices."""
         return [w for w in self.workers if w.alive and len(w.queued) < QUEUED_PER_WORKER]
 
-    def collect(self, film, timeout: float = 0.0, half_of=None) -> list[tuple[int, bool]]:
-        """Add the films that arrived to ``film`` (each pass to the half ``half_of(index)``
-        of its noise estimate, core.film); waits up to ``timeout`` s for the first.
+    def collect(self, film, timeout: float = 0.0) -> list[tuple[int, bool]]:
+        """Add the films that arrived to ``film`` (each as its pass, core.film.Film.add_sums);
+        waits up to ``timeout`` s for the first.
         Returns (pass index, complete) per film added."""
         added = []
         while True:
@@ -244,7 +244,7 @@ class PassWorkers:
                 worker.ready = True
             elif kind == "film":
                 _, index, complete, arrays = message
-                film.add_sums(arrays, half=half_of(index) if half_of is not None else None)
+                film.add_sums(arrays, pass_index=index)
                 if index in worker.queued:
                     worker.queued.remove(index)
                 added.append((index, bool(complete)))
@@ -266,21 +266,21 @@ class PassWorkers:
                 w.queued = []
         return lost
 
-    def close(self, film, wait: bool = True, timeout: float = STOP_TIMEOUT, half_of=None) -> list[tuple[int, bool]]:
+    def close(self, film, wait: bool = True, timeout: float = STOP_TIMEOUT) -> list[tuple[int, bool]]:
         """Stop the workers and end their processes.  With ``wait`` (the render ran to its
         end) their last passes, possibly partial, are added first; a worker still starting
         has none and is not waited for.  Without it (the user cancelled) they just end."""
         for w in self.workers:
             w.stop()
-        added = self.collect(film, half_of=half_of)
+        added = self.collect(film)
         if wait:
             for w in self.workers:
                 if not w.ready:
                     w.kill()
             deadline = time.perf_counter() + timeout
             while any(w.alive for w in self.workers) and time.perf_counter() < deadline:
-                added += self.collect(film, timeout=0.05, half_of=half_of)
-            added += self.collect(film, half_of=half_of)
+                added += self.collect(film, timeout=0.05)
+            added += self.collect(film)
             for w in self.workers:
                 if w.alive:
                     self.failures.append(f"render process {w.number} did not stop within {timeout:.0f} s "

@@ -154,7 +154,6 @@ def render_film(scene: Scene, settings: RenderSettings,
             f"the walks need embreex's Embree 4 library ({subsurface.unavailable()})"
         stats.warnings.append(f"subsurface scattering is rendered as diffuse: {why} (only "
                               f"{', '.join(SUBSURFACE_ALGORITHMS)} random-walk)")
-    film = Film(x1 - x0, y1 - y0, light_passes)
     if noise_target and not integrator.independent_passes:
         stats.warnings.append(
             f"noise target not applied: {integrator.name} refines one photon estimate from all its passes, "
@@ -168,6 +167,7 @@ def render_film(scene: Scene, settings: RenderSettings,
             "pppm is the same estimator with independent passes")
     # A part renders every part_count-th pass from its first; the whole render is part 1/1.
     part = part or PartSpec(1, 1)
+    film = Film(x1 - x0, y1 - y0, light_passes, part_count=part.count)
     passes_wanted = part.share(passes_total) if passes_total else 0
     # Passes are handed out by index: to this process, and to worker processes once the
     # first pass shows the render is long enough to pay for starting them (core.processes).
@@ -184,14 +184,6 @@ def render_film(scene: Scene, settings: RenderSettings,
             return None
         queue["next"] += 1
         return part.pass_index(queue["next"] - 1)
-
-    def half_of(pass_index):
-        # The pass's sequence (core.qmc).  A part of an even count renders one sequence only:
-        # its halves are then the parity of its own passes, two interleaved sets of it (an
-        # estimate of the noise on the safe side).
-        if part.count % 2:
-            return qmc.pass_sequence(pass_index)[0]
-        return (pass_index // part.count) % 2
 
     def feed():
         for worker in workers.wanting():
@@ -247,13 +239,13 @@ def render_film(scene: Scene, settings: RenderSettings,
                 # Every pass is handed out: wait for the workers' last ones.
                 if workers is None or workers.outstanding == 0:
                     break
-                if merge(workers.collect(film, timeout=0.05, half_of=half_of)):
+                if merge(workers.collect(film, timeout=0.05)):
                     report(time.perf_counter() - start, noise_now())
                 if time_limit and time.perf_counter() - start >= time_limit:
                     break
                 continue
             t0 = time.perf_counter()
-            film.begin_pass(half_of(pass_index))     # one of the film's halves (its noise estimate)
+            film.begin_pass(pass_index)     # dealt to one of the film's halves (its noise estimate)
             try:
                 integrator.render_pass(pass_index, film)
             except Cancelled:
@@ -289,7 +281,7 @@ def render_film(scene: Scene, settings: RenderSettings,
                         payload["processes"] = 1 + count
                         workers = PassWorkers(count, payload)
             if workers is not None:
-                merge(workers.collect(film, half_of=half_of))
+                merge(workers.collect(film))
                 feed()
             stats.passes = done_passes
             noise = noise_now()
@@ -302,7 +294,7 @@ def render_film(scene: Scene, settings: RenderSettings,
     finally:
         if workers is not None:
             integrator.ctx.accel.share_cores(1)     # a kept accelerator (the viewport's) has its cores back
-            merge(workers.close(film, wait=not stats.cancelled, half_of=half_of))
+            merge(workers.close(film, wait=not stats.cancelled))
             stats.counters["processes"] = 1 + len(workers.workers)
             for name, value in workers.counters.items():    # rays, photons, ... of every process
                 stats.counters[name] = stats.counters.get(name, 0) + value
